@@ -1,0 +1,305 @@
+"""The bus contract as code: pack a message by name, check and unpack a received frame.
+
+Both nodes use this module. It wraps the cantools database of ``vehicle.dbc`` and adds the
+end-to-end protection of :mod:`dbc.e2e`:
+
+* :class:`VehicleDatabase` is stateless: ``encode`` turns physical values and a counter into the
+  protected bytes, ``decode`` checks id, frame type, length, CRC and signal ranges.
+* :class:`Sender` owns the alive counter of each message it sends.
+* :class:`Receiver` owns the last counter seen from each sender and rejects a repeated counter or
+  one that advanced by more than the message's ``E2EMaxDeltaCounter``.
+
+Nothing here raises on bad bytes from the bus: a frame that fails a check comes back as a
+:class:`Rejected` with a :class:`RejectReason` and a human-readable detail.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import can
+import cantools
+
+from dbc.e2e import COUNTER_MODULUS, counter_delta, e2e_p01_crc
+
+CRC_SIGNAL = "E2E_CRC"
+COUNTER_SIGNAL = "E2E_Counter"
+E2E_SIGNALS = (CRC_SIGNAL, COUNTER_SIGNAL)
+
+
+class RejectReason(enum.Enum):
+    """Why a received frame was not accepted."""
+
+    UNKNOWN_ID = "unknown_id"
+    NOT_DATA_FRAME = "not_data_frame"
+    WRONG_LENGTH = "wrong_length"
+    BAD_CRC = "bad_crc"
+    COUNTER_REPEATED = "counter_repeated"
+    COUNTER_JUMPED = "counter_jumped"
+    OUT_OF_RANGE = "out_of_range"
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """An accepted frame: its physical signal values (E2E fields excluded)."""
+
+    name: str
+    frame_id: int
+    values: dict[str, float]
+    counter: int
+    timestamp: float
+    lost_frames: int = 0
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A frame that failed a check; ``detail`` says what was seen."""
+
+    reason: RejectReason
+    frame_id: int
+    detail: str
+    timestamp: float
+    name: str | None = None
+
+
+@dataclass(frozen=True)
+class SignalSpec:
+    name: str
+    unit: str
+    minimum: float
+    maximum: float
+    scale: float
+    comment: str
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """What the DBC says of one message, in the units the nodes use."""
+
+    name: str
+    frame_id: int
+    length: int
+    cycle_time_s: float | None
+    data_id: int
+    max_delta_counter: int
+    senders: tuple[str, ...]
+    signals: tuple[SignalSpec, ...]
+    comment: str
+
+    @property
+    def payload_signals(self) -> tuple[SignalSpec, ...]:
+        return tuple(s for s in self.signals if s.name not in E2E_SIGNALS)
+
+
+def default_dbc_path() -> Path:
+    """The packaged ``vehicle.dbc``."""
+    return Path(str(resources.files("dbc").joinpath("vehicle.dbc")))
+
+
+def _attribute(message: cantools.database.Message, name: str) -> int | None:
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    if name in attrs:
+        return int(attrs[name].value)
+    return None
+
+
+class VehicleDatabase:
+    """The vehicle DBC with E2E protection; stateless."""
+
+    def __init__(self, db: cantools.database.Database) -> None:
+        self._db = db
+        specs: dict[str, MessageSpec] = {}
+        for m in db.messages:
+            names = {s.name for s in m.signals}
+            if not set(E2E_SIGNALS) <= names:
+                raise ValueError(f"message {m.name} lacks the E2E signals {E2E_SIGNALS}")
+            data_id = _attribute(m, "E2EDataID")
+            if data_id is None:
+                raise ValueError(f"message {m.name} has no E2EDataID attribute")
+            max_delta = _attribute(m, "E2EMaxDeltaCounter") or 2
+            specs[m.name] = MessageSpec(
+                name=m.name,
+                frame_id=m.frame_id,
+                length=m.length,
+                cycle_time_s=m.cycle_time / 1000.0 if m.cycle_time else None,
+                data_id=data_id,
+                max_delta_counter=max_delta,
+                senders=tuple(m.senders),
+                signals=tuple(
+                    SignalSpec(s.name, s.unit or "", float(s.minimum), float(s.maximum),
+                               float(s.scale), s.comment or "")
+                    for s in m.signals
+                ),
+                comment=m.comment or "",
+            )
+        self._specs = specs
+        self._by_id = {s.frame_id: s for s in specs.values()}
+        self._messages = {m.name: m for m in db.messages}
+
+    @property
+    def cantools(self) -> cantools.database.Database:
+        return self._db
+
+    @property
+    def messages(self) -> tuple[MessageSpec, ...]:
+        return tuple(self._specs.values())
+
+    def spec(self, name: str) -> MessageSpec:
+        try:
+            return self._specs[name]
+        except KeyError:
+            raise KeyError(f"no message named {name!r} in the DBC") from None
+
+    def spec_by_id(self, frame_id: int) -> MessageSpec | None:
+        return self._by_id.get(frame_id)
+
+    def signal_range(self, message: str, signal: str) -> tuple[float, float]:
+        """[min, max] of a signal in physical units."""
+        for s in self.spec(message).signals:
+            if s.name == signal:
+                return s.minimum, s.maximum
+        raise KeyError(f"message {message!r} has no signal {signal!r}")
+
+    def encode(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
+        """Protected frame bytes; raises ValueError on a missing, unknown or out-of-range value."""
+        spec = self.spec(name)
+        expected = {s.name for s in spec.payload_signals}
+        given = set(values)
+        if given != expected:
+            missing, unknown = sorted(expected - given), sorted(given - expected)
+            raise ValueError(f"{name}: missing signals {missing}, unknown signals {unknown}")
+        for s in spec.payload_signals:
+            v = float(values[s.name])
+            if not math.isfinite(v):
+                raise ValueError(f"{name}.{s.name} is not finite: {v!r}")
+        if not 0 <= counter < COUNTER_MODULUS:
+            raise ValueError(f"{name}: counter {counter} outside 0..{COUNTER_MODULUS - 1}")
+        full = dict(values)
+        full[CRC_SIGNAL] = 0
+        full[COUNTER_SIGNAL] = counter
+        try:
+            data = bytearray(self._messages[name].encode(full, scaling=True, strict=True))
+        except (cantools.database.EncodeError, ValueError, KeyError) as exc:
+            raise ValueError(f"{name}: {exc}") from exc
+        data[0] = e2e_p01_crc(spec.data_id, bytes(data[1:]))
+        return bytes(data)
+
+    def decode(self, msg: can.Message) -> tuple[MessageSpec, dict[str, float], int] | Rejected:
+        """Stateless checks of one frame: id, frame type, length, CRC, ranges."""
+        ts = float(msg.timestamp)
+        spec = None if msg.is_extended_id else self._by_id.get(msg.arbitration_id)
+        if spec is None:
+            kind = "extended" if msg.is_extended_id else "standard"
+            return Rejected(RejectReason.UNKNOWN_ID, msg.arbitration_id,
+                            f"{kind} id 0x{msg.arbitration_id:X} is not in the DBC", ts)
+        if msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return Rejected(RejectReason.NOT_DATA_FRAME, spec.frame_id,
+                            "remote, error or CAN FD frame", ts, spec.name)
+        data = bytes(msg.data)
+        if len(data) != spec.length or msg.dlc != spec.length:
+            return Rejected(RejectReason.WRONG_LENGTH, spec.frame_id,
+                            f"{len(data)} bytes (dlc {msg.dlc}), expected {spec.length}", ts,
+                            spec.name)
+        crc = e2e_p01_crc(spec.data_id, data[1:])
+        if crc != data[0]:
+            return Rejected(RejectReason.BAD_CRC, spec.frame_id,
+                            f"crc 0x{data[0]:02X}, computed 0x{crc:02X}", ts, spec.name)
+        raw = self._messages[spec.name].decode(data, decode_choices=False, scaling=True)
+        values: dict[str, float] = {}
+        for s in spec.payload_signals:
+            v = float(raw[s.name])
+            # Half a quantum of slack: a value encoded at the limit must decode as valid.
+            tol = 0.5 * s.scale
+            if not (s.minimum - tol <= v <= s.maximum + tol):
+                return Rejected(RejectReason.OUT_OF_RANGE, spec.frame_id,
+                                f"{s.name} = {v:g} {s.unit} outside [{s.minimum:g}, "
+                                f"{s.maximum:g}]", ts, spec.name)
+            values[s.name] = v
+        return spec, values, int(raw[COUNTER_SIGNAL])
+
+
+def load_database(path: str | Path | None = None) -> VehicleDatabase:
+    """Load ``vehicle.dbc`` (or another DBC following the same E2E layout) in strict mode."""
+    db = cantools.database.load_file(str(path or default_dbc_path()), strict=True)
+    if not isinstance(db, cantools.database.Database):
+        raise ValueError(f"{path} is not a CAN database")
+    return VehicleDatabase(db)
+
+
+@dataclass
+class Sender:
+    """Packs messages by name, advancing each message's alive counter (15 wraps to 0)."""
+
+    db: VehicleDatabase
+    channel: str | None = None
+    _counters: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def next_counter(self, name: str) -> int:
+        return (self._counters.get(name, -1) + 1) % COUNTER_MODULUS
+
+    def pack(self, name: str, values: Mapping[str, float], *,
+             timestamp: float = 0.0) -> can.Message:
+        counter = self.next_counter(name)
+        data = self.db.encode(name, values, counter)
+        self._counters[name] = counter
+        spec = self.db.spec(name)
+        return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=data,
+                           dlc=spec.length, timestamp=timestamp, channel=self.channel)
+
+
+@dataclass
+class _CounterState:
+    counter: int
+    timestamp: float
+
+
+@dataclass
+class Receiver:
+    """Checks received frames, keeping the counter state of each sender.
+
+    A sender is the pair (channel, arbitration id). The first frame of a sender, or the first after
+    ``resync_after_cycles`` cycle times of silence, is accepted and sets the reference. A repeated
+    counter is rejected; a counter that advanced by more than ``E2EMaxDeltaCounter`` is rejected
+    and becomes the new reference, so the next in-sequence frame is accepted again.
+    """
+
+    db: VehicleDatabase
+    resync_after_cycles: float = 10.0
+    _state: dict[tuple[object, int], _CounterState] = field(default_factory=dict, repr=False)
+
+    def reset(self) -> None:
+        self._state.clear()
+
+    def check(self, msg: can.Message) -> Decoded | Rejected:
+        result = self.db.decode(msg)
+        if isinstance(result, Rejected):
+            return result
+        spec, values, counter = result
+        ts = float(msg.timestamp)
+        key = (msg.channel, spec.frame_id)
+        prev = self._state.get(key)
+        lost = 0
+        if prev is not None and not self._silent_too_long(spec, prev, ts):
+            delta = counter_delta(prev.counter, counter)
+            if delta == 0:
+                prev.timestamp = ts
+                return Rejected(RejectReason.COUNTER_REPEATED, spec.frame_id,
+                                f"counter {counter} repeated", ts, spec.name)
+            if delta > spec.max_delta_counter:
+                self._state[key] = _CounterState(counter, ts)
+                return Rejected(RejectReason.COUNTER_JUMPED, spec.frame_id,
+                                f"counter {prev.counter} -> {counter} (max step "
+                                f"{spec.max_delta_counter})", ts, spec.name)
+            lost = delta - 1
+        self._state[key] = _CounterState(counter, ts)
+        return Decoded(spec.name, spec.frame_id, values, counter, ts, lost)
+
+    def _silent_too_long(self, spec: MessageSpec, prev: _CounterState, ts: float) -> bool:
+        if spec.cycle_time_s is None:
+            return False
+        return ts - prev.timestamp > self.resync_after_cycles * spec.cycle_time_s

@@ -1,0 +1,47 @@
+"""Shared fixtures: a private network namespace for tests that cross processes."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+from dataclasses import dataclass
+
+import pytest
+
+
+@dataclass(frozen=True)
+class NetNs:
+    """A network namespace with only ``lo``, up, and 224.0.0.0/4 routed to it.
+
+    Multicast sent inside cannot leave the machine: the namespace has no other interface.
+    """
+
+    name: str
+
+    def popen(self, args: list[str], **kwargs) -> subprocess.Popen:
+        return subprocess.Popen(["ip", "netns", "exec", self.name, *args], **kwargs)
+
+    def python(self, code: str, *args: str, **kwargs) -> subprocess.Popen:
+        return self.popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.fixture
+def netns():
+    if os.geteuid() != 0:
+        pytest.skip("creating a network namespace needs root (CI runs as root)")
+    if shutil.which("ip") is None:
+        pytest.skip("the `ip` command (iproute2) is missing")
+    name = f"tubesteer-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot create a network namespace: {made.stderr.strip()}")
+    try:
+        for cmd in (["link", "set", "lo", "up"], ["route", "add", "224.0.0.0/4", "dev", "lo"]):
+            subprocess.run(["ip", "-n", name, *cmd], check=True, capture_output=True)
+        yield NetNs(name)
+    finally:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)

@@ -1,0 +1,72 @@
+"""The DBC is the bus contract: it loads strictly and every signal survives the codec."""
+
+from __future__ import annotations
+
+import math
+
+import cantools
+import pytest
+
+from dbc.codec import E2E_SIGNALS, Decoded, Receiver, Sender, default_dbc_path, load_database
+
+DB = load_database()
+EXPECTED_CYCLES_MS = {
+    "SteeringCommand": 20, "VehicleDynamics": 10, "SteeringStatus": 10, "PosePosition": 20,
+    "PoseHeading": 20, "DriverRequest": 50, "ControllerStatus": 20,
+}
+
+
+def test_loads_in_strict_mode_with_the_expected_messages_and_cycle_times():
+    db = cantools.database.load_file(str(default_dbc_path()), strict=True)
+    assert {m.name: m.cycle_time for m in db.messages} == EXPECTED_CYCLES_MS
+    assert all(not m.is_extended_frame and m.frame_id <= 0x7FF for m in db.messages)
+    assert db.dbc.attributes["Baudrate"].value == 500_000
+
+
+def test_every_message_and_signal_is_documented_and_fits_its_length():
+    db = DB.cantools
+    for m in db.messages:
+        assert m.comment, m.name
+        used = sum(s.length for s in m.signals)
+        assert used <= 8 * m.length, m.name
+        for s in m.signals:
+            assert s.comment, f"{m.name}.{s.name}"
+            assert s.start + s.length <= 8 * m.length
+            assert s.minimum is not None and s.maximum is not None
+
+
+def test_every_message_is_e2e_protected_with_a_unique_data_id():
+    ids = [spec.data_id for spec in DB.messages]
+    assert len(set(ids)) == len(ids)
+    for spec in DB.messages:
+        assert {s.name for s in spec.signals} >= set(E2E_SIGNALS)
+
+
+def test_pose_resolution_is_one_centimetre_and_a_hundredth_of_a_degree():
+    x = {s.name: s for s in DB.spec("PosePosition").signals}
+    h = {s.name: s for s in DB.spec("PoseHeading").signals}
+    assert x["PoseX"].scale <= 0.01 and x["PoseY"].scale <= 0.01
+    assert math.degrees(h["PoseHeading"].scale) <= 0.01
+    assert h["PoseHeading"].maximum >= 2 * math.pi - h["PoseHeading"].scale
+
+
+def _cases():
+    for spec in DB.messages:
+        for sig in spec.payload_signals:
+            for label in ("min", "min+step", "max-step", "max"):
+                yield pytest.param(spec.name, sig.name, label, id=f"{spec.name}.{sig.name}-{label}")
+
+
+@pytest.mark.parametrize(("message", "signal", "where"), list(_cases()))
+def test_every_signal_round_trips_at_min_max_and_one_step(message: str, signal: str, where: str):
+    spec = DB.spec(message)
+    values = {s.name: max(s.minimum, min(s.maximum, 0.0)) for s in spec.payload_signals}
+    sig = next(s for s in spec.payload_signals if s.name == signal)
+    on_grid_min = math.ceil(sig.minimum / sig.scale - 1e-9) * sig.scale
+    on_grid_max = math.floor(sig.maximum / sig.scale + 1e-9) * sig.scale
+    value = {"min": on_grid_min, "min+step": on_grid_min + sig.scale,
+             "max-step": on_grid_max - sig.scale, "max": on_grid_max}[where]
+    values[signal] = value
+    got = Receiver(DB).check(Sender(DB).pack(message, values))
+    assert isinstance(got, Decoded)
+    assert got.values[signal] == pytest.approx(value, abs=sig.scale * 1e-6)
