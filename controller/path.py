@@ -1,0 +1,434 @@
+"""The reference path: a polyline in the local pose frame, with arc length, heading, curvature.
+
+Frame. x [m] east-like, y [m] north-like, heading psi [rad] counter-clockwise from +x; curvature
+is positive for a left turn, and a point left of the path has a positive lateral error. This is
+the frame of the pose the controller receives, and of the error state of ``controller.model``.
+
+Heading and curvature (the method). Each segment j between points j and j+1 has the exact chord
+heading theta_j = atan2(dy, dx), which on a circle equals the tangent heading at the segment's
+arc midpoint. The headings are unwrapped (continuous in s) and, at every point i, a straight line
+theta(s) = a + b (s - s_i) is fitted by least squares to the segment headings whose midpoints lie
+within ``curvature_half_window_m`` of s_i (never fewer than the two segments adjacent to i). The
+point's curvature is the slope b and its heading the fit's value a. Why this method: it is exact on
+a circle and on a clothoid (heading quadratic in s, so the symmetric fit's slope is exact), it
+reduces to the usual three-point discrete curvature when the window holds only the two adjacent
+segments, and widening the window averages out position noise (a point error epsilon spread over
+a window of width w costs about epsilon / w^2 of curvature instead of epsilon / ds^2). Between
+points, heading and curvature are interpolated linearly in s; positions lie on the polyline.
+
+Projection. :meth:`ReferencePath.project` finds the nearest point of the polyline to (x, y) among
+the segments within ``window_m`` of a hint (the index returned by the previous cycle), so a cycle
+costs a fixed small amount of work however long the path. Only when there is no hint, or the
+nearest point of the window lies on the window's boundary (the car has left the window), is the
+whole path scanned. On a path that passes the same place twice (laps of a circle, a crossing) the
+hint is what keeps the projection on the right pass; a full scan takes the nearest pass, and of
+passes within ``TIE_TOLERANCE_M`` of equally near (coinciding laps) the one with the smallest s.
+
+CSV format (read by :func:`load_csv`, written by :func:`write_csv`). UTF-8 text, one point per
+line. Lines whose first non-blank character is ``#`` are comments and blank lines are ignored,
+anywhere in the file. The first other line is the header, exactly ``x_m,y_m`` or
+``x_m,y_m,speed_mps`` (spaces around names allowed). Every following line holds that many
+comma-separated decimal numbers: x and y [m] in the local frame and, if present, the reference
+speed [m/s] (finite, >= 0). A file is refused with a ValueError naming the line when: the header
+is wrong; a line has the wrong number of fields or a field is not a finite number; a point repeats
+the previous point (a zero-length segment, shorter than ``DUPLICATE_TOLERANCE_M``); a speed is
+negative; or the path has fewer than 3 points or is shorter than ``min_length_m``. Points that are
+not consecutive may coincide (a closed loop, a crossing).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: Consecutive points closer than this [m] are refused as duplicates (a zero-length segment has
+#: no heading). 1 micrometre is far below any survey resolution and far above float noise.
+DUPLICATE_TOLERANCE_M = 1e-6
+
+#: Default minimum path length [m]: a shorter path is a truncated file or a unit mistake (mm for
+#: m); it is less than the 0.5 s a car covers at the lowest scheduled speed (3 m/s) times ten.
+MIN_PATH_LENGTH_M = 10.0
+
+#: Default half-width of the curvature fit [m]. The fit's bias is about kappa'' w^2 / 10, which
+#: keeps the peak curvature of a 3.5 m lane change over 50 m within 1 %. Noisy points need more:
+#: 1 cm of noise at 0.5 m spacing gives about 5e-3 1/m of curvature noise here, 2e-4 at 10 m.
+CURVATURE_HALF_WINDOW_M = 2.0
+
+#: Default half-width of the projection window [m]: at 40 m/s a 20 ms cycle moves 0.8 m, so the
+#: nearest point of the next cycle lies well inside; preview points a few metres off the hint too.
+PROJECTION_WINDOW_M = 25.0
+
+#: Two passes of the path nearer than this [m] to each other count as one place for the
+#: projection, so that the earlier pass wins. Laps of a circle sampled at different phases differ
+#: by up to the chord's sagitta ds^2 / (8 R): 0.6 mm at 0.5 m spacing on R = 50 m.
+TIE_TOLERANCE_M = 1e-3
+
+_HEADER_XY = ("x_m", "y_m")
+_HEADER_XYV = ("x_m", "y_m", "speed_mps")
+
+
+def wrap_angle_rad(angle_rad: float) -> float:
+    """``angle_rad`` wrapped to [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class Projection:
+    """The nearest point of the path to a query point.
+
+    Attributes:
+        index: the segment [index, index + 1] holding the foot point; pass it back as the hint.
+        s_m: arc length of the foot point along the path [m].
+        x_m, y_m: the foot point [m].
+        heading_rad: path heading at the foot point [rad], in [-pi, pi).
+        curvature_1pm: path curvature at the foot point [1/m], left turn positive.
+        lateral_error_m: signed distance of the query point from the path [m], left positive.
+        speed_mps: the path's reference speed at the foot point [m/s], None if it has none.
+        off_end: the query point lies before the start or beyond the end of the path (the foot
+            is clamped to an end point, and the lateral error is then the distance to it).
+        full_scan: the whole path was searched (no hint, or the window did not hold the minimum).
+    """
+
+    index: int
+    s_m: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    curvature_1pm: float
+    lateral_error_m: float
+    speed_mps: float | None
+    off_end: bool
+    full_scan: bool
+
+    def heading_error_rad(self, psi_rad: float) -> float:
+        """e_psi = psi - psi_path, wrapped to [-pi, pi) [rad]."""
+        return wrap_angle_rad(psi_rad - self.heading_rad)
+
+
+@dataclass(frozen=True)
+class PathSample:
+    """The path at one arc length (see :meth:`ReferencePath.sample`)."""
+
+    index: int
+    s_m: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    curvature_1pm: float
+    speed_mps: float | None
+
+
+@dataclass(frozen=True, eq=False)
+class ReferencePath:
+    """A validated reference path; build it with :meth:`from_points` or :func:`load_csv`.
+
+    All arrays are read-only, of length n >= 3, indexed by point.
+
+    Attributes:
+        x_m, y_m: the points [m].
+        s_m: arc length along the polyline from the first point [m], strictly increasing.
+        heading_rad: heading at each point [rad], unwrapped (continuous along the path).
+        curvature_1pm: curvature at each point [1/m], left turn positive.
+        speed_mps: reference speed at each point [m/s], or None.
+        curvature_half_window_m: the half-width of the heading fit that produced them [m].
+    """
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    s_m: np.ndarray
+    heading_rad: np.ndarray
+    curvature_1pm: np.ndarray
+    speed_mps: np.ndarray | None
+    curvature_half_window_m: float
+    _seg_len_m: np.ndarray = field(repr=False)
+
+    def __post_init__(self) -> None:
+        # Direct construction is for from_points; this only guards against mismatched arrays.
+        n = self.x_m.shape[0] if self.x_m.ndim == 1 else -1
+        arrays = [self.y_m, self.s_m, self.heading_rad, self.curvature_1pm] + (
+            [] if self.speed_mps is None else [self.speed_mps])
+        if n < 3 or any(a.shape != (n,) for a in arrays) or self._seg_len_m.shape != (n - 1,):
+            raise ValueError("ReferencePath: arrays of mismatched shape; build it with "
+                             "ReferencePath.from_points")
+
+    @classmethod
+    def from_points(cls, x_m: Sequence[float] | np.ndarray, y_m: Sequence[float] | np.ndarray,
+                    speed_mps: Sequence[float] | np.ndarray | None = None, *,
+                    curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M,
+                    min_length_m: float = MIN_PATH_LENGTH_M) -> ReferencePath:
+        """Validate the points and compute arc length, heading and curvature.
+
+        Raises ValueError naming the offending point (0-based) for non-finite values, a point
+        equal to its predecessor, a negative speed, fewer than 3 points or a length below
+        ``min_length_m``.
+        """
+        x = np.asarray(x_m, dtype=float)
+        y = np.asarray(y_m, dtype=float)
+        v = None if speed_mps is None else np.asarray(speed_mps, dtype=float)
+        if x.ndim != 1 or y.shape != x.shape or (v is not None and v.shape != x.shape):
+            raise ValueError("x_m, y_m (and speed_mps) must be 1-D arrays of equal length, got "
+                             f"shapes {x.shape}, {y.shape}"
+                             + ("" if v is None else f", {v.shape}"))
+        return _build(x, y, v, [f"point {i}" for i in range(x.size)],
+                      curvature_half_window_m, min_length_m)
+
+    @property
+    def length_m(self) -> float:
+        """Total arc length [m]."""
+        return float(self.s_m[-1])
+
+    @property
+    def point_count(self) -> int:
+        return int(self.x_m.size)
+
+    def index_at_s(self, s_m: float) -> int:
+        """The segment holding arc length ``s_m`` (clamped to the path), for use as a hint."""
+        j = int(np.searchsorted(self.s_m, s_m, side="right")) - 1
+        return min(max(j, 0), self.point_count - 2)
+
+    def sample(self, s_m: float) -> PathSample:
+        """Position, heading, curvature and speed at arc length ``s_m`` (linear in s).
+
+        Raises ValueError if ``s_m`` is not finite or outside [0, length_m].
+        """
+        if not math.isfinite(s_m) or s_m < 0.0 or s_m > self.length_m:
+            raise ValueError(f"s_m must lie in [0, {self.length_m}] m, got {s_m!r}")
+        j = self.index_at_s(s_m)
+        t = (s_m - self.s_m[j]) / self._seg_len_m[j]
+        return PathSample(
+            index=j, s_m=float(s_m),
+            x_m=_lerp(self.x_m, j, t), y_m=_lerp(self.y_m, j, t),
+            heading_rad=wrap_angle_rad(_lerp(self.heading_rad, j, t)),
+            curvature_1pm=_lerp(self.curvature_1pm, j, t),
+            speed_mps=None if self.speed_mps is None else _lerp(self.speed_mps, j, t),
+        )
+
+    def project(self, x_m: float, y_m: float, hint_index: int | None = None,
+                window_m: float = PROJECTION_WINDOW_M) -> Projection:
+        """Nearest point of the path to (x_m, y_m), searched around ``hint_index``.
+
+        Args:
+            x_m, y_m: the query point [m], local frame.
+            hint_index: a segment index from an earlier projection (normally the last cycle's);
+                None searches the whole path.
+            window_m: the search extends this far in arc length [m] behind and ahead of the
+                hint.
+
+        Raises ValueError for a non-finite query point, a hint that is not a segment index of
+        this path, or a non-positive window.
+        """
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            raise ValueError(f"project: the query point must be finite, got ({x_m!r}, {y_m!r})")
+        n_seg = self.point_count - 1
+        full_scan = hint_index is None
+        if full_scan:
+            lo, hi = 0, n_seg
+        else:
+            if (isinstance(hint_index, bool) or not isinstance(hint_index, int | np.integer)
+                    or not 0 <= hint_index < n_seg):
+                raise ValueError(f"project: hint_index must be an int in [0, {n_seg - 1}], "
+                                 f"got {hint_index!r}")
+            if not (math.isfinite(window_m) and window_m > 0.0):
+                raise ValueError(f"project: window_m must be finite and positive, got "
+                                 f"{window_m!r}")
+            s_hint = self.s_m[hint_index]
+            lo = max(int(np.searchsorted(self.s_m, s_hint - window_m, side="right")) - 1, 0)
+            hi = min(int(np.searchsorted(self.s_m, s_hint + window_m, side="left")) + 1, n_seg)
+            lo, hi = min(lo, hint_index), max(hi, hint_index + 1)
+        j, t, raw_t = self._nearest(x_m, y_m, lo, hi)
+        window_failed = (j == lo and raw_t < 0.0 and lo > 0) or (
+            j == hi - 1 and raw_t > 1.0 and hi < n_seg)
+        if window_failed:
+            full_scan = True
+            j, t, raw_t = self._nearest(x_m, y_m, 0, n_seg)
+        return self._projection(x_m, y_m, j, t, raw_t, full_scan)
+
+    def _nearest(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:
+        """Segment in [lo, hi) nearest to (x, y): its index, clamped and raw parameter t."""
+        ax, ay = self.x_m[lo:hi], self.y_m[lo:hi]
+        dx, dy = self.x_m[lo + 1:hi + 1] - ax, self.y_m[lo + 1:hi + 1] - ay
+        length_sq = self._seg_len_m[lo:hi] ** 2
+        raw = ((x - ax) * dx + (y - ay) * dy) / length_sq
+        t = np.clip(raw, 0.0, 1.0)
+        dist_sq = (ax + t * dx - x) ** 2 + (ay + t * dy - y) ** 2
+        # Of (nearly) equal minima, as on coinciding laps, take the first along the path.
+        dist = np.sqrt(dist_sq)
+        k = int(np.flatnonzero(dist <= dist.min() + TIE_TOLERANCE_M)[0])
+        return lo + k, float(t[k]), float(raw[k])
+
+    def _projection(self, x: float, y: float, j: int, t: float, raw_t: float,
+                    full_scan: bool) -> Projection:
+        ax, ay = self.x_m[j], self.y_m[j]
+        dx, dy = self.x_m[j + 1] - ax, self.y_m[j + 1] - ay
+        fx, fy = ax + t * dx, ay + t * dy
+        distance = math.hypot(x - fx, y - fy)
+        # The side is that of the segment's own line: exact inside a segment, and at a vertex
+        # the side of the segment the foot was found on.
+        cross = dx * (y - ay) - dy * (x - ax)
+        side = 1.0 if cross > 0.0 else -1.0 if cross < 0.0 else 0.0
+        n_seg = self.point_count - 1
+        off_end = (j == 0 and raw_t < 0.0) or (j == n_seg - 1 and raw_t > 1.0)
+        return Projection(
+            index=j,
+            s_m=float(self.s_m[j] + t * self._seg_len_m[j]),
+            x_m=float(fx), y_m=float(fy),
+            heading_rad=wrap_angle_rad(_lerp(self.heading_rad, j, t)),
+            curvature_1pm=_lerp(self.curvature_1pm, j, t),
+            lateral_error_m=side * distance,
+            speed_mps=None if self.speed_mps is None else _lerp(self.speed_mps, j, t),
+            off_end=off_end,
+            full_scan=full_scan,
+        )
+
+
+def parse_csv(text: str, *, source: str = "<text>", min_length_m: float = MIN_PATH_LENGTH_M,
+              curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M) -> ReferencePath:
+    """Parse the CSV format of the module docstring; errors read ``source:line: reason``."""
+    header: tuple[str, ...] | None = None
+    rows: list[tuple[float, ...]] = []
+    line_numbers: list[int] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        stripped = raw.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        names = tuple(part.strip() for part in stripped.split(","))
+        if header is None:
+            if names not in (_HEADER_XY, _HEADER_XYV):
+                raise ValueError(f"{source}:{number}: header must be 'x_m,y_m' or "
+                                 f"'x_m,y_m,speed_mps', got {stripped!r}")
+            header = names
+            continue
+        if len(names) != len(header):
+            raise ValueError(f"{source}:{number}: expected {len(header)} fields "
+                             f"({','.join(header)}), got {len(names)}: {stripped!r}")
+        values = []
+        for name, part in zip(header, names, strict=True):
+            try:
+                value = float(part)
+            except ValueError:
+                raise ValueError(f"{source}:{number}: {name} is not a number: {part!r}") from None
+            if not math.isfinite(value):
+                raise ValueError(f"{source}:{number}: {name} is not finite: {part!r}")
+            values.append(value)
+        rows.append(tuple(values))
+        line_numbers.append(number)
+    if header is None:
+        raise ValueError(f"{source}: no header line ('x_m,y_m' or 'x_m,y_m,speed_mps') found")
+    data = np.array(rows, dtype=float).reshape(-1, len(header))
+    speed = data[:, 2] if len(header) == 3 else None
+    return _build(data[:, 0], data[:, 1], speed, [f"{source}:{n}" for n in line_numbers],
+                  curvature_half_window_m, min_length_m, source=source)
+
+
+def load_csv(file: str | Path, *, min_length_m: float = MIN_PATH_LENGTH_M,
+             curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M) -> ReferencePath:
+    """Read a path file (format in the module docstring); ValueError names the bad line."""
+    raw = Path(file).read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ValueError(f"{file}:{line}: not UTF-8 text") from None
+    return parse_csv(text, source=str(file), min_length_m=min_length_m,
+                     curvature_half_window_m=curvature_half_window_m)
+
+
+def format_csv(path: ReferencePath, comments: Iterable[str] = ()) -> str:
+    """The CSV text of ``path`` (points and speed only); floats are written round-trip exact."""
+    lines = [f"# {c}" for comment in comments for c in comment.splitlines() or [""]]
+    if path.speed_mps is None:
+        lines.append(",".join(_HEADER_XY))
+        lines += [f"{x!r},{y!r}" for x, y in zip(path.x_m.tolist(), path.y_m.tolist(),
+                                                 strict=True)]
+    else:
+        lines.append(",".join(_HEADER_XYV))
+        lines += [f"{x!r},{y!r},{v!r}" for x, y, v in zip(
+            path.x_m.tolist(), path.y_m.tolist(), path.speed_mps.tolist(), strict=True)]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: ReferencePath, file: str | Path, comments: Iterable[str] = ()) -> None:
+    """Write ``path`` to ``file`` in the format :func:`load_csv` reads, with ``# comments``."""
+    Path(file).write_text(format_csv(path, comments), encoding="utf-8")
+
+
+def _build(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[str],
+           half_window_m: float, min_length_m: float, source: str = "path") -> ReferencePath:
+    if not (math.isfinite(half_window_m) and half_window_m >= 0.0):
+        raise ValueError(f"curvature_half_window_m must be finite and >= 0, got {half_window_m!r}")
+    if not (math.isfinite(min_length_m) and min_length_m >= 0.0):
+        raise ValueError(f"min_length_m must be finite and >= 0, got {min_length_m!r}")
+    columns = [("x_m", x), ("y_m", y)] + ([] if v is None else [("speed_mps", v)])
+    for name, values in columns:
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise ValueError(f"{labels[bad[0]]}: {name} is not finite: {values[bad[0]]!r}")
+    if v is not None:
+        bad = np.flatnonzero(v < 0.0)
+        if bad.size:
+            raise ValueError(f"{labels[bad[0]]}: speed_mps is negative: {v[bad[0]]!r}")
+    if x.size < 3:
+        where = labels[-1] if labels else source
+        raise ValueError(f"{where}: a path needs at least 3 points, got {x.size}")
+    seg_len = np.hypot(np.diff(x), np.diff(y))
+    dup = np.flatnonzero(seg_len < DUPLICATE_TOLERANCE_M)
+    if dup.size:
+        k = dup[0]
+        raise ValueError(f"{labels[k + 1]}: point repeats the previous point ({labels[k]}): "
+                         f"({x[k + 1]!r}, {y[k + 1]!r})")
+    s = np.concatenate(([0.0], np.cumsum(seg_len)))
+    if s[-1] < min_length_m:
+        raise ValueError(f"{labels[-1]}: path is {s[-1]:.6g} m long, shorter than the minimum "
+                         f"{min_length_m:.6g} m")
+    heading, curvature = _heading_and_curvature(x, y, s, seg_len, half_window_m)
+    arrays = [x.copy(), y.copy(), s, heading, curvature, seg_len] + (
+        [] if v is None else [v.copy()])
+    for a in arrays:
+        a.setflags(write=False)
+    return ReferencePath(x_m=arrays[0], y_m=arrays[1], s_m=s, heading_rad=heading,
+                         curvature_1pm=curvature, speed_mps=None if v is None else arrays[6],
+                         curvature_half_window_m=float(half_window_m), _seg_len_m=seg_len)
+
+
+def _heading_and_curvature(x: np.ndarray, y: np.ndarray, s: np.ndarray, seg_len: np.ndarray,
+                           half_window_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Windowed least-squares line through the unwrapped segment headings (module docstring)."""
+    theta = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+    mid = s[:-1] + 0.5 * seg_len
+    n_seg = theta.size
+    idx = np.arange(s.size)
+    lo = np.searchsorted(mid, s - half_window_m, side="left")
+    hi = np.searchsorted(mid, s + half_window_m, side="right")
+    # Always include the two segments adjacent to the point; at an end point, its segment and
+    # the next one, so that the end points get a slope too.
+    lo = np.minimum(lo, np.clip(idx - 1, 0, n_seg - 2))
+    hi = np.maximum(hi, np.clip(idx + 1, 2, n_seg))
+    # Sums over [lo, hi) from float64 prefix sums, moments taken about the point's own s. The
+    # rounding error of the second moment grows like 1e-16 * length^2, negligible against the
+    # window's own moment (~ half_window^2) for any path shorter than thousands of kilometres.
+    u = mid
+    c0 = np.concatenate(([0.0], np.cumsum(np.ones(n_seg))))
+    c1 = np.concatenate(([0.0], np.cumsum(u)))
+    c2 = np.concatenate(([0.0], np.cumsum(u * u)))
+    ct = np.concatenate(([0.0], np.cumsum(theta)))
+    cut = np.concatenate(([0.0], np.cumsum(u * theta)))
+    n = c0[hi] - c0[lo]
+    su = c1[hi] - c1[lo] - n * s
+    suu = (c2[hi] - c2[lo]) - 2.0 * s * (c1[hi] - c1[lo]) + n * s * s
+    st = ct[hi] - ct[lo]
+    sut = (cut[hi] - cut[lo]) - s * st
+    denom = n * suu - su * su
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = np.where(denom > 0.0, (n * sut - su * st) / denom, 0.0)
+    heading = (st - slope * su) / n
+    heading.setflags(write=False)
+    slope.setflags(write=False)
+    return heading, slope
+
+
+def _lerp(values: np.ndarray, j: int, t: float) -> float:
+    return float(values[j] + t * (values[j + 1] - values[j]))

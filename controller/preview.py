@@ -1,0 +1,241 @@
+"""Multi-point preview feed-forward (paper eqs. 26-35) and the output combination (eq. 36).
+
+Preview points. Point i lies K_i d ahead of the centre of gravity along the car's heading psi:
+
+    x_pp_i = x + K_i d cos(psi),   y_pp_i = y + K_i d sin(psi)       (eq. 34; sin for y, a
+                                                                     Decision of EQUATIONS.md)
+
+R_i, the reference point of preview point i, is the foot of the perpendicular from the preview
+point to the reference path: its nearest point, found by the windowed projection of
+``controller.path`` (its window is centred on the arc length s_cg + K_i d, s_cg that of the centre
+of gravity, so no point costs a full scan). Its deviation is the lateral offset of R_i in the car's
+frame (left positive), and the preview deviation their weighted sum (eq. 35):
+
+    e_i = (y_R_i - y_pp_i) cos(psi) - (x_R_i - x_pp_i) sin(psi),     o_ss = sum_i G_i e_i
+
+Steering. On a steady circle of radius R the car's heading lies e_psi_ss = -T'/R off the tangent,
+T' = lr - lf m Vx^2 / (2 Cr L) (eq. 28, axle stiffness 2 Cr), and a point D ahead deviates by
+o(D) = D (D + 2 T') / (2 R) to first order in D/R (eqs. 29-31). Eq. 33 inverts that for one point
+at D = d; for several points this module uses the same inversion with the weighted sum
+
+    delta_circless = (L + Kv Vx^2) * 2 o_ss / sum_i G_i d_i (d_i + 2 T'),   d_i = K_i d,
+
+which is eq. 33 exactly for a single point, makes the G_i a pure weighting (their scale drops
+out), and gives delta_ss of ``controller.model`` on any circle. Kv = m (lr 2Cr - lf 2Cf) /
+(L 2Cf 2Cr) is the understeer gradient.
+
+**Decision** (beyond EQUATIONS.md): eq. 33 as printed has m (lf Cf - lr Cr) / (L Cf Cr) where the
+derivation from eqs. 27-31 gives m Vx^2 (lf Cf - lr Cr) / (L Cf Cr); without Vx^2 the term has
+units s^2/m, not m, so the Vx^2 is restored here. With it the preview steering on a circle is
+delta_ss = L kappa + Kv Vx^2 kappa (Rajamani eq. 3.15), as the tests check; without it, it is not.
+
+Accuracy. The inversion is first order in d_i / R: on a circle the preview under-steers by a
+relative amount below (d_i / R)^2, about 3 % on R = 100 m with the default points, under 1 % for
+R >= 200 m (the tests check the bound).
+
+The sum in the denominator must be positive: at high speed T' < 0 and a preview point closer than
+-2 T' to the car sits inside the circle it should indicate. :func:`preview_gain_rad_per_m` refuses
+parameters for which the sum is not positive at the given speed.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+from controller.model import VehicleParams
+from controller.path import PROJECTION_WINDOW_M, ReferencePath
+
+
+@dataclass(frozen=True)
+class PreviewParams:
+    """The preview points of eqs. 34-35.
+
+    Attributes:
+        distance_m: d, the look-ahead distance unit [m].
+        multipliers: K_i, preview point i lies K_i * d ahead of the centre of gravity [-].
+        weights: G_i, the weight of point i in o_ss [-]; only their ratios matter.
+        window_m: half-width of the projection window that finds R_i [m].
+
+    Defaults: three points, as eq. 35a lists, at 8, 16 and 24 m, weighted 0.5, 0.3, 0.2 (the
+    nearest point most). That is 0.5-1.4 s of look-ahead at 60 km/h and 0.4-1.1 s at 80 km/h,
+    the span over which the 50 m transitions of the lane change develop, and the farthest point
+    stays short of the next transition. With these defaults the preview alone, closed around the
+    linear error model with one 20 ms sample of delay, is stable at every scheduled speed from
+    3 to 40 m/s (a test checks it). The paper gives no values.
+    """
+
+    distance_m: float = 8.0
+    multipliers: tuple[float, ...] = (1.0, 2.0, 3.0)
+    weights: tuple[float, ...] = (0.5, 0.3, 0.2)
+    window_m: float = PROJECTION_WINDOW_M
+
+    def __post_init__(self) -> None:
+        if not (_is_real(self.distance_m) and self.distance_m > 0.0):
+            raise ValueError(f"PreviewParams.distance_m must be finite and positive, got "
+                             f"{self.distance_m!r}")
+        if not (_is_real(self.window_m) and self.window_m > 0.0):
+            raise ValueError(f"PreviewParams.window_m must be finite and positive, got "
+                             f"{self.window_m!r}")
+        if not isinstance(self.multipliers, tuple) or not isinstance(self.weights, tuple):
+            raise ValueError("PreviewParams.multipliers and weights must be tuples")
+        if len(self.multipliers) == 0 or len(self.multipliers) != len(self.weights):
+            raise ValueError(f"PreviewParams: need one weight per multiplier and at least one "
+                             f"point, got {len(self.multipliers)} multipliers and "
+                             f"{len(self.weights)} weights")
+        for i, k in enumerate(self.multipliers):
+            if not (_is_real(k) and k > 0.0):
+                raise ValueError(f"PreviewParams.multipliers[{i}] must be finite and positive, "
+                                 f"got {k!r}")
+        for i, g in enumerate(self.weights):
+            if not (_is_real(g) and g >= 0.0):
+                raise ValueError(f"PreviewParams.weights[{i}] must be finite and >= 0, got {g!r}")
+        if sum(self.weights) <= 0.0:
+            raise ValueError("PreviewParams.weights must not all be zero")
+
+    @property
+    def point_count(self) -> int:
+        return len(self.multipliers)
+
+    @property
+    def distances_m(self) -> tuple[float, ...]:
+        """d_i = K_i d, the distance of each preview point ahead of the centre of gravity [m]."""
+        return tuple(k * self.distance_m for k in self.multipliers)
+
+
+@dataclass(frozen=True)
+class PreviewResult:
+    """The feed-forward of one cycle.
+
+    Attributes:
+        steering_rad: delta_circless, front road-wheel angle [rad], left positive.
+        deviation_m: o_ss, the weighted preview deviation [m].
+        point_errors_m: e_i of each preview point [m], left positive.
+        reference_indices: the path segment of each R_i.
+        cg_index: the path segment of the centre of gravity's projection; the hint for the
+            next cycle.
+        off_end: some preview point lies beyond the end of the path (its R_i is the end point,
+            so the feed-forward no longer describes the road ahead).
+    """
+
+    steering_rad: float
+    deviation_m: float
+    point_errors_m: tuple[float, ...]
+    reference_indices: tuple[int, ...]
+    cg_index: int
+    off_end: bool
+
+
+def preview_lead_m(vehicle: VehicleParams, speed_mps: float) -> float:
+    """T' = lr - lf m Vx^2 / (2 Cr L) [m], the steady-state ratio Vy / r of eq. 28."""
+    _check_speed(speed_mps)
+    return vehicle.cg_to_rear_m - (vehicle.cg_to_front_m * vehicle.mass_kg * speed_mps**2
+                                   / (2.0 * vehicle.cornering_stiffness_rear_npr
+                                      * vehicle.wheelbase_m))
+
+
+def preview_gain_rad_per_m(vehicle: VehicleParams, speed_mps: float,
+                           params: PreviewParams) -> float:
+    """delta_circless / o_ss at ``speed_mps`` [rad/m] (eq. 33 generalised; module docstring).
+
+    Raises ValueError if the speed is not finite and positive, or if sum_i G_i d_i (d_i + 2 T')
+    is not positive at this speed (preview points too close for it).
+    """
+    t_lead = preview_lead_m(vehicle, speed_mps)
+    m, L = vehicle.mass_kg, vehicle.wheelbase_m
+    lf, lr = vehicle.cg_to_front_m, vehicle.cg_to_rear_m
+    cf2 = 2.0 * vehicle.cornering_stiffness_front_npr
+    cr2 = 2.0 * vehicle.cornering_stiffness_rear_npr
+    numerator = 2.0 * (lr + lf - m * speed_mps**2 * (lf * cf2 - lr * cr2) / (L * cr2 * cf2))
+    denominator = sum(g * d * (d + 2.0 * t_lead)
+                      for g, d in zip(params.weights, params.distances_m, strict=True))
+    if denominator <= 0.0:
+        raise ValueError(
+            f"preview: at speed_mps={speed_mps!r} T'={t_lead:.3f} m, and "
+            f"sum G_i d_i (d_i + 2 T') = {denominator:.3g} m^2 is not positive; move the preview "
+            f"points (PreviewParams.distance_m, multipliers) beyond {-2.0 * t_lead:.2f} m")
+    return numerator / denominator
+
+
+def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
+                     path: ReferencePath, vehicle: VehicleParams,
+                     params: PreviewParams | None = None,
+                     hint_index: int | None = None) -> PreviewResult:
+    """delta_circless from the pose of the centre of gravity (eqs. 33-35).
+
+    Args:
+        x_m, y_m: centre of gravity in the path's local frame [m].
+        psi_rad: heading [rad], counter-clockwise from +x.
+        speed_mps: longitudinal speed Vx [m/s], > 0.
+        path: the reference path.
+        vehicle: the controller's vehicle parameters (Cf, Cr per tyre).
+        params: the preview points; defaults if omitted.
+        hint_index: the centre of gravity's path segment from the last cycle (``cg_index`` of
+            the last result), or None for a full search.
+
+    Raises ValueError for a non-finite pose, a bad speed or hint, or preview points too close
+    for the speed (see :func:`preview_gain_rad_per_m`).
+    """
+    p = PreviewParams() if params is None else params
+    if not math.isfinite(psi_rad):
+        raise ValueError(f"preview: psi_rad must be finite, got {psi_rad!r}")
+    gain = preview_gain_rad_per_m(vehicle, speed_mps, p)
+    cg = path.project(x_m, y_m, hint_index, p.window_m)
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    errors: list[float] = []
+    indices: list[int] = []
+    off_end = False
+    for d in p.distances_m:
+        x_pp, y_pp = x_m + d * c, y_m + d * s
+        ref = path.project(x_pp, y_pp, path.index_at_s(cg.s_m + d), p.window_m)
+        errors.append((ref.y_m - y_pp) * c - (ref.x_m - x_pp) * s)
+        indices.append(ref.index)
+        off_end = off_end or (ref.off_end and ref.s_m >= path.length_m)
+    deviation = sum(g * e for g, e in zip(p.weights, errors, strict=True))
+    return PreviewResult(steering_rad=gain * deviation, deviation_m=deviation,
+                         point_errors_m=tuple(errors), reference_indices=tuple(indices),
+                         cg_index=cg.index, off_end=off_end)
+
+
+@dataclass(frozen=True)
+class SteeringBlend:
+    """lambda_1, lambda_2 of eq. 36: delta = lambda_1 delta_feedback + lambda_2 delta_circless.
+
+    Defaults 0.7 and 0.3. They sum to 1 because both terms equal delta_ss when the car circles
+    exactly on a constant-radius path (delta_feedback = delta_ss + K (..) + dd_0 with zero
+    deviations, delta_circless by construction), so any pair summing to 1 keeps steady cornering
+    unbiased and a pair that does not adds a steady-state error the feedback must then fight.
+    The feedback term dominates because the tube guarantee is about the input the MPC plans:
+    the preview's share is applied outside the QP, an extra input it does not know of. The
+    paper gives no values; these are a starting point for the harness to compare.
+    """
+
+    feedback_weight: float = 0.7
+    preview_weight: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("feedback_weight", "preview_weight"):
+            value = getattr(self, name)
+            if not (_is_real(value) and value >= 0.0):
+                raise ValueError(f"SteeringBlend.{name} must be finite and >= 0, got {value!r}")
+        if self.feedback_weight + self.preview_weight <= 0.0:
+            raise ValueError("SteeringBlend: feedback_weight and preview_weight are both zero")
+
+
+def blend_steering(feedback_rad: float, circless_rad: float,
+                   blend: SteeringBlend | None = None) -> float:
+    """Eq. 36 [rad]. A non-finite term gives a non-finite result on purpose: the final limiter
+    (``controller.limiter``) turns it into a safe command, and nothing here hides the fault."""
+    b = SteeringBlend() if blend is None else blend
+    return b.feedback_weight * feedback_rad + b.preview_weight * circless_rad
+
+
+def _check_speed(speed_mps: float) -> None:
+    if not (_is_real(speed_mps) and speed_mps > 0.0):
+        raise ValueError(f"preview: speed_mps must be finite and positive, got {speed_mps!r}")
+
+
+def _is_real(value: object) -> bool:
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
+            and math.isfinite(value))

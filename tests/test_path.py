@@ -1,0 +1,299 @@
+"""The reference path: geometry, windowed projection, sampling and the CSV format."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.special import fresnel
+
+from controller.path import (
+    ReferencePath,
+    format_csv,
+    load_csv,
+    parse_csv,
+    wrap_angle_rad,
+    write_csv,
+)
+
+
+def arc(radius: float, length: float, spacing: float = 0.5, left: bool = True):
+    phi = np.linspace(0.0, length / radius, round(length / spacing) + 1)
+    sign = 1.0 if left else -1.0
+    return radius * np.sin(phi), sign * radius * (1.0 - np.cos(phi)), phi * sign
+
+
+def straight(length: float = 100.0, spacing: float = 1.0, heading: float = 0.0):
+    s = np.arange(0.0, length + spacing / 2, spacing)
+    return s * math.cos(heading), s * math.sin(heading)
+
+
+# --- geometry ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("radius", [15.0, 50.0, 400.0])
+@pytest.mark.parametrize("left", [True, False])
+def test_curvature_of_a_circle_is_one_over_its_radius(radius, left):
+    x, y, phi = arc(radius, 0.8 * math.pi * radius, left=left)
+    path = ReferencePath.from_points(x, y)
+    expected = (1.0 if left else -1.0) / radius
+    np.testing.assert_allclose(path.curvature_1pm, expected, rtol=1e-4)
+    np.testing.assert_allclose(path.heading_rad, phi, atol=1e-6)
+    assert path.length_m == pytest.approx(0.8 * math.pi * radius, rel=1e-4)
+
+
+def test_curvature_of_a_clothoid_is_recovered_exactly_in_the_interior():
+    # x + i y = A * (C(t) + i S(t)) * sqrt(pi): curvature = s / A^2 along arc length s.
+    a = 40.0
+    s = np.linspace(0.0, 120.0, 481)
+    sf, cf = fresnel(s / (a * math.sqrt(math.pi)))
+    x, y = a * math.sqrt(math.pi) * cf, a * math.sqrt(math.pi) * sf
+    path = ReferencePath.from_points(x, y, curvature_half_window_m=5.0)
+    inner = slice(40, -40)
+    np.testing.assert_allclose(path.curvature_1pm[inner], (path.s_m / a**2)[inner], atol=2e-5)
+
+
+def test_a_straight_has_zero_curvature_and_its_own_heading():
+    x, y = straight(heading=2.5)
+    path = ReferencePath.from_points(x, y)
+    np.testing.assert_allclose(path.curvature_1pm, 0.0, atol=1e-12)
+    np.testing.assert_allclose(path.heading_rad, 2.5, atol=1e-12)
+
+
+def test_heading_is_continuous_across_the_minus_pi_plus_pi_seam():
+    x, y, _ = arc(20.0, 2.5 * math.pi * 20.0)
+    path = ReferencePath.from_points(x, y)
+    assert np.all(np.diff(path.heading_rad) > 0.0)
+    assert path.heading_rad[-1] == pytest.approx(2.5 * math.pi, abs=1e-6)
+
+
+def test_a_wider_window_smooths_noisy_points():
+    rng = np.random.default_rng(7)
+    x, y, _ = arc(50.0, 300.0)
+    xn, yn = x + rng.normal(0.0, 0.01, x.size), y + rng.normal(0.0, 0.01, x.size)
+    raw = ReferencePath.from_points(xn, yn, curvature_half_window_m=0.0)
+    smooth = ReferencePath.from_points(xn, yn, curvature_half_window_m=10.0)
+    inner = slice(30, -30)
+    err_raw = np.std(raw.curvature_1pm[inner] - 0.02)
+    err_smooth = np.std(smooth.curvature_1pm[inner] - 0.02)
+    assert err_smooth < 5e-4 < err_raw
+    assert err_smooth < err_raw / 50.0
+
+
+def test_arrays_are_read_only():
+    x, y = straight()
+    path = ReferencePath.from_points(x, y)
+    with pytest.raises(ValueError):
+        path.curvature_1pm[0] = 1.0
+    x[0] = 99.0  # the caller's array is copied, not shared
+    assert path.x_m[0] == 0.0
+
+
+# --- projection -------------------------------------------------------------------------------
+
+
+def test_projection_on_a_straight_gives_signed_lateral_error_left_positive():
+    x, y = straight()
+    path = ReferencePath.from_points(x, y)
+    left = path.project(30.25, 1.5)
+    assert left.lateral_error_m == pytest.approx(1.5)
+    assert (left.x_m, left.y_m, left.s_m) == pytest.approx((30.25, 0.0, 30.25))
+    assert left.heading_rad == pytest.approx(0.0) and left.curvature_1pm == 0.0
+    right = path.project(30.25, -0.7, hint_index=left.index)
+    assert right.lateral_error_m == pytest.approx(-0.7) and not right.full_scan
+
+
+def test_projection_on_a_circle_measures_the_radial_offset():
+    radius = 60.0
+    x, y, _ = arc(radius, 250.0)
+    path = ReferencePath.from_points(x, y)
+    centre = np.array([0.0, radius])
+    for angle, offset in [(0.5, 2.0), (1.5, -3.0), (3.0, 0.4)]:
+        r = radius - offset  # left of a left turn is inside the circle
+        point = centre + r * np.array([math.sin(angle), -math.cos(angle)])
+        proj = path.project(*point)
+        # Feet lie on the chords: within the sagitta 0.5^2 / (8 R) of the true circle, and
+        # along the chord within |offset| times half the chord's angle of the radial foot.
+        assert proj.lateral_error_m == pytest.approx(offset, abs=1e-3)
+        assert proj.s_m == pytest.approx(radius * angle, abs=abs(offset) * 0.5 / radius)
+        assert proj.heading_rad == pytest.approx(angle, abs=abs(offset) * 0.5 / radius**2)
+        assert proj.curvature_1pm == pytest.approx(1.0 / radius, rel=1e-4)
+
+
+def test_windowed_projection_agrees_with_a_full_scan_along_a_drive():
+    x, y, _ = arc(40.0, 200.0)
+    path = ReferencePath.from_points(x, y)
+    rng = np.random.default_rng(3)
+    hint = path.project(x[0], y[0]).index
+    for k in range(0, x.size, 7):
+        px, py = x[k] + rng.normal(0, 1.0), y[k] + rng.normal(0, 1.0)
+        windowed = path.project(px, py, hint)
+        full = path.project(px, py)
+        assert not windowed.full_scan and full.full_scan
+        assert windowed.index == full.index
+        assert windowed.lateral_error_m == pytest.approx(full.lateral_error_m, abs=1e-12)
+        hint = windowed.index
+
+
+def test_a_stale_hint_falls_back_to_a_full_scan():
+    x, y = straight(500.0)
+    path = ReferencePath.from_points(x, y)
+    proj = path.project(400.2, 0.3, hint_index=10, window_m=25.0)
+    assert proj.full_scan
+    assert proj.s_m == pytest.approx(400.2) and proj.lateral_error_m == pytest.approx(0.3)
+
+
+def test_the_hint_keeps_the_projection_on_the_current_lap():
+    radius = 30.0
+    x, y, _ = arc(radius, 2.5 * 2.0 * math.pi * radius)
+    path = ReferencePath.from_points(x, y)
+    lap = 2.0 * math.pi * radius
+    first = path.project(x[10], y[10] + 0.5)
+    assert first.s_m < lap  # the earliest pass wins a full scan
+    hint = path.index_at_s(lap + 5.0 - 1.0)
+    on_second = path.project(x[10], y[10] + 0.5, hint)
+    assert on_second.s_m == pytest.approx(first.s_m + lap, abs=1e-2)
+    assert not on_second.full_scan
+
+
+def test_off_end_is_flagged_before_the_start_and_beyond_the_end():
+    x, y = straight(50.0)
+    path = ReferencePath.from_points(x, y)
+    assert path.project(-3.0, 0.0).off_end
+    beyond = path.project(60.0, 1.0)
+    assert beyond.off_end and beyond.s_m == pytest.approx(50.0)
+    assert not path.project(25.0, 1.0).off_end
+
+
+def test_heading_error_is_wrapped():
+    x, y = straight(heading=math.pi - 0.05)
+    path = ReferencePath.from_points(x, y)
+    proj = path.project(*(np.array([x[20], y[20]])))
+    assert proj.heading_error_rad(-math.pi + 0.05) == pytest.approx(0.1)
+    assert proj.heading_error_rad(proj.heading_rad + 4 * math.pi - 0.2) == pytest.approx(-0.2)
+    assert wrap_angle_rad(3 * math.pi) == pytest.approx(-math.pi)
+
+
+@pytest.mark.parametrize("args", [(math.nan, 0.0), (0.0, math.inf)])
+def test_projection_refuses_a_non_finite_point(args):
+    x, y = straight()
+    with pytest.raises(ValueError, match="finite"):
+        ReferencePath.from_points(x, y).project(*args)
+
+
+@pytest.mark.parametrize("hint", [-1, 100, 2.0, True])
+def test_projection_refuses_a_bad_hint(hint):
+    x, y = straight()
+    with pytest.raises(ValueError, match="hint_index"):
+        ReferencePath.from_points(x, y).project(1.0, 0.0, hint)
+
+
+# --- sampling ---------------------------------------------------------------------------------
+
+
+def test_sample_interpolates_position_heading_curvature_and_speed():
+    x, y, _ = arc(50.0, 100.0)
+    speed = np.linspace(10.0, 20.0, x.size)
+    path = ReferencePath.from_points(x, y, speed)
+    smp = path.sample(40.0)
+    assert (smp.x_m, smp.y_m) == pytest.approx((50.0 * math.sin(0.8), 50.0 * (1 - math.cos(0.8))),
+                                                abs=1e-3)
+    assert smp.heading_rad == pytest.approx(0.8, abs=1e-4)
+    assert smp.curvature_1pm == pytest.approx(0.02, rel=1e-4)
+    assert smp.speed_mps == pytest.approx(14.0, abs=1e-3)
+    end = path.sample(path.length_m)
+    assert (end.x_m, end.y_m) == pytest.approx((x[-1], y[-1]))
+
+
+@pytest.mark.parametrize("s", [-0.1, 1e9, math.nan])
+def test_sample_refuses_arc_length_outside_the_path(s):
+    x, y = straight()
+    with pytest.raises(ValueError, match="s_m"):
+        ReferencePath.from_points(x, y).sample(s)
+
+
+# --- construction errors ----------------------------------------------------------------------
+
+
+def test_from_points_names_the_offending_point():
+    x, y = straight()
+    y[7] = math.nan
+    with pytest.raises(ValueError, match="point 7: y_m is not finite"):
+        ReferencePath.from_points(x, y)
+    x, y = straight()
+    x[5], y[5] = x[4], y[4]
+    with pytest.raises(ValueError, match=r"point 5: point repeats the previous point \(point 4\)"):
+        ReferencePath.from_points(x, y)
+    with pytest.raises(ValueError, match="point 2: speed_mps is negative"):
+        ReferencePath.from_points(x[:4] * 10, y[:4], [1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="at least 3 points"):
+        ReferencePath.from_points([0.0, 20.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="shorter than the minimum"):
+        ReferencePath.from_points([0.0, 1.0, 2.0], [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="equal length"):
+        ReferencePath.from_points([0.0, 1.0, 2.0], [0.0, 0.0])
+
+
+# --- CSV --------------------------------------------------------------------------------------
+
+
+def test_csv_round_trip_is_exact(tmp_path):
+    x, y, _ = arc(33.3, 120.0, spacing=0.37)
+    path = ReferencePath.from_points(x, y, np.full(x.size, 16.7))
+    file = tmp_path / "p.csv"
+    write_csv(path, file, comments=["generated by a test", "second line"])
+    back = load_csv(file)
+    np.testing.assert_array_equal(back.x_m, path.x_m)
+    np.testing.assert_array_equal(back.y_m, path.y_m)
+    np.testing.assert_array_equal(back.speed_mps, path.speed_mps)
+    assert file.read_text().startswith("# generated by a test\n# second line\nx_m,y_m,speed_mps\n")
+    no_speed = ReferencePath.from_points(x, y)
+    assert parse_csv(format_csv(no_speed)).speed_mps is None
+
+
+def test_csv_allows_comments_blank_lines_spaces_and_a_bom(tmp_path):
+    text = "\ufeff# survey of the test track\n\n x_m , y_m \n0,0\n  # halfway\n10, 0\n\n20,0.5\n"
+    file = tmp_path / "p.csv"
+    file.write_text(text, encoding="utf-8")
+    path = load_csv(file)
+    assert path.point_count == 3 and path.y_m[2] == 0.5
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "reason"),
+    [
+        ("x,y\n0,0\n", 1, "header must be"),
+        ("# c\n\nx_m,y_m,v\n0,0,1\n", 3, "header must be"),
+        ("x_m,y_m\n0,0\n1,2,3\n", 3, "expected 2 fields"),
+        ("x_m,y_m,speed_mps\n0,0,1\n5,0\n", 3, "expected 3 fields"),
+        ("x_m,y_m\n0,0\n5,abc\n", 3, "y_m is not a number"),
+        ("x_m,y_m\n0,0\n5,0\n#\nnan,1\n", 5, "x_m is not finite"),
+        ("x_m,y_m\n0,0\n5,-inf\n", 3, "y_m is not finite"),
+        ("x_m,y_m\n0,0\n5,\n", 3, "y_m is not a number"),
+        ("x_m,y_m\n0,0\n5,0\n5,0\n20,0\n", 4, "repeats the previous point"),
+        ("x_m,y_m,speed_mps\n0,0,1\n5,0,-2\n20,0,1\n", 3, "speed_mps is negative"),
+        ("x_m,y_m\n0,0\n50,0\n", 3, "at least 3 points"),
+        ("x_m,y_m\n0,0\n1,0\n2,0\n", 4, "shorter than the minimum"),
+    ],
+)
+def test_csv_errors_name_the_line(text, line, reason):
+    with pytest.raises(ValueError, match=rf"^track\.csv:{line}:.*{reason}"):
+        parse_csv(text, source="track.csv")
+
+
+def test_csv_without_a_header_is_refused():
+    with pytest.raises(ValueError, match="no header"):
+        parse_csv("# only a comment\n\n", source="empty.csv")
+
+
+def test_csv_that_is_not_utf8_names_the_line(tmp_path):
+    file = tmp_path / "bad.csv"
+    file.write_bytes(b"x_m,y_m\n0,0\n1,\xff\n")
+    with pytest.raises(ValueError, match=r"bad\.csv:3: not UTF-8"):
+        load_csv(file)
+
+
+def test_csv_minimum_length_is_a_parameter():
+    text = "x_m,y_m\n0,0\n1,0\n2,0\n"
+    assert parse_csv(text, min_length_m=1.0).length_m == pytest.approx(2.0)
