@@ -1,0 +1,89 @@
+"""``python -m plant_emulator run``: the plant emulator as a node on a CAN bus.
+
+    python -m plant_emulator run --bus SPEC --scenario FILE [--realtime | --lockstep]
+                                 [--duration S] [--truth FILE_OR_ADDR]
+
+``--scenario`` is a TOML file; only its plant tables are read (see :mod:`plant_emulator.config`).
+``--truth`` writes the ground truth as JSON lines to a file, or as JSON datagrams to
+``udp://HOST:PORT`` (unicast). Lockstep (the default) runs in simulated time, waiting each 20 ms
+cycle for the controller's SteeringCommand; real time is paced by the wall clock. On exit it prints
+a JSON summary; a bad scenario or option exits with status 2 and a message naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+
+import can
+
+from dbc.bus import open_bus
+from plant_emulator.config import PlantConfigError, load_plant_config
+from plant_emulator.node import PlantNode, open_truth_sink, run_lockstep, run_realtime
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m plant_emulator",
+                                     description="The plant emulator (the car) on a CAN bus.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the plant on a bus")
+    run.add_argument("--bus", default="virtual",
+                     help="bus spec, e.g. virtual:NAME, socketcan:vcan0 (default: virtual)")
+    run.add_argument("--bitrate", type=int, default=None, help="bit rate for the interface")
+    run.add_argument("--scenario", required=True, help="scenario TOML file")
+    mode = run.add_mutually_exclusive_group()
+    mode.add_argument("--realtime", action="store_true", help="pace by the wall clock")
+    mode.add_argument("--lockstep", action="store_true",
+                      help="simulated time, one command cycle at a time (default)")
+    run.add_argument("--duration", type=float, default=30.0,
+                     help="simulated seconds to run (default: 30)")
+    run.add_argument("--truth", default=None,
+                     help="ground truth to a JSON-lines FILE or to udp://HOST:PORT")
+    run.add_argument("--command-wait", type=float, default=0.5,
+                     help="lockstep: wall seconds to wait for each command (default: 0.5)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if not (args.duration > 0.0) or args.duration == float("inf"):
+        print(f"--duration must be a positive number of seconds, got {args.duration}",
+              file=sys.stderr)
+        return 2
+    if not (args.command_wait > 0.0):
+        print(f"--command-wait must be positive, got {args.command_wait}", file=sys.stderr)
+        return 2
+    try:
+        config = load_plant_config(args.scenario)
+    except PlantConfigError as exc:
+        print(f"scenario refused: {exc}", file=sys.stderr)
+        return 2
+    try:
+        truth = open_truth_sink(args.truth) if args.truth else None
+    except (OSError, ValueError) as exc:
+        print(f"--truth {args.truth!r}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = open_bus(args.bus, bitrate=args.bitrate)
+    except (ValueError, OSError, ImportError, can.CanError) as exc:
+        print(f"--bus {args.bus!r}: {exc}", file=sys.stderr)
+        return 2
+    node = PlantNode(config)
+    try:
+        if args.realtime:
+            summary = run_realtime(bus, node, duration_s=args.duration, truth=truth)
+        else:
+            summary = run_lockstep(bus, node, duration_s=args.duration,
+                                   command_wait_s=args.command_wait, truth=truth)
+    finally:
+        bus.shutdown()
+        if truth is not None:
+            truth.close()
+    print(json.dumps(asdict(summary), sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

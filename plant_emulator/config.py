@@ -1,0 +1,334 @@
+"""The plant's configuration, and its parser from the plant tables of a scenario TOML file.
+
+A scenario file may hold other tables (the path, the controller, the run); this module reads only
+the plant's: ``[vehicle]``, ``[road]``, ``[actuator]``, ``[sensors]``, ``[initial]``, ``[driver]``,
+all optional, every key optional (defaults: the paper's nominal car on a dry flat road, the
+default EPS and sensors of :mod:`plant_emulator.actuator` and :mod:`plant_emulator.sensors`).
+An unknown key, a value of the wrong type, out of its range or not finite is refused with a
+:class:`PlantConfigError` that names the file, the table and the key.
+
+Keys (unit in the name; where two keys set one quantity, give at most one of them)::
+
+    [vehicle]   mass_kg, yaw_inertia_kgm2, cg_to_front_m, cg_to_rear_m, cg_height_m,
+                cornering_stiffness_front_npr, cornering_stiffness_rear_npr   (per TYRE, N/rad)
+    [road]      friction, bank_tan | bank_deg   (positive raises the +Y side; gravity pulls to -Y)
+    [actuator]  dead_time_s, time_constant_s, rate_limit_degps, angle_limit_deg,
+                command_angle_limit_deg, command_rate_limit_degps, command_timeout_s,
+                hold_time_s, fault ("none" | "stuck" | "offset"), fault_at_s, fault_offset_deg
+    [sensors]   speed_noise_mps, speed_bias_mps, yaw_rate_noise_radps, yaw_rate_bias_radps,
+                lat_accel_noise_mps2, lat_accel_bias_mps2, steer_angle_noise_rad,
+                steer_angle_bias_rad, steer_rate_noise_radps, position_noise_m,
+                position_bias_x_m, position_bias_y_m, heading_noise_rad, heading_bias_rad,
+                dynamics_latency_s, steering_latency_s, pose_latency_s, driver_latency_s, seed
+    [initial]   x_m, y_m, yaw_deg | yaw_rad, speed_mps | speed_kmh
+    [driver]    engage_at_s, disengage_at_s, speed_mps | speed_kmh (set point of the speed
+                hold; default the initial speed), speed_loop_bandwidth_radps
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
+from plant_emulator.sensors import SensorParams
+from plant_emulator.vehicle import (
+    MIN_SLIP_SPEED_MPS,
+    RoadParams,
+    SpeedHoldParams,
+    VehicleParams,
+)
+
+PLANT_TABLES = ("vehicle", "road", "actuator", "sensors", "initial", "driver")
+
+
+class PlantConfigError(ValueError):
+    """A plant table of a scenario holds a bad value; the message names table and key."""
+
+
+def _require_finite(obj: object, names: tuple[str, ...]) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not math.isfinite(value):
+            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number, "
+                             f"got {value!r}")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Pose in the road-plane frame [m, rad] and longitudinal speed [m/s] at t = 0."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    yaw_rad: float = 0.0
+    speed_mps: float = 60.0 / 3.6
+
+    def __post_init__(self) -> None:
+        _require_finite(self, ("x_m", "y_m", "yaw_rad", "speed_mps"))
+        if self.speed_mps < MIN_SLIP_SPEED_MPS:
+            raise ValueError(f"InitialState.speed_mps must be >= {MIN_SLIP_SPEED_MPS} m/s (the "
+                             f"model's validity), got {self.speed_mps!r}")
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """The driver: the engage switch's schedule [s] and the speed hold.
+
+    The engage request is set from ``engage_at_s`` until ``disengage_at_s`` (never, if None).
+    ``speed_mps`` is the speed-hold set point [m/s]; None holds the initial speed.
+    """
+
+    engage_at_s: float = 0.5
+    disengage_at_s: float | None = None
+    speed_mps: float | None = None
+    speed_loop_bandwidth_radps: float = 1.0
+
+    def __post_init__(self) -> None:
+        names = ["engage_at_s", "speed_loop_bandwidth_radps"]
+        names += [n for n in ("disengage_at_s", "speed_mps") if getattr(self, n) is not None]
+        _require_finite(self, tuple(names))
+        if self.engage_at_s < 0.0 or self.speed_loop_bandwidth_radps <= 0.0:
+            raise ValueError("DriverParams: engage_at_s must be >= 0 and "
+                             "speed_loop_bandwidth_radps > 0")
+        if self.speed_mps is not None and self.speed_mps < MIN_SLIP_SPEED_MPS:
+            raise ValueError(f"DriverParams.speed_mps must be >= {MIN_SLIP_SPEED_MPS} m/s, "
+                             f"got {self.speed_mps!r}")
+
+    def engaged(self, t_s: float) -> bool:
+        """Whether the driver requests automatic steering at time ``t_s`` [s]."""
+        if t_s < self.engage_at_s:
+            return False
+        return self.disengage_at_s is None or t_s < self.disengage_at_s
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Everything the plant emulator needs for one run.
+
+    ``step_s`` is the integration step [s] (fixed RK4 step and actuator update); every frame's
+    cycle time and every latency is a whole number of steps. ``truth_period_s`` is the interval of
+    the ground-truth samples the node records for the side channel.
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    road: RoadParams = field(default_factory=RoadParams)
+    actuator: ActuatorParams = field(default_factory=ActuatorParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    initial: InitialState = field(default_factory=InitialState)
+    driver: DriverParams = field(default_factory=DriverParams)
+    step_s: float = 0.001
+    truth_period_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.step_s) and 0.0 < self.step_s <= 0.005):
+            raise ValueError(f"PlantConfig.step_s must be in (0, 0.005] s, got {self.step_s!r}")
+        ticks = self.truth_period_s / self.step_s
+        if not math.isfinite(ticks) or ticks < 1.0 or abs(ticks - round(ticks)) > 1e-6:
+            raise ValueError(f"PlantConfig.truth_period_s must be a whole number (>= 1) of "
+                             f"steps of {self.step_s} s, got {self.truth_period_s!r}")
+
+    @property
+    def speed_hold(self) -> SpeedHoldParams:
+        setpoint = self.driver.speed_mps if self.driver.speed_mps is not None \
+            else self.initial.speed_mps
+        return SpeedHoldParams(setpoint_mps=setpoint,
+                               bandwidth_radps=self.driver.speed_loop_bandwidth_radps)
+
+
+def _identity(v: float) -> float:
+    return v
+
+
+@dataclass(frozen=True)
+class _Key:
+    """One TOML key: the field it sets, its range (in the key's unit) and the conversion to SI."""
+
+    name: str
+    field: str
+    lo: float
+    hi: float
+    to_si: Callable[[float], float] = _identity
+    lo_open: bool = False
+    kind: str = "float"  # "float", "int" or "fault"
+
+
+def _k(name: str, lo: float, hi: float, *, fld: str | None = None,
+       to_si: Callable[[float], float] = _identity, lo_open: bool = False,
+       kind: str = "float") -> _Key:
+    return _Key(name, fld or name, lo, hi, to_si, lo_open, kind)
+
+
+_TABLES: dict[str, tuple[_Key, ...]] = {
+    "vehicle": (
+        _k("mass_kg", 100.0, 50000.0),
+        _k("yaw_inertia_kgm2", 10.0, 1e6),
+        _k("cg_to_front_m", 0.1, 10.0),
+        _k("cg_to_rear_m", 0.1, 10.0),
+        _k("cg_height_m", 0.0, 3.0),
+        _k("cornering_stiffness_front_npr", 0.0, 1e6, lo_open=True),
+        _k("cornering_stiffness_rear_npr", 0.0, 1e6, lo_open=True),
+    ),
+    "road": (
+        _k("friction", 0.0, 2.0, lo_open=True),
+        _k("bank_tan", -0.5, 0.5, fld="bank_angle_rad", to_si=math.atan),
+        _k("bank_deg", -25.0, 25.0, fld="bank_angle_rad", to_si=math.radians),
+    ),
+    "actuator": (
+        _k("dead_time_s", 0.0, 1.0),
+        _k("time_constant_s", 0.0, 2.0),
+        _k("rate_limit_degps", 0.0, 1000.0, fld="rate_limit_radps", to_si=math.radians,
+           lo_open=True),
+        _k("angle_limit_deg", 0.0, 45.0, fld="angle_limit_rad", to_si=math.radians,
+           lo_open=True),
+        _k("command_angle_limit_deg", 0.0, 45.0, fld="command_angle_limit_rad",
+           to_si=math.radians, lo_open=True),
+        _k("command_rate_limit_degps", 0.0, 1000.0, fld="command_rate_limit_radps",
+           to_si=math.radians, lo_open=True),
+        _k("command_timeout_s", 0.02, 10.0),
+        _k("hold_time_s", 0.0, 60.0),
+        _k("fault", 0.0, 0.0, kind="fault"),
+        _k("fault_at_s", 0.0, 1e6),
+        _k("fault_offset_deg", -25.0, 25.0, fld="fault_offset_rad", to_si=math.radians),
+    ),
+    "sensors": (
+        _k("speed_noise_mps", 0.0, 10.0),
+        _k("speed_bias_mps", -10.0, 10.0),
+        _k("yaw_rate_noise_radps", 0.0, 1.0),
+        _k("yaw_rate_bias_radps", -1.0, 1.0),
+        _k("lat_accel_noise_mps2", 0.0, 10.0),
+        _k("lat_accel_bias_mps2", -10.0, 10.0),
+        _k("steer_angle_noise_rad", 0.0, 0.1),
+        _k("steer_angle_bias_rad", -0.1, 0.1),
+        _k("steer_rate_noise_radps", 0.0, 1.0),
+        _k("position_noise_m", 0.0, 2.55),
+        _k("position_bias_x_m", -100.0, 100.0),
+        _k("position_bias_y_m", -100.0, 100.0),
+        _k("heading_noise_rad", 0.0, 0.051),
+        _k("heading_bias_rad", -0.5, 0.5),
+        _k("dynamics_latency_s", 0.0, 0.5),
+        _k("steering_latency_s", 0.0, 0.5),
+        _k("pose_latency_s", 0.0, 0.5),
+        _k("driver_latency_s", 0.0, 0.5),
+        _k("seed", 0.0, float(2**63 - 1), kind="int"),
+    ),
+    "initial": (
+        _k("x_m", -80000.0, 80000.0),
+        _k("y_m", -80000.0, 80000.0),
+        _k("yaw_deg", -360.0, 360.0, fld="yaw_rad", to_si=math.radians),
+        _k("yaw_rad", -2.0 * math.pi, 2.0 * math.pi),
+        _k("speed_mps", 1.0, 100.0),
+        _k("speed_kmh", 3.6, 360.0, fld="speed_mps", to_si=lambda v: v / 3.6),
+    ),
+    "driver": (
+        _k("engage_at_s", 0.0, 1e6),
+        _k("disengage_at_s", 0.0, 1e6),
+        _k("speed_mps", 1.0, 100.0),
+        _k("speed_kmh", 3.6, 360.0, fld="speed_mps", to_si=lambda v: v / 3.6),
+        _k("speed_loop_bandwidth_radps", 0.0, 20.0, lo_open=True),
+    ),
+}
+
+
+def _where(source: str, table: str, key: str | None = None) -> str:
+    return f"{source}: [{table}]" + (f" {key}" if key else "")
+
+
+def _number(value: Any, key: _Key, where: str) -> float:
+    if key.kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise PlantConfigError(f"{where} = {value!r}: must be an integer")
+    elif isinstance(value, bool) or not isinstance(value, int | float):
+        raise PlantConfigError(f"{where} = {value!r}: must be a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise PlantConfigError(f"{where} = {value!r}: must be finite")
+    low_ok = v > key.lo if key.lo_open else v >= key.lo
+    if not (low_ok and v <= key.hi):
+        bracket = "(" if key.lo_open else "["
+        raise PlantConfigError(f"{where} = {value!r}: must be within {bracket}{key.lo:g}, "
+                               f"{key.hi:g}]")
+    return v
+
+
+def _parse_table(source: str, table: str, raw: Any) -> dict[str, Any]:
+    """The dataclass field values that a table sets, in SI units."""
+    if not isinstance(raw, Mapping):
+        raise PlantConfigError(f"{_where(source, table)} must be a table, got {raw!r}")
+    keys = {k.name: k for k in _TABLES[table]}
+    out: dict[str, Any] = {}
+    set_by: dict[str, str] = {}
+    for name, value in raw.items():
+        key = keys.get(name)
+        if key is None:
+            allowed = ", ".join(keys)
+            raise PlantConfigError(f"{_where(source, table, name)}: unknown key "
+                                   f"(allowed: {allowed})")
+        if key.field in set_by:
+            raise PlantConfigError(f"{_where(source, table, name)}: give only one of "
+                                   f"{set_by[key.field]} and {name}")
+        set_by[key.field] = name
+        where = _where(source, table, name)
+        if key.kind == "fault":
+            choices = [m.value for m in ActuatorFaultMode]
+            if not isinstance(value, str) or value not in choices:
+                raise PlantConfigError(f"{where} = {value!r}: must be one of {choices}")
+            out[key.field] = ActuatorFaultMode(value)
+        elif key.kind == "int":
+            _number(value, key, where)
+            out[key.field] = value  # an int as given: a float would round a large seed
+        else:
+            out[key.field] = key.to_si(_number(value, key, where))
+    return out
+
+
+def plant_config_from_dict(doc: Mapping[str, Any], source: str = "scenario",
+                           base: PlantConfig | None = None) -> PlantConfig:
+    """The PlantConfig of an already-parsed TOML document (other tables are ignored).
+
+    ``source`` names the document in error messages (a file name); ``base`` supplies the values
+    a table leaves out (default: :class:`PlantConfig`'s defaults).
+    """
+    if not isinstance(doc, Mapping):
+        raise PlantConfigError(f"{source}: the scenario must be a TOML table, got {doc!r}")
+    cfg = base or PlantConfig()
+    parsed = {t: _parse_table(source, t, doc[t]) for t in PLANT_TABLES if t in doc}
+
+    def build(table: str, current: Any) -> Any:
+        values = parsed.get(table)
+        if not values:
+            return current
+        try:
+            return replace(current, **values)
+        except ValueError as exc:  # a cross-field check of the dataclass itself
+            raise PlantConfigError(f"{_where(source, table)}: {exc}") from exc
+
+    vehicle = build("vehicle", cfg.vehicle)
+    road = build("road", cfg.road)
+    actuator = build("actuator", cfg.actuator)
+    sensors = build("sensors", cfg.sensors)
+    initial = build("initial", cfg.initial)
+    driver = build("driver", cfg.driver)
+    if driver.disengage_at_s is not None and driver.disengage_at_s <= driver.engage_at_s:
+        raise PlantConfigError(f"{_where(source, 'driver', 'disengage_at_s')} = "
+                               f"{driver.disengage_at_s!r}: must be after engage_at_s "
+                               f"({driver.engage_at_s!r})")
+    return replace(cfg, vehicle=vehicle, road=road, actuator=actuator, sensors=sensors,
+                   initial=initial, driver=driver)
+
+
+def load_plant_config(path: str | Path) -> PlantConfig:
+    """Read a scenario TOML file and return its plant configuration."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except OSError as exc:
+        raise PlantConfigError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise PlantConfigError(f"{p}: not valid TOML: {exc}") from exc
+    return plant_config_from_dict(doc, source=str(p))

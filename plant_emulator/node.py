@@ -1,0 +1,684 @@
+"""The plant emulator as a node on the vehicle bus: a core with no bus inside, and two shells.
+
+:class:`PlantNode` is the car seen from the bus. ``advance(until_s)`` simulates up to a time and
+returns the frames the car emitted meanwhile, each stamped with its simulated emission time;
+``on_frame(msg, now_s)`` hands it a received frame. Time is simulated time in seconds from the
+start of the run, kept internally as whole integration steps so that it never drifts.
+
+The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
+
+* Off: the driver has not engaged (DriverRequest.EngageRequest = 0); the driver holds the wheel
+  straight (the wheel goes to zero at the actuator's rate limit).
+* Ready: engaged, but the controller does not request steering (SteerEnable = 0, or nothing yet).
+* Active: following the commanded angle.
+* HoldOnTimeout: active, and no valid command for more than ``command_timeout_s`` (0.1 s, five
+  command cycles, by default): the wheel holds its angle for ``hold_time_s`` (0.2 s) ...
+* ReturnToCentre: ... and then returns towards zero at the actuator's rate limit.
+  A new valid command resumes Active from either state.
+* Fault: the actuator is stuck (an injected fault).
+
+A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
+length, range) and, when SteerEnable = 1, the driver has engaged, the actuator is not faulty,
+|angle| <= ``command_angle_limit_rad`` and the change from the previous valid SteeringCommand is
+at most ``command_rate_limit_radps`` times the elapsed whole command cycles plus one quantum of
+the signal. Everything else is rejected and counted by reason (:meth:`PlantNode.rejections`);
+rejected commands also count in SteeringStatus.CmdRejectCount and set ActuatorFault to
+CommandRejected (or NotEngaged). ActuatorFault keeps the latest reason until the driver engages
+anew. A valid frame with SteerEnable = 0 is not a rejection: it releases the wheel (Ready).
+
+Ground truth never goes on the vehicle bus. In the same process it is :meth:`PlantNode.ground_truth`
+and :meth:`PlantNode.pop_truth_samples`; across processes the shells write it to a side channel
+(:func:`open_truth_sink`): a JSON-lines file, or JSON datagrams to a unicast UDP address, one JSON
+object per sample with the fields of :class:`GroundTruth`, every ``truth_period_s`` (10 ms).
+
+Shells: :func:`run_lockstep` (simulated time, deterministic) and :func:`run_realtime` (paced by
+the wall clock). Both stop on SIGINT/SIGTERM (when run in the main thread), on a ``stop`` event,
+or after ``duration_s`` of simulated time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import enum
+import heapq
+import ipaddress
+import json
+import math
+import signal
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import IO, Protocol
+
+import can
+
+from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+from plant_emulator.actuator import (
+    ActuatorFaultMode,
+    actuator_step,
+    initial_actuator_state,
+    road_wheel_angle_rad,
+)
+from plant_emulator.config import PlantConfig
+from plant_emulator.sensors import (
+    TrueMotion,
+    driver_request_values,
+    pose_values,
+    steering_status_values,
+    vehicle_dynamics_values,
+)
+from plant_emulator.vehicle import VehicleState, outputs, step_rk4
+
+COMMAND_MESSAGE = "SteeringCommand"
+# Float tolerance of the limit checks, far below one quantum of the angle signal (2e-5 rad).
+_LIMIT_TOL_RAD = 1e-9
+
+
+class ActuatorMode(enum.IntEnum):
+    """SteeringStatus.ActuatorState (the DBC's value table)."""
+
+    OFF = 0
+    READY = 1
+    ACTIVE = 2
+    HOLD_ON_TIMEOUT = 3
+    RETURN_TO_CENTRE = 4
+    FAULT = 5
+
+
+class ActuatorFaultCode(enum.IntEnum):
+    """SteeringStatus.ActuatorFault (the DBC's value table)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1
+    COMMAND_REJECTED = 2
+    STUCK = 3
+    NOT_ENGAGED = 4
+
+
+class CommandRejection(enum.Enum):
+    """Why the plant refused a SteeringCommand that the codec accepted."""
+
+    NOT_ENGAGED = "not_engaged"
+    ACTUATOR_FAULT = "actuator_fault"
+    ANGLE_LIMIT = "angle_limit"
+    STEP_LIMIT = "step_limit"
+
+
+@dataclass(frozen=True)
+class FrameVerdict:
+    """What :meth:`PlantNode.on_frame` did with a frame.
+
+    ``outcome``: "accepted" (a command to follow), "released" (a valid command with
+    SteerEnable = 0), "rejected" (``reason`` is the codec's RejectReason name or the plant's
+    CommandRejection name) or "ignored" (a known frame that is not for the plant).
+    """
+
+    outcome: str
+    reason: str | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """The true state of the car at ``time_s`` [s], for the harness; never on the vehicle bus.
+
+    Pose in the road-plane frame (``yaw_rad`` unwrapped, counter-clockwise from X), body-frame
+    velocities, ``lat_accel_mps2`` the kinematic lateral acceleration dvy/dt + vx r (the paper's
+    a_y), ``lat_specific_force_mps2`` what the accelerometer reads (equal on a flat road),
+    ``steer_angle_rad`` the true road-wheel angle, ``steer_angle_loop_rad`` the EPS's own angle
+    (they differ under an offset fault), ``command_angle_rad`` the last accepted command, slip
+    angles and lateral forces per axle, ``friction_use_*`` = |Fy| / (mu Fz) per axle.
+    """
+
+    time_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    yaw_rate_radps: float
+    lat_accel_mps2: float
+    lat_specific_force_mps2: float
+    long_accel_mps2: float
+    steer_angle_rad: float
+    steer_angle_loop_rad: float
+    steer_rate_radps: float
+    command_angle_rad: float
+    actuator_state: int
+    actuator_fault: int
+    engaged: bool
+    slip_front_rad: float
+    slip_rear_rad: float
+    lateral_force_front_n: float
+    lateral_force_rear_n: float
+    friction_use_front: float
+    friction_use_rear: float
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), separators=(",", ":"))
+
+
+def _ticks(seconds: float, step_s: float, what: str) -> int:
+    n = round(seconds / step_s)
+    if abs(n * step_s - seconds) > 1e-6 * max(1.0, seconds):
+        raise ValueError(f"{what} = {seconds} s is not a whole number of {step_s} s steps")
+    return n
+
+
+class PlantNode:
+    """The car on the bus, without the bus: see the module docstring."""
+
+    def __init__(self, config: PlantConfig, db: VehicleDatabase | None = None,
+                 channel: str | None = None) -> None:
+        self._cfg = config
+        self._db = db or load_database()
+        self._dt = config.step_s
+        self._tx = Sender(self._db, channel=channel)
+        self._rx = Receiver(self._db)
+        self._rng = config.sensors.generator()
+        self._speed = config.speed_hold
+        init = config.initial
+        self._vehicle = VehicleState(init.x_m, init.y_m, init.yaw_rad, init.speed_mps, 0.0, 0.0)
+        self._act = initial_actuator_state(config.actuator, self._dt)
+        self._tick = 0
+        self._processed_tick = -1
+
+        self._mode = ActuatorMode.OFF
+        self._fault = ActuatorFaultCode.NONE
+        self._engaged = False
+        self._cmd_angle = 0.0
+        self._last_cmd_s = -math.inf
+        self._hold_angle = 0.0
+        self._hold_since_s = 0.0
+        # (angle [rad], time [s]) of the last valid SteeringCommand, the step check's reference
+        self._ref: tuple[float, float] | None = None
+        self._reject_count = 0
+        self._rejections: Counter[str] = Counter()
+        self._ignored: Counter[str] = Counter()
+
+        cmd = self._db.spec(COMMAND_MESSAGE)
+        self._cmd_id = cmd.frame_id
+        if cmd.cycle_time_s is None:
+            raise ValueError(f"the DBC gives {COMMAND_MESSAGE} no cycle time")
+        self._cmd_cycle_s = cmd.cycle_time_s
+        self._cmd_quantum = next(s.scale for s in cmd.signals if s.name == "SteerAngleCmd")
+
+        sens = config.sensors
+        latency = {"VehicleDynamics": sens.dynamics_latency_s,
+                   "SteeringStatus": sens.steering_latency_s,
+                   "PosePosition": sens.pose_latency_s, "PoseHeading": sens.pose_latency_s,
+                   "DriverRequest": sens.driver_latency_s}
+        self._cycle_ticks: dict[str, int] = {}
+        self._latency_ticks: dict[str, int] = {}
+        for name, lat in latency.items():
+            period = self._db.spec(name).cycle_time_s
+            if period is None:
+                raise ValueError(f"the DBC gives {name} no cycle time")
+            self._cycle_ticks[name] = _ticks(period, self._dt, f"{name} cycle time")
+            self._latency_ticks[name] = round(lat / self._dt)
+        self._truth_ticks = _ticks(config.truth_period_s, self._dt, "truth_period_s")
+        self._pending: list[tuple[int, int, can.Message]] = []
+        self._seq = 0
+        self._truth: list[GroundTruth] = []
+
+    # ----------------------------------------------------------------------------- queries
+    @property
+    def config(self) -> PlantConfig:
+        return self._cfg
+
+    @property
+    def database(self) -> VehicleDatabase:
+        return self._db
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time [s] the node has reached."""
+        return self._tick * self._dt
+
+    @property
+    def command_cycle_s(self) -> float:
+        """The SteeringCommand cycle time of the DBC [s]."""
+        return self._cmd_cycle_s
+
+    @property
+    def mode(self) -> ActuatorMode:
+        return self._mode
+
+    @property
+    def fault(self) -> ActuatorFaultCode:
+        return self._fault
+
+    @property
+    def reject_count(self) -> int:
+        """SteeringCommand frames rejected so far (not modulo 256)."""
+        return self._reject_count
+
+    def rejections(self) -> dict[str, int]:
+        """Rejected frames by reason (RejectReason or CommandRejection names)."""
+        return dict(self._rejections)
+
+    def ignored(self) -> dict[str, int]:
+        """Known frames not meant for the plant, by message name."""
+        return dict(self._ignored)
+
+    def is_command(self, msg: can.Message) -> bool:
+        """Whether ``msg`` has the SteeringCommand identifier."""
+        return msg.arbitration_id == self._cmd_id and not msg.is_extended_id
+
+    def ground_truth(self) -> GroundTruth:
+        """The true state now."""
+        t = self.time_s
+        act_p = self._cfg.actuator
+        delta = road_wheel_angle_rad(self._act, act_p, t)
+        v = self._vehicle
+        out = outputs(v, delta, self._cfg.vehicle, self._cfg.road, self._speed)
+
+        def use(force: float, limit: float) -> float:
+            return abs(force) / limit if limit > 0.0 else 1.0
+
+        return GroundTruth(
+            time_s=t, x_m=v.x_m, y_m=v.y_m, yaw_rad=v.yaw_rad, vx_mps=v.vx_mps,
+            vy_mps=v.vy_mps, yaw_rate_radps=v.yaw_rate_radps,
+            lat_accel_mps2=out.lat_accel_mps2,
+            lat_specific_force_mps2=out.lat_specific_force_mps2,
+            long_accel_mps2=out.long_accel_mps2,
+            steer_angle_rad=delta, steer_angle_loop_rad=self._act.angle_rad,
+            steer_rate_radps=self._act.rate_radps, command_angle_rad=self._cmd_angle,
+            actuator_state=int(self._mode), actuator_fault=int(self._fault),
+            engaged=self._engaged,
+            slip_front_rad=out.slip_front_rad, slip_rear_rad=out.slip_rear_rad,
+            lateral_force_front_n=out.lateral_force_front_n,
+            lateral_force_rear_n=out.lateral_force_rear_n,
+            friction_use_front=use(out.lateral_force_front_n, out.force_limit_front_n),
+            friction_use_rear=use(out.lateral_force_rear_n, out.force_limit_rear_n),
+        )
+
+    def pop_truth_samples(self) -> list[GroundTruth]:
+        """The ground-truth samples recorded (every ``truth_period_s``) since the last call."""
+        samples, self._truth = self._truth, []
+        return samples
+
+    # ----------------------------------------------------------------------------- simulation
+    def advance(self, until_s: float) -> list[can.Message]:
+        """Simulate up to ``until_s`` [s] (rounded down to a step); return the frames emitted
+        meanwhile, in emission order, each with ``timestamp`` = its simulated emission time.
+
+        Frames are sampled at their cycle times (t = 0 included) and emitted their latency
+        later. A time before the node's own returns only frames already due.
+        """
+        target = max(math.floor(until_s / self._dt + 1e-9), self._tick)
+        while True:
+            if self._processed_tick < self._tick:
+                self._update_mode()
+                self._sample()
+                self._processed_tick = self._tick
+            if self._tick >= target:
+                break
+            self._step()
+            self._tick += 1
+        due = []
+        while self._pending and self._pending[0][0] <= target:
+            due.append(heapq.heappop(self._pending)[2])
+        return due
+
+    def _update_mode(self) -> None:
+        t = self.time_s
+        act_p = self._cfg.actuator
+        engaged = self._cfg.driver.engaged(t)
+        if engaged and not self._engaged:
+            self._fault = ActuatorFaultCode.NONE  # a new engagement clears the latched reason
+        self._engaged = engaged
+        if act_p.fault_active(ActuatorFaultMode.STUCK, t):
+            self._mode, self._fault = ActuatorMode.FAULT, ActuatorFaultCode.STUCK
+            return
+        if not engaged:
+            self._mode = ActuatorMode.OFF
+            return
+        if self._mode is ActuatorMode.OFF:
+            self._mode = ActuatorMode.READY
+        if self._mode is ActuatorMode.ACTIVE and \
+                t - self._last_cmd_s > act_p.command_timeout_s + 1e-9:
+            self._mode = ActuatorMode.HOLD_ON_TIMEOUT
+            self._fault = ActuatorFaultCode.COMMAND_TIMEOUT
+            self._hold_angle, self._hold_since_s = self._act.angle_rad, t
+        if self._mode is ActuatorMode.HOLD_ON_TIMEOUT and \
+                t - self._hold_since_s >= act_p.hold_time_s - 1e-9:
+            self._mode = ActuatorMode.RETURN_TO_CENTRE
+
+    def _step(self) -> None:
+        t = self.time_s
+        act_p = self._cfg.actuator
+        if self._mode is ActuatorMode.ACTIVE:
+            target = self._cmd_angle
+        elif self._mode is ActuatorMode.HOLD_ON_TIMEOUT:
+            target = self._hold_angle
+        elif self._mode is ActuatorMode.FAULT:
+            target = self._act.angle_rad
+        else:  # Off and Ready (the driver holds straight), ReturnToCentre
+            target = 0.0
+        # The wheel angle is held over the step (zero-order hold at the plant rate).
+        delta = road_wheel_angle_rad(self._act, act_p, t)
+        self._vehicle = step_rk4(self._vehicle, delta, self._cfg.vehicle, self._cfg.road,
+                                 self._speed, self._dt)
+        self._act = actuator_step(self._act, target, act_p, t, self._dt)
+
+    def _due(self, name: str) -> bool:
+        return self._tick % self._cycle_ticks[name] == 0
+
+    def _emit(self, name: str, values: dict[str, float]) -> None:
+        emit_tick = self._tick + self._latency_ticks[name]
+        msg = self._tx.pack(name, values, timestamp=emit_tick * self._dt)
+        heapq.heappush(self._pending, (emit_tick, self._seq, msg))
+        self._seq += 1
+
+    def _sample(self) -> None:
+        db, sens, rng = self._db, self._cfg.sensors, self._rng
+        due = [name for name in self._cycle_ticks if self._due(name)]
+        truth_due = self._tick % self._truth_ticks == 0
+        if not due and not truth_due:
+            return
+        truth = self.ground_truth()
+        if truth_due:
+            self._truth.append(truth)
+        motion = TrueMotion(truth.vx_mps, truth.yaw_rate_radps, truth.lat_specific_force_mps2,
+                            truth.x_m, truth.y_m, truth.yaw_rad)
+        # Fixed order (by identifier), so the random draws and the frame order repeat.
+        if "VehicleDynamics" in due:
+            self._emit("VehicleDynamics", vehicle_dynamics_values(db, motion, sens, rng))
+        if "SteeringStatus" in due:
+            self._emit("SteeringStatus", steering_status_values(
+                db, self._act.angle_rad, self._act.rate_radps, int(self._mode),
+                int(self._fault), self._reject_count, sens, rng))
+        if "PosePosition" in due:
+            # One sample, two frames; both counters advance once per sample, so they match.
+            position, heading = pose_values(db, motion, sens, rng)
+            self._emit("PosePosition", position)
+            self._emit("PoseHeading", heading)
+        if "DriverRequest" in due:
+            self._emit("DriverRequest", driver_request_values(db, self._engaged))
+
+    # ----------------------------------------------------------------------------- commands
+    def on_frame(self, msg: can.Message, now_s: float) -> FrameVerdict:
+        """Take a received frame at simulated time ``now_s`` [s]; never raises on bad frames.
+
+        An accepted command steers from the node's current step on. The frame is checked with
+        its timestamp replaced by ``now_s``, so the codec's counter-resync rule runs on
+        simulated time whatever the bus's time stamps.
+        """
+        if not self.is_command(msg):
+            spec = None if msg.is_extended_id else self._db.spec_by_id(msg.arbitration_id)
+            if spec is not None:
+                self._ignored[spec.name] += 1
+                return FrameVerdict("ignored", None, spec.name)
+        stamped = copy.copy(msg)
+        stamped.timestamp = now_s
+        result = self._rx.check(stamped)
+        if isinstance(result, Rejected):
+            self._rejections[result.reason.name] += 1
+            if self.is_command(msg):
+                self._reject_count += 1
+                self._latch(ActuatorFaultCode.COMMAND_REJECTED)
+            return FrameVerdict("rejected", result.reason.name, result.detail)
+        return self._on_command(result, now_s)
+
+    def _on_command(self, cmd: Decoded, now_s: float) -> FrameVerdict:
+        act_p = self._cfg.actuator
+        angle = cmd.values["SteerAngleCmd"]
+        if cmd.values["SteerEnable"] < 0.5:
+            self._ref = (angle, now_s)
+            if self._mode in (ActuatorMode.ACTIVE, ActuatorMode.HOLD_ON_TIMEOUT,
+                              ActuatorMode.RETURN_TO_CENTRE):
+                self._mode = ActuatorMode.READY
+            return FrameVerdict("released")
+        if self._mode is ActuatorMode.FAULT:
+            return self._reject(CommandRejection.ACTUATOR_FAULT, "actuator is stuck",
+                                ActuatorFaultCode.STUCK)
+        if self._mode is ActuatorMode.OFF:
+            return self._reject(CommandRejection.NOT_ENGAGED, "the driver has not engaged",
+                                ActuatorFaultCode.NOT_ENGAGED)
+        if abs(angle) > act_p.command_angle_limit_rad + _LIMIT_TOL_RAD:
+            return self._reject(CommandRejection.ANGLE_LIMIT,
+                                f"|{angle:.6f}| rad > {act_p.command_angle_limit_rad:.6f} rad",
+                                ActuatorFaultCode.COMMAND_REJECTED)
+        ref_angle, ref_s = self._ref if self._ref is not None \
+            else (self._act.angle_rad, now_s - self._cmd_cycle_s)
+        cycles = max(1, round((now_s - ref_s) / self._cmd_cycle_s))
+        allowed = act_p.command_rate_limit_radps * cycles * self._cmd_cycle_s + self._cmd_quantum
+        if abs(angle - ref_angle) > allowed + _LIMIT_TOL_RAD:
+            return self._reject(CommandRejection.STEP_LIMIT,
+                                f"step {angle - ref_angle:+.6f} rad over {cycles} cycle(s), "
+                                f"allowed {allowed:.6f} rad", ActuatorFaultCode.COMMAND_REJECTED)
+        self._ref = (angle, now_s)
+        self._cmd_angle = angle
+        self._last_cmd_s = now_s
+        self._mode = ActuatorMode.ACTIVE
+        return FrameVerdict("accepted")
+
+    def _reject(self, reason: CommandRejection, detail: str,
+                fault: ActuatorFaultCode) -> FrameVerdict:
+        self._rejections[reason.name] += 1
+        self._reject_count += 1
+        self._latch(fault)
+        return FrameVerdict("rejected", reason.name, detail)
+
+    def _latch(self, fault: ActuatorFaultCode) -> None:
+        """Record the latest reason; a stuck actuator keeps reporting Stuck."""
+        if self._fault is not ActuatorFaultCode.STUCK:
+            self._fault = fault
+
+
+# ================================================================================= side channel
+class TruthSink(Protocol):
+    """Where the shells write ground-truth samples."""
+
+    def write(self, sample: GroundTruth) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class JsonLinesTruthSink:
+    """One JSON object per line in a file (truncated at open), line-buffered so that a reader
+    following the file sees every sample as it is written."""
+
+    def __init__(self, path: str | Path) -> None:
+        # The sink owns the file for its lifetime; close() closes it.
+        self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)  # noqa: SIM115
+
+    def write(self, sample: GroundTruth) -> None:
+        self._fh.write(sample.to_json() + "\n")
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class UdpTruthSink:
+    """One JSON object per datagram to a unicast address (multicast and broadcast refused)."""
+
+    def __init__(self, host: str, port: int) -> None:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        family, _, _, _, address = infos[0]
+        ip = ipaddress.ip_address(address[0])
+        if ip.is_multicast or str(ip) == "255.255.255.255":
+            raise ValueError(f"truth address {host}:{port} is multicast or broadcast; "
+                             "give a unicast address such as 127.0.0.1")
+        self._address = address
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        self.send_errors = 0
+
+    def write(self, sample: GroundTruth) -> None:
+        try:
+            self._sock.sendto(sample.to_json().encode(), self._address)
+        except OSError:
+            self.send_errors += 1  # nobody listening must not stop the car
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def open_truth_sink(spec: str) -> TruthSink:
+    """``udp://HOST:PORT`` for datagrams, anything else is a JSON-lines file path."""
+    if spec.startswith("udp://"):
+        host, sep, port = spec[len("udp://"):].rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"truth address {spec!r} is not udp://HOST:PORT")
+        return UdpTruthSink(host.strip("[]"), int(port))
+    return JsonLinesTruthSink(spec)
+
+
+# ================================================================================= shells
+@dataclass
+class RunSummary:
+    """What a shell did: simulated time reached [s], frame counts, and why it stopped.
+
+    ``commands_missed`` (lockstep): cycles whose command did not arrive within the wait.
+    ``late_ticks``, ``max_lateness_s`` (real time): ticks whose frames left more than one tick
+    after their deadline, and the worst delay [s] from a deadline to its frames leaving.
+    """
+
+    sim_time_s: float = 0.0
+    frames_sent: int = 0
+    send_errors: int = 0
+    frames_received: int = 0
+    commands_missed: int = 0
+    late_ticks: int = 0
+    max_lateness_s: float = 0.0
+    stop_reason: str = ""
+    rejections: dict[str, int] = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """Set ``stop`` on SIGINT/SIGTERM while inside; only the main thread may install handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in sigs}
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    for s in sigs:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s in sigs:
+            signal.signal(s, previous[s])
+
+
+def _send(bus: can.BusABC, frames: list[can.Message], summary: RunSummary) -> None:
+    for msg in frames:
+        try:
+            bus.send(msg)
+            summary.frames_sent += 1
+        except can.CanError:
+            summary.send_errors += 1
+
+
+def _publish_truth(node: PlantNode, truth: TruthSink | None) -> None:
+    samples = node.pop_truth_samples()
+    if truth is not None:
+        for sample in samples:
+            truth.write(sample)
+
+
+def run_lockstep(bus: can.BusABC, node: PlantNode, *, duration_s: float,
+                 command_wait_s: float = 0.5, truth: TruthSink | None = None,
+                 stop: threading.Event | None = None) -> RunSummary:
+    """Run in simulated time, one SteeringCommand cycle (20 ms) at a time.
+
+    Each cycle: send the frames due by the cycle's start, then wait (wall clock, at most
+    ``command_wait_s``) until a SteeringCommand frame arrives, handing every received frame to
+    the node at the cycle's simulated time; then simulate the next cycle. With a deterministic
+    controller that answers within the wait, the same seed gives bit-identical frames.
+    """
+    stop = stop or threading.Event()
+    summary = RunSummary()
+    with _stop_on_signals(stop):
+        frames = node.advance(node.time_s)
+        while True:
+            _send(bus, frames, summary)
+            _publish_truth(node, truth)
+            if stop.is_set():
+                summary.stop_reason = "stopped"
+                break
+            if node.time_s >= duration_s - 1e-9:
+                summary.stop_reason = "duration"
+                break
+            if not _await_command(bus, node, command_wait_s, stop, summary):
+                summary.commands_missed += 1
+            frames = node.advance(node.time_s + node.command_cycle_s)
+    summary.sim_time_s = node.time_s
+    summary.rejections = node.rejections()
+    return summary
+
+
+def _await_command(bus: can.BusABC, node: PlantNode, wait_s: float, stop: threading.Event,
+                   summary: RunSummary) -> bool:
+    deadline = time.monotonic() + wait_s
+    now_s = node.time_s
+    while not stop.is_set():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            return False
+        # Short slices so that a stop request is seen promptly.
+        msg = bus.recv(timeout=min(remaining, 0.05))
+        if msg is None:
+            continue
+        summary.frames_received += 1
+        node.on_frame(msg, now_s)
+        if node.is_command(msg):
+            return True
+    return False
+
+
+def run_realtime(bus: can.BusABC, node: PlantNode, *, duration_s: float, tick_s: float = 0.001,
+                 truth: TruthSink | None = None,
+                 stop: threading.Event | None = None) -> RunSummary:
+    """Run paced by the wall clock: every ``tick_s`` [s] (absolute deadlines on
+    ``time.monotonic``) simulate up to the tick, send the frames due, and hand every frame
+    received before the next deadline to the node at its wall-clock arrival time.
+
+    A tick whose frames leave more than one tick after its deadline counts in ``late_ticks``;
+    the simulation catches up on the next tick (frames keep their simulated time stamps).
+    """
+    stop = stop or threading.Event()
+    summary = RunSummary()
+    start_s = node.time_s
+    t0 = time.monotonic()
+    k = 0
+    with _stop_on_signals(stop):
+        while True:
+            frames = node.advance(start_s + k * tick_s)
+            _send(bus, frames, summary)
+            _publish_truth(node, truth)
+            if stop.is_set():
+                summary.stop_reason = "stopped"
+                break
+            lateness_s = time.monotonic() - (t0 + k * tick_s)
+            summary.max_lateness_s = max(summary.max_lateness_s, lateness_s)
+            if lateness_s > tick_s:
+                summary.late_ticks += 1  # this tick's frames left after the next deadline
+            if node.time_s >= duration_s - 1e-9:
+                summary.stop_reason = "duration"
+                break
+            k += 1
+            deadline = t0 + k * tick_s
+            while not stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    break
+                msg = bus.recv(timeout=remaining)
+                if msg is None:
+                    continue
+                summary.frames_received += 1
+                node.on_frame(msg, start_s + time.monotonic() - t0)
+    summary.sim_time_s = node.time_s
+    summary.rejections = node.rejections()
+    return summary

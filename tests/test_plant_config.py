@@ -1,0 +1,99 @@
+"""The plant tables of a scenario file: defaults, units, and refusals that name the key."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from plant_emulator.actuator import ActuatorFaultMode
+from plant_emulator.config import (
+    PlantConfig,
+    PlantConfigError,
+    load_plant_config,
+    plant_config_from_dict,
+)
+
+DEFAULTS_FILE = Path(__file__).resolve().parents[1] / "plant_emulator" / "plant_defaults.toml"
+
+
+def test_the_defaults_file_is_exactly_the_built_in_defaults():
+    assert load_plant_config(DEFAULTS_FILE) == PlantConfig()
+
+
+def test_empty_document_and_foreign_tables_give_the_defaults():
+    assert plant_config_from_dict({}) == PlantConfig()
+    assert plant_config_from_dict({"path": {"kind": "dlc"}, "controller": {"x": 1}}) == \
+        PlantConfig()
+
+
+def test_a_paper_scenario_parses_with_units_converted():
+    doc = {
+        "vehicle": {"mass_kg": 1100},
+        "road": {"friction": 0.6, "bank_tan": 0.1},
+        "actuator": {"dead_time_s": 0.1, "rate_limit_degps": 20, "fault": "offset",
+                     "fault_at_s": 3.0, "fault_offset_deg": 0.5},
+        "sensors": {"seed": 42, "pose_latency_s": 0.02},
+        "initial": {"speed_kmh": 80, "yaw_deg": 90, "y_m": 1.5},
+        "driver": {"engage_at_s": 1.0, "disengage_at_s": 9.0},
+    }
+    cfg = plant_config_from_dict(doc)
+    assert cfg.vehicle.mass_kg == 1100.0
+    assert cfg.vehicle.yaw_inertia_kgm2 == 1523.0  # untouched keys keep the default
+    assert cfg.road.bank_angle_rad == pytest.approx(math.atan(0.1))
+    assert cfg.actuator.rate_limit_radps == pytest.approx(math.radians(20))
+    assert cfg.actuator.fault is ActuatorFaultMode.OFFSET
+    assert cfg.actuator.fault_offset_rad == pytest.approx(math.radians(0.5))
+    assert cfg.sensors.seed == 42 and cfg.sensors.pose_latency_s == 0.02
+    assert cfg.initial.speed_mps == pytest.approx(22.2222, rel=1e-4)
+    assert cfg.initial.yaw_rad == pytest.approx(math.pi / 2)
+    assert cfg.speed_hold.setpoint_mps == cfg.initial.speed_mps
+    assert not cfg.driver.engaged(0.99) and cfg.driver.engaged(1.0)
+    assert cfg.driver.engaged(8.99) and not cfg.driver.engaged(9.0)
+
+
+@pytest.mark.parametrize("doc, words", [
+    ({"vehicle": {"mass": 1100}}, ["[vehicle] mass", "unknown key", "mass_kg"]),
+    ({"vehicle": {"mass_kg": -5}}, ["[vehicle] mass_kg", "within"]),
+    ({"vehicle": {"mass_kg": "heavy"}}, ["[vehicle] mass_kg", "must be a number"]),
+    ({"vehicle": {"mass_kg": True}}, ["[vehicle] mass_kg", "must be a number"]),
+    ({"road": {"friction": float("nan")}}, ["[road] friction", "finite"]),
+    ({"road": {"friction": 0}}, ["[road] friction", "(0, 2]"]),
+    ({"road": {"bank_tan": 0.1, "bank_deg": 5.7}}, ["[road] bank_deg", "only one of bank_tan"]),
+    ({"actuator": {"fault": "broken"}}, ["[actuator] fault", "'stuck'"]),
+    ({"actuator": {"command_timeout_s": 0.001}}, ["[actuator] command_timeout_s"]),
+    ({"sensors": {"seed": 1.5}}, ["[sensors] seed", "integer"]),
+    ({"sensors": {"position_noise_m": 3.0}}, ["[sensors] position_noise_m", "2.55"]),
+    ({"initial": {"speed_mps": 0.0}}, ["[initial] speed_mps", "within"]),
+    ({"initial": {"speed_mps": 10, "speed_kmh": 36}}, ["[initial] speed_kmh", "only one"]),
+    ({"driver": {"engage_at_s": 2.0, "disengage_at_s": 1.0}},
+     ["[driver] disengage_at_s", "after engage_at_s"]),
+    ({"driver": 3}, ["[driver]", "must be a table"]),
+])
+def test_bad_values_are_refused_naming_table_and_key(doc, words):
+    with pytest.raises(PlantConfigError) as err:
+        plant_config_from_dict(doc, source="s.toml")
+    message = str(err.value)
+    assert message.startswith("s.toml: ")
+    for word in words:
+        assert word in message
+
+
+def test_file_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle]\nmass_kg = = 3\n")
+    with pytest.raises(PlantConfigError, match=r"bad\.toml: not valid TOML.*line 2"):
+        load_plant_config(bad)
+    with pytest.raises(PlantConfigError, match=r"missing\.toml: cannot read"):
+        load_plant_config(tmp_path / "missing.toml")
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text("[road]\nfriction = 3.0\n")
+    with pytest.raises(PlantConfigError, match=r"wrong\.toml: \[road\] friction = 3.0"):
+        load_plant_config(wrong)
+
+
+def test_base_config_supplies_what_the_tables_leave_out():
+    base = plant_config_from_dict({"road": {"friction": 0.4}})
+    cfg = plant_config_from_dict({"vehicle": {"mass_kg": 1100}}, base=base)
+    assert cfg.road.friction == 0.4 and cfg.vehicle.mass_kg == 1100
