@@ -1,0 +1,208 @@
+"""Controller parameter files (TOML) into the frozen dataclasses of the controller.
+
+Every section and key is optional; what is left out keeps its default. A key that is not known,
+a value of the wrong type, or a value the dataclass refuses (a negative mass, a speed grid
+starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file and the field, as
+``vehicle.mass_kg``. The format::
+
+    [vehicle]                 # controller.model.VehicleParams (per-tyre stiffness)
+    mass_kg = 1412.0
+    cornering_stiffness_front_npr = 60000.0
+
+    [disturbance]             # exactly one of the three ways to give W
+    per_sample = [0.03, 0.01, 0.02, 0.01]   # box added each sample [m, m/s, rad, rad/s]
+    # continuous = [...]                    # bound on w(t) of eq. 12 [m/s, m/s^2, rad/s, rad/s^2]
+    # [disturbance.parameter_ranges]        # eq. 16: ParameterRanges fields plus
+    # state_halfwidth = [...]               #   the (dx, dd) box of the bound
+    # input_halfwidth_rad = 0.1
+
+    [mpc]                     # controller.mpc.MpcConfig scalar fields
+    horizon = 4
+    tube = "paper"            # paper | rigorous | none
+    [mpc.bounds]              # ConstraintBounds
+    [mpc.weights]             # CostWeights
+    [mpc.osqp]                # OsqpSettings
+    [mpc.grid]                # SpeedGrid
+
+    [estimator]               # controller.estimator.EstimatorParams
+    [preview]                 # controller.preview.PreviewParams
+    [blend]                   # controller.preview.SteeringBlend (eq. 36)
+    [limits]                  # controller.limiter.SteeringLimits
+    [node]                    # controller.modes.NodeConfig (timing, supervision)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from controller.disturbance import (
+    ContinuousDisturbance,
+    Disturbance,
+    DisturbanceBox,
+    ParameterRangeDisturbance,
+    ParameterRanges,
+)
+from controller.estimator import EstimatorParams
+from controller.limiter import SteeringLimits
+from controller.model import VehicleParams
+from controller.modes import NodeConfig
+from controller.mpc import MpcConfig
+from controller.preview import PreviewParams, SteeringBlend
+
+
+class ParamsError(ValueError):
+    """A parameter file is malformed or holds an impossible value; the message names the field."""
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Everything a controller node is built from, and a parameter file sets: the car, the
+    disturbance set W, the MPC, the estimator, the preview and its blend, the final limiter's
+    limits and the node's supervision."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    disturbance: Disturbance = field(default_factory=DisturbanceBox)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    preview: PreviewParams = field(default_factory=PreviewParams)
+    blend: SteeringBlend = field(default_factory=SteeringBlend)
+    limits: SteeringLimits = field(default_factory=SteeringLimits)
+    node: NodeConfig = field(default_factory=NodeConfig)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _convert(value: object, annotation: object, where: str) -> object:
+    """``value`` from TOML as the dataclass field type ``annotation``, or a ParamsError."""
+    origin = typing.get_origin(annotation)
+    if annotation is float:
+        if not _is_number(value):
+            raise ParamsError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ParamsError(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if annotation is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ParamsError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ParamsError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ParamsError(f"{where}: expected a string, got {value!r}")
+        return value
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        try:
+            return annotation(value)
+        except ValueError:
+            choices = ", ".join(repr(m.value) for m in annotation)
+            raise ParamsError(f"{where}: expected one of {choices}, got {value!r}") from None
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, list):
+            raise ParamsError(f"{where}: expected a list of {len(args)} numbers, got {value!r}")
+        if len(value) != len(args):
+            raise ParamsError(f"{where}: expected {len(args)} entries, got {len(value)}")
+        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in
+                     enumerate(zip(value, args, strict=True)))
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ParamsError(f"{where}: expected a table, got {value!r}")
+        return _build(annotation, value, where)
+    if origin in (typing.Union, types.UnionType):
+        raise ParamsError(f"{where}: cannot be set in a parameter file")
+    raise ParamsError(f"{where}: unsupported field type {annotation!r}")
+
+
+def _build(cls: type, table: dict, where: str) -> object:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in known:
+            names = ", ".join(sorted(known))
+            raise ParamsError(f"{where}.{key}: unknown key (known: {names})")
+    kwargs = {k: _convert(v, hints[k], f"{where}.{k}") for k, v in table.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise ParamsError(f"{where}: {exc}") from None
+
+
+def _disturbance(table: dict) -> Disturbance:
+    ways = [k for k in ("per_sample", "continuous", "parameter_ranges") if k in table]
+    unknown = set(table) - {"per_sample", "continuous", "parameter_ranges"}
+    if unknown:
+        raise ParamsError(f"disturbance.{sorted(unknown)[0]}: unknown key (known: continuous, "
+                          "parameter_ranges, per_sample)")
+    if len(ways) > 1:
+        raise ParamsError(f"disturbance: give one of per_sample, continuous, parameter_ranges, "
+                          f"not {', '.join(ways)}")
+    if not ways:
+        return DisturbanceBox()
+    way = ways[0]
+    box = tuple[float, float, float, float]
+    if way in ("per_sample", "continuous"):
+        where = f"disturbance.{way}"
+        values = _convert(table[way], box, where)
+        try:
+            return DisturbanceBox(values) if way == "per_sample" else ContinuousDisturbance(values)
+        except ValueError as exc:
+            raise ParamsError(f"{where}: {exc}") from None
+    where = "disturbance.parameter_ranges"
+    sub = dict(table[way]) if isinstance(table[way], dict) else None
+    if sub is None:
+        raise ParamsError(f"{where}: expected a table")
+    for key in ("state_halfwidth", "input_halfwidth_rad"):
+        if key not in sub:
+            raise ParamsError(f"{where}.{key}: required")
+    state = _convert(sub.pop("state_halfwidth"), box, f"{where}.state_halfwidth")
+    inputs = _convert(sub.pop("input_halfwidth_rad"), float, f"{where}.input_halfwidth_rad")
+    ranges = _build(ParameterRanges, sub, where)
+    try:
+        return ParameterRangeDisturbance(ranges, state, inputs)
+    except ValueError as exc:
+        raise ParamsError(f"{where}: {exc}") from None
+
+
+def parse_params(text: str, source: str = "<string>") -> ControllerParams:
+    """Parameters from TOML text; ``source`` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{source}: malformed TOML: {exc}") from None
+    known = {f.name for f in dataclasses.fields(ControllerParams)}
+    unknown = set(data) - known
+    if unknown:
+        raise ParamsError(f"{source}: {sorted(unknown)[0]}: unknown section "
+                          f"(known: {', '.join(sorted(known))})")
+    try:
+        for name in data:
+            if not isinstance(data[name], dict):
+                raise ParamsError(f"{name}: expected a table, got {data[name]!r}")
+        parts = {name: _build(typing.get_type_hints(ControllerParams)[name], table, name)
+                 for name, table in data.items() if name != "disturbance"}
+        parts["disturbance"] = _disturbance(data.get("disturbance", {}))
+    except ParamsError as exc:
+        raise ParamsError(f"{source}: {exc}") from None
+    return ControllerParams(**parts)
+
+
+def load_params(path: str | Path) -> ControllerParams:
+    """Parameters from a TOML file (see the module docstring for the format)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ParamsError(f"{path}: cannot read: {exc}") from None
+    return parse_params(text, str(path))

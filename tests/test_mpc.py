@@ -1,0 +1,286 @@
+"""The QP of eq. 23 on OSQP (and DAQP) against an independent solver, and the MPC's behaviour."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from controller.bench import CLARABEL_TIGHT, CvxpyMpc
+from controller.disturbance import ContinuousDisturbance, DisturbanceBox
+from controller.model import VehicleParams, steady_state
+from controller.mpc import (
+    MpcConfig,
+    OsqpSettings,
+    SolveStatus,
+    TubeKind,
+    TubeMpc,
+    design_speed_point,
+)
+
+pytest.importorskip("cvxpy")
+
+PARAMS = VehicleParams()
+SPEED = 22.0
+TIGHT = OsqpSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=True)
+CASES = {
+    "paper": (TubeKind.PAPER, DisturbanceBox()),
+    "none": (TubeKind.NONE, DisturbanceBox()),
+    "rigorous": (TubeKind.RIGOROUS, ContinuousDisturbance()),
+}
+
+
+def _mpc(kind: TubeKind, W, **changes) -> TubeMpc:
+    config = replace(MpcConfig(tube=kind), **changes)
+    mpc = TubeMpc(PARAMS, W, config)
+    mpc.prepare([SPEED])
+    return mpc
+
+
+def _random_cycles(n: int, seed: int, design) -> list[tuple[np.ndarray, float, float]]:
+    """Measured error states, curvatures and last commands, some with constraints binding."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        kappa = rng.uniform(-0.006, 0.006)
+        ss = steady_state(design.model, kappa)
+        dx = rng.normal(size=4) * [0.15, 0.2, 0.01, 0.05]
+        last = ss.steering_rad + float(design.K[0] @ dx) + rng.normal() * 0.01
+        out.append((ss.state + dx, kappa, last))
+    return out
+
+
+def _check_constraints(result, design, config, x_meas, kappa, last, tol=1e-6) -> None:
+    """Every constraint of eq. 23 holds for the returned plan, the soft ones up to the slack."""
+    states, inputs = result.nominal_states, result.nominal_inputs
+    Ad, Bd = design.discrete.Ad, design.discrete.Bd[:, 0]
+    for i in range(config.horizon):
+        np.testing.assert_allclose(states[i + 1], Ad @ states[i] + Bd * inputs[i], atol=1e-6)
+    ss = result.steady_state
+    dx = np.asarray(x_meas, dtype=float) - ss.state
+    if design.tube is TubeKind.NONE:
+        np.testing.assert_allclose(states[0], dx, atol=1e-6)
+    else:
+        # dx_0 in dx_meas (+) (-Z): dx_meas - dx_0 in Z
+        assert design.tube_set.gauge(dx - states[0]) <= 1.0 + 1e-5
+    s = result.slack
+    assert np.all(np.abs(states[:-1, 0]) <= design.lateral_error_bar_m + s.lateral_error_m + tol)
+    psi_bar = design.heading_error_bar_rad + s.heading_error_rad
+    assert np.all(np.abs(states[:-1, 2]) <= psi_bar + tol)
+    road = SPEED**2 * kappa
+    a_dev = states[:-1] @ design.C + design.D * inputs
+    abar = design.lateral_acceleration_bar_mps2 + s.lateral_acceleration_mps2 + 1e-5
+    assert np.all(a_dev <= abar - road) and np.all(a_dev >= -abar - road)
+    u_hi = design.steering_bar_rad - ss.steering_rad
+    assert np.all(inputs <= u_hi + tol)
+    assert np.all(inputs >= u_hi - 2 * design.steering_bar_rad - tol)
+    assert np.all(np.abs(np.diff(inputs)) <= design.rate_bar_rad + tol)
+    Xf = design.terminal_set
+    assert np.all(Xf.H @ states[-1] <= Xf.b * (1 + s.terminal) + tol)
+    assert abs(result.delta_feedback_rad - last) <= design.rate_step_rad + s.applied_rate_rad + tol
+
+
+def _check_against_reference(mpc: TubeMpc, cycles, tol_rad: float) -> int:
+    """Each cycle solved, equal to the tight Clarabel solution, every constraint holding."""
+    d = mpc.design(SPEED)
+    cvx = CvxpyMpc(d, mpc.config)
+    active_seen = 0
+    for x, kappa, last in cycles:
+        r = mpc.solve(x, SPEED, kappa, last)
+        assert r.status is SolveStatus.SOLVED and not r.fallback
+        dx = x - r.steady_state.state
+        ref, _, inputs = cvx.solve(dx, r.steady_state.steering_rad, SPEED**2 * kappa, last,
+                                   solver="CLARABEL", **CLARABEL_TIGHT)
+        assert r.delta_feedback_rad == pytest.approx(ref, abs=tol_rad)
+        np.testing.assert_allclose(r.nominal_inputs, inputs, atol=10 * tol_rad)
+        _check_constraints(r, d, mpc.config, x, kappa, last)
+        active_seen += r.active.any
+    return active_seen
+
+
+@pytest.mark.parametrize("case", ["paper", "none"])
+def test_osqp_matches_an_interior_point_solver_and_every_constraint_holds(case: str) -> None:
+    kind, W = CASES[case]
+    mpc = _mpc(kind, W, osqp=TIGHT, iteration_budget=TIGHT.max_iter)
+    cycles = _random_cycles(25, seed=5, design=mpc.design(SPEED))
+    assert _check_against_reference(mpc, cycles, tol_rad=2e-6) > 0, "some constraint must bind"
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_daqp_matches_an_interior_point_solver_and_every_constraint_holds(case: str) -> None:
+    pytest.importorskip("daqp")
+    kind, W = CASES[case]
+    mpc = _mpc(kind, W, solver="daqp")
+    cycles = _random_cycles(25, seed=6, design=mpc.design(SPEED))
+    assert _check_against_reference(mpc, cycles, tol_rad=1e-7) > 0, "some constraint must bind"
+
+
+@pytest.mark.parametrize("case", ["paper", "none"])
+def test_default_osqp_settings_are_accurate_enough(case: str) -> None:
+    kind, W = CASES[case]
+    mpc = _mpc(kind, W)
+    d = mpc.design(SPEED)
+    cvx = CvxpyMpc(d, mpc.config)
+    for x, kappa, last in _random_cycles(20, seed=5, design=d):
+        r = mpc.solve(x, SPEED, kappa, last)
+        assert r.status is SolveStatus.SOLVED
+        ref, _, _ = cvx.solve(x - r.steady_state.state, r.steady_state.steering_rad,
+                              SPEED**2 * kappa, last, solver="CLARABEL", **CLARABEL_TIGHT)
+        assert abs(r.delta_feedback_rad - ref) < 1e-3   # rad; eps 1e-3, usually polished exact
+
+
+def test_osqp_on_the_rigorous_qp_is_right_or_says_it_fell_back() -> None:
+    """Measured: OSQP often fails to converge on the rigorous QP (hundreds of generator
+    coefficients); every such cycle must be reported and fall back, never pass as solved."""
+    kind, W = CASES["rigorous"]
+    mpc = _mpc(kind, W)
+    d = mpc.design(SPEED)
+    cvx = CvxpyMpc(d, mpc.config)
+    solved = failed = 0
+    for x, kappa, last in _random_cycles(15, seed=5, design=d):
+        r = mpc.solve(x, SPEED, kappa, last)
+        if r.fallback:
+            failed += 1
+            assert r.status is not SolveStatus.SOLVED and math.isfinite(r.delta_feedback_rad)
+            continue
+        solved += 1
+        ref, _, _ = cvx.solve(x - r.steady_state.state, r.steady_state.steering_rad,
+                              SPEED**2 * kappa, last, solver="CLARABEL", **CLARABEL_TIGHT)
+        assert abs(r.delta_feedback_rad - ref) < 1e-3
+    assert solved > 0 and failed > 0
+
+
+def test_terminal_weight_satisfies_the_decrease_condition() -> None:
+    d = design_speed_point(PARAMS, DisturbanceBox(), MpcConfig(), SPEED)
+    K = d.K[0]
+    stage = d.Q + np.outer(d.S, K) + np.outer(K, d.S) + d.R * np.outer(K, K)
+    # V_f(A_K x) + l(x, K x) = V_f(x): the paper's condition (2) with equality
+    np.testing.assert_allclose(d.A_K.T @ d.P @ d.A_K + stage, d.P, rtol=1e-9, atol=1e-9)
+    assert np.max(np.abs(np.linalg.eigvals(d.A_K))) < 1.0
+
+
+def test_without_active_constraints_tube_and_conventional_give_the_same_input() -> None:
+    tube = _mpc(TubeKind.PAPER, DisturbanceBox(), osqp=TIGHT, iteration_budget=TIGHT.max_iter)
+    conv = _mpc(TubeKind.NONE, DisturbanceBox(), osqp=TIGHT, iteration_budget=TIGHT.max_iter)
+    d = tube.design(SPEED)
+    for dx in ([0.01, 0.0, 0.0, 0.0], [0.0, 0.01, 0.0, 0.0], [-0.01, 0.0, 0.0005, 0.001]):
+        dx = np.array(dx)
+        last = float(d.K[0] @ dx)
+        a, b = tube.solve(dx, SPEED, 0.0, last), conv.solve(dx, SPEED, 0.0, last)
+        assert not a.active.any and not b.active.any
+        assert a.delta_feedback_rad == pytest.approx(b.delta_feedback_rad, abs=1e-6)
+        # and both are the LQR law
+        assert a.delta_feedback_rad == pytest.approx(last, abs=1e-6)
+
+
+def test_activity_and_slack_are_reported() -> None:
+    mpc = _mpc(TubeKind.NONE, DisturbanceBox())
+    d = mpc.design(SPEED)
+    # a tight bend: the steady lateral acceleration alone exceeds 0.4 g
+    kappa = 5.0 / SPEED**2
+    ss = steady_state(d.model, kappa)
+    r = mpc.solve(ss.state, SPEED, kappa, ss.steering_rad)
+    assert r.active.lateral_acceleration and r.slack.lateral_acceleration_mps2 > 0.5
+    assert not r.active.lateral_error
+    # far off the lane
+    r = mpc.solve(np.array([1.3, 0.0, 0.0, 0.0]), SPEED, 0.0, 0.0)
+    assert r.active.lateral_error and r.slack.lateral_error_m > 0.2
+    # a last command far from what the law wants: the applied rate binds
+    r = mpc.solve(np.array([0.05, 0.0, 0.0, 0.0]), SPEED, 0.0, 0.2)
+    assert r.active.applied_rate
+
+
+def test_applied_command_moves_at_most_one_rate_step() -> None:
+    mpc = _mpc(TubeKind.PAPER, DisturbanceBox())
+    step = mpc.design(SPEED).rate_step_rad
+    x = np.array([0.3, 0.0, 0.0, 0.0])
+    last = 0.0
+    # OSQP's eps 1e-3 (in units of the rate step) allows a violation of about a percent
+    for _ in range(30):
+        r = mpc.solve(x, SPEED, 0.0, last)
+        assert abs(r.delta_feedback_rad - last) <= 1.01 * step + r.slack.applied_rate_rad
+        assert r.slack.applied_rate_rad == 0.0
+        last = r.delta_feedback_rad
+    # with the preview share of eq. 36 the blended command is the rate-limited one
+    ff, weight = 0.01, 0.7
+    r = mpc.solve(x, SPEED, 0.0, last, feedforward_rad=ff, feedback_weight=weight)
+    assert abs(weight * r.delta_feedback_rad + ff - last) <= 1.01 * step
+
+
+def test_non_finite_input_falls_back_on_the_shifted_plan() -> None:
+    mpc = _mpc(TubeKind.PAPER, DisturbanceBox())
+    d = mpc.design(SPEED)
+    x = np.array([0.2, 0.05, 0.01, 0.0])
+    good = mpc.solve(x, SPEED, 0.0, 0.0)
+    assert not good.fallback
+    # NaN curvature: the plan shifted by one step, with the K feedback on the measurement
+    r = mpc.solve(x, SPEED, math.nan, good.delta_feedback_rad)
+    assert r.status is SolveStatus.NON_FINITE_INPUT and r.fallback
+    expected = float(d.K[0] @ (x - good.nominal_states[1])) + good.nominal_inputs[1]
+    assert r.delta_feedback_rad == pytest.approx(expected, abs=1e-12)
+    np.testing.assert_allclose(r.nominal_states[0], good.nominal_states[1])
+    # a NaN state: no feedback term, the next nominal input of the plan
+    r2 = mpc.solve(np.array([math.nan, 0.0, 0.0, 0.0]), SPEED, 0.0, 0.0)
+    assert r2.fallback and r2.delta_feedback_rad == pytest.approx(good.nominal_inputs[2])
+    for bad in (np.array([0.0, 0.0]), np.array([math.inf, 0, 0, 0])):
+        r3 = mpc.solve(bad, SPEED, 0.0, 0.0)
+        assert r3.status is SolveStatus.NON_FINITE_INPUT and math.isfinite(r3.delta_feedback_rad)
+    r4 = mpc.solve(x, math.nan, 0.0, 0.0)
+    assert r4.status is SolveStatus.NON_FINITE_INPUT and math.isfinite(r4.delta_feedback_rad)
+
+
+def test_iterations_over_budget_fall_back_on_the_terminal_law() -> None:
+    mpc = _mpc(TubeKind.PAPER, DisturbanceBox(), iteration_budget=1)
+    d = mpc.design(SPEED)
+    kappa = 0.002
+    ss = steady_state(d.model, kappa)
+    dx = np.array([0.3, 0.1, 0.01, 0.0])
+    r = mpc.solve(ss.state + dx, SPEED, kappa, 0.0)
+    assert r.status is SolveStatus.OVER_BUDGET and r.fallback and r.iterations > 1
+    # no previous plan: the plan is the origin, so delta = delta_ss + K dx
+    assert r.delta_feedback_rad == pytest.approx(ss.steering_rad + float(d.K[0] @ dx), abs=1e-12)
+
+
+def test_speed_scheduling_uses_prepared_points_without_building() -> None:
+    mpc = TubeMpc(PARAMS, DisturbanceBox(), MpcConfig())
+    mpc.prepare([22.2, 10.0])
+    built = dict(mpc.build_times_s)
+    assert sorted(built) == [10.0, 22.0]
+    r = mpc.solve(np.zeros(4), 22.2, 0.0, 0.0)
+    assert r.grid_speed_mps == 22.0 and mpc.build_times_s == built
+    r = mpc.solve(np.zeros(4), 9.8, 0.0, 0.0)
+    assert r.grid_speed_mps == 10.0 and mpc.build_times_s == built
+    # below the grid: its first point, built on demand
+    r = mpc.solve(np.zeros(4), 1.0, 0.0, 0.0)
+    assert r.grid_speed_mps == 3.0 and 3.0 in mpc.build_times_s
+
+
+@pytest.mark.parametrize("speed", [3.0, 40.0])
+def test_design_exists_at_the_ends_of_the_grid(speed: float) -> None:
+    d = design_speed_point(PARAMS, DisturbanceBox(), MpcConfig(), speed)
+    assert d.terminal_set.n_halfspaces >= 8
+    assert d.steering_bar_rad > 0 and d.lateral_acceleration_bar_mps2 > 0
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"horizon": 0}, "horizon"),
+    ({"iteration_budget": 5000}, "iteration_budget"),
+    ({"solver": "gurobi"}, "solver"),
+    ({"tube": "robust"}, "tube"),
+    ({"terminal_curvature_fraction": 1.0}, "terminal_curvature_fraction"),
+])
+def test_bad_configuration_is_refused_naming_the_field(changes: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        MpcConfig(**changes)
+
+
+def test_a_grid_point_that_cannot_be_built_falls_back_and_is_not_retried() -> None:
+    big = DisturbanceBox((0.3, 0.1, 0.2, 0.1))
+    mpc = TubeMpc(PARAMS, big, MpcConfig())
+    with pytest.raises(ValueError, match="is empty"):
+        mpc.prepare([SPEED])
+    for _ in range(3):
+        r = mpc.solve(np.array([0.1, 0.0, 0.0, 0.0]), SPEED, 0.0, 0.01)
+        assert r.status is SolveStatus.SOLVER_ERROR and r.fallback
+        assert "is empty" in r.detail and r.delta_feedback_rad == 0.01
+    assert mpc.build_times_s == {}
