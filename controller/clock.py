@@ -1,0 +1,129 @@
+"""The real-time receive loop: absolute 20 ms deadlines on the monotonic clock, no drift.
+
+The loop is the imperative shell around a node core (anything with ``on_frame(msg, now_s)``,
+``ready()`` and ``step(now_s) -> list[can.Message]``). It receives with its own loop, not a
+Notifier thread, so that receiving and stepping never race:
+
+* frames are received until the cycle's deadline; each is handed to the core at once;
+* a cycle runs as soon as the core says its inputs for the cycle are complete (``ready()``, e.g.
+  the pose pair arrived) or, failing that, at the deadline, and never twice in one period;
+* deadlines are ``t0 + k * period``; a step that ends after the next deadline counts the deadlines
+  it missed and skips them instead of running a burst of late cycles;
+* at most ``max_frames_per_cycle`` frames are handled per period; the rest stay in the driver's
+  bounded queue and are counted as deferred, so a flood can delay the loop by at most one cycle.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import can
+
+
+class NodeCore(Protocol):
+    def on_frame(self, msg: can.Message, now_s: float) -> None: ...
+    def ready(self) -> bool: ...
+    def step(self, now_s: float) -> list[can.Message]: ...
+
+
+@dataclass
+class LoopStats:
+    """What the loop measured; ``latencies_s`` is arrival of the completing frame -> send."""
+
+    cycles: int = 0
+    missed_deadlines: int = 0
+    deferred_frames: int = 0
+    frames_in: int = 0
+    send_errors: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    send_times_s: list[float] = field(default_factory=list)
+    keep_samples: int = 0
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event):
+    """Set ``stop`` on SIGINT and SIGTERM while inside the block (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in previous:
+        signal.signal(s, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
+             stop: threading.Event | None = None, duration_s: float | None = None,
+             max_frames_per_cycle: int = 200, keep_samples: int = 0,
+             clock: Callable[[], float] = time.monotonic,
+             on_cycle: Callable[[float], None] | None = None) -> LoopStats:
+    """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
+    stop = stop or threading.Event()
+    stats = LoopStats(keep_samples=keep_samples)
+    t0 = clock()
+    k = 1
+    deadline = t0 + period_s
+    handled = 0
+    stepped = False
+    completed_at: float | None = None
+    end = None if duration_s is None else t0 + duration_s
+    while not stop.is_set():
+        now = clock()
+        if end is not None and now >= end:
+            break
+        run_now = now >= deadline or (not stepped and completed_at is not None)
+        if run_now:
+            if not stepped:
+                _send_all(bus, core.step(now), stats)
+                sent = clock()
+                stats.cycles += 1
+                if keep_samples and len(stats.send_times_s) < keep_samples:
+                    stats.send_times_s.append(sent)
+                    if completed_at is not None:
+                        stats.latencies_s.append(sent - completed_at)
+                if on_cycle is not None:
+                    on_cycle(now)
+            stepped = True
+            completed_at = None
+            if now >= deadline:
+                # next period; skip (and count) the deadlines that passed while we were late
+                late = int((clock() - deadline) // period_s)
+                stats.missed_deadlines += max(0, late)
+                k += 1 + max(0, late)
+                deadline = t0 + k * period_s
+                stepped = False
+                handled = 0
+            continue
+        if handled >= max_frames_per_cycle:
+            stats.deferred_frames += 1
+            time.sleep(max(0.0, min(deadline - clock(), period_s)))
+            continue
+        msg = bus.recv(timeout=max(0.0, deadline - now))
+        if msg is None:
+            continue
+        handled += 1
+        stats.frames_in += 1
+        arrival = clock()
+        core.on_frame(msg, arrival)
+        if not stepped and core.ready():
+            completed_at = arrival
+    return stats
+
+
+def _send_all(bus: can.BusABC, frames: list[can.Message], stats: LoopStats) -> None:
+    for frame in frames:
+        try:
+            bus.send(frame)
+        except can.CanError:
+            # a full transmit queue or a bus-off must not kill the loop; the next cycle retries
+            stats.send_errors += 1

@@ -1,0 +1,917 @@
+"""Kalman filter on the error states of the path-tracking model (issue 4, "Estimation").
+
+State x = [e_y, de_y/dt, e_psi, de_psi/dt] in [m, m/s, rad, rad/s], the absolute error variables
+of :mod:`controller.model` (not deviations from the steady state: the MPC subtracts the steady
+state itself). With ``EstimatorParams.disturbance_state`` the state is augmented by a constant
+disturbance d [m/s^2] (offset-free estimation in the manner of Pannocchia and Rawlings 2003).
+
+The filter is filterpy's ``KalmanFilter`` with F, B and Q recomputed for the speed and the time step
+of every prediction (the model is speed-scheduled and the measurements arrive each at its own time).
+Everything here is pure computation on values the caller passes in; there is no bus and no clock.
+
+Time ``t_s`` is any monotonic clock in seconds (the node's receive time stamps); only differences
+are used. Measurement kinds and the rows they carry:
+
+* pose: lateral error e_y [m] and heading error e_psi [rad] computed by the node from the pose
+  frames and the reference path; either row may be missing (the two pose frames travel apart).
+* yaw rate r [rad/s]: measures de_psi = r - Vx kappa.
+* lateral acceleration a_y [m/s^2] at the centre of gravity as an accelerometer measures it
+  (specific force, the DBC's LatAccel): a_y = A[1] x + B1[1] delta + (B2[1] + Vx) Vx kappa
+  (+ d, see ``accelerometer_sees_disturbance``). In absolute variables the curvature term is
+  (B2[1] + Vx) Vx kappa = -(2 Cf lf - 2 Cr lr) kappa / m, not Vx^2 kappa: the latter holds for
+  the deviation variables of EQUATIONS.md section 4, where the steady state absorbs the rest.
+
+Each update first predicts to the measurement's time with the inputs last given to
+:meth:`ErrorStateEstimator.predict_to`, fuses only the rows that arrived, and refuses (counts, does
+not fuse) a measurement whose normalised innovation squared fails the chi-square gate, or whose
+values are not finite. A missing measurement is simply not passed: the next prediction widens the
+covariance.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from enum import StrEnum
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
+
+from controller.disturbance import TABLE1_HALFWIDTH
+from controller.model import (
+    ErrorModel,
+    SteadyState,
+    VehicleParams,
+    discretise,
+    error_model,
+)
+
+ERROR_STATE_DIM = 4
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Noise model, gate and bookkeeping of :class:`ErrorStateEstimator`.
+
+    Measurement noise (one standard deviation, white, Gaussian as far as the filter assumes):
+
+    * ``pose_lateral_error_std_m``: the pose frames have 1 cm resolution (quantisation std
+      0.01/sqrt(12) = 2.9 mm) and localisation adds noise of a few cm: 3 cm.
+    * ``pose_heading_error_std_rad``: localisation heading noise, about 0.17 deg; the frame's
+      resolution (0.0001 rad) is negligible beside it.
+    * ``yaw_rate_std_radps``: MEMS gyro noise at 100 Hz, about 0.17 deg/s.
+    * ``lateral_acceleration_std_mps2``: accelerometer noise plus body vibration and roll.
+    * ``pose_lateral_error_min_std_m``, ``pose_heading_error_min_std_rad``: floors under a
+      per-frame standard deviation passed to :meth:`ErrorStateEstimator.update_pose` (the
+      PoseStdDev fields can read 0, below their resolution): the quantisation std of PoseX/PoseY
+      (1 cm) and of PoseHeading (0.0001 rad).
+
+    Process noise comes from the tube's disturbance model, the box W (default: Table 1,
+    :data:`controller.disturbance.TABLE1_HALFWIDTH`; pass the tube's own box when it is computed
+    from parameter ranges), |w_i| <= ``process_noise_bound[i]`` per step of
+    ``process_noise_step_s`` (units [m, m/s, rad, rad/s]). A bound becomes a covariance by taking
+    w uniform on the box (variance w_i^2 / 3, the largest-entropy distribution with that support)
+    and treating it as the increment of a random walk over one step, so the covariance over a
+    prediction step dt is diag(w_i^2 / 3) * dt / process_noise_step_s: exactly the tube's W at
+    dt = 20 ms, added once per step as the tube adds W. (Continuous white noise of the same
+    intensity, Van Loan's discretisation, would be another model: within a step the
+    heading-error noise would drive de_y through A[1, 2] = (2 Cf + 2 Cr)/m, about 24 times the
+    tube's de_y variance over 20 ms at 16.7 m/s.) The price of the discrete model: P depends
+    slightly on how time is cut into steps, as F Q(a) F' + Q(b) is not Q(a + b) where F contracts
+    (the de_y mode decays at about 15 1/s).
+
+    Offset-free option (``disturbance_state``): d [m/s^2] enters the de_y row only, as a
+    lateral acceleration. Both causes the issue names act there and nowhere else: a road bank adds
+    g sin(phi) at the centre of gravity (no yaw moment), and a wrong mass scales the lateral
+    acceleration the tyre forces give by m_nominal / m_true, in the de_y row only (the yaw row has
+    Iz); that one is proportional to the tyre force, so constant only in steady cornering. One
+    disturbance for e_y, the one controlled output, is what offset-free tracking of e_y needs.
+    d is a random walk with intensity ``disturbance_random_walk_mps2_per_sqrt_s`` (its std grows
+    by that much over one second) and starts at 0 with ``disturbance_initial_std_mps2`` (a bank
+    of tan(phi) = 0.1 gives 0.98 m/s^2). With 0.3 and the Table 1 process noise, a simulated
+    car on that bank has d_hat within 10 % of it 0.3 s after the start, scattering by about
+    0.1 m/s^2 afterwards; a smaller intensity is smoother and slower to follow a change.
+    ``accelerometer_sees_disturbance`` says how d shows in the lateral acceleration measurement:
+    False (default) when d is a gravity component, which an accelerometer (measuring specific
+    force, as the DBC's LatAccel does) does not feel; True when d is a tyre-force error (wrong
+    mass, wrong stiffness), which it does feel.
+
+    Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
+    the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
+    measurement in a thousand is refused).
+
+    Initialisation from the first pose with both rows: e_y and e_psi from it (with the
+    measurement variances), de_y = de_psi = 0 with ``initial_lateral_speed_std_mps`` and
+    ``initial_heading_rate_std_radps``. ``reinitialise_after_gated_poses`` full poses gated in a
+    row mean that the filter, not the pose, is wrong (it diverged, or the localisation jumped for
+    good): the filter restarts from that pose instead of locking the truth out for ever. 10 poses
+    are 200 ms; 0 never restarts.
+
+    Time and model bookkeeping:
+
+    * ``max_measurement_lag_s``: a measurement older than the filter time by at most this much is
+      fused at its own time (see :class:`ErrorStateEstimator`); an older one is refused as too
+      old. 50 ms is two and a half pose cycles.
+    * ``max_prediction_gap_s``: a prediction over a longer interval (the node stalled, the clock
+      jumped) drops the estimate; the filter re-initialises from the next pose.
+    * ``min_model_speed_mps``: the error model has 1/Vx terms; below this speed it is evaluated
+      at this speed (the linear tyre model means little there anyway). ``max_speed_mps``: a
+      speed above it is refused as invalid (the range of the DBC's VehicleSpeed).
+    * ``discretisation``: "zoh" or the paper's "euler", as :func:`controller.model.discretise`
+      takes them.
+    * ``speed_quantum_mps``, ``dt_quantum_s``, ``model_cache_entries``: the model is evaluated at
+      the speed rounded to its quantum (0.05 m/s changes the 1/Vx terms by 0.3 % at 16.7 m/s)
+      and F, B are composed from cached steps of 2^k clock quanta (about 15 entries and one
+      matrix exponential per speed); the composed steps are cached too. Both caches are LRU with
+      ``model_cache_entries`` entries each. The filter clock advances by whole
+      ``dt_quantum_s``, so rounding never accumulates into a time error.
+    """
+
+    pose_lateral_error_std_m: float = 0.03
+    pose_heading_error_std_rad: float = 0.003
+    yaw_rate_std_radps: float = 0.003
+    lateral_acceleration_std_mps2: float = 0.1
+    pose_lateral_error_min_std_m: float = 0.01 / math.sqrt(12.0)
+    pose_heading_error_min_std_rad: float = 0.0001 / math.sqrt(12.0)
+    process_noise_bound: tuple[float, float, float, float] = TABLE1_HALFWIDTH
+    process_noise_step_s: float = 0.02
+    gate_probability: float = 0.999
+    disturbance_state: bool = False
+    disturbance_random_walk_mps2_per_sqrt_s: float = 0.3
+    disturbance_initial_std_mps2: float = 1.0
+    accelerometer_sees_disturbance: bool = False
+    initial_lateral_speed_std_mps: float = 0.5
+    initial_heading_rate_std_radps: float = 0.1
+    max_measurement_lag_s: float = 0.05
+    max_prediction_gap_s: float = 1.0
+    min_model_speed_mps: float = 1.0
+    max_speed_mps: float = 100.0
+    discretisation: str = "zoh"
+    speed_quantum_mps: float = 0.05
+    dt_quantum_s: float = 1e-4
+    model_cache_entries: int = 256
+    reinitialise_after_gated_poses: int = 10
+
+    def __post_init__(self) -> None:
+        flags = {"disturbance_state", "accelerometer_sees_disturbance"}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in flags:
+                if not isinstance(value, bool):
+                    raise ValueError(f"EstimatorParams.{f.name} must be a bool, got {value!r}")
+            elif f.name == "discretisation":
+                if value not in ("zoh", "euler"):
+                    raise ValueError(f"EstimatorParams.discretisation must be 'zoh' or 'euler', "
+                                     f"got {value!r}")
+            elif f.name == "process_noise_bound":
+                if (not isinstance(value, tuple) or len(value) != ERROR_STATE_DIM
+                        or not all(_is_positive(v) and math.isfinite(v * v) for v in value)):
+                    raise ValueError(f"EstimatorParams.process_noise_bound must be a tuple of "
+                                     f"{ERROR_STATE_DIM} finite positive numbers, got {value!r}")
+            elif f.name in ("model_cache_entries", "reinitialise_after_gated_poses"):
+                least = 1 if f.name == "model_cache_entries" else 0
+                if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                    raise ValueError(f"EstimatorParams.{f.name} must be an int >= {least}, "
+                                     f"got {value!r}")
+            elif f.name == "gate_probability":
+                if not _is_real(value) or not 0.0 < value < 1.0:
+                    raise ValueError(f"EstimatorParams.gate_probability must be in (0, 1), "
+                                     f"got {value!r}")
+            elif not _is_positive(value) or not math.isfinite(value * value):
+                raise ValueError(f"EstimatorParams.{f.name} must be a finite positive number "
+                                 f"(with a finite square), got {value!r}")
+
+    @property
+    def state_dim(self) -> int:
+        """4, or 5 with the disturbance state."""
+        return ERROR_STATE_DIM + (1 if self.disturbance_state else 0)
+
+
+def _is_real(value: object) -> bool:
+    if type(value) is float or type(value) is int:  # the common case, without the ABC check
+        return True
+    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+
+
+def _is_positive(value: object) -> bool:
+    return _is_real(value) and math.isfinite(value) and value > 0.0
+
+
+def _all_finite(*values: float) -> bool:
+    return all(_is_real(v) and math.isfinite(v) for v in values)
+
+
+def _finite_sum(x: np.ndarray, P: np.ndarray) -> bool:
+    """All entries finite: NaN and inf survive a sum, and one reduction is cheaper than isfinite."""
+    return math.isfinite(float(x.sum()) + float(P.sum()))
+
+
+def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
+    """Run an estimator call with numpy's overflow warnings off.
+
+    Absurd but finite inputs (1e300 rad of steering) can overflow; the result is checked for
+    finiteness and undone, so the warning would only be noise in the node's log.
+    """
+    @functools.wraps(method)
+    def quiet(*args: object, **kwargs: object) -> Verdict:
+        with np.errstate(all="ignore"):
+            return method(*args, **kwargs)
+    return quiet
+
+
+def _lru_get(cache: OrderedDict[tuple[int, int], Transition],
+             key: tuple[int, int]) -> Transition | None:
+    found = cache.get(key)
+    if found is not None:
+        cache.move_to_end(key)
+    return found
+
+
+def _lru_put(cache: OrderedDict[tuple[int, int], Transition], key: tuple[int, int],
+             value: Transition, entries: int) -> None:
+    cache[key] = value
+    if len(cache) > entries:
+        cache.popitem(last=False)
+
+
+def _wrap_angle(angle_rad: float) -> float:
+    """Angle in [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def disturbance_input() -> np.ndarray:
+    """Direction in which d [m/s^2] enters dx/dt of the error state: the de_y row only."""
+    return np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def disturbance_steady_state(model: ErrorModel, curvature_1pm: float,
+                             disturbance_mps2: float) -> SteadyState:
+    """Steady cornering with a constant disturbance: the target an offset-free controller tracks.
+
+    Solves rows 2 and 4 of 0 = A x_ss + B1 delta_ss + B2 Vx kappa + Bd d, Bd =
+    :func:`disturbance_input`, for (e_psi_ss, delta_ss) with e_y = de_y = de_psi = 0. With d = 0
+    it is :func:`controller.model.steady_state`. Units: kappa [1/m], d [m/s^2].
+    """
+    if not _all_finite(curvature_1pm, disturbance_mps2):
+        raise ValueError(f"curvature_1pm and disturbance_mps2 must be finite, got "
+                         f"{curvature_1pm!r}, {disturbance_mps2!r}")
+    psi_des_dot = model.speed_mps * curvature_1pm
+    bd = disturbance_input()
+    M = np.array([[model.A[1, 2], model.B1[1]], [model.A[3, 2], model.B1[3]]])
+    rhs = -np.array([model.B2[1] * psi_des_dot + bd[1] * disturbance_mps2,
+                     model.B2[3] * psi_des_dot + bd[3] * disturbance_mps2])
+    e_psi, delta = np.linalg.solve(M, rhs)
+    return SteadyState(heading_error_rad=float(e_psi), steering_rad=float(delta))
+
+
+def process_noise_covariance(params: EstimatorParams, dt_s: float) -> np.ndarray:
+    """Q over a step of ``dt_s`` [s] (see :class:`EstimatorParams` for the derivation)."""
+    w = np.asarray(params.process_noise_bound)
+    variances = list(w**2 / 3.0 * dt_s / params.process_noise_step_s)
+    if params.disturbance_state:
+        variances.append(params.disturbance_random_walk_mps2_per_sqrt_s**2 * dt_s)
+    return np.diag(variances)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """x(t + dt) = F x(t) + B [delta, psi_des_dot] + w, cov(w) = Q, at one speed.
+
+    x is the filter state (4 or 5 rows); delta [rad] and psi_des_dot = Vx kappa [rad/s] are held
+    over the step.
+    """
+
+    speed_mps: float
+    dt_s: float
+    F: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+
+
+def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, speed_mps: float,
+                           dt_s: float) -> Transition:
+    """F, B, Q of the (optionally augmented) error model over ``dt_s`` [s] at ``speed_mps``.
+
+    The augmented model is discretised as one system (d a state with dd/dt = 0), so with ZOH the
+    disturbance column of F is the exact integral of e^{A tau} Bd over the step.
+    """
+    model = error_model(vehicle, max(speed_mps, params.min_model_speed_mps))
+    if params.disturbance_state:
+        n = ERROR_STATE_DIM + 1
+        A = np.zeros((n, n))
+        A[:ERROR_STATE_DIM, :ERROR_STATE_DIM] = model.A
+        A[:ERROR_STATE_DIM, ERROR_STATE_DIM] = disturbance_input()
+        model = ErrorModel(speed_mps=model.speed_mps, A=A, B1=np.append(model.B1, 0.0),
+                           B2=np.append(model.B2, 0.0))
+    discrete = discretise(model, dt_s, params.discretisation)
+    return Transition(speed_mps=model.speed_mps, dt_s=dt_s, F=discrete.Ad,
+                      B=np.hstack([discrete.Bd, discrete.Ed]),
+                      Q=process_noise_covariance(params, dt_s))
+
+
+class Verdict(StrEnum):
+    """What became of one call to the estimator."""
+
+    ACCEPTED = "accepted"
+    """Update: fused. predict_to: predicted (or nothing to do at the filter time)."""
+    GATED = "gated"
+    """The normalised innovation squared failed the chi-square gate: counted, not fused."""
+    INVALID = "invalid"
+    """A value was non-finite or out of its domain: refused, the filter untouched."""
+    TOO_OLD = "too_old"
+    """Older than the filter time (predict_to), or by more than max_measurement_lag_s (update)."""
+    NOT_READY = "not_ready"
+    """No estimate yet (before the first full pose, after a reset or a gap), or no inputs known."""
+    REINITIALISED = "reinitialised"
+    """A full pose failed the gate once too often in a row: the filter restarted from it."""
+
+
+@dataclass(frozen=True)
+class MeasurementCounters:
+    """Per measurement kind: how many calls ended how, and the last NIS computed.
+
+    ``last_nis`` is NaN before the first gate test; ``last_nis_dof`` is its degrees of freedom
+    (rows fused). ``consecutive_gated`` is reset by the next fused measurement of the kind: the
+    node can treat a long run of rejections (a real jump the filter will not follow) as a fault.
+    """
+
+    accepted: int = 0
+    gated: int = 0
+    invalid: int = 0
+    too_old: int = 0
+    not_ready: int = 0
+    consecutive_gated: int = 0
+    last_nis: float = math.nan
+    last_nis_dof: int = 0
+
+
+@dataclass(frozen=True)
+class InputCounters:
+    """Outcomes of :meth:`ErrorStateEstimator.predict_to`."""
+
+    accepted: int = 0
+    invalid: int = 0
+    too_old: int = 0
+    not_ready: int = 0
+
+
+@dataclass(frozen=True)
+class EstimatorSnapshot:
+    """The filter at one instant, for the node and the log. Arrays are read-only copies.
+
+    ``state`` is [e_y m, de_y m/s, e_psi rad, de_psi rad/s] (+ [d m/s^2] with the disturbance
+    state) and ``covariance`` its covariance; both are NaN while not ``initialised``.
+    ``time_s`` is the filter time (NaN while not initialised). ``initialisations`` counts every
+    start from a pose, ``resets`` calls of ``reset()``, ``gap_resets`` estimates dropped over a
+    prediction gap, ``gated_reinitialisations`` restarts after a run of gated poses,
+    ``numerical_faults`` steps undone because they produced non-finite numbers.
+    ``model_evaluations`` counts matrix exponentials (about one per speed quantum visited).
+    """
+
+    initialised: bool
+    time_s: float
+    state: np.ndarray
+    covariance: np.ndarray
+    disturbance_state: bool
+    pose: MeasurementCounters
+    yaw_rate: MeasurementCounters
+    lateral_acceleration: MeasurementCounters
+    inputs: InputCounters
+    initialisations: int
+    resets: int
+    gap_resets: int
+    gated_reinitialisations: int
+    numerical_faults: int
+    model_evaluations: int
+
+    @property
+    def error_state(self) -> np.ndarray:
+        """[e_y m, de_y m/s, e_psi rad, de_psi rad/s]."""
+        return self.state[:ERROR_STATE_DIM]
+
+    @property
+    def error_covariance(self) -> np.ndarray:
+        return self.covariance[:ERROR_STATE_DIM, :ERROR_STATE_DIM]
+
+    @property
+    def lateral_error_m(self) -> float:
+        return float(self.state[0])
+
+    @property
+    def lateral_error_std_m(self) -> float:
+        return math.sqrt(self.covariance[0, 0]) if self.initialised else math.nan
+
+    @property
+    def disturbance_mps2(self) -> float | None:
+        """d_hat [m/s^2]; None for the plain filter."""
+        return float(self.state[ERROR_STATE_DIM]) if self.disturbance_state else None
+
+    @property
+    def disturbance_std_mps2(self) -> float | None:
+        if not self.disturbance_state:
+            return None
+        return (math.sqrt(self.covariance[ERROR_STATE_DIM, ERROR_STATE_DIM])
+                if self.initialised else math.nan)
+
+
+@dataclass
+class _Tally:
+    """Mutable counterpart of :class:`MeasurementCounters`, owned by one estimator."""
+
+    accepted: int = 0
+    gated: int = 0
+    invalid: int = 0
+    too_old: int = 0
+    not_ready: int = 0
+    consecutive_gated: int = 0
+    last_nis: float = math.nan
+    last_nis_dof: int = 0
+
+    def frozen(self) -> MeasurementCounters:
+        return MeasurementCounters(**self.__dict__)
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    speed_mps: float
+    curvature_1pm: float
+    steering_rad: float
+
+    @property
+    def vector(self) -> np.ndarray:
+        """[delta rad, psi_des_dot rad/s] as a column, the B input of :class:`Transition`."""
+        return np.array([[self.steering_rad], [self.speed_mps * self.curvature_1pm]])
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P)."""
+
+    start: int
+    steps: int
+    inputs: _Inputs
+    x: np.ndarray
+    P: np.ndarray
+
+    @property
+    def end(self) -> int:
+        return self.start + self.steps
+
+
+class ErrorStateEstimator:
+    """Kalman filter on the error states, driven by time-stamped measurements.
+
+    Usage per event: ``predict_to`` with the latest inputs at the control tick, an ``update_*``
+    per measurement that arrived, ``snapshot()`` for the controller and the log. Nothing raises on
+    bad input: every call returns a :class:`Verdict` and counts it.
+
+    Inputs (speed, curvature, steering) passed to :meth:`predict_to` are applied over the
+    interval that call predicts across and held (zero-order) for the predictions that later
+    updates make, until the next :meth:`predict_to`.
+
+    Late measurements. A measurement stamped before the filter time (typically: the node
+    predicted to its control tick, then drains frames received just before it) is fused at its
+    own time t_m, with the same result as if it had come in order, when the filter has only
+    predicted since t_m: the filter keeps the prediction steps it made since the newest fused
+    measurement (the state before each step and its inputs, no older than
+    ``max_measurement_lag_s``), rewinds to the step t_m falls in, predicts to t_m, gates and fuses
+    there, and predicts again to the filter time with the same inputs. A measurement older than
+    one already fused (true reordering) or older than ``max_measurement_lag_s`` is refused as
+    TOO_OLD: fusing it would mean replaying updates whose verdicts were already returned and
+    counted.
+    """
+
+    def __init__(self, vehicle: VehicleParams | None = None,
+                 params: EstimatorParams | None = None) -> None:
+        self.vehicle = vehicle if vehicle is not None else VehicleParams()
+        self.params = params if params is not None else EstimatorParams()
+        n = self.params.state_dim
+        self._n = n
+        self._kf = KalmanFilter(dim_x=n, dim_z=2)
+        self._gate = {m: float(chi2.ppf(self.params.gate_probability, m)) for m in (1, 2)}
+        # LRU caches of F, B, Q: steps of 2^k quanta, and the steps actually taken.
+        self._powers: OrderedDict[tuple[int, int], Transition] = OrderedDict()
+        self._composed: OrderedDict[tuple[int, int], Transition] = OrderedDict()
+        self._model_evaluations = 0
+        self._inputs: _Inputs | None = None
+        self._initialised = False
+        self._origin_s = 0.0
+        self._ticks = 0
+        self._newest_fused_tick = 0
+        self._segments: deque[_Segment] = deque()
+        self._tallies = {kind: _Tally() for kind in ("pose", "yaw_rate", "lateral_acceleration")}
+        self._input_tally = {"accepted": 0, "invalid": 0, "too_old": 0, "not_ready": 0}
+        self._initialisations = 0
+        self._resets = 0
+        self._gap_resets = 0
+        self._gated_reinitialisations = 0
+        self._numerical_faults = 0
+
+    # ---- public interface -------------------------------------------------------------------
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def time_s(self) -> float:
+        """Filter time [s]; NaN before initialisation."""
+        return self._time() if self._initialised else math.nan
+
+    def reset(self) -> None:
+        """Drop the estimate (counters are kept); the next full pose initialises again."""
+        self._initialised = False
+        self._resets += 1
+
+    @_quiet
+    def predict_to(self, t_s: float, speed_mps: float, curvature_1pm: float,
+                   steering_rad: float) -> Verdict:
+        """Predict to ``t_s`` [s] with these inputs applied since the filter time, and hold them.
+
+        ``speed_mps`` Vx >= 0, ``curvature_1pm`` kappa of the reference at the nearest point
+        (left turn positive), ``steering_rad`` the road-wheel angle over the interval (the latest
+        measured angle). A ``t_s`` before the filter time does not move the filter (TOO_OLD), but
+        the inputs are held all the same: they are the freshest the caller has.
+        """
+        if (not _all_finite(t_s, speed_mps, curvature_1pm, steering_rad)
+                or not self._speed_ok(speed_mps)):
+            self._input_tally["invalid"] += 1
+            return Verdict.INVALID
+        self._inputs = _Inputs(float(speed_mps), float(curvature_1pm), float(steering_rad))
+        if not self._initialised:
+            self._input_tally["not_ready"] += 1
+            return Verdict.NOT_READY
+        if self._steps_from_now(t_s) < 0:
+            self._input_tally["too_old"] += 1
+            return Verdict.TOO_OLD
+        verdict = self._advance(t_s)
+        self._input_tally[verdict.value] += 1
+        return verdict
+
+    @_quiet
+    def update_pose(self, t_s: float, e_y_m: float | None = None, e_psi_rad: float | None = None,
+                    *, e_y_std_m: float | None = None,
+                    e_psi_std_rad: float | None = None) -> Verdict:
+        """Fuse the lateral error [m] and/or heading error [rad] of a pose taken at ``t_s``.
+
+        A missing row is None. ``e_y_std_m`` / ``e_psi_std_rad`` override the configured noise
+        with the frame's own standard deviations (floored at the quantisation std). The heading
+        innovation is wrapped to [-pi, pi), so a heading error off by 2 pi is fused as the same
+        angle. The first pose with both rows initialises the filter at ``t_s``.
+        """
+        tally = self._tallies["pose"]
+        values = [v for v in (e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad) if v is not None]
+        # v * v, not v**2: a float power overflows with an exception, a product to inf.
+        stds_ok = all(v >= 0.0 and math.isfinite(v * v)
+                      for v in (e_y_std_m, e_psi_std_rad) if v is not None and _is_real(v))
+        if (not _all_finite(t_s, *values) or not stds_ok
+                or (e_y_m is None and e_psi_rad is None)):
+            tally.invalid += 1
+            return Verdict.INVALID
+        p = self.params
+        std_ey = p.pose_lateral_error_std_m if e_y_std_m is None else max(
+            float(e_y_std_m), p.pose_lateral_error_min_std_m)
+        std_epsi = p.pose_heading_error_std_rad if e_psi_std_rad is None else max(
+            float(e_psi_std_rad), p.pose_heading_error_min_std_rad)
+        if not self._initialised:
+            if e_y_m is None or e_psi_rad is None:
+                tally.not_ready += 1
+                return Verdict.NOT_READY
+            self._initialise(t_s, e_y_m, e_psi_rad, std_ey, std_epsi)
+            tally.accepted += 1
+            return Verdict.ACCEPTED
+        rows, z, variances, wrap = [], [], [], []
+        if e_y_m is not None:
+            rows.append(self._unit_row(0))
+            z.append(e_y_m)
+            variances.append(std_ey * std_ey)
+            wrap.append(False)
+        if e_psi_rad is not None:
+            rows.append(self._unit_row(2))
+            z.append(e_psi_rad)
+            variances.append(std_epsi * std_epsi)
+            wrap.append(True)
+        verdict = self._fuse(tally, t_s, np.array(z), np.array(rows), np.diag(variances),
+                             np.zeros(len(z)), wrap)
+        limit = p.reinitialise_after_gated_poses
+        if (verdict is Verdict.GATED and len(z) == 2 and limit > 0
+                and tally.consecutive_gated >= limit):
+            self._initialise(t_s, e_y_m, e_psi_rad, std_ey, std_epsi)
+            tally.consecutive_gated = 0
+            self._gated_reinitialisations += 1
+            return Verdict.REINITIALISED
+        return verdict
+
+    @_quiet
+    def update_yaw_rate(self, t_s: float, yaw_rate_radps: float, speed_mps: float,
+                        curvature_1pm: float) -> Verdict:
+        """Fuse a yaw rate r [rad/s] measured at ``t_s``: de_psi = r - Vx kappa."""
+        tally = self._tallies["yaw_rate"]
+        if (not _all_finite(t_s, yaw_rate_radps, speed_mps, curvature_1pm)
+                or not self._speed_ok(speed_mps)):
+            tally.invalid += 1
+            return Verdict.INVALID
+        if not self._initialised:
+            tally.not_ready += 1
+            return Verdict.NOT_READY
+        z = np.array([yaw_rate_radps - speed_mps * curvature_1pm])
+        H = self._unit_row(3)[None, :]
+        R = np.array([[self.params.yaw_rate_std_radps**2]])
+        return self._fuse(tally, t_s, z, H, R, np.zeros(1), [False])
+
+    @_quiet
+    def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
+                                    speed_mps: float, curvature_1pm: float,
+                                    steering_rad: float) -> Verdict:
+        """Fuse an accelerometer's lateral acceleration [m/s^2] (left positive) taken at ``t_s``.
+
+        Model: a_y = A[1] x + B1[1] delta + (B2[1] + Vx) Vx kappa (+ d if
+        ``accelerometer_sees_disturbance``), with ``steering_rad`` the road-wheel angle at that
+        time. It relies on the linear tyre model: near the friction limit the node should not
+        pass it. With the plain filter on a banked road it contradicts the pose (it says the
+        tyres do not push the car sideways while the car drifts): expect gated poses and
+        restarts there, or use the disturbance state.
+        """
+        tally = self._tallies["lateral_acceleration"]
+        if (not _all_finite(t_s, lateral_acceleration_mps2, speed_mps, curvature_1pm,
+                            steering_rad) or not self._speed_ok(speed_mps)):
+            tally.invalid += 1
+            return Verdict.INVALID
+        if not self._initialised:
+            tally.not_ready += 1
+            return Verdict.NOT_READY
+        model = error_model(self.vehicle, max(speed_mps, self.params.min_model_speed_mps))
+        vx = model.speed_mps
+        H = np.zeros((1, self._n))
+        H[0, :ERROR_STATE_DIM] = model.A[1]
+        if self.params.disturbance_state and self.params.accelerometer_sees_disturbance:
+            H[0, ERROR_STATE_DIM] = 1.0
+        offset = np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
+        R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
+        return self._fuse(tally, t_s, np.array([lateral_acceleration_mps2]), H, R, offset,
+                          [False])
+
+    def snapshot(self) -> EstimatorSnapshot:
+        """A frozen copy of the state, covariance and counters."""
+        if self._initialised:
+            state = self._kf.x[:, 0].copy()
+            covariance = self._kf.P.copy()
+        else:
+            state = np.full(self._n, math.nan)
+            covariance = np.full((self._n, self._n), math.nan)
+        state.setflags(write=False)
+        covariance.setflags(write=False)
+        return EstimatorSnapshot(
+            initialised=self._initialised,
+            time_s=self.time_s,
+            state=state,
+            covariance=covariance,
+            disturbance_state=self.params.disturbance_state,
+            pose=self._tallies["pose"].frozen(),
+            yaw_rate=self._tallies["yaw_rate"].frozen(),
+            lateral_acceleration=self._tallies["lateral_acceleration"].frozen(),
+            inputs=InputCounters(**self._input_tally),
+            initialisations=self._initialisations,
+            resets=self._resets,
+            gap_resets=self._gap_resets,
+            gated_reinitialisations=self._gated_reinitialisations,
+            numerical_faults=self._numerical_faults,
+            model_evaluations=self._model_evaluations,
+        )
+
+    # ---- internals ---------------------------------------------------------------------------
+
+    def _speed_ok(self, speed_mps: float) -> bool:
+        return 0.0 <= speed_mps <= self.params.max_speed_mps
+
+    def _time(self) -> float:
+        return self._origin_s + self._ticks * self.params.dt_quantum_s
+
+    def _steps_from_now(self, t_s: float) -> int:
+        """Whole clock quanta from the filter time to ``t_s`` (negative: in the past)."""
+        quanta = (t_s - self._time()) / self.params.dt_quantum_s
+        # Far beyond every lag and gap limit, and keeps round() away from an infinite ratio.
+        bound = 1e15
+        return round(min(max(quanta, -bound), bound))
+
+    def _unit_row(self, index: int) -> np.ndarray:
+        row = np.zeros(self._n)
+        row[index] = 1.0
+        return row
+
+    def _initialise(self, t_s: float, e_y_m: float, e_psi_rad: float, std_ey: float,
+                    std_epsi: float) -> None:
+        p = self.params
+        x = np.zeros(self._n)
+        x[0], x[2] = e_y_m, _wrap_angle(e_psi_rad)
+        variances = [std_ey * std_ey, p.initial_lateral_speed_std_mps**2, std_epsi * std_epsi,
+                     p.initial_heading_rate_std_radps**2]
+        if p.disturbance_state:
+            variances.append(p.disturbance_initial_std_mps2**2)
+        self._kf.x = x[:, None]
+        self._kf.P = np.diag(variances)
+        self._origin_s = float(t_s)
+        self._ticks = 0
+        self._newest_fused_tick = 0
+        self._segments.clear()
+        self._initialised = True
+        self._initialisations += 1
+
+    def _transition(self, speed_mps: float, steps: int) -> Transition:
+        """F, B, Q over ``steps`` clock quanta at ``speed_mps`` rounded to its quantum.
+
+        With ZOH, F and B over any number of quanta are composed from cached steps of 2^k quanta
+        (exact: x+ = F_b (F_a x + B_a u) + B_b u at one speed), so the irregular steps between
+        jittered events cost a few 5x5 products instead of a matrix exponential each; Q is
+        formed for the whole step (it is not the composition of its parts, see
+        :class:`EstimatorParams`). Euler steps are cheap to form directly.
+        """
+        p = self.params
+        speed_key = round(max(speed_mps, p.min_model_speed_mps) / p.speed_quantum_mps)
+        if p.discretisation != "zoh":
+            return error_state_transition(self.vehicle, p, speed_key * p.speed_quantum_mps,
+                                          steps * p.dt_quantum_s)
+        key = (speed_key, steps)
+        cached = _lru_get(self._composed, key)
+        if cached is not None:
+            return cached
+        F, B = np.eye(self._n), np.zeros((self._n, 2))
+        for k in range(steps.bit_length()):
+            if steps >> k & 1:
+                part = self._power_step(speed_key, k)
+                F, B = part.F @ F, part.F @ B + part.B
+        composed = Transition(speed_mps=speed_key * p.speed_quantum_mps,
+                              dt_s=steps * p.dt_quantum_s, F=F, B=B,
+                              Q=process_noise_covariance(p, steps * p.dt_quantum_s))
+        _lru_put(self._composed, key, composed, p.model_cache_entries)
+        return composed
+
+    def _power_step(self, speed_key: int, k: int) -> Transition:
+        """The ZOH step of 2^k quanta at speed ``speed_key`` quanta, from an LRU cache.
+
+        One matrix exponential per speed (k = 0); each larger step is the smaller one applied
+        twice, F2 = F F and B2 = F B + B, as scaling and squaring inside expm would do anyway.
+        """
+        p = self.params
+        key = (speed_key, k)
+        cached = _lru_get(self._powers, key)
+        if cached is not None:
+            return cached
+        if k == 0:
+            step = error_state_transition(self.vehicle, p, speed_key * p.speed_quantum_mps,
+                                          p.dt_quantum_s)
+            self._model_evaluations += 1
+        else:
+            half = self._power_step(speed_key, k - 1)
+            dt_s = (1 << k) * p.dt_quantum_s
+            step = Transition(speed_mps=half.speed_mps, dt_s=dt_s, F=half.F @ half.F,
+                              B=half.F @ half.B + half.B, Q=process_noise_covariance(p, dt_s))
+        _lru_put(self._powers, key, step, p.model_cache_entries)
+        return step
+
+    def _advance(self, t_s: float) -> Verdict:
+        """Predict from the filter time to ``t_s`` (no-op if not later) with the held inputs."""
+        steps = self._steps_from_now(t_s)
+        if steps <= 0:
+            return Verdict.ACCEPTED
+        if self._inputs is None:
+            return Verdict.NOT_READY
+        if steps * self.params.dt_quantum_s > self.params.max_prediction_gap_s:
+            self._initialised = False
+            self._gap_resets += 1
+            return Verdict.NOT_READY
+        x, P = self._kf.x.copy(), self._kf.P.copy()
+        self._step(self._inputs, steps)
+        if not self._finite_or_restore(x, P):
+            self._segments.pop()
+            self._ticks -= steps
+            return Verdict.INVALID
+        self._prune_segments()
+        return Verdict.ACCEPTED
+
+    def _step(self, inputs: _Inputs, steps: int) -> None:
+        """One recorded prediction step of ``steps`` quanta with ``inputs``."""
+        self._segments.append(_Segment(self._ticks, steps, inputs, self._kf.x.copy(),
+                                       self._kf.P.copy()))
+        self._predict(inputs, steps)
+        self._ticks += steps
+
+    def _predict(self, inputs: _Inputs, steps: int) -> None:
+        transition = self._transition(inputs.speed_mps, steps)
+        self._kf.predict(u=inputs.vector, B=transition.B, F=transition.F, Q=transition.Q)
+
+    def _prune_segments(self) -> None:
+        """Keep only the predictions a still-acceptable late measurement can fall into."""
+        oldest = max(self._newest_fused_tick,
+                     self._ticks - round(self.params.max_measurement_lag_s
+                                         / self.params.dt_quantum_s))
+        while self._segments and self._segments[0].end <= oldest:
+            self._segments.popleft()
+
+    def _fuse(self, tally: _Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
+              offset: np.ndarray, wrap: list[bool]) -> Verdict:
+        """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R)."""
+        lag_steps = -self._steps_from_now(t_s)
+        if lag_steps > 0:
+            tick = self._ticks - lag_steps
+            if (lag_steps * self.params.dt_quantum_s > self.params.max_measurement_lag_s
+                    or tick < self._newest_fused_tick
+                    or not self._segments or self._segments[0].start > tick):
+                tally.too_old += 1
+                return Verdict.TOO_OLD
+            return self._fuse_late(tally, tick, z, H, R, offset, wrap)
+        verdict = self._advance(t_s)
+        if verdict is not Verdict.ACCEPTED:
+            setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
+            return verdict
+        x, P = self._kf.x, self._kf.P
+        innovation = self._innovation(z - offset - H @ x[:, 0], wrap)
+        if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
+            return Verdict.GATED
+        x_before, P_before = x.copy(), P.copy()
+        self._update(H @ x[:, 0] + innovation, R, H)
+        return self._fused(tally, self._ticks, x_before, P_before)
+
+    def _fuse_late(self, tally: _Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
+                   offset: np.ndarray, wrap: list[bool]) -> Verdict:
+        """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
+        saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks, deque(self._segments))
+        while self._segments[-1].start > tick:
+            self._segments.pop()
+        cut = self._segments.pop()
+        later = [s for s in saved[3] if s.start > tick]
+        self._kf.x, self._kf.P, self._ticks = cut.x.copy(), cut.P.copy(), cut.start
+        if tick > cut.start:
+            self._predict(cut.inputs, tick - cut.start)
+            self._ticks = tick
+        x, P = self._kf.x, self._kf.P
+        innovation = self._innovation(z - offset - H @ x[:, 0], wrap)
+        if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
+            self._restore(saved)
+            return Verdict.GATED
+        self._update(H @ x[:, 0] + innovation, R, H)
+        self._step(cut.inputs, cut.end - tick)
+        for segment in later:
+            self._step(segment.inputs, segment.steps)
+        if not _finite_sum(self._kf.x, self._kf.P):
+            self._restore(saved)
+            self._numerical_faults += 1
+            tally.invalid += 1
+            return Verdict.INVALID
+        tally.accepted += 1
+        tally.consecutive_gated = 0
+        self._newest_fused_tick = tick
+        self._prune_segments()
+        return Verdict.ACCEPTED
+
+    def _update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
+        """filterpy's update (Joseph form), then P made exactly symmetric again.
+
+        filterpy forms y = z - H x itself: the caller hands it H x + innovation so that a wrapped
+        heading innovation stays wrapped.
+        """
+        self._kf.update(z[:, None], R=R, H=H)
+        self._kf.P = 0.5 * (self._kf.P + self._kf.P.T)
+
+    def _restore(self, saved: tuple[np.ndarray, np.ndarray, int, deque[_Segment]]) -> None:
+        self._kf.x, self._kf.P, self._ticks, self._segments = saved
+
+    @staticmethod
+    def _innovation(residual: np.ndarray, wrap: list[bool]) -> np.ndarray:
+        return np.array([_wrap_angle(r) if is_angle else r for r, is_angle in zip(residual, wrap,
+                                                                                   strict=True)])
+
+    def _passes_gate(self, tally: _Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
+        if len(innovation) == 1:
+            nis = float(innovation[0] ** 2 / S[0, 0])
+        else:
+            nis = float(innovation @ np.linalg.solve(S, innovation))
+        tally.last_nis, tally.last_nis_dof = nis, len(innovation)
+        if math.isfinite(nis) and nis <= self._gate[len(innovation)]:
+            return True
+        tally.gated += 1
+        tally.consecutive_gated += 1
+        return False
+
+    def _fused(self, tally: _Tally, tick: int, x_before: np.ndarray,
+               P_before: np.ndarray) -> Verdict:
+        if not self._finite_or_restore(x_before, P_before):
+            tally.invalid += 1
+            return Verdict.INVALID
+        tally.accepted += 1
+        tally.consecutive_gated = 0
+        self._newest_fused_tick = max(self._newest_fused_tick, tick)
+        self._prune_segments()
+        return Verdict.ACCEPTED
+
+    def _finite_or_restore(self, x: np.ndarray, P: np.ndarray) -> bool:
+        if _finite_sum(self._kf.x, self._kf.P):
+            return True
+        self._kf.x, self._kf.P = x, P
+        self._numerical_faults += 1
+        return False

@@ -1,0 +1,115 @@
+"""Benchmark of the node's real-time loop on the ``virtual`` bus (``make bench``; not a test).
+
+A scripted car in a second thread sends, every period, the frames of one control cycle (the
+10 ms frames twice) for a car driving exactly on a straight path, engaged. The node runs in
+:func:`controller.clock.run_loop` in the main thread. Measured, over every cycle:
+
+* latency: arrival of the frame that completes a cycle's inputs (PoseHeading) to the moment the
+  command frame has been handed to the bus;
+* period jitter: the spacing of successive command frames minus the period;
+* missed deadlines, as the loop counts them.
+
+    python -m controller.loop_bench [--cycles N] [--period-s T] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from controller.clock import run_loop
+from controller.node import ControllerCore
+from controller.path import ReferencePath
+from dbc.bus import open_bus
+from dbc.codec import Sender, load_database
+
+
+def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float) -> None:
+    db = load_database()
+    tx = Sender(db)
+    t0 = time.monotonic()
+    k = 0
+    with open_bus(bus_spec) as bus:
+        while not stop.is_set():
+            t = k * period_s
+            x = speed_mps * t
+            for _ in range(2):
+                bus.send(tx.pack("VehicleDynamics", {"VehicleSpeed": speed_mps, "YawRate": 0.0,
+                                                     "LatAccel": 0.0}))
+                bus.send(tx.pack("SteeringStatus", {
+                    "ActuatorState": 2, "SteerAngleMeas": 0.0, "SteerRateMeas": 0.0,
+                    "ActuatorFault": 0, "CmdRejectCount": 0}))
+            if k % max(1, round(0.05 / period_s)) == 0:
+                bus.send(tx.pack("DriverRequest", {"EngageRequest": 1}))
+            bus.send(tx.pack("PosePosition", {"PoseX": x % 1000.0, "PoseY": 0.0}))
+            bus.send(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
+                                             "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))
+            k += 1
+            delay = t0 + k * period_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+
+def bench(cycles: int, period_s: float, speed_mps: float = 20.0) -> dict:
+    x = np.linspace(-10.0, 2000.0, 4021)
+    path = ReferencePath.from_points(x, np.zeros_like(x))
+    core = ControllerCore(path)
+    core.prepare([speed_mps])
+    spec = f"virtual:bench-{uuid.uuid4().hex}"
+    stop = threading.Event()
+    with open_bus(spec) as bus:
+        car = threading.Thread(target=_car, args=(spec, period_s, stop, speed_mps), daemon=True)
+        car.start()
+        stats = run_loop(bus, core, period_s=period_s, duration_s=cycles * period_s,
+                         keep_samples=cycles + 10)
+        stop.set()
+        car.join(timeout=5)
+    lat = np.array(stats.latencies_s) * 1e3
+    sends = np.array(stats.send_times_s)
+    jitter = (np.diff(sends) - period_s) * 1e3 if sends.size > 1 else np.zeros(1)
+    return {
+        "period_ms": period_s * 1e3, "cycles": stats.cycles, "mode": core.mode.mode.name,
+        "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                       "max": float(lat.max())} if lat.size else {},
+        "jitter_ms": {"p50": float(np.percentile(np.abs(jitter), 50)),
+                      "p99": float(np.percentile(np.abs(jitter), 99)),
+                      "max": float(np.abs(jitter).max())},
+        "missed_deadlines": stats.missed_deadlines, "data_triggered_cycles": int(lat.size),
+        "fallbacks": int(core.counts["fallbacks"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m controller.loop_bench",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=30_000)
+    parser.add_argument("--period-s", type=float, action="append", default=None,
+                        help="loop period(s) to measure (default: 0.02 and 0.005)")
+    parser.add_argument("--json", default="bench/loop.json")
+    args = parser.parse_args(argv)
+    results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
+                          f"Python {platform.python_version()}", "runs": []}
+    for period in args.period_s or [0.02, 0.005]:
+        r = bench(args.cycles, period)
+        results["runs"].append(r)
+        lat, jit = r["latency_ms"], r["jitter_ms"]
+        print(f"period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): latency p50 "
+              f"{lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms max {lat['max']:.3f} ms; jitter "
+              f"p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max {jit['max']:.3f} ms; "
+              f"missed deadlines {r['missed_deadlines']}", flush=True)
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

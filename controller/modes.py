@@ -1,0 +1,136 @@
+"""The controller's operating modes and the state machine that moves between them.
+
+    OFF       no valid inputs yet (or the path is not usable); the command is not enabled.
+    STANDBY   every input fresh and valid, the driver has not requested engagement.
+    ACTIVE    engage requested and every input valid: the tube MPC steers.
+    DEGRADED  ACTIVE, but an input went stale or invalid less than ``fault_time_s`` ago: the last
+              nominal plan is held (through the limiter) while the input may come back.
+    FAULT     an input stayed lost for ``fault_time_s``, or the actuator reported a fault while
+              ACTIVE; latched until the engage request drops.
+
+Transitions (evaluated once per control cycle):
+    OFF/STANDBY -> ACTIVE     inputs valid, engage requested, the actuator Ready or Active and
+                              the (not enabled) command already at the measured wheel angle
+    OFF -> STANDBY            inputs valid, no engage request
+    STANDBY -> OFF            inputs invalid
+    ACTIVE -> STANDBY/OFF     engage request dropped (OFF if an input is invalid too)
+    ACTIVE -> DEGRADED        an input invalid
+    ACTIVE -> FAULT           actuator fault
+    DEGRADED -> ACTIVE        inputs valid again within fault_time_s (engage still requested)
+    DEGRADED -> FAULT         inputs still invalid after fault_time_s
+    DEGRADED -> STANDBY/OFF   engage request dropped
+    FAULT -> STANDBY/OFF      engage request dropped (the only way out)
+
+Whatever the mode, every command passes the one limiter; when not ACTIVE or DEGRADED the command
+is not enabled and follows the measured wheel angle, so a mode change can never step the steering.
+The values are those of the DBC's value tables for ``ControllerMode`` and ``FaultReason``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+
+class Mode(enum.IntEnum):
+    OFF = 0
+    STANDBY = 1
+    ACTIVE = 2
+    DEGRADED = 3
+    FAULT = 4
+
+    @property
+    def steering(self) -> bool:
+        """True where the controller's own command is enabled."""
+        return self in (Mode.ACTIVE, Mode.DEGRADED)
+
+
+class FaultReason(enum.IntEnum):
+    NONE = 0
+    POSE_STALE = 1
+    DYNAMICS_STALE = 2
+    STEERING_STALE = 3
+    DRIVER_REQUEST_STALE = 4
+    E2E_ERROR = 5
+    ACTUATOR_FAULT = 6
+    PATH_END = 7
+    SOLVER_FAILURE = 8
+    OFF_PATH = 9
+    POSE_INVALID = 10
+
+
+@dataclass(frozen=True)
+class ModeInputs:
+    """What the state machine looks at in one cycle."""
+
+    now_s: float
+    problem: FaultReason  # NONE when every input is fresh and valid
+    engage_requested: bool
+    actuator_fault: bool
+    #: the actuator is Ready/Active and the last command equals the measured angle, so that
+    #: engaging cannot step the wheel
+    ready_to_engage: bool = True
+
+
+@dataclass(frozen=True)
+class ModeState:
+    mode: Mode = Mode.OFF
+    reason: FaultReason = FaultReason.NONE
+    degraded_since_s: float | None = None
+
+
+def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> ModeState:
+    """One transition of the state machine (pure)."""
+    ok = inputs.problem is FaultReason.NONE
+    idle = ModeState(Mode.STANDBY) if ok else ModeState(Mode.OFF, inputs.problem)
+    if not inputs.engage_requested:
+        return idle
+    mode = state.mode
+    if mode is Mode.FAULT:
+        return state
+    if mode in (Mode.OFF, Mode.STANDBY):
+        engage = ok and inputs.ready_to_engage and not inputs.actuator_fault
+        return ModeState(Mode.ACTIVE) if engage else idle
+    if inputs.actuator_fault:
+        return ModeState(Mode.FAULT, FaultReason.ACTUATOR_FAULT)
+    if ok:
+        return ModeState(Mode.ACTIVE)
+    since = state.degraded_since_s
+    if mode is not Mode.DEGRADED or since is None:
+        since = inputs.now_s
+    if inputs.now_s - since >= fault_time_s:
+        return ModeState(Mode.FAULT, state.reason if mode is Mode.DEGRADED else inputs.problem)
+    reason = state.reason if mode is Mode.DEGRADED else inputs.problem
+    return ModeState(Mode.DEGRADED, reason, since)
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Timing and supervision of the node.
+
+    sample_time_s: control period [s]. stale_after_cycles: an input is fresh for this many of its
+    own cycle times. fault_time_s: how long DEGRADED may last before FAULT [s].
+    max_lateral_error_m: beyond this estimated |e_y| the car is off the path (fault) [m].
+    path_end_margin_m: the controller stops steering this far before the path's end [m].
+    solver_failures_to_fault: consecutive fallback cycles treated as a lost input.
+    offset_free: fold the estimated disturbance into the steady state (needs
+    ``EstimatorParams.disturbance_state``).
+    """
+
+    sample_time_s: float = 0.02
+    stale_after_cycles: float = 3.0
+    fault_time_s: float = 0.2
+    max_lateral_error_m: float = 3.0
+    path_end_margin_m: float = 5.0
+    solver_failures_to_fault: int = 10
+    offset_free: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
+                     "max_lateral_error_m", "path_end_margin_m"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")
+        if not isinstance(self.solver_failures_to_fault, int) or self.solver_failures_to_fault < 1:
+            raise ValueError("NodeConfig.solver_failures_to_fault must be an integer >= 1")

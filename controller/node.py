@@ -1,0 +1,355 @@
+"""The controller node: frames in -> estimate -> solve -> limit -> frames out, every 20 ms.
+
+:class:`ControllerCore` is the whole node without a bus or a clock: the caller hands it each
+received frame with its arrival time (``on_frame``) and asks for a cycle (``step``), which returns
+the frames to send. The real-time shell (:func:`controller.clock.run_loop`) and the harness's
+lockstep driver are the two callers; both see the same behaviour.
+
+One cycle:
+
+1. check every input's freshness and validity (:mod:`controller.inputs`), the pose quality, the
+   distance to the path and the end of the path;
+2. move the mode state machine (:mod:`controller.modes`);
+3. ACTIVE: predict the Kalman filter to now, solve the tube MPC on the estimate (offset-free:
+   with the estimated disturbance folded into the steady state), add the preview feed-forward
+   (eq. 36); DEGRADED: hold the last nominal plan; otherwise follow the measured wheel angle;
+4. pass the request through the one limiter (:mod:`controller.limiter`), whatever happened;
+5. pack SteeringCommand and ControllerStatus.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from controller.estimator import (
+    ErrorStateEstimator,
+    disturbance_steady_state,
+)
+from controller.inputs import InputMonitor
+from controller.limiter import LimitedCommand, limit
+from controller.model import error_model, steady_state
+from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
+from controller.mpc import MpcResult, SolveStatus, TubeMpc
+from controller.params import ControllerParams
+from controller.path import ReferencePath
+from controller.preview import blend_steering, preview_steering
+from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+
+#: DBC value table of ControllerStatus.SolverStatus
+SOLVER_STATUS_CODE = {
+    None: 0,
+    SolveStatus.SOLVED: 1,
+    SolveStatus.SOLVED_INACCURATE: 2,
+    SolveStatus.MAX_ITERATIONS: 3,
+    SolveStatus.OVER_BUDGET: 3,
+    SolveStatus.INFEASIBLE: 4,
+    SolveStatus.SOLVER_ERROR: 5,
+    SolveStatus.NON_FINITE_INPUT: 6,
+    SolveStatus.NON_FINITE_SOLUTION: 6,
+}
+ACTUATOR_STATE_FAULT = 5
+ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
+POSE_STATUS_INVALID = 0
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """What one cycle decided, for the status frame, the log and the harness."""
+
+    time_s: float
+    mode: Mode
+    reason: FaultReason
+    enabled: bool
+    command: LimitedCommand
+    requested_rad: float
+    feedback_rad: float
+    preview_rad: float
+    speed_mps: float
+    curvature_1pm: float
+    estimate: np.ndarray
+    covariance_diag: np.ndarray
+    disturbance_mps2: float
+    mpc: MpcResult | None
+
+
+@dataclass
+class _Pose:
+    counter: int
+    x_m: float
+    y_m: float
+    t_s: float
+
+
+class ControllerCore:
+    """The node's state and logic; no bus, no clock (see the module docstring)."""
+
+    def __init__(self, path: ReferencePath, setup: ControllerParams | None = None,
+                 db: VehicleDatabase | None = None, mpc: TubeMpc | None = None) -> None:
+        self.setup = setup or ControllerParams()
+        self.path = path
+        self.db = db or load_database()
+        self._rx = Receiver(self.db)
+        self._tx = Sender(self.db)
+        self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
+        self.mpc = mpc or TubeMpc(self.setup.vehicle, self.setup.disturbance, self.setup.mpc)
+        self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
+        self.mode = ModeState()
+        self.counts: Counter = Counter()
+        self.last_sent_rad = 0.0
+        self._sent_once = False
+        self._speed_mps = math.nan
+        self._yaw_rate = math.nan
+        self._steer_meas = math.nan
+        self._actuator_state = 0
+        self._engage = False
+        self._pose_status = POSE_STATUS_INVALID
+        self._position: _Pose | None = None
+        self._pose_xy_psi: tuple[float, float, float] | None = None
+        self._pose_new = False
+        self._hint: int | None = None
+        self._projection = None
+        self._plan_hold: list[float] = []
+        self._fallbacks_in_row = 0
+        self.last_record: CycleRecord | None = None
+        self._handlers = {
+            "VehicleDynamics": self._on_dynamics, "SteeringStatus": self._on_steering,
+            "DriverRequest": self._on_driver, "PosePosition": self._on_position,
+            "PoseHeading": self._on_heading,
+        }
+
+    def prepare(self, speeds_mps: list[float] | None = None) -> None:
+        """Build the MPC's speed points before the loop starts (no set computation in it)."""
+        self.mpc.prepare(speeds_mps)
+
+    # ---- frames in ---------------------------------------------------------------------------
+    def on_frame(self, msg: can.Message, now_s: float) -> None:
+        result = self._rx.check(msg)
+        if isinstance(result, Rejected):
+            self.monitor.refused(result, now_s)
+            return
+        handler = self._handlers.get(result.name)
+        if handler is None:
+            self.counts["ignored_frames"] += 1
+            return
+        handler(result, now_s)
+
+    def _on_dynamics(self, d: Decoded, now_s: float) -> None:
+        self.monitor.accepted(d, now_s)
+        self._speed_mps = d.values["VehicleSpeed"]
+        self._yaw_rate = d.values["YawRate"]
+        kappa = self._curvature()
+        if self._speed_mps > 0.0:
+            self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
+
+    def _on_steering(self, d: Decoded, now_s: float) -> None:
+        self.monitor.accepted(d, now_s)
+        self._steer_meas = d.values["SteerAngleMeas"]
+        self._actuator_state = int(d.values["ActuatorState"])
+
+    def _on_driver(self, d: Decoded, now_s: float) -> None:
+        self.monitor.accepted(d, now_s)
+        self._engage = bool(d.values["EngageRequest"])
+
+    def _on_position(self, d: Decoded, now_s: float) -> None:
+        self.monitor.accepted(d, now_s)
+        self._position = _Pose(d.counter, d.values["PoseX"], d.values["PoseY"], now_s)
+
+    def _on_heading(self, d: Decoded, now_s: float) -> None:
+        pos = self._position
+        if pos is None or pos.counter != d.counter:
+            # the two halves of a pose carry one counter; an orphan heading is not a pose
+            self.counts["pose_unpaired"] += 1
+            return
+        self.monitor.accepted(d, now_s)
+        self._position = None
+        self._pose_status = int(d.values["PoseStatus"])
+        psi = d.values["PoseHeading"]
+        proj = self.path.project(pos.x_m, pos.y_m, self._hint)
+        self._hint = proj.index
+        self._projection = proj
+        self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
+        self._pose_new = True
+        if self._pose_status == POSE_STATUS_INVALID:
+            return
+        self._predict(now_s)
+        self.estimator.update_pose(now_s, proj.lateral_error_m, proj.heading_error_rad(psi),
+                                   e_y_std_m=d.values["PoseStdDevXY"] or None,
+                                   e_psi_std_rad=d.values["PoseStdDevHeading"] or None)
+
+    def ready(self) -> bool:
+        """True once the frames that complete a cycle's inputs (a new pose) have arrived."""
+        return self._pose_new
+
+    # ---- one cycle ---------------------------------------------------------------------------
+    def step(self, now_s: float) -> list[can.Message]:
+        cfg = self.setup.node
+        self._pose_new = False
+        if not self._sent_once and math.isfinite(self._steer_meas):
+            self.last_sent_rad = self._steer_meas
+        problem = self._problem(now_s)
+        actuator_fault = self._actuator_state == ACTUATOR_STATE_FAULT
+        ready = False
+        if math.isfinite(self._steer_meas) and self._actuator_state in ACTUATOR_STATES_READY:
+            at_wheel = limit(self._steer_meas, self._steer_meas, self.setup.limits).angle_rad
+            ready = abs(self.last_sent_rad - at_wheel) <= self.setup.limits.max_step_rad + 1e-12
+        before = self.mode.mode
+        self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self._engage, actuator_fault,
+                                                    ready), cfg.fault_time_s)
+        mode = self.mode.mode
+        if mode != before:
+            self.counts[f"mode_{before.name}_to_{mode.name}"] += 1
+        if mode is not Mode.ACTIVE and before is Mode.ACTIVE and mode is not Mode.DEGRADED:
+            self.mpc.reset()
+
+        feedback = preview = math.nan
+        result: MpcResult | None = None
+        disturbance = 0.0
+        solver_trouble = (mode is Mode.DEGRADED
+                          and self.mode.reason is FaultReason.SOLVER_FAILURE)
+        if mode is Mode.ACTIVE or solver_trouble:
+            # a solver in trouble keeps being asked: its own fallback is the held plan
+            self._predict(now_s)
+            snap = self.estimator.snapshot()
+            x = np.array(snap.error_state, dtype=float)
+            shift_delta = 0.0
+            if cfg.offset_free and snap.disturbance_mps2 is not None:
+                disturbance = float(snap.disturbance_mps2)
+                x, shift_delta = self._offset_free_shift(x, disturbance)
+            preview = self._preview()
+            blend = self.setup.blend
+            # the QP rate-limits the blended command, preview share included (eq. 36)
+            feedforward = blend.preview_weight * preview if math.isfinite(preview) else 0.0
+            result = self.mpc.solve(x, self._speed_mps, self._curvature(), self.last_sent_rad,
+                                    feedforward_rad=feedforward + blend.feedback_weight
+                                    * shift_delta, feedback_weight=blend.feedback_weight)
+            feedback = result.delta_feedback_rad + shift_delta
+            # a failed preview drops its share instead of unwinding the wheel mid-curve
+            requested = blend_steering(feedback, preview if math.isfinite(preview) else 0.0,
+                                       blend)
+            self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
+            self.counts["fallbacks"] += int(result.fallback)
+            steady = result.steady_state.steering_rad + shift_delta
+            self._plan_hold = [steady + float(u) for u in result.nominal_inputs[1:]]
+        elif mode is Mode.DEGRADED:
+            # hold the plan: the rest of the last nominal input sequence, then its last value
+            requested = self._plan_hold.pop(0) if len(self._plan_hold) > 1 else (
+                self._plan_hold[0] if self._plan_hold else self.last_sent_rad)
+        else:
+            self._fallbacks_in_row = 0
+            requested = self._steer_meas if math.isfinite(self._steer_meas) else 0.0
+
+        command = limit(requested, self.last_sent_rad, self.setup.limits)
+        self.last_sent_rad = command.angle_rad
+        self._sent_once = True
+        self.counts["cycles"] += 1
+        self.counts["angle_clipped"] += int(command.angle_clipped)
+        self.counts["rate_clipped"] += int(command.rate_clipped)
+        self.counts["non_finite_requests"] += int(command.non_finite)
+
+        snap = self.estimator.snapshot()
+        record = CycleRecord(
+            time_s=now_s, mode=mode, reason=self.mode.reason, enabled=mode.steering,
+            command=command, requested_rad=float(requested) if _finite(requested) else math.nan,
+            feedback_rad=feedback, preview_rad=preview, speed_mps=self._speed_mps,
+            curvature_1pm=self._curvature(), estimate=np.array(snap.error_state, dtype=float),
+            covariance_diag=np.diag(snap.error_covariance).copy(), disturbance_mps2=disturbance,
+            mpc=result)
+        self.last_record = record
+        return self._frames(record, now_s)
+
+    def _problem(self, now_s: float) -> FaultReason:
+        cfg = self.setup.node
+        stale = self.monitor.stale(now_s)
+        if stale is not FaultReason.NONE:
+            return stale
+        if self._pose_status == POSE_STATUS_INVALID:
+            return FaultReason.POSE_INVALID
+        if not self.estimator.initialised or self._projection is None:
+            return FaultReason.POSE_STALE
+        if self._fallbacks_in_row >= cfg.solver_failures_to_fault:
+            return FaultReason.SOLVER_FAILURE
+        proj = self._projection
+        if proj.s_m >= self.path.length_m - cfg.path_end_margin_m or proj.off_end:
+            return FaultReason.PATH_END
+        snap = self.estimator.snapshot()
+        if not abs(snap.lateral_error_m) <= cfg.max_lateral_error_m:
+            return FaultReason.OFF_PATH
+        if not self._speed_mps > 0.0:
+            return FaultReason.DYNAMICS_STALE
+        return FaultReason.NONE
+
+    def _curvature(self) -> float:
+        return self._projection.curvature_1pm if self._projection is not None else 0.0
+
+    def _predict(self, now_s: float) -> None:
+        steer = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
+        speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
+        self.estimator.predict_to(now_s, speed, self._curvature(), steer)
+
+    def _offset_free_shift(self, x: np.ndarray, d_mps2: float) -> tuple[np.ndarray, float]:
+        """Fold the disturbance into the target (Pannocchia & Rawlings): shift the state by the
+        change of the steady heading error and the command by that of the steady steering."""
+        model = error_model(self.setup.vehicle, max(self._speed_mps, 1.0))
+        kappa = self._curvature()
+        plain = steady_state(model, kappa)
+        with_d = disturbance_steady_state(model, kappa, d_mps2)
+        shifted = x.copy()
+        shifted[2] -= with_d.heading_error_rad - plain.heading_error_rad
+        return shifted, with_d.steering_rad - plain.steering_rad
+
+    def _preview(self) -> float:
+        if self._pose_xy_psi is None:
+            return math.nan
+        x, y, psi = self._pose_xy_psi
+        try:
+            result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
+                                      self.setup.preview, self._hint)
+        except ValueError:
+            self.counts["preview_errors"] += 1
+            return math.nan
+        return result.steering_rad
+
+    # ---- frames out --------------------------------------------------------------------------
+    def _frames(self, rec: CycleRecord, now_s: float) -> list[can.Message]:
+        steer = self._tx.pack("SteeringCommand", {
+            "SteerEnable": int(rec.enabled), "SteerAngleCmd": rec.command.angle_rad},
+            timestamp=now_s)
+        mpc = rec.mpc
+        active = 0
+        if mpc is not None:
+            a = mpc.active
+            active = (int(a.lateral_error) | int(a.heading_error) << 1
+                      | int(a.lateral_acceleration) << 2
+                      | int(a.input_bound or a.rate or a.applied_rate) << 3)
+        status_code = 0 if mpc is None else (5 if mpc.fallback else SOLVER_STATUS_CODE.get(
+            mpc.status, 5))
+        lo, hi = self.db.signal_range("ControllerStatus", "LateralErrorEst")
+        e_y = float(rec.estimate[0]) if _finite(rec.estimate[0]) else 0.0
+        solve_lo, solve_hi = self.db.signal_range("ControllerStatus", "SolveTime")
+        solve_time = 0.0 if mpc is None else mpc.wall_time_s
+        status = self._tx.pack("ControllerStatus", {
+            "ControllerMode": int(rec.mode), "FaultReason": int(rec.reason),
+            "SolverStatus": status_code,
+            "SolveTime": min(max(solve_time, solve_lo), solve_hi),
+            "LateralErrorEst": min(max(e_y, lo), hi),
+            "ActiveConstraints": active,
+            "SlackUsed": int(mpc is not None and mpc.slack.any)}, timestamp=now_s)
+        return [steer, status]
+
+    def shutdown_frames(self, now_s: float) -> list[can.Message]:
+        """The last frames on leaving: not enabled, the wheel left where it is."""
+        hold = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
+        command = limit(hold, self.last_sent_rad, self.setup.limits)
+        self.last_sent_rad = command.angle_rad
+        return [self._tx.pack("SteeringCommand", {"SteerEnable": 0,
+                                                  "SteerAngleCmd": command.angle_rad},
+                              timestamp=now_s)]
+
+
+def _finite(value: object) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)

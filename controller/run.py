@@ -1,0 +1,126 @@
+"""``python -m controller run``: the controller node on a CAN bus, in real time.
+
+    python -m controller run --bus SPEC --path PATH.csv [--config FILE.toml]
+                             [--tube paper|rigorous|none] [--duration S] [--internals FILE.jsonl]
+
+Loads and checks the path and the configuration before it opens the bus (a bad file is refused
+with a message naming the line or field, exit status 2), builds the MPC's speed points before
+the loop (no set computation inside it), then runs the 20 ms loop of :mod:`controller.clock`
+until SIGINT or SIGTERM (or ``--duration``). On the way out it sends a last, not enabled,
+SteeringCommand and shuts the bus down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+
+from controller.clock import run_loop, stop_on_signals
+from controller.mpc import TubeKind
+from controller.node import ControllerCore, CycleRecord
+from controller.params import ControllerParams, ParamsError, load_params
+from controller.path import load_csv
+from dbc.bus import open_bus
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", default="virtual",
+                        help="bus spec: virtual[:NAME], socketcan:can0, udp_multicast, "
+                             "INTERFACE:CHANNEL, config[:SECTION] (default: virtual)")
+    parser.add_argument("--bitrate", type=int, default=None, help="bit rate, where settable")
+    parser.add_argument("--path", required=True,
+                        help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
+    parser.add_argument("--config", default=None,
+                        help="controller configuration TOML (see controller/params.py)")
+    parser.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
+                        help="tube: the paper's Z_N, the rigorous mRPI set, or none "
+                             "(the conventional MPC); overrides the config file")
+    parser.add_argument("--speeds", default=None,
+                        help="speeds [m/s] to prepare before the loop, e.g. 10:25 "
+                             "(default: the path's speed range, or the whole grid)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
+    parser.add_argument("--internals", default=None,
+                        help="write each cycle's internals as JSON lines to this file")
+
+
+def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
+    if arg:
+        lo, _, hi = arg.partition(":")
+        lo_v, hi_v = float(lo), float(hi or lo)
+        if not (math.isfinite(lo_v) and math.isfinite(hi_v) and 0 < lo_v <= hi_v):
+            raise ValueError(f"--speeds {arg!r}: want LOW:HIGH in m/s, 0 < LOW <= HIGH")
+        n = max(1, int((hi_v - lo_v) / 0.5) + 1)
+        return [lo_v + (hi_v - lo_v) * i / max(n - 1, 1) for i in range(n)]
+    if path_speeds:
+        return [max(min(path_speeds) - 2.0, 0.5), *path_speeds, max(path_speeds) + 2.0]
+    return None
+
+
+def record_row(rec: CycleRecord) -> dict:
+    m = rec.mpc
+    return {
+        "t": rec.time_s, "mode": rec.mode.name, "reason": rec.reason.name,
+        "enabled": rec.enabled, "command_rad": rec.command.angle_rad,
+        "requested_rad": rec.requested_rad if math.isfinite(rec.requested_rad) else None,
+        "e_y_m": float(rec.estimate[0]) if math.isfinite(rec.estimate[0]) else None,
+        "solver": None if m is None else m.status.value,
+        "fallback": bool(m is not None and m.fallback),
+        "wall_time_s": None if m is None else m.wall_time_s,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        path = load_csv(args.path)
+        setup = load_params(args.config) if args.config else ControllerParams()
+        if args.tube:
+            setup = replace(setup, mpc=replace(setup.mpc, tube=TubeKind(args.tube)))
+        speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
+        prepare = _speeds(args.speeds, speeds)
+    except (ValueError, ParamsError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    core = ControllerCore(path, setup)
+    t0 = time.perf_counter()
+    core.prepare(prepare)
+    print(f"prepared {len(core.mpc.build_times_s)} speed points in "
+          f"{time.perf_counter() - t0:.1f} s; tube {setup.mpc.tube.value}", file=sys.stderr)
+    try:
+        bus = open_bus(args.bus, bitrate=args.bitrate)
+    except (ValueError, OSError, ImportError, can.CanError) as exc:
+        print(f"error: --bus {args.bus!r}: {exc}", file=sys.stderr)
+        return 2
+    log = Path(args.internals).open("w") if args.internals else None  # noqa: SIM115
+    stop = threading.Event()
+
+    def on_cycle(_: float) -> None:
+        if log is not None and core.last_record is not None:
+            log.write(json.dumps(record_row(core.last_record)) + "\n")
+
+    try:
+        with stop_on_signals(stop):
+            stats = run_loop(bus, core, period_s=setup.node.sample_time_s, stop=stop,
+                             duration_s=args.duration, on_cycle=on_cycle)
+    finally:
+        for frame in core.shutdown_frames(time.monotonic()):
+            with contextlib.suppress(can.CanError):
+                bus.send(frame)
+        bus.shutdown()
+        if log is not None:
+            log.close()
+    summary = {"cycles": stats.cycles, "missed_deadlines": stats.missed_deadlines,
+               "frames_in": stats.frames_in, "deferred_frames": stats.deferred_frames,
+               "send_errors": stats.send_errors, "rejected": dict(core.monitor.rejected),
+               "counts": dict(core.counts), "mode": core.mode.mode.name}
+    print(json.dumps(summary))
+    return 0
