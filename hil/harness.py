@@ -1,0 +1,284 @@
+"""Wire the plant emulator, the controller node and the recorder on one bus, and run.
+
+Lockstep (the default): all three in this process on a private python-can ``virtual`` channel
+(with ``preserve_timestamps``, so every frame carries its simulated time). Each 20 ms cycle:
+
+1. the plant simulates up to the cycle time and its frames go on the bus;
+2. the controller receives them (each at its bus time stamp) and runs its cycle;
+3. its SteeringCommand and ControllerStatus go on the bus and the plant receives them;
+4. the recorder, a third handle on the same channel, writes every frame it saw, with the plant's
+   ground truth and the controller's internals on their own topics.
+
+Nothing but frames crosses between the nodes, exactly as on a car; the loop only decides who
+runs when, which makes a run deterministic (same seed -> same frames) and faster than real time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from controller.disturbance import ContinuousDisturbance
+from controller.mpc import TubeKind
+from controller.node import ControllerCore, CycleRecord
+from controller.params import ControllerParams
+from dbc.bus import open_bus
+from dbc.codec import VehicleDatabase, load_database
+from hil.recorder import (
+    Recorder,
+    number_array_field,
+    number_field,
+    object_schema,
+    seconds_to_ns,
+    string_field,
+)
+from hil.scenario import Scenario
+from plant_emulator.node import GroundTruth, PlantNode
+
+CONTROLLERS = ("robust", "conventional")
+DISTURBANCE_READINGS = ("per_sample", "continuous")
+TRUTH_TOPIC = "/plant/truth"
+INTERNALS_TOPIC = "/controller/internals"
+
+INTERNALS_SCHEMA = object_schema(
+    "ControllerInternals", "The controller node's view of one 20 ms cycle.",
+    {
+        "mode": string_field("ControllerMode"),
+        "reason": string_field("FaultReason"),
+        "enabled": number_field("SteerEnable of the command (0/1)"),
+        "command_rad": number_field("SteerAngleCmd sent, after the limiter", "rad"),
+        "requested_rad": number_field("request before the limiter", "rad"),
+        "feedback_rad": number_field("tube MPC law, eq. 25", "rad"),
+        "preview_rad": number_field("multi-point preview, eq. 33", "rad"),
+        "speed_mps": number_field("measured speed", "m/s"),
+        "curvature_1pm": number_field("path curvature at the car", "1/m"),
+        "estimate": number_array_field("x_hat = [e_y, de_y, e_psi, de_psi]"),
+        "covariance_diag": number_array_field("diag P of x_hat"),
+        "disturbance_mps2": number_field("estimated disturbance (offset-free)", "m/s^2"),
+        "solver_status": string_field("QP outcome"),
+        "fallback": number_field("1 when the fallback plan was used"),
+        "iterations": number_field("OSQP iterations"),
+        "solve_time_s": number_field("OSQP solve time", "s"),
+        "wall_time_s": number_field("update + solve wall time", "s"),
+        "active": number_array_field("active: e_y, e_psi, a_y, input, rate, applied rate, "
+                                     "terminal"),
+        "slack": number_array_field("slack: e_y m, e_psi rad, a_y m/s^2, rate rad, terminal"),
+        "tube_margin": number_array_field("support of the tube: e_y m, e_psi rad, a_y m/s^2, "
+                                          "steering rad"),
+        "nominal_inputs": number_array_field("nominal plan dd_0..dd_N-1", "rad"),
+    }, required=["mode", "reason", "enabled", "command_rad"])
+TRUTH_FIELDS = [f for f in GroundTruth.__dataclass_fields__]
+TRUTH_SCHEMA = object_schema(
+    "PlantTruth", "The plant emulator's true state (never on the vehicle bus).",
+    {name: (number_field(name) if name != "engaged" else number_field("engaged (0/1)"))
+     for name in TRUTH_FIELDS})
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Which controller runs a scenario.
+
+    ``disturbance`` is how Table 1's W is read: "per_sample" (EQUATIONS.md's decision: a box
+    added every 20 ms) or "continuous" (a bound on w(t) of eq. 12, about 50x smaller per
+    sample). None picks per_sample, except for the rigorous tube, which does not exist for the
+    per-sample box on this car (``python -m controller tube --tube rigorous`` says why).
+    """
+
+    controller: str = "robust"
+    tube: str = "paper"
+    disturbance: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.tube not in ("paper", "rigorous"):
+            raise ValueError(f"tube must be 'paper' or 'rigorous', got {self.tube!r}")
+        if self.disturbance not in (None, *DISTURBANCE_READINGS):
+            raise ValueError(f"disturbance must be one of {DISTURBANCE_READINGS}, got "
+                             f"{self.disturbance!r}")
+
+    @property
+    def disturbance_reading(self) -> str:
+        if self.disturbance is not None:
+            return self.disturbance
+        return "continuous" if self.tube_kind is TubeKind.RIGOROUS else "per_sample"
+
+    @property
+    def tube_kind(self) -> TubeKind:
+        return TubeKind.NONE if self.controller == "conventional" else TubeKind(self.tube)
+
+    @property
+    def label(self) -> str:
+        name = "conventional" if self.controller == "conventional" else f"robust-{self.tube}"
+        default = "continuous" if self.tube_kind is TubeKind.RIGOROUS else "per_sample"
+        return name if self.disturbance_reading == default else f"{name}-w-{self.disturbance}"
+
+
+@dataclass
+class RunData:
+    """Everything a run produced, in memory, for the report and the plots."""
+
+    scenario: Scenario
+    spec: RunSpec
+    truth: list[GroundTruth] = field(default_factory=list)
+    cycles: list[CycleRecord] = field(default_factory=list)
+    frames_sent: int = 0
+    frames_recorded: int = 0
+    controller_rejections: dict[str, int] = field(default_factory=dict)
+    plant_rejections: dict[str, int] = field(default_factory=dict)
+    controller_counts: dict[str, int] = field(default_factory=dict)
+    recording: Path | None = None
+    #: real-time runs: the controller process's per-cycle rows (controller.run.record_row)
+    internals: list[dict[str, Any]] = field(default_factory=list)
+
+
+def controller_setup(scenario: Scenario, spec: RunSpec,
+                     base: ControllerParams | None = None) -> ControllerParams:
+    base = base or ControllerParams()
+    if spec.disturbance_reading == "continuous":
+        base = replace(base, disturbance=ContinuousDisturbance())
+    mpc = replace(base.mpc, tube=spec.tube_kind)
+    estimator = replace(base.estimator, disturbance_state=scenario.offset_free)
+    node = replace(base.node, offset_free=scenario.offset_free)
+    return replace(base, mpc=mpc, estimator=estimator, node=node)
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(timeout=0.0)) is not None:
+        out.append(msg)
+    return out
+
+
+def _internals(rec: CycleRecord) -> dict[str, Any]:
+    m = rec.mpc
+    return {
+        "mode": rec.mode.name, "reason": rec.reason.name, "enabled": int(rec.enabled),
+        "command_rad": rec.command.angle_rad, "requested_rad": rec.requested_rad,
+        "feedback_rad": rec.feedback_rad, "preview_rad": rec.preview_rad,
+        "speed_mps": rec.speed_mps, "curvature_1pm": rec.curvature_1pm,
+        "estimate": rec.estimate.tolist(), "covariance_diag": rec.covariance_diag.tolist(),
+        "disturbance_mps2": rec.disturbance_mps2,
+        "solver_status": "not_run" if m is None else m.status.value,
+        "fallback": int(m is not None and m.fallback),
+        "iterations": 0 if m is None else m.iterations,
+        "solve_time_s": 0.0 if m is None else m.solve_time_s,
+        "wall_time_s": 0.0 if m is None else m.wall_time_s,
+        "active": [] if m is None else [int(v) for v in asdict(m.active).values()],
+        "slack": [] if m is None else list(asdict(m.slack).values()),
+        "tube_margin": [] if m is None else list(asdict(m.tube_margin).values()),
+        "nominal_inputs": [] if m is None else [float(u) for u in m.nominal_inputs],
+    }
+
+
+def _json_safe(value: Any) -> Any:
+    """JSON has no NaN: a non-finite number is left out (a list keeps its length, as 0)."""
+    if isinstance(value, list):
+        return [v if not isinstance(v, float) or math.isfinite(v) else 0.0 for v in value]
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()
+                if not (isinstance(v, float) and not math.isfinite(v))}
+    return value
+
+
+def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
+                 setup: ControllerParams | None = None, db: VehicleDatabase | None = None,
+                 period_s: float = 0.02) -> RunData:
+    """Run one scenario with one controller; record to ``out_dir/traffic.mcap`` if given."""
+    db = db or load_database()
+    setup = controller_setup(scenario, spec, setup)
+    plant = PlantNode(scenario.plant, db)
+    ctrl = ControllerCore(scenario.path, setup, db)
+    ctrl.prepare([scenario.speed_mps])
+    data = RunData(scenario, spec)
+    bus_spec = f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
+    recorder = None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        data.recording = out_dir / "traffic.mcap"
+        recorder = Recorder(data.recording, db)
+        recorder.add_topic(TRUTH_TOPIC, "PlantTruth", TRUTH_SCHEMA)
+        recorder.add_topic(INTERNALS_TOPIC, "ControllerInternals", INTERNALS_SCHEMA)
+        recorder.add_metadata("scenario", {"name": scenario.name, "source": scenario.source,
+                                           "toml": scenario.text})
+        recorder.add_metadata("run", {"controller": spec.controller, "tube": spec.tube,
+                                      "mode": "lockstep", "bus": bus_spec})
+        recorder.add_metadata("parameters", {"setup": json.dumps(asdict(setup), default=str)})
+        recorder.add_metadata("version", {"tubesteer": _version()})
+    try:
+        with open_bus(bus_spec) as plant_bus, open_bus(bus_spec) as ctrl_bus, \
+                open_bus(bus_spec) as rec_bus:
+            t = 0.0
+            frames = plant.advance(t)
+            n_cycles = round(scenario.duration_s / period_s)
+            for k in range(n_cycles + 1):
+                t = k * period_s
+                if k:
+                    frames = plant.advance(t)
+                for f in frames:
+                    plant_bus.send(f)
+                data.frames_sent += len(frames)
+                for msg in _drain(ctrl_bus):
+                    ctrl.on_frame(msg, msg.timestamp)
+                out = ctrl.step(t)
+                for f in out:
+                    ctrl_bus.send(f)
+                data.frames_sent += len(out)
+                for msg in _drain(plant_bus):
+                    plant.on_frame(msg, msg.timestamp)
+                seen = _drain(rec_bus)
+                data.frames_recorded += len(seen)
+                truth = plant.pop_truth_samples()
+                data.truth.extend(truth)
+                assert ctrl.last_record is not None
+                data.cycles.append(ctrl.last_record)
+                if recorder is not None:
+                    for msg in seen:
+                        recorder.on_message_received(msg)
+                    for sample in truth:
+                        row = asdict(sample)
+                        row["engaged"] = int(row["engaged"])
+                        recorder.write(TRUTH_TOPIC, seconds_to_ns(sample.time_s), row)
+                    recorder.write(INTERNALS_TOPIC, seconds_to_ns(t),
+                                   _json_safe(_internals(ctrl.last_record)))
+    finally:
+        if recorder is not None:
+            recorder.close()
+    data.controller_rejections = dict(ctrl.monitor.rejected)
+    data.plant_rejections = dict(plant.rejections())
+    data.controller_counts = dict(ctrl.counts)
+    return data
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tubesteer")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def truth_arrays(data: RunData) -> dict[str, np.ndarray]:
+    """The ground truth as arrays, with the true path errors computed against the reference."""
+    path = data.scenario.path
+    cols = {name: np.array([getattr(s, name) for s in data.truth], dtype=float)
+            for name in ("time_s", "x_m", "y_m", "yaw_rad", "lat_accel_mps2",
+                         "steer_angle_rad", "engaged")}
+    e_y, e_psi = [], []
+    hint = None
+    for x, y, psi in zip(cols["x_m"], cols["y_m"], cols["yaw_rad"], strict=True):
+        p = path.project(float(x), float(y), hint)
+        hint = p.index
+        e_y.append(p.lateral_error_m)
+        e_psi.append(p.heading_error_rad(float(psi)))
+    cols["e_y_m"] = np.array(e_y)
+    cols["e_psi_rad"] = np.array(e_psi)
+    return cols

@@ -1,0 +1,160 @@
+"""Judge a run: metrics from the recording and the ground truth (report.json).
+
+The steering limits are checked on the command frames as recorded, decoded back with the DBC,
+not on the controller's own view of what it sent. Tracking metrics are taken over the engaged
+part of the run while the car is on the reference path (after its start, before its end), so
+that the straight run-out past the path's end does not count as tracking error.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.model import G_MPS2
+from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
+from hil import geometry
+from hil.harness import RunData, truth_arrays
+from hil.recorder import iter_frames
+
+A_Y_LIMIT_MPS2 = 0.4 * G_MPS2
+CAN_BITRATE = 500_000
+
+
+def frame_bits(dlc: int) -> int:
+    """Worst-case bits of a classic CAN 2.0A data frame with ``dlc`` bytes, stuff bits included
+    (47 + 8 n fixed bits, of which 34 + 8 n are stuffed, at most one stuff bit per 4)."""
+    return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
+    """Max |angle| and max |rate| of the SteeringCommand frames as recorded [deg, deg/s]."""
+    spec = db.spec("SteeringCommand")
+    rx = Receiver(db)
+    angles, times = [], []
+    for msg in frames:
+        if msg.arbitration_id != spec.frame_id:
+            continue
+        d = rx.check(msg)
+        if isinstance(d, Decoded):
+            angles.append(d.values["SteerAngleCmd"])
+            times.append(msg.timestamp)
+    a = np.array(angles)
+    steps = np.abs(np.diff(a)) if a.size > 1 else np.zeros(0)
+    cycle = spec.cycle_time_s or 0.02
+    return {
+        "command_frames": int(a.size),
+        "max_abs_command_deg": float(np.degrees(np.abs(a).max())) if a.size else 0.0,
+        # rate per nominal cycle: the limiter's guarantee is per successive command
+        "max_abs_command_rate_degps": float(np.degrees(steps.max()) / cycle) if steps.size else 0.0,
+    }
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    v = np.array(values)
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, Any]:
+    db = db or load_database()
+    sc = data.scenario
+    truth = truth_arrays(data)
+    t = truth["time_s"]
+    on_path = np.array([0.0 < p.s_m < sc.path.length_m - 1.0 and not p.off_end
+                        for p in _projections(data)])
+    engaged = truth["engaged"] > 0.5
+    judged = on_path & engaged
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
+    e_y = np.abs(truth["e_y_m"][judged])
+    e_psi = np.abs(truth["e_psi_rad"][judged])
+    a_y = np.abs(truth["lat_accel_mps2"][judged])
+    frames = list(iter_frames(data.recording)) if data.recording is not None else []
+    limits = command_limits(frames, db)
+    bits = sum(frame_bits(len(m.data)) for m in frames)
+    duration = sc.duration_s
+    cycles = [c for c in data.cycles if c.mpc is not None]
+    n = max(len(cycles), 1)
+    active_names = ("lateral_error", "heading_error", "lateral_acceleration", "input_bound",
+                    "rate", "applied_rate", "terminal")
+    active = {k: sum(getattr(c.mpc.active, k) for c in cycles) / n for k in active_names}
+    slack_names = ("lateral_error_m", "heading_error_rad", "lateral_acceleration_mps2",
+                   "applied_rate_rad", "terminal")
+    slack_max = {k: max((getattr(c.mpc.slack, k) for c in cycles), default=0.0)
+                 for k in slack_names}
+    status = Counter(c.mpc.status.value for c in cycles)
+    corridors = None
+    if sc.corridors is not None:
+        strikes = geometry.cone_strikes(sc.corridors.layout, truth["x_m"], truth["y_m"],
+                                        truth["yaw_rad"], sc.corridors.vehicle_length_m,
+                                        sc.corridors.vehicle_width_m)
+        corridors = {"cone_strikes": int(strikes.count)}
+    modes = Counter([c.mode.name for c in data.cycles] + [r["mode"] for r in data.internals])
+    return {
+        "scenario": sc.name,
+        "group": sc.group,
+        "controller": data.spec.label,
+        "speed_mps": sc.speed_mps,
+        "friction": sc.plant.road.friction,
+        "mass_kg": sc.plant.vehicle.mass_kg,
+        "bank_tan": round(math.tan(sc.plant.road.bank_angle_rad), 4),
+        "reference_peak_lat_accel_mps2": sc.peak_demand_mps2,
+        "reference_peak_lat_accel_g": sc.peak_demand_mps2 / G_MPS2,
+        "judged_time_s": float(judged.sum() * dt),
+        "max_abs_e_y_m": float(e_y.max()) if e_y.size else math.nan,
+        "rms_e_y_m": float(np.sqrt(np.mean(e_y**2))) if e_y.size else math.nan,
+        "max_abs_e_psi_deg": float(np.degrees(e_psi.max())) if e_psi.size else math.nan,
+        "max_abs_a_y_mps2": float(a_y.max()) if a_y.size else math.nan,
+        "time_above_0p4g_s": float((a_y > A_Y_LIMIT_MPS2).sum() * dt),
+        "stayed_on_road": bool(e_y.size and e_y.max() < 1.75),
+        **limits,
+        "steering_limits_respected": bool(limits["max_abs_command_deg"] <= 25.0 + 1e-9
+                                          and limits["max_abs_command_rate_degps"]
+                                          <= 15.0 + 1e-9),
+        "constraint_active_fraction": active,
+        "slack_max": slack_max,
+        "solver_status": dict(status),
+        "fallbacks": int(sum(c.mpc.fallback for c in cycles))
+        + sum(bool(r.get("fallback")) for r in data.internals),
+        "solve_time_s": _percentiles([c.mpc.solve_time_s for c in cycles]),
+        "wall_time_s": _percentiles([c.mpc.wall_time_s for c in cycles]
+                                    + [r["wall_time_s"] for r in data.internals
+                                       if r.get("wall_time_s") is not None]),
+        # lockstep waits for each cycle by construction; a real-time node counts its own
+        "missed_deadlines": int(data.controller_counts.get("missed_deadlines", 0)),
+        "modes": dict(modes),
+        "frames_sent": data.frames_sent,
+        "frames_recorded": len(frames) if data.recording is not None else data.frames_recorded,
+        "rejected_by_controller": data.controller_rejections,
+        "rejected_by_plant": data.plant_rejections,
+        "bus_load_percent": 100.0 * bits / (duration * CAN_BITRATE) if duration else 0.0,
+        "corridors": corridors,
+    }
+
+
+def _projections(data: RunData):
+    path = data.scenario.path
+    hint = None
+    for s in data.truth:
+        p = path.project(s.x_m, s.y_m, hint)
+        hint = p.index
+        yield p
+
+
+def write_json(metrics: dict[str, Any], path: Path) -> None:
+    import json
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        return v
+
+    path.write_text(json.dumps(clean(metrics), indent=2) + "\n")

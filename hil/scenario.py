@@ -1,0 +1,180 @@
+"""Scenario files (TOML) -> a typed :class:`Scenario`.
+
+A scenario file holds the harness's own keys and the plant's tables:
+
+    name, group ("paper" | "stress" | "check"), description, duration_s   harness
+    [path]        kind = "double_lane_change" | "falcone_tanh" | "circle" | "lateral_step"
+                  | "iso3888_1" | "csv" (with file = "path.csv", relative to the scenario file),
+                  and the keyword arguments of the matching generator in :mod:`hil.geometry`
+    [controller]  optional: offset_free = true (the estimator's disturbance state)
+    [vehicle] [road] [actuator] [sensors] [initial] [driver]
+                  the plant emulator's tables (:mod:`plant_emulator.config`)
+
+Where ``[initial]`` gives no pose, the car starts on the path's first point with its heading.
+The packaged scenarios live in ``hil/scenarios``; a name without ``.toml`` is looked up there.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from controller.path import ReferencePath, load_csv
+from hil import geometry
+from plant_emulator.config import PlantConfig, plant_config_from_dict
+
+PAPER_MATRIX = (
+    "paper_60kph_mu04_nominal", "paper_60kph_mu04_light", "paper_60kph_mu04_bank",
+    "paper_80kph_mu06_nominal", "paper_80kph_mu06_light", "paper_80kph_mu06_bank",
+)
+GROUPS = ("paper", "stress", "check")
+HARNESS_KEYS = {"name", "group", "description", "duration_s", "path", "controller"}
+PLANT_TABLES = {"vehicle", "road", "actuator", "sensors", "initial", "driver"}
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Corridors:
+    """Cone corridors of the scenario (ISO 3888-1) and the car's footprint for strikes."""
+
+    layout: geometry.ConeLayout
+    vehicle_length_m: float
+    vehicle_width_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    name: str
+    group: str
+    description: str
+    duration_s: float
+    path: ReferencePath
+    path_table: dict[str, Any]
+    plant: PlantConfig
+    offset_free: bool
+    corridors: Corridors | None
+    source: str
+    text: str
+
+    @property
+    def speed_mps(self) -> float:
+        return self.plant.initial.speed_mps
+
+    @property
+    def peak_demand_mps2(self) -> float:
+        """The reference's own lateral-acceleration demand, v^2 max |kappa| [m/s^2]."""
+        return geometry.peak_lateral_acceleration_mps2(self.path, self.speed_mps)
+
+
+def scenario_dir() -> Path:
+    return Path(str(resources.files("hil").joinpath("scenarios")))
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
+
+
+def resolve(name_or_file: str) -> Path:
+    p = Path(name_or_file)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    packaged = scenario_dir() / f"{name_or_file}.toml"
+    if packaged.exists():
+        return packaged
+    raise ScenarioError(f"no scenario {name_or_file!r}: not a file, and not one of "
+                        f"{', '.join(available())}")
+
+
+def load_scenario(name_or_file: str) -> Scenario:
+    path = resolve(name_or_file)
+    try:
+        text = path.read_text()
+        doc = tomllib.loads(text)
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    return scenario_from_dict(doc, source=str(path), text=text)
+
+
+def _number(doc: dict[str, Any], key: str, source: str, positive: bool = True) -> float:
+    value = doc.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ScenarioError(f"{source}: {key} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ScenarioError(f"{source}: {key} must be positive, got {value!r}")
+    return float(value)
+
+
+def scenario_from_dict(doc: dict[str, Any], source: str = "scenario", text: str = "") -> Scenario:
+    unknown = set(doc) - HARNESS_KEYS - PLANT_TABLES
+    if unknown:
+        raise ScenarioError(f"{source}: unknown keys {sorted(unknown)}")
+    name = doc.get("name")
+    if not isinstance(name, str) or not name:
+        raise ScenarioError(f"{source}: name must be a non-empty string")
+    group = doc.get("group", "check")
+    if group not in GROUPS:
+        raise ScenarioError(f"{source}: group must be one of {GROUPS}, got {group!r}")
+    duration = _number(doc, "duration_s", source)
+    table = doc.get("path")
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{source}: a [path] table is required")
+    try:
+        plant = plant_config_from_dict(doc, source=source)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    path, corridors = _build_path(dict(table), source, plant.initial.speed_mps)
+    initial_table = doc.get("initial", {})
+    if not any(k in initial_table for k in ("x_m", "y_m", "yaw_deg", "yaw_rad")):
+        start = path.sample(0.0)
+        plant = replace(plant, initial=replace(plant.initial, x_m=start.x_m, y_m=start.y_m,
+                                               yaw_rad=start.heading_rad))
+    ctrl = doc.get("controller", {})
+    if not isinstance(ctrl, dict) or set(ctrl) - {"offset_free"}:
+        raise ScenarioError(f"{source}: [controller] takes only offset_free")
+    offset_free = ctrl.get("offset_free", False)
+    if not isinstance(offset_free, bool):
+        raise ScenarioError(f"{source}: controller.offset_free must be true or false")
+    return Scenario(name=name, group=group, description=str(doc.get("description", "")),
+                    duration_s=duration, path=path, path_table=table, plant=plant,
+                    offset_free=offset_free, corridors=corridors, source=source, text=text)
+
+
+def _build_path(table: dict[str, Any], source: str,
+                speed_mps: float) -> tuple[ReferencePath, Corridors | None]:
+    kind = table.pop("kind", None)
+    where = f"{source}: [path]"
+    try:
+        if kind == "double_lane_change":
+            return geometry.double_lane_change(**table).path(), None
+        if kind == "lateral_step":
+            return geometry.lateral_step(**table).path(), None
+        if kind == "falcone_tanh":
+            return geometry.FalconeTanhPath(**table).path(), None
+        if kind == "circle":
+            return geometry.circle(**table), None
+        if kind == "iso3888_1":
+            length = float(table.pop("vehicle_length_m", 4.6))
+            width = float(table.get("vehicle_width_m", 1.8))
+            layout = geometry.iso3888_1_layout(**table)
+            return (geometry.iso3888_1_centreline(layout).path(),
+                    Corridors(layout, length, width))
+        if kind == "csv":
+            file = table.pop("file", None)
+            if not isinstance(file, str):
+                raise ScenarioError(f"{where} kind = 'csv' needs file = 'PATH.csv'")
+            return load_csv(Path(source).parent / file), None
+    except TypeError as exc:
+        raise ScenarioError(f"{where}: {exc}") from exc
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}") from exc
+    raise ScenarioError(f"{where}: kind must be double_lane_change, lateral_step, falcone_tanh, "
+                        f"circle, iso3888_1 or csv, got {kind!r}")

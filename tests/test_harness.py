@@ -1,0 +1,92 @@
+"""The HIL harness end to end: scenarios run in lockstep on the bus, recorded and judged."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+
+from dbc.codec import Decoded, Receiver, load_database
+from hil.harness import RunSpec, run_lockstep, truth_arrays
+from hil.report import run_metrics
+from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, scenario_from_dict
+
+pytestmark = [pytest.mark.bus, pytest.mark.timeout(120)]
+DB = load_database()
+
+
+@pytest.mark.parametrize("name", PAPER_MATRIX)
+def test_short_lockstep_run_respects_the_limits_and_stays_on_the_road(name: str, tmp_path: Path):
+    scenario = replace(load_scenario(name), duration_s=6.0)
+    data = run_lockstep(scenario, RunSpec("robust"), tmp_path)
+    # every command frame as recorded, decoded back with the DBC
+    rx = Receiver(DB)
+    angles = []
+    for msg in can.LogReader(str(data.recording)):
+        if msg.arbitration_id == DB.spec("SteeringCommand").frame_id:
+            d = rx.check(msg)
+            assert isinstance(d, Decoded), d
+            angles.append(d.values["SteerAngleCmd"])
+    assert len(angles) == round(6.0 / 0.02) + 1
+    assert max(abs(a) for a in angles) <= math.radians(25.0)
+    step = math.radians(15.0) * 0.02
+    assert all(abs(b - a) <= step + 1e-12 for a, b in itertools.pairwise(angles))
+    truth = truth_arrays(data)
+    assert abs(truth["e_y_m"]).max() < 1.75, "left the 3.5 m lane"
+    assert data.frames_recorded == data.frames_sent
+
+
+def test_report_counts_every_frame_and_checks_limits_from_the_recording(tmp_path: Path):
+    scenario = replace(load_scenario("paper_80kph_mu06_nominal"), duration_s=2.0)
+    data = run_lockstep(scenario, RunSpec("conventional"), tmp_path)
+    m = run_metrics(data, DB)
+    assert m["frames_recorded"] == m["frames_sent"] == data.frames_sent
+    assert m["command_frames"] == 101
+    assert m["steering_limits_respected"]
+    assert 5.0 < m["bus_load_percent"] < 20.0
+    assert m["rejected_by_controller"] == {} and m["rejected_by_plant"] == {}
+
+
+def test_lockstep_runs_repeat_frame_for_frame(tmp_path: Path):
+    scenario = replace(load_scenario("paper_60kph_mu04_bank"), duration_s=1.5)
+    a = run_lockstep(scenario, RunSpec("robust"), tmp_path / "a")
+    b = run_lockstep(scenario, RunSpec("robust"), tmp_path / "b")
+    # ControllerStatus carries the solver's wall-clock time; every other frame must repeat
+    status = DB.spec("ControllerStatus").frame_id
+
+    def frames(run):
+        return [(m.timestamp, m.arbitration_id, bytes(m.data))
+                for m in can.LogReader(str(run.recording)) if m.arbitration_id != status]
+
+    fa, fb = frames(a), frames(b)
+    assert fa == fb and len(fa) > 100
+
+
+def test_every_packaged_scenario_loads_and_reports_its_reference_demand():
+    names = available()
+    assert set(PAPER_MATRIX) <= set(names)
+    for name in names:
+        s = load_scenario(name)
+        assert s.peak_demand_mps2 > 0.0
+    # the paper's lane change stays near 0.4 g at 80 km/h; the stress path demands far more
+    assert load_scenario("paper_80kph_mu06_nominal").peak_demand_mps2 == pytest.approx(3.95,
+                                                                                      abs=0.05)
+    assert load_scenario("stress_falcone_tanh_60kph_mu04").peak_demand_mps2 > 0.4 * 9.81 * 1.5
+
+
+@pytest.mark.parametrize(("doc", "match"), [
+    ({"name": "x", "duration_s": 1.0}, "path"),
+    ({"name": "x", "duration_s": -1.0, "path": {"kind": "circle"}}, "duration_s"),
+    ({"name": "x", "duration_s": 1.0, "path": {"kind": "spiral"}}, "kind"),
+    ({"name": "x", "duration_s": 1.0, "path": {"kind": "circle", "radius_m": 50.0,
+                                               "length_m": 100.0}, "road": {"friction": -1}},
+     "friction"),
+    ({"name": "x", "duration_s": 1.0, "bogus": 1, "path": {"kind": "circle"}}, "bogus"),
+])
+def test_bad_scenarios_are_refused_naming_the_field(doc: dict, match: str):
+    with pytest.raises(ScenarioError, match=match):
+        scenario_from_dict(doc, source="test.toml")

@@ -1,0 +1,38 @@
+"""Separate processes on a shared bus: plant, controller and recorder over udp_multicast.
+
+The multicast never leaves the machine: everything runs inside a network namespace that the
+test creates (``netns`` fixture), with only ``lo`` in it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.bus, pytest.mark.timeout(180)]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: Path):
+    out = tmp_path / "rt"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+    proc = netns.popen([sys.executable, "-m", "hil", "run", "--scenario",
+                        "paper_60kph_mu04_nominal", "--bus", "udp_multicast", "--realtime",
+                        "--duration", "6", "--out", str(out)],
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    _, stderr = proc.communicate(timeout=170)
+    assert proc.returncode == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    # 6 s of 20 ms commands from the controller process, recorded from a third process
+    assert report["command_frames"] >= 250, report
+    assert report["steering_limits_respected"]
+    assert report["modes"].get("ACTIVE", 0) > 200, report["modes"]
+    assert report["stayed_on_road"]
+    assert report["rejected_by_plant"] == {}
+    truth = (out / "truth.jsonl").read_text().splitlines()
+    assert len(truth) >= 550
