@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	$(PY) -m dbc.selfcheck
+	$(PY) -m hil paper --out out/paper
 
 test: $(STAMP)
 	$(PY) -m ruff check .
@@ -24,6 +25,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m controller bench
+	$(PY) -m controller.loop_bench
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -6,7 +6,9 @@ Notifier thread, so that receiving and stepping never race:
 
 * frames are received until the cycle's deadline; each is handed to the core at once;
 * a cycle runs as soon as the core says its inputs for the cycle are complete (``ready()``, e.g.
-  the pose pair arrived) or, failing that, at the deadline, and never twice in one period;
+  the pose pair arrived) or, failing that, at the deadline, never twice in one period, and never
+  sooner than ``min_spacing`` (half a period by default) after the previous cycle, so that a
+  deadline cycle and a data-triggered one cannot send two commands back to back;
 * deadlines are ``t0 + k * period``; a step that ends after the next deadline counts the deadlines
   it missed and skips them instead of running a burst of late cycles;
 * at most ``max_frames_per_cycle`` frames are handled per period; the rest stay in the driver's
@@ -30,6 +32,7 @@ class NodeCore(Protocol):
     def on_frame(self, msg: can.Message, now_s: float) -> None: ...
     def ready(self) -> bool: ...
     def step(self, now_s: float) -> list[can.Message]: ...
+    def mark_sent(self, t_s: float) -> None: ...
 
 
 @dataclass
@@ -65,7 +68,9 @@ def stop_on_signals(stop: threading.Event):
 def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
              stop: threading.Event | None = None, duration_s: float | None = None,
              max_frames_per_cycle: int = 200, keep_samples: int = 0,
+             min_spacing: float = 0.5,
              clock: Callable[[], float] = time.monotonic,
+             sleep: Callable[[float], None] = time.sleep,
              on_cycle: Callable[[float], None] | None = None) -> LoopStats:
     """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
     stop = stop or threading.Event()
@@ -76,16 +81,22 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
     handled = 0
     stepped = False
     completed_at: float | None = None
+    last_step = -float("inf")
     end = None if duration_s is None else t0 + duration_s
     while not stop.is_set():
         now = clock()
         if end is not None and now >= end:
             break
-        run_now = now >= deadline or (not stepped and completed_at is not None)
+        early_ok = now - last_step >= min_spacing * period_s - 1e-9  # 1e-9: float slack
+        triggered = completed_at is not None or (not stepped and core.ready())
+        run_now = now >= deadline or (not stepped and triggered and early_ok)
         if run_now:
             if not stepped:
                 _send_all(bus, core.step(now), stats)
                 sent = clock()
+                core.mark_sent(sent)
+                # spacing counts from the send: a slow cycle then a fast one cannot bunch up
+                last_step = sent
                 stats.cycles += 1
                 if keep_samples and len(stats.send_times_s) < keep_samples:
                     stats.send_times_s.append(sent)
@@ -106,9 +117,13 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
             continue
         if handled >= max_frames_per_cycle:
             stats.deferred_frames += 1
-            time.sleep(max(0.0, min(deadline - clock(), period_s)))
+            sleep(max(0.0, min(deadline - clock(), period_s)))
             continue
-        msg = bus.recv(timeout=max(0.0, deadline - now))
+        wait = deadline - now
+        if triggered and not stepped:
+            # inputs complete but too soon after the last cycle: wait out the spacing only
+            wait = min(wait, last_step + min_spacing * period_s - now)
+        msg = bus.recv(timeout=max(0.0, wait))
         if msg is None:
             continue
         handled += 1

@@ -34,7 +34,7 @@ class InputMonitor:
     stale_after_cycles: float = 3.0
     last_accepted_s: dict[str, float] = field(default_factory=dict)
     rejected: Counter = field(default_factory=Counter)
-    last_rejected_s: float | None = None
+    last_rejected_s: dict[str, float] = field(default_factory=dict)
     lost_frames: int = 0
 
     def accepted(self, decoded: Decoded, now_s: float) -> None:
@@ -43,7 +43,8 @@ class InputMonitor:
 
     def refused(self, rejected: Rejected, now_s: float) -> None:
         self.rejected[rejected.reason.value] += 1
-        self.last_rejected_s = now_s
+        if rejected.name is not None:
+            self.last_rejected_s[rejected.name] = now_s
 
     def timeout_s(self, name: str) -> float:
         cycle = self.db.spec(name).cycle_time_s or 0.1
@@ -52,12 +53,12 @@ class InputMonitor:
     def stale(self, now_s: float) -> FaultReason:
         """The first required input that is not fresh at ``now_s`` (NONE if all are).
 
-        A stale input whose loss coincides with rejected frames is reported as an E2E error.
+        A stale input whose own frames were recently rejected is reported as an E2E error.
         """
         for name, reason in REQUIRED.items():
             last = self.last_accepted_s.get(name)
             if last is None or now_s - last > self.timeout_s(name):
-                recent_reject = (self.last_rejected_s is not None
-                                 and now_s - self.last_rejected_s <= self.timeout_s(name))
+                refused = self.last_rejected_s.get(name)
+                recent_reject = refused is not None and now_s - refused <= self.timeout_s(name)
                 return FaultReason.E2E_ERROR if recent_reject and last is not None else reason
         return FaultReason.NONE

@@ -7,7 +7,12 @@ type) and any ``last_sent_rad`` whatever, :func:`limit` returns, without raising
   ``SteerAngleCmd`` (so encoding it is lossless: the frame carries exactly this value),
 * satisfies ``|angle| <= max_angle_rad`` (25 deg road-wheel angle by default), and
 * when ``last_sent_rad`` is the previous output of this function, satisfies
-  ``|angle - last_sent_rad| <= max_rate_radps * sample_time_s`` (15 deg/s, i.e. 0.3 deg per 20 ms).
+  ``|angle - last_sent_rad| <= max_rate_radps * min(elapsed_s, sample_time_s)`` (15 deg/s,
+  i.e. 0.3 deg per 20 ms): a command sent early may move only in proportion to the time since
+  the last one, so the rate holds over time and not only per frame.
+
+The limits themselves are capped at the safety requirement: a ``SteeringLimits`` looser than
+25 deg or 15 deg/s is refused, so no configuration file can widen them.
 
 Both bounds hold after quantisation because they are enforced on the integer ``k``: the largest
 admissible angle is ``floor(max_angle_rad / quantum_rad)`` quanta and the largest admissible step
@@ -41,6 +46,10 @@ from typing import TypeVar
 
 _Num = TypeVar("_Num", int, float)
 
+#: The safety requirement (paper eq. 37): road-wheel angle and rate, never to be exceeded.
+MAX_ANGLE_RAD = math.radians(25.0)
+MAX_RATE_RADPS = math.radians(15.0)
+
 
 @dataclass(frozen=True)
 class SteeringLimits:
@@ -53,8 +62,8 @@ class SteeringLimits:
         quantum_rad: resolution of ``SteerAngleCmd`` on the bus [rad] (DBC scale 2e-5).
     """
 
-    max_angle_rad: float = math.radians(25.0)
-    max_rate_radps: float = math.radians(15.0)
+    max_angle_rad: float = MAX_ANGLE_RAD
+    max_rate_radps: float = MAX_RATE_RADPS
     sample_time_s: float = 0.02
     quantum_rad: float = 2e-5
 
@@ -65,6 +74,11 @@ class SteeringLimits:
                     or not math.isfinite(value) or value <= 0.0):
                 raise ValueError(f"SteeringLimits.{f.name} must be a finite positive number, "
                                  f"got {value!r}")
+        if self.max_angle_rad > MAX_ANGLE_RAD or self.max_rate_radps > MAX_RATE_RADPS:
+            raise ValueError(
+                f"SteeringLimits: {math.degrees(self.max_angle_rad):g} deg and "
+                f"{math.degrees(self.max_rate_radps):g} deg/s exceed the safety requirement "
+                f"of 25 deg and 15 deg/s; limits may only be made tighter")
         if self.max_step_quanta < 1:
             raise ValueError(
                 f"SteeringLimits: max_rate_radps * sample_time_s = "
@@ -110,18 +124,27 @@ class LimitedCommand:
 
 
 def limit(requested_rad: object, last_sent_rad: object,
-          limits: SteeringLimits | None = None) -> LimitedCommand:
+          limits: SteeringLimits | None = None, elapsed_s: object = None) -> LimitedCommand:
     """Gate ``requested_rad`` against the angle and rate limits; never raises.
 
     Args:
         requested_rad: the steering the controller wants [rad, road-wheel angle, left positive].
         last_sent_rad: the angle of the last command frame actually sent [rad].
         limits: the limits; the paper's defaults if omitted.
+        elapsed_s: time since that last command was sent [s]; the step allowed is the rate
+            times ``min(elapsed_s, sample_time_s)``. None means one full sample; a negative or
+            non-finite value allows no step at all.
     """
     lim = SteeringLimits() if limits is None else limits
     q = lim.quantum_rad
     max_q = lim.max_angle_quanta
     step_q = lim.max_step_quanta
+    if elapsed_s is not None:
+        elapsed = _to_float(elapsed_s)
+        if not (math.isfinite(elapsed) and elapsed >= 0.0):
+            step_q = 0
+        elif elapsed < lim.sample_time_s:
+            step_q = min(step_q, _floor_quanta(lim.max_rate_radps * elapsed, q))
 
     request = _to_float(requested_rad)
     non_finite = not math.isfinite(request)

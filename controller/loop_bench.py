@@ -20,12 +20,15 @@ import platform
 import threading
 import time
 import uuid
+from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from controller.clock import run_loop
 from controller.node import ControllerCore
+from controller.params import ControllerParams
 from controller.path import ReferencePath
 from dbc.bus import open_bus
 from dbc.codec import Sender, load_database
@@ -57,25 +60,34 @@ def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float
                 time.sleep(delay)
 
 
-def bench(cycles: int, period_s: float, speed_mps: float = 20.0) -> dict:
+def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "osqp") -> dict:
     x = np.linspace(-10.0, 2000.0, 4021)
     path = ReferencePath.from_points(x, np.zeros_like(x))
-    core = ControllerCore(path)
+    # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
+    base = ControllerParams()
+    params = replace(base, limits=replace(base.limits, sample_time_s=period_s),
+                     node=replace(base.node, sample_time_s=period_s),
+                     mpc=replace(base.mpc, solver=solver, sample_time_s=period_s))
+    core = ControllerCore(path, params)
     core.prepare([speed_mps])
     spec = f"virtual:bench-{uuid.uuid4().hex}"
     stop = threading.Event()
     with open_bus(spec) as bus:
         car = threading.Thread(target=_car, args=(spec, period_s, stop, speed_mps), daemon=True)
         car.start()
+        modes: Counter = Counter()
         stats = run_loop(bus, core, period_s=period_s, duration_s=cycles * period_s,
-                         keep_samples=cycles + 10)
+                         keep_samples=cycles + 10,
+                         on_cycle=lambda _: modes.update([core.mode.mode.name]))
         stop.set()
         car.join(timeout=5)
     lat = np.array(stats.latencies_s) * 1e3
     sends = np.array(stats.send_times_s)
     jitter = (np.diff(sends) - period_s) * 1e3 if sends.size > 1 else np.zeros(1)
     return {
-        "period_ms": period_s * 1e3, "cycles": stats.cycles, "mode": core.mode.mode.name,
+        "solver": solver, "period_ms": period_s * 1e3, "cycles": stats.cycles,
+        "mode": core.mode.mode.name,
+        "reason": core.mode.reason.name, "modes": dict(modes),
         "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                        "max": float(lat.max())} if lat.size else {},
         "jitter_ms": {"p50": float(np.percentile(np.abs(jitter), 50)),
@@ -92,18 +104,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cycles", type=int, default=30_000)
     parser.add_argument("--period-s", type=float, action="append", default=None,
                         help="loop period(s) to measure (default: 0.02 and 0.005)")
+    parser.add_argument("--solver", action="append", choices=("osqp", "daqp"), default=None,
+                        help="QP solver(s) of the node (default: osqp)")
     parser.add_argument("--json", default="bench/loop.json")
     args = parser.parse_args(argv)
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
                           f"Python {platform.python_version()}", "runs": []}
-    for period in args.period_s or [0.02, 0.005]:
-        r = bench(args.cycles, period)
+    runs = [(solver, period) for solver in args.solver or ["osqp"]
+            for period in args.period_s or [0.02, 0.005]]
+    for solver, period in runs:
+        r = bench(args.cycles, period, solver=solver)
         results["runs"].append(r)
         lat, jit = r["latency_ms"], r["jitter_ms"]
-        print(f"period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): latency p50 "
-              f"{lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms max {lat['max']:.3f} ms; jitter "
-              f"p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max {jit['max']:.3f} ms; "
-              f"missed deadlines {r['missed_deadlines']}", flush=True)
+        print(f"{solver}: period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): "
+              f"latency p50 {lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms max {lat['max']:.3f} "
+              f"ms; jitter p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max "
+              f"{jit['max']:.3f} ms; missed deadlines {r['missed_deadlines']}; "
+              f"modes {r['modes']}", flush=True)
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")

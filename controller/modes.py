@@ -58,6 +58,8 @@ class FaultReason(enum.IntEnum):
     SOLVER_FAILURE = 8
     OFF_PATH = 9
     POSE_INVALID = 10
+    INTERNAL_ERROR = 11
+    SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,8 @@ class ModeInputs:
     engage_requested: bool
     actuator_fault: bool
     #: the actuator is Ready/Active and the last command equals the measured angle, so that
-    #: engaging cannot step the wheel
-    ready_to_engage: bool = True
+    #: engaging cannot step the wheel; False unless the caller has checked
+    ready_to_engage: bool = False
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ Decisions, each one a parameter of :class:`MpcConfig`:
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import math
 import time
@@ -876,16 +877,46 @@ class TubeMpc:
         self._refused: dict[float, Exception] = {}
         self._plan: _Plan | None = None
         self.build_times_s: dict[float, float] = {}
+        self._prepared = False
 
     def prepare(self, speeds_mps: Iterable[float] | None = None) -> None:
-        """Build the grid points nearest to ``speeds_mps`` (every grid point by default).
+        """Build the grid points around ``speeds_mps`` (every grid point by default).
 
-        Raises :class:`controller.tube.EmptySetError` if W is too large at one of them.
+        Each speed brings its nearest grid point and the two beside it, so that a speed
+        wandering across a grid boundary stays on built points. After ``prepare`` no cycle ever
+        builds: :meth:`solve` uses the nearest point already built (reported as
+        ``grid_speed_mps``), so no set computation or solver setup happens in the loop.
+        Raises :class:`controller.tube.EmptySetError` if W is too large at the nearest point.
         """
         grid = self.config.grid
-        targets = grid.speeds() if speeds_mps is None else [grid.nearest(v) for v in speeds_mps]
+        speeds = grid.speeds()
+        if speeds_mps is None:
+            targets = [float(v) for v in speeds]
+        else:
+            targets = [grid.nearest(v) for v in speeds_mps]
+            step = float(speeds[1] - speeds[0]) if len(speeds) > 1 else 0.0
+            around = {grid.nearest(v + d) for v in targets for d in (-step, step)}
+            for v in sorted(around - set(targets)):
+                # a neighbour that cannot be built (W too large there) is only skipped
+                with contextlib.suppress(ValueError, RuntimeError):
+                    self._problem(float(v))
         for v in targets:
             self._problem(float(v))
+        self._prepared = True
+
+    def covers(self, speed_mps: float) -> bool:
+        """Whether a built point lies within one grid step of ``speed_mps`` (always true before
+        :meth:`prepare`, when points are built on demand)."""
+        if not self._prepared:
+            return True
+        step = self.config.grid.step_mps
+        return any(abs(v - speed_mps) <= step for v in self._problems)
+
+    def _scheduled(self, speed_mps: float) -> float:
+        grid_speed = self.config.grid.nearest(speed_mps if math.isfinite(speed_mps) else 0.0)
+        if not self._prepared or grid_speed in self._problems or not self._problems:
+            return grid_speed
+        return min(self._problems, key=lambda v: abs(v - grid_speed))
 
     def design(self, speed_mps: float) -> SpeedPointDesign:
         """The offline design at the grid speed nearest to ``speed_mps`` (built if needed)."""
@@ -940,7 +971,7 @@ class TubeMpc:
                   and math.isfinite(curvature_1pm) and math.isfinite(last_command_rad)
                   and math.isfinite(feedforward_rad) and math.isfinite(feedback_weight)
                   and feedback_weight > 0.0)
-        grid_speed = self.config.grid.nearest(speed_mps if math.isfinite(speed_mps) else 0.0)
+        grid_speed = self._scheduled(speed_mps)
         try:
             problem = self._problem(grid_speed)
         except (ValueError, RuntimeError) as exc:

@@ -37,7 +37,7 @@ from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.params import ControllerParams
 from controller.path import ReferencePath
-from controller.preview import blend_steering, preview_steering
+from controller.preview import SteeringBlend, blend_steering, preview_steering
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
 #: DBC value table of ControllerStatus.SolverStatus
@@ -93,6 +93,14 @@ class ControllerCore:
         self.setup = setup or ControllerParams()
         self.path = path
         self.db = db or load_database()
+        wire = next(s for s in self.db.spec("SteeringCommand").signals
+                    if s.name == "SteerAngleCmd")
+        lim = self.setup.limits
+        largest = lim.max_angle_quanta * lim.quantum_rad  # the largest command the gate passes
+        if abs(lim.quantum_rad - wire.scale) > 1e-15 or largest > wire.maximum:
+            raise ValueError(f"limits.quantum_rad {lim.quantum_rad} and max_angle_rad "
+                             f"{lim.max_angle_rad} must fit the DBC's SteerAngleCmd (scale "
+                             f"{wire.scale}, max {wire.maximum})")
         self._rx = Receiver(self.db)
         self._tx = Sender(self.db)
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
@@ -101,6 +109,7 @@ class ControllerCore:
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
+        self._last_sent_s: float | None = None
         self._sent_once = False
         self._speed_mps = math.nan
         self._yaw_rate = math.nan
@@ -128,6 +137,13 @@ class ControllerCore:
 
     # ---- frames in ---------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now_s: float) -> None:
+        """Check and take in one received frame; never raises (a handler error is counted)."""
+        try:
+            self._on_frame(msg, now_s)
+        except Exception:  # a bad frame must not take the node down
+            self.counts["frame_errors"] += 1
+
+    def _on_frame(self, msg: can.Message, now_s: float) -> None:
         result = self._rx.check(msg)
         if isinstance(result, Rejected):
             self.monitor.refused(result, now_s)
@@ -187,6 +203,21 @@ class ControllerCore:
 
     # ---- one cycle ---------------------------------------------------------------------------
     def step(self, now_s: float) -> list[can.Message]:
+        """One control cycle at ``now_s`` [s]; returns SteeringCommand and ControllerStatus.
+
+        Never raises: an unexpected error inside the cycle latches FAULT (INTERNAL_ERROR) and
+        the command, not enabled, follows the measured wheel angle through the limiter.
+        """
+        try:
+            return self._step(now_s)
+        except Exception:  # the barrier: a node must not die mid-drive
+            self.counts["internal_errors"] += 1
+            self.mode = ModeState(Mode.FAULT, FaultReason.INTERNAL_ERROR)
+            self.mpc.reset()
+            self._plan_hold = []
+            return self.shutdown_frames(now_s)
+
+    def _step(self, now_s: float) -> list[can.Message]:
         cfg = self.setup.node
         self._pose_new = False
         if not self._sent_once and math.isfinite(self._steer_meas):
@@ -197,14 +228,19 @@ class ControllerCore:
         if math.isfinite(self._steer_meas) and self._actuator_state in ACTUATOR_STATES_READY:
             at_wheel = limit(self._steer_meas, self._steer_meas, self.setup.limits).angle_rad
             ready = abs(self.last_sent_rad - at_wheel) <= self.setup.limits.max_step_rad + 1e-12
+        elif self.mode.mode.steering and problem is FaultReason.NONE:
+            # steering, and the actuator stopped following (off, holding, returning to centre)
+            problem = FaultReason.ACTUATOR_FAULT
         before = self.mode.mode
         self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self._engage, actuator_fault,
                                                     ready), cfg.fault_time_s)
         mode = self.mode.mode
         if mode != before:
             self.counts[f"mode_{before.name}_to_{mode.name}"] += 1
-        if mode is not Mode.ACTIVE and before is Mode.ACTIVE and mode is not Mode.DEGRADED:
+        if before.steering and not mode.steering:
+            # an old plan must not be shifted into a later engagement
             self.mpc.reset()
+            self._plan_hold = []
 
         feedback = preview = math.nan
         result: MpcResult | None = None
@@ -222,19 +258,23 @@ class ControllerCore:
                 x, shift_delta = self._offset_free_shift(x, disturbance)
             preview = self._preview()
             blend = self.setup.blend
-            # the QP rate-limits the blended command, preview share included (eq. 36)
+            if not math.isfinite(preview):
+                # a failed preview: the feedback alone, at full weight, rather than 70 % of it
+                blend = SteeringBlend(feedback_weight=1.0, preview_weight=0.0)
             feedforward = blend.preview_weight * preview if math.isfinite(preview) else 0.0
+            # the QP rate-limits the blended command, preview share included (eq. 36)
             result = self.mpc.solve(x, self._speed_mps, self._curvature(), self.last_sent_rad,
                                     feedforward_rad=feedforward + blend.feedback_weight
                                     * shift_delta, feedback_weight=blend.feedback_weight)
             feedback = result.delta_feedback_rad + shift_delta
-            # a failed preview drops its share instead of unwinding the wheel mid-curve
             requested = blend_steering(feedback, preview if math.isfinite(preview) else 0.0,
                                        blend)
             self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
             self.counts["fallbacks"] += int(result.fallback)
+            # the plan to hold if an input is lost: the blended command the QP planned
             steady = result.steady_state.steering_rad + shift_delta
-            self._plan_hold = [steady + float(u) for u in result.nominal_inputs[1:]]
+            self._plan_hold = [blend.feedback_weight * (steady + float(u)) + feedforward
+                               for u in result.nominal_inputs[1:]]
         elif mode is Mode.DEGRADED:
             # hold the plan: the rest of the last nominal input sequence, then its last value
             requested = self._plan_hold.pop(0) if len(self._plan_hold) > 1 else (
@@ -243,9 +283,7 @@ class ControllerCore:
             self._fallbacks_in_row = 0
             requested = self._steer_meas if math.isfinite(self._steer_meas) else 0.0
 
-        command = limit(requested, self.last_sent_rad, self.setup.limits)
-        self.last_sent_rad = command.angle_rad
-        self._sent_once = True
+        command = self._limit(requested, now_s)
         self.counts["cycles"] += 1
         self.counts["angle_clipped"] += int(command.angle_clipped)
         self.counts["rate_clipped"] += int(command.rate_clipped)
@@ -261,6 +299,24 @@ class ControllerCore:
             mpc=result)
         self.last_record = record
         return self._frames(record, now_s)
+
+    def mark_sent(self, t_s: float) -> None:
+        """The shell tells when the cycle's frames actually left (same clock as ``now_s``).
+
+        The next command's rate step is then measured from the send, not from the start of
+        the cycle, so that a slow cycle followed by a fast one cannot exceed the rate at the
+        actuator: the next frame leaves at least ``now - t_s`` after this one.
+        """
+        self._last_sent_s = t_s
+
+    def _limit(self, requested: float, now_s: float) -> LimitedCommand:
+        """The one gate, with the time since the last command sent (rate over time)."""
+        elapsed = None if self._last_sent_s is None else now_s - self._last_sent_s
+        command = limit(requested, self.last_sent_rad, self.setup.limits, elapsed_s=elapsed)
+        self.last_sent_rad = command.angle_rad
+        self._last_sent_s = now_s
+        self._sent_once = True
+        return command
 
     def _problem(self, now_s: float) -> FaultReason:
         cfg = self.setup.node
@@ -281,6 +337,8 @@ class ControllerCore:
             return FaultReason.OFF_PATH
         if not self._speed_mps > 0.0:
             return FaultReason.DYNAMICS_STALE
+        if not self.mpc.covers(self._speed_mps):
+            return FaultReason.SPEED_OUT_OF_RANGE
         return FaultReason.NONE
 
     def _curvature(self) -> float:
@@ -344,8 +402,7 @@ class ControllerCore:
     def shutdown_frames(self, now_s: float) -> list[can.Message]:
         """The last frames on leaving: not enabled, the wheel left where it is."""
         hold = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
-        command = limit(hold, self.last_sent_rad, self.setup.limits)
-        self.last_sent_rad = command.angle_rad
+        command = self._limit(hold, now_s)
         return [self._tx.pack("SteeringCommand", {"SteerEnable": 0,
                                                   "SteerAngleCmd": command.angle_rad},
                               timestamp=now_s)]

@@ -76,6 +76,15 @@ class ControllerParams:
     limits: SteeringLimits = field(default_factory=SteeringLimits)
     node: NodeConfig = field(default_factory=NodeConfig)
 
+    def __post_init__(self) -> None:
+        # one control period everywhere: the limiter's step, the loop and the QP's model
+        periods = {"limits.sample_time_s": self.limits.sample_time_s,
+                   "node.sample_time_s": self.node.sample_time_s,
+                   "mpc.sample_time_s": self.mpc.sample_time_s}
+        if max(periods.values()) - min(periods.values()) > 1e-12:
+            raise ValueError("the control period must be the same everywhere, got "
+                             + ", ".join(f"{k} = {v}" for k, v in periods.items()))
+
 
 def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)

@@ -87,12 +87,12 @@ def main(args: argparse.Namespace) -> int:
             setup = replace(setup, mpc=replace(setup.mpc, tube=TubeKind(args.tube)))
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
         prepare = _speeds(args.speeds, speeds)
+        core = ControllerCore(path, setup)
+        t0 = time.perf_counter()
+        core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    core = ControllerCore(path, setup)
-    t0 = time.perf_counter()
-    core.prepare(prepare)
     print(f"prepared {len(core.mpc.build_times_s)} speed points in "
           f"{time.perf_counter() - t0:.1f} s; tube {setup.mpc.tube.value}", file=sys.stderr)
     try:
@@ -112,6 +112,8 @@ def main(args: argparse.Namespace) -> int:
             stats = run_loop(bus, core, period_s=setup.node.sample_time_s, stop=stop,
                              duration_s=args.duration, on_cycle=on_cycle)
     finally:
+        # the last frame keeps the loop's spacing from the last cycle's command
+        time.sleep(0.5 * setup.node.sample_time_s)
         for frame in core.shutdown_frames(time.monotonic()):
             with contextlib.suppress(can.CanError):
                 bus.send(frame)

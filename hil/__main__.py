@@ -15,6 +15,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from controller.params import ParamsError
+from controller.tube import EmptySetError
 from hil.harness import RunData, RunSpec, run_lockstep
 from hil.plots import paper_figures, run_figure
 from hil.realtime import run_processes
@@ -212,9 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ScenarioError as exc:
+    except (ScenarioError, ParamsError, EmptySetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:  # a node process of a real-time run failed
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -13,9 +13,11 @@ controller's internals through ``--internals`` (JSON lines); neither goes on the
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import fields
 from pathlib import Path
@@ -23,10 +25,12 @@ from typing import Any
 
 import can
 
+from controller.disturbance import ContinuousDisturbance
+from controller.params import ControllerParams
 from controller.path import write_csv
 from dbc.bus import open_bus
 from dbc.codec import load_database
-from hil.harness import RunData, RunSpec
+from hil.harness import RunData, RunSpec, controller_setup
 from hil.recorder import Recorder
 from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth
@@ -58,57 +62,67 @@ def plant_toml(scenario: Scenario) -> str:
     return "\n".join(lines) + "\n"
 
 
+def controller_toml(setup: ControllerParams, spec: RunSpec) -> str:
+    """The parameter file that gives the controller process the run's settings."""
+    lines = [f"# controller settings of a {spec.label} run", "", "[mpc]",
+             f'tube = "{setup.mpc.tube.value}"', "", "[estimator]",
+             f"disturbance_state = {_toml_value(setup.estimator.disturbance_state)}", "",
+             "[node]", f"offset_free = {_toml_value(setup.node.offset_free)}"]
+    if isinstance(setup.disturbance, ContinuousDisturbance):
+        values = ", ".join(repr(float(v)) for v in setup.disturbance.rate_halfwidth)
+        lines += ["", "[disturbance]", f"continuous = [{values}]"]
+    return "\n".join(lines) + "\n"
+
+
 def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: str, *,
-                  external_controller: bool = False, start_timeout_s: float = 60.0) -> RunData:
+                  external_controller: bool = False, start_timeout_s: float = 120.0) -> RunData:
     """Run the scenario in real time with the nodes as processes; record to ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     db = load_database()
     path_file, plant_file = out_dir / "path.csv", out_dir / "plant.toml"
+    config_file = out_dir / "controller.toml"
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
     write_csv(scenario.path, path_file, [f"reference path of {scenario.name}"])
     plant_file.write_text(plant_toml(scenario))
+    config_file.write_text(controller_toml(controller_setup(scenario, spec), spec))
     data = RunData(scenario, spec, recording=out_dir / "traffic.mcap")
     py = [sys.executable, "-m"]
-    controller = None
-    if not external_controller:
-        controller = subprocess.Popen(
-            [*py, "controller", "run", "--bus", bus_spec, "--path", str(path_file),
-             "--tube", spec.tube_kind.value, "--speeds", f"{scenario.speed_mps:.2f}",
-             "--internals", str(internals_file)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        _wait_for_line(controller, "prepared", start_timeout_s)
+    # the recorder listens before any node speaks, so that nothing sent goes unrecorded
     recorder = Recorder(data.recording, db)
     recorder.add_metadata("scenario", {"name": scenario.name, "toml": scenario.text})
     recorder.add_metadata("run", {"controller": "external" if external_controller
                                   else spec.label, "mode": "realtime", "bus": bus_spec})
     bus = open_bus(bus_spec)
     notifier = can.Notifier(bus, [recorder])
+    controller = None
+    controller_err: list[str] = []
+    failure: str | None = None
     try:
+        if not external_controller:
+            controller = subprocess.Popen(
+                [*py, "controller", "run", "--bus", bus_spec, "--path", str(path_file),
+                 "--config", str(config_file), "--speeds", f"{scenario.speed_mps:.2f}",
+                 "--internals", str(internals_file)],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            controller_err = _wait_for_line(controller, "prepared", start_timeout_s)
         plant = subprocess.run(
             [*py, "plant_emulator", "run", "--bus", bus_spec, "--scenario", str(plant_file),
              "--realtime", "--duration", str(scenario.duration_s), "--truth", str(truth_file)],
             capture_output=True, text=True, timeout=scenario.duration_s * 3 + 30)
         if plant.returncode != 0:
-            raise RuntimeError(f"plant emulator failed: {plant.stderr.strip()}")
+            failure = f"plant emulator failed: {plant.stderr.strip()}"
+        else:
+            summary = json.loads(plant.stdout.strip().splitlines()[-1])
+            data.plant_rejections = summary.get("rejections", {})
         time.sleep(0.1)  # the last frames in flight
     finally:
         if controller is not None:
-            controller.send_signal(signal.SIGTERM)
-            try:
-                out, err = controller.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                controller.kill()
-                out, err = controller.communicate()
-            if controller.returncode not in (0, -signal.SIGTERM):
-                raise RuntimeError(f"controller node failed ({controller.returncode}): {err}")
-            if out.strip():
-                summary = json.loads(out.strip().splitlines()[-1])
-                data.controller_counts = {**summary.get("counts", {}),
-                                          "missed_deadlines": summary["missed_deadlines"]}
-                data.controller_rejections = summary.get("rejected", {})
+            failure = _stop_controller(controller, data, controller_err) or failure
         notifier.stop()
         bus.shutdown()
         recorder.close()
+    if failure is not None:
+        raise RuntimeError(failure)
     names = {f.name for f in fields(GroundTruth)}
     for line in truth_file.read_text().splitlines():
         row = json.loads(line)
@@ -120,17 +134,54 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     return data
 
 
-def _wait_for_line(proc: subprocess.Popen, marker: str, timeout_s: float) -> None:
-    """Wait until the process prints a line containing ``marker`` on stderr."""
-    deadline = time.monotonic() + timeout_s
+def _stop_controller(controller: subprocess.Popen, data: RunData,
+                     err_lines: list[str]) -> str | None:
+    """SIGTERM the controller process and read its summary; a failure as text, else None."""
+    if controller.poll() is None:
+        controller.send_signal(signal.SIGTERM)
+    try:
+        controller.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        controller.kill()
+        controller.wait()
+    out = controller.stdout.read() if controller.stdout is not None else ""
+    if controller.returncode not in (0, -signal.SIGTERM):
+        return f"controller node failed ({controller.returncode}): {''.join(err_lines).strip()}"
+    if out.strip():
+        summary = json.loads(out.strip().splitlines()[-1])
+        data.controller_counts = {**summary.get("counts", {}),
+                                  "missed_deadlines": summary["missed_deadlines"]}
+        data.controller_rejections = summary.get("rejected", {})
+    return None
+
+
+def _wait_for_line(proc: subprocess.Popen, marker: str, timeout_s: float) -> list[str]:
+    """Wait until the process prints a line containing ``marker`` on stderr (with a timeout
+    that holds even if the process hangs silently: a thread reads the lines). Returns the list
+    the thread keeps appending stderr to, for the error message if the process fails later."""
     assert proc.stderr is not None
+    lines: queue.Queue[str] = queue.Queue()
+    everything: list[str] = []
+
+    def pump() -> None:
+        for line in proc.stderr:
+            everything.append(line)
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    seen: list[str] = []
     while time.monotonic() < deadline:
-        line = proc.stderr.readline()
+        try:
+            line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            break
         if marker in line:
-            return
+            return everything
         if not line and proc.poll() is not None:
             raise RuntimeError(f"controller node exited ({proc.returncode}) before it was ready: "
-                               f"{proc.stderr.read()}")
+                               f"{''.join(seen).strip()}")
+        seen.append(line)
     proc.kill()
     raise RuntimeError(f"controller node not ready after {timeout_s} s")
-

@@ -43,14 +43,28 @@ def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
         if isinstance(d, Decoded):
             angles.append(d.values["SteerAngleCmd"])
             times.append(msg.timestamp)
-    a = np.array(angles)
-    steps = np.abs(np.diff(a)) if a.size > 1 else np.zeros(0)
+    a, t = np.array(angles), np.array(times)
     cycle = spec.cycle_time_s or 0.02
+    if a.size > 1:
+        max_step = float(np.degrees(np.abs(np.diff(a)).max()))
+        min_gap = float(np.diff(t).min())
+        # also the rate over the bus time stamps, between each frame and the first one at
+        # least 0.9 cycle later (two commands back to back are caught inside that window);
+        # it includes the jitter of compute and transport, so it reads a little high
+        j = np.searchsorted(t, t + 0.9 * cycle)
+        k = np.nonzero(j < a.size)[0]
+        windowed = np.abs(a[j[k]] - a[k]) / (t[j[k]] - t[k]) if k.size else np.zeros(1)
+        stamped_rate = float(np.degrees(windowed.max()))
+    else:
+        max_step, min_gap, stamped_rate = 0.0, cycle, 0.0
     return {
         "command_frames": int(a.size),
         "max_abs_command_deg": float(np.degrees(np.abs(a).max())) if a.size else 0.0,
-        # rate per nominal cycle: the limiter's guarantee is per successive command
-        "max_abs_command_rate_degps": float(np.degrees(steps.max()) / cycle) if steps.size else 0.0,
+        # the limiter's guarantee: successive commands, per nominal cycle
+        "max_abs_command_rate_degps": max_step / cycle,
+        "max_abs_command_step_deg": max_step,
+        "max_abs_command_rate_timestamped_degps": stamped_rate,
+        "min_command_spacing_s": min_gap,
     }
 
 
@@ -78,8 +92,11 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     frames = list(iter_frames(data.recording)) if data.recording is not None else []
     limits = command_limits(frames, db)
     bits = sum(frame_bits(len(m.data)) for m in frames)
-    duration = sc.duration_s
-    cycles = [c for c in data.cycles if c.mpc is not None]
+    # the span the frames cover (a real-time run has start-up and tear-down around it)
+    duration = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else sc.duration_s
+    # fallback cycles solved nothing: they would dilute the activity and the solve times
+    cycles = [c for c in data.cycles if c.mpc is not None and not c.mpc.fallback]
+    fallbacks = sum(1 for c in data.cycles if c.mpc is not None and c.mpc.fallback)
     n = max(len(cycles), 1)
     active_names = ("lateral_error", "heading_error", "lateral_acceleration", "input_bound",
                     "rate", "applied_rate", "terminal")
@@ -114,18 +131,17 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "time_above_0p4g_s": float((a_y > A_Y_LIMIT_MPS2).sum() * dt),
         "stayed_on_road": bool(e_y.size and e_y.max() < 1.75),
         **limits,
-        "steering_limits_respected": bool(limits["max_abs_command_deg"] <= 25.0 + 1e-9
-                                          and limits["max_abs_command_rate_degps"]
-                                          <= 15.0 + 1e-9),
+        "steering_limits_respected": bool(limits["max_abs_command_deg"] <= 25.0
+                                          and limits["max_abs_command_rate_degps"] <= 15.0),
         "constraint_active_fraction": active,
         "slack_max": slack_max,
         "solver_status": dict(status),
-        "fallbacks": int(sum(c.mpc.fallback for c in cycles))
-        + sum(bool(r.get("fallback")) for r in data.internals),
+        "fallbacks": fallbacks + sum(bool(r.get("fallback")) for r in data.internals),
         "solve_time_s": _percentiles([c.mpc.solve_time_s for c in cycles]),
         "wall_time_s": _percentiles([c.mpc.wall_time_s for c in cycles]
                                     + [r["wall_time_s"] for r in data.internals
-                                       if r.get("wall_time_s") is not None]),
+                                       if r.get("wall_time_s") is not None
+                                       and not r.get("fallback")]),
         # lockstep waits for each cycle by construction; a real-time node counts its own
         "missed_deadlines": int(data.controller_counts.get("missed_deadlines", 0)),
         "modes": dict(modes),

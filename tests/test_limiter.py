@@ -147,12 +147,31 @@ def test_limits_are_validated():
 
 
 def test_custom_limits_are_obeyed():
-    lim = SteeringLimits(max_angle_rad=0.1, max_rate_radps=0.5, sample_time_s=0.01,
+    lim = SteeringLimits(max_angle_rad=0.1, max_rate_radps=0.2, sample_time_s=0.01,
                          quantum_rad=1e-3)
     out = limit(1.0, 0.098, lim)
     assert out.angle_quanta == 100 and out.angle_clipped
     out = limit(-1.0, 0.0, lim)
-    assert out.angle_quanta == -5 and out.rate_clipped
+    assert out.angle_quanta == -2 and out.rate_clipped
+
+
+@pytest.mark.parametrize("field", ["max_angle_rad", "max_rate_radps"])
+def test_limits_cannot_be_made_looser_than_the_safety_requirement(field: str):
+    at_limit = getattr(SteeringLimits(), field)
+    SteeringLimits(**{field: at_limit})  # exactly at the requirement: allowed
+    with pytest.raises(ValueError, match="safety requirement"):
+        SteeringLimits(**{field: math.nextafter(at_limit, 1.0) * 1.0001})
+
+
+def test_an_early_command_moves_only_in_proportion_to_the_time_since_the_last():
+    full = LIMITS.max_step_quanta
+    assert limit(1.0, 0.0, LIMITS, elapsed_s=0.02).angle_quanta == full
+    assert limit(1.0, 0.0, LIMITS, elapsed_s=0.5).angle_quanta == full  # no catching up
+    half = limit(1.0, 0.0, LIMITS, elapsed_s=0.01).angle_quanta
+    assert half * Q <= math.radians(15.0) * 0.01 and half >= full // 2 - 1
+    assert limit(1.0, 0.0, LIMITS, elapsed_s=1e-4).angle_quanta * Q <= math.radians(15.0) * 1e-4
+    for bad in (-0.01, math.nan, math.inf):
+        assert limit(1.0, 0.0, LIMITS, elapsed_s=bad).angle_quanta == 0
 
 
 requests = st.one_of(

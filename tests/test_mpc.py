@@ -245,14 +245,23 @@ def test_speed_scheduling_uses_prepared_points_without_building() -> None:
     mpc = TubeMpc(PARAMS, DisturbanceBox(), MpcConfig())
     mpc.prepare([22.2, 10.0])
     built = dict(mpc.build_times_s)
-    assert sorted(built) == [10.0, 22.0]
+    # each speed brings its nearest grid point and the two beside it
+    assert sorted(built) == [9.5, 10.0, 10.5, 21.5, 22.0, 22.5]
     r = mpc.solve(np.zeros(4), 22.2, 0.0, 0.0)
     assert r.grid_speed_mps == 22.0 and mpc.build_times_s == built
     r = mpc.solve(np.zeros(4), 9.8, 0.0, 0.0)
     assert r.grid_speed_mps == 10.0 and mpc.build_times_s == built
-    # below the grid: its first point, built on demand
+    # far from every prepared point: nothing is built in the loop, the nearest built point is
+    # used, and covers() tells the node that the speed is out of the prepared range
+    assert mpc.covers(22.9) and not mpc.covers(1.0) and not mpc.covers(16.0)
     r = mpc.solve(np.zeros(4), 1.0, 0.0, 0.0)
-    assert r.grid_speed_mps == 3.0 and 3.0 in mpc.build_times_s
+    assert r.grid_speed_mps == 9.5 and mpc.build_times_s == built
+
+
+def test_before_prepare_points_are_built_on_demand() -> None:
+    mpc = TubeMpc(PARAMS, DisturbanceBox(), MpcConfig())
+    r = mpc.solve(np.zeros(4), 1.0, 0.0, 0.0)
+    assert r.grid_speed_mps == 3.0 and list(mpc.build_times_s) == [3.0] and mpc.covers(30.0)
 
 
 @pytest.mark.parametrize("speed", [3.0, 40.0])

@@ -31,6 +31,8 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     # 6 s of 20 ms commands from the controller process, recorded from a third process
     assert report["command_frames"] >= 250, report
     assert report["steering_limits_respected"]
+    # never two commands back to back (the loop keeps at least half a period between cycles)
+    assert report["min_command_spacing_s"] >= 0.009
     assert report["modes"].get("ACTIVE", 0) > 200, report["modes"]
     assert report["stayed_on_road"]
     assert report["rejected_by_plant"] == {}

@@ -1,0 +1,128 @@
+"""The real-time loop, on a simulated clock: deadlines, spacing, missed deadlines, floods."""
+
+from __future__ import annotations
+
+import itertools
+
+import can
+import pytest
+
+from controller.clock import run_loop
+
+PERIOD = 0.02
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0.0, seconds)
+
+
+class FakeBus:
+    """Frames arrive at scheduled times; recv advances the simulated clock."""
+
+    def __init__(self, clock: FakeClock, arrivals: list[float], flood: bool = False) -> None:
+        self.clock = clock
+        self.arrivals = sorted(arrivals)
+        self.flood = flood
+        self.sent: list[float] = []
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.flood:
+            self.clock.now += 1e-6
+            return can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False)
+        limit = self.clock.now + (timeout or 0.0)
+        if self.arrivals and self.arrivals[0] <= limit:
+            self.clock.now = max(self.clock.now, self.arrivals.pop(0))
+            return can.Message(arbitration_id=0x121, data=bytes(8), is_extended_id=False)
+        self.clock.now = limit
+        return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(self.clock.now)
+
+
+class FakeCore:
+    """Its inputs are complete whenever a frame arrived since the last step."""
+
+    def __init__(self, clock: FakeClock, step_cost_s: float = 0.0) -> None:
+        self.clock = clock
+        self.fresh = False
+        self.step_cost_s = step_cost_s
+        self.frames = 0
+        self.steps: list[float] = []
+        self.sent_marks: list[float] = []
+
+    def on_frame(self, msg: can.Message, now_s: float) -> None:
+        self.frames += 1
+        self.fresh = msg.arbitration_id == 0x121
+
+    def ready(self) -> bool:
+        return self.fresh
+
+    def mark_sent(self, t_s: float) -> None:
+        self.sent_marks.append(t_s)
+
+    def step(self, now_s: float) -> list[can.Message]:
+        self.steps.append(now_s)
+        self.fresh = False
+        self.clock.now += self.step_cost_s
+        return [can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)]
+
+
+def _run(arrivals, duration_s=1.0, step_cost_s=0.0, flood=False, **kw):
+    clock = FakeClock()
+    bus = FakeBus(clock, arrivals, flood)
+    core = FakeCore(clock, step_cost_s)
+    stats = run_loop(bus, core, period_s=PERIOD, duration_s=duration_s, clock=clock,
+                     sleep=clock.sleep, keep_samples=10_000, **kw)
+    assert len(core.sent_marks) == len(core.steps) == len(bus.sent)  # told of every send
+    return stats, bus.sent, core.steps
+
+
+@pytest.mark.parametrize("jitter", [-0.0001, 0.0, 0.0001, 0.003])
+def test_one_command_per_period_and_never_two_back_to_back(jitter: float):
+    # poses arrive just before or just after each deadline: the case that once sent two
+    # commands 0.1 ms apart
+    arrivals = [k * PERIOD + jitter for k in range(1, 50)]
+    stats, sent, _starts = _run(arrivals)
+    gaps = [b - a for a, b in itertools.pairwise(sent)]
+    assert min(gaps) >= 0.5 * PERIOD - 1e-9
+    assert stats.missed_deadlines == 0
+    # no more commands than periods, and not fewer than one per period
+    assert abs(len(sent) - round(1.0 / PERIOD)) <= 1
+
+
+def test_a_cycle_runs_as_soon_as_its_inputs_are_complete():
+    arrivals = [k * PERIOD - 0.015 for k in range(1, 50)]  # 5 ms into each period
+    stats, sent, _starts = _run(arrivals)
+    assert stats.latencies_s and max(stats.latencies_s) < 1e-9
+    assert all(abs((t % PERIOD) - 0.005) < 1e-6 for t in sent[1:40])
+
+
+def test_without_inputs_the_cycle_still_runs_at_every_deadline():
+    stats, sent, _starts = _run([])
+    assert len(sent) == round(1.0 / PERIOD) - 1 or len(sent) == round(1.0 / PERIOD)
+    assert all(abs(t - (k + 1) * PERIOD) < 1e-9 for k, t in enumerate(sent))
+    assert stats.missed_deadlines == 0
+
+
+def test_a_late_cycle_counts_and_skips_the_deadlines_it_missed():
+    stats, _sent, starts = _run([], duration_s=0.5, step_cost_s=2.5 * PERIOD)
+    assert stats.missed_deadlines >= 2
+    # cycles start on the absolute grid t0 + k T: no drift after the late cycles
+    assert len(starts) >= 5
+    assert all(abs(t / PERIOD - round(t / PERIOD)) < 1e-6 for t in starts)
+
+
+def test_a_flood_of_frames_cannot_delay_the_cycle_by_more_than_one_period():
+    stats, sent, _starts = _run([], duration_s=0.3, flood=True, max_frames_per_cycle=50)
+    assert stats.deferred_frames > 0
+    assert len(sent) >= round(0.3 / PERIOD) - 1
+    gaps = [b - a for a, b in itertools.pairwise(sent)]
+    assert max(gaps) <= 2 * PERIOD + 1e-9

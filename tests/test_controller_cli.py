@@ -1,0 +1,81 @@
+"""``python -m controller run``: refuses bad files before the bus, leaves cleanly on signals."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.path import ReferencePath, write_csv
+
+pytestmark = [pytest.mark.bus, pytest.mark.timeout(120)]
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+
+
+def _path_file(tmp_path: Path) -> Path:
+    x = np.linspace(0.0, 300.0, 601)
+    f = tmp_path / "path.csv"
+    write_csv(ReferencePath.from_points(x, np.zeros_like(x)), f)
+    return f
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "controller", "run", *args], env=ENV,
+                          capture_output=True, text=True, timeout=100)
+
+
+def test_a_malformed_path_is_refused_naming_the_line(tmp_path: Path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_m,y_m\n0,0\n1,0\n2,nan\n3,0\n")
+    r = _run("--path", str(bad), "--bus", f"virtual:{uuid.uuid4().hex}")
+    assert r.returncode == 2
+    assert f"{bad}:4:" in r.stderr and "y_m" in r.stderr
+
+
+@pytest.mark.parametrize(("config", "field"), [
+    ("[vehicle]\nmass_kg = -5\n", "mass_kg"),
+    ("[limits]\nmax_rate_radps = 1.0\n", "safety requirement"),
+    ("[node]\nsample_time_s = 0.01\n", "control period"),
+    ("[mpc]\nhorizon = 0\n", "horizon"),
+])
+def test_a_bad_configuration_is_refused_naming_the_field(tmp_path: Path, config: str,
+                                                         field: str):
+    cfg = tmp_path / "car.toml"
+    cfg.write_text(config)
+    r = _run("--path", str(_path_file(tmp_path)), "--config", str(cfg), "--speeds", "20",
+             "--bus", f"virtual:{uuid.uuid4().hex}")
+    assert r.returncode == 2, r.stderr
+    assert field in r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_node_cleanly(tmp_path: Path, sig: signal.Signals):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller", "run", "--path", str(_path_file(tmp_path)),
+         "--speeds", "20", "--bus", f"virtual:{uuid.uuid4().hex}"],
+        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if "prepared" in line or not line:
+                break
+        time.sleep(0.5)  # a few cycles with no inputs: OFF, commands not enabled
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["cycles"] >= 10
+    assert summary["mode"] == "OFF"
+    assert summary["counts"].get("internal_errors", 0) == 0
