@@ -118,6 +118,10 @@ class NodeConfig:
     solver_failures_to_fault: consecutive fallback cycles treated as a lost input.
     offset_free: fold the estimated disturbance into the steady state (needs
     ``EstimatorParams.disturbance_state``).
+    preview_in_qp: pass the preview's share into the QP, so that its rate constraint applies
+    to the blended command of eq. 36 rather than to the feedback alone. Off by default: on the
+    paper's 80 km/h lane change it doubled the robust controller's lateral error (1.06 m
+    against 0.66 m) and took |a_y| over 0.4 g; the final limiter bounds the rate either way.
     """
 
     sample_time_s: float = 0.02
@@ -127,6 +131,7 @@ class NodeConfig:
     path_end_margin_m: float = 5.0
     solver_failures_to_fault: int = 10
     offset_free: bool = False
+    preview_in_qp: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",

@@ -262,10 +262,15 @@ class ControllerCore:
                 # a failed preview: the feedback alone, at full weight, rather than 70 % of it
                 blend = SteeringBlend(feedback_weight=1.0, preview_weight=0.0)
             feedforward = blend.preview_weight * preview if math.isfinite(preview) else 0.0
-            # the QP rate-limits the blended command, preview share included (eq. 36)
-            result = self.mpc.solve(x, self._speed_mps, self._curvature(), self.last_sent_rad,
-                                    feedforward_rad=feedforward + blend.feedback_weight
-                                    * shift_delta, feedback_weight=blend.feedback_weight)
+            if cfg.preview_in_qp:
+                # the QP rate-limits the blended command, preview share included (eq. 36)
+                result = self.mpc.solve(x, self._speed_mps, self._curvature(),
+                                        self.last_sent_rad,
+                                        feedforward_rad=feedforward + blend.feedback_weight
+                                        * shift_delta, feedback_weight=blend.feedback_weight)
+            else:
+                result = self.mpc.solve(x, self._speed_mps, self._curvature(),
+                                        self.last_sent_rad)
             feedback = result.delta_feedback_rad + shift_delta
             requested = blend_steering(feedback, preview if math.isfinite(preview) else 0.0,
                                        blend)
