@@ -134,10 +134,13 @@ def paper_report(metrics: list[dict], figures: list[Path], out: Path, elapsed_s:
                 vals = [m[key] for m in (r, c)]
             cell = label.replace("|", "\\|")  # a bare | would end the Markdown cell
             lines.append(f"| {cell} | {_fmt(vals[0], digits)} | {_fmt(vals[1], digits)} |")
-        act = r["constraint_active_fraction"]
-        lines += ["", "Robust: constraint active in "
-                  + ", ".join(f"{k} {100 * v:.0f} %" for k, v in act.items() if v > 0)
-                  + (" (none active)" if not any(act.values()) else "") + ".", ""]
+        lines.append("")
+        for m in (r, c):
+            act = m["constraint_active_fraction"]
+            active = ", ".join(f"{k} {100 * v:.0f} %" for k, v in act.items() if v > 0)
+            lines.append(f"{m['controller']}: share of cycles with a constraint active: "
+                         f"{active or 'none'}.  ")
+        lines.append("")
     lines += ["## The paper's claims", "", *claims(by), "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.relative_to(out)})" for p in figures]
     return "\n".join(lines) + "\n"
