@@ -244,6 +244,7 @@ class ControllerCore:
 
         feedback = preview = math.nan
         result: MpcResult | None = None
+        snap = None
         disturbance = 0.0
         solver_trouble = (mode is Mode.DEGRADED
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
@@ -294,7 +295,8 @@ class ControllerCore:
         self.counts["rate_clipped"] += int(command.rate_clipped)
         self.counts["non_finite_requests"] += int(command.non_finite)
 
-        snap = self.estimator.snapshot()
+        if result is None:  # the ACTIVE branch took its snapshot after predicting to now
+            snap = self.estimator.snapshot()
         record = CycleRecord(
             time_s=now_s, mode=mode, reason=self.mode.reason, enabled=mode.steering,
             command=command, requested_rad=float(requested) if _finite(requested) else math.nan,
