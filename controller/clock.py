@@ -46,7 +46,6 @@ class LoopStats:
     send_errors: int = 0
     latencies_s: list[float] = field(default_factory=list)
     send_times_s: list[float] = field(default_factory=list)
-    keep_samples: int = 0
 
 
 @contextmanager
@@ -74,7 +73,7 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
              on_cycle: Callable[[float], None] | None = None) -> LoopStats:
     """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
     stop = stop or threading.Event()
-    stats = LoopStats(keep_samples=keep_samples)
+    stats = LoopStats()
     t0 = clock()
     k = 1
     deadline = t0 + period_s

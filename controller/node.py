@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import can
 import numpy as np
@@ -76,6 +76,32 @@ class CycleRecord:
     disturbance_mps2: float
     mpc: MpcResult | None
 
+    def as_dict(self) -> dict[str, object]:
+        """The record as JSON-ready values (the harness's /controller/internals topic and the
+        ``--internals`` JSON lines). JSON has no NaN: a non-finite scalar is left out, a
+        non-finite list entry becomes 0."""
+        m = self.mpc
+        row: dict[str, object] = {
+            "time_s": self.time_s, "mode": self.mode.name, "reason": self.reason.name,
+            "enabled": int(self.enabled), "command_rad": self.command.angle_rad,
+            "requested_rad": self.requested_rad, "feedback_rad": self.feedback_rad,
+            "preview_rad": self.preview_rad, "speed_mps": self.speed_mps,
+            "curvature_1pm": self.curvature_1pm, "estimate": self.estimate.tolist(),
+            "covariance_diag": self.covariance_diag.tolist(),
+            "disturbance_mps2": self.disturbance_mps2,
+            "solver_status": "not_run" if m is None else m.status.value,
+            "fallback": int(m is not None and m.fallback),
+            "iterations": 0 if m is None else m.iterations,
+            "solve_time_s": 0.0 if m is None else m.solve_time_s,
+            "wall_time_s": 0.0 if m is None else m.wall_time_s,
+            "active": [] if m is None else [int(v) for v in asdict(m.active).values()],
+            "slack": [] if m is None else list(asdict(m.slack).values()),
+            "tube_margin": [] if m is None else list(asdict(m.tube_margin).values()),
+            "nominal_inputs": [] if m is None else [float(u) for u in m.nominal_inputs],
+        }
+        return {k: ([x if math.isfinite(x) else 0.0 for x in v] if isinstance(v, list) else v)
+                for k, v in row.items() if not (isinstance(v, float) and not math.isfinite(v))}
+
 
 @dataclass
 class _Pose:
@@ -110,7 +136,6 @@ class ControllerCore:
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
         self._last_sent_s: float | None = None
-        self._sent_once = False
         self._speed_mps = math.nan
         self._yaw_rate = math.nan
         self._steer_meas = math.nan
@@ -220,7 +245,7 @@ class ControllerCore:
     def _step(self, now_s: float) -> list[can.Message]:
         cfg = self.setup.node
         self._pose_new = False
-        if not self._sent_once and math.isfinite(self._steer_meas):
+        if self._last_sent_s is None and math.isfinite(self._steer_meas):
             self.last_sent_rad = self._steer_meas
         problem = self._problem(now_s)
         actuator_fault = self._actuator_state == ACTUATOR_STATE_FAULT
@@ -322,7 +347,6 @@ class ControllerCore:
         command = limit(requested, self.last_sent_rad, self.setup.limits, elapsed_s=elapsed)
         self.last_sent_rad = command.angle_rad
         self._last_sent_s = now_s
-        self._sent_once = True
         return command
 
     def _problem(self, now_s: float) -> FaultReason:

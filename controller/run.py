@@ -26,7 +26,7 @@ import can
 
 from controller.clock import run_loop, stop_on_signals
 from controller.mpc import TubeKind
-from controller.node import ControllerCore, CycleRecord
+from controller.node import ControllerCore
 from controller.params import ControllerParams, ParamsError, load_params
 from controller.path import load_csv
 from dbc.bus import open_bus
@@ -66,19 +66,6 @@ def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | N
     return None
 
 
-def record_row(rec: CycleRecord) -> dict:
-    m = rec.mpc
-    return {
-        "t": rec.time_s, "mode": rec.mode.name, "reason": rec.reason.name,
-        "enabled": rec.enabled, "command_rad": rec.command.angle_rad,
-        "requested_rad": rec.requested_rad if math.isfinite(rec.requested_rad) else None,
-        "e_y_m": float(rec.estimate[0]) if math.isfinite(rec.estimate[0]) else None,
-        "solver": None if m is None else m.status.value,
-        "fallback": bool(m is not None and m.fallback),
-        "wall_time_s": None if m is None else m.wall_time_s,
-    }
-
-
 def main(args: argparse.Namespace) -> int:
     try:
         path = load_csv(args.path)
@@ -105,7 +92,7 @@ def main(args: argparse.Namespace) -> int:
 
     def on_cycle(_: float) -> None:
         if log is not None and core.last_record is not None:
-            log.write(json.dumps(record_row(core.last_record)) + "\n")
+            log.write(json.dumps(core.last_record.as_dict()) + "\n")
 
     try:
         with stop_on_signals(stop):

@@ -188,7 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one scenario with one controller")
     run.add_argument("--scenario", required=True, help="packaged scenario name or TOML file")
-    run.add_argument("--controller", choices=("robust", "conventional"), default="robust")
+    run.add_argument("--controller", choices=("robust", "conventional"), default="robust",
+                     help="robust: the tube MPC; conventional: the same QP without tightening")
     run.add_argument("--tube", choices=("paper", "rigorous"), default="paper",
                      help="the robust controller's tube: the paper's Z_N or the mRPI set")
     run.add_argument("--out", required=True, help="output directory")

@@ -16,7 +16,6 @@ runs when, which makes a run deterministic (same seed -> same frames) and faster
 from __future__ import annotations
 
 import json
-import math
 import uuid
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -50,6 +49,7 @@ INTERNALS_TOPIC = "/controller/internals"
 INTERNALS_SCHEMA = object_schema(
     "ControllerInternals", "The controller node's view of one 20 ms cycle.",
     {
+        "time_s": number_field("time of the cycle", "s"),
         "mode": string_field("ControllerMode"),
         "reason": string_field("FaultReason"),
         "enabled": number_field("SteerEnable of the command (0/1)"),
@@ -135,7 +135,7 @@ class RunData:
     plant_rejections: dict[str, int] = field(default_factory=dict)
     controller_counts: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
-    #: real-time runs: the controller process's per-cycle rows (controller.run.record_row)
+    #: real-time runs: the controller process's per-cycle rows (CycleRecord.as_dict)
     internals: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -155,37 +155,6 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
     while (msg := bus.recv(timeout=0.0)) is not None:
         out.append(msg)
     return out
-
-
-def _internals(rec: CycleRecord) -> dict[str, Any]:
-    m = rec.mpc
-    return {
-        "mode": rec.mode.name, "reason": rec.reason.name, "enabled": int(rec.enabled),
-        "command_rad": rec.command.angle_rad, "requested_rad": rec.requested_rad,
-        "feedback_rad": rec.feedback_rad, "preview_rad": rec.preview_rad,
-        "speed_mps": rec.speed_mps, "curvature_1pm": rec.curvature_1pm,
-        "estimate": rec.estimate.tolist(), "covariance_diag": rec.covariance_diag.tolist(),
-        "disturbance_mps2": rec.disturbance_mps2,
-        "solver_status": "not_run" if m is None else m.status.value,
-        "fallback": int(m is not None and m.fallback),
-        "iterations": 0 if m is None else m.iterations,
-        "solve_time_s": 0.0 if m is None else m.solve_time_s,
-        "wall_time_s": 0.0 if m is None else m.wall_time_s,
-        "active": [] if m is None else [int(v) for v in asdict(m.active).values()],
-        "slack": [] if m is None else list(asdict(m.slack).values()),
-        "tube_margin": [] if m is None else list(asdict(m.tube_margin).values()),
-        "nominal_inputs": [] if m is None else [float(u) for u in m.nominal_inputs],
-    }
-
-
-def _json_safe(value: Any) -> Any:
-    """JSON has no NaN: a non-finite number is left out (a list keeps its length, as 0)."""
-    if isinstance(value, list):
-        return [v if not isinstance(v, float) or math.isfinite(v) else 0.0 for v in value]
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()
-                if not (isinstance(v, float) and not math.isfinite(v))}
-    return value
 
 
 def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
@@ -247,7 +216,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                         row["engaged"] = int(row["engaged"])
                         recorder.write(TRUTH_TOPIC, seconds_to_ns(sample.time_s), row)
                     recorder.write(INTERNALS_TOPIC, seconds_to_ns(t),
-                                   _json_safe(_internals(ctrl.last_record)))
+                                   ctrl.last_record.as_dict())
     finally:
         if recorder is not None:
             recorder.close()
@@ -267,18 +236,23 @@ def _version() -> str:
 
 
 def truth_arrays(data: RunData) -> dict[str, np.ndarray]:
-    """The ground truth as arrays, with the true path errors computed against the reference."""
+    """The ground truth as arrays, with the true path errors, arc length and off-end flag
+    computed against the reference."""
     path = data.scenario.path
     cols = {name: np.array([getattr(s, name) for s in data.truth], dtype=float)
             for name in ("time_s", "x_m", "y_m", "yaw_rad", "lat_accel_mps2",
                          "steer_angle_rad", "engaged")}
-    e_y, e_psi = [], []
+    e_y, e_psi, s_m, off_end = [], [], [], []
     hint = None
     for x, y, psi in zip(cols["x_m"], cols["y_m"], cols["yaw_rad"], strict=True):
         p = path.project(float(x), float(y), hint)
         hint = p.index
         e_y.append(p.lateral_error_m)
         e_psi.append(p.heading_error_rad(float(psi)))
+        s_m.append(p.s_m)
+        off_end.append(p.off_end)
     cols["e_y_m"] = np.array(e_y)
     cols["e_psi_rad"] = np.array(e_psi)
+    cols["s_m"] = np.array(s_m)
+    cols["off_end"] = np.array(off_end, dtype=bool)
     return cols

@@ -81,8 +81,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     sc = data.scenario
     truth = truth_arrays(data)
     t = truth["time_s"]
-    on_path = np.array([0.0 < p.s_m < sc.path.length_m - 1.0 and not p.off_end
-                        for p in _projections(data)])
+    on_path = (truth["s_m"] > 0.0) & (truth["s_m"] < sc.path.length_m - 1.0) & ~truth["off_end"]
     engaged = truth["engaged"] > 0.5
     judged = on_path & engaged
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
@@ -140,7 +139,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "solve_time_s": _percentiles([c.mpc.solve_time_s for c in cycles]),
         "wall_time_s": _percentiles([c.mpc.wall_time_s for c in cycles]
                                     + [r["wall_time_s"] for r in data.internals
-                                       if r.get("wall_time_s") is not None
+                                       if r.get("solver_status", "not_run") != "not_run"
                                        and not r.get("fallback")]),
         # lockstep waits for each cycle by construction; a real-time node counts its own
         "missed_deadlines": int(data.controller_counts.get("missed_deadlines", 0)),
@@ -152,15 +151,6 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "bus_load_percent": 100.0 * bits / (duration * CAN_BITRATE) if duration else 0.0,
         "corridors": corridors,
     }
-
-
-def _projections(data: RunData):
-    path = data.scenario.path
-    hint = None
-    for s in data.truth:
-        p = path.project(s.x_m, s.y_m, hint)
-        hint = p.index
-        yield p
 
 
 def write_json(metrics: dict[str, Any], path: Path) -> None:
