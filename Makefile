@@ -26,6 +26,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m controller bench
 	$(PY) -m controller.loop_bench
+	# the same loop holding a PM QoS request (needs root; see controller/cpu_latency.py)
+	$(PY) -m controller.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,8 +1,10 @@
 """The real-time receive loop: absolute 20 ms deadlines on the monotonic clock, no drift.
 
 The loop is the imperative shell around a node core (anything with ``on_frame(msg, now_s)``,
-``ready()`` and ``step(now_s) -> list[can.Message]``). It receives with its own loop, not a
-Notifier thread, so that receiving and stepping never race:
+``ready()``, ``step(now_s) -> list[can.Message]``, ``mark_sent(t_s)`` and ``finish(now_s) ->
+list[can.Message]``). A cycle sends the frames of ``step`` (the command), stamps their hand-over
+with ``mark_sent``, then sends those of ``finish`` (the status). It receives with its own loop,
+not a Notifier thread, so that receiving and stepping never race:
 
 * frames are received until the cycle's deadline; each is handed to the core at once;
 * a cycle runs as soon as the core says its inputs for the cycle are complete (``ready()``, e.g.
@@ -12,11 +14,15 @@ Notifier thread, so that receiving and stepping never race:
 * deadlines are ``t0 + k * period``; a step that ends after the next deadline counts the deadlines
   it missed and skips them instead of running a burst of late cycles;
 * at most ``max_frames_per_cycle`` frames are handled per period; the rest stay in the driver's
-  bounded queue and are counted as deferred, so a flood can delay the loop by at most one cycle.
+  bounded queue and are counted as deferred, so a flood can delay the loop by at most one cycle;
+* everything allocated before the loop is moved out of the garbage collector's reach
+  (:func:`gc.freeze`) while it runs: a full collection of the node's ~80,000 set-up objects
+  takes about 23 ms here, longer than a period, and the loop's own garbage is small.
 """
 
 from __future__ import annotations
 
+import gc
 import signal
 import threading
 import time
@@ -33,11 +39,13 @@ class NodeCore(Protocol):
     def ready(self) -> bool: ...
     def step(self, now_s: float) -> list[can.Message]: ...
     def mark_sent(self, t_s: float) -> None: ...
+    def finish(self, now_s: float) -> list[can.Message]: ...
 
 
 @dataclass
 class LoopStats:
-    """What the loop measured; ``latencies_s`` is arrival of the completing frame -> send."""
+    """What the loop measured; ``latencies_s`` is arrival of the completing frame -> the
+    command (the frames of ``step``) handed to the bus; ``send_times_s`` are those hand-overs."""
 
     cycles: int = 0
     missed_deadlines: int = 0
@@ -72,7 +80,19 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
              sleep: Callable[[float], None] = time.sleep,
              on_cycle: Callable[[float], None] | None = None) -> LoopStats:
     """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
-    stop = stop or threading.Event()
+    gc.collect()
+    gc.freeze()
+    try:
+        return _loop(bus, core, period_s, stop or threading.Event(), duration_s,
+                     max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle)
+    finally:
+        gc.unfreeze()
+
+
+def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Event,
+          duration_s: float | None, max_frames_per_cycle: int, keep_samples: int,
+          min_spacing: float, clock: Callable[[], float], sleep: Callable[[float], None],
+          on_cycle: Callable[[float], None] | None) -> LoopStats:
     stats = LoopStats()
     t0 = clock()
     k = 1
@@ -94,6 +114,8 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
                 _send_all(bus, core.step(now), stats)
                 sent = clock()
                 core.mark_sent(sent)
+                # what may follow the command (status, bookkeeping) goes after it
+                _send_all(bus, core.finish(now), stats)
                 # spacing counts from the send: a slow cycle then a fast one cannot bunch up
                 last_step = sent
                 stats.cycles += 1

@@ -239,6 +239,17 @@ def _lru_put(cache: OrderedDict[tuple[int, int], Transition], key: tuple[int, in
         cache.popitem(last=False)
 
 
+def _small_inverse(S: np.ndarray) -> np.ndarray:
+    """S^-1, in closed form for 1x1 and 2x2 (a non-invertible S gives inf or NaN, which the
+    estimator's finiteness check undoes and counts; np.linalg.inv would raise instead)."""
+    if S.shape == (1, 1):
+        return 1.0 / S
+    if S.shape == (2, 2):
+        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        return np.array([[d, -b], [-c, a]]) / (a * d - b * c)
+    return np.linalg.inv(S)
+
+
 def _wrap_angle(angle_rad: float) -> float:
     """Angle in [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
@@ -493,6 +504,13 @@ class ErrorStateEstimator:
         n = self.params.state_dim
         self._n = n
         self._kf = KalmanFilter(dim_x=n, dim_z=2)
+        # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form
+        self._kf.inv = _small_inverse
+        # H of a pose with both rows, e_y only or e_psi only, and of the yaw rate (read-only,
+        # shared by every update)
+        self._pose_rows = {(True, True): self._rows(0, 2), (True, False): self._rows(0),
+                           (False, True): self._rows(2)}
+        self._yaw_rate_row = self._rows(3)
         self._gate = {m: float(chi2.ppf(self.params.gate_probability, m)) for m in (1, 2)}
         # LRU caches of F, B, Q: steps of 2^k quanta, and the steps actually taken.
         self._powers: OrderedDict[tuple[int, int], Transition] = OrderedDict()
@@ -585,18 +603,17 @@ class ErrorStateEstimator:
             self._initialise(t_s, e_y_m, e_psi_rad, std_ey, std_epsi)
             tally.accepted += 1
             return Verdict.ACCEPTED
-        rows, z, variances, wrap = [], [], [], []
+        z, variances, wrap = [], [], []
         if e_y_m is not None:
-            rows.append(self._unit_row(0))
             z.append(e_y_m)
             variances.append(std_ey * std_ey)
             wrap.append(False)
         if e_psi_rad is not None:
-            rows.append(self._unit_row(2))
             z.append(e_psi_rad)
             variances.append(std_epsi * std_epsi)
             wrap.append(True)
-        verdict = self._fuse(tally, t_s, np.array(z), np.array(rows), np.diag(variances),
+        H = self._pose_rows[(e_y_m is not None, e_psi_rad is not None)]
+        verdict = self._fuse(tally, t_s, np.array(z), H, np.diag(variances),
                              np.zeros(len(z)), wrap)
         limit = p.reinitialise_after_gated_poses
         if (verdict is Verdict.GATED and len(z) == 2 and limit > 0
@@ -620,7 +637,7 @@ class ErrorStateEstimator:
             tally.not_ready += 1
             return Verdict.NOT_READY
         z = np.array([yaw_rate_radps - speed_mps * curvature_1pm])
-        H = self._unit_row(3)[None, :]
+        H = self._yaw_rate_row
         R = np.array([[self.params.yaw_rate_std_radps**2]])
         return self._fuse(tally, t_s, z, H, R, np.zeros(1), [False])
 
@@ -655,6 +672,18 @@ class ErrorStateEstimator:
         R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
         return self._fuse(tally, t_s, np.array([lateral_acceleration_mps2]), H, R, offset,
                           [False])
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """(state, covariance) as fresh copies, NaN while not initialised: the part of
+        :meth:`snapshot` a control cycle needs, without building the counters."""
+        if not self._initialised:
+            return np.full(self._n, math.nan), np.full((self._n, self._n), math.nan)
+        return self._kf.x[:, 0].copy(), self._kf.P.copy()
+
+    @property
+    def lateral_error_m(self) -> float:
+        """e_y of the estimate [m]; NaN while not initialised."""
+        return float(self._kf.x[0, 0]) if self._initialised else math.nan
 
     def snapshot(self) -> EstimatorSnapshot:
         """A frozen copy of the state, covariance and counters."""
@@ -698,6 +727,11 @@ class ErrorStateEstimator:
         # Far beyond every lag and gap limit, and keeps round() away from an infinite ratio.
         bound = 1e15
         return round(min(max(quanta, -bound), bound))
+
+    def _rows(self, *indices: int) -> np.ndarray:
+        H = np.array([self._unit_row(i) for i in indices])
+        H.setflags(write=False)
+        return H
 
     def _unit_row(self, index: int) -> np.ndarray:
         row = np.zeros(self._n)
@@ -889,6 +923,11 @@ class ErrorStateEstimator:
     def _passes_gate(self, tally: _Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
         if len(innovation) == 1:
             nis = float(innovation[0] ** 2 / S[0, 0])
+        elif len(innovation) == 2:
+            # v' S^-1 v in closed form (S symmetric positive definite: R > 0)
+            a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+            v0, v1 = float(innovation[0]), float(innovation[1])
+            nis = (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * c - b * b)
         else:
             nis = float(innovation @ np.linalg.solve(S, innovation))
         tally.last_nis, tally.last_nis_dof = nis, len(innovation)

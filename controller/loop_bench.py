@@ -9,12 +9,17 @@ A scripted car in a second thread sends, every period, the frames of one control
 * period jitter: the spacing of successive command frames minus the period;
 * missed deadlines, as the loop counts them.
 
-    python -m controller.loop_bench [--cycles N] [--period-s T] [--json FILE]
+* with ``--cpu-latency-us US``, the same while a PM QoS request for at most US microseconds
+  of CPU wake-up latency is held (:mod:`controller.cpu_latency`; needs root).
+
+    python -m controller.loop_bench [--cycles N] [--period-s T] [--solver S]
+                                    [--cpu-latency-us US] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import threading
@@ -27,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.clock import run_loop
+from controller.cpu_latency import hold_cpu_latency
 from controller.node import ControllerCore
 from controller.params import ControllerParams
 from controller.path import ReferencePath
@@ -60,7 +66,7 @@ def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float
                 time.sleep(delay)
 
 
-def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "osqp") -> dict:
+def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp") -> dict:
     x = np.linspace(-10.0, 2000.0, 4021)
     path = ReferencePath.from_points(x, np.zeros_like(x))
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
@@ -105,12 +111,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--period-s", type=float, action="append", default=None,
                         help="loop period(s) to measure (default: 0.02 and 0.005)")
     parser.add_argument("--solver", action="append", choices=("osqp", "daqp"), default=None,
-                        help="QP solver(s) of the node (default: osqp)")
+                        help="QP solver(s) of the node (default: daqp, the node's default)")
+    parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                        help="hold a PM QoS CPU wake-up latency request of US microseconds")
     parser.add_argument("--json", default="bench/loop.json")
     args = parser.parse_args(argv)
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
-                          f"Python {platform.python_version()}", "runs": []}
-    runs = [(solver, period) for solver in args.solver or ["osqp"]
+                          f"Python {platform.python_version()}",
+               "cpu_latency_us": args.cpu_latency_us, "runs": []}
+    with contextlib.ExitStack() as stack:
+        if args.cpu_latency_us is not None:
+            refused = stack.enter_context(hold_cpu_latency(args.cpu_latency_us))
+            if refused:
+                parser.error(f"--cpu-latency-us: not held: {refused}")
+        _measure(args, results)
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+def _measure(args: argparse.Namespace, results: dict) -> None:
+    runs = [(solver, period) for solver in args.solver or ["daqp"]
             for period in args.period_s or [0.02, 0.005]]
     for solver, period in runs:
         r = bench(args.cycles, period, solver=solver)
@@ -121,11 +144,6 @@ def main(argv: list[str] | None = None) -> int:
               f"ms; jitter p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max "
               f"{jit['max']:.3f} ms; missed deadlines {r['missed_deadlines']}; "
               f"modes {r['modes']}", flush=True)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"wrote {out}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The tube MPC of SAE 2019-01-0693 (eq. 23-25) and its conventional twin, on OSQP.
+"""The tube MPC of SAE 2019-01-0693 (eq. 23-25) and its conventional twin, on DAQP or OSQP.
 
 Deviation variables dx = x - x_ss [m, m/s, rad, rad/s] and dd = delta - delta_ss [rad] of the
 error model (EQUATIONS.md sections 1-4). Per speed grid point the offline design
@@ -48,17 +48,19 @@ Decisions, each one a parameter of :class:`MpcConfig`:
   as ``terminal_curvature_1pm``).
 * Speed scheduling: the model, the steady state and every set come from the nearest grid speed;
   the road's steady lateral acceleration Vx^2 kappa in the a_y bound uses the measured speed.
-* Solvers: OSQP (default) or DAQP (``solver="daqp"``, a dense dual active-set method on the
-  condensed QP; optional dependency). Both solve the same QP; see ``python -m controller bench``.
+* Solvers: DAQP (default; a dense dual active-set method on the condensed QP) or OSQP
+  (``solver="osqp"``, ADMM on the sparse QP). Both solve the same QP; DAQP exactly and 20-50x
+  faster here (see :class:`MpcConfig` and ``python -m controller bench``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -235,13 +237,18 @@ class MpcConfig:
     rpi_epsilon: relative accuracy of the mRPI outer approximation (F inside (1 + eps) F_inf);
     rpi_max_terms: most terms s tried. terminal_curvature_fraction: the share of the tightened
     a_y and steering bounds reserved for the steady state when computing X_f. iteration_budget:
-    OSQP iterations above which a solved QP is still treated as a failure (<= osqp.max_iter).
+    solver iterations above which a solved QP is still treated as a failure (<= osqp.max_iter,
+    which also caps DAQP).
     active_tolerance: a constraint counts as active within this fraction of its bound [-].
-    solver: "osqp" (default) or "daqp" (dense dual active set on the condensed QP, optional
-    dependency). DAQP is exact and, measured by controller.bench, 20 to 50 times faster here;
-    on the rigorous QP, with hundreds of generator coefficients, OSQP often does not converge
-    at all, so use "daqp" with the rigorous tube. rpi_epsilon 0.2 keeps the rigorous tube within
-    20 % of the minimal RPI set with about half the generators that 0.05 needs.
+    solver: "daqp" (default; the dense dual active-set method of Arnstrom et al. on the condensed
+    QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by controller.bench
+    on this QP, it is exact (the active set is solved, not approached) and 20 to 50 times faster
+    (p50 47 us against 1.1 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
+    hundreds of ADMM iterations here whatever its settings (rho, scaling, adaptive rho interval,
+    a condensed form: each tried), and on the rigorous QP, with hundreds of generator
+    coefficients, it often does not converge at all. OSQP stays a full backend of the same QP,
+    tested against the same reference. rpi_epsilon 0.2 keeps the rigorous tube within 20 % of
+    the minimal RPI set with about half the generators that 0.05 needs.
     """
 
     horizon: int = 4
@@ -257,7 +264,7 @@ class MpcConfig:
     terminal_curvature_fraction: float = 0.5
     iteration_budget: int = 4000
     active_tolerance: float = 1e-3
-    solver: str = "osqp"
+    solver: str = "daqp"
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -512,8 +519,6 @@ class MpcResult:
     iterations: int
     solve_time_s: float
     wall_time_s: float
-    active: ActiveConstraints
-    slack: SlackUsed
     nominal_states: np.ndarray
     nominal_inputs: np.ndarray
     tube_margin: TubeMargin
@@ -521,6 +526,23 @@ class MpcResult:
     tube: TubeKind
     curvature_within_design: bool
     detail: str = ""
+    _activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = field(
+        default=lambda: (_NOTHING_ACTIVE, _NO_SLACK), repr=False)
+
+    @functools.cached_property
+    def _worked_out_activity(self) -> tuple[ActiveConstraints, SlackUsed]:
+        # worked out on first use, after the command has gone out, not inside the cycle
+        return self._activity_of()
+
+    @property
+    def active(self) -> ActiveConstraints:
+        """Which constraints bind in the returned plan (nothing for a fallback)."""
+        return self._worked_out_activity[0]
+
+    @property
+    def slack(self) -> SlackUsed:
+        """The slack the returned plan uses (none for a fallback)."""
+        return self._worked_out_activity[1]
 
 
 class QpLayout:
@@ -531,7 +553,7 @@ class QpLayout:
     :meth:`set_bounds` rewrites the entries of l and u that depend on the measurement, the
     curvature and the last command. Every inequality row except the dynamics and the initial
     condition is divided by its bound, so that the slacks (and the activity tolerance) are
-    fractions of it. Any solver of l <= A z <= u can use it (OSQP here, DAQP in the bench).
+    fractions of it. Any solver of l <= A z <= u can use it (DAQP condensed, OSQP as it is).
     """
 
     def __init__(self, design: SpeedPointDesign, config: MpcConfig) -> None:
@@ -747,9 +769,9 @@ class _DaqpBackend:
     def __init__(self, layout: QpLayout, config: MpcConfig) -> None:
         try:
             import daqp
-        except ImportError as exc:  # daqp is in the "bench" extra, not a core dependency
+        except ImportError as exc:  # a dependency, but an install can still lack it
             raise ValueError("MpcConfig.solver = 'daqp' needs the daqp package "
-                             "(pip install daqp)") from exc
+                             "(pip install daqp), or choose solver = 'osqp'") from exc
         if config.tube is not TubeKind.NONE and config.weights.generator_weight <= 0.0:
             raise ValueError("MpcConfig.solver = 'daqp' needs CostWeights.generator_weight > 0 "
                              "(a positive definite condensed Hessian)")
@@ -1006,13 +1028,16 @@ class TubeMpc:
         inputs = lay.inputs(z).copy()
         delta = ss.steering_rad + float(d.K[0] @ (dx - states[0])) + float(inputs[0])
         self._plan = _Plan(states, inputs, d.K, d.A_K)
-        active, slack = _activity(lay, z, self.config.active_tolerance)
+        # l and u are rewritten next cycle: the activity, worked out later, keeps their values
+        activity = functools.partial(_activity, lay, z.copy(), lay.l.copy(), lay.u.copy(),
+                                     self.config.active_tolerance)
         return MpcResult(delta_feedback_rad=delta, steady_state=ss, status=status, fallback=False,
                          iterations=raw.iterations, solve_time_s=raw.solve_time_s,
-                         wall_time_s=wall, active=active, slack=slack,
-                         nominal_states=_readonly(states), nominal_inputs=_readonly(inputs),
-                         tube_margin=d.margin, grid_speed_mps=grid_speed, tube=self.config.tube,
-                         curvature_within_design=abs(kappa) <= d.terminal_curvature_1pm)
+                         wall_time_s=wall, nominal_states=_readonly(states),
+                         nominal_inputs=_readonly(inputs), tube_margin=d.margin,
+                         grid_speed_mps=grid_speed, tube=self.config.tube,
+                         curvature_within_design=abs(kappa) <= d.terminal_curvature_1pm,
+                         _activity_of=activity)
 
     def _fallback(self, problem: _Problem | None, x: np.ndarray, curvature_1pm: float,
                   last_command_rad: float, grid_speed: float, status: SolveStatus,
@@ -1054,8 +1079,8 @@ class TubeMpc:
             delta = last
         return MpcResult(delta_feedback_rad=float(delta), steady_state=ss, status=status,
                          fallback=True, iterations=iterations, solve_time_s=solve_time,
-                         wall_time_s=wall, active=_NOTHING_ACTIVE, slack=_NO_SLACK,
-                         nominal_states=_readonly(states), nominal_inputs=_readonly(inputs),
+                         wall_time_s=wall, nominal_states=_readonly(states),
+                         nominal_inputs=_readonly(inputs),
                          tube_margin=d.margin if d is not None else TubeMargin(0.0, 0.0, 0.0, 0.0),
                          grid_speed_mps=grid_speed, tube=self.config.tube,
                          curvature_within_design=d is not None
@@ -1063,10 +1088,11 @@ class TubeMpc:
                          detail=detail)
 
 
-def _activity(lay: QpLayout, z: np.ndarray, tol: float) -> tuple[ActiveConstraints, SlackUsed]:
+def _activity(lay: QpLayout, z: np.ndarray, lower: np.ndarray, upper: np.ndarray, tol: float
+              ) -> tuple[ActiveConstraints, SlackUsed]:
     """Which row groups are within ``tol`` of a bound (rows are normalised), and the slacks."""
     Az = lay.A_dense @ z
-    gap = np.minimum(Az - lay.l, lay.u - Az)
+    gap = np.minimum(Az - lower, upper - Az)
     near = np.minimum.reduceat(gap[lay.group_order], lay.group_starts) <= tol
     # slacks below the activity tolerance are solver noise, reported as zero
     s = z[lay.ix_s:lay.ix_st].reshape(lay.N, 3).max(axis=0)

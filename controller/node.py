@@ -1,9 +1,12 @@
 """The controller node: frames in -> estimate -> solve -> limit -> frames out, every 20 ms.
 
 :class:`ControllerCore` is the whole node without a bus or a clock: the caller hands it each
-received frame with its arrival time (``on_frame``) and asks for a cycle (``step``), which returns
-the frames to send. The real-time shell (:func:`controller.clock.run_loop`) and the harness's
-lockstep driver are the two callers; both see the same behaviour.
+received frame with its arrival time (``on_frame``) and asks for a cycle in two halves: ``step``
+returns the steering command, to be sent at once, and ``finish`` the rest (the status frame and
+the cycle's record), so that nothing but the command lies between the completing frame and the
+command on the bus. ``cycle`` is both halves for a caller without a deadline. The real-time shell
+(:func:`controller.clock.run_loop`) and the harness's lockstep driver are the two callers; both
+see the same behaviour.
 
 One cycle:
 
@@ -14,7 +17,10 @@ One cycle:
    with the estimated disturbance folded into the steady state), add the preview feed-forward
    (eq. 36); DEGRADED: hold the last nominal plan; otherwise follow the measured wheel angle;
 4. pass the request through the one limiter (:mod:`controller.limiter`), whatever happened;
-5. pack SteeringCommand and ControllerStatus.
+5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
+
+A pose is two frames with one counter. The position is projected on the path as soon as it
+arrives; the heading, which completes the pose, then only has to be fused.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ from controller.model import error_model, steady_state
 from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.params import ControllerParams
-from controller.path import ReferencePath
+from controller.path import Projection, ReferencePath
 from controller.preview import SteeringBlend, blend_steering, preview_steering
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
@@ -109,6 +115,7 @@ class _Pose:
     x_m: float
     y_m: float
     t_s: float
+    projection: Projection
 
 
 class ControllerCore:
@@ -129,6 +136,8 @@ class ControllerCore:
                              f"{wire.scale}, max {wire.maximum})")
         self._rx = Receiver(self.db)
         self._tx = Sender(self.db)
+        self._lateral_error_range = self.db.signal_range("ControllerStatus", "LateralErrorEst")
+        self._solve_time_range = self.db.signal_range("ControllerStatus", "SolveTime")
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         self.mpc = mpc or TubeMpc(self.setup.vehicle, self.setup.disturbance, self.setup.mpc)
         self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
@@ -150,6 +159,7 @@ class ControllerCore:
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
+        self._pending: dict[str, object] | None = None
         self._handlers = {
             "VehicleDynamics": self._on_dynamics, "SteeringStatus": self._on_steering,
             "DriverRequest": self._on_driver, "PosePosition": self._on_position,
@@ -198,7 +208,9 @@ class ControllerCore:
 
     def _on_position(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
-        self._position = _Pose(d.counter, d.values["PoseX"], d.values["PoseY"], now_s)
+        x, y = d.values["PoseX"], d.values["PoseY"]
+        # projected now, not when the heading completes the pose: off the latency path
+        self._position = _Pose(d.counter, x, y, now_s, self.path.project(x, y, self._hint))
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -210,7 +222,7 @@ class ControllerCore:
         self._position = None
         self._pose_status = int(d.values["PoseStatus"])
         psi = d.values["PoseHeading"]
-        proj = self.path.project(pos.x_m, pos.y_m, self._hint)
+        proj = pos.projection
         self._hint = proj.index
         self._projection = proj
         self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
@@ -228,23 +240,57 @@ class ControllerCore:
 
     # ---- one cycle ---------------------------------------------------------------------------
     def step(self, now_s: float) -> list[can.Message]:
-        """One control cycle at ``now_s`` [s]; returns SteeringCommand and ControllerStatus.
+        """The urgent half of the cycle at ``now_s`` [s]: returns [SteeringCommand].
 
-        Never raises: an unexpected error inside the cycle latches FAULT (INTERNAL_ERROR) and
-        the command, not enabled, follows the measured wheel angle through the limiter.
+        Send it at once, then call :meth:`finish` for the status frame and the record. Never
+        raises: an unexpected error inside the cycle latches FAULT (INTERNAL_ERROR) and the
+        command, not enabled, follows the measured wheel angle through the limiter.
         """
         try:
             return self._step(now_s)
         except Exception:  # the barrier: a node must not die mid-drive
-            self.counts["internal_errors"] += 1
-            self.mode = ModeState(Mode.FAULT, FaultReason.INTERNAL_ERROR)
-            self.mpc.reset()
-            self._plan_hold = []
-            return self.shutdown_frames(now_s)
+            self._internal_error()
+            command, frame = self._hold_wheel(now_s)
+            # the status still goes out, and says why the command is not enabled
+            self._pending = {
+                "time_s": now_s, "mode": self.mode.mode, "reason": self.mode.reason,
+                "enabled": False, "command": command, "requested_rad": math.nan,
+                "feedback_rad": math.nan, "preview_rad": math.nan,
+                "speed_mps": self._speed_mps, "curvature_1pm": self._curvature(),
+                "disturbance_mps2": 0.0, "mpc": None}
+            return [frame]
+
+    def finish(self, now_s: float) -> list[can.Message]:
+        """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
+        [ControllerStatus] ([] if no cycle is pending). Never raises (as :meth:`step`)."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return []
+        try:
+            state, covariance = self.estimator.estimate()
+            record = CycleRecord(**pending, estimate=state[:4].copy(),
+                                 covariance_diag=np.diag(covariance)[:4].copy())
+            self.last_record = record
+            return [self._status_frame(record, now_s)]
+        except Exception:
+            self._internal_error()
+            return []
+
+    def cycle(self, now_s: float) -> list[can.Message]:
+        """:meth:`step` and :meth:`finish` at once, for a caller without a deadline."""
+        return self.step(now_s) + self.finish(now_s)
+
+    def _internal_error(self) -> None:
+        self.counts["internal_errors"] += 1
+        self.mode = ModeState(Mode.FAULT, FaultReason.INTERNAL_ERROR)
+        self.mpc.reset()
+        self._plan_hold = []
+        self._pending = None
 
     def _step(self, now_s: float) -> list[can.Message]:
         cfg = self.setup.node
         self._pose_new = False
+        self._pending = None
         if self._last_sent_s is None and math.isfinite(self._steer_meas):
             self.last_sent_rad = self._steer_meas
         problem = self._problem(now_s)
@@ -269,18 +315,17 @@ class ControllerCore:
 
         feedback = preview = math.nan
         result: MpcResult | None = None
-        snap = None
         disturbance = 0.0
         solver_trouble = (mode is Mode.DEGRADED
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
         if mode is Mode.ACTIVE or solver_trouble:
             # a solver in trouble keeps being asked: its own fallback is the held plan
             self._predict(now_s)
-            snap = self.estimator.snapshot()
-            x = np.array(snap.error_state, dtype=float)
+            state = self.estimator.estimate()[0]
+            x = state[:4]
             shift_delta = 0.0
-            if cfg.offset_free and snap.disturbance_mps2 is not None:
-                disturbance = float(snap.disturbance_mps2)
+            if cfg.offset_free and self.estimator.params.disturbance_state:
+                disturbance = float(state[4])
                 x, shift_delta = self._offset_free_shift(x, disturbance)
             preview = self._preview()
             blend = self.setup.blend
@@ -319,18 +364,16 @@ class ControllerCore:
         self.counts["angle_clipped"] += int(command.angle_clipped)
         self.counts["rate_clipped"] += int(command.rate_clipped)
         self.counts["non_finite_requests"] += int(command.non_finite)
-
-        if result is None:  # the ACTIVE branch took its snapshot after predicting to now
-            snap = self.estimator.snapshot()
-        record = CycleRecord(
-            time_s=now_s, mode=mode, reason=self.mode.reason, enabled=mode.steering,
-            command=command, requested_rad=float(requested) if _finite(requested) else math.nan,
-            feedback_rad=feedback, preview_rad=preview, speed_mps=self._speed_mps,
-            curvature_1pm=self._curvature(), estimate=np.array(snap.error_state, dtype=float),
-            covariance_diag=np.diag(snap.error_covariance).copy(), disturbance_mps2=disturbance,
-            mpc=result)
-        self.last_record = record
-        return self._frames(record, now_s)
+        steer = self._tx.pack("SteeringCommand", {
+            "SteerEnable": int(mode.steering), "SteerAngleCmd": command.angle_rad},
+            timestamp=now_s)
+        self._pending = {
+            "time_s": now_s, "mode": mode, "reason": self.mode.reason, "enabled": mode.steering,
+            "command": command,
+            "requested_rad": float(requested) if _finite(requested) else math.nan,
+            "feedback_rad": feedback, "preview_rad": preview, "speed_mps": self._speed_mps,
+            "curvature_1pm": self._curvature(), "disturbance_mps2": disturbance, "mpc": result}
+        return [steer]
 
     def mark_sent(self, t_s: float) -> None:
         """The shell tells when the cycle's frames actually left (same clock as ``now_s``).
@@ -363,8 +406,7 @@ class ControllerCore:
         proj = self._projection
         if proj.s_m >= self.path.length_m - cfg.path_end_margin_m or proj.off_end:
             return FaultReason.PATH_END
-        snap = self.estimator.snapshot()
-        if not abs(snap.lateral_error_m) <= cfg.max_lateral_error_m:
+        if not abs(self.estimator.lateral_error_m) <= cfg.max_lateral_error_m:
             return FaultReason.OFF_PATH
         if not self._speed_mps > 0.0:
             return FaultReason.DYNAMICS_STALE
@@ -397,17 +439,14 @@ class ControllerCore:
         x, y, psi = self._pose_xy_psi
         try:
             result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
-                                      self.setup.preview, self._hint)
+                                      self.setup.preview, cg=self._projection)
         except ValueError:
             self.counts["preview_errors"] += 1
             return math.nan
         return result.steering_rad
 
     # ---- frames out --------------------------------------------------------------------------
-    def _frames(self, rec: CycleRecord, now_s: float) -> list[can.Message]:
-        steer = self._tx.pack("SteeringCommand", {
-            "SteerEnable": int(rec.enabled), "SteerAngleCmd": rec.command.angle_rad},
-            timestamp=now_s)
+    def _status_frame(self, rec: CycleRecord, now_s: float) -> can.Message:
         mpc = rec.mpc
         active = 0
         if mpc is not None:
@@ -417,26 +456,29 @@ class ControllerCore:
                       | int(a.input_bound or a.rate or a.applied_rate) << 3)
         status_code = 0 if mpc is None else (5 if mpc.fallback else SOLVER_STATUS_CODE.get(
             mpc.status, 5))
-        lo, hi = self.db.signal_range("ControllerStatus", "LateralErrorEst")
+        lo, hi = self._lateral_error_range
         e_y = float(rec.estimate[0]) if _finite(rec.estimate[0]) else 0.0
-        solve_lo, solve_hi = self.db.signal_range("ControllerStatus", "SolveTime")
+        solve_lo, solve_hi = self._solve_time_range
         solve_time = 0.0 if mpc is None else mpc.wall_time_s
-        status = self._tx.pack("ControllerStatus", {
+        return self._tx.pack("ControllerStatus", {
             "ControllerMode": int(rec.mode), "FaultReason": int(rec.reason),
             "SolverStatus": status_code,
             "SolveTime": min(max(solve_time, solve_lo), solve_hi),
             "LateralErrorEst": min(max(e_y, lo), hi),
             "ActiveConstraints": active,
             "SlackUsed": int(mpc is not None and mpc.slack.any)}, timestamp=now_s)
-        return [steer, status]
 
     def shutdown_frames(self, now_s: float) -> list[can.Message]:
         """The last frames on leaving: not enabled, the wheel left where it is."""
+        return [self._hold_wheel(now_s)[1]]
+
+    def _hold_wheel(self, now_s: float) -> tuple[LimitedCommand, can.Message]:
+        """A command that is not enabled and follows the measured wheel angle, limited."""
         hold = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
         command = self._limit(hold, now_s)
-        return [self._tx.pack("SteeringCommand", {"SteerEnable": 0,
-                                                  "SteerAngleCmd": command.angle_rad},
-                              timestamp=now_s)]
+        return command, self._tx.pack("SteeringCommand", {"SteerEnable": 0,
+                                                          "SteerAngleCmd": command.angle_rad},
+                                      timestamp=now_s)
 
 
 def _finite(value: object) -> bool:

@@ -19,6 +19,7 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     [mpc]                     # controller.mpc.MpcConfig scalar fields
     horizon = 4
     tube = "paper"            # paper | rigorous | none
+    solver = "daqp"           # daqp | osqp
     [mpc.bounds]              # ConstraintBounds
     [mpc.weights]             # CostWeights
     [mpc.osqp]                # OsqpSettings

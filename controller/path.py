@@ -67,6 +67,9 @@ PROJECTION_WINDOW_M = 25.0
 #: by up to the chord's sagitta ds^2 / (8 R): 0.6 mm at 0.5 m spacing on R = 50 m.
 TIE_TOLERANCE_M = 1e-3
 
+#: Window widths whose per-hint bounds a path keeps (a node uses one or two).
+_WINDOW_CACHE_ENTRIES = 4
+
 _HEADER_XY = ("x_m", "y_m")
 _HEADER_XYV = ("x_m", "y_m", "speed_mps")
 
@@ -145,6 +148,11 @@ class ReferencePath:
     speed_mps: np.ndarray | None
     curvature_half_window_m: float
     _seg_len_m: np.ndarray = field(repr=False)
+    _seg_dx: np.ndarray = field(init=False, repr=False, compare=False)
+    _seg_dy: np.ndarray = field(init=False, repr=False, compare=False)
+    _inv_len_sq: np.ndarray = field(init=False, repr=False, compare=False)
+    _windows: dict[float, tuple[list[int], list[int]]] = field(init=False, repr=False,
+                                                              compare=False)
 
     def __post_init__(self) -> None:
         # Direct construction is for from_points; this only guards against mismatched arrays.
@@ -154,6 +162,15 @@ class ReferencePath:
         if n < 3 or any(a.shape != (n,) for a in arrays) or self._seg_len_m.shape != (n - 1,):
             raise ValueError("ReferencePath: arrays of mismatched shape; build it with "
                              "ReferencePath.from_points")
+        # Per-segment terms of the projection, formed once: a cycle then pays only for the
+        # few vector operations of the search itself.
+        seg_dx, seg_dy = np.diff(self.x_m), np.diff(self.y_m)
+        inv_len_sq = 1.0 / self._seg_len_m**2
+        for name, value in (("_seg_dx", seg_dx), ("_seg_dy", seg_dy),
+                            ("_inv_len_sq", inv_len_sq)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "_windows", {})
 
     @classmethod
     def from_points(cls, x_m: Sequence[float] | np.ndarray, y_m: Sequence[float] | np.ndarray,
@@ -224,40 +241,60 @@ class ReferencePath:
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             raise ValueError(f"project: the query point must be finite, got ({x_m!r}, {y_m!r})")
         n_seg = self.point_count - 1
-        full_scan = hint_index is None
-        if full_scan:
-            lo, hi = 0, n_seg
-        else:
-            if (isinstance(hint_index, bool) or not isinstance(hint_index, int | np.integer)
-                    or not 0 <= hint_index < n_seg):
-                raise ValueError(f"project: hint_index must be an int in [0, {n_seg - 1}], "
-                                 f"got {hint_index!r}")
-            if not (math.isfinite(window_m) and window_m > 0.0):
-                raise ValueError(f"project: window_m must be finite and positive, got "
-                                 f"{window_m!r}")
-            s_hint = self.s_m[hint_index]
-            lo = max(int(np.searchsorted(self.s_m, s_hint - window_m, side="right")) - 1, 0)
-            hi = min(int(np.searchsorted(self.s_m, s_hint + window_m, side="left")) + 1, n_seg)
-            lo, hi = min(lo, hint_index), max(hi, hint_index + 1)
-        j, t, raw_t = self._nearest(x_m, y_m, lo, hi)
-        window_failed = (j == lo and raw_t < 0.0 and lo > 0) or (
-            j == hi - 1 and raw_t > 1.0 and hi < n_seg)
-        if window_failed:
-            full_scan = True
+        if hint_index is None:
             j, t, raw_t = self._nearest(x_m, y_m, 0, n_seg)
-        return self._projection(x_m, y_m, j, t, raw_t, full_scan)
+            return self._projection(x_m, y_m, j, t, raw_t, True)
+        self._check_hint(hint_index, window_m)
+        lo, hi = self._window(int(hint_index), window_m)
+        return self._windowed(x_m, y_m, lo, hi)
+
+    def _check_hint(self, hint_index: object, window_m: float) -> None:
+        n_seg = self.point_count - 1
+        if (isinstance(hint_index, bool) or not isinstance(hint_index, int | np.integer)
+                or not 0 <= hint_index < n_seg):
+            raise ValueError(f"project: hint_index must be an int in [0, {n_seg - 1}], "
+                             f"got {hint_index!r}")
+        if not (math.isfinite(window_m) and window_m > 0.0):
+            raise ValueError(f"project: window_m must be finite and positive, got {window_m!r}")
+
+    def _window(self, hint_index: int, window_m: float) -> tuple[int, int]:
+        """The segments [lo, hi) within ``window_m`` of the hint's start, the hint included."""
+        bounds = self._windows.get(window_m)
+        if bounds is None:
+            # every hint's window at once, kept per window width: a cycle then only looks up
+            n_seg = self.point_count - 1
+            start = self.s_m[:-1]
+            lo = np.maximum(np.searchsorted(self.s_m, start - window_m, side="right") - 1, 0)
+            hi = np.minimum(np.searchsorted(self.s_m, start + window_m, side="left") + 1, n_seg)
+            hints = np.arange(n_seg)
+            bounds = (np.minimum(lo, hints).tolist(), np.maximum(hi, hints + 1).tolist())
+            if len(self._windows) >= _WINDOW_CACHE_ENTRIES:
+                self._windows.clear()
+            self._windows[window_m] = bounds
+        return bounds[0][hint_index], bounds[1][hint_index]
+
+    def _window_failed(self, j: int, raw_t: float, lo: int, hi: int) -> bool:
+        """The window's nearest point lies on its boundary, heading out: the car left it."""
+        return (j == lo and raw_t < 0.0 and lo > 0) or (
+            j == hi - 1 and raw_t > 1.0 and hi < self.point_count - 1)
+
+    def _windowed(self, x: float, y: float, lo: int, hi: int) -> Projection:
+        j, t, raw_t = self._nearest(x, y, lo, hi)
+        if self._window_failed(j, raw_t, lo, hi):
+            j, t, raw_t = self._nearest(x, y, 0, self.point_count - 1)
+            return self._projection(x, y, j, t, raw_t, True)
+        return self._projection(x, y, j, t, raw_t, False)
 
     def _nearest(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:
         """Segment in [lo, hi) nearest to (x, y): its index, clamped and raw parameter t."""
-        ax, ay = self.x_m[lo:hi], self.y_m[lo:hi]
-        dx, dy = self.x_m[lo + 1:hi + 1] - ax, self.y_m[lo + 1:hi + 1] - ay
-        length_sq = self._seg_len_m[lo:hi] ** 2
-        raw = ((x - ax) * dx + (y - ay) * dy) / length_sq
-        t = np.clip(raw, 0.0, 1.0)
-        dist_sq = (ax + t * dx - x) ** 2 + (ay + t * dy - y) ** 2
+        px, py = x - self.x_m[lo:hi], y - self.y_m[lo:hi]
+        dx, dy = self._seg_dx[lo:hi], self._seg_dy[lo:hi]
+        raw = (px * dx + py * dy) * self._inv_len_sq[lo:hi]
+        t = np.minimum(np.maximum(raw, 0.0), 1.0)
+        ex, ey = px - t * dx, py - t * dy
         # Of (nearly) equal minima, as on coinciding laps, take the first along the path.
-        dist = np.sqrt(dist_sq)
-        k = int(np.flatnonzero(dist <= dist.min() + TIE_TOLERANCE_M)[0])
+        dist = np.sqrt(ex * ex + ey * ey)
+        k = int(np.argmax(dist <= dist.min() + TIE_TOLERANCE_M))
         return lo + k, float(t[k]), float(raw[k])
 
     def _projection(self, x: float, y: float, j: int, t: float, raw_t: float,

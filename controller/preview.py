@@ -45,7 +45,7 @@ import numbers
 from dataclasses import dataclass
 
 from controller.model import VehicleParams
-from controller.path import PROJECTION_WINDOW_M, ReferencePath
+from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath
 
 
 @dataclass(frozen=True)
@@ -161,7 +161,8 @@ def preview_gain_rad_per_m(vehicle: VehicleParams, speed_mps: float,
 def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
                      path: ReferencePath, vehicle: VehicleParams,
                      params: PreviewParams | None = None,
-                     hint_index: int | None = None) -> PreviewResult:
+                     hint_index: int | None = None,
+                     cg: Projection | None = None) -> PreviewResult:
     """delta_circless from the pose of the centre of gravity (eqs. 33-35).
 
     Args:
@@ -173,6 +174,8 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
         params: the preview points; defaults if omitted.
         hint_index: the centre of gravity's path segment from the last cycle (``cg_index`` of
             the last result), or None for a full search.
+        cg: the projection of (x_m, y_m) on ``path`` when the caller has it already (the node
+            projects every pose once); then ``hint_index`` is not used.
 
     Raises ValueError for a non-finite pose, a bad speed or hint, or preview points too close
     for the speed (see :func:`preview_gain_rad_per_m`).
@@ -181,7 +184,8 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
     if not math.isfinite(psi_rad):
         raise ValueError(f"preview: psi_rad must be finite, got {psi_rad!r}")
     gain = preview_gain_rad_per_m(vehicle, speed_mps, p)
-    cg = path.project(x_m, y_m, hint_index, p.window_m)
+    if cg is None:
+        cg = path.project(x_m, y_m, hint_index, p.window_m)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     errors: list[float] = []
     indices: list[int] = []

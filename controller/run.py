@@ -2,6 +2,7 @@
 
     python -m controller run --bus SPEC --path PATH.csv [--config FILE.toml]
                              [--tube paper|rigorous|none] [--duration S] [--internals FILE.jsonl]
+                             [--cpu-latency-us US]
 
 Loads and checks the path and the configuration before it opens the bus (a bad file is refused
 with a message naming the line or field, exit status 2), builds the MPC's speed points before
@@ -25,6 +26,7 @@ from pathlib import Path
 import can
 
 from controller.clock import run_loop, stop_on_signals
+from controller.cpu_latency import hold_cpu_latency
 from controller.mpc import TubeKind
 from controller.node import ControllerCore
 from controller.params import ControllerParams, ParamsError, load_params
@@ -51,6 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
     parser.add_argument("--internals", default=None,
                         help="write each cycle's internals as JSON lines to this file")
+    parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                        help="hold a Linux PM QoS request for at most US microseconds of CPU "
+                             "wake-up latency while running (0: idle CPUs poll; needs root; "
+                             "see controller/cpu_latency.py)")
 
 
 def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
@@ -68,6 +74,8 @@ def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | N
 
 def main(args: argparse.Namespace) -> int:
     try:
+        if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
+            raise ValueError(f"--cpu-latency-us {args.cpu_latency_us}: want microseconds >= 0")
         path = load_csv(args.path)
         setup = load_params(args.config) if args.config else ControllerParams()
         if args.tube:
@@ -94,8 +102,12 @@ def main(args: argparse.Namespace) -> int:
         if log is not None and core.last_record is not None:
             log.write(json.dumps(core.last_record.as_dict()) + "\n")
 
+    qos = (hold_cpu_latency(args.cpu_latency_us) if args.cpu_latency_us is not None
+           else contextlib.nullcontext())
     try:
-        with stop_on_signals(stop):
+        with stop_on_signals(stop), qos as refused:
+            if refused:
+                print(f"warning: --cpu-latency-us not held: {refused}", file=sys.stderr)
             stats = run_loop(bus, core, period_s=setup.node.sample_time_s, stop=stop,
                              duration_s=args.duration, on_cycle=on_cycle)
     finally:

@@ -196,7 +196,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 data.frames_sent += len(frames)
                 for msg in _drain(ctrl_bus):
                     ctrl.on_frame(msg, msg.timestamp)
-                out = ctrl.step(t)
+                out = ctrl.cycle(t)
                 for f in out:
                     ctrl_bus.send(f)
                 data.frames_sent += len(out)

@@ -10,6 +10,8 @@ import pytest
 from controller.clock import run_loop
 
 PERIOD = 0.02
+COMMAND_ID = 0x80
+STATUS_ID = 0x200
 
 
 class FakeClock:
@@ -30,7 +32,8 @@ class FakeBus:
         self.clock = clock
         self.arrivals = sorted(arrivals)
         self.flood = flood
-        self.sent: list[float] = []
+        self.sent: list[float] = []  # hand-over times of the commands
+        self.order: list[int] = []  # arbitration ids of every frame sent, in order
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self.flood:
@@ -44,16 +47,21 @@ class FakeBus:
         return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(self.clock.now)
+        self.order.append(msg.arbitration_id)
+        if msg.arbitration_id == COMMAND_ID:
+            self.sent.append(self.clock.now)
 
 
 class FakeCore:
     """Its inputs are complete whenever a frame arrived since the last step."""
 
-    def __init__(self, clock: FakeClock, step_cost_s: float = 0.0) -> None:
+    def __init__(self, clock: FakeClock, step_cost_s: float = 0.0,
+                 finish_cost_s: float = 0.0) -> None:
         self.clock = clock
         self.fresh = False
         self.step_cost_s = step_cost_s
+        self.finish_cost_s = finish_cost_s
+        self.finished: list[tuple[float, int]] = []
         self.frames = 0
         self.steps: list[float] = []
         self.sent_marks: list[float] = []
@@ -72,17 +80,33 @@ class FakeCore:
         self.steps.append(now_s)
         self.fresh = False
         self.clock.now += self.step_cost_s
-        return [can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)]
+        return [can.Message(arbitration_id=COMMAND_ID, data=bytes(8), is_extended_id=False)]
+
+    def finish(self, now_s: float) -> list[can.Message]:
+        self.finished.append((now_s, len(self.sent_marks)))
+        self.clock.now += self.finish_cost_s
+        return [can.Message(arbitration_id=STATUS_ID, data=bytes(8), is_extended_id=False)]
 
 
-def _run(arrivals, duration_s=1.0, step_cost_s=0.0, flood=False, **kw):
+def _run(arrivals, duration_s=1.0, step_cost_s=0.0, flood=False, finish_cost_s=0.0, **kw):
     clock = FakeClock()
     bus = FakeBus(clock, arrivals, flood)
-    core = FakeCore(clock, step_cost_s)
+    core = FakeCore(clock, step_cost_s, finish_cost_s)
     stats = run_loop(bus, core, period_s=PERIOD, duration_s=duration_s, clock=clock,
                      sleep=clock.sleep, keep_samples=10_000, **kw)
     assert len(core.sent_marks) == len(core.steps) == len(bus.sent)  # told of every send
+    # every cycle: the command, then (after mark_sent) what finish returned
+    assert bus.order == [COMMAND_ID, STATUS_ID] * len(core.steps)
+    assert [marks for _, marks in core.finished] == list(range(1, len(core.steps) + 1))
     return stats, bus.sent, core.steps
+
+
+def test_the_latency_ends_at_the_command_not_at_the_frames_that_follow_it():
+    arrivals = [k * PERIOD + 0.004 for k in range(1, 40)]
+    stats, _sent, _starts = _run(arrivals, step_cost_s=0.0002, finish_cost_s=0.003)
+    assert len(stats.latencies_s) > 30
+    # the step's 0.2 ms, not the 3 ms of finish (the first cycle waits out the spacing)
+    assert sorted(stats.latencies_s)[len(stats.latencies_s) // 2] == pytest.approx(0.0002)
 
 
 @pytest.mark.parametrize("jitter", [-0.0001, 0.0, 0.0001, 0.003])

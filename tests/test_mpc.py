@@ -101,14 +101,13 @@ def _check_against_reference(mpc: TubeMpc, cycles, tol_rad: float) -> int:
 @pytest.mark.parametrize("case", ["paper", "none"])
 def test_osqp_matches_an_interior_point_solver_and_every_constraint_holds(case: str) -> None:
     kind, W = CASES[case]
-    mpc = _mpc(kind, W, osqp=TIGHT, iteration_budget=TIGHT.max_iter)
+    mpc = _mpc(kind, W, solver="osqp", osqp=TIGHT, iteration_budget=TIGHT.max_iter)
     cycles = _random_cycles(25, seed=5, design=mpc.design(SPEED))
     assert _check_against_reference(mpc, cycles, tol_rad=2e-6) > 0, "some constraint must bind"
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_daqp_matches_an_interior_point_solver_and_every_constraint_holds(case: str) -> None:
-    pytest.importorskip("daqp")
     kind, W = CASES[case]
     mpc = _mpc(kind, W, solver="daqp")
     cycles = _random_cycles(25, seed=6, design=mpc.design(SPEED))
@@ -118,7 +117,7 @@ def test_daqp_matches_an_interior_point_solver_and_every_constraint_holds(case: 
 @pytest.mark.parametrize("case", ["paper", "none"])
 def test_default_osqp_settings_are_accurate_enough(case: str) -> None:
     kind, W = CASES[case]
-    mpc = _mpc(kind, W)
+    mpc = _mpc(kind, W, solver="osqp")
     d = mpc.design(SPEED)
     cvx = CvxpyMpc(d, mpc.config)
     for x, kappa, last in _random_cycles(20, seed=5, design=d):
@@ -133,7 +132,7 @@ def test_osqp_on_the_rigorous_qp_is_right_or_says_it_fell_back() -> None:
     """Measured: OSQP often fails to converge on the rigorous QP (hundreds of generator
     coefficients); every such cycle must be reported and fall back, never pass as solved."""
     kind, W = CASES["rigorous"]
-    mpc = _mpc(kind, W)
+    mpc = _mpc(kind, W, solver="osqp")
     d = mpc.design(SPEED)
     cvx = CvxpyMpc(d, mpc.config)
     solved = failed = 0
@@ -160,8 +159,10 @@ def test_terminal_weight_satisfies_the_decrease_condition() -> None:
 
 
 def test_without_active_constraints_tube_and_conventional_give_the_same_input() -> None:
-    tube = _mpc(TubeKind.PAPER, DisturbanceBox(), osqp=TIGHT, iteration_budget=TIGHT.max_iter)
-    conv = _mpc(TubeKind.NONE, DisturbanceBox(), osqp=TIGHT, iteration_budget=TIGHT.max_iter)
+    tube = _mpc(TubeKind.PAPER, DisturbanceBox(), solver="osqp", osqp=TIGHT,
+                iteration_budget=TIGHT.max_iter)
+    conv = _mpc(TubeKind.NONE, DisturbanceBox(), solver="osqp", osqp=TIGHT,
+                iteration_budget=TIGHT.max_iter)
     d = tube.design(SPEED)
     for dx in ([0.01, 0.0, 0.0, 0.0], [0.0, 0.01, 0.0, 0.0], [-0.01, 0.0, 0.0005, 0.001]):
         dx = np.array(dx)

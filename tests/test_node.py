@@ -178,7 +178,7 @@ class Bench:
         self.core.on_frame(frame, frame.timestamp)
 
     def _step(self, now_s: float) -> Cycle:
-        frames = self.core.step(now_s)
+        frames = self.core.cycle(now_s)
         record = self.core.last_record
         decoded = [self.rx.check(f) for f in frames]
         assert all(isinstance(d, Decoded) for d in decoded), decoded
@@ -456,6 +456,28 @@ def test_status_frame_reports_the_cycle_record(bench):
     assert any(c.status["SolverStatus"] == 1 for c in bench.cycles if c.mode is Mode.ACTIVE)
 
 
+def test_an_error_inside_the_cycle_latches_fault_and_still_reports_it(bench, monkeypatch):
+    """The exception barrier: a bug in the solver path must not kill the node or step the wheel;
+    the command goes out not enabled, the status says INTERNAL_ERROR, and FAULT holds until the
+    engage request drops."""
+    healthy = bench.run(0.3)
+    assert healthy[-1].mode is Mode.ACTIVE
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug in the solver path")
+
+    monkeypatch.setattr(bench.core.mpc, "solve", broken)
+    broken_cycles = bench.run(0.2)  # every cycle checked: frames valid, limits kept
+    assert {(c.mode, c.record.reason) for c in broken_cycles} == {
+        (Mode.FAULT, FaultReason.INTERNAL_ERROR)}
+    assert not any(c.enabled for c in broken_cycles)
+    assert bench.core.counts["internal_errors"] == 1  # latched: no solve tried again
+    monkeypatch.undo()
+    assert {c.mode for c in bench.run(0.2)} == {Mode.FAULT}
+    bench.run(0.1, engage=False)
+    assert bench.run(0.2)[-1].mode is Mode.ACTIVE
+
+
 def test_mode_and_reason_values_are_the_dbc_value_tables():
     message = DB.cantools.get_message_by_name("ControllerStatus")
     for signal, enum_type in (("ControllerMode", Mode), ("FaultReason", FaultReason)):
@@ -544,7 +566,7 @@ class _Fuzz:
             self.step()
 
     def step(self) -> None:
-        frames = self.core.step(self.now_s)
+        frames = self.core.cycle(self.now_s)
         decoded = [self.rx.check(f) for f in frames]
         assert all(isinstance(d, Decoded) for d in decoded), decoded
         command = decoded[0].values
