@@ -57,6 +57,12 @@ def test_a_bad_configuration_is_refused_naming_the_field(tmp_path: Path, config:
     assert field in r.stderr
 
 
+def test_a_negative_cpu_latency_is_refused_before_the_bus(tmp_path: Path):
+    r = _run("--path", str(_path_file(tmp_path)), "--cpu-latency-us", "-1",
+             "--bus", f"virtual:{uuid.uuid4().hex}")
+    assert r.returncode == 2 and "--cpu-latency-us" in r.stderr
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_node_cleanly(tmp_path: Path, sig: signal.Signals):
     proc = subprocess.Popen(
