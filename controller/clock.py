@@ -80,13 +80,17 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
              sleep: Callable[[float], None] = time.sleep,
              on_cycle: Callable[[float], None] | None = None) -> LoopStats:
     """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
-    gc.collect()
-    gc.freeze()
+    # a caller (or an outer loop) that froze already keeps its own freeze
+    freeze = gc.get_freeze_count() == 0
+    if freeze:
+        gc.collect()
+        gc.freeze()
     try:
         return _loop(bus, core, period_s, stop or threading.Event(), duration_s,
                      max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle)
     finally:
-        gc.unfreeze()
+        if freeze:
+            gc.unfreeze()
 
 
 def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Event,

@@ -33,19 +33,20 @@ def hold_cpu_latency(max_us: int, device: str = CPU_DMA_LATENCY) -> Iterator[str
     if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us < 2**31:
         raise ValueError(f"cpu latency must be an integer number of microseconds >= 0, got "
                          f"{max_us!r}")
+    refused: str | None = None
+    fd = -1
     try:
         fd = os.open(device, os.O_WRONLY)
-    except OSError as exc:
-        yield f"{device}: {exc.strerror or exc}"
-        return
-    try:
         # the kernel takes a native 32-bit integer (or its hex text)
         os.write(fd, struct.pack("=i", max_us))
     except OSError as exc:
-        os.close(fd)
-        yield f"{device}: {exc.strerror or exc}"
-        return
+        refused = f"{device}: {exc.strerror or exc}"
+        if fd >= 0:
+            os.close(fd)
+            fd = -1
+    # outside the except: an error of the block must not carry this one as its context
     try:
-        yield None
+        yield refused
     finally:
-        os.close(fd)
+        if fd >= 0:
+            os.close(fd)

@@ -240,8 +240,8 @@ def _lru_put(cache: OrderedDict[tuple[int, int], Transition], key: tuple[int, in
 
 
 def _small_inverse(S: np.ndarray) -> np.ndarray:
-    """S^-1, in closed form for 1x1 and 2x2 (a non-invertible S gives inf or NaN, which the
-    estimator's finiteness check undoes and counts; np.linalg.inv would raise instead)."""
+    """S^-1, in closed form for 1x1 and 2x2. A non-invertible S gives inf or NaN instead of
+    np.linalg.inv's exception; the NIS gate refuses such an S before filterpy inverts it."""
     if S.shape == (1, 1):
         return 1.0 / S
     if S.shape == (2, 2):
@@ -927,7 +927,10 @@ class ErrorStateEstimator:
             # v' S^-1 v in closed form (S symmetric positive definite: R > 0)
             a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
             v0, v1 = float(innovation[0]), float(innovation[1])
-            nis = (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * c - b * b)
+            det = a * c - b * b
+            # a non-positive determinant is a broken S, never a measurement to fuse
+            nis = ((c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0
+                   else math.inf)
         else:
             nis = float(innovation @ np.linalg.solve(S, innovation))
         tally.last_nis, tally.last_nis_dof = nis, len(innovation)

@@ -118,12 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
                           f"Python {platform.python_version()}",
-               "cpu_latency_us": args.cpu_latency_us, "runs": []}
+               "cpu_latency_us": args.cpu_latency_us, "cpu_latency_held": False, "runs": []}
     with contextlib.ExitStack() as stack:
         if args.cpu_latency_us is not None:
             refused = stack.enter_context(hold_cpu_latency(args.cpu_latency_us))
+            # measured all the same, and the JSON says the request was not held
+            results["cpu_latency_held"] = refused is None
             if refused:
-                parser.error(f"--cpu-latency-us: not held: {refused}")
+                print(f"warning: --cpu-latency-us not held ({refused}); measuring without it",
+                      flush=True)
         _measure(args, results)
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

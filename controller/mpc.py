@@ -500,6 +500,11 @@ _NO_SLACK = SlackUsed(0.0, 0.0, 0.0, 0.0, 0.0)
 _NOTHING_ACTIVE = ActiveConstraints(False, False, False, False, False, False, False)
 
 
+def _no_activity() -> tuple[ActiveConstraints, SlackUsed]:
+    """The activity of a fallback: no QP solution, so nothing binds and no slack is used."""
+    return _NOTHING_ACTIVE, _NO_SLACK
+
+
 @dataclass(frozen=True, eq=False)
 class MpcResult:
     """One cycle of the MPC. Angles [rad]; states as the error state, in deviation variables.
@@ -527,7 +532,7 @@ class MpcResult:
     curvature_within_design: bool
     detail: str = ""
     _activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = field(
-        default=lambda: (_NOTHING_ACTIVE, _NO_SLACK), repr=False)
+        default_factory=lambda: _no_activity, repr=False)
 
     @functools.cached_property
     def _worked_out_activity(self) -> tuple[ActiveConstraints, SlackUsed]:

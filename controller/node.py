@@ -160,6 +160,8 @@ class ControllerCore:
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
         self._pending: dict[str, object] | None = None
+        # the path builds its per-hint search windows on first use: here, not in the loop
+        path.project(float(path.x_m[0]), float(path.y_m[0]), 0, self.setup.preview.window_m)
         self._handlers = {
             "VehicleDynamics": self._on_dynamics, "SteeringStatus": self._on_steering,
             "DriverRequest": self._on_driver, "PosePosition": self._on_position,
@@ -209,8 +211,10 @@ class ControllerCore:
     def _on_position(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
         x, y = d.values["PoseX"], d.values["PoseY"]
-        # projected now, not when the heading completes the pose: off the latency path
-        self._position = _Pose(d.counter, x, y, now_s, self.path.project(x, y, self._hint))
+        # projected now, not when the heading completes the pose: off the latency path; in the
+        # preview's window, since the preview takes this projection as its centre of gravity's
+        self._position = _Pose(d.counter, x, y, now_s, self.path.project(
+            x, y, self._hint, self.setup.preview.window_m))
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -274,6 +278,10 @@ class ControllerCore:
             return [self._status_frame(record, now_s)]
         except Exception:
             self._internal_error()
+            # the cycle is still recorded (so no log repeats the last one), without estimate
+            unknown = np.full(4, math.nan)
+            self.last_record = CycleRecord(**pending, estimate=unknown,
+                                           covariance_diag=unknown.copy())
             return []
 
     def cycle(self, now_s: float) -> list[can.Message]:
@@ -376,7 +384,7 @@ class ControllerCore:
         return [steer]
 
     def mark_sent(self, t_s: float) -> None:
-        """The shell tells when the cycle's frames actually left (same clock as ``now_s``).
+        """The shell tells when the cycle's command actually left (same clock as ``now_s``).
 
         The next command's rate step is then measured from the send, not from the start of
         the cycle, so that a slow cycle followed by a fast one cannot exceed the rate at the

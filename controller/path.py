@@ -235,6 +235,10 @@ class ReferencePath:
             window_m: the search extends this far in arc length [m] behind and ahead of the
                 hint.
 
+        The first call with a hint and a given ``window_m`` works out that width's window for
+        every hint at once (a few milliseconds for 100,000 points) and keeps it; a node makes
+        that call before its loop.
+
         Raises ValueError for a non-finite query point, a hint that is not a segment index of
         this path, or a non-positive window.
         """

@@ -74,8 +74,9 @@ def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | N
 
 def main(args: argparse.Namespace) -> int:
     try:
-        if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
-            raise ValueError(f"--cpu-latency-us {args.cpu_latency_us}: want microseconds >= 0")
+        if args.cpu_latency_us is not None and not 0 <= args.cpu_latency_us < 2**31:
+            raise ValueError(f"--cpu-latency-us {args.cpu_latency_us}: want microseconds, "
+                             f"0 <= US < 2**31")
         path = load_csv(args.path)
         setup = load_params(args.config) if args.config else ControllerParams()
         if args.tube:

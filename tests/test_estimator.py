@@ -652,3 +652,40 @@ def test_any_sequence_of_calls_never_raises_and_never_poisons_the_filter(calls,
         if snap.initialised:
             assert np.all(np.isfinite(snap.state)) and np.all(np.isfinite(snap.covariance))
             assert np.all(np.linalg.eigvalsh(snap.covariance) > 0.0)
+
+
+def test_the_cycle_accessors_agree_with_the_snapshot():
+    est = started()
+    state, covariance = est.estimate()
+    snap = est.snapshot()
+    np.testing.assert_array_equal(state, snap.state)
+    np.testing.assert_array_equal(covariance, snap.covariance)
+    assert est.lateral_error_m == snap.lateral_error_m
+    state[0] = 99.0  # a copy: the caller cannot reach into the filter
+    assert est.lateral_error_m == snap.lateral_error_m
+    fresh = ErrorStateEstimator(VEHICLE)
+    assert math.isnan(fresh.lateral_error_m) and np.all(np.isnan(fresh.estimate()[0]))
+
+
+def test_the_closed_form_update_and_gate_are_the_textbook_ones():
+    """The 2x2 inverse (filterpy's inv hook) and the NIS gate in closed form, against numpy."""
+    est = started()
+    x0 = est.estimate()[0]
+    t = est.time_s + 0.02
+    est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+    x_prior, P_prior = est.estimate()
+    z = np.array([0.13, 0.008])
+    assert est.update_pose(t, *z, e_y_std_m=0.05, e_psi_std_rad=0.004) is Verdict.ACCEPTED
+    H = np.zeros((2, x0.size))
+    H[0, 0] = H[1, 2] = 1.0
+    R = np.diag([0.05**2, 0.004**2])
+    S = H @ P_prior @ H.T + R
+    v = z - H @ x_prior
+    K = P_prior @ H.T @ np.linalg.inv(S)
+    I_KH = np.eye(x0.size) - K @ H
+    x_post, P_post = est.estimate()
+    np.testing.assert_allclose(x_post, x_prior + K @ v, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(P_post, I_KH @ P_prior @ I_KH.T + K @ R @ K.T, rtol=1e-9,
+                               atol=1e-16)
+    assert est.snapshot().pose.last_nis == pytest.approx(float(v @ np.linalg.solve(S, v)),
+                                                         rel=1e-10)

@@ -149,6 +149,21 @@ def test_osqp_on_the_rigorous_qp_is_right_or_says_it_fell_back() -> None:
     assert solved > 0 and failed > 0
 
 
+def test_the_activity_read_later_is_that_of_its_own_cycle() -> None:
+    """Active constraints and slack are worked out on first use, after later cycles have
+    rewritten the QP's bounds: they must still be those of the cycle that produced them."""
+    kind, W = CASES["paper"]
+    cycles = _random_cycles(12, seed=7, design=_mpc(kind, W).design(SPEED))
+    eager, lazy = _mpc(kind, W), _mpc(kind, W)
+    read_at_once = []
+    for x, kappa, last in cycles:
+        r = eager.solve(x, SPEED, kappa, last)
+        read_at_once.append((r.active, r.slack))
+    kept = [lazy.solve(x, SPEED, kappa, last) for x, kappa, last in cycles]
+    assert [(r.active, r.slack) for r in kept] == read_at_once
+    assert any(a.any for a, _ in read_at_once), "some constraint must bind"
+
+
 def test_terminal_weight_satisfies_the_decrease_condition() -> None:
     d = design_speed_point(PARAMS, DisturbanceBox(), MpcConfig(), SPEED)
     K = d.K[0]

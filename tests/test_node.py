@@ -478,6 +478,26 @@ def test_an_error_inside_the_cycle_latches_fault_and_still_reports_it(bench, mon
     assert bench.run(0.2)[-1].mode is Mode.ACTIVE
 
 
+def test_finish_without_a_step_sends_nothing_and_a_failing_finish_still_records(bench,
+                                                                             monkeypatch):
+    assert bench.core.finish(0.0) == []
+    bench.run(0.3)
+    before = bench.core.counts["internal_errors"]
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug in the status frame")
+
+    monkeypatch.setattr(bench.core, "_status_frame", broken)
+    now = bench.t_s + STEP_LATENCY_S
+    frames = bench.core.step(now)
+    assert [DB.spec_by_id(f.arbitration_id).name for f in frames] == ["SteeringCommand"]
+    assert bench.core.finish(now) == []
+    record = bench.core.last_record
+    assert record.time_s == now  # this cycle's record, not the last one again
+    assert bench.core.counts["internal_errors"] == before + 1
+    assert bench.core.mode.reason is FaultReason.INTERNAL_ERROR
+
+
 def test_mode_and_reason_values_are_the_dbc_value_tables():
     message = DB.cantools.get_message_by_name("ControllerStatus")
     for signal, enum_type in (("ControllerMode", Mode), ("FaultReason", FaultReason)):

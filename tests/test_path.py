@@ -136,6 +136,23 @@ def test_windowed_projection_agrees_with_a_full_scan_along_a_drive():
         hint = windowed.index
 
 
+@pytest.mark.parametrize("window_m", [0.4, 3.0, 25.0, 1e6])
+def test_the_window_searched_is_the_hint_s_arc_length_window_at_every_hint(window_m):
+    """The per-hint windows a path keeps: every hint (the two ends included) and every width,
+    widths beyond the cache's few included, against the window computed from its definition."""
+    x, y, _ = arc(40.0, 120.0, spacing=0.7)
+    path = ReferencePath.from_points(x, y)
+    s, n_pts = path.s_m, path.point_count
+    for width in (1.0, 2.0, 4.0, 8.0, window_m):  # more widths than the cache keeps
+        for hint in (0, 1, n_pts // 2, n_pts - 3, n_pts - 2):
+            s0 = s[hint]
+            # from the segment holding s0 - w to the first segment starting at or past s0 + w
+            lo = max((j for j in range(n_pts) if s[j] <= s0 - width), default=0)
+            hi = min((i for i in range(n_pts) if s[i] >= s0 + width), default=n_pts) + 1
+            expected = (min(lo, hint), max(min(hi, n_pts - 1), hint + 1))
+            assert path._window(hint, width) == expected, (width, hint)
+
+
 def test_a_stale_hint_falls_back_to_a_full_scan():
     x, y = straight(500.0)
     path = ReferencePath.from_points(x, y)

@@ -216,3 +216,12 @@ def test_blend_passes_a_non_finite_term_on_for_the_limiter():
 def test_blend_weights_are_validated(kwargs):
     with pytest.raises(ValueError, match="SteeringBlend"):
         SteeringBlend(**kwargs)
+
+
+def test_a_projection_handed_in_gives_the_same_answer():
+    """The node projects each pose once and hands it to the preview as the centre of gravity."""
+    path, _ = circle_path(150.0, True)
+    x, y, psi = 150.0 * math.sin(0.4) + 0.3, 150.0 * (1 - math.cos(0.4)) - 0.2, 0.41
+    own = preview_steering(x, y, psi, 16.7, path, CAR)
+    handed = preview_steering(x, y, psi, 16.7, path, CAR, cg=path.project(x, y))
+    assert handed == own
