@@ -237,8 +237,15 @@ class MpcConfig:
     rpi_epsilon: relative accuracy of the mRPI outer approximation (F inside (1 + eps) F_inf);
     rpi_max_terms: most terms s tried. terminal_curvature_fraction: the share of the tightened
     a_y and steering bounds reserved for the steady state when computing X_f. iteration_budget:
-    solver iterations above which a solved QP is still treated as a failure (<= osqp.max_iter,
-    which also caps DAQP).
+    solver iterations above which a solved QP is still treated as a failure (<= osqp.max_iter).
+    daqp_time_limit_s: DAQP's time limit per solve [s], the real-time bound of an active-set
+    method, whose iteration count has no useful bound: a QP not solved within it falls back
+    (status TIME_LIMIT). It never exceeds half of sample_time_s; 0 removes it (offline use
+    only). 10 ms is half the 20 ms period, so the command still leaves
+    before the next deadline (the rest of a cycle takes about 1 ms). Measured: controller.bench
+    gives p99 0.1-0.4 ms for the paper and conventional QPs at N <= 8; the rigorous QP (260
+    generator coefficients) takes up to 17 ms from a cold start, and in the 80 km/h light-car
+    run 1 of 520 cycles reached the limit (max 8.6 ms otherwise).
     active_tolerance: a constraint counts as active within this fraction of its bound [-].
     solver: "daqp" (default; the dense dual active-set method of Arnstrom et al. on the condensed
     QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by controller.bench
@@ -263,6 +270,7 @@ class MpcConfig:
     rpi_max_terms: int = 2000
     terminal_curvature_fraction: float = 0.5
     iteration_budget: int = 4000
+    daqp_time_limit_s: float = 0.01
     active_tolerance: float = 1e-3
     solver: str = "daqp"
 
@@ -280,6 +288,9 @@ class MpcConfig:
         f = self.terminal_curvature_fraction
         if not isinstance(f, int | float) or not 0.0 <= f < 1.0:
             raise ValueError(f"MpcConfig.terminal_curvature_fraction must be in [0, 1), got {f!r}")
+        t = self.daqp_time_limit_s
+        if not isinstance(t, int | float) or isinstance(t, bool) or not 0.0 <= t < math.inf:
+            raise ValueError(f"MpcConfig.daqp_time_limit_s must be >= 0 s (0: none), got {t!r}")
         for name in ("rpi_max_terms", "iteration_budget"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -452,6 +463,7 @@ class SolveStatus(enum.Enum):
     SOLVED = "solved"
     SOLVED_INACCURATE = "solved_inaccurate"
     MAX_ITERATIONS = "max_iterations"
+    TIME_LIMIT = "time_limit"
     OVER_BUDGET = "over_iteration_budget"
     INFEASIBLE = "infeasible"
     NON_FINITE_INPUT = "non_finite_input"
@@ -759,7 +771,7 @@ class _OsqpBackend:
 
 _DAQP_INF = 1e30
 _DAQP_STATUS = {1: SolveStatus.SOLVED, 2: SolveStatus.SOLVED, -1: SolveStatus.INFEASIBLE,
-                -4: SolveStatus.MAX_ITERATIONS}
+                -4: SolveStatus.MAX_ITERATIONS, -7: SolveStatus.TIME_LIMIT}
 
 
 class _DaqpBackend:
@@ -817,7 +829,11 @@ class _DaqpBackend:
         self.lower = np.empty(nvar + general.size)
         self.upper = np.empty(nvar + general.size)
         self.model = daqp.Model()
-        self.settings = {"iter_limit": config.osqp.max_iter}
+        # the time limit is the real-time bound; the iteration cap only stops a cycling solver
+        limit = config.daqp_time_limit_s
+        if limit > 0.0:
+            limit = min(limit, 0.5 * config.sample_time_s)
+        self.settings = {"iter_limit": config.osqp.max_iter, "time_limit": limit}
         self._set_up = False
         self.layout = layout
 

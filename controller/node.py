@@ -53,6 +53,7 @@ SOLVER_STATUS_CODE = {
     SolveStatus.SOLVED_INACCURATE: 2,
     SolveStatus.MAX_ITERATIONS: 3,
     SolveStatus.OVER_BUDGET: 3,
+    SolveStatus.TIME_LIMIT: 3,
     SolveStatus.INFEASIBLE: 4,
     SolveStatus.SOLVER_ERROR: 5,
     SolveStatus.NON_FINITE_INPUT: 6,

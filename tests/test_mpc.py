@@ -109,7 +109,8 @@ def test_osqp_matches_an_interior_point_solver_and_every_constraint_holds(case: 
 @pytest.mark.parametrize("case", list(CASES))
 def test_daqp_matches_an_interior_point_solver_and_every_constraint_holds(case: str) -> None:
     kind, W = CASES[case]
-    mpc = _mpc(kind, W, solver="daqp")
+    # cold starts of the rigorous QP take up to ~17 ms here: accuracy, not the time bound
+    mpc = _mpc(kind, W, solver="daqp", daqp_time_limit_s=0.0)
     cycles = _random_cycles(25, seed=6, design=mpc.design(SPEED))
     assert _check_against_reference(mpc, cycles, tol_rad=1e-7) > 0, "some constraint must bind"
 
@@ -162,6 +163,18 @@ def test_the_activity_read_later_is_that_of_its_own_cycle() -> None:
     kept = [lazy.solve(x, SPEED, kappa, last) for x, kappa, last in cycles]
     assert [(r.active, r.slack) for r in kept] == read_at_once
     assert any(a.any for a, _ in read_at_once), "some constraint must bind"
+
+
+def test_daqp_stopped_by_its_time_limit_falls_back_and_says_so() -> None:
+    """The active-set method's real-time bound: a QP not solved within the time limit is not
+    passed as solved (the rigorous QP, hundreds of generator coefficients, against 1 us)."""
+    kind, W = CASES["rigorous"]
+    mpc = _mpc(kind, W, daqp_time_limit_s=1e-6)
+    results = [mpc.solve(x, SPEED, kappa, last)
+               for x, kappa, last in _random_cycles(10, seed=5, design=mpc.design(SPEED))]
+    stopped = [r for r in results if r.status is SolveStatus.TIME_LIMIT]
+    assert stopped, [r.status for r in results]
+    assert all(r.fallback and math.isfinite(r.delta_feedback_rad) for r in stopped)
 
 
 def test_terminal_weight_satisfies_the_decrease_condition() -> None:
@@ -291,6 +304,7 @@ def test_design_exists_at_the_ends_of_the_grid(speed: float) -> None:
     ({"horizon": 0}, "horizon"),
     ({"iteration_budget": 5000}, "iteration_budget"),
     ({"solver": "gurobi"}, "solver"),
+    ({"daqp_time_limit_s": -1.0}, "daqp_time_limit_s"),
     ({"tube": "robust"}, "tube"),
     ({"terminal_curvature_fraction": 1.0}, "terminal_curvature_fraction"),
 ])
