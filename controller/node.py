@@ -257,12 +257,7 @@ class ControllerCore:
             self._internal_error()
             command, frame = self._hold_wheel(now_s)
             # the status still goes out, and says why the command is not enabled
-            self._pending = {
-                "time_s": now_s, "mode": self.mode.mode, "reason": self.mode.reason,
-                "enabled": False, "command": command, "requested_rad": math.nan,
-                "feedback_rad": math.nan, "preview_rad": math.nan,
-                "speed_mps": self._speed_mps, "curvature_1pm": self._curvature(),
-                "disturbance_mps2": 0.0, "mpc": None}
+            self._pending = self._decision(now_s, command)
             return [frame]
 
     def finish(self, now_s: float) -> list[can.Message]:
@@ -376,13 +371,22 @@ class ControllerCore:
         steer = self._tx.pack("SteeringCommand", {
             "SteerEnable": int(mode.steering), "SteerAngleCmd": command.angle_rad},
             timestamp=now_s)
-        self._pending = {
-            "time_s": now_s, "mode": mode, "reason": self.mode.reason, "enabled": mode.steering,
-            "command": command,
-            "requested_rad": float(requested) if _finite(requested) else math.nan,
-            "feedback_rad": feedback, "preview_rad": preview, "speed_mps": self._speed_mps,
-            "curvature_1pm": self._curvature(), "disturbance_mps2": disturbance, "mpc": result}
+        self._pending = self._decision(now_s, command, requested, feedback, preview,
+                                       disturbance, result)
         return [steer]
+
+    def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
+                  feedback: float = math.nan, preview: float = math.nan,
+                  disturbance: float = 0.0, result: MpcResult | None = None
+                  ) -> dict[str, object]:
+        """What the cycle decided, kept for :meth:`finish` (the CycleRecord but its estimate)."""
+        mode = self.mode.mode
+        return {"time_s": now_s, "mode": mode, "reason": self.mode.reason,
+                "enabled": mode.steering, "command": command,
+                "requested_rad": float(requested) if _finite(requested) else math.nan,
+                "feedback_rad": feedback, "preview_rad": preview, "speed_mps": self._speed_mps,
+                "curvature_1pm": self._curvature(), "disturbance_mps2": disturbance,
+                "mpc": result}
 
     def mark_sent(self, t_s: float) -> None:
         """The shell tells when the cycle's command actually left (same clock as ``now_s``).
