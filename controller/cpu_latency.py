@@ -22,17 +22,24 @@ from collections.abc import Iterator
 CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
+def check_cpu_latency_us(max_us: object) -> int:
+    """``max_us`` if it is a latency the kernel takes (an int32 of microseconds >= 0), else
+    ValueError; callers check it before they open a bus."""
+    if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us < 2**31:
+        raise ValueError(f"cpu latency must be an integer number of microseconds, "
+                         f"0 <= US < 2**31, got {max_us!r}")
+    return max_us
+
+
 @contextlib.contextmanager
 def hold_cpu_latency(max_us: int, device: str = CPU_DMA_LATENCY) -> Iterator[str | None]:
     """Hold a request for at most ``max_us`` [us] of CPU wake-up latency inside the block.
 
     Yields None when the request is held, else the reason it is not (no such file, no
-    permission); the block runs either way. Raises ValueError for a negative or non-integer
-    ``max_us``.
+    permission); the block runs either way. Raises ValueError for a latency that
+    :func:`check_cpu_latency_us` refuses.
     """
-    if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us < 2**31:
-        raise ValueError(f"cpu latency must be an integer number of microseconds >= 0, got "
-                         f"{max_us!r}")
+    check_cpu_latency_us(max_us)
     refused: str | None = None
     fd = -1
     try:

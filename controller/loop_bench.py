@@ -113,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--solver", action="append", choices=("osqp", "daqp"), default=None,
                         help="QP solver(s) of the node (default: daqp, the node's default)")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
-                        help="hold a PM QoS CPU wake-up latency request of US microseconds")
+                        help="hold a PM QoS request for at most US microseconds of CPU "
+                             "wake-up latency (needs root; without it the loop is measured "
+                             "all the same and the JSON says cpu_latency_held: false)")
     parser.add_argument("--json", default="bench/loop.json")
     args = parser.parse_args(argv)
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "

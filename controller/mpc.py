@@ -241,16 +241,16 @@ class MpcConfig:
     daqp_time_limit_s: DAQP's time limit per solve [s], the real-time bound of an active-set
     method, whose iteration count has no useful bound: a QP not solved within it falls back
     (status TIME_LIMIT). It never exceeds half of sample_time_s; 0 removes it (offline use
-    only). 10 ms is half the 20 ms period, so the command still leaves
-    before the next deadline (the rest of a cycle takes about 1 ms). Measured: controller.bench
-    gives p99 0.1-0.4 ms for the paper and conventional QPs at N <= 8; the rigorous QP (260
-    generator coefficients) takes up to 17 ms from a cold start, and in the 80 km/h light-car
-    run 1 of 520 cycles reached the limit (max 8.6 ms otherwise).
+    only). 10 ms is half the 20 ms period, so the command still leaves before the next
+    deadline (the rest of a cycle takes about 1 ms). Measured: controller.bench gives p99
+    0.1-0.4 ms for the paper and conventional QPs at N <= 8; the rigorous QP (260 generator
+    coefficients) takes up to 17 ms from a cold start, and in the 80 km/h light-car run 1 of
+    520 cycles reached the limit (max 8.6 ms otherwise).
     active_tolerance: a constraint counts as active within this fraction of its bound [-].
     solver: "daqp" (default; the dense dual active-set method of Arnstrom et al. on the condensed
     QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by controller.bench
     on this QP, it is exact (the active set is solved, not approached) and 20 to 50 times faster
-    (p50 47 us against 1.1 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
+    (p50 30 us against 1.05 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
     hundreds of ADMM iterations here whatever its settings (rho, scaling, adaptive rho interval,
     a condensed form: each tried), and on the rigorous QP, with hundreds of generator
     coefficients, it often does not converge at all. OSQP stays a full backend of the same QP,
@@ -544,7 +544,7 @@ class MpcResult:
     curvature_within_design: bool
     detail: str = ""
     _activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = field(
-        default_factory=lambda: _no_activity, repr=False)
+        default=_no_activity, repr=False)
 
     @functools.cached_property
     def _worked_out_activity(self) -> tuple[ActiveConstraints, SlackUsed]:

@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 
 from controller.clock import run_loop, stop_on_signals
-from controller.cpu_latency import hold_cpu_latency
+from controller.cpu_latency import check_cpu_latency_us, hold_cpu_latency
 from controller.mpc import TubeKind
 from controller.node import ControllerCore
 from controller.params import ControllerParams, ParamsError, load_params
@@ -74,9 +74,11 @@ def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | N
 
 def main(args: argparse.Namespace) -> int:
     try:
-        if args.cpu_latency_us is not None and not 0 <= args.cpu_latency_us < 2**31:
-            raise ValueError(f"--cpu-latency-us {args.cpu_latency_us}: want microseconds, "
-                             f"0 <= US < 2**31")
+        if args.cpu_latency_us is not None:
+            try:
+                check_cpu_latency_us(args.cpu_latency_us)
+            except ValueError as exc:
+                raise ValueError(f"--cpu-latency-us: {exc}") from None
         path = load_csv(args.path)
         setup = load_params(args.config) if args.config else ControllerParams()
         if args.tube:
