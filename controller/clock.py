@@ -17,7 +17,11 @@ not a Notifier thread, so that receiving and stepping never race:
   bounded queue and are counted as deferred, so a flood can delay the loop by at most one cycle;
 * everything allocated before the loop is moved out of the garbage collector's reach
   (:func:`gc.freeze`) while it runs: a full collection of the node's ~80,000 set-up objects
-  takes about 23 ms here, longer than a period, and the loop's own garbage is small.
+  takes about 23 ms here, longer than a period, and the loop's own garbage is small;
+* the collector runs only between cycles, not wherever an allocation crosses its threshold
+  (which would be inside a cycle as often as not): automatic collection is off in the loop,
+  and after each cycle the loop collects what the automatic policy would have collected by
+  then (:func:`collect_as_due`, with the interpreter's thresholds).
 """
 
 from __future__ import annotations
@@ -85,12 +89,32 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
     if freeze:
         gc.collect()
         gc.freeze()
+    automatic = gc.isenabled()
+    gc.disable()
     try:
         return _loop(bus, core, period_s, stop or threading.Event(), duration_s,
                      max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle)
     finally:
+        if automatic:
+            gc.enable()
         if freeze:
             gc.unfreeze()
+
+
+def collect_as_due() -> int:
+    """Run the collection that CPython's automatic policy has due now, if any: the oldest
+    generation whose count exceeds its threshold (CPython's rule, less its extra condition on
+    the oldest generation, whose objects here are mostly frozen and cheap to pass over).
+    Returns the generation collected, or -1 for none."""
+    counts, thresholds = gc.get_count(), gc.get_threshold()
+    if thresholds[0] <= 0 or counts[0] <= thresholds[0]:
+        return -1
+    generation = 0
+    for g in (1, 2):
+        if counts[g] > thresholds[g] > 0:
+            generation = g
+    gc.collect(generation)
+    return generation
 
 
 def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Event,
@@ -129,6 +153,8 @@ def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Even
                         stats.latencies_s.append(sent - completed_at)
                 if on_cycle is not None:
                     on_cycle(now)
+                # the idle part of the period: the garbage of this cycle, not inside the next
+                collect_as_due()
             stepped = True
             completed_at = None
             if now >= deadline:

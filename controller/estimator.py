@@ -864,11 +864,12 @@ class ErrorStateEstimator:
             setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
             return verdict
         x, P = self._kf.x, self._kf.P
-        innovation = self._innovation(z - offset - H @ x[:, 0], wrap)
+        hx = H @ x[:, 0]
+        innovation = self._innovation(z - offset - hx, wrap)
         if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
             return Verdict.GATED
         x_before, P_before = x.copy(), P.copy()
-        self._update(H @ x[:, 0] + innovation, R, H)
+        self._update(hx + innovation, R, H)
         return self._fused(tally, self._ticks, x_before, P_before)
 
     def _fuse_late(self, tally: _Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
@@ -917,8 +918,11 @@ class ErrorStateEstimator:
 
     @staticmethod
     def _innovation(residual: np.ndarray, wrap: list[bool]) -> np.ndarray:
-        return np.array([_wrap_angle(r) if is_angle else r for r, is_angle in zip(residual, wrap,
-                                                                                   strict=True)])
+        """The residual with its angle rows wrapped to [-pi, pi), in place (a fresh array)."""
+        for i, is_angle in enumerate(wrap):
+            if is_angle:
+                residual[i] = _wrap_angle(float(residual[i]))
+        return residual
 
     def _passes_gate(self, tally: _Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
         if len(innovation) == 1:

@@ -46,6 +46,10 @@ class InputMonitor:
         if rejected.name is not None:
             self.last_rejected_s[rejected.name] = now_s
 
+    def __post_init__(self) -> None:
+        # worked out once: stale() runs on every cycle
+        self._timeouts = {name: self.timeout_s(name) for name in REQUIRED}
+
     def timeout_s(self, name: str) -> float:
         cycle = self.db.spec(name).cycle_time_s or 0.1
         return self.stale_after_cycles * cycle
@@ -55,10 +59,11 @@ class InputMonitor:
 
         A stale input whose own frames were recently rejected is reported as an E2E error.
         """
+        timeouts = self._timeouts
         for name, reason in REQUIRED.items():
             last = self.last_accepted_s.get(name)
-            if last is None or now_s - last > self.timeout_s(name):
+            if last is None or now_s - last > timeouts[name]:
                 refused = self.last_rejected_s.get(name)
-                recent_reject = refused is not None and now_s - refused <= self.timeout_s(name)
+                recent_reject = refused is not None and now_s - refused <= timeouts[name]
                 return FaultReason.E2E_ERROR if recent_reject and last is not None else reason
         return FaultReason.NONE

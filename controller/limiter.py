@@ -39,6 +39,7 @@ and passes it back next cycle.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from dataclasses import dataclass, fields
@@ -85,12 +86,13 @@ class SteeringLimits:
                 f"{self.max_rate_radps * self.sample_time_s!r} rad is smaller than one "
                 f"quantum_rad = {self.quantum_rad!r} rad; the command could never move")
 
-    @property
+    # cached: the gate asks for them on every command, and the fields are frozen
+    @functools.cached_property
     def max_angle_quanta(self) -> int:
         """Largest admissible |angle| in quanta; ``k * quantum_rad <= max_angle_rad`` holds."""
         return _floor_quanta(self.max_angle_rad, self.quantum_rad)
 
-    @property
+    @functools.cached_property
     def max_step_quanta(self) -> int:
         """Largest admissible |step| per sample in quanta."""
         return _floor_quanta(self.max_rate_radps * self.sample_time_s, self.quantum_rad)
@@ -178,6 +180,8 @@ def _floor_quanta(limit_value: float, quantum: float) -> int:
 
 def _to_float(value: object) -> float:
     """``value`` as a float; NaN for anything that is not a real number (None, str, bool)."""
+    if type(value) is float:  # the common case, without the ABC check below
+        return value
     # A string such as "0.1" is refused rather than parsed: a command is never text.
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         return math.nan

@@ -1,11 +1,15 @@
 """Benchmark of the node's real-time loop on the ``virtual`` bus (``make bench``; not a test).
 
 A scripted car in a second thread sends, every period, the frames of one control cycle (the
-10 ms frames twice) for a car driving exactly on a straight path, engaged. The node runs in
-:func:`controller.clock.run_loop` in the main thread. Measured, over every cycle:
+10 ms frames twice) for a car driving exactly on a straight path, engaged, one frame time of a
+500 kbit/s bus apart (``FRAME_TIME_S``: a real bus never delivers two frames closer; the node
+does the work of each frame before the next is on the wire, as it would in the car). The node
+runs in :func:`controller.clock.run_loop` in the main thread. Measured, over every cycle:
 
 * latency: arrival of the frame that completes a cycle's inputs (PoseHeading) to the moment the
   command frame has been handed to the bus;
+* heading pickup: from the car's send of that frame to the node taking it off the bus, which
+  the latency does not include (thread wake-up, or the node still busy with the last frame);
 * period jitter: the spacing of successive command frames minus the period;
 * missed deadlines, as the loop counts them.
 
@@ -29,6 +33,7 @@ from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
+import can
 import numpy as np
 
 from controller.clock import run_loop
@@ -39,25 +44,42 @@ from controller.path import ReferencePath
 from dbc.bus import open_bus
 from dbc.codec import Sender, load_database
 
+#: the bus time of one 8-byte standard frame at 500 kbit/s (about 125 bits with stuffing): two
+#: frames on a real bus never arrive closer than this
+FRAME_TIME_S = 250e-6
 
-def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float) -> None:
+
+def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float,
+         frame_time_s: float) -> None:
     db = load_database()
     tx = Sender(db)
     t0 = time.monotonic()
     k = 0
     with open_bus(bus_spec) as bus:
+        slot = [0.0]
+
+        def send(msg: can.Message) -> None:
+            bus.send(msg)
+            # the next frame is still on the wire: it goes out one frame time later, on an
+            # absolute schedule so that the sleeps' own errors do not add up over a cycle
+            slot[0] += frame_time_s
+            delay = slot[0] - time.monotonic()
+            if delay > 0.0:
+                time.sleep(delay)
+
         while not stop.is_set():
             t = k * period_s
             x = speed_mps * t
+            slot[0] = t0 + t
             for _ in range(2):
-                bus.send(tx.pack("VehicleDynamics", {"VehicleSpeed": speed_mps, "YawRate": 0.0,
-                                                     "LatAccel": 0.0}))
-                bus.send(tx.pack("SteeringStatus", {
+                send(tx.pack("VehicleDynamics", {"VehicleSpeed": speed_mps, "YawRate": 0.0,
+                                                 "LatAccel": 0.0}))
+                send(tx.pack("SteeringStatus", {
                     "ActuatorState": 2, "SteerAngleMeas": 0.0, "SteerRateMeas": 0.0,
                     "ActuatorFault": 0, "CmdRejectCount": 0}))
             if k % max(1, round(0.05 / period_s)) == 0:
-                bus.send(tx.pack("DriverRequest", {"EngageRequest": 1}))
-            bus.send(tx.pack("PosePosition", {"PoseX": x % 1000.0, "PoseY": 0.0}))
+                send(tx.pack("DriverRequest", {"EngageRequest": 1}))
+            send(tx.pack("PosePosition", {"PoseX": x % 1000.0, "PoseY": 0.0}))
             bus.send(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
                                              "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))
             k += 1
@@ -66,7 +88,25 @@ def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float
                 time.sleep(delay)
 
 
-def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp") -> dict:
+class _PickupDelays:
+    """Wraps a core's ``on_frame`` to record how long each PoseHeading waited between the
+    car's send (the virtual bus stamps frames with time.time() on sending) and the node taking
+    it from the bus: the time the latency does not see, if the node was busy or asleep."""
+
+    def __init__(self, core: ControllerCore) -> None:
+        self._on_frame = core.on_frame
+        self._heading_id = core.db.spec("PoseHeading").frame_id
+        self.delays_s: list[float] = []
+        core.on_frame = self  # type: ignore[method-assign]
+
+    def __call__(self, msg: can.Message, now_s: float) -> None:
+        if msg.arbitration_id == self._heading_id:
+            self.delays_s.append(time.time() - msg.timestamp)
+        self._on_frame(msg, now_s)
+
+
+def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
+          frame_time_s: float = FRAME_TIME_S) -> dict:
     x = np.linspace(-10.0, 2000.0, 4021)
     path = ReferencePath.from_points(x, np.zeros_like(x))
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
@@ -76,10 +116,12 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
                      mpc=replace(base.mpc, solver=solver, sample_time_s=period_s))
     core = ControllerCore(path, params)
     core.prepare([speed_mps])
+    pickup = _PickupDelays(core)
     spec = f"virtual:bench-{uuid.uuid4().hex}"
     stop = threading.Event()
     with open_bus(spec) as bus:
-        car = threading.Thread(target=_car, args=(spec, period_s, stop, speed_mps), daemon=True)
+        car = threading.Thread(target=_car, args=(spec, period_s, stop, speed_mps, frame_time_s),
+                               daemon=True)
         car.start()
         modes: Counter = Counter()
         stats = run_loop(bus, core, period_s=period_s, duration_s=cycles * period_s,
@@ -88,6 +130,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
         stop.set()
         car.join(timeout=5)
     lat = np.array(stats.latencies_s) * 1e3
+    wait = np.array(pickup.delays_s[10:] or [0.0]) * 1e3
     sends = np.array(stats.send_times_s)
     jitter = (np.diff(sends) - period_s) * 1e3 if sends.size > 1 else np.zeros(1)
     return {
@@ -99,6 +142,9 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
         "jitter_ms": {"p50": float(np.percentile(np.abs(jitter), 50)),
                       "p99": float(np.percentile(np.abs(jitter), 99)),
                       "max": float(np.abs(jitter).max())},
+        "heading_pickup_ms": {"p50": float(np.percentile(wait, 50)),
+                              "p99": float(np.percentile(wait, 99))},
+        "frame_time_ms": frame_time_s * 1e3,
         "missed_deadlines": stats.missed_deadlines, "data_triggered_cycles": int(lat.size),
         "fallbacks": int(core.counts["fallbacks"]),
     }

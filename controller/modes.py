@@ -122,6 +122,12 @@ class NodeConfig:
     to the blended command of eq. 36 rather than to the feedback alone. Off by default: on the
     paper's 80 km/h lane change it doubled the robust controller's lateral error (1.06 m
     against 0.66 m) and took |a_y| over 0.4 g; the final limiter bounds the rate either way.
+    estimate_max_age_s: a cycle takes the filter's estimate as it stands when the filter time
+    is at most this much before the cycle [s] (a pose fused as it arrived, just before a
+    data-triggered cycle), and predicts it to the cycle's time only when it is older: in 1 ms
+    the error state moves by about a millimetre and a third of a milliradian at most, a tenth
+    of the pose's noise, and the prediction would sit between the completing frame and the
+    command. 0 always predicts.
     """
 
     sample_time_s: float = 0.02
@@ -132,6 +138,7 @@ class NodeConfig:
     solver_failures_to_fault: int = 10
     offset_free: bool = False
     preview_in_qp: bool = False
+    estimate_max_age_s: float = 0.001
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
@@ -139,5 +146,10 @@ class NodeConfig:
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")
+        age = self.estimate_max_age_s
+        if (not isinstance(age, int | float) or isinstance(age, bool) or not math.isfinite(age)
+                or not 0.0 <= age < self.sample_time_s):
+            raise ValueError(f"NodeConfig.estimate_max_age_s must be in [0, sample_time_s), "
+                             f"got {age!r}")
         if not isinstance(self.solver_failures_to_fault, int) or self.solver_failures_to_fault < 1:
             raise ValueError("NodeConfig.solver_failures_to_fault must be an integer >= 1")

@@ -62,6 +62,7 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 
 import numpy as np
 import osqp
@@ -562,15 +563,20 @@ class MpcResult:
         return self._worked_out_activity[1]
 
 
+#: entries of the per-cycle parameter vector of :meth:`QpLayout.parameters`
+PARAMETERS = 9
+
+
 class QpLayout:
     """The QP of eq. 23 at one grid point as matrices: min 1/2 z'Pz + q'z, l <= A z <= u.
 
     Variable vector z = [dx_0..dx_N, dd_0..dd_{N-1}, xi (tube generators), stage slacks (e_y,
-    e_psi, a_y per stage), terminal slack, applied-rate slack]. P, q and A are fixed; per cycle
-    :meth:`set_bounds` rewrites the entries of l and u that depend on the measurement, the
-    curvature and the last command. Every inequality row except the dynamics and the initial
-    condition is divided by its bound, so that the slacks (and the activity tolerance) are
-    fractions of it. Any solver of l <= A z <= u can use it (DAQP condensed, OSQP as it is).
+    e_psi, a_y per stage), terminal slack, applied-rate slack]. P, q and A are fixed; l and u
+    are affine in the cycle's parameters (the measurement, the curvature and the last command,
+    :meth:`parameters`), and :meth:`bounds` gives them; ``l`` and ``u`` are the set-up values.
+    Every inequality row except the dynamics and the initial condition is divided by its bound,
+    so that the slacks (and the activity tolerance) are fractions of it. Any solver of
+    l <= A z <= u can use it (DAQP condensed, OSQP as it is).
     """
 
     def __init__(self, design: SpeedPointDesign, config: MpcConfig) -> None:
@@ -712,30 +718,61 @@ class QpLayout:
         self.q = np.zeros(nv)
         self.q[self.ix_s:] = w.slack_linear_weight
         self.K_row = K.copy()
+        self._parametric_bounds(K)
 
-    def set_bounds(self, dx_meas: np.ndarray, steering_ss_rad: float, road_lat_acc_mps2: float,
+    def parameters(self, dx_meas: np.ndarray, steering_ss_rad: float, road_lat_acc_mps2: float,
                    last_command_rad: float, feedforward_rad: float = 0.0,
-                   feedback_weight: float = 1.0) -> None:
-        """Rewrite the per-cycle entries of self.l and self.u in place.
+                   feedback_weight: float = 1.0) -> np.ndarray:
+        """The per-cycle parameter vector p of :meth:`bounds` (``PARAMETERS`` entries).
 
         dx_meas: measured deviation state; steering_ss_rad: delta_ss [rad];
         road_lat_acc_mps2: Vx^2 kappa [m/s^2]; the applied command is feedback_weight *
         delta_feedback + feedforward_rad [rad] and its step from last_command_rad [rad] is the
         rate-limited one: |delta_fb - (last - ff) / weight| <= rate step / weight.
         """
+        x0, x1, x2, x3 = (float(v) for v in dx_meas)
+        return np.array([x0, x1, x2, x3, steering_ss_rad, road_lat_acc_mps2,
+                         (last_command_rad - feedforward_rad) / feedback_weight,
+                         1.0 / feedback_weight, 1.0])
+
+    def bounds(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(l, u) at the parameters p of :meth:`parameters`: affine in p, fixed rows kept."""
+        return self.l_fixed + self.l_of_p @ p, self.u_fixed + self.u_of_p @ p
+
+    def _parametric_bounds(self, K: np.ndarray) -> None:
+        """l = l_fixed + l_of_p p and u = u_fixed + u_of_p p: the rows that change per cycle.
+
+        p = [dx_meas (4), delta_ss, Vx^2 kappa, target, 1/w, 1], target = (last - ff) / w:
+        the initial condition dx_0 + G xi = dx_meas; the lateral acceleration bound shifted by
+        the road's (-abar - Vx^2 kappa <= a_y <= abar - Vx^2 kappa); the input bound shifted by
+        delta_ss; the applied rate (dd_0 - K dx_0) / r within (target - delta_ss - K dx_meas) /
+        r -+ 1/w. Being affine, it composes with any fixed linear map of a backend (DAQP's
+        condensing) into one matrix product per cycle.
+        """
         d = self.design
-        lower, upper = self.l, self.u
-        lower[self.rows_init] = dx_meas
-        upper[self.rows_init] = dx_meas
-        abar = d.lateral_acceleration_bar_mps2
-        lower[self.rows_ay_lo_arr] = (-abar - road_lat_acc_mps2) / self.scale_ay
-        upper[self.rows_ay_hi_arr] = (abar - road_lat_acc_mps2) / self.scale_ay
-        lower[self.rows_u] = (-d.steering_bar_rad - steering_ss_rad) / self.scale_u
-        upper[self.rows_u] = (d.steering_bar_rad - steering_ss_rad) / self.scale_u
-        target = (last_command_rad - feedforward_rad) / feedback_weight
-        ref = (target - steering_ss_rad - float(self.K_row @ dx_meas)) / self.scale_rate
-        lower[self.rows_applied[0]] = ref - 1.0 / feedback_weight
-        upper[self.rows_applied[1]] = ref + 1.0 / feedback_weight
+        rows = self.l.size
+        L = np.zeros((rows, PARAMETERS))
+        U = np.zeros((rows, PARAMETERS))
+        for k, r in enumerate(self.rows_init):
+            L[r, k] = U[r, k] = 1.0
+        abar = d.lateral_acceleration_bar_mps2 / self.scale_ay
+        L[self.rows_ay_lo_arr, 5] = U[self.rows_ay_hi_arr, 5] = -1.0 / self.scale_ay
+        L[self.rows_ay_lo_arr, 8], U[self.rows_ay_hi_arr, 8] = -abar, abar
+        sbar = d.steering_bar_rad / self.scale_u
+        L[self.rows_u, 4] = U[self.rows_u, 4] = -1.0 / self.scale_u
+        L[self.rows_u, 8], U[self.rows_u, 8] = -sbar, sbar
+        lo_row, hi_row = self.rows_applied
+        ref = np.zeros(PARAMETERS)
+        ref[:4] = -K / self.scale_rate
+        ref[4], ref[6] = -1.0 / self.scale_rate, 1.0 / self.scale_rate
+        L[lo_row], U[hi_row] = ref, ref
+        L[lo_row, 7], U[hi_row, 7] = -1.0, 1.0
+        fixed_l, fixed_u = self.l.copy(), self.u.copy()
+        fixed_l[np.any(L != 0.0, axis=1)] = 0.0
+        fixed_u[np.any(U != 0.0, axis=1)] = 0.0
+        for a in (L, U, fixed_l, fixed_u):
+            a.setflags(write=False)
+        self.l_of_p, self.u_of_p, self.l_fixed, self.u_fixed = L, U, fixed_l, fixed_u
 
     def states(self, z: np.ndarray) -> np.ndarray:
         return z[self.ix_x:self.ix_u].reshape(self.N + 1, 4)
@@ -744,29 +781,42 @@ class QpLayout:
         return z[self.ix_u:self.ix_u + self.N]
 
 
-@dataclass(frozen=True)
-class RawSolution:
-    """What a backend returns: the primal vector and the solver's own report."""
+class RawSolution(NamedTuple):
+    """What a backend returns: the nominal plan and the solver's own report.
 
-    z: np.ndarray
+    ``states`` (N+1, 4) and ``inputs`` (N,) are meaningful only when ``finite``; ``primal``
+    gives the whole vector z of :class:`QpLayout` on demand (the activity report needs it,
+    after the command has gone out; DAQP has to expand it from the condensed variables).
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    finite: bool
     status: SolveStatus
     iterations: int
     solve_time_s: float
+    primal: Callable[[], np.ndarray]
 
 
 class _OsqpBackend:
     """One OSQP workspace for one layout: set up once, then update(l, u) + solve()."""
 
     def __init__(self, layout: QpLayout, settings: OsqpSettings) -> None:
+        self.layout = layout
         self.solver = osqp.OSQP()
         self.solver.setup(layout.P, layout.q, layout.A, layout.l, layout.u,
                           **settings.as_kwargs())
 
-    def solve(self, lower: np.ndarray, upper: np.ndarray) -> RawSolution:
+    def solve(self, p: np.ndarray) -> RawSolution:
+        lay = self.layout
+        lower, upper = lay.bounds(p)
         self.solver.update(l=lower, u=upper)
         res = self.solver.solve(raise_error=False)
         status = _OSQP_STATUS.get(res.info.status_val, SolveStatus.SOLVER_ERROR)
-        return RawSolution(res.x, status, int(res.info.iter), float(res.info.solve_time))
+        z = np.full(lay.nv, math.nan) if res.x is None else np.asarray(res.x, dtype=float)
+        return RawSolution(lay.states(z).copy(), lay.inputs(z).copy(),
+                           bool(np.all(np.isfinite(z))), status, int(res.info.iter),
+                           float(res.info.solve_time), functools.partial(np.copy, z))
 
 
 _DAQP_INF = 1e30
@@ -780,7 +830,10 @@ class _DaqpBackend:
     The equality rows (dynamics and initial state) give z = M v + m(dx_meas), v the inputs,
     generator coefficients and slacks; the Hessian M'PM is dense and positive definite (R > 0,
     generator_weight > 0, slack_quadratic_weight > 0). Per cycle only the linear cost and the
-    bounds change; rows that touch one variable of v become DAQP's simple bounds.
+    bounds change; rows that touch one variable of v become DAQP's simple bounds. The layout's
+    bounds are affine in the cycle's parameters p, and so, through the condensing, are DAQP's
+    bounds, its linear cost and the eliminated states: one matrix product per cycle
+    (``self.T @ p + self.c``) gives them all.
     """
 
     def __init__(self, layout: QpLayout, config: MpcConfig) -> None:
@@ -800,34 +853,47 @@ class _DaqpBackend:
         ineq = np.setdiff1d(np.arange(A.shape[0]), eq)
         Ex_inv = np.linalg.inv(A[eq][:, :nx])
         self.M = np.vstack([-Ex_inv @ A[eq][:, nx:], np.eye(nvar)])
-        self.x_of_e = Ex_inv
-        self.eq, self.nx = eq, nx
+        self.M_x = np.ascontiguousarray(self.M[:nx])
+        self.nx, self.N = nx, layout.N
         H = self.M.T @ P @ self.M
         self.H = (H + H.T) / 2.0
-        self.f_of_x = self.M.T @ P[:, :nx]
-        self.f0 = self.M.T @ layout.q
         Ac = A[ineq] @ self.M
-        self.shift_of_x = A[ineq][:, :nx]
         single = [(i, int(np.flatnonzero(np.abs(Ac[i]) > 1e-14)[0])) for i in range(Ac.shape[0])
                   if np.count_nonzero(np.abs(Ac[i]) > 1e-14) == 1]
-        bound_row = {}
+        bound_row: dict[int, int] = {}
         for i, j in single:
             bound_row.setdefault(j, i)
-        self.bound_rows = np.array([bound_row.get(j, -1) for j in range(nvar)])
-        self.bound_coef = np.array([Ac[r, j] if r >= 0 else 1.0
-                                    for j, r in enumerate(self.bound_rows)])
-        if np.any(self.bound_rows < 0):
+        bound_src = np.array([bound_row.get(j, -1) for j in range(nvar)])
+        if np.any(bound_src < 0):
             raise ValueError("every condensed variable needs a bound row")
-        self.n_bounds = nvar
-        self.bound_src = self.bound_rows
-        self.bound_div = self.bound_coef
-        self.bound_pos = self.bound_coef > 0
-        general = np.setdiff1d(np.arange(Ac.shape[0]), self.bound_rows)
-        self.general = general
-        self.ineq = ineq
+        div = np.array([Ac[r, j] for j, r in enumerate(bound_src)])
+        general = np.setdiff1d(np.arange(Ac.shape[0]), bound_src)
         self.A_general = np.ascontiguousarray(Ac[general])
-        self.lower = np.empty(nvar + general.size)
-        self.upper = np.empty(nvar + general.size)
+        # the eliminated states x_free = x_of_e l[eq] (l[eq] = u[eq]: 0 and dx_meas) are affine
+        # in p, and so are the inequality rows once the states' share is moved to the bounds
+        if np.any(layout.l_fixed[eq] != 0.0):
+            raise ValueError("the equality rows must be parametric only")
+        X = Ex_inv @ layout.l_of_p[eq]
+        shift = A[ineq][:, :nx] @ X
+        lo_T, lo_c = layout.l_of_p[ineq] - shift, layout.l_fixed[ineq]
+        hi_T, hi_c = layout.u_of_p[ineq] - shift, layout.u_fixed[ineq]
+        pos = (div > 0.0)[:, None]
+        src = bound_src
+        # a simple bound divides its row by the variable's coefficient (a negative one swaps)
+        with np.errstate(invalid="ignore"):
+            low_T = np.vstack([np.where(pos, lo_T[src], hi_T[src]) / div[:, None],
+                               lo_T[general]])
+            low_c = np.concatenate([np.where(pos[:, 0], lo_c[src], hi_c[src]) / div,
+                                    lo_c[general]])
+            up_T = np.vstack([np.where(pos, hi_T[src], lo_T[src]) / div[:, None],
+                              hi_T[general]])
+            up_c = np.concatenate([np.where(pos[:, 0], hi_c[src], lo_c[src]) / div,
+                                   hi_c[general]])
+        f_of_x = self.M.T @ P[:, :nx]
+        self.n_rows = low_c.size
+        self.n_var = nvar
+        self.T = np.ascontiguousarray(np.vstack([low_T, up_T, f_of_x @ X, X]))
+        self.c = np.concatenate([low_c, up_c, self.M.T @ layout.q, np.zeros(nx)])
         self.model = daqp.Model()
         # the time limit is the real-time bound; the iteration cap only stops a cycling solver
         limit = config.daqp_time_limit_s
@@ -837,27 +903,20 @@ class _DaqpBackend:
         self._set_up = False
         self.layout = layout
 
-    def _bounds(self, lower_z: np.ndarray, upper_z: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        x_free = self.x_of_e @ lower_z[self.eq]
-        shift = self.shift_of_x @ x_free
-        lo = lower_z[self.ineq] - shift
-        hi = upper_z[self.ineq] - shift
-        a = lo[self.bound_src] / self.bound_div
-        b = hi[self.bound_src] / self.bound_div
-        lower, upper = self.lower, self.upper
-        nb = self.n_bounds
-        lower[:nb] = np.where(self.bound_pos, a, b)
-        upper[:nb] = np.where(self.bound_pos, b, a)
-        lower[nb:] = lo[self.general]
-        upper[nb:] = hi[self.general]
-        np.clip(lower, -_DAQP_INF, _DAQP_INF, out=lower)
-        np.clip(upper, -_DAQP_INF, _DAQP_INF, out=upper)
-        return lower, upper, x_free
+    def qp_data(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lower, upper, f, x_free) of the condensed QP at parameters p; infinite bounds are
+        DAQP's +-1e30. A fresh array each call: DAQP keeps a view of what it was given."""
+        out = self.T @ p
+        out += self.c
+        k = self.n_rows
+        bounds = out[:2 * k]
+        # (np.clip with scalar limits costs several times these two)
+        np.minimum(bounds, _DAQP_INF, out=bounds)
+        np.maximum(bounds, -_DAQP_INF, out=bounds)
+        return out[:k], out[k:2 * k], out[2 * k:2 * k + self.n_var], out[2 * k + self.n_var:]
 
-    def solve(self, lower_z: np.ndarray, upper_z: np.ndarray) -> RawSolution:
-        lower, upper, x_free = self._bounds(lower_z, upper_z)
-        f = self.f0 + self.f_of_x @ x_free
+    def solve(self, p: np.ndarray) -> RawSolution:
+        lower, upper, f, x_free = self.qp_data(p)
         if not self._set_up:
             sense = np.zeros(lower.size, dtype=np.int32)
             self.model.setup(self.H, f, self.A_general, upper, lower, sense)
@@ -866,11 +925,17 @@ class _DaqpBackend:
         else:
             self.model.update(f=f, bupper=upper, blower=lower)
         v, _, flag, info = self.model.solve()
-        v = np.asarray(v, dtype=float)
+        status = _DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR)
+        states = self.M_x @ v
+        states += x_free
+        return RawSolution(states.reshape(self.N + 1, 4), v[:self.N], math.isfinite(v.sum()),
+                           status, int(info["iterations"]), float(info["solve_time"]),
+                           functools.partial(self._primal, v, x_free))
+
+    def _primal(self, v: np.ndarray, x_free: np.ndarray) -> np.ndarray:
         z = self.M @ v
         z[:self.nx] += x_free
-        status = _DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR)
-        return RawSolution(z, status, int(info["iterations"]), float(info["solve_time"]))
+        return z
 
 
 class _Problem:
@@ -1030,33 +1095,33 @@ class TubeMpc:
                          d.steady_steering_per_curvature_rad_m * kappa)
         dx = x.copy()
         dx[2] -= ss.heading_error_rad
-        lay.set_bounds(dx, ss.steering_rad, speed_mps * speed_mps * kappa, last_command_rad,
-                       feedforward_rad, feedback_weight)
+        p = lay.parameters(dx, ss.steering_rad, speed_mps * speed_mps * kappa, last_command_rad,
+                           feedforward_rad, feedback_weight)
         t0 = time.perf_counter()
-        raw = problem.backend.solve(lay.l, lay.u)
+        raw = problem.backend.solve(p)
         wall = time.perf_counter() - t0
         status = raw.status
-        z = raw.z
         if status is SolveStatus.SOLVED:
-            if z is None or not np.all(np.isfinite(z)):
+            if not raw.finite:
                 status = SolveStatus.NON_FINITE_SOLUTION
             elif raw.iterations > self.config.iteration_budget:
                 status = SolveStatus.OVER_BUDGET
         if status is not SolveStatus.SOLVED:
             return self._fallback(problem, x, kappa, last_command_rad, grid_speed, status,
                                   raw.iterations, raw.solve_time_s, wall, "")
-        states = lay.states(z).copy()
-        inputs = lay.inputs(z).copy()
+        # the backend's own fresh arrays, nobody else writes them
+        states, inputs = raw.states, raw.inputs
+        states.setflags(write=False)
+        inputs.setflags(write=False)
         delta = ss.steering_rad + float(d.K[0] @ (dx - states[0])) + float(inputs[0])
         self._plan = _Plan(states, inputs, d.K, d.A_K)
-        # l and u are rewritten next cycle: the activity, worked out later, keeps their values
-        activity = functools.partial(_activity, lay, z.copy(), lay.l.copy(), lay.u.copy(),
+        # worked out later, from the solution and this cycle's parameters
+        activity = functools.partial(_activity, lay, raw.primal, p,
                                      self.config.active_tolerance)
         return MpcResult(delta_feedback_rad=delta, steady_state=ss, status=status, fallback=False,
                          iterations=raw.iterations, solve_time_s=raw.solve_time_s,
-                         wall_time_s=wall, nominal_states=_readonly(states),
-                         nominal_inputs=_readonly(inputs), tube_margin=d.margin,
-                         grid_speed_mps=grid_speed, tube=self.config.tube,
+                         wall_time_s=wall, nominal_states=states, nominal_inputs=inputs,
+                         tube_margin=d.margin, grid_speed_mps=grid_speed, tube=self.config.tube,
                          curvature_within_design=abs(kappa) <= d.terminal_curvature_1pm,
                          _activity_of=activity)
 
@@ -1109,9 +1174,11 @@ class TubeMpc:
                          detail=detail)
 
 
-def _activity(lay: QpLayout, z: np.ndarray, lower: np.ndarray, upper: np.ndarray, tol: float
+def _activity(lay: QpLayout, primal: Callable[[], np.ndarray], p: np.ndarray, tol: float
               ) -> tuple[ActiveConstraints, SlackUsed]:
     """Which row groups are within ``tol`` of a bound (rows are normalised), and the slacks."""
+    z = primal()
+    lower, upper = lay.bounds(p)
     Az = lay.A_dense @ z
     gap = np.minimum(Az - lower, upper - Az)
     near = np.minimum.reduceat(gap[lay.group_order], lay.group_starts) <= tol

@@ -13,14 +13,18 @@ One cycle:
 1. check every input's freshness and validity (:mod:`controller.inputs`), the pose quality, the
    distance to the path and the end of the path;
 2. move the mode state machine (:mod:`controller.modes`);
-3. ACTIVE: predict the Kalman filter to now, solve the tube MPC on the estimate (offset-free:
-   with the estimated disturbance folded into the steady state), add the preview feed-forward
-   (eq. 36); DEGRADED: hold the last nominal plan; otherwise follow the measured wheel angle;
+3. ACTIVE: predict the Kalman filter to now (unless it stands within
+   ``NodeConfig.estimate_max_age_s`` of now, as after a pose fused on arrival), solve the tube
+   MPC on the estimate (offset-free: with the estimated disturbance folded into the steady
+   state), add the preview feed-forward (eq. 36); DEGRADED: hold the last nominal plan;
+   otherwise follow the measured wheel angle;
 4. pass the request through the one limiter (:mod:`controller.limiter`), whatever happened;
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
-A pose is two frames with one counter. The position is projected on the path as soon as it
-arrives; the heading, which completes the pose, then only has to be fused.
+A pose is two frames with one counter, taken at the arrival of its first half (the position).
+The position is projected on the path, the preview's search windows are built and the filter is
+predicted to it as soon as it arrives; the heading, which completes the pose, then only has to
+be fused.
 """
 
 from __future__ import annotations
@@ -42,8 +46,13 @@ from controller.model import error_model, steady_state
 from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.params import ControllerParams
-from controller.path import Projection, ReferencePath
-from controller.preview import SteeringBlend, blend_steering, preview_steering
+from controller.path import Projection, ReferencePath, SearchWindows
+from controller.preview import (
+    SteeringBlend,
+    blend_steering,
+    preview_steering,
+    preview_windows,
+)
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
 #: DBC value table of ControllerStatus.SolverStatus
@@ -117,6 +126,8 @@ class _Pose:
     y_m: float
     t_s: float
     projection: Projection
+    #: the preview points' search windows around this projection (preview_windows)
+    windows: SearchWindows
 
 
 class ControllerCore:
@@ -157,6 +168,7 @@ class ControllerCore:
         self._pose_new = False
         self._hint: int | None = None
         self._projection = None
+        self._preview_windows: SearchWindows | None = None
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
@@ -213,9 +225,14 @@ class ControllerCore:
         self.monitor.accepted(d, now_s)
         x, y = d.values["PoseX"], d.values["PoseY"]
         # projected now, not when the heading completes the pose: off the latency path; in the
-        # preview's window, since the preview takes this projection as its centre of gravity's
-        self._position = _Pose(d.counter, x, y, now_s, self.path.project(
-            x, y, self._hint, self.setup.preview.window_m))
+        # preview's window, since the preview takes this projection as its centre of gravity's,
+        # and the preview points' windows, which depend on it alone, built now too
+        proj = self.path.project(x, y, self._hint, self.setup.preview.window_m)
+        self._position = _Pose(d.counter, x, y, now_s, proj,
+                               preview_windows(self.path, proj, self.setup.preview))
+        # the pose's time is its first half's: the filter is predicted to it now (with the
+        # curvature where this pose lies), so that the heading only has to be fused
+        self._predict(now_s, proj.curvature_1pm)
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -230,12 +247,12 @@ class ControllerCore:
         proj = pos.projection
         self._hint = proj.index
         self._projection = proj
+        self._preview_windows = pos.windows
         self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
         self._pose_new = True
         if self._pose_status == POSE_STATUS_INVALID:
             return
-        self._predict(now_s)
-        self.estimator.update_pose(now_s, proj.lateral_error_m, proj.heading_error_rad(psi),
+        self.estimator.update_pose(pos.t_s, proj.lateral_error_m, proj.heading_error_rad(psi),
                                    e_y_std_m=d.values["PoseStdDevXY"] or None,
                                    e_psi_std_rad=d.values["PoseStdDevHeading"] or None)
 
@@ -324,7 +341,9 @@ class ControllerCore:
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
         if mode is Mode.ACTIVE or solver_trouble:
             # a solver in trouble keeps being asked: its own fallback is the held plan
-            self._predict(now_s)
+            age = now_s - self.estimator.time_s
+            if not 0.0 <= age <= cfg.estimate_max_age_s:
+                self._predict(now_s)
             state = self.estimator.estimate()[0]
             x = state[:4]
             shift_delta = 0.0
@@ -430,10 +449,11 @@ class ControllerCore:
     def _curvature(self) -> float:
         return self._projection.curvature_1pm if self._projection is not None else 0.0
 
-    def _predict(self, now_s: float) -> None:
+    def _predict(self, now_s: float, curvature_1pm: float | None = None) -> None:
         steer = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
-        self.estimator.predict_to(now_s, speed, self._curvature(), steer)
+        kappa = self._curvature() if curvature_1pm is None else curvature_1pm
+        self.estimator.predict_to(now_s, speed, kappa, steer)
 
     def _offset_free_shift(self, x: np.ndarray, d_mps2: float) -> tuple[np.ndarray, float]:
         """Fold the disturbance into the target (Pannocchia & Rawlings): shift the state by the
@@ -452,7 +472,8 @@ class ControllerCore:
         x, y, psi = self._pose_xy_psi
         try:
             result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
-                                      self.setup.preview, cg=self._projection)
+                                      self.setup.preview, cg=self._projection,
+                                      windows=self._preview_windows)
         except ValueError:
             self.counts["preview_errors"] += 1
             return math.nan

@@ -126,6 +126,28 @@ class PathSample:
 
 
 @dataclass(frozen=True, eq=False)
+class SearchWindows:
+    """The search windows of several queries, gathered into flat arrays once.
+
+    Made by :meth:`ReferencePath.search_windows` (where the hints are known, which may be well
+    before the query points are) and searched by :meth:`ReferencePath.nearest_in`, which finds
+    the nearest point of every window in one pass of vector operations instead of one pass per
+    query. Entry k of the flat arrays is segment ``index[k]``; window q holds the entries
+    ``starts[q]`` to ``starts[q + 1]`` (or the end), the segments ``bounds[q]`` = [lo, hi).
+    """
+
+    bounds: tuple[tuple[int, int], ...]
+    starts: np.ndarray
+    owner: np.ndarray
+    index: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    dx_m: np.ndarray
+    dy_m: np.ndarray
+    inv_len_sq: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class ReferencePath:
     """A validated reference path; build it with :meth:`from_points` or :func:`load_csv`.
 
@@ -251,6 +273,65 @@ class ReferencePath:
         self._check_hint(hint_index, window_m)
         lo, hi = self._window(int(hint_index), window_m)
         return self._windowed(x_m, y_m, lo, hi)
+
+    def search_windows(self, hint_indices: Sequence[int], window_m: float = PROJECTION_WINDOW_M
+                       ) -> SearchWindows:
+        """The windows of :meth:`project` around each hint, gathered for :meth:`nearest_in`.
+
+        Raises ValueError as :meth:`project` does for a bad hint or window, or for no hints.
+        """
+        if len(hint_indices) == 0:
+            raise ValueError("search_windows: need at least one hint")
+        bounds = []
+        for hint in hint_indices:
+            self._check_hint(hint, window_m)
+            bounds.append(self._window(int(hint), window_m))
+        sizes = [hi - lo for lo, hi in bounds]
+        index = np.concatenate([np.arange(lo, hi) for lo, hi in bounds])
+        starts = np.cumsum([0, *sizes[:-1]])
+        owner = np.repeat(np.arange(len(bounds)), sizes)
+        return SearchWindows(tuple(bounds), starts, owner, index, self.x_m[index],
+                             self.y_m[index], self._seg_dx[index], self._seg_dy[index],
+                             self._inv_len_sq[index])
+
+    def nearest_in(self, windows: SearchWindows, x_m: Sequence[float] | np.ndarray,
+                   y_m: Sequence[float] | np.ndarray) -> list[tuple[int, float, float]]:
+        """For query q at (x_m[q], y_m[q]), the nearest point of the path in window q, as
+        (segment index, clamped parameter t, raw parameter) with :meth:`project`'s rules: the
+        same arithmetic, ties to the first along the path, and a whole-path search for a query
+        whose nearest point lies on its window's boundary, heading out. :meth:`foot` gives the
+        point itself. The caller checks that the queries are finite.
+        """
+        w = windows
+        px = np.asarray(x_m, dtype=float)[w.owner] - w.x_m
+        py = np.asarray(y_m, dtype=float)[w.owner] - w.y_m
+        raw = (px * w.dx_m + py * w.dy_m) * w.inv_len_sq
+        t = np.minimum(np.maximum(raw, 0.0), 1.0)
+        ex, ey = px - t * w.dx_m, py - t * w.dy_m
+        dist = np.sqrt(ex * ex + ey * ey)
+        near = dist <= (np.minimum.reduceat(dist, w.starts) + TIE_TOLERANCE_M)[w.owner]
+        hits = np.flatnonzero(near)
+        first = hits[np.searchsorted(hits, w.starts)].tolist()
+        t_list, raw_list = t[first].tolist(), raw[first].tolist()
+        out = []
+        for q, (k, (lo, hi)) in enumerate(zip(first, w.bounds, strict=True)):
+            j, tq, rq = lo + k - int(w.starts[q]), t_list[q], raw_list[q]
+            if self._window_failed(j, rq, lo, hi):
+                j, tq, rq = self._nearest(float(x_m[q]), float(y_m[q]), 0,
+                                          self.point_count - 1)
+            out.append((j, tq, rq))
+        return out
+
+    def beyond_end(self, index: int, raw_t: float) -> bool:
+        """Whether a nearest point (segment ``index``, raw parameter) lies past the path's last
+        point: the foot is then the end point, and the query is beyond the path."""
+        return index == self.point_count - 2 and raw_t > 1.0
+
+    def foot(self, index: int, t: float) -> tuple[float, float]:
+        """The point at parameter t of segment ``index`` [m], as :meth:`project` places it."""
+        ax, ay = self.x_m[index], self.y_m[index]
+        return (float(ax + t * (self.x_m[index + 1] - ax)),
+                float(ay + t * (self.y_m[index + 1] - ay)))
 
     def _check_hint(self, hint_index: object, window_m: float) -> None:
         n_seg = self.point_count - 1

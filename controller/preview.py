@@ -45,7 +45,7 @@ import numbers
 from dataclasses import dataclass
 
 from controller.model import VehicleParams
-from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath
+from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath, SearchWindows
 
 
 @dataclass(frozen=True)
@@ -158,11 +158,22 @@ def preview_gain_rad_per_m(vehicle: VehicleParams, speed_mps: float,
     return numerator / denominator
 
 
+def preview_windows(path: ReferencePath, cg: Projection,
+                    params: PreviewParams | None = None) -> SearchWindows:
+    """The search windows of the preview points, centred on s_cg + K_i d: they depend on the
+    centre of gravity's projection only, so a caller that has it early (the node, when the
+    pose's position arrives) builds them before the heading completes the pose."""
+    p = PreviewParams() if params is None else params
+    return path.search_windows([path.index_at_s(cg.s_m + d) for d in p.distances_m],
+                               p.window_m)
+
+
 def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
                      path: ReferencePath, vehicle: VehicleParams,
                      params: PreviewParams | None = None,
                      hint_index: int | None = None,
-                     cg: Projection | None = None) -> PreviewResult:
+                     cg: Projection | None = None,
+                     windows: SearchWindows | None = None) -> PreviewResult:
     """delta_circless from the pose of the centre of gravity (eqs. 33-35).
 
     Args:
@@ -176,26 +187,33 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
             the last result), or None for a full search.
         cg: the projection of (x_m, y_m) on ``path`` when the caller has it already (the node
             projects every pose once); then ``hint_index`` is not used.
+        windows: :func:`preview_windows` of ``cg``, when the caller has built them already.
 
     Raises ValueError for a non-finite pose, a bad speed or hint, or preview points too close
     for the speed (see :func:`preview_gain_rad_per_m`).
     """
     p = PreviewParams() if params is None else params
-    if not math.isfinite(psi_rad):
-        raise ValueError(f"preview: psi_rad must be finite, got {psi_rad!r}")
+    if not (math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(psi_rad)):
+        raise ValueError(f"preview: the pose (x_m, y_m, psi_rad) must be finite, got ({x_m!r}, "
+                         f"{y_m!r}, {psi_rad!r})")
     gain = preview_gain_rad_per_m(vehicle, speed_mps, p)
     if cg is None:
         cg = path.project(x_m, y_m, hint_index, p.window_m)
+    if windows is None:
+        windows = preview_windows(path, cg, p)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
+    distances = p.distances_m
+    xs = [x_m + d * c for d in distances]
+    ys = [y_m + d * s for d in distances]
     errors: list[float] = []
     indices: list[int] = []
     off_end = False
-    for d in p.distances_m:
-        x_pp, y_pp = x_m + d * c, y_m + d * s
-        ref = path.project(x_pp, y_pp, path.index_at_s(cg.s_m + d), p.window_m)
-        errors.append((ref.y_m - y_pp) * c - (ref.x_m - x_pp) * s)
-        indices.append(ref.index)
-        off_end = off_end or (ref.off_end and ref.s_m >= path.length_m)
+    # all the R_i in one vector pass over the gathered windows
+    for x_pp, y_pp, (j, t, raw_t) in zip(xs, ys, path.nearest_in(windows, xs, ys), strict=True):
+        x_ref, y_ref = path.foot(j, t)
+        errors.append((y_ref - y_pp) * c - (x_ref - x_pp) * s)
+        indices.append(j)
+        off_end = off_end or path.beyond_end(j, raw_t)
     deviation = sum(g * e for g, e in zip(p.weights, errors, strict=True))
     return PreviewResult(steering_rad=gain * deviation, deviation_m=deviation,
                          point_errors_m=tuple(errors), reference_indices=tuple(indices),

@@ -140,6 +140,7 @@ class VehicleDatabase:
         self._specs = specs
         self._by_id = {s.frame_id: s for s in specs.values()}
         self._messages = {m.name: m for m in db.messages}
+        self._range_checks = {m.name: _range_checks(m) for m in db.messages}
 
     @property
     def cantools(self) -> cantools.database.Database:
@@ -166,24 +167,35 @@ class VehicleDatabase:
         raise KeyError(f"message {message!r} has no signal {signal!r}")
 
     def encode(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
-        """Protected frame bytes; raises ValueError on a missing, unknown or out-of-range value."""
+        """Protected frame bytes; raises ValueError on a missing, unknown or out-of-range value.
+
+        The range check is cantools' strict one (a value within a millionth of a quantum of
+        the DBC's minimum or maximum, or one of the signal's value table), done here with the
+        bounds worked out once, and cantools then packs without checking again.
+        """
         spec = self.spec(name)
-        expected = {s.name for s in spec.payload_signals}
-        given = set(values)
-        if given != expected:
-            missing, unknown = sorted(expected - given), sorted(given - expected)
+        checks = self._range_checks[name]
+        if values.keys() != checks.payload:
+            given = set(values)
+            missing, unknown = sorted(checks.payload - given), sorted(given - checks.payload)
             raise ValueError(f"{name}: missing signals {missing}, unknown signals {unknown}")
-        for s in spec.payload_signals:
-            v = float(values[s.name])
+        for signal, low, high, conversion, choices in checks.signals:
+            v = float(values[signal])
             if not math.isfinite(v):
-                raise ValueError(f"{name}.{s.name} is not finite: {v!r}")
+                raise ValueError(f"{name}.{signal} is not finite: {v!r}")
+            if not low <= v <= high and not (
+                    choices and conversion.numeric_scaled_to_raw(v) in choices):
+                side = "greater than or equal to" if v < low else "smaller than or equal to"
+                limit = checks.limits[signal][0 if v < low else 1]
+                raise ValueError(f'{name}: Expected signal "{signal}" value {side} {limit} in '
+                                 f'message "{name}", but got {v}.')
         if not 0 <= counter < COUNTER_MODULUS:
             raise ValueError(f"{name}: counter {counter} outside 0..{COUNTER_MODULUS - 1}")
         full = dict(values)
         full[CRC_SIGNAL] = 0
         full[COUNTER_SIGNAL] = counter
         try:
-            data = bytearray(self._messages[name].encode(full, scaling=True, strict=True))
+            data = bytearray(self._messages[name].encode(full, scaling=True, strict=False))
         except (cantools.database.EncodeError, ValueError, KeyError) as exc:
             raise ValueError(f"{name}: {exc}") from exc
         data[0] = e2e_p01_crc(spec.data_id, bytes(data[1:]))
@@ -221,6 +233,32 @@ class VehicleDatabase:
                                 f"{s.maximum:g}]", ts, spec.name)
             values[s.name] = v
         return spec, values, int(raw[COUNTER_SIGNAL])
+
+
+@dataclass(frozen=True)
+class _RangeChecks:
+    """What cantools' strict encode checks of one message's payload signals, worked out once:
+    (name, lowest, highest, conversion, raw values of the value table) per signal, with
+    cantools' slack of a millionth of the scale on each bound."""
+
+    payload: frozenset[str]
+    signals: tuple[tuple[str, float, float, object, frozenset[int]], ...]
+    limits: dict[str, tuple[float, float]]
+
+
+def _range_checks(message: cantools.database.Message) -> _RangeChecks:
+    signals = []
+    limits = {}
+    for s in message.signals:
+        if s.name in E2E_SIGNALS:
+            continue
+        slack = abs(s.conversion.scale) * 1e-6
+        low = -math.inf if s.minimum is None else s.minimum - slack
+        high = math.inf if s.maximum is None else s.maximum + slack
+        choices = frozenset(s.conversion.choices or ())
+        signals.append((s.name, low, high, s.conversion, choices))
+        limits[s.name] = (s.minimum, s.maximum)
+    return _RangeChecks(frozenset(name for name, *_ in signals), tuple(signals), limits)
 
 
 def load_database(path: str | Path | None = None) -> VehicleDatabase:

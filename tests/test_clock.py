@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 
 import can
 import pytest
 
-from controller.clock import run_loop
+from controller.clock import collect_as_due, run_loop
 
 PERIOD = 0.02
 COMMAND_ID = 0x80
@@ -150,3 +151,56 @@ def test_a_flood_of_frames_cannot_delay_the_cycle_by_more_than_one_period():
     assert len(sent) >= round(0.3 / PERIOD) - 1
     gaps = [b - a for a, b in itertools.pairwise(sent)]
     assert max(gaps) <= 2 * PERIOD + 1e-9
+
+
+class _Garbage:
+    """A reference cycle: only the collector frees it. ``alive`` counts those not yet freed."""
+
+    alive = 0
+
+    def __init__(self) -> None:
+        self.me = self
+        _Garbage.alive += 1
+
+    def __del__(self) -> None:
+        _Garbage.alive -= 1
+
+
+def test_the_collector_runs_between_cycles_not_inside_them():
+    """Inside a cycle (step) automatic collection is off; after each cycle the loop collects
+    what had become due, so cyclic garbage does not pile up; afterwards it is on again."""
+    clock = FakeClock()
+    bus = FakeBus(clock, [k * PERIOD + 0.004 for k in range(1, 40)])
+    core = FakeCore(clock)
+    enabled_in_step: list[bool] = []
+    step = core.step
+
+    def step_making_garbage(now_s: float) -> list[can.Message]:
+        enabled_in_step.append(gc.isenabled())
+        for _ in range(2000):  # more than a young generation's threshold per cycle
+            _Garbage()
+        return step(now_s)
+
+    core.step = step_making_garbage  # type: ignore[method-assign]
+    gc.collect()
+    before = _Garbage.alive
+    run_loop(bus, core, period_s=PERIOD, duration_s=0.8, clock=clock, sleep=clock.sleep)
+    left = _Garbage.alive - before  # read at once: nothing allocated since the loop ended
+    assert gc.isenabled()
+    assert len(enabled_in_step) > 30 and not any(enabled_in_step)
+    # 2000 objects of garbage a cycle, and no more than the last cycle's is left
+    assert left <= 2000
+
+
+def test_collect_as_due_follows_the_thresholds():
+    gc.collect()
+    threshold = gc.get_threshold()[0]
+    gc.disable()
+    try:
+        assert collect_as_due() == -1  # nothing allocated since the collection
+        junk = [_Garbage() for _ in range(threshold + 10)]
+        del junk
+        assert collect_as_due() >= 0
+        assert gc.get_count()[0] < threshold
+    finally:
+        gc.enable()

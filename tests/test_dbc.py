@@ -70,3 +70,33 @@ def test_every_signal_round_trips_at_min_max_and_one_step(message: str, signal: 
     got = Receiver(DB).check(Sender(DB).pack(message, values))
     assert isinstance(got, Decoded)
     assert got.values[signal] == pytest.approx(value, abs=sig.scale * 1e-6)
+
+
+def _valid_payload(spec) -> dict[str, float]:
+    return {s.name: min(max(0.0, s.minimum), s.maximum) for s in spec.payload_signals}
+
+
+@pytest.mark.parametrize("name", [m.name for m in DB.messages])
+def test_the_range_check_is_cantools_strict_one_at_every_bound(name):
+    """encode checks ranges itself (cantools then packs without checking): it must accept and
+    refuse exactly what cantools' strict encode does, at each bound, within and beyond its
+    millionth-of-a-quantum slack, and every value of a signal's value table."""
+    spec = DB.spec(name)
+    message = DB.cantools.get_message_by_name(name)
+    for signal in spec.payload_signals:
+        sig = message.get_signal_by_name(signal.name)
+        slack = abs(sig.conversion.scale) * 1e-6
+        values = [b + k * slack for b in (sig.minimum, sig.maximum) for k in (-2, -0.5, 0, 0.5, 2)]
+        values += [float(v) for v in (sig.conversion.choices or {})]
+        for value in values:
+            payload = _valid_payload(spec) | {signal.name: value}
+            try:
+                message.encode(payload | {"E2E_CRC": 0, "E2E_Counter": 3}, strict=True)
+                accepted = True
+            except cantools.database.EncodeError:
+                accepted = False
+            if accepted:
+                DB.encode(name, payload, 3)
+            else:
+                with pytest.raises(ValueError, match=signal.name):
+                    DB.encode(name, payload, 3)

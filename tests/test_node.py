@@ -727,3 +727,37 @@ def test_node_on_a_virtual_bus_engages_faults_and_releases(mpc):
     assert Mode(int(statuses[first_fault - 1]["ControllerMode"])) is Mode.DEGRADED
     assert FaultReason(int(statuses[first_fault]["FaultReason"])) is FaultReason.POSE_STALE
     assert modes[-1] is Mode.STANDBY
+
+
+def _cycle_stepping_at(bench: Bench, delay_s: float) -> tuple[Cycle, float]:
+    """One cycle of the bench whose step comes ``delay_s`` after the pose pair, and the
+    filter's time just after the step."""
+    frames = bench.car_tx.cycle(bench.t_s, bench.car())
+    step_at = bench.t_s + delay_s
+    for f in (f for f in frames if f.timestamp <= step_at):
+        bench._feed(f)
+    cycle = bench._step(step_at)
+    filter_time = bench.core.estimator.time_s
+    for f in (f for f in frames if f.timestamp > step_at):
+        bench._feed(f)
+    bench.k += 1
+    return cycle, filter_time
+
+
+def test_a_pose_fused_just_before_the_cycle_is_taken_as_it_is(bench):
+    """The pose is fused at its position frame's time; a cycle within estimate_max_age_s of
+    it uses that estimate, a later one predicts to its own time (NodeConfig)."""
+    assert bench.run(0.5)[-1].mode is Mode.ACTIVE
+    pose_time = bench.t_s
+    fresh, filter_time = _cycle_stepping_at(bench, 0.0005)
+    assert fresh.mode is Mode.ACTIVE
+    assert filter_time == pytest.approx(pose_time, abs=1e-9)
+    older, filter_time = _cycle_stepping_at(bench, 0.003)
+    assert older.mode is Mode.ACTIVE
+    assert filter_time == pytest.approx(older.time_s, abs=1e-9)
+
+
+@pytest.mark.parametrize("age", [-0.001, 0.02, math.nan, True])
+def test_estimate_max_age_is_validated(age):
+    with pytest.raises(ValueError, match="estimate_max_age_s"):
+        NodeConfig(estimate_max_age_s=age)

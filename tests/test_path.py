@@ -174,6 +174,53 @@ def test_the_hint_keeps_the_projection_on_the_current_lap():
     assert not on_second.full_scan
 
 
+def _as_nearest(path: ReferencePath, p) -> tuple[int, float]:
+    """(segment, t) of a Projection, to compare with nearest_in's answer."""
+    t = 0.0 if p.s_m == path.s_m[p.index] else (p.s_m - path.s_m[p.index]) / path._seg_len_m[
+        p.index]
+    return p.index, t
+
+
+@pytest.mark.parametrize("window_m", [3.0, 25.0])
+def test_a_batch_of_windows_finds_what_each_projection_finds(window_m):
+    """nearest_in searches several windows in one pass with project's arithmetic: the same
+    segment, the same foot point, bit for bit, on laps of a circle, near the ends and with
+    queries far off the window (the whole-path fallback)."""
+    radius = 30.0
+    x, y, _ = arc(radius, 2.2 * 2.0 * math.pi * radius)
+    path = ReferencePath.from_points(x, y)
+    rng = np.random.default_rng(3)
+    n_seg = path.point_count - 1
+    for _ in range(200):
+        hints = [int(h) for h in rng.integers(0, n_seg, size=3)]
+        if rng.random() < 0.3:
+            hints[0] = 0 if rng.random() < 0.5 else n_seg - 1  # at an end
+        # mostly near each hint's own point, sometimes anywhere (the window fails)
+        qx, qy = [], []
+        for h in hints:
+            if rng.random() < 0.8:
+                qx.append(float(x[h] + rng.normal(0.0, 2.0)))
+                qy.append(float(y[h] + rng.normal(0.0, 2.0)))
+            else:
+                qx.append(float(rng.uniform(-40.0, 40.0)))
+                qy.append(float(rng.uniform(-10.0, 70.0)))
+        found = path.nearest_in(path.search_windows(hints, window_m), qx, qy)
+        for h, xq, yq, (j, t, raw_t) in zip(hints, qx, qy, found, strict=True):
+            p = path.project(xq, yq, h, window_m)
+            assert j == p.index
+            assert path.foot(j, t) == (p.x_m, p.y_m)
+            assert path.beyond_end(j, raw_t) == (p.off_end and p.s_m >= path.length_m)
+
+
+def test_search_windows_refuse_a_bad_hint_or_none():
+    x, y = straight(100.0)
+    path = ReferencePath.from_points(x, y)
+    with pytest.raises(ValueError, match="hint_index"):
+        path.search_windows([1, 500])
+    with pytest.raises(ValueError, match="at least one"):
+        path.search_windows([])
+
+
 def test_off_end_is_flagged_before_the_start_and_beyond_the_end():
     x, y = straight(50.0)
     path = ReferencePath.from_points(x, y)

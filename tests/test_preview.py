@@ -16,6 +16,7 @@ from controller.preview import (
     preview_gain_rad_per_m,
     preview_lead_m,
     preview_steering,
+    preview_windows,
 )
 
 CAR = VehicleParams()
@@ -225,3 +226,23 @@ def test_a_projection_handed_in_gives_the_same_answer():
     own = preview_steering(x, y, psi, 16.7, path, CAR)
     handed = preview_steering(x, y, psi, 16.7, path, CAR, cg=path.project(x, y))
     assert handed == own
+
+
+def test_windows_built_ahead_give_the_same_answer():
+    """The node builds the preview's search windows when the pose's position arrives, before
+    the heading; handed in, they give what the preview works out by itself."""
+    path, _ = circle_path(150.0, True)
+    x, y, psi = 150.0 * math.sin(0.4) + 0.3, 150.0 * (1 - math.cos(0.4)) - 0.2, 0.41
+    cg = path.project(x, y)
+    own = preview_steering(x, y, psi, 16.7, path, CAR)
+    handed = preview_steering(x, y, psi, 16.7, path, CAR, cg=cg,
+                              windows=preview_windows(path, cg))
+    assert handed == own
+
+
+@pytest.mark.parametrize("pose", [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0),
+                                  (0.0, 0.0, math.nan)])
+def test_a_non_finite_pose_is_refused_even_with_its_projection(pose):
+    path, _ = circle_path(150.0, True)
+    with pytest.raises(ValueError, match="finite"):
+        preview_steering(*pose, 16.7, path, CAR, cg=path.project(1.0, 0.0))
