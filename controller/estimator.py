@@ -250,6 +250,13 @@ def _small_inverse(S: np.ndarray) -> np.ndarray:
     return np.linalg.inv(S)
 
 
+def _nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
+    """v' S^-1 v for S = [[a, b], [b, c]] in closed form (S symmetric positive definite, as
+    R > 0 makes it); a non-positive determinant is a broken S, never a measurement to fuse."""
+    det = a * c - b * b
+    return (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0 else math.inf
+
+
 def _wrap_angle(angle_rad: float) -> float:
     """Angle in [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
@@ -506,11 +513,9 @@ class ErrorStateEstimator:
         self._kf = KalmanFilter(dim_x=n, dim_z=2)
         # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form
         self._kf.inv = _small_inverse
-        # H of a pose with both rows, e_y only or e_psi only, and of the yaw rate (read-only,
-        # shared by every update)
-        self._pose_rows = {(True, True): self._rows(0, 2), (True, False): self._rows(0),
-                           (False, True): self._rows(2)}
-        self._yaw_rate_row = self._rows(3)
+        # H of a pose with both rows, e_y only or e_psi only, and of the yaw rate, by the state
+        # entries they measure (read-only, shared by every update)
+        self._unit_rows = {rows: self._rows(*rows) for rows in ((0, 2), (0,), (2,), (3,))}
         self._gate = {m: float(chi2.ppf(self.params.gate_probability, m)) for m in (1, 2)}
         # LRU caches of F, B, Q: steps of 2^k quanta, and the steps actually taken.
         self._powers: OrderedDict[tuple[int, int], Transition] = OrderedDict()
@@ -612,9 +617,8 @@ class ErrorStateEstimator:
             z.append(e_psi_rad)
             variances.append(std_epsi * std_epsi)
             wrap.append(True)
-        H = self._pose_rows[(e_y_m is not None, e_psi_rad is not None)]
-        verdict = self._fuse(tally, t_s, np.array(z), H, np.diag(variances),
-                             np.zeros(len(z)), wrap)
+        rows = (0, 2) if len(z) == 2 else (0,) if e_y_m is not None else (2,)
+        verdict = self._fuse_rows(tally, t_s, z, rows, variances, wrap)
         limit = p.reinitialise_after_gated_poses
         if (verdict is Verdict.GATED and len(z) == 2 and limit > 0
                 and tally.consecutive_gated >= limit):
@@ -636,10 +640,8 @@ class ErrorStateEstimator:
         if not self._initialised:
             tally.not_ready += 1
             return Verdict.NOT_READY
-        z = np.array([yaw_rate_radps - speed_mps * curvature_1pm])
-        H = self._yaw_rate_row
-        R = np.array([[self.params.yaw_rate_std_radps**2]])
-        return self._fuse(tally, t_s, z, H, R, np.zeros(1), [False])
+        return self._fuse_rows(tally, t_s, [yaw_rate_radps - speed_mps * curvature_1pm], (3,),
+                               [self.params.yaw_rate_std_radps**2], [False])
 
     @_quiet
     def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
@@ -847,6 +849,36 @@ class ErrorStateEstimator:
         while self._segments and self._segments[0].end <= oldest:
             self._segments.popleft()
 
+    def _fuse_rows(self, tally: _Tally, t_s: float, z: list[float], rows: tuple[int, ...],
+                   variances: list[float], wrap: list[bool]) -> Verdict:
+        """:meth:`_fuse` of a measurement of state entries themselves (H made of unit rows,
+        R diagonal), with the innovation and the gate worked out in floats: x[rows] and
+        P[rows, rows] are what H x and H P H' are then, exactly, at a fraction of the cost."""
+        H = self._unit_rows[rows]
+        if self._steps_from_now(t_s) < 0:  # late: the general path rewinds
+            return self._fuse(tally, t_s, np.array(z), H, np.diag(variances),
+                              np.zeros(len(z)), wrap)
+        verdict = self._advance(t_s)
+        if verdict is not Verdict.ACCEPTED:
+            setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
+            return verdict
+        x, P = self._kf.x, self._kf.P
+        hx = [x.item(r, 0) for r in rows]
+        innovation = [_wrap_angle(zi - h) if is_angle else zi - h
+                      for zi, h, is_angle in zip(z, hx, wrap, strict=True)]
+        if len(rows) == 1:
+            nis = innovation[0] ** 2 / (P.item(rows[0], rows[0]) + variances[0])
+        else:
+            i, j = rows
+            nis = _nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
+                         innovation[0], innovation[1])
+        if not self._gate_passes(tally, nis, len(rows)):
+            return Verdict.GATED
+        x_before, P_before = x.copy(), P.copy()
+        self._update(np.array([h + v for h, v in zip(hx, innovation, strict=True)]),
+                     np.diag(variances), H)
+        return self._fused(tally, self._ticks, x_before, P_before)
+
     def _fuse(self, tally: _Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
               offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R)."""
@@ -928,17 +960,15 @@ class ErrorStateEstimator:
         if len(innovation) == 1:
             nis = float(innovation[0] ** 2 / S[0, 0])
         elif len(innovation) == 2:
-            # v' S^-1 v in closed form (S symmetric positive definite: R > 0)
-            a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-            v0, v1 = float(innovation[0]), float(innovation[1])
-            det = a * c - b * b
-            # a non-positive determinant is a broken S, never a measurement to fuse
-            nis = ((c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0
-                   else math.inf)
+            nis = _nis_2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), float(innovation[0]),
+                         float(innovation[1]))
         else:
             nis = float(innovation @ np.linalg.solve(S, innovation))
-        tally.last_nis, tally.last_nis_dof = nis, len(innovation)
-        if math.isfinite(nis) and nis <= self._gate[len(innovation)]:
+        return self._gate_passes(tally, nis, len(innovation))
+
+    def _gate_passes(self, tally: _Tally, nis: float, dof: int) -> bool:
+        tally.last_nis, tally.last_nis_dof = nis, dof
+        if math.isfinite(nis) and nis <= self._gate[dof]:
             return True
         tally.gated += 1
         tally.consecutive_gated += 1

@@ -22,9 +22,9 @@ One cycle:
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
 A pose is two frames with one counter, taken at the arrival of its first half (the position).
-The position is projected on the path, the preview's search windows are built and the filter is
-predicted to it as soon as it arrives; the heading, which completes the pose, then only has to
-be fused.
+The position is projected on the path, the preview points' starting segments are found and the
+filter is predicted to it as soon as it arrives; the heading, which completes the pose, then only
+has to be fused.
 """
 
 from __future__ import annotations
@@ -46,12 +46,12 @@ from controller.model import error_model, steady_state
 from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.params import ControllerParams
-from controller.path import Projection, ReferencePath, SearchWindows
+from controller.path import Projection, ReferencePath
 from controller.preview import (
     SteeringBlend,
     blend_steering,
+    preview_hints,
     preview_steering,
-    preview_windows,
 )
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
@@ -126,8 +126,8 @@ class _Pose:
     y_m: float
     t_s: float
     projection: Projection
-    #: the preview points' search windows around this projection (preview_windows)
-    windows: SearchWindows
+    #: where the search for each preview point's R_i starts (preview_hints)
+    preview_hints: tuple[int, ...]
 
 
 class ControllerCore:
@@ -168,7 +168,7 @@ class ControllerCore:
         self._pose_new = False
         self._hint: int | None = None
         self._projection = None
-        self._preview_windows: SearchWindows | None = None
+        self._preview_hints: tuple[int, ...] | None = None
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
@@ -226,10 +226,10 @@ class ControllerCore:
         x, y = d.values["PoseX"], d.values["PoseY"]
         # projected now, not when the heading completes the pose: off the latency path; in the
         # preview's window, since the preview takes this projection as its centre of gravity's,
-        # and the preview points' windows, which depend on it alone, built now too
+        # and the preview points' starting segments, which depend on it alone, found now too
         proj = self.path.project(x, y, self._hint, self.setup.preview.window_m)
         self._position = _Pose(d.counter, x, y, now_s, proj,
-                               preview_windows(self.path, proj, self.setup.preview))
+                               preview_hints(self.path, proj, self.setup.preview))
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where this pose lies), so that the heading only has to be fused
         self._predict(now_s, proj.curvature_1pm)
@@ -247,7 +247,7 @@ class ControllerCore:
         proj = pos.projection
         self._hint = proj.index
         self._projection = proj
-        self._preview_windows = pos.windows
+        self._preview_hints = pos.preview_hints
         self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
         self._pose_new = True
         if self._pose_status == POSE_STATUS_INVALID:
@@ -473,7 +473,7 @@ class ControllerCore:
         try:
             result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
                                       self.setup.preview, cg=self._projection,
-                                      windows=self._preview_windows)
+                                      hints=self._preview_hints)
         except ValueError:
             self.counts["preview_errors"] += 1
             return math.nan

@@ -126,28 +126,6 @@ class PathSample:
 
 
 @dataclass(frozen=True, eq=False)
-class SearchWindows:
-    """The search windows of several queries, gathered into flat arrays once.
-
-    Made by :meth:`ReferencePath.search_windows` (where the hints are known, which may be well
-    before the query points are) and searched by :meth:`ReferencePath.nearest_in`, which finds
-    the nearest point of every window in one pass of vector operations instead of one pass per
-    query. Entry k of the flat arrays is segment ``index[k]``; window q holds the entries
-    ``starts[q]`` to ``starts[q + 1]`` (or the end), the segments ``bounds[q]`` = [lo, hi).
-    """
-
-    bounds: tuple[tuple[int, int], ...]
-    starts: np.ndarray
-    owner: np.ndarray
-    index: np.ndarray
-    x_m: np.ndarray
-    y_m: np.ndarray
-    dx_m: np.ndarray
-    dy_m: np.ndarray
-    inv_len_sq: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
 class ReferencePath:
     """A validated reference path; build it with :meth:`from_points` or :func:`load_csv`.
 
@@ -274,53 +252,74 @@ class ReferencePath:
         lo, hi = self._window(int(hint_index), window_m)
         return self._windowed(x_m, y_m, lo, hi)
 
-    def search_windows(self, hint_indices: Sequence[int], window_m: float = PROJECTION_WINDOW_M
-                       ) -> SearchWindows:
-        """The windows of :meth:`project` around each hint, gathered for :meth:`nearest_in`.
+    def foot_near(self, x_m: float, y_m: float, hint_index: int,
+                  window_m: float = PROJECTION_WINDOW_M) -> tuple[int, float, float]:
+        """The foot of the perpendicular from (x_m, y_m) to the path near segment
+        ``hint_index``, as (segment index, clamped parameter t, raw parameter).
 
-        Raises ValueError as :meth:`project` does for a bad hint or window, or for no hints.
+        It walks from the hint's segment the way the query lies until a segment's parameter
+        falls in [0, 1], or until two segments both point past the vertex between them (the
+        foot is then that vertex, t = 1 on the first of the two), then applies :meth:`project`'s
+        tie rule. Each segment's parameter is computed as :meth:`project` computes it, so where
+        the path has one pass near the query (any road within the window) the answer is the
+        windowed nearest point of :meth:`project`, bit for bit, at the cost of the few
+        segments walked, in plain float arithmetic; where the path comes back within the
+        window (a hairpin, a crossing) it is the foot near the hint, not another pass. A walk
+        that would leave the hint's window (a query far from the hint) returns
+        :meth:`project`'s answer instead. The caller checks that the query is finite and the
+        hint valid.
         """
-        if len(hint_indices) == 0:
-            raise ValueError("search_windows: need at least one hint")
-        bounds = []
-        for hint in hint_indices:
-            self._check_hint(hint, window_m)
-            bounds.append(self._window(int(hint), window_m))
-        sizes = [hi - lo for lo, hi in bounds]
-        index = np.concatenate([np.arange(lo, hi) for lo, hi in bounds])
-        starts = np.cumsum([0, *sizes[:-1]])
-        owner = np.repeat(np.arange(len(bounds)), sizes)
-        return SearchWindows(tuple(bounds), starts, owner, index, self.x_m[index],
-                             self.y_m[index], self._seg_dx[index], self._seg_dy[index],
-                             self._inv_len_sq[index])
+        lo, hi = self._window(hint_index, window_m)
+        # Python floats (item), not numpy scalars: the same IEEE operations, several times faster
+        x0, y0 = self.x_m.item, self.y_m.item
+        dx, dy, inv = self._seg_dx.item, self._seg_dy.item, self._inv_len_sq.item
 
-    def nearest_in(self, windows: SearchWindows, x_m: Sequence[float] | np.ndarray,
-                   y_m: Sequence[float] | np.ndarray) -> list[tuple[int, float, float]]:
-        """For query q at (x_m[q], y_m[q]), the nearest point of the path in window q, as
-        (segment index, clamped parameter t, raw parameter) with :meth:`project`'s rules: the
-        same arithmetic, ties to the first along the path, and a whole-path search for a query
-        whose nearest point lies on its window's boundary, heading out. :meth:`foot` gives the
-        point itself. The caller checks that the queries are finite.
-        """
-        w = windows
-        px = np.asarray(x_m, dtype=float)[w.owner] - w.x_m
-        py = np.asarray(y_m, dtype=float)[w.owner] - w.y_m
-        raw = (px * w.dx_m + py * w.dy_m) * w.inv_len_sq
-        t = np.minimum(np.maximum(raw, 0.0), 1.0)
-        ex, ey = px - t * w.dx_m, py - t * w.dy_m
-        dist = np.sqrt(ex * ex + ey * ey)
-        near = dist <= (np.minimum.reduceat(dist, w.starts) + TIE_TOLERANCE_M)[w.owner]
-        hits = np.flatnonzero(near)
-        first = hits[np.searchsorted(hits, w.starts)].tolist()
-        t_list, raw_list = t[first].tolist(), raw[first].tolist()
-        out = []
-        for q, (k, (lo, hi)) in enumerate(zip(first, w.bounds, strict=True)):
-            j, tq, rq = lo + k - int(w.starts[q]), t_list[q], raw_list[q]
-            if self._window_failed(j, rq, lo, hi):
-                j, tq, rq = self._nearest(float(x_m[q]), float(y_m[q]), 0,
-                                          self.point_count - 1)
-            out.append((j, tq, rq))
-        return out
+        def raw_at(k: int) -> float:
+            return ((x_m - x0(k)) * dx(k) + (y_m - y0(k)) * dy(k)) * inv(k)
+
+        def distance(k: int, t: float) -> float:
+            ex, ey = (x_m - x0(k)) - t * dx(k), (y_m - y0(k)) - t * dy(k)
+            return math.sqrt(ex * ex + ey * ey)
+
+        j = hint_index
+        raw = raw_at(j)
+        t = min(max(raw, 0.0), 1.0)
+        step = 1 if raw > 1.0 else -1 if raw < 0.0 else 0
+        while step:
+            k = j + step
+            if not lo <= k < hi:
+                if 0 <= k < self.point_count - 1:  # left the window, not the path
+                    return self._windowed_raw(x_m, y_m, lo, hi)
+                break  # beyond an end of the path: the foot is the end point
+            r = raw_at(k)
+            if (r < 0.0) if step > 0 else (r > 1.0):
+                # both point past their common vertex: the foot is the vertex, the end of the
+                # first of the two
+                if step < 0:
+                    j, raw = k, r
+                t = 1.0
+                break
+            j, raw, t = k, r, min(max(r, 0.0), 1.0)
+            if 0.0 <= r <= 1.0:
+                break
+        # project's tie rule: of the segments within TIE_TOLERANCE_M of the nearest, the first
+        # along the path (on one pass they lie just behind the foot, one after another)
+        nearest = distance(j, t)
+        k = j - 1
+        while k >= lo:
+            r = raw_at(k)
+            tk = min(max(r, 0.0), 1.0)
+            if not distance(k, tk) <= nearest + TIE_TOLERANCE_M:
+                break
+            j, t, raw = k, tk, r
+            k -= 1
+        return j, t, raw
+
+    def _windowed_raw(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:
+        j, t, raw_t = self._nearest(x, y, lo, hi)
+        if self._window_failed(j, raw_t, lo, hi):
+            return self._nearest(x, y, 0, self.point_count - 1)
+        return j, t, raw_t
 
     def beyond_end(self, index: int, raw_t: float) -> bool:
         """Whether a nearest point (segment ``index``, raw parameter) lies past the path's last

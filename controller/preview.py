@@ -45,7 +45,7 @@ import numbers
 from dataclasses import dataclass
 
 from controller.model import VehicleParams
-from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath, SearchWindows
+from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath
 
 
 @dataclass(frozen=True)
@@ -158,14 +158,14 @@ def preview_gain_rad_per_m(vehicle: VehicleParams, speed_mps: float,
     return numerator / denominator
 
 
-def preview_windows(path: ReferencePath, cg: Projection,
-                    params: PreviewParams | None = None) -> SearchWindows:
-    """The search windows of the preview points, centred on s_cg + K_i d: they depend on the
-    centre of gravity's projection only, so a caller that has it early (the node, when the
-    pose's position arrives) builds them before the heading completes the pose."""
+def preview_hints(path: ReferencePath, cg: Projection,
+                  params: PreviewParams | None = None) -> tuple[int, ...]:
+    """The path segment at s_cg + K_i d of each preview point, where the search for R_i
+    starts: it depends on the centre of gravity's projection only, so a caller that has it
+    early (the node, when the pose's position arrives) finds them before the heading
+    completes the pose."""
     p = PreviewParams() if params is None else params
-    return path.search_windows([path.index_at_s(cg.s_m + d) for d in p.distances_m],
-                               p.window_m)
+    return tuple(path.index_at_s(cg.s_m + d) for d in p.distances_m)
 
 
 def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
@@ -173,7 +173,7 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
                      params: PreviewParams | None = None,
                      hint_index: int | None = None,
                      cg: Projection | None = None,
-                     windows: SearchWindows | None = None) -> PreviewResult:
+                     hints: tuple[int, ...] | None = None) -> PreviewResult:
     """delta_circless from the pose of the centre of gravity (eqs. 33-35).
 
     Args:
@@ -187,7 +187,7 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
             the last result), or None for a full search.
         cg: the projection of (x_m, y_m) on ``path`` when the caller has it already (the node
             projects every pose once); then ``hint_index`` is not used.
-        windows: :func:`preview_windows` of ``cg``, when the caller has built them already.
+        hints: :func:`preview_hints` of ``cg``, when the caller has them already.
 
     Raises ValueError for a non-finite pose, a bad speed or hint, or preview points too close
     for the speed (see :func:`preview_gain_rad_per_m`).
@@ -199,17 +199,15 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
     gain = preview_gain_rad_per_m(vehicle, speed_mps, p)
     if cg is None:
         cg = path.project(x_m, y_m, hint_index, p.window_m)
-    if windows is None:
-        windows = preview_windows(path, cg, p)
+    if hints is None:
+        hints = preview_hints(path, cg, p)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
-    distances = p.distances_m
-    xs = [x_m + d * c for d in distances]
-    ys = [y_m + d * s for d in distances]
     errors: list[float] = []
     indices: list[int] = []
     off_end = False
-    # all the R_i in one vector pass over the gathered windows
-    for x_pp, y_pp, (j, t, raw_t) in zip(xs, ys, path.nearest_in(windows, xs, ys), strict=True):
+    for d, hint in zip(p.distances_m, hints, strict=True):
+        x_pp, y_pp = x_m + d * c, y_m + d * s
+        j, t, raw_t = path.foot_near(x_pp, y_pp, hint, p.window_m)
         x_ref, y_ref = path.foot(j, t)
         errors.append((y_ref - y_pp) * c - (x_ref - x_pp) * s)
         indices.append(j)

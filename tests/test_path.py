@@ -182,43 +182,46 @@ def _as_nearest(path: ReferencePath, p) -> tuple[int, float]:
 
 
 @pytest.mark.parametrize("window_m", [3.0, 25.0])
-def test_a_batch_of_windows_finds_what_each_projection_finds(window_m):
-    """nearest_in searches several windows in one pass with project's arithmetic: the same
-    segment, the same foot point, bit for bit, on laps of a circle, near the ends and with
-    queries far off the window (the whole-path fallback)."""
+def test_the_foot_near_a_hint_is_the_windowed_projection_where_the_path_passes_once(window_m):
+    """foot_near walks from the hint with project's arithmetic and tie rule: the same segment
+    and the same foot point, bit for bit, near a circle, a lane change and both ends of the
+    path, and project's own answer for a query far from the hint."""
     radius = 30.0
-    x, y, _ = arc(radius, 2.2 * 2.0 * math.pi * radius)
-    path = ReferencePath.from_points(x, y)
+    ax, ay, _ = arc(radius, 0.9 * 2.0 * math.pi * radius)
+    s = np.arange(0.0, 200.0, 0.5)
+    lane = 3.5 / (1.0 + np.exp(-(s - 100.0) / 8.0))
     rng = np.random.default_rng(3)
-    n_seg = path.point_count - 1
-    for _ in range(200):
-        hints = [int(h) for h in rng.integers(0, n_seg, size=3)]
-        if rng.random() < 0.3:
-            hints[0] = 0 if rng.random() < 0.5 else n_seg - 1  # at an end
-        # mostly near each hint's own point, sometimes anywhere (the window fails)
-        qx, qy = [], []
-        for h in hints:
-            if rng.random() < 0.8:
-                qx.append(float(x[h] + rng.normal(0.0, 2.0)))
-                qy.append(float(y[h] + rng.normal(0.0, 2.0)))
-            else:
-                qx.append(float(rng.uniform(-40.0, 40.0)))
-                qy.append(float(rng.uniform(-10.0, 70.0)))
-        found = path.nearest_in(path.search_windows(hints, window_m), qx, qy)
-        for h, xq, yq, (j, t, raw_t) in zip(hints, qx, qy, found, strict=True):
+    for x, y in ((ax, ay), (s, lane)):
+        path = ReferencePath.from_points(x, y)
+        n_seg = path.point_count - 1
+        for _ in range(300):
+            h = int(rng.integers(0, n_seg))
+            if rng.random() < 0.1:
+                h = 0 if rng.random() < 0.5 else n_seg - 1  # at an end
+            if rng.random() < 0.9:  # near the hint's point, a preview point's few metres off
+                xq = float(x[h] + rng.normal(0.0, 3.0))
+                yq = float(y[h] + rng.normal(0.0, 3.0))
+            else:  # anywhere: the walk leaves the window
+                xq, yq = float(rng.uniform(-40.0, 200.0)), float(rng.uniform(-10.0, 70.0))
+            j, t, raw_t = path.foot_near(xq, yq, h, window_m)
             p = path.project(xq, yq, h, window_m)
             assert j == p.index
             assert path.foot(j, t) == (p.x_m, p.y_m)
             assert path.beyond_end(j, raw_t) == (p.off_end and p.s_m >= path.length_m)
 
 
-def test_search_windows_refuse_a_bad_hint_or_none():
-    x, y = straight(100.0)
+def test_the_foot_near_a_hint_stays_on_the_hint_s_pass_of_a_hairpin():
+    """Where the path comes back within the window, the walk keeps to the pass it started on
+    (the nearest point of the window may lie on the other one)."""
+    x = np.concatenate([np.arange(0.0, 20.0, 0.5), 20.0 + 1.5 * np.sin(np.linspace(0, np.pi, 9)),
+                        np.arange(19.5, -0.1, -0.5)])
+    y = np.concatenate([np.zeros(40), 1.5 - 1.5 * np.cos(np.linspace(0, np.pi, 9)),
+                        np.full(40, 3.0)])
     path = ReferencePath.from_points(x, y)
-    with pytest.raises(ValueError, match="hint_index"):
-        path.search_windows([1, 500])
-    with pytest.raises(ValueError, match="at least one"):
-        path.search_windows([])
+    h = path.index_at_s(10.0)
+    j, t, _ = path.foot_near(10.0, 2.0, h, 25.0)  # 1 m from the other pass, 2 m from this one
+    assert path.foot(j, t) == pytest.approx((10.0, 0.0))
+    assert path.project(10.0, 2.0, h, 25.0).y_m == pytest.approx(3.0)
 
 
 def test_off_end_is_flagged_before_the_start_and_beyond_the_end():

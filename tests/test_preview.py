@@ -14,9 +14,9 @@ from controller.preview import (
     SteeringBlend,
     blend_steering,
     preview_gain_rad_per_m,
+    preview_hints,
     preview_lead_m,
     preview_steering,
-    preview_windows,
 )
 
 CAR = VehicleParams()
@@ -228,15 +228,15 @@ def test_a_projection_handed_in_gives_the_same_answer():
     assert handed == own
 
 
-def test_windows_built_ahead_give_the_same_answer():
-    """The node builds the preview's search windows when the pose's position arrives, before
-    the heading; handed in, they give what the preview works out by itself."""
+def test_hints_found_ahead_give_the_same_answer():
+    """The node finds the preview points' starting segments when the pose's position arrives,
+    before the heading; handed in, they give what the preview works out by itself."""
     path, _ = circle_path(150.0, True)
     x, y, psi = 150.0 * math.sin(0.4) + 0.3, 150.0 * (1 - math.cos(0.4)) - 0.2, 0.41
     cg = path.project(x, y)
     own = preview_steering(x, y, psi, 16.7, path, CAR)
     handed = preview_steering(x, y, psi, 16.7, path, CAR, cg=cg,
-                              windows=preview_windows(path, cg))
+                              hints=preview_hints(path, cg))
     assert handed == own
 
 
