@@ -79,6 +79,8 @@ def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float
                     "ActuatorFault": 0, "CmdRejectCount": 0}))
             if k % max(1, round(0.05 / period_s)) == 0:
                 send(tx.pack("DriverRequest", {"EngageRequest": 1}))
+            else:  # its slot stays free: the pose keeps one place in the cycle
+                slot[0] += frame_time_s
             send(tx.pack("PosePosition", {"PoseX": x % 1000.0, "PoseY": 0.0}))
             bus.send(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
                                              "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))

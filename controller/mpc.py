@@ -217,7 +217,7 @@ class SpeedGrid:
         if self.max_mps < self.min_mps:
             raise ValueError(f"SpeedGrid.max_mps {self.max_mps} is below min_mps {self.min_mps}")
 
-    @property
+    @functools.cached_property  # asked on every cycle (nearest), of frozen fields
     def size(self) -> int:
         return math.floor((self.max_mps - self.min_mps) / self.step_mps + 1e-9) + 1
 
@@ -718,6 +718,7 @@ class QpLayout:
         self.q = np.zeros(nv)
         self.q[self.ix_s:] = w.slack_linear_weight
         self.K_row = K.copy()
+        self.K_floats = tuple(K.tolist())
         self._parametric_bounds(K)
 
     def parameters(self, dx_meas: np.ndarray, steering_ss_rad: float, road_lat_acc_mps2: float,
@@ -730,7 +731,7 @@ class QpLayout:
         delta_feedback + feedforward_rad [rad] and its step from last_command_rad [rad] is the
         rate-limited one: |delta_fb - (last - ff) / weight| <= rate step / weight.
         """
-        x0, x1, x2, x3 = (float(v) for v in dx_meas)
+        x0, x1, x2, x3 = dx_meas
         return np.array([x0, x1, x2, x3, steering_ss_rad, road_lat_acc_mps2,
                          (last_command_rad - feedforward_rad) / feedback_weight,
                          1.0 / feedback_weight, 1.0])
@@ -1075,7 +1076,9 @@ class TubeMpc:
         non-finite input gives status NON_FINITE_INPUT and the fallback.
         """
         x = np.asarray(error_state, dtype=float).reshape(-1)
-        finite = (x.size == 4 and bool(np.all(np.isfinite(x))) and math.isfinite(speed_mps)
+        values = x.tolist()
+        finite = (len(values) == 4 and all(map(math.isfinite, values))
+                  and math.isfinite(speed_mps)
                   and math.isfinite(curvature_1pm) and math.isfinite(last_command_rad)
                   and math.isfinite(feedforward_rad) and math.isfinite(feedback_weight)
                   and feedback_weight > 0.0)
@@ -1093,7 +1096,7 @@ class TubeMpc:
         kappa = float(curvature_1pm)
         ss = SteadyState(d.steady_heading_per_curvature_rad_m * kappa,
                          d.steady_steering_per_curvature_rad_m * kappa)
-        dx = x.copy()
+        dx = values
         dx[2] -= ss.heading_error_rad
         p = lay.parameters(dx, ss.steering_rad, speed_mps * speed_mps * kappa, last_command_rad,
                            feedforward_rad, feedback_weight)
@@ -1113,7 +1116,10 @@ class TubeMpc:
         states, inputs = raw.states, raw.inputs
         states.setflags(write=False)
         inputs.setflags(write=False)
-        delta = ss.steering_rad + float(d.K[0] @ (dx - states[0])) + float(inputs[0])
+        # eq. 25 in floats: K (dx - dx_0*) + dd_0* about delta_ss
+        feedback = sum(k * (a - b) for k, a, b in zip(lay.K_floats, dx, states[0].tolist(),
+                                                      strict=True))
+        delta = ss.steering_rad + feedback + inputs.item(0)
         self._plan = _Plan(states, inputs, d.K, d.A_K)
         # worked out later, from the solution and this cycle's parameters
         activity = functools.partial(_activity, lay, raw.primal, p,

@@ -257,5 +257,7 @@ def _check_speed(speed_mps: float) -> None:
 
 
 def _is_real(value: object) -> bool:
+    if type(value) is float:  # the common case, without the ABC check
+        return math.isfinite(value)
     return (isinstance(value, numbers.Real) and not isinstance(value, bool)
             and math.isfinite(value))
