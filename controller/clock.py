@@ -20,8 +20,8 @@ not a Notifier thread, so that receiving and stepping never race:
   takes about 23 ms here, longer than a period, and the loop's own garbage is small;
 * the collector runs only between cycles, not wherever an allocation crosses its threshold
   (which would be inside a cycle as often as not): automatic collection is off in the loop,
-  and after each cycle the loop collects what the automatic policy would have collected by
-  then (:func:`collect_as_due`, with the interpreter's thresholds).
+  and after each cycle the loop runs the young collection the automatic policy would have run
+  by then (:func:`collect_as_due`, with the interpreter's thresholds).
 """
 
 from __future__ import annotations
@@ -92,8 +92,10 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
     automatic = gc.isenabled()
     gc.disable()
     try:
+        # a caller who turned the collector off keeps it off: no collections in between either
         return _loop(bus, core, period_s, stop or threading.Event(), duration_s,
-                     max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle)
+                     max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle,
+                     automatic)
     finally:
         if automatic:
             gc.enable()
@@ -102,17 +104,20 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
 
 
 def collect_as_due() -> int:
-    """Run the collection that CPython's automatic policy has due now, if any: the oldest
-    generation whose count exceeds its threshold (CPython's rule, less its extra condition on
-    the oldest generation, whose objects here are mostly frozen and cheap to pass over).
-    Returns the generation collected, or -1 for none."""
+    """Run the young collection that CPython's automatic policy has due now, if any: generation
+    1 if its count exceeds its threshold, else generation 0 if its count does. Returns the
+    generation collected, or -1 for none.
+
+    The oldest generation is left out: a full collection walks every object kept since the
+    loop began (a harness's records), which is why CPython itself runs one only once those
+    have grown by a quarter, a count Python does not expose. What reaches that generation is
+    what the loop keeps; its garbage is freed by reference counting or by the young
+    collections.
+    """
     counts, thresholds = gc.get_count(), gc.get_threshold()
     if thresholds[0] <= 0 or counts[0] <= thresholds[0]:
         return -1
-    generation = 0
-    for g in (1, 2):
-        if counts[g] > thresholds[g] > 0:
-            generation = g
+    generation = 1 if counts[1] > thresholds[1] > 0 else 0
     gc.collect(generation)
     return generation
 
@@ -120,7 +125,7 @@ def collect_as_due() -> int:
 def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Event,
           duration_s: float | None, max_frames_per_cycle: int, keep_samples: int,
           min_spacing: float, clock: Callable[[], float], sleep: Callable[[float], None],
-          on_cycle: Callable[[float], None] | None) -> LoopStats:
+          on_cycle: Callable[[float], None] | None, collect: bool) -> LoopStats:
     stats = LoopStats()
     t0 = clock()
     k = 1
@@ -153,8 +158,9 @@ def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Even
                         stats.latencies_s.append(sent - completed_at)
                 if on_cycle is not None:
                     on_cycle(now)
-                # the idle part of the period: the garbage of this cycle, not inside the next
-                collect_as_due()
+                if collect:
+                    # the idle part of the period: this cycle's garbage, not inside the next
+                    collect_as_due()
             stepped = True
             completed_at = None
             if now >= deadline:

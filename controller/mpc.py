@@ -895,6 +895,8 @@ class _DaqpBackend:
         self.n_var = nvar
         self.T = np.ascontiguousarray(np.vstack([low_T, up_T, f_of_x @ X, X]))
         self.c = np.concatenate([low_c, up_c, self.M.T @ layout.q, np.zeros(nx)])
+        if not np.all(np.isfinite(self.T)) or np.any(np.isnan(self.c)):
+            raise ValueError("DAQP condensing: the per-cycle map of the QP is not finite")
         self.model = daqp.Model()
         # the time limit is the real-time bound; the iteration cap only stops a cycling solver
         limit = config.daqp_time_limit_s
@@ -1100,6 +1102,12 @@ class TubeMpc:
         dx[2] -= ss.heading_error_rad
         p = lay.parameters(dx, ss.steering_rad, speed_mps * speed_mps * kappa, last_command_rad,
                            feedforward_rad, feedback_weight)
+        if not all(map(math.isfinite, p.tolist())):
+            # finite inputs whose products overflow (a weight of 1e-320): the affine bounds
+            # would all be NaN (0 * inf), not just the rows the overflow is in
+            return self._fallback(problem, x, curvature_1pm, last_command_rad, grid_speed,
+                                  SolveStatus.NON_FINITE_INPUT, 0, 0.0, 0.0,
+                                  "input too large: the QP's parameters overflow")
         t0 = time.perf_counter()
         raw = problem.backend.solve(p)
         wall = time.perf_counter() - t0

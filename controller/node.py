@@ -21,7 +21,8 @@ One cycle:
 4. pass the request through the one limiter (:mod:`controller.limiter`), whatever happened;
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
-A pose is two frames with one counter, taken at the arrival of its first half (the position).
+A pose is two frames with one counter, taken at the arrival of its first half (the position), or
+at a later measurement's time if one was fused between the halves.
 The position is projected on the path, the preview points' starting segments are found and the
 filter is predicted to it as soon as it arrives; the heading, which completes the pose, then only
 has to be fused.
@@ -252,7 +253,14 @@ class ControllerCore:
         self._pose_new = True
         if self._pose_status == POSE_STATUS_INVALID:
             return
-        self.estimator.update_pose(pos.t_s, proj.lateral_error_m, proj.heading_error_rad(psi),
+        # the pose's time is its position frame's, or that of a measurement fused since (a yaw
+        # rate that came between the two halves, at most a frame time later): never before a
+        # fused measurement, which would make the pose a reordered one, refused as too old
+        pose_time = pos.t_s
+        filter_time = self.estimator.time_s
+        if pose_time < filter_time <= now_s:
+            pose_time = filter_time
+        self.estimator.update_pose(pose_time, proj.lateral_error_m, proj.heading_error_rad(psi),
                                    e_y_std_m=d.values["PoseStdDevXY"] or None,
                                    e_psi_std_rad=d.values["PoseStdDevHeading"] or None)
 

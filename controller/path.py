@@ -67,6 +67,10 @@ PROJECTION_WINDOW_M = 25.0
 #: by up to the chord's sagitta ds^2 / (8 R): 0.6 mm at 0.5 m spacing on R = 50 m.
 TIE_TOLERANCE_M = 1e-3
 
+#: The most segments :meth:`ReferencePath.foot_near` descends before it searches the whole
+#: window instead: a preview point lies a few segments from its hint; 16 covers 8 m at 0.5 m.
+MAX_DESCENT_SEGMENTS = 16
+
 #: Window widths whose per-hint bounds a path keeps (a node uses one or two).
 _WINDOW_CACHE_ENTRIES = 4
 
@@ -254,65 +258,58 @@ class ReferencePath:
 
     def foot_near(self, x_m: float, y_m: float, hint_index: int,
                   window_m: float = PROJECTION_WINDOW_M) -> tuple[int, float, float]:
-        """The foot of the perpendicular from (x_m, y_m) to the path near segment
-        ``hint_index``, as (segment index, clamped parameter t, raw parameter).
+        """The nearest point of the path to (x_m, y_m) near segment ``hint_index``, as
+        (segment index, clamped parameter t, raw parameter).
 
-        It walks from the hint's segment the way the query lies until a segment's parameter
-        falls in [0, 1], or until two segments both point past the vertex between them (the
-        foot is then that vertex, t = 1 on the first of the two), then applies :meth:`project`'s
-        tie rule. Each segment's parameter is computed as :meth:`project` computes it, so where
-        the path has one pass near the query (any road within the window) the answer is the
-        windowed nearest point of :meth:`project`, bit for bit, at the cost of the few
-        segments walked, in plain float arithmetic; where the path comes back within the
-        window (a hairpin, a crossing) it is the foot near the hint, not another pass. A walk
-        that would leave the hint's window (a query far from the hint) returns
-        :meth:`project`'s answer instead. The caller checks that the query is finite and the
-        hint valid.
+        It descends from the hint's segment to the neighbouring segment nearer to the query
+        while there is one, then applies :meth:`project`'s tie rule (of the segments within
+        ``TIE_TOLERANCE_M`` of the nearest, the first along the path) and its fallback (a
+        nearest point on the window's boundary, heading out, means a whole-path search). Each
+        segment's distance is computed as :meth:`project` computes it, so where the path
+        passes the query once within the window (any road: the distance then falls and rises
+        once along it) the answer is :meth:`project`'s, bit for bit, for the few segments
+        walked, in plain float arithmetic instead of vector operations over the window. Where
+        the path comes back within the window (a hairpin, a crossing) it is the nearest point
+        of the pass the hint is on. A descent longer than ``MAX_DESCENT_SEGMENTS`` (a query far
+        from its hint) returns :meth:`project`'s answer. The caller checks that the query is
+        finite and the hint valid.
         """
         lo, hi = self._window(hint_index, window_m)
         # Python floats (item), not numpy scalars: the same IEEE operations, several times faster
         x0, y0 = self.x_m.item, self.y_m.item
         dx, dy, inv = self._seg_dx.item, self._seg_dy.item, self._inv_len_sq.item
 
-        def raw_at(k: int) -> float:
-            return ((x_m - x0(k)) * dx(k) + (y_m - y0(k)) * dy(k)) * inv(k)
-
-        def distance(k: int, t: float) -> float:
-            ex, ey = (x_m - x0(k)) - t * dx(k), (y_m - y0(k)) - t * dy(k)
-            return math.sqrt(ex * ex + ey * ey)
+        def at(k: int) -> tuple[float, float, float]:
+            """(t, raw t, distance) of segment k, as _nearest has them."""
+            px, py = x_m - x0(k), y_m - y0(k)
+            raw = (px * dx(k) + py * dy(k)) * inv(k)
+            t = min(max(raw, 0.0), 1.0)
+            ex, ey = px - t * dx(k), py - t * dy(k)
+            return t, raw, math.sqrt(ex * ex + ey * ey)
 
         j = hint_index
-        raw = raw_at(j)
-        t = min(max(raw, 0.0), 1.0)
-        step = 1 if raw > 1.0 else -1 if raw < 0.0 else 0
-        while step:
-            k = j + step
-            if not lo <= k < hi:
-                if 0 <= k < self.point_count - 1:  # left the window, not the path
-                    return self._windowed_raw(x_m, y_m, lo, hi)
-                break  # beyond an end of the path: the foot is the end point
-            r = raw_at(k)
-            if (r < 0.0) if step > 0 else (r > 1.0):
-                # both point past their common vertex: the foot is the vertex, the end of the
-                # first of the two
-                if step < 0:
-                    j, raw = k, r
-                t = 1.0
+        t, raw, nearest = at(j)
+        for _ in range(MAX_DESCENT_SEGMENTS):
+            step = None
+            for k in (j - 1, j + 1):
+                if lo <= k < hi:
+                    candidate = at(k)
+                    if candidate[2] < nearest and (step is None or candidate[2] < step[1][2]):
+                        step = (k, candidate)
+            if step is None:
                 break
-            j, raw, t = k, r, min(max(r, 0.0), 1.0)
-            if 0.0 <= r <= 1.0:
-                break
-        # project's tie rule: of the segments within TIE_TOLERANCE_M of the nearest, the first
-        # along the path (on one pass they lie just behind the foot, one after another)
-        nearest = distance(j, t)
+            j, (t, raw, nearest) = step
+        else:
+            return self._windowed_raw(x_m, y_m, lo, hi)
         k = j - 1
         while k >= lo:
-            r = raw_at(k)
-            tk = min(max(r, 0.0), 1.0)
-            if not distance(k, tk) <= nearest + TIE_TOLERANCE_M:
+            tk, rk, dk = at(k)
+            if not dk <= nearest + TIE_TOLERANCE_M:
                 break
-            j, t, raw = k, tk, r
+            j, t, raw = k, tk, rk
             k -= 1
+        if self._window_failed(j, raw, lo, hi):
+            return self._nearest(x_m, y_m, 0, self.point_count - 1)
         return j, t, raw
 
     def _windowed_raw(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:

@@ -6,10 +6,12 @@ Preview points. Point i lies K_i d ahead of the centre of gravity along the car'
                                                                      Decision of EQUATIONS.md)
 
 R_i, the reference point of preview point i, is the foot of the perpendicular from the preview
-point to the reference path: its nearest point, found by the windowed projection of
-``controller.path`` (its window is centred on the arc length s_cg + K_i d, s_cg that of the centre
-of gravity, so no point costs a full scan). Its deviation is the lateral offset of R_i in the car's
-frame (left positive), and the preview deviation their weighted sum (eq. 35):
+point to the reference path: its nearest point near the arc length s_cg + K_i d (s_cg that of the
+centre of gravity), found by :meth:`controller.path.ReferencePath.foot_near` from the segment
+there: the windowed projection's answer wherever the path passes once within the window, for
+the work of a few segments; on a hairpin, the point on the pass ahead of the car. Its deviation
+is the lateral offset of R_i in the car's frame (left positive), and the preview deviation their
+weighted sum (eq. 35):
 
     e_i = (y_R_i - y_pp_i) cos(psi) - (x_R_i - x_pp_i) sin(psi),     o_ss = sum_i G_i e_i
 

@@ -204,3 +204,28 @@ def test_collect_as_due_follows_the_thresholds():
         assert gc.get_count()[0] < threshold
     finally:
         gc.enable()
+
+
+def test_a_caller_who_turned_the_collector_off_gets_no_collections():
+    clock = FakeClock()
+    bus = FakeBus(clock, [k * PERIOD + 0.004 for k in range(1, 20)])
+    core = FakeCore(clock)
+    step = core.step
+
+    def step_making_garbage(now_s: float) -> list[can.Message]:
+        for _ in range(2000):
+            _Garbage()
+        return step(now_s)
+
+    core.step = step_making_garbage  # type: ignore[method-assign]
+    gc.collect()
+    gc.disable()
+    try:
+        before = _Garbage.alive
+        run_loop(bus, core, period_s=PERIOD, duration_s=0.3, clock=clock, sleep=clock.sleep)
+        left = _Garbage.alive - before
+        assert not gc.isenabled()
+        assert left >= 10 * 2000  # nothing collected them
+    finally:
+        gc.enable()
+        gc.collect()

@@ -100,3 +100,44 @@ def test_the_range_check_is_cantools_strict_one_at_every_bound(name):
             else:
                 with pytest.raises(ValueError, match=signal.name):
                     DB.encode(name, payload, 3)
+
+
+_TEST_DBC = '''VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: A B
+
+BO_ 100 Probe: 8 A
+ SG_ E2E_CRC : 0|8@1+ (1,0) [0|255] "" B
+ SG_ E2E_Counter : 8|4@1+ (1,0) [0|15] "" B
+ SG_ Level : 16|8@1+ (0.5,0) [0|100] "" B
+
+BA_DEF_ BO_  "E2EDataID" INT 0 65535;
+BA_DEF_DEF_  "E2EDataID" 0;
+BA_ "E2EDataID" BO_ 100 77;
+VAL_ 100 Level 255 "SNA" ;
+'''
+
+
+def test_a_value_table_entry_outside_the_range_is_encodable_as_cantools_has_it(tmp_path):
+    """cantools skips the range check for a value in the signal's value table (a "signal not
+    available" code above the range): encode does too, and still refuses other values."""
+    dbc = tmp_path / "probe.dbc"
+    dbc.write_text(_TEST_DBC)
+    db = load_database(dbc)
+    message = db.cantools.get_message_by_name("Probe")
+    for value, ok in ((100.0, True), (127.5, True), (100.5, False), (-0.5, False)):
+        try:
+            message.encode({"E2E_CRC": 0, "E2E_Counter": 0, "Level": value}, strict=True)
+            accepted = True
+        except cantools.database.EncodeError:
+            accepted = False
+        assert accepted == ok, value
+        if ok:
+            assert db.encode("Probe", {"Level": value}, 0)
+        else:
+            with pytest.raises(ValueError, match="Level"):
+                db.encode("Probe", {"Level": value}, 0)

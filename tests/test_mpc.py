@@ -323,3 +323,92 @@ def test_a_grid_point_that_cannot_be_built_falls_back_and_is_not_retried() -> No
         assert r.status is SolveStatus.SOLVER_ERROR and r.fallback
         assert "is empty" in r.detail and r.delta_feedback_rad == 0.01
     assert mpc.build_times_s == {}
+
+
+def test_the_bounds_are_the_documented_rows_at_any_parameters() -> None:
+    """QpLayout.bounds(p): the initial condition, the road-shifted a_y bound, the delta_ss
+    shifted input bound and the applied rate, as the layout's docstring writes them; every
+    other row keeps its set-up bound."""
+    mpc = _mpc(TubeKind.PAPER, DisturbanceBox())
+    lay, d = mpc.layout(SPEED), mpc.design(SPEED)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        dx = rng.normal(size=4) * [0.2, 0.3, 0.02, 0.05]
+        ss, road, last, ff, w = rng.normal(size=5) * [0.02, 2.0, 0.05, 0.01, 0.1]
+        w = 0.7 + abs(w)
+        lo, hi = lay.bounds(lay.parameters(list(dx), ss, road, last, ff, w))
+        np.testing.assert_allclose(lo[lay.rows_init], dx, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(hi[lay.rows_init], dx, rtol=0, atol=1e-15)
+        abar = d.lateral_acceleration_bar_mps2
+        np.testing.assert_allclose(lo[lay.rows_ay_lo_arr], (-abar - road) / lay.scale_ay)
+        np.testing.assert_allclose(hi[lay.rows_ay_hi_arr], (abar - road) / lay.scale_ay)
+        assert np.all(hi[lay.rows_ay_lo_arr] == np.inf)
+        assert np.all(lo[lay.rows_ay_hi_arr] == -np.inf)
+        sbar = d.steering_bar_rad
+        np.testing.assert_allclose(lo[lay.rows_u], (-sbar - ss) / lay.scale_u)
+        np.testing.assert_allclose(hi[lay.rows_u], (sbar - ss) / lay.scale_u)
+        ref = ((last - ff) / w - ss - float(d.K[0] @ dx)) / lay.scale_rate
+        assert lo[lay.rows_applied[0]] == pytest.approx(ref - 1.0 / w, abs=1e-12)
+        assert hi[lay.rows_applied[1]] == pytest.approx(ref + 1.0 / w, abs=1e-12)
+        fixed = np.setdiff1d(np.arange(lo.size), np.concatenate(
+            [lay.rows_init, lay.rows_ay_lo_arr, lay.rows_ay_hi_arr, lay.rows_u,
+             lay.rows_applied]))
+        np.testing.assert_array_equal(lo[fixed], lay.l[fixed])
+        np.testing.assert_array_equal(hi[fixed], lay.u[fixed])
+
+
+@pytest.mark.parametrize("case", ["paper", "none"])
+def test_the_condensed_qp_data_are_the_layout_s_rows_with_the_states_eliminated(case) -> None:
+    """DAQP's bounds, cost and eliminated states from one matrix product equal the condensing
+    worked out directly: the states from the equality rows, the inequality rows' bounds less
+    the states' share, each simple bound divided by its coefficient."""
+    kind, W = CASES[case]
+    mpc = _mpc(kind, W)
+    problem = mpc._problem(mpc._scheduled(SPEED))
+    lay, backend = problem.layout, problem.backend
+    A, P = lay.A.toarray(), lay.P_dense
+    nx = lay.ix_u
+    eq = np.concatenate([np.arange(lay.n_dynamics), lay.rows_init])
+    ineq = np.setdiff1d(np.arange(A.shape[0]), eq)
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        p = lay.parameters(list(rng.normal(size=4) * 0.1), 0.01, 1.5, 0.02, 0.0, 1.0)
+        lower, upper, f, x_free = backend.qp_data(p)
+        lo, hi = lay.bounds(p)
+        x_direct = np.linalg.solve(A[eq][:, :nx], lo[eq])
+        np.testing.assert_allclose(x_free, x_direct, atol=1e-12)
+        np.testing.assert_allclose(f, backend.M.T @ (P[:, :nx] @ x_direct + lay.q), atol=1e-9)
+        Ac = A[ineq] @ backend.M
+        shift = A[ineq][:, :nx] @ x_direct
+        rows_lo = np.clip(lo[ineq] - shift, -1e30, 1e30)
+        rows_hi = np.clip(hi[ineq] - shift, -1e30, 1e30)
+        n_var = backend.n_var
+        # each simple bound is a one-variable row's bounds over its coefficient (swapped where
+        # the coefficient is negative)
+        single = np.count_nonzero(np.abs(Ac) > 1e-14, axis=1) == 1
+        for j in range(n_var):
+            candidates = []
+            for r in np.flatnonzero(single & (np.abs(Ac[:, j]) > 1e-14)):
+                a, b = np.array([rows_lo[r], rows_hi[r]]) / Ac[r, j]
+                candidates.append((min(a, b), max(a, b)))
+            assert any(lower[j] == pytest.approx(np.clip(a, -1e30, 1e30), abs=1e-9)
+                       and upper[j] == pytest.approx(np.clip(b, -1e30, 1e30), abs=1e-9)
+                       for a, b in candidates), j
+        # every general row of DAQP is one of the layout's rows, with the same bounds
+        pairs = {(round(a, 9), round(b, 9)) for a, b in zip(rows_lo, rows_hi, strict=True)}
+        for a, b in zip(lower[n_var:], upper[n_var:], strict=True):
+            assert (round(a, 9), round(b, 9)) in pairs
+        # and at the solution every layout row holds: l <= A z <= u
+        raw = backend.solve(p)
+        z = raw.primal()
+        Az = A @ z
+        assert np.all(Az >= np.maximum(lo, -1e30) - 1e-6)
+        assert np.all(Az <= np.minimum(hi, 1e30) + 1e-6)
+
+
+def test_parameters_that_overflow_fall_back_instead_of_a_nan_qp() -> None:
+    mpc = _mpc(TubeKind.PAPER, DisturbanceBox())
+    x = np.array([0.1, 0.0, 0.0, 0.0])
+    r = mpc.solve(x, SPEED, 0.0, 0.0, feedforward_rad=0.0, feedback_weight=1e-320)
+    assert r.status is SolveStatus.NON_FINITE_INPUT and r.fallback
+    assert math.isfinite(r.delta_feedback_rad)

@@ -761,3 +761,35 @@ def test_a_pose_fused_just_before_the_cycle_is_taken_as_it_is(bench):
 def test_estimate_max_age_is_validated(age):
     with pytest.raises(ValueError, match="estimate_max_age_s"):
         NodeConfig(estimate_max_age_s=age)
+
+
+def test_a_yaw_rate_between_the_two_halves_of_a_pose_does_not_lose_the_pose(bench):
+    """On a real bus VehicleDynamics (0x100) can win arbitration between PosePosition and
+    PoseHeading; the yaw rate is fused at its own, later time, and the pose after it, not
+    refused as a measurement older than one already fused."""
+    assert bench.run(0.5)[-1].mode is Mode.ACTIVE
+    for _ in range(10):
+        frames = bench.car_tx.cycle(bench.t_s, bench.car())
+        names = [DB.spec_by_id(f.arbitration_id).name for f in frames]
+        position = names.index("PosePosition")
+        heading = names.index("PoseHeading")
+        late_dynamics = max(i for i, n in enumerate(names) if n == "VehicleDynamics")
+        t0 = frames[position].timestamp
+        frames[late_dynamics].timestamp = t0 + 0.0003  # won the bus after the position
+        frames[heading].timestamp = t0 + 0.0006
+        order = ([f for i, f in enumerate(frames) if i < position and i != late_dynamics]
+                 + [frames[position], frames[late_dynamics], frames[heading]]
+                 + [f for i, f in enumerate(frames)
+                    if i > position and i not in (late_dynamics, heading)])
+        before = bench.core.estimator.snapshot()
+        for f in order[:order.index(frames[heading]) + 1]:
+            bench._feed(f)
+        after = bench.core.estimator.snapshot()
+        assert after.pose.accepted == before.pose.accepted + 1
+        assert after.pose.too_old == before.pose.too_old
+        assert after.yaw_rate.accepted == before.yaw_rate.accepted + 2
+        cycle = bench._step(t0 + STEP_LATENCY_S)
+        assert cycle.mode is Mode.ACTIVE
+        for f in order[order.index(frames[heading]) + 1:]:
+            bench._feed(f)
+        bench.k += 1

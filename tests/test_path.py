@@ -174,13 +174,6 @@ def test_the_hint_keeps_the_projection_on_the_current_lap():
     assert not on_second.full_scan
 
 
-def _as_nearest(path: ReferencePath, p) -> tuple[int, float]:
-    """(segment, t) of a Projection, to compare with nearest_in's answer."""
-    t = 0.0 if p.s_m == path.s_m[p.index] else (p.s_m - path.s_m[p.index]) / path._seg_len_m[
-        p.index]
-    return p.index, t
-
-
 @pytest.mark.parametrize("window_m", [3.0, 25.0])
 def test_the_foot_near_a_hint_is_the_windowed_projection_where_the_path_passes_once(window_m):
     """foot_near walks from the hint with project's arithmetic and tie rule: the same segment
@@ -208,6 +201,35 @@ def test_the_foot_near_a_hint_is_the_windowed_projection_where_the_path_passes_o
             assert j == p.index
             assert path.foot(j, t) == (p.x_m, p.y_m)
             assert path.beyond_end(j, raw_t) == (p.off_end and p.s_m >= path.length_m)
+
+
+def test_the_foot_near_a_hint_is_the_windowed_projection_on_a_coarse_polygon():
+    """Long segments and sharp corners: on the inner side of a corner two segments hold a
+    perpendicular foot and the nearer one need not be the first met; at a convex corner the
+    foot is the vertex. foot_near agrees with project there too (and its hint may be a few
+    segments off)."""
+    rng = np.random.default_rng(11)
+    heading = np.cumsum(rng.uniform(-0.9, 0.9, 30))  # turns up to 50 degrees
+    x = np.concatenate([[0.0], np.cumsum(6.0 * np.cos(heading))])
+    y = np.concatenate([[0.0], np.cumsum(6.0 * np.sin(heading))])
+    path = ReferencePath.from_points(x, y, curvature_half_window_m=0.0)
+    n_seg = path.point_count - 1
+    checked = 0
+    for _ in range(3000):
+        s_q = float(rng.uniform(0.0, path.length_m))
+        on = path.sample(s_q)
+        off = float(rng.normal(0.0, 1.0))
+        xq = on.x_m - off * math.sin(on.heading_rad)
+        yq = on.y_m + off * math.cos(on.heading_rad)
+        h = min(max(on.index + int(rng.integers(-3, 4)), 0), n_seg - 1)
+        p = path.project(xq, yq, h, 25.0)
+        if abs(p.s_m - s_q) > 12.0:
+            continue  # the query is nearer to another part of the polygon: two passes
+        j, t, raw_t = path.foot_near(xq, yq, h, 25.0)
+        assert (j, path.foot(j, t)) == (p.index, (p.x_m, p.y_m)), (xq, yq, h)
+        assert path.beyond_end(j, raw_t) == (p.off_end and p.s_m >= path.length_m)
+        checked += 1
+    assert checked > 2000
 
 
 def test_the_foot_near_a_hint_stays_on_the_hint_s_pass_of_a_hairpin():
