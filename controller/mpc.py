@@ -251,7 +251,7 @@ class MpcConfig:
     solver: "daqp" (default; the dense dual active-set method of Arnstrom et al. on the condensed
     QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by controller.bench
     on this QP, it is exact (the active set is solved, not approached) and 20 to 50 times faster
-    (p50 30 us against 1.05 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
+    (p50 26 us against 1.2 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
     hundreds of ADMM iterations here whatever its settings (rho, scaling, adaptive rho interval,
     a condensed form: each tried), and on the rigorous QP, with hundreds of generator
     coefficients, it often does not converge at all. OSQP stays a full backend of the same QP,
