@@ -867,7 +867,9 @@ class ErrorStateEstimator:
         innovation = [_wrap_angle(zi - h) if is_angle else zi - h
                       for zi, h, is_angle in zip(z, hx, wrap, strict=True)]
         if len(rows) == 1:
-            nis = innovation[0] ** 2 / (P.item(rows[0], rows[0]) + variances[0])
+            # v * v, not v**2, and no division by a broken S: absurd but finite values are gated
+            v, s = innovation[0], P.item(rows[0], rows[0]) + variances[0]
+            nis = v * v / s if s > 0.0 else math.inf
         else:
             i, j = rows
             nis = _nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],

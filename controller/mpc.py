@@ -717,7 +717,6 @@ class QpLayout:
         self.P = sp.triu(sp.csc_matrix(Pm), format="csc")
         self.q = np.zeros(nv)
         self.q[self.ix_s:] = w.slack_linear_weight
-        self.K_row = K.copy()
         self.K_floats = tuple(K.tolist())
         self._parametric_bounds(K)
 

@@ -654,6 +654,22 @@ def test_any_sequence_of_calls_never_raises_and_never_poisons_the_filter(calls,
             assert np.all(np.linalg.eigvalsh(snap.covariance) > 0.0)
 
 
+@pytest.mark.parametrize("huge", [1e200, -1e300, 1e308])
+def test_an_absurd_but_finite_measurement_is_gated_not_raised(huge):
+    """The yaw rate and the pose are gated in floats: a value whose square overflows is
+    refused like any outlier, and the filter is left as it was."""
+    est = started()
+    t = est.time_s + 0.01
+    est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+    before = est.estimate()
+    assert est.update_yaw_rate(t, huge, SPEED_MPS, 0.0) is Verdict.GATED
+    assert est.update_pose(t, huge, 0.0) is Verdict.GATED
+    assert est.update_pose(t, huge, None) is Verdict.GATED
+    after = est.estimate()
+    np.testing.assert_array_equal(after[0], before[0])
+    np.testing.assert_array_equal(after[1], before[1])
+
+
 def test_the_cycle_accessors_agree_with_the_snapshot():
     est = started()
     state, covariance = est.estimate()
