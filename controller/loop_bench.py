@@ -17,7 +17,7 @@ runs in :func:`controller.clock.run_loop` in the main thread. Measured, over eve
   of CPU wake-up latency is held (:mod:`controller.cpu_latency`; needs root).
 
     python -m controller.loop_bench [--cycles N] [--period-s T] [--solver S]
-                                    [--cpu-latency-us US] [--json FILE]
+                                    [--cpu-latency-us US] [--frame-time-s S] [--json FILE]
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import platform
 import threading
 import time
@@ -155,7 +156,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m controller.loop_bench",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=30_000)
+    parser.add_argument("--cycles", type=int, default=30_000, help="cycles per run")
     parser.add_argument("--period-s", type=float, action="append", default=None,
                         help="loop period(s) to measure (default: 0.02 and 0.005)")
     parser.add_argument("--solver", action="append", choices=("osqp", "daqp"), default=None,
@@ -164,8 +165,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="hold a PM QoS request for at most US microseconds of CPU "
                              "wake-up latency (needs root; without it the loop is measured "
                              "all the same and the JSON says cpu_latency_held: false)")
-    parser.add_argument("--json", default="bench/loop.json")
+    parser.add_argument("--frame-time-s", type=float, default=FRAME_TIME_S,
+                        help="spacing of the car's frames [s] (default: one 8-byte frame at "
+                             "500 kbit/s; 0 sends each cycle's frames in one burst, as a bus "
+                             "cannot)")
+    parser.add_argument("--json", default="bench/loop.json", help="where to write the results")
     args = parser.parse_args(argv)
+    if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
+            args.period_s or [0.005])):
+        parser.error("--frame-time-s must be >= 0 and well within the period")
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
                           f"Python {platform.python_version()}",
                "cpu_latency_us": args.cpu_latency_us, "cpu_latency_held": False, "runs": []}
@@ -189,7 +197,7 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
     runs = [(solver, period) for solver in args.solver or ["daqp"]
             for period in args.period_s or [0.02, 0.005]]
     for solver, period in runs:
-        r = bench(args.cycles, period, solver=solver)
+        r = bench(args.cycles, period, solver=solver, frame_time_s=args.frame_time_s)
         results["runs"].append(r)
         lat, jit = r["latency_ms"], r["jitter_ms"]
         print(f"{solver}: period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): "
