@@ -300,7 +300,7 @@ class ReferencePath:
                 break
             j, (t, raw, nearest) = step
         else:
-            return self._windowed_raw(x_m, y_m, lo, hi)
+            return self._or_full_scan(x_m, y_m, self._nearest(x_m, y_m, lo, hi), lo, hi)[:3]
         k = j - 1
         while k >= lo:
             tk, rk, dk = at(k)
@@ -308,15 +308,7 @@ class ReferencePath:
                 break
             j, t, raw = k, tk, rk
             k -= 1
-        if self._window_failed(j, raw, lo, hi):
-            return self._nearest(x_m, y_m, 0, self.point_count - 1)
-        return j, t, raw
-
-    def _windowed_raw(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:
-        j, t, raw_t = self._nearest(x, y, lo, hi)
-        if self._window_failed(j, raw_t, lo, hi):
-            return self._nearest(x, y, 0, self.point_count - 1)
-        return j, t, raw_t
+        return self._or_full_scan(x_m, y_m, (j, t, raw), lo, hi)[:3]
 
     def beyond_end(self, index: int, raw_t: float) -> bool:
         """Whether a nearest point (segment ``index``, raw parameter) lies past the path's last
@@ -360,11 +352,17 @@ class ReferencePath:
             j == hi - 1 and raw_t > 1.0 and hi < self.point_count - 1)
 
     def _windowed(self, x: float, y: float, lo: int, hi: int) -> Projection:
-        j, t, raw_t = self._nearest(x, y, lo, hi)
+        j, t, raw_t, full_scan = self._or_full_scan(x, y, self._nearest(x, y, lo, hi), lo, hi)
+        return self._projection(x, y, j, t, raw_t, full_scan)
+
+    def _or_full_scan(self, x: float, y: float, found: tuple[int, float, float], lo: int,
+                      hi: int) -> tuple[int, float, float, bool]:
+        """``found`` in window [lo, hi), or the whole path's nearest point where the window's
+        lies on its boundary, heading out; and whether the whole path was searched."""
+        j, t, raw_t = found
         if self._window_failed(j, raw_t, lo, hi):
-            j, t, raw_t = self._nearest(x, y, 0, self.point_count - 1)
-            return self._projection(x, y, j, t, raw_t, True)
-        return self._projection(x, y, j, t, raw_t, False)
+            return (*self._nearest(x, y, 0, self.point_count - 1), True)
+        return j, t, raw_t, False
 
     def _nearest(self, x: float, y: float, lo: int, hi: int) -> tuple[int, float, float]:
         """Segment in [lo, hi) nearest to (x, y): its index, clamped and raw parameter t."""
