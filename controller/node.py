@@ -49,6 +49,7 @@ from controller.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.params import ControllerParams
 from controller.path import Projection, ReferencePath
 from controller.preview import (
+    PreviewGain,
     SteeringBlend,
     blend_steering,
     preview_hints,
@@ -154,6 +155,7 @@ class ControllerCore:
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         self.mpc = mpc or TubeMpc(self.setup.vehicle, self.setup.disturbance, self.setup.mpc)
         self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
+        self._preview_gain = PreviewGain.of(self.setup.vehicle, self.setup.preview)
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
@@ -325,10 +327,15 @@ class ControllerCore:
         problem = self._problem(now_s)
         actuator_fault = self._actuator_state == ACTUATOR_STATE_FAULT
         ready = False
+        steering = self.mode.mode.steering
         if math.isfinite(self._steer_meas) and self._actuator_state in ACTUATOR_STATES_READY:
-            at_wheel = limit(self._steer_meas, self._steer_meas, self.setup.limits).angle_rad
-            ready = abs(self.last_sent_rad - at_wheel) <= self.setup.limits.max_step_rad + 1e-12
-        elif self.mode.mode.steering and problem is FaultReason.NONE:
+            # whether engaging would step the wheel matters only to a mode that may engage
+            # (next_mode reads it in OFF and STANDBY alone): a steering cycle skips the gate
+            if not steering:
+                at_wheel = limit(self._steer_meas, self._steer_meas, self.setup.limits).angle_rad
+                ready = (abs(self.last_sent_rad - at_wheel)
+                         <= self.setup.limits.max_step_rad + 1e-12)
+        elif steering and problem is FaultReason.NONE:
             # steering, and the actuator stopped following (off, holding, returning to centre)
             problem = FaultReason.ACTUATOR_FAULT
         before = self.mode.mode
@@ -481,7 +488,7 @@ class ControllerCore:
         try:
             result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
                                       self.setup.preview, cg=self._projection,
-                                      hints=self._preview_hints)
+                                      hints=self._preview_hints, gain=self._preview_gain)
         except ValueError:
             self.counts["preview_errors"] += 1
             return math.nan

@@ -155,6 +155,7 @@ class ReferencePath:
     _seg_dx: np.ndarray = field(init=False, repr=False, compare=False)
     _seg_dy: np.ndarray = field(init=False, repr=False, compare=False)
     _inv_len_sq: np.ndarray = field(init=False, repr=False, compare=False)
+    _rows: tuple[memoryview, ...] = field(init=False, repr=False, compare=False)
     _windows: dict[float, tuple[list[int], list[int]]] = field(init=False, repr=False,
                                                               compare=False)
 
@@ -174,7 +175,19 @@ class ReferencePath:
                             ("_inv_len_sq", inv_len_sq)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+        # x, y, dx, dy, 1 / len^2 for foot_near's and foot's per-segment arithmetic, which runs
+        # on the latency path: indexing a memoryview gives a Python float in half the time of
+        # ndarray.item and copies nothing. Lists (tolist) would save a further ~15 % of
+        # foot_near's instructions but hold 16 MB of float objects for a 100,000-point path.
+        object.__setattr__(self, "_rows", tuple(
+            memoryview(a) for a in (self.x_m, self.y_m, seg_dx, seg_dy, inv_len_sq)))
         object.__setattr__(self, "_windows", {})
+
+    def __reduce__(self) -> tuple[object, tuple[object, ...]]:
+        # a memoryview cannot be pickled: rebuild the path (and its views) from its arrays
+        return _unpickle_path, (self.x_m, self.y_m, self.s_m, self.heading_rad,
+                                self.curvature_1pm, self.speed_mps, self.curvature_half_window_m,
+                                self._seg_len_m)
 
     @classmethod
     def from_points(cls, x_m: Sequence[float] | np.ndarray, y_m: Sequence[float] | np.ndarray,
@@ -275,51 +288,48 @@ class ReferencePath:
         finite and the hint valid.
         """
         lo, hi = self._window(hint_index, window_m)
-        # Python floats (item), not numpy scalars: the same IEEE operations, several times faster
-        x0, y0 = self.x_m.item, self.y_m.item
-        dx, dy, inv = self._seg_dx.item, self._seg_dy.item, self._inv_len_sq.item
-
-        def at(k: int) -> tuple[float, float, float]:
-            """(t, raw t, distance) of segment k, as _nearest has them."""
-            px, py = x_m - x0(k), y_m - y0(k)
-            raw = (px * dx(k) + py * dy(k)) * inv(k)
-            t = min(max(raw, 0.0), 1.0)
-            ex, ey = px - t * dx(k), py - t * dy(k)
-            return t, raw, math.sqrt(ex * ex + ey * ey)
-
+        rows = self._rows
+        # The descent keeps segment j and its two neighbours (None outside the window): after a
+        # step, the segment left becomes a neighbour and only the one beyond is new, so no
+        # segment is worked out twice, and the one before j is at hand for the tie rule. Each
+        # step takes the strictly nearer neighbour, the one before j if the two are as near.
         j = hint_index
-        t, raw, nearest = at(j)
+        below = _segment_foot(rows, x_m, y_m, lo, hi, j - 1)
+        here = _segment_foot(rows, x_m, y_m, lo, hi, j)
+        above = _segment_foot(rows, x_m, y_m, lo, hi, j + 1)
+        nearest = here[2]
         for _ in range(MAX_DESCENT_SEGMENTS):
-            step = None
-            for k in (j - 1, j + 1):
-                if lo <= k < hi:
-                    candidate = at(k)
-                    if candidate[2] < nearest and (step is None or candidate[2] < step[1][2]):
-                        step = (k, candidate)
-            if step is None:
+            if below is not None and below[2] < nearest and (above is None
+                                                             or not above[2] < below[2]):
+                j -= 1
+                below, here, above = _segment_foot(rows, x_m, y_m, lo, hi, j - 1), below, here
+            elif above is not None and above[2] < nearest:
+                j += 1
+                below, here, above = here, above, _segment_foot(rows, x_m, y_m, lo, hi, j + 1)
+            else:
                 break
-            j, (t, raw, nearest) = step
+            nearest = here[2]
         else:
             return self._or_full_scan(x_m, y_m, self._nearest(x_m, y_m, lo, hi), lo, hi)[:3]
-        k = j - 1
-        while k >= lo:
-            tk, rk, dk = at(k)
-            if not dk <= nearest + TIE_TOLERANCE_M:
-                break
-            j, t, raw = k, tk, rk
-            k -= 1
-        return self._or_full_scan(x_m, y_m, (j, t, raw), lo, hi)[:3]
+        t, raw, _ = here
+        while below is not None and below[2] <= nearest + TIE_TOLERANCE_M:
+            j -= 1
+            t, raw, _ = below
+            below = _segment_foot(rows, x_m, y_m, lo, hi, j - 1)
+        if self._window_failed(j, raw, lo, hi):
+            return self._nearest(x_m, y_m, 0, self.point_count - 1)
+        return j, t, raw
 
     def beyond_end(self, index: int, raw_t: float) -> bool:
         """Whether a nearest point (segment ``index``, raw parameter) lies past the path's last
         point: the foot is then the end point, and the query is beyond the path."""
-        return index == self.point_count - 2 and raw_t > 1.0
+        return raw_t > 1.0 and index == self.point_count - 2  # the rare condition first
 
     def foot(self, index: int, t: float) -> tuple[float, float]:
         """The point at parameter t of segment ``index`` [m], as :meth:`project` places it."""
-        ax, ay = self.x_m[index], self.y_m[index]
-        return (float(ax + t * (self.x_m[index + 1] - ax)),
-                float(ay + t * (self.y_m[index + 1] - ay)))
+        x, y = self._rows[0], self._rows[1]  # Python floats: the same operations as numpy's
+        ax, ay = x[index], y[index]
+        return ax + t * (x[index + 1] - ax), ay + t * (y[index + 1] - ay)
 
     def _check_hint(self, hint_index: object, window_m: float) -> None:
         n_seg = self.point_count - 1
@@ -544,6 +554,39 @@ def _heading_and_curvature(x: np.ndarray, y: np.ndarray, s: np.ndarray, seg_len:
     heading.setflags(write=False)
     slope.setflags(write=False)
     return heading, slope
+
+
+def _unpickle_path(x_m: np.ndarray, y_m: np.ndarray, s_m: np.ndarray, heading_rad: np.ndarray,
+                   curvature_1pm: np.ndarray, speed_mps: np.ndarray | None,
+                   curvature_half_window_m: float, seg_len_m: np.ndarray) -> ReferencePath:
+    """A pickled ReferencePath, read-only again (pickle does not keep the flag)."""
+    for a in (x_m, y_m, s_m, heading_rad, curvature_1pm, seg_len_m, speed_mps):
+        if a is not None:
+            a.setflags(write=False)
+    return ReferencePath(x_m, y_m, s_m, heading_rad, curvature_1pm, speed_mps,
+                         curvature_half_window_m, seg_len_m)
+
+
+def _segment_foot(rows: tuple[memoryview, ...], x_m: float, y_m: float, lo: int, hi: int,
+                  k: int) -> tuple[float, float, float] | None:
+    """(clamped t, raw t, distance [m]) of the nearest point of segment k to (x_m, y_m), or None
+    if k lies outside the window [lo, hi); ``rows`` is ``ReferencePath._rows``.
+
+    The operations of ReferencePath._nearest in its order, on Python floats instead of numpy
+    vectors, so the bits are the same. A module function, not a closure in foot_near: with a
+    closure made on every call foot_near took 26,000 instructions instead of 20,000 (CPython
+    3.11, callgrind), and it runs on the latency path."""
+    if not lo <= k < hi:
+        return None
+    x0, y0, dx, dy, inv = rows
+    px, py = x_m - x0[k], y_m - y0[k]
+    dxk, dyk = dx[k], dy[k]
+    raw = (px * dxk + py * dyk) * inv[k]
+    # min(max(raw, 0.0), 1.0) without two builtin calls: the same value for every float (NaN
+    # and -0.0 pass through unchanged in both)
+    t = 0.0 if raw < 0.0 else 1.0 if raw > 1.0 else raw
+    ex, ey = px - t * dxk, py - t * dyk
+    return t, raw, math.sqrt(ex * ex + ey * ey)
 
 
 def _lerp(values: np.ndarray, j: int, t: float) -> float:

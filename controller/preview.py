@@ -42,6 +42,7 @@ parameters for which the sum is not positive at the given speed.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from dataclasses import dataclass
@@ -100,9 +101,12 @@ class PreviewParams:
     def point_count(self) -> int:
         return len(self.multipliers)
 
-    @property
+    @functools.cached_property
     def distances_m(self) -> tuple[float, ...]:
-        """d_i = K_i d, the distance of each preview point ahead of the centre of gravity [m]."""
+        """d_i = K_i d, the distance of each preview point ahead of the centre of gravity [m].
+
+        Worked out once per instance (it is read every cycle, on the latency path); the
+        instance is frozen, so the value cannot go stale."""
         return tuple(k * self.distance_m for k in self.multipliers)
 
 
@@ -128,6 +132,19 @@ class PreviewResult:
     cg_index: int
     off_end: bool
 
+    def __init__(self, steering_rad: float, deviation_m: float, point_errors_m: tuple[float, ...],
+                 reference_indices: tuple[int, ...], cg_index: int, off_end: bool) -> None:
+        # The dataclass's own __init__, but storing into the instance dict directly instead of
+        # through one object.__setattr__ call per field (a frozen dataclass's way): this runs
+        # every cycle on the latency path. A test checks it takes every field.
+        fields_ = self.__dict__
+        fields_["steering_rad"] = steering_rad
+        fields_["deviation_m"] = deviation_m
+        fields_["point_errors_m"] = point_errors_m
+        fields_["reference_indices"] = reference_indices
+        fields_["cg_index"] = cg_index
+        fields_["off_end"] = off_end
+
 
 def preview_lead_m(vehicle: VehicleParams, speed_mps: float) -> float:
     """T' = lr - lf m Vx^2 / (2 Cr L) [m], the steady-state ratio Vy / r of eq. 28."""
@@ -137,27 +154,87 @@ def preview_lead_m(vehicle: VehicleParams, speed_mps: float) -> float:
                                       * vehicle.wheelbase_m))
 
 
+@dataclass(frozen=True)
+class PreviewGain:
+    """delta_circless / o_ss of one vehicle and one set of preview points, as a function of the
+    speed (:meth:`rad_per_m`): its speed-independent factors worked out once, each with the
+    formula's own operations in its order, so that the gain keeps its bits. A node builds it
+    at start-up, since the gain is needed every cycle, on the latency path.
+
+    Attributes:
+        lr_m: lr [m].
+        lf_mass_kgm: lf m [kg m].
+        lead_divisor_nmpr: 2 Cr L [N m/rad], of T'.
+        lr_plus_lf_m: lr + lf [m].
+        mass_kg: m [kg].
+        stiffness_moment_nmpr: lf 2Cf - lr 2Cr [N m/rad].
+        stiffness_product: L 2Cr 2Cf [N^2 m/rad^2].
+        weighted_distances: (G_i d_i [m], d_i [m]) of each preview point.
+    """
+
+    lr_m: float
+    lf_mass_kgm: float
+    lead_divisor_nmpr: float
+    lr_plus_lf_m: float
+    mass_kg: float
+    stiffness_moment_nmpr: float
+    stiffness_product: float
+    weighted_distances: tuple[tuple[float, float], ...]
+
+    @classmethod
+    def of(cls, vehicle: VehicleParams, params: PreviewParams | None = None) -> PreviewGain:
+        """The gain of ``vehicle`` with the preview points ``params`` (the defaults if None)."""
+        p = _DEFAULT_PARAMS if params is None else params
+        m, L = vehicle.mass_kg, vehicle.wheelbase_m
+        lf, lr = vehicle.cg_to_front_m, vehicle.cg_to_rear_m
+        cf2 = 2.0 * vehicle.cornering_stiffness_front_npr
+        cr2 = 2.0 * vehicle.cornering_stiffness_rear_npr
+        return cls(lr_m=lr, lf_mass_kgm=lf * m,
+                   lead_divisor_nmpr=2.0 * vehicle.cornering_stiffness_rear_npr * L,
+                   lr_plus_lf_m=lr + lf, mass_kg=m, stiffness_moment_nmpr=lf * cf2 - lr * cr2,
+                   stiffness_product=L * cr2 * cf2,
+                   weighted_distances=tuple(
+                       (g * d, d) for g, d in zip(p.weights, p.distances_m, strict=True)))
+
+    def rad_per_m(self, speed_mps: float) -> float:
+        """delta_circless / o_ss at ``speed_mps`` [rad/m] (eq. 33 generalised; module
+        docstring).
+
+        Raises ValueError if the speed is not finite and positive, or if sum_i G_i d_i (d_i +
+        2 T') is not positive at this speed (preview points too close for it).
+        """
+        _check_speed(speed_mps)
+        # T' (preview_lead_m), the numerator and the sum, with the same operations in the same
+        # order as written out in full: lr - lf m Vx^2 / (2 Cr L), 2 (lr + lf - m Vx^2 (lf 2Cf
+        # - lr 2Cr) / (L 2Cr 2Cf)) and sum_i (G_i d_i) (d_i + 2 T')
+        v2 = speed_mps**2
+        t_lead = self.lr_m - self.lf_mass_kgm * v2 / self.lead_divisor_nmpr
+        numerator = 2.0 * (self.lr_plus_lf_m - self.mass_kg * v2 * self.stiffness_moment_nmpr
+                           / self.stiffness_product)
+        two_t_lead = 2.0 * t_lead
+        # summed left to right from 0.0 as sum() sums floats on CPython 3.11 (the same bits;
+        # 3.12's sum() compensates, this loop does not), in this frame, not a generator's
+        denominator = 0.0
+        for gd, d in self.weighted_distances:
+            denominator += gd * (d + two_t_lead)
+        if denominator <= 0.0:
+            raise ValueError(
+                f"preview: at speed_mps={speed_mps!r} T'={t_lead:.3f} m, and "
+                f"sum G_i d_i (d_i + 2 T') = {denominator:.3g} m^2 is not positive; move the "
+                f"preview points (PreviewParams.distance_m, multipliers) beyond "
+                f"{-2.0 * t_lead:.2f} m")
+        return numerator / denominator
+
+
 def preview_gain_rad_per_m(vehicle: VehicleParams, speed_mps: float,
                            params: PreviewParams) -> float:
-    """delta_circless / o_ss at ``speed_mps`` [rad/m] (eq. 33 generalised; module docstring).
+    """delta_circless / o_ss at ``speed_mps`` [rad/m] (eq. 33 generalised; module docstring):
+    :meth:`PreviewGain.rad_per_m` of ``vehicle`` and ``params``.
 
     Raises ValueError if the speed is not finite and positive, or if sum_i G_i d_i (d_i + 2 T')
     is not positive at this speed (preview points too close for it).
     """
-    t_lead = preview_lead_m(vehicle, speed_mps)
-    m, L = vehicle.mass_kg, vehicle.wheelbase_m
-    lf, lr = vehicle.cg_to_front_m, vehicle.cg_to_rear_m
-    cf2 = 2.0 * vehicle.cornering_stiffness_front_npr
-    cr2 = 2.0 * vehicle.cornering_stiffness_rear_npr
-    numerator = 2.0 * (lr + lf - m * speed_mps**2 * (lf * cf2 - lr * cr2) / (L * cr2 * cf2))
-    denominator = sum(g * d * (d + 2.0 * t_lead)
-                      for g, d in zip(params.weights, params.distances_m, strict=True))
-    if denominator <= 0.0:
-        raise ValueError(
-            f"preview: at speed_mps={speed_mps!r} T'={t_lead:.3f} m, and "
-            f"sum G_i d_i (d_i + 2 T') = {denominator:.3g} m^2 is not positive; move the preview "
-            f"points (PreviewParams.distance_m, multipliers) beyond {-2.0 * t_lead:.2f} m")
-    return numerator / denominator
+    return PreviewGain.of(vehicle, params).rad_per_m(speed_mps)
 
 
 def preview_hints(path: ReferencePath, cg: Projection,
@@ -166,7 +243,7 @@ def preview_hints(path: ReferencePath, cg: Projection,
     starts: it depends on the centre of gravity's projection only, so a caller that has it
     early (the node, when the pose's position arrives) finds them before the heading
     completes the pose."""
-    p = PreviewParams() if params is None else params
+    p = _DEFAULT_PARAMS if params is None else params
     return tuple(path.index_at_s(cg.s_m + d) for d in p.distances_m)
 
 
@@ -175,7 +252,8 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
                      params: PreviewParams | None = None,
                      hint_index: int | None = None,
                      cg: Projection | None = None,
-                     hints: tuple[int, ...] | None = None) -> PreviewResult:
+                     hints: tuple[int, ...] | None = None,
+                     gain: PreviewGain | None = None) -> PreviewResult:
     """delta_circless from the pose of the centre of gravity (eqs. 33-35).
 
     Args:
@@ -190,15 +268,17 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
         cg: the projection of (x_m, y_m) on ``path`` when the caller has it already (the node
             projects every pose once); then ``hint_index`` is not used.
         hints: :func:`preview_hints` of ``cg``, when the caller has them already.
+        gain: :meth:`PreviewGain.of` ``vehicle`` and ``params``, when the caller has it
+            already (a node builds it once); worked out from them if omitted.
 
     Raises ValueError for a non-finite pose, a bad speed or hint, or preview points too close
     for the speed (see :func:`preview_gain_rad_per_m`).
     """
-    p = PreviewParams() if params is None else params
+    p = _DEFAULT_PARAMS if params is None else params
     if not (math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(psi_rad)):
         raise ValueError(f"preview: the pose (x_m, y_m, psi_rad) must be finite, got ({x_m!r}, "
                          f"{y_m!r}, {psi_rad!r})")
-    gain = preview_gain_rad_per_m(vehicle, speed_mps, p)
+    gain_rad_per_m = (PreviewGain.of(vehicle, p) if gain is None else gain).rad_per_m(speed_mps)
     if cg is None:
         cg = path.project(x_m, y_m, hint_index, p.window_m)
     if hints is None:
@@ -207,15 +287,18 @@ def preview_steering(x_m: float, y_m: float, psi_rad: float, speed_mps: float,
     errors: list[float] = []
     indices: list[int] = []
     off_end = False
-    for d, hint in zip(p.distances_m, hints, strict=True):
+    # o_ss = sum_i G_i e_i, summed left to right from 0.0 as in preview_gain_rad_per_m
+    deviation = 0.0
+    for d, g, hint in zip(p.distances_m, p.weights, hints, strict=True):
         x_pp, y_pp = x_m + d * c, y_m + d * s
         j, t, raw_t = path.foot_near(x_pp, y_pp, hint, p.window_m)
         x_ref, y_ref = path.foot(j, t)
-        errors.append((y_ref - y_pp) * c - (x_ref - x_pp) * s)
+        e = (y_ref - y_pp) * c - (x_ref - x_pp) * s
+        errors.append(e)
+        deviation += g * e
         indices.append(j)
         off_end = off_end or path.beyond_end(j, raw_t)
-    deviation = sum(g * e for g, e in zip(p.weights, errors, strict=True))
-    return PreviewResult(steering_rad=gain * deviation, deviation_m=deviation,
+    return PreviewResult(steering_rad=gain_rad_per_m * deviation, deviation_m=deviation,
                          point_errors_m=tuple(errors), reference_indices=tuple(indices),
                          cg_index=cg.index, off_end=off_end)
 
@@ -263,3 +346,8 @@ def _is_real(value: object) -> bool:
         return math.isfinite(value)
     return (isinstance(value, numbers.Real) and not isinstance(value, bool)
             and math.isfinite(value))
+
+
+#: The preview points used when none are given: one instance (so its distances are worked out
+#: once), made here, after the validation it calls.
+_DEFAULT_PARAMS = PreviewParams()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -244,6 +245,35 @@ def test_the_foot_near_a_hint_stays_on_the_hint_s_pass_of_a_hairpin():
     j, t, _ = path.foot_near(10.0, 2.0, h, 25.0)  # 1 m from the other pass, 2 m from this one
     assert path.foot(j, t) == pytest.approx((10.0, 0.0))
     assert path.project(10.0, 2.0, h, 25.0).y_m == pytest.approx(3.0)
+
+
+def test_the_foot_near_a_hint_descends_to_the_earlier_of_two_equally_near_neighbours():
+    """From a hint farther than both of its neighbours, which are equally near, the walk goes
+    back along the path, as project's tie rule would choose; here the two ways lead to two
+    passes exactly as near (1 m), so the other way would give the other pass's foot."""
+    x = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
+    y = [-5.0, 0.5, 2.0, 2.0, 0.5, -5.0]
+    path = ReferencePath.from_points(x, y, curvature_half_window_m=0.0)
+    j, t, raw_t = path.foot_near(0.0, 0.0, 2, 25.0)  # from the segment (-1, 2)-(1, 2)
+    p = path.project(0.0, 0.0, 2, 25.0)
+    assert (j, path.foot(j, t)) == (p.index, (p.x_m, p.y_m)) == (0, pytest.approx((-1.0, 0.0)))
+    assert raw_t == t
+
+
+def test_a_path_survives_pickling_with_the_same_projections():
+    """The path keeps memoryviews of its arrays for foot_near (they cannot be pickled): a
+    pickled path is rebuilt from its arrays and answers as the original."""
+    x, y, _ = arc(40.0, 150.0)
+    path = ReferencePath.from_points(x, y, np.full(x.size, 12.0))
+    back = pickle.loads(pickle.dumps(path))
+    for name in ("x_m", "y_m", "s_m", "heading_rad", "curvature_1pm", "speed_mps"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(path, name))
+        assert not getattr(back, name).flags.writeable
+    assert back.curvature_half_window_m == path.curvature_half_window_m
+    for hint in (0, 40, 150, path.point_count - 2):
+        q = (float(x[hint]) + 0.7, float(y[hint]) - 0.4)
+        assert back.foot_near(*q, hint) == path.foot_near(*q, hint)
+        assert back.project(*q, hint) == path.project(*q, hint)
 
 
 def test_off_end_is_flagged_before_the_start_and_beyond_the_end():

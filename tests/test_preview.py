@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import math
 
 import numpy as np
@@ -10,7 +12,9 @@ import pytest
 from controller.model import VehicleParams, discretise, error_model, steady_state_closed_form
 from controller.path import ReferencePath
 from controller.preview import (
+    PreviewGain,
     PreviewParams,
+    PreviewResult,
     SteeringBlend,
     blend_steering,
     preview_gain_rad_per_m,
@@ -69,6 +73,47 @@ def test_the_vx_squared_of_eq_33_matters_at_speed():
     denominator = sum(g * d * (d + 2 * preview_lead_m(CAR, speed))
                       for g, d in zip(PARAMS.weights, PARAMS.distances_m, strict=True))
     assert preview_gain_rad_per_m(CAR, speed, PARAMS) == pytest.approx(restored / denominator)
+
+
+def test_the_gain_is_eq_33_generalised_bit_for_bit_whatever_vehicle_and_points_come_in_turn():
+    """The gain keeps its speed-independent factors for the last vehicle and preview points it
+    was given: a change of either, and a change back, gives each pair's own gain, exactly as
+    the formula written out in full gives it."""
+    def written_out(car, speed, params):
+        m, L = car.mass_kg, car.wheelbase_m
+        lf, lr = car.cg_to_front_m, car.cg_to_rear_m
+        cf2 = 2.0 * car.cornering_stiffness_front_npr
+        cr2 = 2.0 * car.cornering_stiffness_rear_npr
+        t_lead = lr - lf * m * speed**2 / (2.0 * car.cornering_stiffness_rear_npr * L)
+        numerator = 2.0 * (lr + lf - m * speed**2 * (lf * cf2 - lr * cr2) / (L * cr2 * cf2))
+        denominator = 0.0
+        for g, d in zip(params.weights, params.distances_m, strict=True):
+            denominator += g * d * (d + 2.0 * t_lead)
+        return numerator / denominator
+
+    heavy = VehicleParams(mass_kg=2100.0, cg_to_front_m=1.3, cornering_stiffness_rear_npr=9e4)
+    far = PreviewParams(distance_m=11.0, multipliers=(1.0, 1.5), weights=(0.7, 0.3))
+    for car, params in [(CAR, PARAMS), (heavy, PARAMS), (heavy, far), (CAR, far), (CAR, PARAMS),
+                        (VehicleParams(), PreviewParams())]:  # equal, not the same, objects
+        for speed in (3.0, 17.3, 29.9):
+            assert preview_gain_rad_per_m(car, speed, params) == (
+                written_out(car, speed, params))
+    assert far.distances_m == (11.0, 16.5) and far.distances_m is far.distances_m
+
+
+def test_a_preview_result_takes_every_field_and_stays_frozen():
+    """PreviewResult has its own __init__ (the dataclass's, but cheaper): it must take every
+    field, by position and by name, and the result must stay frozen and compare by value."""
+    names = [f.name for f in dataclasses.fields(PreviewResult)]
+    assert list(inspect.signature(PreviewResult).parameters) == names
+    values = (0.01, 0.2, (0.1, 0.2, 0.3), (4, 5, 6), 3, True)
+    by_position = PreviewResult(*values)
+    by_name = PreviewResult(**dict(zip(names, values, strict=True)))
+    assert by_position == by_name and dataclasses.astuple(by_name) == values
+    assert hash(by_position) == hash(by_name)
+    assert dataclasses.replace(by_name, cg_index=7).cg_index == 7
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        by_name.steering_rad = 0.0  # type: ignore[misc]
 
 
 def test_preview_lead_is_the_steady_state_sideslip_arm():
@@ -238,6 +283,26 @@ def test_hints_found_ahead_give_the_same_answer():
     handed = preview_steering(x, y, psi, 16.7, path, CAR, cg=cg,
                               hints=preview_hints(path, cg))
     assert handed == own
+
+
+def test_a_gain_built_once_gives_the_same_answer_and_the_same_refusals():
+    """The node builds the PreviewGain of its vehicle and points at start-up and hands it in;
+    the preview and the refusal of points too close for the speed are those without it."""
+    path, _ = circle_path(150.0, True)
+    x, y, psi = 150.0 * math.sin(0.4) + 0.3, 150.0 * (1 - math.cos(0.4)) - 0.2, 0.41
+    heavy = VehicleParams(mass_kg=2100.0, cg_to_front_m=1.3)
+    gain = PreviewGain.of(heavy, PARAMS)
+    assert PreviewGain.of(CAR) == PreviewGain.of(CAR, PARAMS) != gain
+    for speed in (3.0, 16.7, 29.9):
+        own = preview_steering(x, y, psi, speed, path, heavy)
+        handed = preview_steering(x, y, psi, speed, path, heavy, gain=gain)
+        assert handed == own and handed.steering_rad == (
+            preview_gain_rad_per_m(heavy, speed, PARAMS) * own.deviation_m)
+    near = PreviewParams(distance_m=1.0, multipliers=(1.0,), weights=(1.0,))
+    with pytest.raises(ValueError, match="not positive"):
+        PreviewGain.of(CAR, near).rad_per_m(40.0)
+    with pytest.raises(ValueError, match="speed_mps"):
+        gain.rad_per_m(math.nan)
 
 
 @pytest.mark.parametrize("pose", [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0),
