@@ -32,6 +32,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+from controller.direct_init import direct_init
+
 
 class Mode(enum.IntEnum):
     OFF = 0
@@ -43,7 +45,12 @@ class Mode(enum.IntEnum):
     @property
     def steering(self) -> bool:
         """True where the controller's own command is enabled."""
-        return self in (Mode.ACTIVE, Mode.DEGRADED)
+        return self in _STEERING_MODES
+
+
+#: Mode.steering's modes, a set made once: the property is read several times a cycle, and a
+#: tuple of members looked up on the class each time costs four times as much
+_STEERING_MODES = frozenset((Mode.ACTIVE, Mode.DEGRADED))
 
 
 class FaultReason(enum.IntEnum):
@@ -62,6 +69,7 @@ class FaultReason(enum.IntEnum):
     SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
 
 
+@direct_init
 @dataclass(frozen=True)
 class ModeInputs:
     """What the state machine looks at in one cycle."""
@@ -75,6 +83,7 @@ class ModeInputs:
     ready_to_engage: bool = False
 
 
+@direct_init
 @dataclass(frozen=True)
 class ModeState:
     mode: Mode = Mode.OFF

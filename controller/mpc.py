@@ -69,6 +69,7 @@ import osqp
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from controller.direct_init import direct_init
 from controller.disturbance import Disturbance, DisturbanceBox
 from controller.model import (
     G_MPS2,
@@ -518,6 +519,7 @@ def _no_activity() -> tuple[ActiveConstraints, SlackUsed]:
     return _NOTHING_ACTIVE, _NO_SLACK
 
 
+@direct_init
 @dataclass(frozen=True, eq=False)
 class MpcResult:
     """One cycle of the MPC. Angles [rad]; states as the error state, in deviation variables.
@@ -930,7 +932,9 @@ class _DaqpBackend:
         status = _DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR)
         states = self.M_x @ v
         states += x_free
-        return RawSolution(states.reshape(self.N + 1, 4), v[:self.N], math.isfinite(v.sum()),
+        # (np.add.reduce: the reduction v.sum() runs, without its Python-level wrapper)
+        return RawSolution(states.reshape(self.N + 1, 4), v[:self.N],
+                           math.isfinite(np.add.reduce(v)),
                            status, int(info["iterations"]), float(info["solve_time"]),
                            functools.partial(self._primal, v, x_free))
 
@@ -952,6 +956,7 @@ class _Problem:
             self.backend = _OsqpBackend(self.layout, config.osqp)
 
 
+@direct_init
 @dataclass(frozen=True, eq=False)
 class _Plan:
     """A nominal plan kept for the fallback: states (N+1, 4), inputs (N,), gain, closed loop."""
@@ -1124,8 +1129,11 @@ class TubeMpc:
         states.setflags(write=False)
         inputs.setflags(write=False)
         # eq. 25 in floats: K (dx - dx_0*) + dd_0* about delta_ss
-        feedback = sum(k * (a - b) for k, a, b in zip(lay.K_floats, dx, states[0].tolist(),
-                                                      strict=True))
+        # (written out: sum() over a generator's four terms, in its order, costs twice this)
+        k0, k1, k2, k3 = lay.K_floats
+        a0, a1, a2, a3 = dx
+        b0, b1, b2, b3 = states[0].tolist()
+        feedback = k0 * (a0 - b0) + k1 * (a1 - b1) + k2 * (a2 - b2) + k3 * (a3 - b3)
         delta = ss.steering_rad + feedback + inputs.item(0)
         self._plan = _Plan(states, inputs, d.K, d.A_K)
         # worked out later, from the solution and this cycle's parameters

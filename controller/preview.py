@@ -47,6 +47,7 @@ import math
 import numbers
 from dataclasses import dataclass
 
+from controller.direct_init import direct_init
 from controller.model import VehicleParams
 from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath
 
@@ -110,6 +111,7 @@ class PreviewParams:
         return tuple(k * self.distance_m for k in self.multipliers)
 
 
+@direct_init
 @dataclass(frozen=True)
 class PreviewResult:
     """The feed-forward of one cycle.
@@ -131,19 +133,6 @@ class PreviewResult:
     reference_indices: tuple[int, ...]
     cg_index: int
     off_end: bool
-
-    def __init__(self, steering_rad: float, deviation_m: float, point_errors_m: tuple[float, ...],
-                 reference_indices: tuple[int, ...], cg_index: int, off_end: bool) -> None:
-        # The dataclass's own __init__, but storing into the instance dict directly instead of
-        # through one object.__setattr__ call per field (a frozen dataclass's way): this runs
-        # every cycle on the latency path. A test checks it takes every field.
-        fields_ = self.__dict__
-        fields_["steering_rad"] = steering_rad
-        fields_["deviation_m"] = deviation_m
-        fields_["point_errors_m"] = point_errors_m
-        fields_["reference_indices"] = reference_indices
-        fields_["cg_index"] = cg_index
-        fields_["off_end"] = off_end
 
 
 def preview_lead_m(vehicle: VehicleParams, speed_mps: float) -> float:

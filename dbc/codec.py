@@ -16,6 +16,7 @@ Nothing here raises on bad bytes from the bus: a frame that fails a check comes 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -91,8 +92,10 @@ class MessageSpec:
     signals: tuple[SignalSpec, ...]
     comment: str
 
-    @property
+    # cached: every received frame's range check reads it, and the spec is frozen
+    @functools.cached_property
     def payload_signals(self) -> tuple[SignalSpec, ...]:
+        """The signals but the E2E CRC and counter."""
         return tuple(s for s in self.signals if s.name not in E2E_SIGNALS)
 
 

@@ -1,5 +1,7 @@
 """The QP of eq. 23 on OSQP (and DAQP) against an independent solver, and the MPC's behaviour."""
 
+import dataclasses
+import inspect
 import math
 from dataclasses import replace
 
@@ -11,6 +13,7 @@ from controller.disturbance import ContinuousDisturbance, DisturbanceBox
 from controller.model import VehicleParams, steady_state
 from controller.mpc import (
     MpcConfig,
+    MpcResult,
     OsqpSettings,
     SolveStatus,
     TubeKind,
@@ -412,3 +415,25 @@ def test_parameters_that_overflow_fall_back_instead_of_a_nan_qp() -> None:
     r = mpc.solve(x, SPEED, 0.0, 0.0, feedforward_rad=0.0, feedback_weight=1e-320)
     assert r.status is SolveStatus.NON_FINITE_INPUT and r.fallback
     assert math.isfinite(r.delta_feedback_rad)
+
+
+def test_an_mpc_result_takes_every_field_with_its_defaults_and_stays_frozen():
+    """MpcResult has its own __init__ (the dataclass's, but cheaper): it must take every field
+    in order, by position and by name, keep the dataclass's defaults and stay frozen."""
+    fields = dataclasses.fields(MpcResult)
+    params = inspect.signature(MpcResult).parameters
+    assert list(params) == [f.name for f in fields]
+    assert [params[f.name].default for f in fields if f.default is not dataclasses.MISSING] == [
+        f.default for f in fields if f.default is not dataclasses.MISSING]
+    mpc = TubeMpc(VehicleParams())
+    result = mpc.solve(np.array([0.1, 0.0, 0.01, 0.0]), 20.0, 0.0, 0.0)
+    values = {f.name: getattr(result, f.name) for f in fields}
+    by_position = MpcResult(*values.values())
+    by_name = MpcResult(**values)
+    for made in (by_position, by_name):
+        assert all(getattr(made, name) is value for name, value in values.items())
+        assert made.active == result.active and made.slack == result.slack
+    defaults = MpcResult(*list(values.values())[:-2])
+    assert defaults.detail == "" and not defaults.active.any and not defaults.slack.any
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        by_name.delta_feedback_rad = 0.0  # type: ignore[misc]

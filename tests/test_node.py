@@ -506,6 +506,10 @@ def test_mode_and_reason_values_are_the_dbc_value_tables():
             int(e): e.name.replace("_", "").lower() for e in enum_type}
 
 
+def test_only_active_and_degraded_send_an_enabled_command():
+    assert [m for m in Mode if m.steering] == [Mode.ACTIVE, Mode.DEGRADED]
+
+
 # ---- anything the bus may carry ------------------------------------------------------------
 
 KNOWN_IDS = sorted(m.frame_id for m in DB.messages)
