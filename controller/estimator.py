@@ -52,6 +52,9 @@ from controller.model import (
 )
 
 ERROR_STATE_DIM = 4
+_HEADING_ROW = 2  # e_psi's index in the state: the one angle, whose innovation is wrapped
+# 0.5 as a 0-d array: numpy multiplies by it without converting a Python float each time
+_HALF = np.array(0.5)
 
 
 @dataclass(frozen=True)
@@ -203,12 +206,37 @@ def _is_positive(value: object) -> bool:
 
 
 def _all_finite(*values: float) -> bool:
-    return all(_is_real(v) and math.isfinite(v) for v in values)
+    """Every value a finite real number (not a bool)."""
+    # A loop with the float test inline, not all() over _is_real: every measurement frame is
+    # checked (the pose on the latency path), and a generator and a call per value cost more
+    # than the tests.
+    for v in values:  # noqa: SIM110 (a loop: see above)
+        if not ((type(v) is float or _is_real(v)) and math.isfinite(v)):
+            return False
+    return True
+
+
+def _pose_arguments_ok(t_s: float, e_y_m: float | None, e_psi_rad: float | None,
+                       e_y_std_m: float | None, e_psi_std_rad: float | None) -> bool:
+    """The arguments of :meth:`ErrorStateEstimator.update_pose` well-formed: ``t_s`` and every
+    value given a finite real number (not a bool), at least one of the errors given, and each
+    standard deviation given >= 0 with a finite square."""
+    if t_s is None or (e_y_m is None and e_psi_rad is None):
+        return False
+    for v in (t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):  # a loop, as in _all_finite
+        if v is not None and not ((type(v) is float or _is_real(v)) and math.isfinite(v)):
+            return False
+    for v in (e_y_std_m, e_psi_std_rad):
+        # v * v, not v**2: a float power overflows with an exception, a product to inf.
+        if v is not None and not (v >= 0.0 and math.isfinite(v * v)):
+            return False
+    return True
 
 
 def _finite_sum(x: np.ndarray, P: np.ndarray) -> bool:
     """All entries finite: NaN and inf survive a sum, and one reduction is cheaper than isfinite."""
-    return math.isfinite(float(x.sum()) + float(P.sum()))
+    # np.add.reduce(a, None) is the reduction ndarray.sum() runs, without its Python wrapper.
+    return math.isfinite(np.add.reduce(x, None) + np.add.reduce(P, None))
 
 
 def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
@@ -217,6 +245,9 @@ def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
     Absurd but finite inputs (1e300 rad of steering) can overflow; the result is checked for
     finiteness and undone, so the warning would only be noise in the node's log.
     """
+    # a with-block per call, not np.errstate as a decorator (half the instructions): numpy
+    # 1.26, which pyproject.toml admits, shares one errstate object between the calls of a
+    # decorated method, wrong as soon as two threads drive estimators
     @functools.wraps(method)
     def quiet(*args: object, **kwargs: object) -> Verdict:
         with np.errstate(all="ignore"):
@@ -237,17 +268,6 @@ def _lru_put(cache: OrderedDict[tuple[int, int], Transition], key: tuple[int, in
     cache[key] = value
     if len(cache) > entries:
         cache.popitem(last=False)
-
-
-def _small_inverse(S: np.ndarray) -> np.ndarray:
-    """S^-1, in closed form for 1x1 and 2x2. A non-invertible S gives inf or NaN instead of
-    np.linalg.inv's exception; the NIS gate refuses such an S before filterpy inverts it."""
-    if S.shape == (1, 1):
-        return 1.0 / S
-    if S.shape == (2, 2):
-        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
-        return np.array([[d, -b], [-c, a]]) / (a * d - b * c)
-    return np.linalg.inv(S)
 
 
 def _nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
@@ -347,6 +367,12 @@ class Verdict(StrEnum):
     """No estimate yet (before the first full pose, after a reset or a gap), or no inputs known."""
     REINITIALISED = "reinitialised"
     """A full pose failed the gate once too often in a row: the filter restarted from it."""
+
+
+# Verdict.ACCEPTED looked up once: an enum member's lookup runs the enum metaclass's __getattr__
+# hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
+# on the latency path
+_ACCEPTED = Verdict.ACCEPTED
 
 
 @dataclass(frozen=True)
@@ -466,6 +492,22 @@ class _Inputs:
         return np.array([[self.steering_rad], [self.speed_mps * self.curvature_1pm]])
 
 
+@dataclass
+class _RowSet:
+    """What the updates of one set of measured state entries reuse (see
+    :meth:`ErrorStateEstimator._fuse_rows`), made once instead of per update."""
+
+    H: np.ndarray
+    """The unit rows (read-only, shared by every update)."""
+    z: np.ndarray
+    """The measurement column handed to filterpy, filled in place: filterpy reads it and keeps
+    a deep copy of it (``KalmanFilter.z``), never the array itself."""
+    variances: tuple[float, ...] = ()
+    R: np.ndarray | None = None
+    """diag(variances) of the latest update (read-only): a pose's std fields seldom change, and
+    np.diag costs about a tenth of the update."""
+
+
 @dataclass(frozen=True)
 class _Segment:
     """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P)."""
@@ -511,12 +553,17 @@ class ErrorStateEstimator:
         n = self.params.state_dim
         self._n = n
         self._kf = KalmanFilter(dim_x=n, dim_z=2)
-        # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form
-        self._kf.inv = _small_inverse
-        # H of a pose with both rows, e_y only or e_psi only, and of the yaw rate, by the state
-        # entries they measure (read-only, shared by every update)
-        self._unit_rows = {rows: self._rows(*rows) for rows in ((0, 2), (0,), (2,), (3,))}
+        # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form,
+        # the 2x2 one written into this array through a flat view of it (see _small_inverse)
+        self._inverse_2 = np.zeros((2, 2))
+        self._inverse_2_flat = self._inverse_2.reshape(4)
+        self._kf.inv = self._small_inverse
+        # what the updates of a pose with both rows, e_y only or e_psi only, and of the yaw rate
+        # reuse, by the state entries they measure
+        self._row_sets = {rows: _RowSet(self._rows(*rows), np.zeros((len(rows), 1)))
+                          for rows in ((0, 2), (0,), (2,), (3,))}
         self._gate = {m: float(chi2.ppf(self.params.gate_probability, m)) for m in (1, 2)}
+        self._lag_ticks = round(self.params.max_measurement_lag_s / self.params.dt_quantum_s)
         # LRU caches of F, B, Q: steps of 2^k quanta, and the steps actually taken.
         self._powers: OrderedDict[tuple[int, int], Transition] = OrderedDict()
         self._composed: OrderedDict[tuple[int, int], Transition] = OrderedDict()
@@ -588,19 +635,20 @@ class ErrorStateEstimator:
         angle. The first pose with both rows initialises the filter at ``t_s``.
         """
         tally = self._tallies["pose"]
-        values = [v for v in (e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad) if v is not None]
-        # v * v, not v**2: a float power overflows with an exception, a product to inf.
-        stds_ok = all(v >= 0.0 and math.isfinite(v * v)
-                      for v in (e_y_std_m, e_psi_std_rad) if v is not None and _is_real(v))
-        if (not _all_finite(t_s, *values) or not stds_ok
-                or (e_y_m is None and e_psi_rad is None)):
+        if not _pose_arguments_ok(t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):
             tally.invalid += 1
             return Verdict.INVALID
         p = self.params
-        std_ey = p.pose_lateral_error_std_m if e_y_std_m is None else max(
-            float(e_y_std_m), p.pose_lateral_error_min_std_m)
-        std_epsi = p.pose_heading_error_std_rad if e_psi_std_rad is None else max(
-            float(e_psi_std_rad), p.pose_heading_error_min_std_rad)
+        # the frame's stds floored: max(std, floor) as comparisons, cheaper than the builtin
+        std_ey, std_epsi = p.pose_lateral_error_std_m, p.pose_heading_error_std_rad
+        if e_y_std_m is not None:
+            std_ey = float(e_y_std_m)
+            if p.pose_lateral_error_min_std_m > std_ey:
+                std_ey = p.pose_lateral_error_min_std_m
+        if e_psi_std_rad is not None:
+            std_epsi = float(e_psi_std_rad)
+            if p.pose_heading_error_min_std_rad > std_epsi:
+                std_epsi = p.pose_heading_error_min_std_rad
         if not self._initialised:
             if e_y_m is None or e_psi_rad is None:
                 tally.not_ready += 1
@@ -608,20 +656,18 @@ class ErrorStateEstimator:
             self._initialise(t_s, e_y_m, e_psi_rad, std_ey, std_epsi)
             tally.accepted += 1
             return Verdict.ACCEPTED
-        z, variances, wrap = [], [], []
-        if e_y_m is not None:
-            z.append(e_y_m)
-            variances.append(std_ey * std_ey)
-            wrap.append(False)
-        if e_psi_rad is not None:
-            z.append(e_psi_rad)
-            variances.append(std_epsi * std_epsi)
-            wrap.append(True)
-        rows = (0, 2) if len(z) == 2 else (0,) if e_y_m is not None else (2,)
-        verdict = self._fuse_rows(tally, t_s, z, rows, variances, wrap)
+        if e_psi_rad is None:
+            rows, z, variances = (0,), (e_y_m,), (std_ey * std_ey,)
+        elif e_y_m is None:
+            rows, z, variances = (2,), (e_psi_rad,), (std_epsi * std_epsi,)
+        else:
+            rows, z, variances = (0, 2), (e_y_m, e_psi_rad), (std_ey * std_ey, std_epsi * std_epsi)
+        verdict = self._fuse_rows(tally, t_s, z, rows, variances)
         limit = p.reinitialise_after_gated_poses
-        if (verdict is Verdict.GATED and len(z) == 2 and limit > 0
-                and tally.consecutive_gated >= limit):
+        # the run of gated poses first: it is short after a fused pose, and Verdict.GATED costs
+        # a call of the enum metaclass's __getattr__ hook
+        if (limit > 0 and tally.consecutive_gated >= limit and verdict is Verdict.GATED
+                and len(rows) == 2):
             self._initialise(t_s, e_y_m, e_psi_rad, std_ey, std_epsi)
             tally.consecutive_gated = 0
             self._gated_reinitialisations += 1
@@ -640,8 +686,8 @@ class ErrorStateEstimator:
         if not self._initialised:
             tally.not_ready += 1
             return Verdict.NOT_READY
-        return self._fuse_rows(tally, t_s, [yaw_rate_radps - speed_mps * curvature_1pm], (3,),
-                               [self.params.yaw_rate_std_radps**2], [False])
+        return self._fuse_rows(tally, t_s, (yaw_rate_radps - speed_mps * curvature_1pm,), (3,),
+                               (self.params.yaw_rate_std_radps**2,))
 
     @_quiet
     def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
@@ -725,9 +771,13 @@ class ErrorStateEstimator:
 
     def _steps_from_now(self, t_s: float) -> int:
         """Whole clock quanta from the filter time to ``t_s`` (negative: in the past)."""
-        quanta = (t_s - self._time()) / self.params.dt_quantum_s
-        # Far beyond every lag and gap limit, and keeps round() away from an infinite ratio.
+        dt = self.params.dt_quantum_s
+        quanta = (t_s - (self._origin_s + self._ticks * dt)) / dt  # (t_s - self._time()) / dt
+        # Far beyond every lag and gap limit, and keeps round() away from an infinite ratio. The
+        # comparison first: min and max cost more than the rest of this on the latency path.
         bound = 1e15
+        if -bound <= quanta <= bound:
+            return round(quanta)
         return round(min(max(quanta, -bound), bound))
 
     def _rows(self, *indices: int) -> np.ndarray:
@@ -812,7 +862,10 @@ class ErrorStateEstimator:
 
     def _advance(self, t_s: float) -> Verdict:
         """Predict from the filter time to ``t_s`` (no-op if not later) with the held inputs."""
-        steps = self._steps_from_now(t_s)
+        return self._advance_steps(self._steps_from_now(t_s))
+
+    def _advance_steps(self, steps: int) -> Verdict:
+        """:meth:`_advance` by ``steps`` clock quanta (no-op if not positive)."""
         if steps <= 0:
             return Verdict.ACCEPTED
         if self._inputs is None:
@@ -821,7 +874,8 @@ class ErrorStateEstimator:
             self._initialised = False
             self._gap_resets += 1
             return Verdict.NOT_READY
-        x, P = self._kf.x.copy(), self._kf.P.copy()
+        # No copies: filterpy's predict binds new arrays to x and P (tests check the restore)
+        x, P = self._kf.x, self._kf.P
         self._step(self._inputs, steps)
         if not self._finite_or_restore(x, P):
             self._segments.pop()
@@ -843,43 +897,61 @@ class ErrorStateEstimator:
 
     def _prune_segments(self) -> None:
         """Keep only the predictions a still-acceptable late measurement can fall into."""
-        oldest = max(self._newest_fused_tick,
-                     self._ticks - round(self.params.max_measurement_lag_s
-                                         / self.params.dt_quantum_s))
+        oldest = max(self._newest_fused_tick, self._ticks - self._lag_ticks)
         while self._segments and self._segments[0].end <= oldest:
             self._segments.popleft()
 
-    def _fuse_rows(self, tally: _Tally, t_s: float, z: list[float], rows: tuple[int, ...],
-                   variances: list[float], wrap: list[bool]) -> Verdict:
+    def _fuse_rows(self, tally: _Tally, t_s: float, z: tuple[float, ...], rows: tuple[int, ...],
+                   variances: tuple[float, ...]) -> Verdict:
         """:meth:`_fuse` of a measurement of state entries themselves (H made of unit rows,
         R diagonal), with the innovation and the gate worked out in floats: x[rows] and
-        P[rows, rows] are what H x and H P H' are then, exactly, at a fraction of the cost."""
-        H = self._unit_rows[rows]
-        if self._steps_from_now(t_s) < 0:  # late: the general path rewinds
-            return self._fuse(tally, t_s, np.array(z), H, np.diag(variances),
-                              np.zeros(len(z)), wrap)
-        verdict = self._advance(t_s)
-        if verdict is not Verdict.ACCEPTED:
-            setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
-            return verdict
+        P[rows, rows] are what H x and H P H' are then, exactly, at a fraction of the cost.
+        ``rows`` is a key of ``_row_sets``; the heading error's row is an angle.
+
+        The pose's update, on the latency path: each step is written for its instructions (one
+        clock computation, no copies, no generators, no array but those filterpy needs).
+        """
+        row_set = self._row_sets[rows]
+        H = row_set.H
+        steps = self._steps_from_now(t_s)
+        if steps < 0:  # late: the general path rewinds
+            return self._fuse(tally, t_s, np.array(z), H, np.diag(variances), np.zeros(len(z)),
+                              [r == _HEADING_ROW for r in rows])
+        if steps > 0:
+            verdict = self._advance_steps(steps)
+            if verdict is not Verdict.ACCEPTED:
+                setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
+                return verdict
         x, P = self._kf.x, self._kf.P
-        hx = [x.item(r, 0) for r in rows]
-        innovation = [_wrap_angle(zi - h) if is_angle else zi - h
-                      for zi, h, is_angle in zip(z, hx, wrap, strict=True)]
-        if len(rows) == 1:
+        dof = len(rows)
+        i = rows[0]
+        h0 = x.item(i, 0)
+        v0 = _wrap_angle(z[0] - h0) if i == _HEADING_ROW else z[0] - h0
+        if dof == 1:
             # v * v, not v**2, and no division by a broken S: absurd but finite values are gated
-            v, s = innovation[0], P.item(rows[0], rows[0]) + variances[0]
-            nis = v * v / s if s > 0.0 else math.inf
+            s = P.item(i, i) + variances[0]
+            nis = v0 * v0 / s if s > 0.0 else math.inf
         else:
-            i, j = rows
+            j = rows[1]
+            h1 = x.item(j, 0)
+            v1 = _wrap_angle(z[1] - h1) if j == _HEADING_ROW else z[1] - h1
             nis = _nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
-                         innovation[0], innovation[1])
-        if not self._gate_passes(tally, nis, len(rows)):
+                         v0, v1)
+        if not self._gate_passes(tally, nis, dof):
             return Verdict.GATED
-        x_before, P_before = x.copy(), P.copy()
-        self._update(np.array([h + v for h, v in zip(hx, innovation, strict=True)]),
-                     np.diag(variances), H)
-        return self._fused(tally, self._ticks, x_before, P_before)
+        # filterpy forms y = z - H x itself: H x + innovation keeps a wrapped heading wrapped
+        z_column = row_set.z
+        z_column[0, 0] = h0 + v0
+        if dof == 2:
+            z_column[1, 0] = h1 + v1
+        if row_set.variances != variances:
+            row_set.R = np.diag(variances)
+            row_set.R.setflags(write=False)
+            row_set.variances = variances
+        self._update(z_column, row_set.R, H)
+        # x and P as they were are the restore point, not copies: filterpy's update binds new
+        # arrays to x and P (a test checks that a non-finite update restores the prior exactly)
+        return self._fused(tally, self._ticks, x, P)
 
     def _fuse(self, tally: _Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
               offset: np.ndarray, wrap: list[bool]) -> Verdict:
@@ -902,9 +974,8 @@ class ErrorStateEstimator:
         innovation = self._innovation(z - offset - hx, wrap)
         if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
             return Verdict.GATED
-        x_before, P_before = x.copy(), P.copy()
-        self._update(hx + innovation, R, H)
-        return self._fused(tally, self._ticks, x_before, P_before)
+        self._update((hx + innovation)[:, None], R, H)
+        return self._fused(tally, self._ticks, x, P)  # no copies: see _fuse_rows
 
     def _fuse_late(self, tally: _Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
                    offset: np.ndarray, wrap: list[bool]) -> Verdict:
@@ -923,7 +994,7 @@ class ErrorStateEstimator:
         if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
             self._restore(saved)
             return Verdict.GATED
-        self._update(H @ x[:, 0] + innovation, R, H)
+        self._update((H @ x[:, 0] + innovation)[:, None], R, H)
         self._step(cut.inputs, cut.end - tick)
         for segment in later:
             self._step(segment.inputs, segment.steps)
@@ -939,13 +1010,44 @@ class ErrorStateEstimator:
         return Verdict.ACCEPTED
 
     def _update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
-        """filterpy's update (Joseph form), then P made exactly symmetric again.
+        """filterpy's update (Joseph form) with the column ``z``, then P made exactly symmetric.
 
         filterpy forms y = z - H x itself: the caller hands it H x + innovation so that a wrapped
         heading innovation stays wrapped.
         """
-        self._kf.update(z[:, None], R=R, H=H)
-        self._kf.P = 0.5 * (self._kf.P + self._kf.P.T)
+        kf = self._kf
+        # R set on the filter rather than passed: filterpy tests a passed R with np.isscalar,
+        # which costs about a twentieth of the update (it is the same R either way)
+        kf.R = R
+        kf.update(z, None, H)  # R=None: the R just set
+        # P + P.T with the transpose copied to C order first: numpy adds two C-contiguous arrays
+        # on its fast path, and a strided operand costs it more than the copy (P += P.T is no
+        # cheaper either: numpy buffers the overlap). The same sums, so the same bits.
+        P = kf.P
+        kf.P = (P + P.T.copy()) * _HALF
+
+    def _small_inverse(self, S: np.ndarray) -> np.ndarray:
+        """S^-1, in closed form for 1x1 and 2x2. A non-invertible S gives inf or NaN instead of
+        np.linalg.inv's exception; the NIS gate refuses such an S before filterpy inverts it.
+
+        The 2x2 inverse (the pose's, on the latency path) is worked out in Python floats, the
+        same IEEE operations as the array expression of the det == 0 branch (where a Python
+        division would raise), and written into an array this estimator owns rather than a new
+        one: filterpy forms K from it at once and keeps it only as ``KalmanFilter.SI``, which
+        stays the inverse of the latest update's S (a 1x1 update binds a new array to it).
+        """
+        shape = S.shape
+        if shape == (2, 2):
+            (a, b), (c, d) = S.tolist()
+            det = a * d - b * c
+            if det == 0.0:
+                return np.array([[d, -b], [-c, a]]) / det
+            flat = self._inverse_2_flat
+            flat[0], flat[1], flat[2], flat[3] = d / det, -b / det, -c / det, a / det
+            return self._inverse_2
+        if shape == (1, 1):
+            return 1.0 / S
+        return np.linalg.inv(S)
 
     def _restore(self, saved: tuple[np.ndarray, np.ndarray, int, deque[_Segment]]) -> None:
         self._kf.x, self._kf.P, self._ticks, self._segments = saved
@@ -978,14 +1080,22 @@ class ErrorStateEstimator:
 
     def _fused(self, tally: _Tally, tick: int, x_before: np.ndarray,
                P_before: np.ndarray) -> Verdict:
-        if not self._finite_or_restore(x_before, P_before):
+        """Count an update at ``tick``, or undo it (restore x_before, P_before) if not finite."""
+        # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update
+        # ends here on the latency path, where a Python call costs as much as the work around it
+        kf = self._kf
+        if not _finite_sum(kf.x, kf.P):
+            kf.x, kf.P = x_before, P_before
+            self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
         tally.accepted += 1
         tally.consecutive_gated = 0
-        self._newest_fused_tick = max(self._newest_fused_tick, tick)
-        self._prune_segments()
-        return Verdict.ACCEPTED
+        if tick > self._newest_fused_tick:
+            self._newest_fused_tick = tick
+        if self._segments:
+            self._prune_segments()
+        return _ACCEPTED
 
     def _finite_or_restore(self, x: np.ndarray, P: np.ndarray) -> bool:
         if _finite_sum(self._kf.x, self._kf.P):

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+from filterpy.kalman import KalmanFilter
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
@@ -705,3 +706,141 @@ def test_the_closed_form_update_and_gate_are_the_textbook_ones():
                                atol=1e-16)
     assert est.snapshot().pose.last_nis == pytest.approx(float(v @ np.linalg.solve(S, v)),
                                                          rel=1e-10)
+
+
+# ---- the update itself, bit for bit, and numerical faults ---------------------------------------
+
+def _reference_inverse(S: np.ndarray) -> np.ndarray:
+    """The closed-form S^-1 as numpy arrays and scalars compute it (the estimator's 2x2 hook works
+    it out in Python floats instead: the same IEEE operations)."""
+    if S.shape == (1, 1):
+        return 1.0 / S
+    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+    return np.array([[d, -b], [-c, a]]) / (a * d - b * c)
+
+
+def _wrap(angle_rad: float) -> float:
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@pytest.mark.parametrize("kind", ["pose", "e_y only", "e_psi only", "yaw rate"])
+def test_an_update_is_filterpy_s_own_bit_for_bit(kind):
+    """The estimator's update of unit rows (floats, reused arrays, R set on the filter, R reused
+    while the stds stay) against a plain filterpy update of the same prior, fed H x + innovation
+    as the estimator documents: the same x, and P the same up to 0.5 (P + P'), in every bit.
+    The stds change and come back, so a stale R or S^-1 would show."""
+    est = started()
+    n = est.params.state_dim
+    rows = {"pose": (0, 2), "e_y only": (0,), "e_psi only": (2,), "yaw rate": (3,)}[kind]
+    stds = [(0.05, 0.004), (0.02, 0.002), (0.02, 0.002), (0.05, 0.004)]
+    for k, (std_ey, std_epsi) in enumerate(stds):
+        t = est.time_s + 0.02
+        est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+        x_prior, P_prior = est.estimate()
+        measured = {0: 0.1 + 0.01 * k, 2: 0.01 - 0.002 * k + 2.0 * math.pi, 3: 0.001 * k}
+        variance = {0: std_ey * std_ey, 2: std_epsi * std_epsi,
+                    3: est.params.yaw_rate_std_radps**2}
+        if kind == "yaw rate":
+            verdict = est.update_yaw_rate(t, measured[3], SPEED_MPS, 0.0)
+        else:
+            verdict = est.update_pose(t, measured[0] if 0 in rows else None,
+                                      measured[2] if 2 in rows else None,
+                                      e_y_std_m=std_ey, e_psi_std_rad=std_epsi)
+        assert verdict is Verdict.ACCEPTED
+        reference = KalmanFilter(dim_x=n, dim_z=len(rows))
+        reference.x, reference.P = x_prior[:, None].copy(), P_prior.copy()
+        reference.inv = _reference_inverse
+        H = np.zeros((len(rows), n))
+        z = np.zeros((len(rows), 1))
+        for m, r in enumerate(rows):
+            H[m, r] = 1.0
+            v = measured[r] - x_prior[r]
+            z[m, 0] = x_prior[r] + (_wrap(v) if r == 2 else v)
+        reference.update(z, R=np.diag([variance[r] for r in rows]), H=H)
+        x_post, P_post = est.estimate()
+        np.testing.assert_array_equal(x_post, reference.x[:, 0])
+        np.testing.assert_array_equal(P_post, 0.5 * (reference.P + reference.P.T))
+
+
+def test_the_2x2_inverse_is_the_array_formula_and_a_singular_s_does_not_raise():
+    est = started()
+    inverse = est._kf.inv  # the hook filterpy's update calls for S^-1
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        S = rng.normal(size=(2, 2)) + 3.0 * np.eye(2)  # not symmetric: b and c tell apart
+        np.testing.assert_array_equal(inverse(S), _reference_inverse(S))
+    with np.errstate(all="ignore"):  # as the estimator's calls run
+        singular = inverse(np.array([[1.0, 2.0], [2.0, 4.0]]))
+        expected = _reference_inverse(np.array([[1.0, 2.0], [2.0, 4.0]]))
+    np.testing.assert_array_equal(singular, expected)  # inf and NaN, not ZeroDivisionError
+    assert not np.all(np.isfinite(singular))
+
+
+def test_filterpy_binds_new_arrays_to_x_and_p_instead_of_writing_into_them():
+    """The estimator keeps the x and P arrays themselves (no copies) as the point to restore
+    when an update or a prediction comes out non-finite: right only while filterpy's predict
+    and update bind new arrays and leave the old ones as they were."""
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.x, kf.P = np.array([[1.0], [2.0]]), np.array([[2.0, 0.5], [0.5, 1.0]])
+    steps = [lambda: kf.predict(F=np.array([[1.0, 0.1], [0.0, 1.0]]), Q=0.1 * np.eye(2)),
+             lambda: kf.update(np.array([[3.0]]), R=np.array([[0.5]]),
+                               H=np.array([[1.0, 0.0]]))]
+    for step in steps:
+        x, P = kf.x, kf.P
+        x_values, P_values = x.copy(), P.copy()
+        step()
+        assert kf.x is not x and kf.P is not P
+        np.testing.assert_array_equal(x, x_values)
+        np.testing.assert_array_equal(P, P_values)
+
+
+@pytest.mark.parametrize("kind", ["pose", "e_y only", "yaw rate", "lateral acceleration",
+                                  "late pose"])
+def test_a_non_finite_update_is_undone_exactly(kind, monkeypatch):
+    """filterpy's own update made to produce NaN (an S^-1 of NaN through its inv hook): the
+    call is refused as INVALID and counted, and the filter is exactly as it was before."""
+    est = started()
+    t = est.time_s + 0.02
+    assert est.predict_to(t, SPEED_MPS, 0.0, 0.0) is Verdict.ACCEPTED
+    if kind == "late pose":
+        assert est.predict_to(t + 0.01, SPEED_MPS, 0.0, 0.0) is Verdict.ACCEPTED
+    before = est.snapshot()
+    state, _ = est.estimate()
+    monkeypatch.setattr(est._kf, "inv", lambda S: np.full(S.shape, np.nan))
+    if kind == "pose" or kind == "late pose":
+        tally = "pose"
+        verdict = est.update_pose(t, 0.1, 0.01)
+    elif kind == "e_y only":
+        tally = "pose"
+        verdict = est.update_pose(t, 0.1)
+    elif kind == "yaw rate":
+        tally = "yaw_rate"
+        verdict = est.update_yaw_rate(t, 0.0, SPEED_MPS, 0.0)
+    else:
+        tally = "lateral_acceleration"
+        a_y = lateral_acceleration(state[:4], 0.0, SPEED_MPS, 0.0)
+        verdict = est.update_lateral_acceleration(t, a_y, SPEED_MPS, 0.0, 0.0)
+    assert verdict is Verdict.INVALID
+    after = est.snapshot()
+    np.testing.assert_array_equal(after.state, before.state)
+    np.testing.assert_array_equal(after.covariance, before.covariance)
+    assert after.time_s == before.time_s
+    assert after.numerical_faults == before.numerical_faults + 1
+    assert getattr(after, tally).invalid == getattr(before, tally).invalid + 1
+    monkeypatch.undo()
+    assert est.update_pose(t, 0.1, 0.01) is Verdict.ACCEPTED  # and the filter goes on
+
+
+def test_a_prediction_that_overflows_is_undone_exactly():
+    est = started()
+    t = est.time_s + 0.02
+    before = est.snapshot()
+    # 1e308 rad of steering: B u overflows to inf within the step
+    assert est.predict_to(t, SPEED_MPS, 0.0, 1e308) is Verdict.INVALID
+    after = est.snapshot()
+    np.testing.assert_array_equal(after.state, before.state)
+    np.testing.assert_array_equal(after.covariance, before.covariance)
+    assert after.time_s == before.time_s
+    assert after.numerical_faults == before.numerical_faults + 1
+    assert after.inputs.invalid == before.inputs.invalid + 1
+    assert est.predict_to(t, SPEED_MPS, 0.0, 0.0) is Verdict.ACCEPTED
