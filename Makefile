@@ -28,6 +28,8 @@ bench: $(STAMP)
 	$(PY) -m controller.loop_bench
 	# the same loop holding a PM QoS request (needs root; see controller/cpu_latency.py)
 	$(PY) -m controller.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
+	# instructions per latency window, the host-independent measure (needs valgrind)
+	-$(PY) -m controller.window_count
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -50,6 +50,36 @@ from dbc.codec import Sender, load_database
 FRAME_TIME_S = 250e-6
 
 
+def car_frames(tx: Sender, t_s: float, speed_mps: float, driver: bool) -> list[can.Message]:
+    """The frames of one control cycle at time ``t_s`` [s] of a car driving exactly on the
+    bench's straight path at ``speed_mps``, in bus order: the 10 ms frames twice, the driver
+    request if ``driver``, then the pose's two halves (the heading completes the cycle)."""
+    frames = []
+    for _ in range(2):
+        frames.append(tx.pack("VehicleDynamics", {"VehicleSpeed": speed_mps, "YawRate": 0.0,
+                                                  "LatAccel": 0.0}))
+        frames.append(tx.pack("SteeringStatus", {
+            "ActuatorState": 2, "SteerAngleMeas": 0.0, "SteerRateMeas": 0.0,
+            "ActuatorFault": 0, "CmdRejectCount": 0}))
+    if driver:
+        frames.append(tx.pack("DriverRequest", {"EngageRequest": 1}))
+    frames.append(tx.pack("PosePosition", {"PoseX": speed_mps * t_s % 1000.0, "PoseY": 0.0}))
+    frames.append(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
+                                          "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))
+    return frames
+
+
+def bench_path() -> ReferencePath:
+    """The bench's straight path: 2 km along x, points every 0.5 m."""
+    x = np.linspace(-10.0, 2000.0, 4021)
+    return ReferencePath.from_points(x, np.zeros_like(x))
+
+
+def driver_cycle(k: int, period_s: float) -> bool:
+    """Whether cycle ``k`` carries the driver request (its 50 ms cycle time)."""
+    return k % max(1, round(0.05 / period_s)) == 0
+
+
 def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float,
          frame_time_s: float) -> None:
     db = load_database()
@@ -57,34 +87,24 @@ def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float
     t0 = time.monotonic()
     k = 0
     with open_bus(bus_spec) as bus:
-        slot = [0.0]
-
-        def send(msg: can.Message) -> None:
-            bus.send(msg)
-            # the next frame is still on the wire: it goes out one frame time later, on an
-            # absolute schedule so that the sleeps' own errors do not add up over a cycle
-            slot[0] += frame_time_s
-            delay = slot[0] - time.monotonic()
-            if delay > 0.0:
-                time.sleep(delay)
-
         while not stop.is_set():
             t = k * period_s
-            x = speed_mps * t
-            slot[0] = t0 + t
-            for _ in range(2):
-                send(tx.pack("VehicleDynamics", {"VehicleSpeed": speed_mps, "YawRate": 0.0,
-                                                 "LatAccel": 0.0}))
-                send(tx.pack("SteeringStatus", {
-                    "ActuatorState": 2, "SteerAngleMeas": 0.0, "SteerRateMeas": 0.0,
-                    "ActuatorFault": 0, "CmdRejectCount": 0}))
-            if k % max(1, round(0.05 / period_s)) == 0:
-                send(tx.pack("DriverRequest", {"EngageRequest": 1}))
-            else:  # its slot stays free: the pose keeps one place in the cycle
-                slot[0] += frame_time_s
-            send(tx.pack("PosePosition", {"PoseX": x % 1000.0, "PoseY": 0.0}))
-            bus.send(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
-                                             "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))
+            slot = t0 + t
+            driver = driver_cycle(k, period_s)
+            frames = car_frames(tx, t, speed_mps, driver)
+            for i, msg in enumerate(frames):
+                if i == 4 and not driver:
+                    # the driver request's slot stays free: the heading keeps its place
+                    slot += frame_time_s
+                bus.send(msg)
+                if i == len(frames) - 1:
+                    break
+                # the next frame is still on the wire: it goes out one frame time later, on an
+                # absolute schedule so that the sleeps' own errors do not add up over a cycle
+                slot += frame_time_s
+                delay = slot - time.monotonic()
+                if delay > 0.0:
+                    time.sleep(delay)
             k += 1
             delay = t0 + k * period_s - time.monotonic()
             if delay > 0:
@@ -110,8 +130,7 @@ class _PickupDelays:
 
 def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
           frame_time_s: float = FRAME_TIME_S) -> dict:
-    x = np.linspace(-10.0, 2000.0, 4021)
-    path = ReferencePath.from_points(x, np.zeros_like(x))
+    path = bench_path()
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
     base = ControllerParams()
     params = replace(base, limits=replace(base.limits, sample_time_s=period_s),

@@ -387,8 +387,9 @@ class ControllerCore:
             self.counts["fallbacks"] += int(result.fallback)
             # the plan to hold if an input is lost: the blended command the QP planned
             steady = result.steady_state.steering_rad + shift_delta
-            self._plan_hold = [blend.feedback_weight * (steady + float(u)) + feedforward
-                               for u in result.nominal_inputs[1:]]
+            weight = blend.feedback_weight  # (Python floats: tolist, not numpy scalars)
+            self._plan_hold = [weight * (steady + u) + feedforward
+                               for u in result.nominal_inputs.tolist()[1:]]
         elif mode is Mode.DEGRADED:
             # hold the plan: the rest of the last nominal input sequence, then its last value
             requested = self._plan_hold.pop(0) if len(self._plan_hold) > 1 else (
