@@ -728,6 +728,13 @@ class ErrorStateEstimator:
             return np.full(self._n, math.nan), np.full((self._n, self._n), math.nan)
         return self._kf.x[:, 0].copy(), self._kf.P.copy()
 
+    def state(self) -> np.ndarray:
+        """The state of :meth:`estimate` alone (a fresh copy, NaN while not initialised),
+        without copying the covariance: what a control cycle's step needs."""
+        if not self._initialised:
+            return np.full(self._n, math.nan)
+        return self._kf.x[:, 0].copy()
+
     @property
     def lateral_error_m(self) -> float:
         """e_y of the estimate [m]; NaN while not initialised."""

@@ -94,15 +94,14 @@ class ModeState:
 def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> ModeState:
     """One transition of the state machine (pure)."""
     ok = inputs.problem is FaultReason.NONE
-    idle = ModeState(Mode.STANDBY) if ok else ModeState(Mode.OFF, inputs.problem)
     if not inputs.engage_requested:
-        return idle
+        return _idle(ok, inputs.problem)
     mode = state.mode
     if mode is Mode.FAULT:
         return state
-    if mode in (Mode.OFF, Mode.STANDBY):
+    if mode is Mode.OFF or mode is Mode.STANDBY:
         engage = ok and inputs.ready_to_engage and not inputs.actuator_fault
-        return ModeState(Mode.ACTIVE) if engage else idle
+        return ModeState(Mode.ACTIVE) if engage else _idle(ok, inputs.problem)
     if inputs.actuator_fault:
         return ModeState(Mode.FAULT, FaultReason.ACTUATOR_FAULT)
     if ok:
@@ -114,6 +113,12 @@ def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> Mode
         return ModeState(Mode.FAULT, state.reason if mode is Mode.DEGRADED else inputs.problem)
     reason = state.reason if mode is Mode.DEGRADED else inputs.problem
     return ModeState(Mode.DEGRADED, reason, since)
+
+
+def _idle(ok: bool, problem: FaultReason) -> ModeState:
+    """Not engaged: STANDBY with valid inputs, else OFF with the problem (made only when it is
+    the answer: next_mode runs on the latency path, where it mostly stays ACTIVE)."""
+    return ModeState(Mode.STANDBY) if ok else ModeState(Mode.OFF, problem)
 
 
 @dataclass(frozen=True)

@@ -132,6 +132,11 @@ class _Pose:
     preview_hints: tuple[int, ...]
 
 
+#: what :meth:`ControllerCore._decision` keeps of a cycle for :meth:`ControllerCore.finish`
+_Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
+                  MpcResult | None]
+
+
 class ControllerCore:
     """The node's state and logic; no bus, no clock (see the module docstring)."""
 
@@ -175,7 +180,7 @@ class ControllerCore:
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
-        self._pending: dict[str, object] | None = None
+        self._pending: _Decision | None = None
         # the path builds its per-hint search windows on first use: here, not in the loop
         path.project(float(path.x_m[0]), float(path.y_m[0]), 0, self.setup.preview.window_m)
         self._handlers = {
@@ -293,9 +298,10 @@ class ControllerCore:
         pending, self._pending = self._pending, None
         if pending is None:
             return []
+        fields = self._record_fields(pending)
         try:
             state, covariance = self.estimator.estimate()
-            record = CycleRecord(**pending, estimate=state[:4].copy(),
+            record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())
             self.last_record = record
             return [self._status_frame(record, now_s)]
@@ -303,7 +309,7 @@ class ControllerCore:
             self._internal_error()
             # the cycle is still recorded (so no log repeats the last one), without estimate
             unknown = np.full(4, math.nan)
-            self.last_record = CycleRecord(**pending, estimate=unknown,
+            self.last_record = CycleRecord(**fields, estimate=unknown,
                                            covariance_diag=unknown.copy())
             return []
 
@@ -359,7 +365,7 @@ class ControllerCore:
             age = now_s - self.estimator.time_s
             if not 0.0 <= age <= cfg.estimate_max_age_s:
                 self._predict(now_s)
-            state = self.estimator.estimate()[0]
+            state = self.estimator.state()
             x = state[:4]
             shift_delta = 0.0
             if cfg.offset_free and self.estimator.params.disturbance_state:
@@ -412,16 +418,22 @@ class ControllerCore:
 
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
                   feedback: float = math.nan, preview: float = math.nan,
-                  disturbance: float = 0.0, result: MpcResult | None = None
-                  ) -> dict[str, object]:
-        """What the cycle decided, kept for :meth:`finish` (the CycleRecord but its estimate)."""
-        mode = self.mode.mode
-        return {"time_s": now_s, "mode": mode, "reason": self.mode.reason,
-                "enabled": mode.steering, "command": command,
+                  disturbance: float = 0.0, result: MpcResult | None = None) -> _Decision:
+        """What the cycle decided, kept for :meth:`finish` (the CycleRecord but its estimate):
+        the values as they are now, made into the record's fields only there, after the
+        command has gone out."""
+        return (now_s, self.mode, command, requested, feedback, preview, self._speed_mps,
+                self._curvature(), disturbance, result)
+
+    @staticmethod
+    def _record_fields(decision: _Decision) -> dict[str, object]:
+        (now_s, state, command, requested, feedback, preview, speed, curvature, disturbance,
+         result) = decision
+        return {"time_s": now_s, "mode": state.mode, "reason": state.reason,
+                "enabled": state.mode.steering, "command": command,
                 "requested_rad": float(requested) if _finite(requested) else math.nan,
-                "feedback_rad": feedback, "preview_rad": preview, "speed_mps": self._speed_mps,
-                "curvature_1pm": self._curvature(), "disturbance_mps2": disturbance,
-                "mpc": result}
+                "feedback_rad": feedback, "preview_rad": preview, "speed_mps": speed,
+                "curvature_1pm": curvature, "disturbance_mps2": disturbance, "mpc": result}
 
     def mark_sent(self, t_s: float) -> None:
         """The shell tells when the cycle's command actually left (same clock as ``now_s``).

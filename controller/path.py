@@ -38,6 +38,7 @@ not consecutive may coincide (a closed loop, a crossing).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -210,7 +211,7 @@ class ReferencePath:
         return _build(x, y, v, [f"point {i}" for i in range(x.size)],
                       curvature_half_window_m, min_length_m)
 
-    @property
+    @functools.cached_property  # read every cycle; the arrays are read-only
     def length_m(self) -> float:
         """Total arc length [m]."""
         return float(self.s_m[-1])

@@ -337,7 +337,10 @@ class Receiver:
                                 f"counter {prev.counter} -> {counter} (max step "
                                 f"{spec.max_delta_counter})", ts, spec.name)
             lost = delta - 1
-        self._state[key] = _CounterState(counter, ts)
+            # the sender's state updated in place, not a new object per frame
+            prev.counter, prev.timestamp = counter, ts
+        else:
+            self._state[key] = _CounterState(counter, ts)
         return Decoded(spec.name, spec.frame_id, values, counter, ts, lost)
 
     def _silent_too_long(self, spec: MessageSpec, prev: _CounterState, ts: float) -> bool:

@@ -243,6 +243,16 @@ def twins(params: EstimatorParams | None = None) -> tuple[ErrorStateEstimator, .
     return started(params), started(params)
 
 
+def test_the_state_alone_is_the_estimate_s_as_a_copy_and_nan_before_the_first_pose():
+    est = ErrorStateEstimator(VEHICLE)
+    assert np.isnan(est.state()).all() and est.state().shape == (4,)
+    fused, _ = twins()
+    state = fused.state()
+    np.testing.assert_array_equal(state, fused.estimate()[0])
+    state[0] = 99.0
+    assert fused.state()[0] != 99.0
+
+
 def test_a_two_metre_pose_jump_is_gated_counted_and_not_fused():
     fused, predicted = twins()
     t = fused.time_s + 0.02
