@@ -778,8 +778,7 @@ class ErrorStateEstimator:
 
     def _steps_from_now(self, t_s: float) -> int:
         """Whole clock quanta from the filter time to ``t_s`` (negative: in the past)."""
-        dt = self.params.dt_quantum_s
-        quanta = (t_s - (self._origin_s + self._ticks * dt)) / dt  # (t_s - self._time()) / dt
+        quanta = (t_s - self._time()) / self.params.dt_quantum_s
         # Far beyond every lag and gap limit, and keeps round() away from an infinite ratio. The
         # comparison first: min and max cost more than the rest of this on the latency path.
         bound = 1e15
