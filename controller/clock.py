@@ -49,7 +49,9 @@ class NodeCore(Protocol):
 @dataclass
 class LoopStats:
     """What the loop measured; ``latencies_s`` is arrival of the completing frame -> the
-    command (the frames of ``step``) handed to the bus; ``send_times_s`` are those hand-overs."""
+    command (the frames of ``step``) handed to the bus; ``send_times_s`` are those hand-overs;
+    ``late_s`` holds, for each time the loop got to a deadline so late that it missed the next
+    ones, that deadline and the time it got there [s, the loop's clock]."""
 
     cycles: int = 0
     missed_deadlines: int = 0
@@ -58,6 +60,7 @@ class LoopStats:
     send_errors: int = 0
     latencies_s: list[float] = field(default_factory=list)
     send_times_s: list[float] = field(default_factory=list)
+    late_s: list[tuple[float, float]] = field(default_factory=list)
 
 
 @contextmanager
@@ -165,8 +168,12 @@ def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Even
             completed_at = None
             if now >= deadline:
                 # next period; skip (and count) the deadlines that passed while we were late
-                late = int((clock() - deadline) // period_s)
-                stats.missed_deadlines += max(0, late)
+                reached = clock()
+                late = int((reached - deadline) // period_s)
+                if late > 0:
+                    stats.missed_deadlines += late
+                    if keep_samples and len(stats.late_s) < keep_samples:
+                        stats.late_s.append((deadline, reached))
                 k += 1 + max(0, late)
                 deadline = t0 + k * period_s
                 stepped = False

@@ -11,13 +11,18 @@ runs in :func:`controller.clock.run_loop` in the main thread. Measured, over eve
 * heading pickup: from the car's send of that frame to the node taking it off the bus, which
   the latency does not include (thread wake-up, or the node still busy with the last frame);
 * period jitter: the spacing of successive command frames minus the period;
-* missed deadlines, as the loop counts them.
+* missed deadlines, as the loop counts them;
+* beside the node, the host's own: one watcher process per CPU (:mod:`controller.host_stalls`)
+  that only sleeps to the same period's deadlines, half a period after the car's frames. Its
+  missed deadlines are the machine's; each of the node's late deadlines is matched against the
+  watchers' stalls (``host.node_late_in_host_stalls`` of ``host.node_late``);
 
 * with ``--cpu-latency-us US``, the same while a PM QoS request for at most US microseconds
   of CPU wake-up latency is held (:mod:`controller.cpu_latency`; needs root).
 
     python -m controller.loop_bench [--cycles N] [--period-s T] [--solver S]
-                                    [--cpu-latency-us US] [--frame-time-s S] [--json FILE]
+                                    [--cpu-latency-us US] [--frame-time-s S]
+                                    [--no-host-watch] [--json FILE]
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import platform
 import threading
 import time
@@ -37,6 +43,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from controller import host_stalls
 from controller.clock import run_loop
 from controller.cpu_latency import hold_cpu_latency
 from controller.node import ControllerCore
@@ -81,12 +88,15 @@ def driver_cycle(k: int, period_s: float) -> bool:
 
 
 def _car(bus_spec: str, period_s: float, stop: threading.Event, speed_mps: float,
-         frame_time_s: float) -> None:
+         frame_time_s: float, t0: float) -> None:
+    """Send each cycle's frames from ``t0 + k * period_s`` [s, time.monotonic] on."""
     db = load_database()
     tx = Sender(db)
-    t0 = time.monotonic()
     k = 0
     with open_bus(bus_spec) as bus:
+        delay = t0 - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
         while not stop.is_set():
             t = k * period_s
             slot = t0 + t
@@ -129,7 +139,9 @@ class _PickupDelays:
 
 
 def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
-          frame_time_s: float = FRAME_TIME_S) -> dict:
+          frame_time_s: float = FRAME_TIME_S, watch_host: bool = True) -> dict:
+    """One run of the loop; with ``watch_host``, beside it the watchers of
+    :mod:`controller.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
     path = bench_path()
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
     base = ControllerParams()
@@ -141,16 +153,28 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
     pickup = _PickupDelays(core)
     spec = f"virtual:bench-{uuid.uuid4().hex}"
     stop = threading.Event()
-    with open_bus(spec) as bus:
-        car = threading.Thread(target=_car, args=(spec, period_s, stop, speed_mps, frame_time_s),
-                               daemon=True)
-        car.start()
-        modes: Counter = Counter()
-        stats = run_loop(bus, core, period_s=period_s, duration_s=cycles * period_s,
-                         keep_samples=cycles + 10,
-                         on_cycle=lambda _: modes.update([core.mode.mode.name]))
-        stop.set()
-        car.join(timeout=5)
+    # the car starts once the watchers are up; they wake half a period after its frames
+    t0 = time.monotonic() + 1.0
+    duration_s = cycles * period_s
+    cpus = sorted(os.sched_getaffinity(0))
+    watchers = (host_stalls.spawn(period_s, duration_s, t0 + 0.5 * period_s, cpus)
+                if watch_host else [])
+    try:
+        with open_bus(spec) as bus:
+            car = threading.Thread(target=_car, daemon=True,
+                                   args=(spec, period_s, stop, speed_mps, frame_time_s, t0))
+            car.start()
+            modes: Counter = Counter()
+            stats = run_loop(bus, core, period_s=period_s, duration_s=duration_s + 1.0,
+                             keep_samples=cycles + round(1.0 / period_s) + 10,
+                             on_cycle=lambda _: modes.update([core.mode.mode.name]))
+            stop.set()
+            car.join(timeout=5)
+        host = host_stalls.collect(watchers, timeout_s=30.0)
+    finally:
+        for proc in watchers:
+            if proc.poll() is None:
+                proc.kill()
     lat = np.array(stats.latencies_s) * 1e3
     wait = np.array(pickup.delays_s[10:] or [0.0]) * 1e3
     sends = np.array(stats.send_times_s)
@@ -169,6 +193,26 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
         "frame_time_ms": frame_time_s * 1e3,
         "missed_deadlines": stats.missed_deadlines, "data_triggered_cycles": int(lat.size),
         "fallbacks": int(core.counts["fallbacks"]),
+        "late_s": stats.late_s,
+        "host": _host_summary(host, stats.late_s) if watch_host else None,
+    }
+
+
+def _host_summary(host: list[host_stalls.WatchResult],
+                  late_s: list[tuple[float, float]]) -> dict:
+    """The watchers' misses and stalls, and how many of the node's late deadlines fall inside
+    a stall that a watcher saw too (nothing else of the machine ran then)."""
+    stalls = [s for r in host for s in r.stalls]
+    return {
+        "watchers": [{"cpu": r.cpu, "wakeups": r.wakeups,
+                      "missed_deadlines": r.missed_deadlines,
+                      "late_p50_ms": r.late_p50_s * 1e3, "late_p99_ms": r.late_p99_s * 1e3,
+                      "late_max_ms": r.late_max_s * 1e3, "stalls": r.stalls_total}
+                     for r in host],
+        "missed_deadlines": sum(r.missed_deadlines for r in host),
+        "stalls": [[s.cpu, s.due_s, s.woke_s] for s in stalls],
+        "node_late": len(late_s),
+        "node_late_in_host_stalls": host_stalls.overlapping(late_s, stalls),
     }
 
 
@@ -188,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="spacing of the car's frames [s] (default: one 8-byte frame at "
                              "500 kbit/s; 0 sends each cycle's frames in one burst, as a bus "
                              "cannot)")
+    parser.add_argument("--no-host-watch", dest="watch_host", action="store_false",
+                        help="run the loop without the host stall watchers beside it")
     parser.add_argument("--json", default="bench/loop.json", help="where to write the results")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
@@ -216,7 +262,8 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
     runs = [(solver, period) for solver in args.solver or ["daqp"]
             for period in args.period_s or [0.02, 0.005]]
     for solver, period in runs:
-        r = bench(args.cycles, period, solver=solver, frame_time_s=args.frame_time_s)
+        r = bench(args.cycles, period, solver=solver, frame_time_s=args.frame_time_s,
+                  watch_host=args.watch_host)
         results["runs"].append(r)
         lat, jit = r["latency_ms"], r["jitter_ms"]
         print(f"{solver}: period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): "
@@ -224,6 +271,12 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
               f"ms; jitter p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max "
               f"{jit['max']:.3f} ms; missed deadlines {r['missed_deadlines']}; "
               f"modes {r['modes']}", flush=True)
+        if r["host"] is not None:
+            h = r["host"]
+            print(f"  host watchers: missed deadlines "
+                  f"{[w['missed_deadlines'] for w in h['watchers']]} (per CPU), "
+                  f"{len(h['stalls'])} stalls; node late {h['node_late']} times, "
+                  f"{h['node_late_in_host_stalls']} inside a host stall", flush=True)
 
 
 if __name__ == "__main__":

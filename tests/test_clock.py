@@ -143,6 +143,11 @@ def test_a_late_cycle_counts_and_skips_the_deadlines_it_missed():
     # cycles start on the absolute grid t0 + k T: no drift after the late cycles
     assert len(starts) >= 5
     assert all(abs(t / PERIOD - round(t / PERIOD)) < 1e-6 for t in starts)
+    # each late arrival is kept with the deadline it was late for, and they add up to the count
+    assert stats.late_s
+    assert all(reached - deadline >= PERIOD for deadline, reached in stats.late_s)
+    assert sum(int((reached - deadline) // PERIOD)
+               for deadline, reached in stats.late_s) == stats.missed_deadlines
 
 
 def test_a_flood_of_frames_cannot_delay_the_cycle_by_more_than_one_period():
