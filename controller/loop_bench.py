@@ -33,6 +33,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import threading
 import time
 import uuid
@@ -170,11 +171,20 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
                              on_cycle=lambda _: modes.update([core.mode.mode.name]))
             stop.set()
             car.join(timeout=5)
-        host = host_stalls.collect(watchers, timeout_s=30.0)
+        host: dict | None = None
+        if watch_host:
+            try:
+                host = _host_summary(host_stalls.collect(watchers, timeout_s=30.0),
+                                     stats.late_s)
+            except (RuntimeError, subprocess.TimeoutExpired, ValueError) as exc:
+                # the node's run is measured all the same; the JSON says why the host part is not
+                print(f"warning: host stall watchers: {exc}", flush=True)
+                host = {"error": str(exc)}
     finally:
         for proc in watchers:
             if proc.poll() is None:
                 proc.kill()
+                proc.wait()
     lat = np.array(stats.latencies_s) * 1e3
     wait = np.array(pickup.delays_s[10:] or [0.0]) * 1e3
     sends = np.array(stats.send_times_s)
@@ -194,7 +204,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
         "missed_deadlines": stats.missed_deadlines, "data_triggered_cycles": int(lat.size),
         "fallbacks": int(core.counts["fallbacks"]),
         "late_s": stats.late_s,
-        "host": _host_summary(host, stats.late_s) if watch_host else None,
+        "host": host,
     }
 
 
@@ -271,7 +281,7 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
               f"ms; jitter p50 {jit['p50']:.3f} ms p99 {jit['p99']:.3f} ms max "
               f"{jit['max']:.3f} ms; missed deadlines {r['missed_deadlines']}; "
               f"modes {r['modes']}", flush=True)
-        if r["host"] is not None:
+        if r["host"] is not None and "error" not in r["host"]:
             h = r["host"]
             print(f"  host watchers: missed deadlines "
                   f"{[w['missed_deadlines'] for w in h['watchers']]} (per CPU), "
