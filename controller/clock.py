@@ -8,9 +8,10 @@ not a Notifier thread, so that receiving and stepping never race:
 
 * frames are received until the cycle's deadline; each is handed to the core at once;
 * a cycle runs as soon as the core says its inputs for the cycle are complete (``ready()``, e.g.
-  the pose pair arrived) or, failing that, at the deadline, never twice in one period, and never
-  sooner than ``min_spacing`` (half a period by default) after the previous cycle, so that a
-  deadline cycle and a data-triggered one cannot send two commands back to back;
+  the pose pair arrived) or, if no cycle ran in the period, at its deadline; never sooner than
+  ``min_spacing`` (half a period by default) after the previous cycle, so that a deadline cycle
+  and a data-triggered one cannot send two commands back to back (the limiter's rate step
+  scales with the time since the last command, so a closer one is also a smaller one);
 * deadlines are ``t0 + k * period``; a step that ends after the next deadline counts the deadlines
   it missed and skips them instead of running a burst of late cycles;
 * at most ``max_frames_per_cycle`` frames are handled per period; the rest stay in the driver's
@@ -48,8 +49,10 @@ class NodeCore(Protocol):
 
 @dataclass
 class LoopStats:
-    """What the loop measured; ``latencies_s`` is arrival of the completing frame -> the
-    command (the frames of ``step``) handed to the bus; ``send_times_s`` are those hand-overs;
+    """What the loop measured; ``latencies_s`` has, for every cycle that took a complete set
+    of inputs, the arrival of the frame that completed them -> the command (the frames of
+    ``step``) handed to the bus, waits for the next period included; ``send_times_s`` are the
+    hand-overs of every cycle;
     ``late_s`` holds, for each time the loop got to a deadline so late that it missed the next
     ones, that deadline and the time it got there [s, the loop's clock]."""
 
@@ -85,8 +88,14 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
              min_spacing: float = 0.5,
              clock: Callable[[], float] = time.monotonic,
              sleep: Callable[[float], None] = time.sleep,
-             on_cycle: Callable[[float], None] | None = None) -> LoopStats:
-    """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed."""
+             on_cycle: Callable[[float], None] | None = None,
+             start_s: float | None = None) -> LoopStats:
+    """Run ``core`` on ``bus`` until ``stop`` is set or ``duration_s`` has passed.
+
+    Deadlines are ``start_s + k * period_s`` (k >= 1) on ``clock`` [s]; ``start_s`` defaults
+    to now and may lie ahead (the loop then receives until its first deadline). The duration
+    counts from ``start_s``.
+    """
     # a caller (or an outer loop) that froze already keeps its own freeze
     freeze = gc.get_freeze_count() == 0
     if freeze:
@@ -98,7 +107,7 @@ def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,
         # a caller who turned the collector off keeps it off: no collections in between either
         return _loop(bus, core, period_s, stop or threading.Event(), duration_s,
                      max_frames_per_cycle, keep_samples, min_spacing, clock, sleep, on_cycle,
-                     automatic)
+                     automatic, start_s)
     finally:
         if automatic:
             gc.enable()
@@ -128,9 +137,10 @@ def collect_as_due() -> int:
 def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Event,
           duration_s: float | None, max_frames_per_cycle: int, keep_samples: int,
           min_spacing: float, clock: Callable[[], float], sleep: Callable[[float], None],
-          on_cycle: Callable[[float], None] | None, collect: bool) -> LoopStats:
+          on_cycle: Callable[[float], None] | None, collect: bool,
+          start_s: float | None) -> LoopStats:
     stats = LoopStats()
-    t0 = clock()
+    t0 = clock() if start_s is None else start_s
     k = 1
     deadline = t0 + period_s
     handled = 0
@@ -142,49 +152,59 @@ def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Even
         now = clock()
         if end is not None and now >= end:
             break
+        due = now >= deadline
         early_ok = now - last_step >= min_spacing * period_s - 1e-9  # 1e-9: float slack
-        triggered = completed_at is not None or (not stepped and core.ready())
-        run_now = now >= deadline or (not stepped and triggered and early_ok)
-        if run_now:
-            if not stepped:
-                _send_all(bus, core.step(now), stats)
-                sent = clock()
-                core.mark_sent(sent)
-                # what may follow the command (status, bookkeeping) goes after it
-                _send_all(bus, core.finish(now), stats)
-                # spacing counts from the send: a slow cycle then a fast one cannot bunch up
-                last_step = sent
-                stats.cycles += 1
-                if keep_samples and len(stats.send_times_s) < keep_samples:
-                    stats.send_times_s.append(sent)
-                    if completed_at is not None:
-                        stats.latencies_s.append(sent - completed_at)
-                if on_cycle is not None:
-                    on_cycle(now)
-                if collect:
-                    # the idle part of the period: this cycle's garbage, not inside the next
-                    collect_as_due()
-            stepped = True
+        triggered = completed_at is not None or core.ready()
+        # the deadline's cycle runs only if none ran in its period; one for new inputs runs
+        # whenever the spacing allows, also in a period that had one: a rule of one cycle per
+        # period let a cycle that ran just after a deadline make every later one wait for
+        # its deadline (locked a period behind the inputs)
+        fallback = due and not stepped
+        go = fallback or (triggered and early_ok)
+        new_period = False
+        if go:
+            # inputs that completed after the deadline make this cycle the new period's
+            new_period = completed_at is not None and completed_at >= deadline
+            _send_all(bus, core.step(now), stats)
+            sent = clock()
+            core.mark_sent(sent)
+            # what may follow the command (status, bookkeeping) goes after it
+            _send_all(bus, core.finish(now), stats)
+            # spacing counts from the send: a slow cycle then a fast one cannot bunch up
+            last_step = sent
+            stats.cycles += 1
+            if keep_samples and len(stats.send_times_s) < keep_samples:
+                stats.send_times_s.append(sent)
+                if completed_at is not None:
+                    stats.latencies_s.append(sent - completed_at)
+            # the step took the inputs; any that complete later are the next cycle's
             completed_at = None
-            if now >= deadline:
-                # next period; skip (and count) the deadlines that passed while we were late
-                reached = clock()
-                late = int((reached - deadline) // period_s)
-                if late > 0:
-                    stats.missed_deadlines += late
-                    if keep_samples and len(stats.late_s) < keep_samples:
-                        stats.late_s.append((deadline, reached))
-                k += 1 + max(0, late)
-                deadline = t0 + k * period_s
-                stepped = False
-                handled = 0
+            stepped = True
+            if on_cycle is not None:
+                on_cycle(now)
+            if collect:
+                # the idle part of the period: this cycle's garbage, not inside the next
+                collect_as_due()
+        if due:
+            # next period; skip (and count) the deadlines that passed while we were late
+            reached = clock()
+            late = int((reached - deadline) // period_s)
+            if late > 0:
+                stats.missed_deadlines += late
+                if keep_samples and len(stats.late_s) < keep_samples:
+                    stats.late_s.append((deadline, reached))
+            k += 1 + max(0, late)
+            deadline = t0 + k * period_s
+            stepped = go and new_period
+            handled = 0
+        if go or due:
             continue
         if handled >= max_frames_per_cycle:
             stats.deferred_frames += 1
             sleep(max(0.0, min(deadline - clock(), period_s)))
             continue
         wait = deadline - now
-        if triggered and not stepped:
+        if triggered:
             # inputs complete but too soon after the last cycle: wait out the spacing only
             wait = min(wait, last_step + min_spacing * period_s - now)
         msg = bus.recv(timeout=max(0.0, wait))
@@ -194,7 +214,9 @@ def _loop(bus: can.BusABC, core: NodeCore, period_s: float, stop: threading.Even
         stats.frames_in += 1
         arrival = clock()
         core.on_frame(msg, arrival)
-        if not stepped and core.ready():
+        # the first frame that completes the inputs starts their latency, also when they
+        # wait out the spacing
+        if completed_at is None and core.ready():
             completed_at = arrival
     return stats
 

@@ -4,14 +4,15 @@ Why: the loop bench counts the node's missed deadlines, but a missed deadline ca
 (a cycle too slow) or the machine's (nothing in the process ran). A watcher that only sleeps
 to absolute deadlines ``start + k * period`` on the monotonic clock, and counts the deadlines
 it missed by the rule of :mod:`controller.clock`, tells the two apart: what it misses no
-program can meet. It is ``cyclictest`` (rt-tests) in spirit, with the loop's period and
+program on that CPU can meet. It is ``cyclictest`` (rt-tests) in spirit, with the loop's period and
 counting instead of a real-time priority, and it is also a check of an in-car computer before
 the node is deployed on it.
 
 The loop bench runs one watcher per CPU, pinned to it (a stalled virtual CPU stops only what
-runs on it), half a period out of phase with the car's frames, so that its wake-ups do not
-fall inside the node's cycles. Times are ``time.monotonic()`` [s], the same clock in every
-process of the machine, so the watchers' stalls and the node's missed deadlines compare.
+runs on it), three quarters of a period after the car's frames begin, so that its wake-ups
+fall neither inside the node's cycles nor at its deadlines. Times are ``time.monotonic()``
+[s], the same clock in every process of the machine, so the watchers' stalls and the node's
+missed deadlines compare.
 
     python -m controller.host_stalls [--period-s T] [--duration-s D] [--cpu N]
                                      [--start-s T0] [--stall-ms MS] [--json FILE|-]
@@ -49,11 +50,13 @@ class Stall:
 
 @dataclass(frozen=True)
 class WatchResult:
-    """What one watcher saw. ``wakeups`` + ``missed_deadlines`` is the number of deadlines in
-    its run; lateness [s] is a wake-up's time past its deadline."""
+    """What one watcher saw. ``wakeups`` + ``missed_deadlines`` = ``deadlines``, the number of
+    deadlines from its start to the end of its run (fewer than the run's if it started late);
+    lateness [s] is a wake-up's time past its deadline."""
 
     cpu: int | None
     period_s: float
+    deadlines: int
     wakeups: int
     missed_deadlines: int
     late_p50_s: float
@@ -93,14 +96,16 @@ def watch(period_s: float, duration_s: float, *, start_s: float | None = None,
     """
     check_watch(period_s, duration_s, stall_s)
     t0 = clock() if start_s is None else start_s
-    end = t0 + duration_s
+    # the last deadline's index, counted once: t0 + k * T <= t0 + D drops it to rounding
+    last = math.floor(duration_s / period_s + 1e-9)
     lateness: list[float] = []
     stalls: list[Stall] = []
     stalls_total = 0
     missed = 0
     # deadlines that passed before the watcher started are not its misses
-    k = max(1, math.floor((clock() - t0) / period_s) + 1)
-    while (due := t0 + k * period_s) <= end:
+    k = first = max(1, math.floor((clock() - t0) / period_s) + 1)
+    while k <= last:
+        due = t0 + k * period_s
         wait = due - clock()
         if wait > 0.0:
             sleep(wait)
@@ -111,13 +116,15 @@ def watch(period_s: float, duration_s: float, *, start_s: float | None = None,
             stalls_total += 1
             if len(stalls) < MAX_STALLS:
                 stalls.append(Stall(due_s=due, woke_s=woke, cpu=cpu))
-        skipped = int(late // period_s)
+        # the deadlines after the run's end are not its misses
+        skipped = min(int(late // period_s), last - k)
         missed += skipped
         k += 1 + skipped
     lateness.sort()
     n = len(lateness)
     return WatchResult(
-        cpu=cpu, period_s=period_s, wakeups=n, missed_deadlines=missed,
+        cpu=cpu, period_s=period_s, deadlines=max(0, last - first + 1), wakeups=n,
+        missed_deadlines=missed,
         late_p50_s=lateness[n // 2] if n else 0.0,
         late_p99_s=lateness[min(n - 1, int(0.99 * n))] if n else 0.0,
         late_max_s=lateness[-1] if n else 0.0, stalls_total=stalls_total,
@@ -135,11 +142,26 @@ def spawn(period_s: float, duration_s: float, start_s: float, cpus: Iterable[int
     """Start one watcher process per CPU in ``cpus``, pinned to it; read them with
     :func:`collect`."""
     check_watch(period_s, duration_s, stall_s)
-    return [subprocess.Popen(
-        [sys.executable, "-m", "controller.host_stalls", "--period-s", repr(period_s),
-         "--duration-s", repr(duration_s), "--start-s", repr(start_s), "--cpu", str(cpu),
-         "--stall-ms", repr(stall_s * 1e3), "--json", "-"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for cpu in cpus]
+    procs: list[subprocess.Popen] = []
+    try:
+        for cpu in cpus:
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "controller.host_stalls", "--period-s", repr(period_s),
+                 "--duration-s", repr(duration_s), "--start-s", repr(start_s), "--cpu",
+                 str(cpu), "--stall-ms", repr(stall_s * 1e3), "--json", "-"],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    except OSError:
+        stop(procs)
+        raise
+    return procs
+
+
+def stop(procs: Iterable[subprocess.Popen]) -> None:
+    """Kill the watchers still running and reap them (pipes closed)."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
 
 
 def collect(procs: Iterable[subprocess.Popen], timeout_s: float) -> list[WatchResult]:
@@ -149,7 +171,8 @@ def collect(procs: Iterable[subprocess.Popen], timeout_s: float) -> list[WatchRe
     for proc in procs:
         out, err = proc.communicate(timeout=timeout_s)
         if proc.returncode != 0:
-            raise RuntimeError(f"host stall watcher failed ({proc.returncode}): {err.strip()}")
+            raise RuntimeError(f"host stall watcher {' '.join(map(str, proc.args[1:]))} "
+                               f"failed ({proc.returncode}): {err.strip()}")
         results.append(WatchResult.from_dict(json.loads(out)))
     return results
 

@@ -13,7 +13,7 @@ runs in :func:`controller.clock.run_loop` in the main thread. Measured, over eve
 * period jitter: the spacing of successive command frames minus the period;
 * missed deadlines, as the loop counts them;
 * beside the node, the host's own: one watcher process per CPU (:mod:`controller.host_stalls`)
-  that only sleeps to the same period's deadlines, half a period after the car's frames. Its
+  that only sleeps to the same period's deadlines, 3/4 of a period after the car's frames. Its
   missed deadlines are the machine's; each of the node's late deadlines is matched against the
   watchers' stalls (``host.node_late_in_host_stalls`` of ``host.node_late``);
 
@@ -52,6 +52,10 @@ from controller.params import ControllerParams
 from controller.path import ReferencePath
 from dbc.bus import open_bus
 from dbc.codec import Sender, load_database
+
+#: how far ahead of now a run's time line starts [s]: the watcher processes start meanwhile
+#: (about 0.1 s here)
+START_LEAD_S = 1.0
 
 #: the bus time of one 8-byte standard frame at 500 kbit/s (about 125 bits with stuffing): two
 #: frames on a real bus never arrive closer than this
@@ -154,11 +158,16 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
     pickup = _PickupDelays(core)
     spec = f"virtual:bench-{uuid.uuid4().hex}"
     stop = threading.Event()
-    # the car starts once the watchers are up; they wake half a period after its frames
-    t0 = time.monotonic() + 1.0
+    # Everything on one time line: the car's cycles start at t0 + k T (its heading 1.5 ms
+    # later), the node's deadlines at t0 + (k + 1/2) T (so the heading completes a cycle's
+    # inputs well before its deadline: the cycle is data-triggered), the watchers wake at
+    # t0 + (k + 3/4) T, away from both. t0 leaves the watchers time to start.
+    t0 = time.monotonic() + START_LEAD_S
     duration_s = cycles * period_s
     cpus = sorted(os.sched_getaffinity(0))
-    watchers = (host_stalls.spawn(period_s, duration_s, t0 + 0.5 * period_s, cpus)
+    # a stall is a wake-up later than 5 ms, or than half the period if that is shorter
+    stall_s = min(host_stalls.STALL_S, 0.5 * period_s)
+    watchers = (host_stalls.spawn(period_s, duration_s, t0 - 0.25 * period_s, cpus, stall_s)
                 if watch_host else [])
     try:
         with open_bus(spec) as bus:
@@ -166,8 +175,8 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
                                    args=(spec, period_s, stop, speed_mps, frame_time_s, t0))
             car.start()
             modes: Counter = Counter()
-            stats = run_loop(bus, core, period_s=period_s, duration_s=duration_s + 1.0,
-                             keep_samples=cycles + round(1.0 / period_s) + 10,
+            stats = run_loop(bus, core, period_s=period_s, duration_s=duration_s,
+                             start_s=t0 - 0.5 * period_s, keep_samples=cycles + 10,
                              on_cycle=lambda _: modes.update([core.mode.mode.name]))
             stop.set()
             car.join(timeout=5)
@@ -181,10 +190,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
                 print(f"warning: host stall watchers: {exc}", flush=True)
                 host = {"error": str(exc)}
     finally:
-        for proc in watchers:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        host_stalls.stop(watchers)
     lat = np.array(stats.latencies_s) * 1e3
     wait = np.array(pickup.delays_s[10:] or [0.0]) * 1e3
     sends = np.array(stats.send_times_s)
@@ -201,7 +207,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
         "heading_pickup_ms": {"p50": float(np.percentile(wait, 50)),
                               "p99": float(np.percentile(wait, 99))},
         "frame_time_ms": frame_time_s * 1e3,
-        "missed_deadlines": stats.missed_deadlines, "data_triggered_cycles": int(lat.size),
+        "missed_deadlines": stats.missed_deadlines, "latency_samples": int(lat.size),
         "fallbacks": int(core.counts["fallbacks"]),
         "late_s": stats.late_s,
         "host": host,

@@ -130,10 +130,41 @@ def test_a_cycle_runs_as_soon_as_its_inputs_are_complete():
     assert all(abs((t % PERIOD) - 0.005) < 1e-6 for t in sent[1:40])
 
 
+def test_one_early_pose_does_not_lock_the_loop_a_period_behind_its_inputs():
+    # poses 0.2 ms before each deadline, and once an extra one just after a deadline: the
+    # extra waits out the spacing, and every pose after it still gets its cycle at once
+    # (a one-cycle-per-period rule made each of them wait 0.2 ms for its deadline, for good)
+    arrivals = sorted([k * PERIOD - 0.0002 for k in range(1, 30)] + [5 * PERIOD + 0.0001])
+    stats, _sent, _starts = _run(arrivals, duration_s=0.6)
+    assert len(stats.latencies_s) == len(arrivals)
+    extra = arrivals.index(5 * PERIOD + 0.0001)
+    assert stats.latencies_s[extra] == pytest.approx(0.5 * PERIOD - 0.0003)
+    assert max(stats.latencies_s[extra + 1:]) < 1e-12
+
+
+def test_the_latency_starts_at_the_frame_that_completed_the_inputs_not_a_later_one():
+    # a cycle at 19 ms; inputs complete at 21 ms, and the spacing holds their cycle back to
+    # 29 ms; the frames at 23 and 25 ms do not restart the latency
+    stats, sent, _starts = _run([0.019, 0.021, 0.023, 0.025], duration_s=0.05)
+    assert sent[:2] == pytest.approx([0.019, 0.029])
+    assert stats.latencies_s[:2] == pytest.approx([0.0, 0.008])
+
+
 def test_without_inputs_the_cycle_still_runs_at_every_deadline():
     stats, sent, _starts = _run([])
     assert len(sent) == round(1.0 / PERIOD) - 1 or len(sent) == round(1.0 / PERIOD)
     assert all(abs(t - (k + 1) * PERIOD) < 1e-9 for k, t in enumerate(sent))
+    assert stats.missed_deadlines == 0
+
+
+def test_deadlines_count_from_a_given_start_ahead_of_now():
+    clock = FakeClock()
+    bus = FakeBus(clock, [])
+    core = FakeCore(clock)
+    stats = run_loop(bus, core, period_s=PERIOD, duration_s=0.1, clock=clock,
+                     sleep=clock.sleep, start_s=0.005)
+    # (the run ends at 0.105 s, before the deadline there)
+    assert core.steps == pytest.approx([0.005 + k * PERIOD for k in range(1, 5)])
     assert stats.missed_deadlines == 0
 
 

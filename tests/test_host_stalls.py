@@ -53,7 +53,7 @@ def test_a_stall_counts_the_deadlines_it_covered_by_the_loops_rule_and_is_record
     clock = ScriptedClock({5: 2.5 * PERIOD, 12: 0.001})
     r = watch(PERIOD, 20 * PERIOD, clock=clock, sleep=clock.sleep, cpu=1)
     assert r.missed_deadlines == 2
-    assert r.wakeups + r.missed_deadlines == 20
+    assert r.wakeups + r.missed_deadlines == r.deadlines == 20
     assert r.stalls_total == 1
     (stall,) = r.stalls
     assert stall == Stall(due_s=pytest.approx(5 * PERIOD), woke_s=pytest.approx(7.5 * PERIOD),
@@ -66,7 +66,19 @@ def test_deadlines_before_the_watcher_started_are_not_its_misses():
     clock = ScriptedClock({})
     clock.now = 3.2 * PERIOD
     r = watch(PERIOD, 10 * PERIOD, start_s=0.0, clock=clock, sleep=clock.sleep)
-    assert (r.missed_deadlines, r.wakeups) == (0, 7)  # deadlines 4 to 10
+    assert (r.missed_deadlines, r.wakeups, r.deadlines) == (0, 7, 7)  # deadlines 4 to 10
+
+
+def test_a_stall_at_the_end_counts_no_deadline_after_the_run():
+    clock = ScriptedClock({20: 1.5 * PERIOD})
+    r = watch(PERIOD, 20 * PERIOD, clock=clock, sleep=clock.sleep)
+    assert (r.wakeups, r.missed_deadlines, r.stalls_total) == (20, 0, 1)
+
+
+def test_the_last_deadline_is_kept_when_the_duration_is_not_exact_in_binary():
+    clock = ScriptedClock({})
+    r = watch(0.1, 0.3, clock=clock, sleep=clock.sleep)
+    assert (r.deadlines, r.wakeups) == (3, 3)
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.02, float("nan"), float("inf")])
@@ -87,10 +99,12 @@ def test_a_late_deadline_of_the_node_matches_only_a_stall_it_overlaps():
 
 def test_the_watcher_process_reports_every_deadline_of_its_run():
     cpu = min(os.sched_getaffinity(0))
-    procs = spawn(PERIOD, 20 * PERIOD, start_s=time.monotonic() + 0.5, cpus=[cpu])
+    # 2 s to start: a loaded machine can take a while to start an interpreter
+    procs = spawn(PERIOD, 20 * PERIOD, start_s=time.monotonic() + 2.0, cpus=[cpu])
     (r,) = collect(procs, timeout_s=30)
     assert r.cpu == cpu and r.period_s == PERIOD
     # whatever the host did, every deadline was either woken at or counted as missed
+    assert r.deadlines == 20
     assert r.wakeups + r.missed_deadlines == 20
     assert 0.0 <= r.late_p50_s <= r.late_p99_s <= r.late_max_s
 
