@@ -11,7 +11,9 @@ not a Notifier thread, so that receiving and stepping never race:
   the pose pair arrived) or, if no cycle ran in the period, at its deadline; never sooner than
   ``min_spacing`` (half a period by default) after the previous cycle, so that a deadline cycle
   and a data-triggered one cannot send two commands back to back (the limiter's rate step
-  scales with the time since the last command, so a closer one is also a smaller one);
+  scales with the time since the last command, so a closer one is also a smaller one). With
+  inputs once a period, as the DBC's pose comes, that is one cycle per period; inputs that
+  came faster than half a period would get two;
 * deadlines are ``t0 + k * period``; a step that ends after the next deadline counts the deadlines
   it missed and skips them instead of running a burst of late cycles;
 * at most ``max_frames_per_cycle`` frames are handled per period; the rest stay in the driver's
