@@ -7,7 +7,7 @@ does the work of each frame before the next is on the wire, as it would in the c
 runs in :func:`controller.clock.run_loop` in the main thread. Measured, over every cycle:
 
 * latency: arrival of the frame that completes a cycle's inputs (PoseHeading) to the moment the
-  command frame has been handed to the bus;
+  command frame has been handed to the bus, for every cycle that took new inputs;
 * heading pickup: from the car's send of that frame to the node taking it off the bus, which
   the latency does not include (thread wake-up, or the node still busy with the last frame);
 * period jitter: the spacing of successive command frames minus the period;
@@ -15,7 +15,7 @@ runs in :func:`controller.clock.run_loop` in the main thread. Measured, over eve
 * beside the node, the host's own: one watcher process per CPU (:mod:`controller.host_stalls`)
   that only sleeps to the same period's deadlines, 3/4 of a period after the car's frames. Its
   missed deadlines are the machine's; each of the node's late deadlines is matched against the
-  watchers' stalls (``host.node_late_in_host_stalls`` of ``host.node_late``);
+  watchers' stalls (``host.node_late_in_host_stalls`` of ``host.node_late``).
 
 * with ``--cpu-latency-us US``, the same while a PM QoS request for at most US microseconds
   of CPU wake-up latency is held (:mod:`controller.cpu_latency`; needs root).
@@ -217,7 +217,8 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
 def _host_summary(host: list[host_stalls.WatchResult],
                   late_s: list[tuple[float, float]]) -> dict:
     """The watchers' misses and stalls, and how many of the node's late deadlines fall inside
-    a stall that a watcher saw too (nothing else of the machine ran then)."""
+    a stall that a watcher saw too (the machine held that watcher's CPU then).
+    ``missed_deadlines`` is the watchers' sum: a stall on both CPUs at once counts twice."""
     stalls = [s for r in host for s in r.stalls]
     return {
         "watchers": [{"cpu": r.cpu, "wakeups": r.wakeups,
