@@ -24,12 +24,12 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 bench: $(STAMP)
-	$(PY) -m controller bench
-	$(PY) -m controller.loop_bench
-	# the same loop holding a PM QoS request (needs root; see controller/cpu_latency.py)
-	$(PY) -m controller.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
+	$(PY) -m tools.qp_bench
+	$(PY) -m tools.loop_bench
+	# the same loop holding a PM QoS request (needs root; see controller/node/cpu_latency.py)
+	$(PY) -m tools.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
 	# instructions per latency window, the host-independent measure (needs valgrind)
-	-$(PY) -m controller.window_count
+	-$(PY) -m tools.window_count
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,9 +1,9 @@
 """Command line of the controller: ``python -m controller <subcommand>``.
 
 Subcommands are registered in :data:`SUBCOMMANDS` as name -> (help, add_arguments, run); run
-returns the exit code. ``run`` is the controller node on a CAN bus (controller.run), ``tube``
-prints the offline design at one speed, ``bench`` runs the solver
-benchmark (controller.bench). Exit code 2 means bad input (a parameter file refused, a W too large
+returns the exit code. ``run`` is the controller node on a CAN bus (controller.node.run), ``tube``
+prints the offline design at one speed. (The solver benchmark is a tool of its own:
+``python -m tools.qp_bench``.) Exit code 2 means bad input (a parameter file refused, a W too large
 for the constraints), with the reason on stderr.
 """
 
@@ -18,12 +18,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from controller import bench
-from controller import run as node_run
-from controller.disturbance import DisturbanceBox
-from controller.mpc import TubeKind, design_speed_point
-from controller.params import ControllerParams, ParamsError, load_params
-from controller.tube import EmptySetError
+from controller.law.disturbance import DisturbanceBox
+from controller.law.mpc import TubeKind, design_speed_point
+from controller.law.tube import EmptySetError
+from controller.node import run as node_run
+from controller.node.params import ControllerParams, ParamsError, load_params
 
 
 def _params(args: argparse.Namespace) -> ControllerParams:
@@ -122,7 +121,6 @@ SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
     "run": ("run the controller node on a CAN bus (the 50 Hz loop)", node_run.add_arguments,
             node_run.main),
     "tube": ("print the offline tube design at one speed", _tube_arguments, _tube_run),
-    "bench": ("benchmark the QP solvers in closed loop", bench.add_arguments, bench.run),
 }
 
 

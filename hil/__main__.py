@@ -15,8 +15,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from controller.params import ParamsError
-from controller.tube import EmptySetError
+from controller.law.tube import EmptySetError
+from controller.node.params import ParamsError
 from hil.harness import RunData, RunSpec, run_lockstep
 from hil.plots import paper_figures, run_figure
 from hil.realtime import run_processes

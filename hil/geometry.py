@@ -1,6 +1,7 @@
 """Reference paths and cone layouts for the scenarios (pure numpy; no bus, no files).
 
-Frame: x [m] along the initial direction of travel, y [m] to the left, as in ``controller.path``.
+Frame: x [m] along the initial direction of travel, y [m] to the left, as in
+``controller.law.path``.
 
 Paths given as a lateral offset y(x) (:class:`LateralProfile`): straight holds joined by smooth
 transitions. A transition of length L from y0 to y1 starting at x0 is y0 + (y1 - y0) sigma(t),
@@ -59,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.path import CURVATURE_HALF_WINDOW_M, ReferencePath
+from controller.law.path import CURVATURE_HALF_WINDOW_M, ReferencePath
 
 #: Samples per transition for the exact peak-curvature search: the peak is smooth, so the grid's
 #: relative error is below (pi / 20000)^2 / 2, about 1e-8.

@@ -24,14 +24,15 @@ from typing import Any
 import can
 import numpy as np
 
-from controller.disturbance import ContinuousDisturbance
-from controller.mpc import TubeKind
-from controller.node import ControllerCore, CycleRecord
-from controller.params import ControllerParams
+from controller.law.disturbance import ContinuousDisturbance
+from controller.law.mpc import TubeKind
+from controller.node.core import ControllerCore, CycleRecord
+from controller.node.params import ControllerParams
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from hil.recorder import (
     Recorder,
+    nullable,
     number_array_field,
     number_field,
     object_schema,
@@ -49,30 +50,31 @@ INTERNALS_TOPIC = "/controller/internals"
 INTERNALS_SCHEMA = object_schema(
     "ControllerInternals", "The controller node's view of one 20 ms cycle.",
     {
-        "time_s": number_field("time of the cycle", "s"),
+        "time_s": nullable(number_field("time of the cycle", "s")),
         "mode": string_field("ControllerMode"),
         "reason": string_field("FaultReason"),
         "enabled": number_field("SteerEnable of the command (0/1)"),
         "command_rad": number_field("SteerAngleCmd sent, after the limiter", "rad"),
-        "requested_rad": number_field("request before the limiter", "rad"),
-        "feedback_rad": number_field("tube MPC law, eq. 25", "rad"),
-        "preview_rad": number_field("multi-point preview, eq. 33", "rad"),
-        "speed_mps": number_field("measured speed", "m/s"),
-        "curvature_1pm": number_field("path curvature at the car", "1/m"),
-        "estimate": number_array_field("x_hat = [e_y, de_y, e_psi, de_psi]"),
-        "covariance_diag": number_array_field("diag P of x_hat"),
-        "disturbance_mps2": number_field("estimated disturbance (offset-free)", "m/s^2"),
+        "requested_rad": nullable(number_field("request before the limiter", "rad")),
+        "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
+        "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
+        "speed_mps": nullable(number_field("measured speed", "m/s")),
+        "curvature_1pm": nullable(number_field("path curvature at the car", "1/m")),
+        "estimate": nullable(number_array_field("x_hat = [e_y, de_y, e_psi, de_psi]")),
+        "covariance_diag": nullable(number_array_field("diag P of x_hat")),
+        "disturbance_mps2": nullable(number_field("estimated disturbance (offset-free)", "m/s^2")),
         "solver_status": string_field("QP outcome"),
         "fallback": number_field("1 when the fallback plan was used"),
-        "iterations": number_field("OSQP iterations"),
-        "solve_time_s": number_field("OSQP solve time", "s"),
-        "wall_time_s": number_field("update + solve wall time", "s"),
+        "iterations": number_field("solver iterations"),
+        "solve_time_s": nullable(number_field("solver solve time", "s")),
+        "wall_time_s": nullable(number_field("update + solve wall time", "s")),
         "active": number_array_field("active: e_y, e_psi, a_y, input, rate, applied rate, "
                                      "terminal"),
-        "slack": number_array_field("slack: e_y m, e_psi rad, a_y m/s^2, rate rad, terminal"),
-        "tube_margin": number_array_field("support of the tube: e_y m, e_psi rad, a_y m/s^2, "
-                                          "steering rad"),
-        "nominal_inputs": number_array_field("nominal plan dd_0..dd_N-1", "rad"),
+        "slack": nullable(number_array_field("slack: e_y m, e_psi rad, a_y m/s^2, rate rad, "
+                                             "terminal")),
+        "tube_margin": nullable(number_array_field("support of the tube: e_y m, e_psi rad, "
+                                                   "a_y m/s^2, steering rad")),
+        "nominal_inputs": nullable(number_array_field("nominal plan dd_0..dd_N-1", "rad")),
     }, required=["mode", "reason", "enabled", "command_rad"])
 TRUTH_FIELDS = [f for f in GroundTruth.__dataclass_fields__]
 TRUTH_SCHEMA = object_schema(

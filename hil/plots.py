@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from controller.model import G_MPS2
+from controller.law.model import G_MPS2
 from hil.harness import RunData, truth_arrays
 
 VARIANT_COLOURS = {"nominal": "tab:blue", "light": "tab:orange", "bank": "tab:green"}

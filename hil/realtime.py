@@ -25,9 +25,9 @@ from typing import Any
 
 import can
 
-from controller.disturbance import ContinuousDisturbance
-from controller.params import ControllerParams
-from controller.path import write_csv
+from controller.law.disturbance import ContinuousDisturbance
+from controller.law.path import write_csv
+from controller.node.params import ControllerParams
 from dbc.bus import open_bus
 from dbc.codec import load_database
 from hil.harness import RunData, RunSpec, controller_setup

@@ -243,6 +243,17 @@ def number_array_field(description: str, unit: str = "") -> dict[str, Any]:
             **({"title": unit} if unit else {})}
 
 
+def nullable(field: Mapping[str, Any]) -> dict[str, Any]:
+    """``field`` (a number property or an array of numbers) that also takes null where the
+    producer has no finite value (JSON has no NaN): ``"type": ["number", "null"]``."""
+    out = dict(field)
+    if out["type"] == "array":
+        out["items"] = {**out["items"], "type": [out["items"]["type"], "null"]}
+    else:
+        out["type"] = [out["type"], "null"]
+    return out
+
+
 def string_field(description: str) -> dict[str, Any]:
     """A string property."""
     return {"type": "string", "description": description}
@@ -260,13 +271,18 @@ def check_schema(schema: Mapping[str, Any], path: str = "") -> None:
     """Raise ValueError naming the property if ``schema`` is not one Foxglove can show.
 
     Accepted: objects with ``properties`` (and optional ``required``), arrays with ``items``,
-    and the leaf types number, integer, string, boolean, each with one ``type`` (no unions).
-    Annotations (title, description, contentEncoding, ...) are free.
+    and the leaf types number, integer, string, boolean, each with one ``type``; the only union
+    is a leaf type or null (``["number", "null"]``). Annotations (title, description,
+    contentEncoding, ...) are free.
     """
     where = path or "the schema"
     if not isinstance(schema, Mapping):
         raise ValueError(f"{where}: a schema node must be an object, got {schema!r}")
     kind = schema.get("type")
+    if isinstance(kind, list):
+        if len(kind) != 2 or kind[1] != "null" or kind[0] not in _LEAF_TYPES:
+            raise ValueError(f"{where}: type {kind!r}: the only union is [leaf type, 'null']")
+        return
     if kind == "object":
         props = schema.get("properties")
         if not isinstance(props, Mapping):
@@ -293,10 +309,14 @@ def conform(schema: Mapping[str, Any], value: Any, path: str = "") -> Any:
 
     numpy scalars and arrays are accepted and converted. Raises ValueError naming the field for
     a wrong type, a missing required or an unknown property, and for NaN or infinity (JSON has
-    neither).
+    neither; a field typed ``[leaf, "null"]`` takes None for them).
     """
     kind = schema["type"]
     where = path or "the message"
+    if isinstance(kind, list):
+        if value is None:
+            return None
+        kind = kind[0]
     if kind == "number":
         if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
             raise ValueError(f"{where} = {value!r} is not a number")

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.model import G_MPS2
+from controller.law.model import G_MPS2
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
 from hil import geometry
 from hil.harness import RunData, truth_arrays
@@ -139,7 +139,8 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "solve_time_s": _percentiles([c.mpc.solve_time_s for c in cycles]),
         "wall_time_s": _percentiles([c.mpc.wall_time_s for c in cycles]
                                     + [r["wall_time_s"] for r in data.internals
-                                       if r.get("solver_status", "not_run") != "not_run"
+                                       if r.get("wall_time_s") is not None
+                                       and r.get("solver_status", "not_run") != "not_run"
                                        and not r.get("fallback")]),
         # lockstep waits for each cycle by construction; a real-time node counts its own
         "missed_deadlines": int(data.controller_counts.get("missed_deadlines", 0)),

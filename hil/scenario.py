@@ -23,7 +23,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from controller.path import ReferencePath, load_csv
+from controller.law.path import ReferencePath, load_csv
 from hil import geometry
 from plant_emulator.config import PlantConfig, plant_config_from_dict
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import can
 import numpy as np
 
-from controller.path import ReferencePath
+from controller.law.path import ReferencePath
 from dbc.codec import Sender, VehicleDatabase
 
 TICK_S = 0.01

@@ -8,7 +8,7 @@ import itertools
 import can
 import pytest
 
-from controller.clock import collect_as_due, run_loop
+from controller.node.clock import collect_as_due, run_loop
 
 PERIOD = 0.02
 COMMAND_ID = 0x80

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from controller.disturbance import ContinuousDisturbance, DisturbanceBox
-from controller.model import VehicleParams, steady_state
-from controller.mpc import MpcConfig, SolveStatus, TubeKind, TubeMpc
+from controller.law.disturbance import ContinuousDisturbance, DisturbanceBox
+from controller.law.model import VehicleParams, steady_state
+from controller.law.mpc import MpcConfig, SolveStatus, TubeKind, TubeMpc
 
 pytest.importorskip("daqp")
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.path import ReferencePath, write_csv
+from controller.law.path import ReferencePath, write_csv
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(120)]
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""The PM QoS request of the real-time loop (controller/cpu_latency.py), on a stand-in file."""
+"""The PM QoS request of the real-time loop (controller/node/cpu_latency.py), on a stand-in file."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import struct
 
 import pytest
 
-from controller.cpu_latency import hold_cpu_latency
+from controller.node.cpu_latency import hold_cpu_latency
 
 
 def test_the_request_is_written_as_a_32_bit_integer_and_held_inside_the_block(tmp_path):

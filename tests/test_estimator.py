@@ -1,6 +1,6 @@
 """The error-state Kalman filter (issue 4, "Estimation") against simulated linear systems.
 
-The truth is built here from controller.model directly (ZOH of the error model, the disturbance
+The truth is built here from controller.law.model directly (ZOH of the error model, the disturbance
 column discretised on its own, Q from the uniform box), not from the estimator's own transition.
 """
 
@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
 from scipy.stats import chi2
 
-from controller.estimator import (
+from controller.law.estimator import (
     ErrorStateEstimator,
     EstimatorParams,
     EstimatorSnapshot,
@@ -27,7 +27,7 @@ from controller.estimator import (
     error_state_transition,
     process_noise_covariance,
 )
-from controller.model import (
+from controller.law.model import (
     G_MPS2,
     ErrorModel,
     VehicleParams,

@@ -1,4 +1,4 @@
-"""The host stall watcher (controller/host_stalls.py): its counting on a scripted clock, its
+"""The host stall watcher (tools/host_stalls.py): its counting on a scripted clock, its
 matching of the node's late deadlines, and the watcher process as the loop bench starts it."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from controller.host_stalls import (
+from tools.host_stalls import (
     Stall,
     WatchResult,
     collect,

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.limiter import LimitedCommand, SteeringLimits, limit
+from controller.law.limiter import LimitedCommand, SteeringLimits, limit
 
 LIMITS = SteeringLimits()
 Q = LIMITS.quantum_rad

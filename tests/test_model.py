@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from controller.model import (
+from controller.law.model import (
     VehicleParams,
     discretise,
     error_model,

@@ -8,10 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from controller.bench import CLARABEL_TIGHT, CvxpyMpc
-from controller.disturbance import ContinuousDisturbance, DisturbanceBox
-from controller.model import VehicleParams, steady_state
-from controller.mpc import (
+from controller.law.disturbance import ContinuousDisturbance, DisturbanceBox
+from controller.law.model import VehicleParams, steady_state
+from controller.law.mpc import (
     MpcConfig,
     MpcResult,
     OsqpSettings,
@@ -20,6 +19,7 @@ from controller.mpc import (
     TubeMpc,
     design_speed_point,
 )
+from tools.qp_bench import CLARABEL_TIGHT, CvxpyMpc
 
 pytest.importorskip("cvxpy")
 
@@ -418,9 +418,9 @@ def test_parameters_that_overflow_fall_back_instead_of_a_nan_qp() -> None:
 
 
 def test_an_mpc_result_takes_every_field_with_its_defaults_and_stays_frozen():
-    """MpcResult has its own __init__ (the dataclass's, but cheaper): it must take every field
-    in order, by position and by name, keep the dataclass's defaults and stay frozen."""
-    fields = dataclasses.fields(MpcResult)
+    """MpcResult (a slotted frozen dataclass) takes every field in order, by position and by
+    name, keeps its defaults and stays frozen; the activity cache is not a parameter."""
+    fields = [f for f in dataclasses.fields(MpcResult) if f.init]
     params = inspect.signature(MpcResult).parameters
     assert list(params) == [f.name for f in fields]
     assert [params[f.name].default for f in fields if f.default is not dataclasses.MISSING] == [

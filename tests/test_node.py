@@ -1,14 +1,14 @@
 """The controller node (issue 4): modes, input supervision and the steering limits, frame by frame.
 
-Most tests drive :class:`controller.node.ControllerCore` directly with explicit times: a scripted
-car (:mod:`node_script`) packs each 20 ms cycle's frames, the core takes them with their time
-stamps and steps 2 ms after the pose pair, as the real-time loop does when the pose completes a
-cycle's inputs. Every frame the core sends is decoded with a :class:`dbc.codec.Receiver` and
-checked on every cycle of every test (:meth:`Bench._step`): valid E2E, |angle| <= 25 deg,
-|step| <= 15 deg/s * 20 ms, the enable bit set exactly in ACTIVE and DEGRADED, the status frame's
-mode and fault reason those of the cycle's record, and every mode change one that
-:mod:`controller.modes` documents. One test runs the node on a real ``virtual`` bus through
-:func:`controller.clock.run_loop`.
+Most tests drive :class:`controller.node.core.ControllerCore` directly with explicit times: a
+scripted car (:mod:`node_script`) packs each 20 ms cycle's frames, the core takes them with their
+time stamps and steps 2 ms after the pose pair, as the real-time loop does when the pose
+completes a cycle's inputs. Every frame the core sends is decoded with a
+:class:`dbc.codec.Receiver` and checked on every cycle of every test (:meth:`Bench._step`):
+valid E2E, |angle| <= 25 deg, |step| <= 15 deg/s * 20 ms, the enable bit set exactly in ACTIVE
+and DEGRADED, the status frame's mode and fault reason those of the cycle's record, and every
+mode change one that :mod:`controller.node.modes` documents. One test runs the node on a real
+``virtual`` bus through :func:`controller.node.clock.run_loop`.
 
 The car drives exactly along a straight path (with millimetre pose noise), so the engage tests
 do not depend on how well the MPC tracks.
@@ -16,6 +16,8 @@ do not depend on how well the MPC tracks.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import threading
 import time
@@ -39,12 +41,12 @@ from node_script import (
     flip_bit,
 )
 
-from controller.clock import run_loop
-from controller.modes import FaultReason, Mode, NodeConfig
-from controller.mpc import TubeMpc
-from controller.node import SOLVER_STATUS_CODE, ControllerCore, CycleRecord
-from controller.params import ControllerParams
-from controller.path import ReferencePath
+from controller.law.mpc import TubeMpc
+from controller.law.path import ReferencePath
+from controller.node.clock import run_loop
+from controller.node.core import SOLVER_STATUS_CODE, ControllerCore, CycleRecord
+from controller.node.modes import FaultReason, Mode, NodeConfig
+from controller.node.params import ControllerParams
 from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
 
@@ -496,6 +498,23 @@ def test_finish_without_a_step_sends_nothing_and_a_failing_finish_still_records(
     assert record.time_s == now  # this cycle's record, not the last one again
     assert bench.core.counts["internal_errors"] == before + 1
     assert bench.core.mode.reason is FaultReason.INTERNAL_ERROR
+
+
+def test_a_non_finite_number_in_the_record_is_null_in_its_json_not_zero(bench):
+    """JSON has no NaN: as_dict gives None for a NaN or infinity, in a list or alone, and the
+    internals schema takes it."""
+    from hil.harness import INTERNALS_SCHEMA
+    from hil.recorder import conform
+
+    bench.run(0.3)
+    record = dataclasses.replace(bench.core.last_record,
+                                 estimate=np.array([0.1, math.nan, 0.0, math.inf]),
+                                 feedback_rad=math.nan)
+    row = record.as_dict()
+    assert row["estimate"] == [0.1, None, 0.0, None]
+    assert row["feedback_rad"] is None
+    assert json.loads(json.dumps(row, allow_nan=False)) == row
+    assert conform(INTERNALS_SCHEMA, row) == row
 
 
 def test_mode_and_reason_values_are_the_dbc_value_tables():

@@ -6,15 +6,15 @@ import math
 import pytest
 
 from controller.__main__ import main
-from controller.disturbance import (
+from controller.law.disturbance import (
     TABLE1_HALFWIDTH,
     ContinuousDisturbance,
     DisturbanceBox,
     ParameterRangeDisturbance,
 )
-from controller.model import VehicleParams
-from controller.mpc import MpcConfig, TubeKind
-from controller.params import ParamsError, load_params, parse_params
+from controller.law.model import VehicleParams
+from controller.law.mpc import MpcConfig, TubeKind
+from controller.node.params import ParamsError, load_params, parse_params
 
 FULL = """
 [vehicle]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.special import fresnel
 
-from controller.path import (
+from controller.law.path import (
     ReferencePath,
     format_csv,
     load_csv,

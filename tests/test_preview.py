@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from controller.model import VehicleParams, discretise, error_model, steady_state_closed_form
-from controller.path import ReferencePath
-from controller.preview import (
+from controller.law.model import VehicleParams, discretise, error_model, steady_state_closed_form
+from controller.law.path import ReferencePath
+from controller.law.preview import (
     PreviewGain,
     PreviewParams,
     PreviewResult,

@@ -37,6 +37,7 @@ from hil.recorder import (
     inspect_recording,
     iter_frames,
     iter_messages,
+    nullable,
     number_array_field,
     number_field,
     object_schema,
@@ -291,6 +292,22 @@ def test_typed_topics_and_metadata_round_trip(tmp_path: Path):
     assert (info.start_ns, info.end_ns) == (0, 10**11)
 
 
+def test_a_nullable_field_takes_none_and_reads_back_as_none(tmp_path: Path):
+    """``nullable`` fields (``"type": [leaf, "null"]``) hold None where the producer has no
+    finite number; a NaN is still refused."""
+    schema = object_schema("N", "nullable fields", {
+        "x": nullable(number_field("a scalar")), "v": nullable(number_array_field("a list"))})
+    path = tmp_path / "nullable.mcap"
+    with Recorder(path, DB) as rec:
+        rec.add_topic("/n", "N", schema)
+        rec.write("/n", 0, {"x": None, "v": [1.0, None]})
+        rec.write("/n", 1, {"x": 2.0, "v": []})
+        with pytest.raises(ValueError, match="x is nan"):
+            rec.write("/n", 2, {"x": float("nan"), "v": []})
+    assert [m.data for m in iter_messages(path, ["/n"])] == [{"x": None, "v": [1.0, None]},
+                                                            {"x": 2.0, "v": []}]
+
+
 def _rec() -> Recorder:
     rec = Recorder(io.BytesIO(), DB)
     rec.add_topic("/controller/internals", "tubesteer.ControllerInternals", INTERNALS)
@@ -324,7 +341,7 @@ _GOOD = {"estimate": [0.0] * 4, "tube_margin_m": 0.1, "solver_time_s": 1e-4, "cy
     (lambda r: r.add_topic("truth", "x", INTERNALS), "must be a string starting with '/'"),
     (lambda r: r.add_topic("/x", "x", {"type": "number"}), "must describe an object"),
     (lambda r: r.add_topic("/x", "x", {"type": "object", "properties": {
-        "a": {"type": ["number", "null"]}}}), r"a: type \['number', 'null'\] is not one of"),
+        "a": {"type": ["number", "string"]}}}), r"a: type \['number', 'string'\]: the only union"),
     (lambda r: r.add_topic("/x", "x", {"type": "object", "properties": {
         "v": {"type": "array"}}}), r"v\[\]: a schema node must be an object"),
     (lambda r: r.add_topic("/x", "x", {"type": "object", "properties": {}, "required": ["a"]}),

@@ -5,10 +5,10 @@ import itertools
 import numpy as np
 import pytest
 
-from controller.disturbance import TABLE1_HALFWIDTH, DisturbanceBox
-from controller.model import VehicleParams
-from controller.mpc import MpcConfig, TubeKind, design_speed_point
-from controller.tube import (
+from controller.law.disturbance import TABLE1_HALFWIDTH, DisturbanceBox
+from controller.law.model import VehicleParams
+from controller.law.mpc import MpcConfig, TubeKind, design_speed_point
+from controller.law.tube import (
     EmptySetError,
     Polytope,
     Zonotope,

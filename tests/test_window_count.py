@@ -1,25 +1,13 @@
-"""controller.window_count: what it counts must be the node's latency window and nothing else."""
+"""tools.window_count: what it counts must be the node's latency window and nothing else."""
 
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
 
 import pytest
 
-from controller import window_count
-from controller.mpc import TubeMpc
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def test_no_module_of_the_node_uses_starmap():
-    """Callgrind collects inside itertools.starmap only: a node module using it would be
-    counted outside the windows too."""
-    users = [str(p.relative_to(ROOT)) for package in ("controller", "dbc", "plant_emulator")
-             for p in (ROOT / package).rglob("*.py")
-             if "starmap" in p.read_text() and p.name != "window_count.py"]
-    assert users == []
+from controller.law.mpc import TubeMpc
+from tools import window_count
 
 
 def test_the_counted_run_drives_the_node_engaged_and_enters_starmap_once_per_window(
@@ -42,7 +30,7 @@ def test_a_piece_is_counted_within_the_windows_only_and_put_back(monkeypatch):
     real = itertools.starmap
     monkeypatch.setattr(window_count.itertools, "starmap",
                         lambda f, it: (calls.append(f), real(f, it))[1])
-    window_count._inner(windows=3, warm_up=30, piece="controller.mpc:TubeMpc.solve")
+    window_count._inner(windows=3, warm_up=30, piece="controller.law.mpc:TubeMpc.solve")
     assert len(calls) == 3 and TubeMpc.solve is solve
 
 

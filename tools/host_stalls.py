@@ -3,7 +3,7 @@
 Why: the loop bench counts the node's missed deadlines, but a missed deadline can be the node's
 (a cycle too slow) or the machine's (nothing in the process ran). A watcher that only sleeps
 to absolute deadlines ``start + k * period`` on the monotonic clock, and counts the deadlines
-it missed by the rule of :mod:`controller.clock`, tells the two apart: what it misses no
+it missed by the rule of :mod:`controller.node.clock`, tells the two apart: what it misses no
 program on that CPU can meet. It is ``cyclictest`` (rt-tests) in spirit, with the loop's period and
 counting instead of a real-time priority, and it is also a check of an in-car computer before
 the node is deployed on it.
@@ -14,7 +14,7 @@ fall neither inside the node's cycles nor at its deadlines. Times are ``time.mon
 [s], the same clock in every process of the machine, so the watchers' stalls and the node's
 missed deadlines compare.
 
-    python -m controller.host_stalls [--period-s T] [--duration-s D] [--cpu N]
+    python -m tools.host_stalls [--period-s T] [--duration-s D] [--cpu N]
                                      [--start-s T0] [--stall-ms MS] [--json FILE|-]
 """
 
@@ -146,7 +146,7 @@ def spawn(period_s: float, duration_s: float, start_s: float, cpus: Iterable[int
     try:
         for cpu in cpus:
             procs.append(subprocess.Popen(
-                [sys.executable, "-m", "controller.host_stalls", "--period-s", repr(period_s),
+                [sys.executable, "-m", "tools.host_stalls", "--period-s", repr(period_s),
                  "--duration-s", repr(duration_s), "--start-s", repr(start_s), "--cpu",
                  str(cpu), "--stall-ms", repr(stall_s * 1e3), "--json", "-"],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
@@ -178,7 +178,7 @@ def collect(procs: Iterable[subprocess.Popen], timeout_s: float) -> list[WatchRe
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.host_stalls",
+    parser = argparse.ArgumentParser(prog="python -m tools.host_stalls",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--period-s", type=float, default=0.02, help="deadline period [s]")
     parser.add_argument("--duration-s", type=float, default=60.0, help="how long to watch [s]")

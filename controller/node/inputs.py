@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from controller.modes import FaultReason
+from controller.node.modes import FaultReason
 from dbc.codec import Decoded, Rejected, VehicleDatabase
 
 #: The messages the controller needs, and the fault each one's loss means.

@@ -40,7 +40,7 @@ Decisions, each one a parameter of :class:`MpcConfig`:
   rate too, and the guarantee covers the rate. That needs a small W: for the Table 1 W, K w alone
   is several times the 0.3 deg step. Paper tube and conventional MPC: the rate is neither
   tightened nor in X_f (as in the paper; rate rows would shrink X_f to a sliver in e_psi that
-  keeps its slack busy). Every path is rate-limited again by controller/limiter.py.
+  keeps its slack busy). Every path is rate-limited again by controller/law/limiter.py.
 * The terminal set X_f is the maximal positively invariant set of A_K under the tightened
   constraints with u = K x. The a_y and input bounds move with curvature; X_f is computed with a
   fraction ``terminal_curvature_fraction`` of the tightened a_y and steering bounds set aside for
@@ -50,7 +50,7 @@ Decisions, each one a parameter of :class:`MpcConfig`:
   the road's steady lateral acceleration Vx^2 kappa in the a_y bound uses the measured speed.
 * Solvers: DAQP (default; a dense dual active-set method on the condensed QP) or OSQP
   (``solver="osqp"``, ADMM on the sparse QP). Both solve the same QP; DAQP exactly and 20-50x
-  faster here (see :class:`MpcConfig` and ``python -m controller bench``).
+  faster here (see :class:`MpcConfig` and ``python -m tools.qp_bench``).
 """
 
 from __future__ import annotations
@@ -69,9 +69,8 @@ import osqp
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from controller.direct_init import direct_init
-from controller.disturbance import Disturbance, DisturbanceBox
-from controller.model import (
+from controller.law.disturbance import Disturbance, DisturbanceBox
+from controller.law.model import (
     G_MPS2,
     DiscreteModel,
     ErrorModel,
@@ -82,7 +81,7 @@ from controller.model import (
     lateral_acceleration_rows,
     steady_state,
 )
-from controller.tube import (
+from controller.law.tube import (
     EmptySetError,
     Polytope,
     Zonotope,
@@ -244,13 +243,13 @@ class MpcConfig:
     method, whose iteration count has no useful bound: a QP not solved within it falls back
     (status TIME_LIMIT). It never exceeds half of sample_time_s; 0 removes it (offline use
     only). 10 ms is half the 20 ms period, so the command still leaves before the next
-    deadline (the rest of a cycle takes about 1 ms). Measured: controller.bench gives p99
+    deadline (the rest of a cycle takes about 1 ms). Measured: tools.qp_bench gives p99
     0.1-0.4 ms for the paper and conventional QPs at N <= 8; the rigorous QP (260 generator
     coefficients) takes up to 17 ms from a cold start, and in the 80 km/h light-car run 1 of
     520 cycles reached the limit (max 8.6 ms otherwise).
     active_tolerance: a constraint counts as active within this fraction of its bound [-].
     solver: "daqp" (default; the dense dual active-set method of Arnstrom et al. on the condensed
-    QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by controller.bench
+    QP) or "osqp" (ADMM on the sparse QP). Why DAQP is the default: measured by tools.qp_bench
     on this QP, it is exact (the active set is solved, not approached) and 20 to 50 times faster
     (p50 26 us against 1.2 ms at N = 4), which the 20 ms loop's latency budget needs; OSQP needs
     hundreds of ADMM iterations here whatever its settings (rho, scaling, adaptive rho interval,
@@ -379,7 +378,7 @@ def design_speed_point(params: VehicleParams, disturbance: Disturbance, config: 
                        speed_mps: float) -> SpeedPointDesign:
     """Everything offline at ``speed_mps``: K, P, tube set, tightened bounds, terminal set.
 
-    Raises :class:`controller.tube.EmptySetError` when W is too large for a tightened set.
+    Raises :class:`controller.law.tube.EmptySetError` when W is too large for a tightened set.
     """
     disturbance = disturbance.at_speed(params, speed_mps, config.sample_time_s,
                                        config.discretisation)
@@ -519,12 +518,11 @@ def _no_activity() -> tuple[ActiveConstraints, SlackUsed]:
     return _NOTHING_ACTIVE, _NO_SLACK
 
 
-@direct_init
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False)
 class MpcResult:
     """One cycle of the MPC. Angles [rad]; states as the error state, in deviation variables.
 
-    delta_feedback_rad is eq. 25, raw: the node passes it through controller/limiter.py.
+    delta_feedback_rad is eq. 25, raw: the node passes it through controller/law/limiter.py.
     fallback says that it comes from the shifted previous plan (status says why). nominal_states
     (N+1, 4) and nominal_inputs (N,) are the nominal plan (dx_i, dd_i). solve_time_s is the
     solver's own solve time, wall_time_s the update + solve wall time [s]; both 0 when no QP
@@ -548,11 +546,19 @@ class MpcResult:
     detail: str = ""
     _activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = field(
         default=_no_activity, repr=False)
+    #: the cache of _worked_out_activity (a slotted class has no instance dict for
+    #: functools.cached_property)
+    _activity: tuple[ActiveConstraints, SlackUsed] | None = field(
+        default=None, init=False, repr=False)
 
-    @functools.cached_property
+    @property
     def _worked_out_activity(self) -> tuple[ActiveConstraints, SlackUsed]:
         # worked out on first use, after the command has gone out, not inside the cycle
-        return self._activity_of()
+        activity = self._activity
+        if activity is None:
+            activity = self._activity_of()
+            object.__setattr__(self, "_activity", activity)
+        return activity
 
     @property
     def active(self) -> ActiveConstraints:
@@ -956,8 +962,7 @@ class _Problem:
             self.backend = _OsqpBackend(self.layout, config.osqp)
 
 
-@direct_init
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False)
 class _Plan:
     """A nominal plan kept for the fallback: states (N+1, 4), inputs (N,), gain, closed loop."""
 
@@ -1001,7 +1006,7 @@ class TubeMpc:
         wandering across a grid boundary stays on built points. After ``prepare`` no cycle ever
         builds: :meth:`solve` uses the nearest point already built (reported as
         ``grid_speed_mps``), so no set computation or solver setup happens in the loop.
-        Raises :class:`controller.tube.EmptySetError` if W is too large at the nearest point.
+        Raises :class:`controller.law.tube.EmptySetError` if W is too large at the nearest point.
         """
         grid = self.config.grid
         speeds = grid.speeds()

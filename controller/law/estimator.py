@@ -1,7 +1,7 @@
 """Kalman filter on the error states of the path-tracking model (issue 4, "Estimation").
 
 State x = [e_y, de_y/dt, e_psi, de_psi/dt] in [m, m/s, rad, rad/s], the absolute error variables
-of :mod:`controller.model` (not deviations from the steady state: the MPC subtracts the steady
+of :mod:`controller.law.model` (not deviations from the steady state: the MPC subtracts the steady
 state itself). With ``EstimatorParams.disturbance_state`` the state is augmented by a constant
 disturbance d [m/s^2] (offset-free estimation in the manner of Pannocchia and Rawlings 2003).
 
@@ -42,8 +42,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
-from controller.disturbance import TABLE1_HALFWIDTH
-from controller.model import (
+from controller.law.disturbance import TABLE1_HALFWIDTH
+from controller.law.model import (
     ErrorModel,
     SteadyState,
     VehicleParams,
@@ -75,7 +75,7 @@ class EstimatorParams:
       (1 cm) and of PoseHeading (0.0001 rad).
 
     Process noise comes from the tube's disturbance model, the box W (default: Table 1,
-    :data:`controller.disturbance.TABLE1_HALFWIDTH`; pass the tube's own box when it is computed
+    :data:`controller.law.disturbance.TABLE1_HALFWIDTH`; pass the tube's own box when it is computed
     from parameter ranges), |w_i| <= ``process_noise_bound[i]`` per step of
     ``process_noise_step_s`` (units [m, m/s, rad, rad/s]). A bound becomes a covariance by taking
     w uniform on the box (variance w_i^2 / 3, the largest-entropy distribution with that support)
@@ -125,7 +125,7 @@ class EstimatorParams:
     * ``min_model_speed_mps``: the error model has 1/Vx terms; below this speed it is evaluated
       at this speed (the linear tyre model means little there anyway). ``max_speed_mps``: a
       speed above it is refused as invalid (the range of the DBC's VehicleSpeed).
-    * ``discretisation``: "zoh" or the paper's "euler", as :func:`controller.model.discretise`
+    * ``discretisation``: "zoh" or the paper's "euler", as :func:`controller.law.model.discretise`
       takes them.
     * ``speed_quantum_mps``, ``dt_quantum_s``, ``model_cache_entries``: the model is evaluated at
       the speed rounded to its quantum (0.05 m/s changes the 1/Vx terms by 0.3 % at 16.7 m/s)
@@ -293,7 +293,7 @@ def disturbance_steady_state(model: ErrorModel, curvature_1pm: float,
 
     Solves rows 2 and 4 of 0 = A x_ss + B1 delta_ss + B2 Vx kappa + Bd d, Bd =
     :func:`disturbance_input`, for (e_psi_ss, delta_ss) with e_y = de_y = de_psi = 0. With d = 0
-    it is :func:`controller.model.steady_state`. Units: kappa [1/m], d [m/s^2].
+    it is :func:`controller.law.model.steady_state`. Units: kappa [1/m], d [m/s^2].
     """
     if not _all_finite(curvature_1pm, disturbance_mps2):
         raise ValueError(f"curvature_1pm and disturbance_mps2 must be finite, got "

@@ -15,8 +15,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.linalg import expm
 
-from controller.direct_init import direct_init
-
 G_MPS2 = 9.81
 
 
@@ -87,8 +85,7 @@ def error_model(params: VehicleParams, speed_mps: float) -> ErrorModel:
     return ErrorModel(speed_mps=vx, A=A, B1=B1, B2=B2)
 
 
-@direct_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SteadyState:
     """Steady cornering on constant curvature: e_y = de_y = de_psi = 0."""
 

@@ -7,7 +7,7 @@ Preview points. Point i lies K_i d ahead of the centre of gravity along the car'
 
 R_i, the reference point of preview point i, is the foot of the perpendicular from the preview
 point to the reference path: its nearest point near the arc length s_cg + K_i d (s_cg that of the
-centre of gravity), found by :meth:`controller.path.ReferencePath.foot_near` from the segment
+centre of gravity), found by :meth:`controller.law.path.ReferencePath.foot_near` from the segment
 there: the windowed projection's answer wherever the path passes once within the window, for
 the work of a few segments; on a hairpin, the point on the pass ahead of the car. Its deviation
 is the lateral offset of R_i in the car's frame (left positive), and the preview deviation their
@@ -23,7 +23,7 @@ at D = d; for several points this module uses the same inversion with the weight
     delta_circless = (L + Kv Vx^2) * 2 o_ss / sum_i G_i d_i (d_i + 2 T'),   d_i = K_i d,
 
 which is eq. 33 exactly for a single point, makes the G_i a pure weighting (their scale drops
-out), and gives delta_ss of ``controller.model`` on any circle. Kv = m (lr 2Cr - lf 2Cf) /
+out), and gives delta_ss of ``controller.law.model`` on any circle. Kv = m (lr 2Cr - lf 2Cf) /
 (L 2Cf 2Cr) is the understeer gradient.
 
 **Decision** (beyond EQUATIONS.md): eq. 33 as printed has m (lf Cf - lr Cr) / (L Cf Cr) where the
@@ -47,9 +47,8 @@ import math
 import numbers
 from dataclasses import dataclass
 
-from controller.direct_init import direct_init
-from controller.model import VehicleParams
-from controller.path import PROJECTION_WINDOW_M, Projection, ReferencePath
+from controller.law.model import VehicleParams
+from controller.law.path import PROJECTION_WINDOW_M, Projection, ReferencePath
 
 
 @dataclass(frozen=True)
@@ -111,8 +110,7 @@ class PreviewParams:
         return tuple(k * self.distance_m for k in self.multipliers)
 
 
-@direct_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class PreviewResult:
     """The feed-forward of one cycle.
 
@@ -320,7 +318,7 @@ class SteeringBlend:
 def blend_steering(feedback_rad: float, circless_rad: float,
                    blend: SteeringBlend | None = None) -> float:
     """Eq. 36 [rad]. A non-finite term gives a non-finite result on purpose: the final limiter
-    (``controller.limiter``) turns it into a safe command, and nothing here hides the fault."""
+    (``controller.law.limiter``) turns it into a safe command, and nothing here hides the fault."""
     b = SteeringBlend() if blend is None else blend
     return b.feedback_weight * feedback_rad + b.preview_weight * circless_rad
 

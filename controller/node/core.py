@@ -5,20 +5,20 @@ received frame with its arrival time (``on_frame``) and asks for a cycle in two 
 returns the steering command, to be sent at once, and ``finish`` the rest (the status frame and
 the cycle's record), so that nothing but the command lies between the completing frame and the
 command on the bus. ``cycle`` is both halves for a caller without a deadline. The real-time shell
-(:func:`controller.clock.run_loop`) and the harness's lockstep driver are the two callers; both
+(:func:`controller.node.clock.run_loop`) and the harness's lockstep driver are the two callers; both
 see the same behaviour.
 
 One cycle:
 
-1. check every input's freshness and validity (:mod:`controller.inputs`), the pose quality, the
+1. check every input's freshness and validity (:mod:`controller.node.inputs`), the pose quality, the
    distance to the path and the end of the path;
-2. move the mode state machine (:mod:`controller.modes`);
+2. move the mode state machine (:mod:`controller.node.modes`);
 3. ACTIVE: predict the Kalman filter to now (unless it stands within
    ``NodeConfig.estimate_max_age_s`` of now, as after a pose fused on arrival), solve the tube
    MPC on the estimate (offset-free: with the estimated disturbance folded into the steady
    state), add the preview feed-forward (eq. 36); DEGRADED: hold the last nominal plan;
    otherwise follow the measured wheel angle;
-4. pass the request through the one limiter (:mod:`controller.limiter`), whatever happened;
+4. pass the request through the one limiter (:mod:`controller.law.limiter`), whatever happened;
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
 A pose is two frames with one counter, taken at the arrival of its first half (the position), or
@@ -37,24 +37,24 @@ from dataclasses import asdict, dataclass
 import can
 import numpy as np
 
-from controller.estimator import (
+from controller.law.estimator import (
     ErrorStateEstimator,
     disturbance_steady_state,
 )
-from controller.inputs import InputMonitor
-from controller.limiter import LimitedCommand, limit
-from controller.model import error_model, steady_state
-from controller.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
-from controller.mpc import MpcResult, SolveStatus, TubeMpc
-from controller.params import ControllerParams
-from controller.path import Projection, ReferencePath
-from controller.preview import (
+from controller.law.limiter import LimitedCommand, limit
+from controller.law.model import error_model, steady_state
+from controller.law.mpc import MpcResult, SolveStatus, TubeMpc
+from controller.law.path import Projection, ReferencePath
+from controller.law.preview import (
     PreviewGain,
     SteeringBlend,
     blend_steering,
     preview_hints,
     preview_steering,
 )
+from controller.node.inputs import InputMonitor
+from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
+from controller.node.params import ControllerParams
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
 #: DBC value table of ControllerStatus.SolverStatus
@@ -96,8 +96,8 @@ class CycleRecord:
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
-        ``--internals`` JSON lines). JSON has no NaN: a non-finite scalar is left out, a
-        non-finite list entry becomes 0."""
+        ``--internals`` JSON lines). JSON has no NaN: a non-finite number, alone or in a list,
+        becomes None (null)."""
         m = self.mpc
         row: dict[str, object] = {
             "time_s": self.time_s, "mode": self.mode.name, "reason": self.reason.name,
@@ -117,8 +117,14 @@ class CycleRecord:
             "tube_margin": [] if m is None else list(asdict(m.tube_margin).values()),
             "nominal_inputs": [] if m is None else [float(u) for u in m.nominal_inputs],
         }
-        return {k: ([x if math.isfinite(x) else 0.0 for x in v] if isinstance(v, list) else v)
-                for k, v in row.items() if not (isinstance(v, float) and not math.isfinite(v))}
+        return {k: ([_finite_or_none(x) for x in v] if isinstance(v, list)
+                    else _finite_or_none(v) if isinstance(v, float) else v)
+                for k, v in row.items()}
+
+
+def _finite_or_none(x: float) -> float | None:
+    """``x``, or None for NaN and infinity (JSON has neither)."""
+    return x if math.isfinite(x) else None
 
 
 @dataclass

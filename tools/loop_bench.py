@@ -4,7 +4,7 @@ A scripted car in a second thread sends, every period, the frames of one control
 10 ms frames twice) for a car driving exactly on a straight path, engaged, one frame time of a
 500 kbit/s bus apart (``FRAME_TIME_S``: a real bus never delivers two frames closer; the node
 does the work of each frame before the next is on the wire, as it would in the car). The node
-runs in :func:`controller.clock.run_loop` in the main thread. Measured, over every cycle:
+runs in :func:`controller.node.clock.run_loop` in the main thread. Measured, over every cycle:
 
 * latency: arrival of the frame that completes a cycle's inputs (PoseHeading) to the moment the
   command frame has been handed to the bus, for every cycle that took new inputs;
@@ -12,15 +12,15 @@ runs in :func:`controller.clock.run_loop` in the main thread. Measured, over eve
   the latency does not include (thread wake-up, or the node still busy with the last frame);
 * period jitter: the spacing of successive command frames minus the period;
 * missed deadlines, as the loop counts them;
-* beside the node, the host's own: one watcher process per CPU (:mod:`controller.host_stalls`)
+* beside the node, the host's own: one watcher process per CPU (:mod:`tools.host_stalls`)
   that only sleeps to the same period's deadlines, 3/4 of a period after the car's frames. Its
   missed deadlines are the machine's; each of the node's late deadlines is matched against the
   watchers' stalls (``host.node_late_in_host_stalls`` of ``host.node_late``).
 
 * with ``--cpu-latency-us US``, the same while a PM QoS request for at most US microseconds
-  of CPU wake-up latency is held (:mod:`controller.cpu_latency`; needs root).
+  of CPU wake-up latency is held (:mod:`controller.node.cpu_latency`; needs root).
 
-    python -m controller.loop_bench [--cycles N] [--period-s T] [--solver S]
+    python -m tools.loop_bench [--cycles N] [--period-s T] [--solver S]
                                     [--cpu-latency-us US] [--frame-time-s S]
                                     [--no-host-watch] [--json FILE]
 """
@@ -44,14 +44,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from controller import host_stalls
-from controller.clock import run_loop
-from controller.cpu_latency import hold_cpu_latency
-from controller.node import ControllerCore
-from controller.params import ControllerParams
-from controller.path import ReferencePath
+from controller.law.path import ReferencePath
+from controller.node.clock import run_loop
+from controller.node.core import ControllerCore
+from controller.node.cpu_latency import hold_cpu_latency
+from controller.node.params import ControllerParams
 from dbc.bus import open_bus
 from dbc.codec import Sender, load_database
+from tools import host_stalls
 
 #: how far ahead of now a run's time line starts [s]: the watcher processes start meanwhile
 #: (about 0.1 s here)
@@ -146,7 +146,7 @@ class _PickupDelays:
 def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
           frame_time_s: float = FRAME_TIME_S, watch_host: bool = True) -> dict:
     """One run of the loop; with ``watch_host``, beside it the watchers of
-    :mod:`controller.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
+    :mod:`tools.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
     path = bench_path()
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
     base = ControllerParams()
@@ -234,7 +234,7 @@ def _host_summary(host: list[host_stalls.WatchResult],
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.loop_bench",
+    parser = argparse.ArgumentParser(prog="python -m tools.loop_bench",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=30_000, help="cycles per run")
     parser.add_argument("--period-s", type=float, action="append", default=None,

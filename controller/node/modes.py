@@ -32,8 +32,6 @@ import enum
 import math
 from dataclasses import dataclass
 
-from controller.direct_init import direct_init
-
 
 class Mode(enum.IntEnum):
     OFF = 0
@@ -69,8 +67,7 @@ class FaultReason(enum.IntEnum):
     SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
 
 
-@direct_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ModeInputs:
     """What the state machine looks at in one cycle."""
 
@@ -83,8 +80,7 @@ class ModeInputs:
     ready_to_engage: bool = False
 
 
-@direct_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ModeState:
     mode: Mode = Mode.OFF
     reason: FaultReason = FaultReason.NONE

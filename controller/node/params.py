@@ -5,7 +5,7 @@ a value of the wrong type, or a value the dataclass refuses (a negative mass, a 
 starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file and the field, as
 ``vehicle.mass_kg``. The format::
 
-    [vehicle]                 # controller.model.VehicleParams (per-tyre stiffness)
+    [vehicle]                 # controller.law.model.VehicleParams (per-tyre stiffness)
     mass_kg = 1412.0
     cornering_stiffness_front_npr = 60000.0
 
@@ -16,7 +16,7 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     # state_halfwidth = [...]               #   the (dx, dd) box of the bound
     # input_halfwidth_rad = 0.1
 
-    [mpc]                     # controller.mpc.MpcConfig scalar fields
+    [mpc]                     # controller.law.mpc.MpcConfig scalar fields
     horizon = 4
     tube = "paper"            # paper | rigorous | none
     solver = "daqp"           # daqp | osqp
@@ -25,11 +25,11 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     [mpc.osqp]                # OsqpSettings
     [mpc.grid]                # SpeedGrid
 
-    [estimator]               # controller.estimator.EstimatorParams
-    [preview]                 # controller.preview.PreviewParams
-    [blend]                   # controller.preview.SteeringBlend (eq. 36)
-    [limits]                  # controller.limiter.SteeringLimits
-    [node]                    # controller.modes.NodeConfig (timing, supervision)
+    [estimator]               # controller.law.estimator.EstimatorParams
+    [preview]                 # controller.law.preview.PreviewParams
+    [blend]                   # controller.law.preview.SteeringBlend (eq. 36)
+    [limits]                  # controller.law.limiter.SteeringLimits
+    [node]                    # controller.node.modes.NodeConfig (timing, supervision)
 """
 
 from __future__ import annotations
@@ -43,19 +43,19 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.disturbance import (
+from controller.law.disturbance import (
     ContinuousDisturbance,
     Disturbance,
     DisturbanceBox,
     ParameterRangeDisturbance,
     ParameterRanges,
 )
-from controller.estimator import EstimatorParams
-from controller.limiter import SteeringLimits
-from controller.model import VehicleParams
-from controller.modes import NodeConfig
-from controller.mpc import MpcConfig
-from controller.preview import PreviewParams, SteeringBlend
+from controller.law.estimator import EstimatorParams
+from controller.law.limiter import SteeringLimits
+from controller.law.model import VehicleParams
+from controller.law.mpc import MpcConfig
+from controller.law.preview import PreviewParams, SteeringBlend
+from controller.node.modes import NodeConfig
 
 
 class ParamsError(ValueError):

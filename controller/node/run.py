@@ -6,7 +6,7 @@
 
 Loads and checks the path and the configuration before it opens the bus (a bad file is refused
 with a message naming the line or field, exit status 2), builds the MPC's speed points before
-the loop (no set computation inside it), then runs the 20 ms loop of :mod:`controller.clock`
+the loop (no set computation inside it), then runs the 20 ms loop of :mod:`controller.node.clock`
 until SIGINT or SIGTERM (or ``--duration``). On the way out it sends a last, not enabled,
 SteeringCommand and shuts the bus down.
 """
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import can
 
-from controller.clock import run_loop, stop_on_signals
-from controller.cpu_latency import check_cpu_latency_us, hold_cpu_latency
-from controller.mpc import TubeKind
-from controller.node import ControllerCore
-from controller.params import ControllerParams, ParamsError, load_params
-from controller.path import load_csv
+from controller.law.mpc import TubeKind
+from controller.law.path import load_csv
+from controller.node.clock import run_loop, stop_on_signals
+from controller.node.core import ControllerCore
+from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
+from controller.node.params import ControllerParams, ParamsError, load_params
 from dbc.bus import open_bus
 
 
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--path", required=True,
                         help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
     parser.add_argument("--config", default=None,
-                        help="controller configuration TOML (see controller/params.py)")
+                        help="controller configuration TOML (see controller/node/params.py)")
     parser.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
                         help="tube: the paper's Z_N, the rigorous mRPI set, or none "
                              "(the conventional MPC); overrides the config file")
@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                         help="hold a Linux PM QoS request for at most US microseconds of CPU "
                              "wake-up latency while running (0: idle CPUs poll; needs root; "
-                             "see controller/cpu_latency.py)")
+                             "see controller/node/cpu_latency.py)")
 
 
 def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:

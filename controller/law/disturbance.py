@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.linalg import expm
 
-from controller.model import G_MPS2, ErrorModel, VehicleParams, discretise, error_model
+from controller.law.model import G_MPS2, ErrorModel, VehicleParams, discretise, error_model
 
 TABLE1_HALFWIDTH = (0.03, 0.01, 0.02, 0.01)
 """Paper Table 1: |w| <= [0.03, 0.01, 0.02, 0.01] in [m, m/s, rad, rad/s] per sample."""

@@ -1,6 +1,6 @@
 """Instructions per latency window, counted by callgrind (``make bench``; not a test).
 
-The loop benchmark (:mod:`controller.loop_bench`) times the window from the frame that
+The loop benchmark (:mod:`tools.loop_bench`) times the window from the frame that
 completes a cycle's inputs to the command on the bus; on a shared VM those times move by a
 factor of two from one minute to the next. The number of instructions the window executes
 does not: valgrind's callgrind counts them, the same for the same code whatever else the host
@@ -11,11 +11,11 @@ frames) runs without threads on a ``virtual`` bus: ``--warm-up`` cycles, then ``
 cycles whose window (``on_frame`` of the PoseHeading, ``step``, the command handed to the
 bus) runs inside ``itertools.starmap``. Callgrind collects only inside ``starmap_next``, so
 it counts those windows alone, nothing the node, numpy, filterpy, DAQP, cantools or python-can
-do outside them. (That is also why no module of the node may use ``itertools.starmap``; a
-test checks it.) ``--piece module:attr`` counts only what is spent inside one function
-within the windows, e.g. ``controller.mpc:TubeMpc.solve``.
+do outside them (a node module that itself used ``itertools.starmap`` would be counted outside
+the windows too). ``--piece module:attr`` counts only what is spent inside one function
+within the windows, e.g. ``controller.law.mpc:TubeMpc.solve``.
 
-    python -m controller.window_count [--windows N] [--warm-up N] [--piece M:ATTR]
+    python -m tools.window_count [--windows N] [--warm-up N] [--piece M:ATTR]
                                       [--json FILE]
 
 Needs ``valgrind`` on the PATH and takes about a minute and a half.
@@ -80,9 +80,9 @@ def _run_windows(windows: int, warm_up: int, counting: list[bool], whole: bool) 
 
     import can
 
-    from controller.loop_bench import bench_path, car_frames, driver_cycle
-    from controller.node import ControllerCore
+    from controller.node.core import ControllerCore
     from dbc.codec import Sender, load_database
+    from tools.loop_bench import bench_path, car_frames, driver_cycle
 
     core = ControllerCore(bench_path())
     core.prepare([_SPEED_MPS])
@@ -139,7 +139,7 @@ def count(windows: int = 100, warm_up: int = 200, piece: str | None = None) -> d
         out = Path(tmp) / "callgrind.out"
         cmd = [valgrind, "--tool=callgrind", "--collect-atstart=no",
                "--toggle-collect=starmap_next", f"--callgrind-out-file={out}",
-               sys.executable, "-m", "controller.window_count", "--windows", str(windows),
+               sys.executable, "-m", "tools.window_count", "--windows", str(windows),
                "--warm-up", str(warm_up)] + (["--piece", piece] if piece else [])
         env = {**os.environ, _INNER: "1", "OPENBLAS_NUM_THREADS": "1"}
         run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
@@ -153,12 +153,13 @@ def count(windows: int = 100, warm_up: int = 200, piece: str | None = None) -> d
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.window_count",
+    parser = argparse.ArgumentParser(prog="python -m tools.window_count",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--windows", type=int, default=100, help="windows counted")
     parser.add_argument("--warm-up", type=int, default=200, help="cycles run before them")
     parser.add_argument("--piece", default=None, metavar="MODULE:ATTR",
-                        help="count only inside this function, e.g. controller.mpc:TubeMpc.solve")
+                        help="count only inside this function, "
+                             "e.g. controller.law.mpc:TubeMpc.solve")
     parser.add_argument("--json", default="bench/window_instructions.json",
                         help="where to write the result")
     args = parser.parse_args(argv)

@@ -2,7 +2,7 @@
 
 Frame. x [m] east-like, y [m] north-like, heading psi [rad] counter-clockwise from +x; curvature
 is positive for a left turn, and a point left of the path has a positive lateral error. This is
-the frame of the pose the controller receives, and of the error state of ``controller.model``.
+the frame of the pose the controller receives, and of the error state of ``controller.law.model``.
 
 Heading and curvature (the method). Each segment j between points j and j+1 has the exact chord
 heading theta_j = atan2(dy, dx), which on a circle equals the tangent heading at the segment's

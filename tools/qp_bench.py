@@ -1,12 +1,12 @@
-"""Solver benchmark of the MPC (``python -m controller bench``; ``make bench``). Not a test.
+"""Solver benchmark of the MPC (``python -m tools.qp_bench``; ``make bench``). Not a test.
 
 Scenario: the linear error model at one speed (default 22.2 m/s) driven through a sinusoidal
 road curvature (steady lateral acceleration amplitude 2 m/s^2, period 4 s) with w drawn uniformly
-from W (scaled by ``--w-scale``) every 20 ms, closed through the default controller (OSQP) and
-the final limiter. The measured error states, curvatures and last commands of that closed loop
-are recorded once per horizon and tube kind (with DAQP, exact, when it is installed), then
-replayed, cycle by cycle and in order, to every solver: each sees the same sequence of QPs,
-warm-started from its own previous solution.
+from W (scaled by ``--w-scale``) every 20 ms, closed through the controller with the default
+solver (DAQP, exact; OSQP when DAQP is not among ``--solvers``) and the final limiter. The
+measured error states, curvatures and last commands of that closed loop are recorded once per
+horizon and tube kind, then replayed, cycle by cycle and in order, to every solver: each sees
+the same sequence of QPs, warm-started from its own previous solution.
 
 Per cycle we time update + solve (the wall time the node pays; :attr:`MpcResult.wall_time_s`),
 record the solver's own solve time and iterations, and compare delta_feedback with a reference
@@ -31,18 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.disturbance import DisturbanceBox
-from controller.limiter import SteeringLimits, limit
-from controller.model import VehicleParams, discretise, error_model
-from controller.mpc import MpcConfig, SpeedPointDesign, TubeKind, TubeMpc
-from controller.tube import EmptySetError
+from controller.law.disturbance import DisturbanceBox
+from controller.law.limiter import SteeringLimits, limit
+from controller.law.model import VehicleParams, discretise, error_model
+from controller.law.mpc import MpcConfig, SpeedPointDesign, TubeKind, TubeMpc
+from controller.law.tube import EmptySetError
 
 
 class CvxpyMpc:
     """The QP of eq. 23 for one design written in cvxpy, as a user would (DPP Parameters).
 
     Built from the mathematics (SpeedPointDesign), not from the matrices of
-    controller.mpc.QpLayout, so that it can serve as an independent oracle in the tests.
+    controller.law.mpc.QpLayout, so that it can serve as an independent oracle in the tests.
     ``solve`` takes the same per-cycle quantities as the layout and returns delta_feedback [rad]
     and the nominal plan.
     """
@@ -377,3 +377,14 @@ def run(args: argparse.Namespace) -> int:
     print(table(report))
     print(f"\nwritten {out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.qp_bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

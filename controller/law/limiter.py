@@ -45,8 +45,6 @@ import numbers
 from dataclasses import dataclass, fields
 from typing import TypeVar
 
-from controller.direct_init import direct_init
-
 _Num = TypeVar("_Num", int, float)
 
 #: The safety requirement (paper eq. 37): road-wheel angle and rate, never to be exceeded.
@@ -105,8 +103,7 @@ class SteeringLimits:
         return self.max_step_quanta * self.quantum_rad
 
 
-@direct_init
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class LimitedCommand:
     """The gated command and why it differs from the request.
 

@@ -1,0 +1,1 @@
+"""The pure control law (model, tube, MPC, preview, limiter, estimator): no bus."""

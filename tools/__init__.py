@@ -1,0 +1,1 @@
+"""Measurement and deployment tools: QP bench, loop bench, instruction count, host stalls."""
