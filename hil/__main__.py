@@ -15,6 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from controller.law.mpc import PROFILES
 from controller.law.tube import EmptySetError
 from controller.node.params import ParamsError
 from hil.harness import RunData, RunSpec, run_lockstep
@@ -42,7 +43,7 @@ def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = Non
 
 def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    spec = RunSpec(args.controller, args.tube, args.disturbance)
+    spec = RunSpec(args.controller, args.tube, args.disturbance, args.profile)
     t0 = time.perf_counter()
     if (args.bus is None) != (not args.realtime):
         print("error: --realtime needs --bus SPEC (a bus that separate processes share: "
@@ -71,8 +72,8 @@ def _progress(i: int, n: int, label: str, t0: float) -> None:
 
 def cmd_paper(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    specs = [RunSpec("robust", args.tube, args.disturbance),
-             RunSpec("conventional", disturbance=args.disturbance)]
+    specs = [RunSpec("robust", args.tube, args.disturbance, args.profile),
+             RunSpec("conventional", disturbance=args.disturbance, profile=args.profile)]
     jobs = [(s, spec) for s in PAPER_MATRIX for spec in specs]
     runs: list[RunData] = []
     metrics: list[dict] = []
@@ -190,8 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", required=True, help="packaged scenario name or TOML file")
     run.add_argument("--controller", choices=("robust", "conventional"), default="robust",
                      help="robust: the tube MPC; conventional: the same QP without tightening")
-    run.add_argument("--tube", choices=("paper", "rigorous"), default="paper",
-                     help="the robust controller's tube: the paper's Z_N or the mRPI set")
+    run.add_argument("--profile", choices=PROFILES, default="tubesteer",
+                     help="tubesteer (default): the actuator- and road-aware MPC; paper: "
+                          "SAE 2019-01-0693 as published")
+    run.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None,
+                     help="the robust controller's tube (default: the profile's: "
+                          "probabilistic for tubesteer, the paper's Z_N for paper)")
     run.add_argument("--out", required=True, help="output directory")
     _disturbance_argument(run)
     run.add_argument("--duration", type=float, default=None,
@@ -206,7 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
     paper = sub.add_parser("paper", help="the paper's matrix, with report.md and figures")
     paper.add_argument("--out", default="out/paper", help="output directory")
-    paper.add_argument("--tube", choices=("paper", "rigorous"), default="paper")
+    paper.add_argument("--profile", choices=PROFILES, default="tubesteer")
+    paper.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None)
     _disturbance_argument(paper)
     paper.set_defaults(func=cmd_paper)
     lst = sub.add_parser("list", help="list the packaged scenarios")

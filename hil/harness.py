@@ -25,9 +25,9 @@ import can
 import numpy as np
 
 from controller.law.disturbance import ContinuousDisturbance
-from controller.law.mpc import TubeKind
+from controller.law.mpc import PROFILES, TubeKind
 from controller.node.core import ControllerCore, CycleRecord
-from controller.node.params import ControllerParams
+from controller.node.params import ControllerParams, profile_defaults
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from hil.recorder import (
@@ -83,6 +83,10 @@ TRUTH_SCHEMA = object_schema(
      for name in TRUTH_FIELDS})
 
 
+#: the robust controller's tubes per profile, the default first
+PROFILE_TUBES = {"tubesteer": ("probabilistic", "rigorous"), "paper": ("paper", "rigorous")}
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """Which controller runs a scenario.
@@ -94,14 +98,19 @@ class RunSpec:
     """
 
     controller: str = "robust"
-    tube: str = "paper"
+    tube: str | None = None
     disturbance: str | None = None
+    profile: str = "tubesteer"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
-        if self.tube not in ("paper", "rigorous"):
-            raise ValueError(f"tube must be 'paper' or 'rigorous', got {self.tube!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {PROFILES}, got {self.profile!r}")
+        tubes = PROFILE_TUBES[self.profile]
+        if self.tube is not None and self.tube not in tubes:
+            raise ValueError(f"tube of the {self.profile} profile must be one of {tubes}, "
+                             f"got {self.tube!r}")
         if self.disturbance not in (None, *DISTURBANCE_READINGS):
             raise ValueError(f"disturbance must be one of {DISTURBANCE_READINGS}, got "
                              f"{self.disturbance!r}")
@@ -114,11 +123,16 @@ class RunSpec:
 
     @property
     def tube_kind(self) -> TubeKind:
-        return TubeKind.NONE if self.controller == "conventional" else TubeKind(self.tube)
+        if self.controller == "conventional":
+            return TubeKind.NONE
+        return TubeKind(self.tube or PROFILE_TUBES[self.profile][0])
 
     @property
     def label(self) -> str:
-        name = "conventional" if self.controller == "conventional" else f"robust-{self.tube}"
+        name = ("conventional" if self.controller == "conventional"
+                else f"robust-{self.tube_kind.value}")
+        if self.profile == "tubesteer":
+            return f"tubesteer-{name}"
         default = "continuous" if self.tube_kind is TubeKind.RIGOROUS else "per_sample"
         return name if self.disturbance_reading == default else f"{name}-w-{self.disturbance}"
 
@@ -143,7 +157,13 @@ class RunData:
 
 def controller_setup(scenario: Scenario, spec: RunSpec,
                      base: ControllerParams | None = None) -> ControllerParams:
-    base = base or ControllerParams()
+    """The controller's parameters for one run: ``base`` (a config file's, or the profile's
+    defaults) with the spec's tube."""
+    base = base or profile_defaults(spec.profile)
+    if base.profile != spec.profile:
+        base = replace(base, mpc=replace(base.mpc, profile=spec.profile))
+    if spec.profile == "tubesteer":
+        return replace(base, lookahead=replace(base.lookahead, tube=spec.tube_kind))
     if spec.disturbance_reading == "continuous":
         base = replace(base, disturbance=ContinuousDisturbance())
     mpc = replace(base.mpc, tube=spec.tube_kind)
@@ -179,8 +199,8 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
         recorder.add_topic(INTERNALS_TOPIC, "ControllerInternals", INTERNALS_SCHEMA)
         recorder.add_metadata("scenario", {"name": scenario.name, "source": scenario.source,
                                            "toml": scenario.text})
-        recorder.add_metadata("run", {"controller": spec.controller, "tube": spec.tube,
-                                      "mode": "lockstep", "bus": bus_spec})
+        recorder.add_metadata("run", {"controller": spec.controller, "tube": spec.tube_kind.value,
+                                      "profile": spec.profile, "mode": "lockstep", "bus": bus_spec})
         recorder.add_metadata("parameters", {"setup": json.dumps(asdict(setup), default=str)})
         recorder.add_metadata("version", {"tubesteer": _version()})
     try:

@@ -14,7 +14,13 @@ from controller.law.disturbance import (
 )
 from controller.law.model import VehicleParams
 from controller.law.mpc import MpcConfig, TubeKind
-from controller.node.params import ParamsError, load_params, parse_params
+from controller.node.params import (
+    ControllerParams,
+    ParamsError,
+    load_params,
+    parse_params,
+    profile_defaults,
+)
 
 FULL = """
 [vehicle]
@@ -47,11 +53,32 @@ step_mps = 1.0
 """
 
 
-def test_empty_file_gives_the_defaults() -> None:
+def test_empty_file_gives_the_tubesteer_profile_defaults() -> None:
     p = parse_params("")
+    assert p == profile_defaults("tubesteer")
+    assert p.profile == "tubesteer"
     assert p.vehicle == VehicleParams()
     assert p.disturbance == DisturbanceBox()
+    assert p.estimator.disturbance_state
+
+
+def test_paper_profile_gives_the_dataclass_defaults() -> None:
+    p = parse_params('[mpc]\nprofile = "paper"\n')
+    assert p == ControllerParams()
     assert p.mpc == MpcConfig()
+
+
+def test_a_table_keeps_the_profile_defaults_it_does_not_set() -> None:
+    p = parse_params("[estimator]\ngate_probability = 0.99\n[lookahead]\nhorizon = 12\n")
+    assert p.estimator.disturbance_state  # the tubesteer default, not the dataclass's
+    assert p.estimator.gate_probability == 0.99
+    assert p.lookahead.horizon == 12
+    assert p.lookahead.weights == profile_defaults().lookahead.weights
+
+
+def test_an_unknown_profile_is_refused_naming_the_key() -> None:
+    with pytest.raises(ParamsError, match=r"mpc\.profile"):
+        parse_params('[mpc]\nprofile = "fast"\n')
 
 
 def test_full_file_sets_every_section(tmp_path) -> None:

@@ -91,6 +91,11 @@ from controller.law.tube import (
     tighten_two_sided,
 )
 
+#: The controller profiles: ``tubesteer`` (the actuator- and road-aware MPC of
+#: controller.law.lookahead_mpc, the default of every command line) and ``paper`` (this module's
+#: MPC, SAE 2019-01-0693 as published).
+PROFILES = ("tubesteer", "paper")
+
 
 class TubeKind(enum.Enum):
     """Which set the constraints are tightened by (see the module docstring)."""
@@ -98,6 +103,8 @@ class TubeKind(enum.Enum):
     PAPER = "paper"
     RIGOROUS = "rigorous"
     NONE = "none"
+    PROBABILISTIC = "probabilistic"
+    """Chance-constraint tightening: the tubesteer profile's (controller.law.lookahead_mpc)."""
 
 
 def _positive(owner: str, name: str, value: object, allow_zero: bool = False) -> None:
@@ -274,6 +281,7 @@ class MpcConfig:
     daqp_time_limit_s: float = 0.01
     active_tolerance: float = 1e-3
     solver: str = "daqp"
+    profile: str = "paper"
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -284,6 +292,12 @@ class MpcConfig:
                              f"{self.discretisation!r}")
         if not isinstance(self.tube, TubeKind):
             object.__setattr__(self, "tube", _tube_kind(self.tube))
+        if self.tube is TubeKind.PROBABILISTIC:
+            raise ValueError("MpcConfig.tube 'probabilistic' is the tubesteer profile's "
+                             "([lookahead] tube); the paper MPC has paper, rigorous, none")
+        if self.profile not in PROFILES:
+            raise ValueError(f"MpcConfig.profile must be one of {', '.join(PROFILES)}, "
+                             f"got {self.profile!r}")
         _positive("MpcConfig", "rpi_epsilon", self.rpi_epsilon)
         _positive("MpcConfig", "active_tolerance", self.active_tolerance)
         f = self.terminal_curvature_fraction

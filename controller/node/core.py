@@ -42,6 +42,7 @@ from controller.law.estimator import (
     disturbance_steady_state,
 )
 from controller.law.limiter import LimitedCommand, limit
+from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.model import error_model, steady_state
 from controller.law.mpc import MpcResult, SolveStatus, TubeMpc
 from controller.law.path import Projection, ReferencePath
@@ -165,6 +166,11 @@ class ControllerCore:
         self._solve_time_range = self.db.signal_range("ControllerStatus", "SolveTime")
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         self.mpc = mpc or TubeMpc(self.setup.vehicle, self.setup.disturbance, self.setup.mpc)
+        #: the tubesteer profile's law (None in the paper profile, which steers with self.mpc)
+        self.lookahead: LookaheadSteering | None = None
+        if self.setup.profile == "tubesteer":
+            self.lookahead = LookaheadSteering(self.setup.vehicle, self.setup.actuator,
+                                               self.setup.lookahead)
         self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
         self._preview_gain = PreviewGain.of(self.setup.vehicle, self.setup.preview)
         self.mode = ModeState()
@@ -174,6 +180,7 @@ class ControllerCore:
         self._speed_mps = math.nan
         self._yaw_rate = math.nan
         self._steer_meas = math.nan
+        self._steer_time_s = math.nan
         self._actuator_state = 0
         self._engage = False
         self._pose_status = POSE_STATUS_INVALID
@@ -197,7 +204,10 @@ class ControllerCore:
 
     def prepare(self, speeds_mps: list[float] | None = None) -> None:
         """Build the MPC's speed points before the loop starts (no set computation in it)."""
-        self.mpc.prepare(speeds_mps)
+        if self.lookahead is not None:
+            self.lookahead.prepare(speeds_mps)
+        else:
+            self.mpc.prepare(speeds_mps)
 
     # ---- frames in ---------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now_s: float) -> None:
@@ -225,10 +235,14 @@ class ControllerCore:
         kappa = self._curvature()
         if self._speed_mps > 0.0:
             self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
+            if self.setup.node.fuse_lateral_acceleration and math.isfinite(self._steer_meas):
+                self.estimator.update_lateral_acceleration(
+                    now_s, d.values["LatAccel"], self._speed_mps, kappa, self._steer_meas)
 
     def _on_steering(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
         self._steer_meas = d.values["SteerAngleMeas"]
+        self._steer_time_s = now_s
         self._actuator_state = int(d.values["ActuatorState"])
 
     def _on_driver(self, d: Decoded, now_s: float) -> None:
@@ -326,7 +340,7 @@ class ControllerCore:
     def _internal_error(self) -> None:
         self.counts["internal_errors"] += 1
         self.mode = ModeState(Mode.FAULT, FaultReason.INTERNAL_ERROR)
-        self.mpc.reset()
+        self._reset_law()
         self._plan_hold = []
         self._pending = None
 
@@ -358,7 +372,7 @@ class ControllerCore:
             self.counts[f"mode_{before.name}_to_{mode.name}"] += 1
         if before.steering and not mode.steering:
             # an old plan must not be shifted into a later engagement
-            self.mpc.reset()
+            self._reset_law()
             self._plan_hold = []
 
         feedback = preview = math.nan
@@ -366,7 +380,16 @@ class ControllerCore:
         disturbance = 0.0
         solver_trouble = (mode is Mode.DEGRADED
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
-        if mode is Mode.ACTIVE or solver_trouble:
+        if (mode is Mode.ACTIVE or solver_trouble) and self.lookahead is not None:
+            age = now_s - self.estimator.time_s
+            if not 0.0 <= age <= cfg.estimate_max_age_s:
+                self._predict(now_s)
+            requested, disturbance, result = self._lookahead(now_s)
+            feedback = requested
+            self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
+            self.counts["fallbacks"] += int(result.fallback)
+            self._plan_hold = result.nominal_inputs.tolist()[1:]
+        elif mode is Mode.ACTIVE or solver_trouble:
             # a solver in trouble keeps being asked: its own fallback is the held plan
             age = now_s - self.estimator.time_s
             if not 0.0 <= age <= cfg.estimate_max_age_s:
@@ -422,6 +445,25 @@ class ControllerCore:
                                        disturbance, result)
         return [steer]
 
+    def _lookahead(self, now_s: float) -> tuple[float, float, MpcResult]:
+        """The tubesteer law's request [rad], the disturbance [m/s^2] it used, its result."""
+        law = self.lookahead
+        assert law is not None
+        state, covariance = self.estimator.estimate()
+        disturbance = float(state[4]) if self.estimator.params.disturbance_state else 0.0
+        steer, steer_t = self._steer_meas, self._steer_time_s
+        if not (math.isfinite(steer) and math.isfinite(steer_t)):
+            steer, steer_t = self.last_sent_rad, now_s
+        s_m = self._projection.s_m if self._projection is not None else 0.0
+        cycle = law.step(now_s, state[:4], disturbance, steer, steer_t, self._speed_mps,
+                         self.path, s_m, self.last_sent_rad, covariance)
+        return cycle.result.delta_feedback_rad, disturbance, cycle.result
+
+    def _reset_law(self) -> None:
+        self.mpc.reset()
+        if self.lookahead is not None:
+            self.lookahead.reset()
+
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
                   feedback: float = math.nan, preview: float = math.nan,
                   disturbance: float = 0.0, result: MpcResult | None = None) -> _Decision:
@@ -456,6 +498,9 @@ class ControllerCore:
         command = limit(requested, self.last_sent_rad, self.setup.limits, elapsed_s=elapsed)
         self.last_sent_rad = command.angle_rad
         self._last_sent_s = now_s
+        if self.lookahead is not None and self.mode.mode.steering:
+            # the actuator follows an enabled command: its dead time replays it
+            self.lookahead.sent(now_s, command.angle_rad)
         return command
 
     def _problem(self, now_s: float) -> FaultReason:
@@ -476,7 +521,8 @@ class ControllerCore:
             return FaultReason.OFF_PATH
         if not self._speed_mps > 0.0:
             return FaultReason.DYNAMICS_STALE
-        if not self.mpc.covers(self._speed_mps):
+        law = self.lookahead if self.lookahead is not None else self.mpc
+        if not law.covers(self._speed_mps):
             return FaultReason.SPEED_OUT_OF_RANGE
         return FaultReason.NONE
 

@@ -138,6 +138,8 @@ class NodeConfig:
     the error state moves by about a millimetre and a third of a milliradian at most, a tenth
     of the pose's noise, and the prediction would sit between the completing frame and the
     command. 0 always predicts.
+    fuse_lateral_acceleration: pass the accelerometer's LatAccel to the estimator (its linear
+    tyre model; with the disturbance state it tells a tyre-force error from a bank).
     """
 
     sample_time_s: float = 0.02
@@ -149,6 +151,7 @@ class NodeConfig:
     offset_free: bool = False
     preview_in_qp: bool = False
     estimate_max_age_s: float = 0.001
+    fuse_lateral_acceleration: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",

@@ -30,6 +30,11 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     [blend]                   # controller.law.preview.SteeringBlend (eq. 36)
     [limits]                  # controller.law.limiter.SteeringLimits
     [node]                    # controller.node.modes.NodeConfig (timing, supervision)
+    [actuator]                # controller.law.actuator_model.ActuatorModel (tubesteer)
+    [lookahead]               # controller.law.lookahead_mpc.LookaheadConfig (tubesteer)
+
+``[mpc] profile`` ("tubesteer", the default, or "paper") chooses the MPC and the defaults the
+other keys are laid over (:func:`profile_defaults`).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from controller.law.actuator_model import ActuatorModel
 from controller.law.disturbance import (
     ContinuousDisturbance,
     Disturbance,
@@ -52,6 +58,7 @@ from controller.law.disturbance import (
 )
 from controller.law.estimator import EstimatorParams
 from controller.law.limiter import SteeringLimits
+from controller.law.lookahead_mpc import LookaheadConfig
 from controller.law.model import VehicleParams
 from controller.law.mpc import MpcConfig
 from controller.law.preview import PreviewParams, SteeringBlend
@@ -76,15 +83,40 @@ class ControllerParams:
     blend: SteeringBlend = field(default_factory=SteeringBlend)
     limits: SteeringLimits = field(default_factory=SteeringLimits)
     node: NodeConfig = field(default_factory=NodeConfig)
+    actuator: ActuatorModel = field(default_factory=ActuatorModel)
+    lookahead: LookaheadConfig = field(default_factory=LookaheadConfig)
+
+    @property
+    def profile(self) -> str:
+        """``tubesteer`` or ``paper`` (``[mpc] profile``)."""
+        return self.mpc.profile
 
     def __post_init__(self) -> None:
         # one control period everywhere: the limiter's step, the loop and the QP's model
         periods = {"limits.sample_time_s": self.limits.sample_time_s,
                    "node.sample_time_s": self.node.sample_time_s,
-                   "mpc.sample_time_s": self.mpc.sample_time_s}
+                   "mpc.sample_time_s": self.mpc.sample_time_s,
+                   "lookahead.sample_time_s": self.lookahead.sample_time_s}
         if max(periods.values()) - min(periods.values()) > 1e-12:
             raise ValueError("the control period must be the same everywhere, got "
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
+
+
+#: The tubesteer profile's estimator: the offset-free disturbance state (tyre-force mismatch and
+#: the bank's gravity enter the prediction and its a_y constraint) and a process noise on the
+#: scale of the identified one-step residuals rather than Table 1's W.
+TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True)
+
+
+def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
+    """The defaults of a controller profile: ``tubesteer`` (the default of every command line)
+    or ``paper`` (SAE 2019-01-0693 as published, the dataclasses' own defaults)."""
+    if profile == "paper":
+        return ControllerParams()
+    if profile == "tubesteer":
+        return ControllerParams(mpc=MpcConfig(profile="tubesteer"),
+                                estimator=TUBESTEER_ESTIMATOR)
+    raise ParamsError(f"mpc.profile: expected one of tubesteer, paper, got {profile!r}")
 
 
 def _is_number(value: object) -> bool:
@@ -135,16 +167,23 @@ def _convert(value: object, annotation: object, where: str) -> object:
     raise ParamsError(f"{where}: unsupported field type {annotation!r}")
 
 
-def _build(cls: type, table: dict, where: str) -> object:
+def _build(cls: type, table: dict, where: str, base: object | None = None) -> object:
+    """``cls`` from a TOML table; the keys left out keep ``base``'s values (or the defaults)."""
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
     for key in table:
         if key not in known:
             names = ", ".join(sorted(known))
             raise ParamsError(f"{where}.{key}: unknown key (known: {names})")
-    kwargs = {k: _convert(v, hints[k], f"{where}.{k}") for k, v in table.items()}
+    kwargs = {}
+    for k, v in table.items():
+        sub_base = getattr(base, k) if base is not None else None
+        if dataclasses.is_dataclass(hints[k]) and isinstance(v, dict):
+            kwargs[k] = _build(hints[k], v, f"{where}.{k}", sub_base)
+        else:
+            kwargs[k] = _convert(v, hints[k], f"{where}.{k}")
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ValueError as exc:
         raise ParamsError(f"{where}: {exc}") from None
 
@@ -200,12 +239,20 @@ def parse_params(text: str, source: str = "<string>") -> ControllerParams:
         for name in data:
             if not isinstance(data[name], dict):
                 raise ParamsError(f"{name}: expected a table, got {data[name]!r}")
-        parts = {name: _build(typing.get_type_hints(ControllerParams)[name], table, name)
+        profile = data.get("mpc", {}).get("profile", "tubesteer")
+        if not isinstance(profile, str):
+            raise ParamsError(f"mpc.profile: expected a string, got {profile!r}")
+        base = profile_defaults(profile)
+        hints = typing.get_type_hints(ControllerParams)
+        parts = {name: _build(hints[name], table, name, getattr(base, name))
                  for name, table in data.items() if name != "disturbance"}
-        parts["disturbance"] = _disturbance(data.get("disturbance", {}))
+        if "disturbance" in data:
+            parts["disturbance"] = _disturbance(data["disturbance"])
+        return dataclasses.replace(base, **parts)
     except ParamsError as exc:
         raise ParamsError(f"{source}: {exc}") from None
-    return ControllerParams(**parts)
+    except ValueError as exc:
+        raise ParamsError(f"{source}: {exc}") from None
 
 
 def load_params(path: str | Path) -> ControllerParams:

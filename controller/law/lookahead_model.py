@@ -1,0 +1,95 @@
+"""The error-state bicycle model with the steering actuator's lag as a fifth state.
+
+State z = [e_y, de_y/dt, e_psi, de_psi/dt, delta] in [m, m/s, rad, rad/s, rad]; the input u is the
+commanded road-wheel angle [rad] after the dead time; known inputs per stage are the desired yaw
+rate r = Vx kappa [rad/s] of the road ahead and a lateral-acceleration disturbance d [m/s^2]
+(the estimator's integrating disturbance: tyre-force mismatch, gravity on a bank), which enters
+the de_y row as in :func:`controller.estimator.disturbance_input`:
+
+    dz/dt = Aa z + Bu u + Br r + Bd d,   Aa = [[A, B1], [0, -1/tau]],  Bu = [0, 0, 0, 0, 1/tau]
+
+Lateral acceleration of the car (the accelerometer's reading on a flat road):
+a_y = A[1] x + B1[1] delta + (B2[1] + Vx) r + d = Ca z + ca_r r + d.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from controller.law.model import VehicleParams, error_model
+
+STATE_DIM = 5
+STEER = 4  # the wheel angle's index in z
+
+
+@dataclass(frozen=True)
+class LookaheadModel:
+    """Continuous-time augmented model at one speed [m/s]."""
+
+    speed_mps: float
+    time_constant_s: float
+    A: np.ndarray    # 5 x 5
+    Bu: np.ndarray   # 5
+    Br: np.ndarray   # 5
+    Bd: np.ndarray   # 5
+    Ca: np.ndarray   # 5: a_y row
+    ca_r: float      # a_y per r [m/s^2 per rad/s]
+
+    def discrete(self, dt_s: float) -> DiscreteLookahead:
+        """Zero-order hold over ``dt_s`` [s] of u, r and d."""
+        n = STATE_DIM
+        M = np.zeros((n + 3, n + 3))
+        M[:n, :n] = self.A * dt_s
+        M[:n, n] = self.Bu * dt_s
+        M[:n, n + 1] = self.Br * dt_s
+        M[:n, n + 2] = self.Bd * dt_s
+        E = expm(M)
+        return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(), E[:n, n + 1].copy(),
+                                 E[:n, n + 2].copy())
+
+    def steady_state(self, r_radps: float, d_mps2: float) -> tuple[np.ndarray, float]:
+        """(z_ss, u_ss) of steady cornering at yaw rate r with disturbance d: e_y, de_y and
+        de_psi zero, the wheel at the command."""
+        A = self.A
+        # unknowns e_psi, delta from rows 1 and 3 (with u = delta the lag row holds)
+        M = np.array([[A[1, 2], A[1, 4]], [A[3, 2], A[3, 4]]])
+        rhs = -np.array([self.Br[1] * r_radps + self.Bd[1] * d_mps2,
+                         self.Br[3] * r_radps + self.Bd[3] * d_mps2])
+        e_psi, delta = np.linalg.solve(M, rhs)
+        z = np.zeros(STATE_DIM)
+        z[2], z[STEER] = e_psi, delta
+        return z, float(delta)
+
+
+@dataclass(frozen=True)
+class DiscreteLookahead:
+    """z+ = Ad z + Bu u + Br r + Bd d over ``dt_s`` [s]."""
+
+    dt_s: float
+    Ad: np.ndarray
+    Bu: np.ndarray
+    Br: np.ndarray
+    Bd: np.ndarray
+
+
+def lookahead_model(vehicle: VehicleParams, speed_mps: float,
+                    time_constant_s: float) -> LookaheadModel:
+    """The augmented model of the module docstring at ``speed_mps`` (> 0)."""
+    if not math.isfinite(time_constant_s) or time_constant_s <= 0.0:
+        raise ValueError(f"time_constant_s must be positive, got {time_constant_s!r}")
+    em = error_model(vehicle, speed_mps)
+    A = np.zeros((STATE_DIM, STATE_DIM))
+    A[:4, :4] = em.A
+    A[:4, STEER] = em.B1
+    A[STEER, STEER] = -1.0 / time_constant_s
+    Bu = np.zeros(STATE_DIM)
+    Bu[STEER] = 1.0 / time_constant_s
+    Br = np.append(em.B2, 0.0)
+    Bd = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
+    Ca = np.append(em.A[1], em.B1[1])
+    return LookaheadModel(speed_mps, time_constant_s, A, Bu, Br, Bd, Ca,
+                          float(em.B2[1] + speed_mps))

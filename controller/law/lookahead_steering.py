@@ -1,0 +1,125 @@
+"""One cycle of the tubesteer steering law: dead-time compensation, the road ahead, the QP.
+
+Pure: the caller (the node) passes the estimate, the measured wheel angle, the speed, where the
+car is on the path and the command it last sent; :class:`LookaheadSteering` keeps the commands
+sent within the dead time (the actuator still has to apply them) and the MPC's last plan.
+
+Timing (the frame of every time here is the node's clock [s]):
+
+* the measured wheel angle taken at ``steer_time_s`` is carried to ``now_s`` by the lag model with
+  the commands in force at the actuator then (a command sent at t acts from t + dead time);
+* the augmented state at ``now_s`` is predicted over the dead time with the commands already sent
+  (Autoware's mpc_lateral_controller does the same): the first input the QP chooses is the first
+  that can still act;
+* the curvature at each stage k is the path's at the arc length the car reaches then,
+  s + Vx (dead_time + k T), entering as the known yaw-rate input r_k = Vx kappa_k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.law.actuator_model import ActuatorModel, CommandHistory, lag_step
+from controller.law.lookahead_model import STEER, DiscreteLookahead
+from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc
+from controller.law.model import VehicleParams
+from controller.law.mpc import MpcResult
+from controller.law.path import ReferencePath
+
+# durations of the dead-time segments are cached at this resolution [s]
+_SEGMENT_QUANTUM_S = 1e-4
+
+
+@dataclass(frozen=True, slots=True)
+class LookaheadCycle:
+    """What one cycle decided, and the state it started from (for the record)."""
+
+    result: MpcResult
+    state_after_dead_time: np.ndarray
+    wheel_angle_now_rad: float
+
+
+class LookaheadSteering:
+    """The tubesteer law of one node: MPC, actuator model and the commands in the dead time."""
+
+    def __init__(self, vehicle: VehicleParams, actuator: ActuatorModel,
+                 config: LookaheadConfig) -> None:
+        self.actuator = actuator
+        self.config = config
+        self.mpc = LookaheadMpc(vehicle, actuator, config)
+        # commands older than the dead time plus the oldest wheel measurement still matter
+        self.history = CommandHistory(actuator.dead_time_s + 0.2)
+        self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
+
+    def prepare(self, speeds_mps: list[float] | None = None) -> None:
+        self.mpc.prepare(speeds_mps)
+
+    def covers(self, speed_mps: float) -> bool:
+        grid = self.config.grid
+        return grid.min_mps - grid.step_mps / 2 <= speed_mps <= grid.max_mps + grid.step_mps / 2
+
+    def reset(self) -> None:
+        """Forget the plan and the commands (the wheel no longer follows them)."""
+        self.mpc.reset()
+        self.history.clear()
+
+    def sent(self, t_s: float, command_rad: float) -> None:
+        """A command the actuator follows was sent at ``t_s``."""
+        self.history.add(t_s, command_rad)
+
+    def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
+        """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""
+        angle = measured_rad
+        if now_s <= measured_at_s:
+            return angle
+        tau, theta = self.actuator.time_constant_s, self.actuator.dead_time_s
+        for duration, command in self.history.applied_segments(measured_at_s, now_s, theta,
+                                                               measured_rad):
+            angle = lag_step(angle, command, duration, tau)
+        return angle
+
+    def step(self, now_s: float, error_state: np.ndarray, disturbance_mps2: float,
+             steer_rad: float, steer_time_s: float, speed_mps: float, path: ReferencePath,
+             s_m: float, last_command_rad: float,
+             error_covariance: np.ndarray | None = None) -> LookaheadCycle:
+        """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
+        ``now_s``, ``s_m`` the car's arc length on ``path`` then."""
+        theta = self.actuator.dead_time_s
+        T, N = self.config.sample_time_s, self.config.horizon
+        delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
+        z = np.empty(5)
+        z[:4] = error_state
+        z[STEER] = delta_now
+        design = self.mpc.design_at(speed_mps)
+        v = speed_mps
+        elapsed = 0.0
+        for duration, command in self.history.applied_segments(now_s, now_s + theta, theta,
+                                                               delta_now):
+            if duration <= 0.0:
+                continue
+            kappa = float(np.interp(s_m + v * (elapsed + duration / 2), path.s_m,
+                                    path.curvature_1pm))
+            step = self._segment(design.speed_mps, design.model, duration)
+            z = step.Ad @ z + step.Bu * command + step.Br * (v * kappa) + step.Bd * disturbance_mps2
+            elapsed += duration
+        s0 = s_m + v * theta
+        r = v * np.interp(s0 + v * T * np.arange(N + 1), path.s_m, path.curvature_1pm)
+        cov = None
+        if error_covariance is not None:
+            cov = np.zeros((5, 5))
+            cov[:4, :4] = error_covariance[:4, :4]
+        result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad, speed_mps, cov)
+        return LookaheadCycle(result, z, delta_now)
+
+    def _segment(self, grid_speed: float, model, duration_s: float) -> DiscreteLookahead:
+        key = (grid_speed, round(duration_s / _SEGMENT_QUANTUM_S))
+        step = self._segments.get(key)
+        if step is None:
+            if len(self._segments) > 4096:
+                self._segments.clear()
+            step = model.discrete(key[1] * _SEGMENT_QUANTUM_S)
+            self._segments[key] = step
+        return step
+
