@@ -19,7 +19,8 @@ from dataclasses import replace
 import numpy as np
 
 from controller.law.disturbance import DisturbanceBox
-from controller.law.mpc import TubeKind, design_speed_point
+from controller.law.mpc_config import TubeKind
+from controller.law.mpc_design import design_speed_point
 from controller.law.tube import EmptySetError
 from controller.node import run as node_run
 from controller.node.params import ControllerParams, ParamsError, load_params

@@ -15,7 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from controller.law.mpc import PROFILES
+from controller.law.mpc_config import PROFILES
 from controller.law.tube import EmptySetError
 from controller.node.params import ParamsError
 from hil.harness import RunData, RunSpec, run_lockstep

@@ -25,7 +25,7 @@ import can
 import numpy as np
 
 from controller.law.disturbance import ContinuousDisturbance
-from controller.law.mpc import PROFILES, TubeKind
+from controller.law.mpc_config import PROFILES, TubeKind
 from controller.node.core import ControllerCore, CycleRecord
 from controller.node.params import ControllerParams, profile_defaults
 from dbc.bus import open_bus

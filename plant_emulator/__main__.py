@@ -21,7 +21,9 @@ import can
 
 from dbc.bus import open_bus
 from plant_emulator.config import PlantConfigError, load_plant_config
-from plant_emulator.node import PlantNode, open_truth_sink, run_lockstep, run_realtime
+from plant_emulator.node import PlantNode
+from plant_emulator.shells import run_lockstep, run_realtime
+from plant_emulator.truth_sink import open_truth_sink
 
 
 def _parser() -> argparse.ArgumentParser:

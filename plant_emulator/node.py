@@ -1,4 +1,4 @@
-"""The plant emulator as a node on the vehicle bus: a core with no bus inside, and two shells.
+"""The plant emulator as a node on the vehicle bus: the core, with no bus inside.
 
 :class:`PlantNode` is the car seen from the bus. ``advance(until_s)`` simulates up to a time and
 returns the frames the car emitted meanwhile, each stamped with its simulated emission time;
@@ -28,32 +28,24 @@ anew. A valid frame with SteerEnable = 0 is not a rejection: it releases the whe
 
 Ground truth never goes on the vehicle bus. In the same process it is :meth:`PlantNode.ground_truth`
 and :meth:`PlantNode.pop_truth_samples`; across processes the shells write it to a side channel
-(:func:`open_truth_sink`): a JSON-lines file, or JSON datagrams to a unicast UDP address, one JSON
-object per sample with the fields of :class:`GroundTruth`, every ``truth_period_s`` (10 ms).
+(:func:`plant_emulator.truth_sink.open_truth_sink`): a JSON-lines file, or JSON datagrams to a
+unicast UDP address, one JSON object per sample with the fields of :class:`GroundTruth`, every
+``truth_period_s`` (10 ms).
 
-Shells: :func:`run_lockstep` (simulated time, deterministic) and :func:`run_realtime` (paced by
-the wall clock). Both stop on SIGINT/SIGTERM (when run in the main thread), on a ``stop`` event,
-or after ``duration_s`` of simulated time.
+Shells (plant_emulator.shells): ``run_lockstep`` (simulated time, deterministic) and
+``run_realtime`` (paced by the wall clock). Both stop on SIGINT/SIGTERM (when run in the main
+thread), on a ``stop`` event, or after ``duration_s`` of simulated time.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import enum
 import heapq
-import ipaddress
 import json
 import math
-import signal
-import socket
-import threading
-import time
 from collections import Counter
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import IO, Protocol
+from dataclasses import asdict, dataclass
 
 import can
 
@@ -471,214 +463,3 @@ class PlantNode:
         if self._fault is not ActuatorFaultCode.STUCK:
             self._fault = fault
 
-
-# ================================================================================= side channel
-class TruthSink(Protocol):
-    """Where the shells write ground-truth samples."""
-
-    def write(self, sample: GroundTruth) -> None: ...
-
-    def close(self) -> None: ...
-
-
-class JsonLinesTruthSink:
-    """One JSON object per line in a file (truncated at open), line-buffered so that a reader
-    following the file sees every sample as it is written."""
-
-    def __init__(self, path: str | Path) -> None:
-        # The sink owns the file for its lifetime; close() closes it.
-        self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)  # noqa: SIM115
-
-    def write(self, sample: GroundTruth) -> None:
-        self._fh.write(sample.to_json() + "\n")
-
-    def close(self) -> None:
-        self._fh.close()
-
-
-class UdpTruthSink:
-    """One JSON object per datagram to a unicast address (multicast and broadcast refused)."""
-
-    def __init__(self, host: str, port: int) -> None:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-        family, _, _, _, address = infos[0]
-        ip = ipaddress.ip_address(address[0])
-        if ip.is_multicast or str(ip) == "255.255.255.255":
-            raise ValueError(f"truth address {host}:{port} is multicast or broadcast; "
-                             "give a unicast address such as 127.0.0.1")
-        self._address = address
-        self._sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.send_errors = 0
-
-    def write(self, sample: GroundTruth) -> None:
-        try:
-            self._sock.sendto(sample.to_json().encode(), self._address)
-        except OSError:
-            self.send_errors += 1  # nobody listening must not stop the car
-
-    def close(self) -> None:
-        self._sock.close()
-
-
-def open_truth_sink(spec: str) -> TruthSink:
-    """``udp://HOST:PORT`` for datagrams, anything else is a JSON-lines file path."""
-    if spec.startswith("udp://"):
-        host, sep, port = spec[len("udp://"):].rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"truth address {spec!r} is not udp://HOST:PORT")
-        return UdpTruthSink(host.strip("[]"), int(port))
-    return JsonLinesTruthSink(spec)
-
-
-# ================================================================================= shells
-@dataclass
-class RunSummary:
-    """What a shell did: simulated time reached [s], frame counts, and why it stopped.
-
-    ``commands_missed`` (lockstep): cycles whose command did not arrive within the wait.
-    ``late_ticks``, ``max_lateness_s`` (real time): ticks whose frames left more than one tick
-    after their deadline, and the worst delay [s] from a deadline to its frames leaving.
-    """
-
-    sim_time_s: float = 0.0
-    frames_sent: int = 0
-    send_errors: int = 0
-    frames_received: int = 0
-    commands_missed: int = 0
-    late_ticks: int = 0
-    max_lateness_s: float = 0.0
-    stop_reason: str = ""
-    rejections: dict[str, int] = field(default_factory=dict)
-
-
-@contextlib.contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside; only the main thread may install handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.getsignal(s) for s in sigs}
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    for s in sigs:
-        signal.signal(s, handler)
-    try:
-        yield
-    finally:
-        for s in sigs:
-            signal.signal(s, previous[s])
-
-
-def _send(bus: can.BusABC, frames: list[can.Message], summary: RunSummary) -> None:
-    for msg in frames:
-        try:
-            bus.send(msg)
-            summary.frames_sent += 1
-        except can.CanError:
-            summary.send_errors += 1
-
-
-def _publish_truth(node: PlantNode, truth: TruthSink | None) -> None:
-    samples = node.pop_truth_samples()
-    if truth is not None:
-        for sample in samples:
-            truth.write(sample)
-
-
-def run_lockstep(bus: can.BusABC, node: PlantNode, *, duration_s: float,
-                 command_wait_s: float = 0.5, truth: TruthSink | None = None,
-                 stop: threading.Event | None = None) -> RunSummary:
-    """Run in simulated time, one SteeringCommand cycle (20 ms) at a time.
-
-    Each cycle: send the frames due by the cycle's start, then wait (wall clock, at most
-    ``command_wait_s``) until a SteeringCommand frame arrives, handing every received frame to
-    the node at the cycle's simulated time; then simulate the next cycle. With a deterministic
-    controller that answers within the wait, the same seed gives bit-identical frames.
-    """
-    stop = stop or threading.Event()
-    summary = RunSummary()
-    with _stop_on_signals(stop):
-        frames = node.advance(node.time_s)
-        while True:
-            _send(bus, frames, summary)
-            _publish_truth(node, truth)
-            if stop.is_set():
-                summary.stop_reason = "stopped"
-                break
-            if node.time_s >= duration_s - 1e-9:
-                summary.stop_reason = "duration"
-                break
-            if not _await_command(bus, node, command_wait_s, stop, summary):
-                summary.commands_missed += 1
-            frames = node.advance(node.time_s + node.command_cycle_s)
-    summary.sim_time_s = node.time_s
-    summary.rejections = node.rejections()
-    return summary
-
-
-def _await_command(bus: can.BusABC, node: PlantNode, wait_s: float, stop: threading.Event,
-                   summary: RunSummary) -> bool:
-    deadline = time.monotonic() + wait_s
-    now_s = node.time_s
-    while not stop.is_set():
-        remaining = deadline - time.monotonic()
-        if remaining <= 0.0:
-            return False
-        # Short slices so that a stop request is seen promptly.
-        msg = bus.recv(timeout=min(remaining, 0.05))
-        if msg is None:
-            continue
-        summary.frames_received += 1
-        node.on_frame(msg, now_s)
-        if node.is_command(msg):
-            return True
-    return False
-
-
-def run_realtime(bus: can.BusABC, node: PlantNode, *, duration_s: float, tick_s: float = 0.001,
-                 truth: TruthSink | None = None,
-                 stop: threading.Event | None = None) -> RunSummary:
-    """Run paced by the wall clock: every ``tick_s`` [s] (absolute deadlines on
-    ``time.monotonic``) simulate up to the tick, send the frames due, and hand every frame
-    received before the next deadline to the node at its wall-clock arrival time.
-
-    A tick whose frames leave more than one tick after its deadline counts in ``late_ticks``;
-    the simulation catches up on the next tick (frames keep their simulated time stamps).
-    """
-    stop = stop or threading.Event()
-    summary = RunSummary()
-    start_s = node.time_s
-    t0 = time.monotonic()
-    k = 0
-    with _stop_on_signals(stop):
-        while True:
-            frames = node.advance(start_s + k * tick_s)
-            _send(bus, frames, summary)
-            _publish_truth(node, truth)
-            if stop.is_set():
-                summary.stop_reason = "stopped"
-                break
-            lateness_s = time.monotonic() - (t0 + k * tick_s)
-            summary.max_lateness_s = max(summary.max_lateness_s, lateness_s)
-            if lateness_s > tick_s:
-                summary.late_ticks += 1  # this tick's frames left after the next deadline
-            if node.time_s >= duration_s - 1e-9:
-                summary.stop_reason = "duration"
-                break
-            k += 1
-            deadline = t0 + k * tick_s
-            while not stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0.0:
-                    break
-                msg = bus.recv(timeout=remaining)
-                if msg is None:
-                    continue
-                summary.frames_received += 1
-                node.on_frame(msg, start_s + time.monotonic() - t0)
-    summary.sim_time_s = node.time_s
-    summary.rejections = node.rejections()
-    return summary

@@ -13,7 +13,9 @@ import pytest
 
 from controller.law.disturbance import ContinuousDisturbance, DisturbanceBox
 from controller.law.model import VehicleParams, steady_state
-from controller.law.mpc import MpcConfig, SolveStatus, TubeKind, TubeMpc
+from controller.law.mpc import TubeMpc
+from controller.law.mpc_config import MpcConfig, TubeKind
+from controller.law.mpc_result import SolveStatus
 
 pytest.importorskip("daqp")
 

@@ -18,15 +18,14 @@ from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
 from scipy.stats import chi2
 
-from controller.law.estimator import (
-    ErrorStateEstimator,
-    EstimatorParams,
-    EstimatorSnapshot,
-    Verdict,
+from controller.law.estimator import ErrorStateEstimator
+from controller.law.estimator_counters import EstimatorSnapshot, Verdict
+from controller.law.estimator_model import (
     disturbance_steady_state,
     error_state_transition,
     process_noise_covariance,
 )
+from controller.law.estimator_params import EstimatorParams
 from controller.law.model import (
     G_MPS2,
     ErrorModel,

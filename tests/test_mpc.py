@@ -10,15 +10,10 @@ import pytest
 
 from controller.law.disturbance import ContinuousDisturbance, DisturbanceBox
 from controller.law.model import VehicleParams, steady_state
-from controller.law.mpc import (
-    MpcConfig,
-    MpcResult,
-    OsqpSettings,
-    SolveStatus,
-    TubeKind,
-    TubeMpc,
-    design_speed_point,
-)
+from controller.law.mpc import TubeMpc
+from controller.law.mpc_config import MpcConfig, OsqpSettings, TubeKind
+from controller.law.mpc_design import design_speed_point
+from controller.law.mpc_result import MpcResult, SolveStatus
 from tools.qp_bench import CLARABEL_TIGHT, CvxpyMpc
 
 pytest.importorskip("cvxpy")

@@ -13,7 +13,7 @@ from controller.law.disturbance import (
     ParameterRangeDisturbance,
 )
 from controller.law.model import VehicleParams
-from controller.law.mpc import MpcConfig, TubeKind
+from controller.law.mpc_config import MpcConfig, TubeKind
 from controller.node.params import (
     ControllerParams,
     ParamsError,

@@ -22,15 +22,10 @@ import pytest
 from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
 from plant_emulator.config import PlantConfig
-from plant_emulator.node import (
-    ActuatorMode,
-    JsonLinesTruthSink,
-    PlantNode,
-    open_truth_sink,
-    run_lockstep,
-    run_realtime,
-)
+from plant_emulator.node import ActuatorMode, PlantNode
 from plant_emulator.sensors import SensorParams
+from plant_emulator.shells import run_lockstep, run_realtime
+from plant_emulator.truth_sink import JsonLinesTruthSink, open_truth_sink
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(30)]
 DB = load_database()

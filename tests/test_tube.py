@@ -7,7 +7,8 @@ import pytest
 
 from controller.law.disturbance import TABLE1_HALFWIDTH, DisturbanceBox
 from controller.law.model import VehicleParams
-from controller.law.mpc import MpcConfig, TubeKind, design_speed_point
+from controller.law.mpc_config import MpcConfig, TubeKind
+from controller.law.mpc_design import design_speed_point
 from controller.law.tube import (
     EmptySetError,
     Polytope,

@@ -34,7 +34,9 @@ import numpy as np
 from controller.law.disturbance import DisturbanceBox
 from controller.law.limiter import SteeringLimits, limit
 from controller.law.model import VehicleParams, discretise, error_model
-from controller.law.mpc import MpcConfig, SpeedPointDesign, TubeKind, TubeMpc
+from controller.law.mpc import TubeMpc
+from controller.law.mpc_config import MpcConfig, TubeKind
+from controller.law.mpc_design import SpeedPointDesign
 from controller.law.tube import EmptySetError
 
 
@@ -42,7 +44,7 @@ class CvxpyMpc:
     """The QP of eq. 23 for one design written in cvxpy, as a user would (DPP Parameters).
 
     Built from the mathematics (SpeedPointDesign), not from the matrices of
-    controller.law.mpc.QpLayout, so that it can serve as an independent oracle in the tests.
+    controller.law.qp_layout.QpLayout, so that it can serve as an independent oracle in the tests.
     ``solve`` takes the same per-cycle quantities as the layout and returns delta_feedback [rad]
     and the nominal plan.
     """

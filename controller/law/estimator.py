@@ -32,188 +32,41 @@ from __future__ import annotations
 
 import functools
 import math
-import numbers
 from collections import OrderedDict, deque
 from collections.abc import Callable
-from dataclasses import dataclass, fields
-from enum import StrEnum
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
-from controller.law.disturbance import TABLE1_HALFWIDTH
-from controller.law.model import (
-    ErrorModel,
-    SteadyState,
-    VehicleParams,
-    discretise,
-    error_model,
+from controller.law.estimator_counters import (
+    EstimatorSnapshot,
+    InputCounters,
+    Tally,
+    Verdict,
 )
+from controller.law.estimator_model import (
+    Transition,
+    error_state_transition,
+    process_noise_covariance,
+)
+from controller.law.estimator_params import (
+    ERROR_STATE_DIM,
+    EstimatorParams,
+    all_finite,
+    is_real,
+)
+from controller.law.model import VehicleParams, error_model
 
-ERROR_STATE_DIM = 4
 _HEADING_ROW = 2  # e_psi's index in the state: the one angle, whose innovation is wrapped
 # 0.5 as a 0-d array: numpy multiplies by it without converting a Python float each time
 _HALF = np.array(0.5)
 
-
-@dataclass(frozen=True)
-class EstimatorParams:
-    """Noise model, gate and bookkeeping of :class:`ErrorStateEstimator`.
-
-    Measurement noise (one standard deviation, white, Gaussian as far as the filter assumes):
-
-    * ``pose_lateral_error_std_m``: the pose frames have 1 cm resolution (quantisation std
-      0.01/sqrt(12) = 2.9 mm) and localisation adds noise of a few cm: 3 cm.
-    * ``pose_heading_error_std_rad``: localisation heading noise, about 0.17 deg; the frame's
-      resolution (0.0001 rad) is negligible beside it.
-    * ``yaw_rate_std_radps``: MEMS gyro noise at 100 Hz, about 0.17 deg/s.
-    * ``lateral_acceleration_std_mps2``: accelerometer noise plus body vibration and roll.
-    * ``pose_lateral_error_min_std_m``, ``pose_heading_error_min_std_rad``: floors under a
-      per-frame standard deviation passed to :meth:`ErrorStateEstimator.update_pose` (the
-      PoseStdDev fields can read 0, below their resolution): the quantisation std of PoseX/PoseY
-      (1 cm) and of PoseHeading (0.0001 rad).
-
-    Process noise comes from the tube's disturbance model, the box W (default: Table 1,
-    :data:`controller.law.disturbance.TABLE1_HALFWIDTH`; pass the tube's own box when it is computed
-    from parameter ranges), |w_i| <= ``process_noise_bound[i]`` per step of
-    ``process_noise_step_s`` (units [m, m/s, rad, rad/s]). A bound becomes a covariance by taking
-    w uniform on the box (variance w_i^2 / 3, the largest-entropy distribution with that support)
-    and treating it as the increment of a random walk over one step, so the covariance over a
-    prediction step dt is diag(w_i^2 / 3) * dt / process_noise_step_s: exactly the tube's W at
-    dt = 20 ms, added once per step as the tube adds W. (Continuous white noise of the same
-    intensity, Van Loan's discretisation, would be another model: within a step the
-    heading-error noise would drive de_y through A[1, 2] = (2 Cf + 2 Cr)/m, about 24 times the
-    tube's de_y variance over 20 ms at 16.7 m/s.) The price of the discrete model: P depends
-    slightly on how time is cut into steps, as F Q(a) F' + Q(b) is not Q(a + b) where F contracts
-    (the de_y mode decays at about 15 1/s).
-
-    Offset-free option (``disturbance_state``): d [m/s^2] enters the de_y row only, as a
-    lateral acceleration. Both causes the issue names act there and nowhere else: a road bank adds
-    g sin(phi) at the centre of gravity (no yaw moment), and a wrong mass scales the lateral
-    acceleration the tyre forces give by m_nominal / m_true, in the de_y row only (the yaw row has
-    Iz); that one is proportional to the tyre force, so constant only in steady cornering. One
-    disturbance for e_y, the one controlled output, is what offset-free tracking of e_y needs.
-    d is a random walk with intensity ``disturbance_random_walk_mps2_per_sqrt_s`` (its std grows
-    by that much over one second) and starts at 0 with ``disturbance_initial_std_mps2`` (a bank
-    of tan(phi) = 0.1 gives 0.98 m/s^2). With 0.3 and the Table 1 process noise, a simulated
-    car on that bank has d_hat within 10 % of it 0.3 s after the start, scattering by about
-    0.1 m/s^2 afterwards; a smaller intensity is smoother and slower to follow a change.
-    ``accelerometer_sees_disturbance`` says how d shows in the lateral acceleration measurement:
-    False (default) when d is a gravity component, which an accelerometer (measuring specific
-    force, as the DBC's LatAccel does) does not feel; True when d is a tyre-force error (wrong
-    mass, wrong stiffness), which it does feel.
-
-    Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
-    the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
-    measurement in a thousand is refused).
-
-    Initialisation from the first pose with both rows: e_y and e_psi from it (with the
-    measurement variances), de_y = de_psi = 0 with ``initial_lateral_speed_std_mps`` and
-    ``initial_heading_rate_std_radps``. ``reinitialise_after_gated_poses`` full poses gated in a
-    row mean that the filter, not the pose, is wrong (it diverged, or the localisation jumped for
-    good): the filter restarts from that pose instead of locking the truth out for ever. 10 poses
-    are 200 ms; 0 never restarts.
-
-    Time and model bookkeeping:
-
-    * ``max_measurement_lag_s``: a measurement older than the filter time by at most this much is
-      fused at its own time (see :class:`ErrorStateEstimator`); an older one is refused as too
-      old. 50 ms is two and a half pose cycles.
-    * ``max_prediction_gap_s``: a prediction over a longer interval (the node stalled, the clock
-      jumped) drops the estimate; the filter re-initialises from the next pose.
-    * ``min_model_speed_mps``: the error model has 1/Vx terms; below this speed it is evaluated
-      at this speed (the linear tyre model means little there anyway). ``max_speed_mps``: a
-      speed above it is refused as invalid (the range of the DBC's VehicleSpeed).
-    * ``discretisation``: "zoh" or the paper's "euler", as :func:`controller.law.model.discretise`
-      takes them.
-    * ``speed_quantum_mps``, ``dt_quantum_s``, ``model_cache_entries``: the model is evaluated at
-      the speed rounded to its quantum (0.05 m/s changes the 1/Vx terms by 0.3 % at 16.7 m/s)
-      and F, B are composed from cached steps of 2^k clock quanta (about 15 entries and one
-      matrix exponential per speed); the composed steps are cached too. Both caches are LRU with
-      ``model_cache_entries`` entries each. The filter clock advances by whole
-      ``dt_quantum_s``, so rounding never accumulates into a time error.
-    """
-
-    pose_lateral_error_std_m: float = 0.03
-    pose_heading_error_std_rad: float = 0.003
-    yaw_rate_std_radps: float = 0.003
-    lateral_acceleration_std_mps2: float = 0.1
-    pose_lateral_error_min_std_m: float = 0.01 / math.sqrt(12.0)
-    pose_heading_error_min_std_rad: float = 0.0001 / math.sqrt(12.0)
-    process_noise_bound: tuple[float, float, float, float] = TABLE1_HALFWIDTH
-    process_noise_step_s: float = 0.02
-    gate_probability: float = 0.999
-    disturbance_state: bool = False
-    disturbance_random_walk_mps2_per_sqrt_s: float = 0.3
-    disturbance_initial_std_mps2: float = 1.0
-    accelerometer_sees_disturbance: bool = False
-    initial_lateral_speed_std_mps: float = 0.5
-    initial_heading_rate_std_radps: float = 0.1
-    max_measurement_lag_s: float = 0.05
-    max_prediction_gap_s: float = 1.0
-    min_model_speed_mps: float = 1.0
-    max_speed_mps: float = 100.0
-    discretisation: str = "zoh"
-    speed_quantum_mps: float = 0.05
-    dt_quantum_s: float = 1e-4
-    model_cache_entries: int = 256
-    reinitialise_after_gated_poses: int = 10
-
-    def __post_init__(self) -> None:
-        flags = {"disturbance_state", "accelerometer_sees_disturbance"}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in flags:
-                if not isinstance(value, bool):
-                    raise ValueError(f"EstimatorParams.{f.name} must be a bool, got {value!r}")
-            elif f.name == "discretisation":
-                if value not in ("zoh", "euler"):
-                    raise ValueError(f"EstimatorParams.discretisation must be 'zoh' or 'euler', "
-                                     f"got {value!r}")
-            elif f.name == "process_noise_bound":
-                if (not isinstance(value, tuple) or len(value) != ERROR_STATE_DIM
-                        or not all(_is_positive(v) and math.isfinite(v * v) for v in value)):
-                    raise ValueError(f"EstimatorParams.process_noise_bound must be a tuple of "
-                                     f"{ERROR_STATE_DIM} finite positive numbers, got {value!r}")
-            elif f.name in ("model_cache_entries", "reinitialise_after_gated_poses"):
-                least = 1 if f.name == "model_cache_entries" else 0
-                if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                    raise ValueError(f"EstimatorParams.{f.name} must be an int >= {least}, "
-                                     f"got {value!r}")
-            elif f.name == "gate_probability":
-                if not _is_real(value) or not 0.0 < value < 1.0:
-                    raise ValueError(f"EstimatorParams.gate_probability must be in (0, 1), "
-                                     f"got {value!r}")
-            elif not _is_positive(value) or not math.isfinite(value * value):
-                raise ValueError(f"EstimatorParams.{f.name} must be a finite positive number "
-                                 f"(with a finite square), got {value!r}")
-
-    @property
-    def state_dim(self) -> int:
-        """4, or 5 with the disturbance state."""
-        return ERROR_STATE_DIM + (1 if self.disturbance_state else 0)
-
-
-def _is_real(value: object) -> bool:
-    if type(value) is float or type(value) is int:  # the common case, without the ABC check
-        return True
-    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
-
-
-def _is_positive(value: object) -> bool:
-    return _is_real(value) and math.isfinite(value) and value > 0.0
-
-
-def _all_finite(*values: float) -> bool:
-    """Every value a finite real number (not a bool)."""
-    # A loop with the float test inline, not all() over _is_real: every measurement frame is
-    # checked (the pose on the latency path), and a generator and a call per value cost more
-    # than the tests.
-    for v in values:  # noqa: SIM110 (a loop: see above)
-        if not ((type(v) is float or _is_real(v)) and math.isfinite(v)):
-            return False
-    return True
+# Verdict.ACCEPTED looked up once: an enum member's lookup runs the enum metaclass's __getattr__
+# hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
+# on the latency path
+_ACCEPTED = Verdict.ACCEPTED
 
 
 def _pose_arguments_ok(t_s: float, e_y_m: float | None, e_psi_rad: float | None,
@@ -223,8 +76,8 @@ def _pose_arguments_ok(t_s: float, e_y_m: float | None, e_psi_rad: float | None,
     standard deviation given >= 0 with a finite square."""
     if t_s is None or (e_y_m is None and e_psi_rad is None):
         return False
-    for v in (t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):  # a loop, as in _all_finite
-        if v is not None and not ((type(v) is float or _is_real(v)) and math.isfinite(v)):
+    for v in (t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):  # a loop, as in all_finite
+        if v is not None and not ((type(v) is float or is_real(v)) and math.isfinite(v)):
             return False
     for v in (e_y_std_m, e_psi_std_rad):
         # v * v, not v**2: a float power overflows with an exception, a product to inf.
@@ -280,204 +133,6 @@ def _nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
 def _wrap_angle(angle_rad: float) -> float:
     """Angle in [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def disturbance_input() -> np.ndarray:
-    """Direction in which d [m/s^2] enters dx/dt of the error state: the de_y row only."""
-    return np.array([0.0, 1.0, 0.0, 0.0])
-
-
-def disturbance_steady_state(model: ErrorModel, curvature_1pm: float,
-                             disturbance_mps2: float) -> SteadyState:
-    """Steady cornering with a constant disturbance: the target an offset-free controller tracks.
-
-    Solves rows 2 and 4 of 0 = A x_ss + B1 delta_ss + B2 Vx kappa + Bd d, Bd =
-    :func:`disturbance_input`, for (e_psi_ss, delta_ss) with e_y = de_y = de_psi = 0. With d = 0
-    it is :func:`controller.law.model.steady_state`. Units: kappa [1/m], d [m/s^2].
-    """
-    if not _all_finite(curvature_1pm, disturbance_mps2):
-        raise ValueError(f"curvature_1pm and disturbance_mps2 must be finite, got "
-                         f"{curvature_1pm!r}, {disturbance_mps2!r}")
-    psi_des_dot = model.speed_mps * curvature_1pm
-    bd = disturbance_input()
-    M = np.array([[model.A[1, 2], model.B1[1]], [model.A[3, 2], model.B1[3]]])
-    rhs = -np.array([model.B2[1] * psi_des_dot + bd[1] * disturbance_mps2,
-                     model.B2[3] * psi_des_dot + bd[3] * disturbance_mps2])
-    e_psi, delta = np.linalg.solve(M, rhs)
-    return SteadyState(heading_error_rad=float(e_psi), steering_rad=float(delta))
-
-
-def process_noise_covariance(params: EstimatorParams, dt_s: float) -> np.ndarray:
-    """Q over a step of ``dt_s`` [s] (see :class:`EstimatorParams` for the derivation)."""
-    w = np.asarray(params.process_noise_bound)
-    variances = list(w**2 / 3.0 * dt_s / params.process_noise_step_s)
-    if params.disturbance_state:
-        variances.append(params.disturbance_random_walk_mps2_per_sqrt_s**2 * dt_s)
-    return np.diag(variances)
-
-
-@dataclass(frozen=True)
-class Transition:
-    """x(t + dt) = F x(t) + B [delta, psi_des_dot] + w, cov(w) = Q, at one speed.
-
-    x is the filter state (4 or 5 rows); delta [rad] and psi_des_dot = Vx kappa [rad/s] are held
-    over the step.
-    """
-
-    speed_mps: float
-    dt_s: float
-    F: np.ndarray
-    B: np.ndarray
-    Q: np.ndarray
-
-
-def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, speed_mps: float,
-                           dt_s: float) -> Transition:
-    """F, B, Q of the (optionally augmented) error model over ``dt_s`` [s] at ``speed_mps``.
-
-    The augmented model is discretised as one system (d a state with dd/dt = 0), so with ZOH the
-    disturbance column of F is the exact integral of e^{A tau} Bd over the step.
-    """
-    model = error_model(vehicle, max(speed_mps, params.min_model_speed_mps))
-    if params.disturbance_state:
-        n = ERROR_STATE_DIM + 1
-        A = np.zeros((n, n))
-        A[:ERROR_STATE_DIM, :ERROR_STATE_DIM] = model.A
-        A[:ERROR_STATE_DIM, ERROR_STATE_DIM] = disturbance_input()
-        model = ErrorModel(speed_mps=model.speed_mps, A=A, B1=np.append(model.B1, 0.0),
-                           B2=np.append(model.B2, 0.0))
-    discrete = discretise(model, dt_s, params.discretisation)
-    return Transition(speed_mps=model.speed_mps, dt_s=dt_s, F=discrete.Ad,
-                      B=np.hstack([discrete.Bd, discrete.Ed]),
-                      Q=process_noise_covariance(params, dt_s))
-
-
-class Verdict(StrEnum):
-    """What became of one call to the estimator."""
-
-    ACCEPTED = "accepted"
-    """Update: fused. predict_to: predicted (or nothing to do at the filter time)."""
-    GATED = "gated"
-    """The normalised innovation squared failed the chi-square gate: counted, not fused."""
-    INVALID = "invalid"
-    """A value was non-finite or out of its domain: refused, the filter untouched."""
-    TOO_OLD = "too_old"
-    """Older than the filter time (predict_to), or by more than max_measurement_lag_s (update)."""
-    NOT_READY = "not_ready"
-    """No estimate yet (before the first full pose, after a reset or a gap), or no inputs known."""
-    REINITIALISED = "reinitialised"
-    """A full pose failed the gate once too often in a row: the filter restarted from it."""
-
-
-# Verdict.ACCEPTED looked up once: an enum member's lookup runs the enum metaclass's __getattr__
-# hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
-# on the latency path
-_ACCEPTED = Verdict.ACCEPTED
-
-
-@dataclass(frozen=True)
-class MeasurementCounters:
-    """Per measurement kind: how many calls ended how, and the last NIS computed.
-
-    ``last_nis`` is NaN before the first gate test; ``last_nis_dof`` is its degrees of freedom
-    (rows fused). ``consecutive_gated`` is reset by the next fused measurement of the kind: the
-    node can treat a long run of rejections (a real jump the filter will not follow) as a fault.
-    """
-
-    accepted: int = 0
-    gated: int = 0
-    invalid: int = 0
-    too_old: int = 0
-    not_ready: int = 0
-    consecutive_gated: int = 0
-    last_nis: float = math.nan
-    last_nis_dof: int = 0
-
-
-@dataclass(frozen=True)
-class InputCounters:
-    """Outcomes of :meth:`ErrorStateEstimator.predict_to`."""
-
-    accepted: int = 0
-    invalid: int = 0
-    too_old: int = 0
-    not_ready: int = 0
-
-
-@dataclass(frozen=True)
-class EstimatorSnapshot:
-    """The filter at one instant, for the node and the log. Arrays are read-only copies.
-
-    ``state`` is [e_y m, de_y m/s, e_psi rad, de_psi rad/s] (+ [d m/s^2] with the disturbance
-    state) and ``covariance`` its covariance; both are NaN while not ``initialised``.
-    ``time_s`` is the filter time (NaN while not initialised). ``initialisations`` counts every
-    start from a pose, ``resets`` calls of ``reset()``, ``gap_resets`` estimates dropped over a
-    prediction gap, ``gated_reinitialisations`` restarts after a run of gated poses,
-    ``numerical_faults`` steps undone because they produced non-finite numbers.
-    ``model_evaluations`` counts matrix exponentials (about one per speed quantum visited).
-    """
-
-    initialised: bool
-    time_s: float
-    state: np.ndarray
-    covariance: np.ndarray
-    disturbance_state: bool
-    pose: MeasurementCounters
-    yaw_rate: MeasurementCounters
-    lateral_acceleration: MeasurementCounters
-    inputs: InputCounters
-    initialisations: int
-    resets: int
-    gap_resets: int
-    gated_reinitialisations: int
-    numerical_faults: int
-    model_evaluations: int
-
-    @property
-    def error_state(self) -> np.ndarray:
-        """[e_y m, de_y m/s, e_psi rad, de_psi rad/s]."""
-        return self.state[:ERROR_STATE_DIM]
-
-    @property
-    def error_covariance(self) -> np.ndarray:
-        return self.covariance[:ERROR_STATE_DIM, :ERROR_STATE_DIM]
-
-    @property
-    def lateral_error_m(self) -> float:
-        return float(self.state[0])
-
-    @property
-    def lateral_error_std_m(self) -> float:
-        return math.sqrt(self.covariance[0, 0]) if self.initialised else math.nan
-
-    @property
-    def disturbance_mps2(self) -> float | None:
-        """d_hat [m/s^2]; None for the plain filter."""
-        return float(self.state[ERROR_STATE_DIM]) if self.disturbance_state else None
-
-    @property
-    def disturbance_std_mps2(self) -> float | None:
-        if not self.disturbance_state:
-            return None
-        return (math.sqrt(self.covariance[ERROR_STATE_DIM, ERROR_STATE_DIM])
-                if self.initialised else math.nan)
-
-
-@dataclass
-class _Tally:
-    """Mutable counterpart of :class:`MeasurementCounters`, owned by one estimator."""
-
-    accepted: int = 0
-    gated: int = 0
-    invalid: int = 0
-    too_old: int = 0
-    not_ready: int = 0
-    consecutive_gated: int = 0
-    last_nis: float = math.nan
-    last_nis_dof: int = 0
-
-    def frozen(self) -> MeasurementCounters:
-        return MeasurementCounters(**self.__dict__)
 
 
 @dataclass(frozen=True)
@@ -574,7 +229,7 @@ class ErrorStateEstimator:
         self._ticks = 0
         self._newest_fused_tick = 0
         self._segments: deque[_Segment] = deque()
-        self._tallies = {kind: _Tally() for kind in ("pose", "yaw_rate", "lateral_acceleration")}
+        self._tallies = {kind: Tally() for kind in ("pose", "yaw_rate", "lateral_acceleration")}
         self._input_tally = {"accepted": 0, "invalid": 0, "too_old": 0, "not_ready": 0}
         self._initialisations = 0
         self._resets = 0
@@ -608,7 +263,7 @@ class ErrorStateEstimator:
         measured angle). A ``t_s`` before the filter time does not move the filter (TOO_OLD), but
         the inputs are held all the same: they are the freshest the caller has.
         """
-        if (not _all_finite(t_s, speed_mps, curvature_1pm, steering_rad)
+        if (not all_finite(t_s, speed_mps, curvature_1pm, steering_rad)
                 or not self._speed_ok(speed_mps)):
             self._input_tally["invalid"] += 1
             return Verdict.INVALID
@@ -679,7 +334,7 @@ class ErrorStateEstimator:
                         curvature_1pm: float) -> Verdict:
         """Fuse a yaw rate r [rad/s] measured at ``t_s``: de_psi = r - Vx kappa."""
         tally = self._tallies["yaw_rate"]
-        if (not _all_finite(t_s, yaw_rate_radps, speed_mps, curvature_1pm)
+        if (not all_finite(t_s, yaw_rate_radps, speed_mps, curvature_1pm)
                 or not self._speed_ok(speed_mps)):
             tally.invalid += 1
             return Verdict.INVALID
@@ -703,7 +358,7 @@ class ErrorStateEstimator:
         restarts there, or use the disturbance state.
         """
         tally = self._tallies["lateral_acceleration"]
-        if (not _all_finite(t_s, lateral_acceleration_mps2, speed_mps, curvature_1pm,
+        if (not all_finite(t_s, lateral_acceleration_mps2, speed_mps, curvature_1pm,
                             steering_rad) or not self._speed_ok(speed_mps)):
             tally.invalid += 1
             return Verdict.INVALID
@@ -907,7 +562,7 @@ class ErrorStateEstimator:
         while self._segments and self._segments[0].end <= oldest:
             self._segments.popleft()
 
-    def _fuse_rows(self, tally: _Tally, t_s: float, z: tuple[float, ...], rows: tuple[int, ...],
+    def _fuse_rows(self, tally: Tally, t_s: float, z: tuple[float, ...], rows: tuple[int, ...],
                    variances: tuple[float, ...]) -> Verdict:
         """:meth:`_fuse` of a measurement of state entries themselves (H made of unit rows,
         R diagonal), with the innovation and the gate worked out in floats: x[rows] and
@@ -959,7 +614,7 @@ class ErrorStateEstimator:
         # arrays to x and P (a test checks that a non-finite update restores the prior exactly)
         return self._fused(tally, self._ticks, x, P)
 
-    def _fuse(self, tally: _Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
+    def _fuse(self, tally: Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
               offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R)."""
         lag_steps = -self._steps_from_now(t_s)
@@ -983,7 +638,7 @@ class ErrorStateEstimator:
         self._update((hx + innovation)[:, None], R, H)
         return self._fused(tally, self._ticks, x, P)  # no copies: see _fuse_rows
 
-    def _fuse_late(self, tally: _Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
+    def _fuse_late(self, tally: Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
                    offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
         saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks, deque(self._segments))
@@ -1066,7 +721,7 @@ class ErrorStateEstimator:
                 residual[i] = _wrap_angle(float(residual[i]))
         return residual
 
-    def _passes_gate(self, tally: _Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
+    def _passes_gate(self, tally: Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
         if len(innovation) == 1:
             nis = float(innovation[0] ** 2 / S[0, 0])
         elif len(innovation) == 2:
@@ -1076,7 +731,7 @@ class ErrorStateEstimator:
             nis = float(innovation @ np.linalg.solve(S, innovation))
         return self._gate_passes(tally, nis, len(innovation))
 
-    def _gate_passes(self, tally: _Tally, nis: float, dof: int) -> bool:
+    def _gate_passes(self, tally: Tally, nis: float, dof: int) -> bool:
         tally.last_nis, tally.last_nis_dof = nis, dof
         if math.isfinite(nis) and nis <= self._gate[dof]:
             return True
@@ -1084,7 +739,7 @@ class ErrorStateEstimator:
         tally.consecutive_gated += 1
         return False
 
-    def _fused(self, tally: _Tally, tick: int, x_before: np.ndarray,
+    def _fused(self, tally: Tally, tick: int, x_before: np.ndarray,
                P_before: np.ndarray) -> Verdict:
         """Count an update at ``tick``, or undo it (restore x_before, P_before) if not finite."""
         # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update

@@ -33,15 +33,9 @@ import scipy.linalg as sla
 from controller.law.actuator_model import ActuatorModel
 from controller.law.lookahead_model import STATE_DIM, LookaheadModel, lookahead_model
 from controller.law.model import G_MPS2, SteadyState, VehicleParams
-from controller.law.mpc import (
-    ActiveConstraints,
-    MpcResult,
-    SlackUsed,
-    SolveStatus,
-    SpeedGrid,
-    TubeKind,
-    TubeMargin,
-)
+from controller.law.mpc_config import SpeedGrid, TubeKind
+from controller.law.mpc_design import TubeMargin
+from controller.law.mpc_result import ActiveConstraints, MpcResult, SlackUsed, SolveStatus
 from controller.law.qp_backend import QpBackend, QpStatus, make_backend
 
 TUBES = (TubeKind.PROBABILISTIC, TubeKind.RIGOROUS, TubeKind.NONE)

@@ -25,7 +25,7 @@ from controller.law.actuator_model import ActuatorModel, CommandHistory, lag_ste
 from controller.law.lookahead_model import STEER, DiscreteLookahead
 from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc
 from controller.law.model import VehicleParams
-from controller.law.mpc import MpcResult
+from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 
 # durations of the dead-time segments are cached at this resolution [s]

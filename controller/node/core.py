@@ -37,14 +37,13 @@ from dataclasses import asdict, dataclass
 import can
 import numpy as np
 
-from controller.law.estimator import (
-    ErrorStateEstimator,
-    disturbance_steady_state,
-)
+from controller.law.estimator import ErrorStateEstimator
+from controller.law.estimator_model import disturbance_steady_state
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.model import error_model, steady_state
-from controller.law.mpc import MpcResult, SolveStatus, TubeMpc
+from controller.law.mpc import TubeMpc
+from controller.law.mpc_result import MpcResult, SolveStatus
 from controller.law.path import Projection, ReferencePath
 from controller.law.preview import (
     PreviewGain,

@@ -56,11 +56,11 @@ from controller.law.disturbance import (
     ParameterRangeDisturbance,
     ParameterRanges,
 )
-from controller.law.estimator import EstimatorParams
+from controller.law.estimator_params import EstimatorParams
 from controller.law.limiter import SteeringLimits
 from controller.law.lookahead_mpc import LookaheadConfig
 from controller.law.model import VehicleParams
-from controller.law.mpc import MpcConfig
+from controller.law.mpc_config import MpcConfig
 from controller.law.preview import PreviewParams, SteeringBlend
 from controller.node.modes import NodeConfig
 

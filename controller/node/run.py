@@ -25,7 +25,7 @@ from pathlib import Path
 
 import can
 
-from controller.law.mpc import TubeKind
+from controller.law.mpc_config import TubeKind
 from controller.law.path import load_csv
 from controller.node.clock import run_loop, stop_on_signals
 from controller.node.core import ControllerCore

@@ -1,0 +1,89 @@
+"""The transition model of the error-state Kalman filter: F, B, Q over a step, and the
+steady state with the filter's constant disturbance d [m/s^2] (see
+:class:`controller.law.estimator_params.EstimatorParams` for the noise model).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.law.estimator_params import ERROR_STATE_DIM, EstimatorParams, all_finite
+from controller.law.model import (
+    ErrorModel,
+    SteadyState,
+    VehicleParams,
+    discretise,
+    error_model,
+)
+
+
+def disturbance_input() -> np.ndarray:
+    """Direction in which d [m/s^2] enters dx/dt of the error state: the de_y row only."""
+    return np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def disturbance_steady_state(model: ErrorModel, curvature_1pm: float,
+                             disturbance_mps2: float) -> SteadyState:
+    """Steady cornering with a constant disturbance: the target an offset-free controller tracks.
+
+    Solves rows 2 and 4 of 0 = A x_ss + B1 delta_ss + B2 Vx kappa + Bd d, Bd =
+    :func:`disturbance_input`, for (e_psi_ss, delta_ss) with e_y = de_y = de_psi = 0. With d = 0
+    it is :func:`controller.law.model.steady_state`. Units: kappa [1/m], d [m/s^2].
+    """
+    if not all_finite(curvature_1pm, disturbance_mps2):
+        raise ValueError(f"curvature_1pm and disturbance_mps2 must be finite, got "
+                         f"{curvature_1pm!r}, {disturbance_mps2!r}")
+    psi_des_dot = model.speed_mps * curvature_1pm
+    bd = disturbance_input()
+    M = np.array([[model.A[1, 2], model.B1[1]], [model.A[3, 2], model.B1[3]]])
+    rhs = -np.array([model.B2[1] * psi_des_dot + bd[1] * disturbance_mps2,
+                     model.B2[3] * psi_des_dot + bd[3] * disturbance_mps2])
+    e_psi, delta = np.linalg.solve(M, rhs)
+    return SteadyState(heading_error_rad=float(e_psi), steering_rad=float(delta))
+
+
+def process_noise_covariance(params: EstimatorParams, dt_s: float) -> np.ndarray:
+    """Q over a step of ``dt_s`` [s] (see :class:`EstimatorParams` for the derivation)."""
+    w = np.asarray(params.process_noise_bound)
+    variances = list(w**2 / 3.0 * dt_s / params.process_noise_step_s)
+    if params.disturbance_state:
+        variances.append(params.disturbance_random_walk_mps2_per_sqrt_s**2 * dt_s)
+    return np.diag(variances)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """x(t + dt) = F x(t) + B [delta, psi_des_dot] + w, cov(w) = Q, at one speed.
+
+    x is the filter state (4 or 5 rows); delta [rad] and psi_des_dot = Vx kappa [rad/s] are held
+    over the step.
+    """
+
+    speed_mps: float
+    dt_s: float
+    F: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+
+
+def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, speed_mps: float,
+                           dt_s: float) -> Transition:
+    """F, B, Q of the (optionally augmented) error model over ``dt_s`` [s] at ``speed_mps``.
+
+    The augmented model is discretised as one system (d a state with dd/dt = 0), so with ZOH the
+    disturbance column of F is the exact integral of e^{A tau} Bd over the step.
+    """
+    model = error_model(vehicle, max(speed_mps, params.min_model_speed_mps))
+    if params.disturbance_state:
+        n = ERROR_STATE_DIM + 1
+        A = np.zeros((n, n))
+        A[:ERROR_STATE_DIM, :ERROR_STATE_DIM] = model.A
+        A[:ERROR_STATE_DIM, ERROR_STATE_DIM] = disturbance_input()
+        model = ErrorModel(speed_mps=model.speed_mps, A=A, B1=np.append(model.B1, 0.0),
+                           B2=np.append(model.B2, 0.0))
+    discrete = discretise(model, dt_s, params.discretisation)
+    return Transition(speed_mps=model.speed_mps, dt_s=dt_s, F=discrete.Ad,
+                      B=np.hstack([discrete.Bd, discrete.Ed]),
+                      Q=process_noise_covariance(params, dt_s))
