@@ -4,7 +4,7 @@ State z = [e_y, de_y/dt, e_psi, de_psi/dt, delta] in [m, m/s, rad, rad/s, rad]; 
 commanded road-wheel angle [rad] after the dead time; known inputs per stage are the desired yaw
 rate r = Vx kappa [rad/s] of the road ahead and a lateral-acceleration disturbance d [m/s^2]
 (the estimator's integrating disturbance: tyre-force mismatch, gravity on a bank), which enters
-the de_y row as in :func:`controller.estimator.disturbance_input`:
+the de_y row as in :func:`controller.law.estimator_model.disturbance_input`:
 
     dz/dt = Aa z + Bu u + Br r + Bd d,   Aa = [[A, B1], [0, -1/tau]],  Bu = [0, 0, 0, 0, 1/tau]
 

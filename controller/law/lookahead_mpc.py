@@ -51,8 +51,8 @@ class LookaheadWeights:
     R_rate on its change per sample [1/rad^2], slack penalties per m/s^2 of a_y."""
 
     state_weights: tuple[float, float, float, float, float] = (1.0, 0.0, 1.0, 0.0, 0.0)
-    input_weight: float = 1.0
-    input_rate_weight: float = 10.0
+    input_weight: float = 3.0
+    input_rate_weight: float = 100.0
     slack_linear_weight: float = 1.0e3
     slack_quadratic_weight: float = 1.0e2
 
@@ -72,6 +72,13 @@ class LookaheadConfig:
     solver: str = "daqp"
     time_limit_s: float = 0.01
     grid: SpeedGrid = field(default_factory=SpeedGrid)
+
+
+def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
+    """How many stages' a_y the QP leaves unconstrained: those up to the one at which the first
+    command has moved the wheel halfway through the lag, ceil(tau ln 2 / T) (3 for the default
+    EPS). Their a_y is the state's more than the plan's, and a bound there only buys slack."""
+    return max(1, math.ceil(actuator.time_constant_s * math.log(2.0) / sample_time_s - 1e-9))
 
 
 def _normal_quantile(q: float) -> float:
@@ -97,6 +104,7 @@ class LookaheadDesign:
     margin_angle: np.ndarray
     ay_gain_rows: np.ndarray  # c_k' for Sigma_0 (probabilistic)
     backend: QpBackend
+    free_lateral_acceleration_stages: int
 
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
@@ -183,7 +191,8 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
             margin_ay[k] = var_w  # variance; the filter's share is added per cycle
     backend = make_backend(config.solver, H, A_rows, config.time_limit_s)
     return LookaheadDesign(speed_mps, model, K, P, H, A_rows, F, Zp, Su, Dp, ay_p, ay_u,
-                           margin_ay, margin_angle, gain_rows, backend)
+                           margin_ay, margin_angle, gain_rows, backend,
+                           free_stages(actuator, T))
 
 
 class LookaheadMpc:
@@ -236,7 +245,11 @@ class LookaheadMpc:
             margin = self._zq * np.sqrt(np.maximum(var, 0.0))
         else:
             margin = d.margin_ay
-        a_lim = np.maximum(amax - margin, 0.0)
+        # the road's own demand is never cut (the car would leave the road to keep it): the
+        # bound limits what the feedback adds to it; the stages before the first command has
+        # moved the wheel halfway are not the QP's to change
+        a_lim = np.maximum(amax - margin, speed_mps * np.abs(yaw_rates_radps[1:]))
+        a_lim[:d.free_lateral_acceleration_stages] = np.inf
         ay_c = d.ay_p @ p
         angle = np.maximum(cfg.steering_angle_max_rad - d.margin_angle, 0.0)
         rate_c = d.rate_rows_p @ p

@@ -1,0 +1,127 @@
+"""The tubesteer profile's law: the actuator model, dead-time compensation, the QP's back ends,
+and a short closed loop on the emulated car."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.law.actuator_model import ActuatorModel, CommandHistory
+from controller.law.lookahead_model import lookahead_model
+from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc, free_stages
+from controller.law.lookahead_steering import LookaheadSteering
+from controller.law.model import VehicleParams
+from controller.law.path import ReferencePath
+from plant_emulator.actuator import ActuatorParams, actuator_step, initial_actuator_state
+
+T = 0.02
+
+
+def _commands(n: int) -> list[float]:
+    rng = np.random.default_rng(3)
+    return list(np.cumsum(rng.uniform(-0.004, 0.004, n)))
+
+
+def test_the_lag_model_follows_the_plant_actuator_in_open_loop() -> None:
+    """The controller's belief (dead time, lag) against the emulated EPS, commands every 20 ms."""
+    plant = ActuatorParams()  # 0.05 s dead time, 0.08 s lag
+    belief = ActuatorModel(dead_time_s=plant.dead_time_s, time_constant_s=plant.time_constant_s)
+    law = LookaheadSteering(VehicleParams(), belief, LookaheadConfig(horizon=10))
+    dt = 0.001
+    act = initial_actuator_state(plant, dt)
+    commands = _commands(100)
+    worst = 0.0
+    measured, measured_at = 0.0, 0.0
+    for i in range(2000):
+        t = i * dt
+        if i % 20 == 0:
+            u = commands[i // 20]
+            law.sent(t, u)
+        if i % 20 == 10:  # a SteeringStatus halfway between commands
+            measured, measured_at = act.angle_rad, t
+        if i % 20 == 19:
+            predicted = law.wheel_angle_at(t + dt, measured, measured_at)
+        act = actuator_step(act, u, plant, t, dt)
+        if i % 20 == 19:
+            worst = max(worst, abs(predicted - act.angle_rad))
+    assert worst < 1e-6
+
+
+def test_dead_time_compensation_is_exact_on_a_noise_free_delayed_plant() -> None:
+    """The state the QP starts from is the one the delayed linear plant reaches a dead time on."""
+    vehicle, actuator = VehicleParams(), ActuatorModel(dead_time_s=0.05, time_constant_s=0.08)
+    speed = 20.0
+    law = LookaheadSteering(vehicle, actuator, LookaheadConfig(horizon=10))
+    model = lookahead_model(vehicle, law.config.grid.nearest(speed), actuator.time_constant_s)
+    step = model.discrete(0.001)
+    x = np.linspace(0.0, 400.0, 801)
+    path = ReferencePath.from_points(x, np.zeros_like(x))
+    z = np.array([0.1, 0.0, 0.01, 0.0, 0.0])
+    commands = _commands(20)
+    history = CommandHistory(1.0)
+    states = {}
+    for i in range(400):  # 0.4 s at 1 ms
+        t = round(i * 0.001, 6)
+        if i % 20 == 0:
+            history.add(t, commands[i // 20])
+            law.sent(t, commands[i // 20])
+        states[i] = z.copy()
+        u = history.applied_segments(t, t + 0.001, actuator.dead_time_s, 0.0)[0][1]
+        z = step.Ad @ z + step.Bu * u
+    now_i = 300  # a cycle at 0.3 s: the state 50 ms on is states[350]
+    cycle = law.step(0.3, states[now_i][:4], 0.0, states[now_i][4], 0.3, speed, path, 100.0,
+                     commands[15])
+    assert np.allclose(cycle.state_after_dead_time, states[now_i + 50], atol=1e-9)
+
+
+def test_daqp_and_osqp_solve_the_same_qp() -> None:
+    vehicle, actuator = VehicleParams(), ActuatorModel()
+    plans = {}
+    for solver in ("daqp", "osqp"):
+        mpc = LookaheadMpc(vehicle, actuator, LookaheadConfig(solver=solver))
+        r = 22.0 * np.full(mpc.config.horizon + 1, 0.008)
+        result = mpc.solve(np.array([0.3, 0.0, 0.02, 0.0, 0.01]), r, -0.5, 0.02, 22.0)
+        assert not result.fallback
+        plans[solver] = result.nominal_inputs
+    assert np.max(np.abs(plans["daqp"] - plans["osqp"])) < 2e-3
+
+
+def test_the_plan_respects_the_angle_and_the_rate() -> None:
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig())
+    cfg = mpc.config
+    r = 15.0 * np.full(cfg.horizon + 1, 0.05)  # a demand far beyond the limits
+    result = mpc.solve(np.array([-2.0, 0.0, -0.2, 0.0, 0.0]), r, 0.0, 0.0, 15.0)
+    plan = np.concatenate([[0.0], result.nominal_inputs])
+    step = cfg.steering_rate_max_radps * cfg.sample_time_s
+    assert np.max(np.abs(np.diff(plan))) <= step + 1e-7
+    assert np.max(np.abs(plan)) <= cfg.steering_angle_max_rad + 1e-9
+
+
+def test_a_non_finite_state_falls_back_to_holding_the_last_command() -> None:
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig())
+    r = np.zeros(mpc.config.horizon + 1)
+    result = mpc.solve(np.array([math.nan, 0.0, 0.0, 0.0, 0.0]), r, 0.0, 0.01, 20.0)
+    assert result.fallback
+    assert result.delta_feedback_rad == pytest.approx(0.01)
+
+
+def test_free_stages_follow_the_actuator_lag() -> None:
+    assert free_stages(ActuatorModel(time_constant_s=0.08), T) == 3
+    assert free_stages(ActuatorModel(time_constant_s=0.2), T) == 7
+    assert free_stages(ActuatorModel(time_constant_s=0.01), T) == 1
+
+
+@pytest.mark.parametrize(("profile", "bound_m"), [("tubesteer", 0.05), ("paper", 0.3)])
+def test_a_short_closed_loop_run_of_each_profile_tracks(profile: str, bound_m: float) -> None:
+    """60 km/h on mu 0.4, the nominal car, in lockstep (deterministic): the tubesteer profile
+    tracks within 5 cm (paper profile: 0.248 m)."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario
+
+    data = run_lockstep(load_scenario("paper_60kph_mu04_nominal"), RunSpec(profile=profile))
+    m = run_metrics(data)
+    assert m["max_abs_e_y_m"] <= bound_m
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
