@@ -18,6 +18,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from controller.identify import actuator as identify_actuator
+from controller.identify import residuals as identify_w
 from controller.law.disturbance import DisturbanceBox
 from controller.law.mpc_config import TubeKind
 from controller.law.mpc_design import design_speed_point
@@ -122,6 +124,10 @@ SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
     "run": ("run the controller node on a CAN bus (the 50 Hz loop)", node_run.add_arguments,
             node_run.main),
     "tube": ("print the offline tube design at one speed", _tube_arguments, _tube_run),
+    "identify-actuator": ("fit the steering actuator's dead time and lag to bus frames",
+                          identify_actuator.add_arguments, identify_actuator.main),
+    "identify-w": ("the residual box W of the tubesteer model from recordings",
+                   identify_w.add_arguments, identify_w.main),
 }
 
 

@@ -1,0 +1,159 @@
+"""controller.identify: the actuator's dead time and lag, and the residual box W, from data."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.__main__ import main as controller_main
+from controller.identify.actuator import fit_actuator, following_segments
+from controller.identify.recording import SteeringFrames, read_bus, read_mcap
+from controller.identify.residuals import (
+    ResidualSamples,
+    box_from_residuals,
+    one_step_residuals,
+    w_toml,
+)
+from controller.law.actuator_model import ActuatorModel
+from controller.node.params import load_params, parse_params, profile_defaults
+from tools.make_w import dump_toml
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED_W = REPO / "configs" / "w_default_car.toml"
+PLANT_DEAD_TIME_S = 0.08
+PLANT_LAG_S = 0.12
+
+
+def _synthetic_frames(dead_time_s: float, lag_s: float, seed: int = 3) -> SteeringFrames:
+    """Commands every 20 ms (disabled for the first second, then rate-limited random steps),
+    the wheel through the dead time and lag on a 1 ms grid, measured every 10 ms with noise."""
+    rng = np.random.default_rng(seed)
+    duration, dt = 8.0, 0.001
+    ct = np.arange(0.0, duration, 0.02)
+    target = np.repeat(rng.uniform(-0.05, 0.05, ct.size // 25 + 1), 25)[:ct.size]
+    cu = np.zeros(ct.size)
+    for i in range(1, ct.size):
+        cu[i] = cu[i - 1] + np.clip(target[i] - cu[i - 1], -0.005, 0.005)
+    enabled = ct >= 1.0
+    cu[~enabled] = 0.0
+    t = np.arange(0.0, duration, dt)
+    delta = np.zeros(t.size)
+    a = math.exp(-dt / lag_s)
+    for i in range(1, t.size):
+        j = np.searchsorted(ct, t[i - 1] - dead_time_s + 1e-9, side="right") - 1
+        u = cu[j] if j >= 0 else 0.0
+        delta[i] = a * delta[i - 1] + (1.0 - a) * u
+    st = np.arange(0.0, duration, 0.01)
+    meas = np.interp(st, t, delta) + rng.normal(0.0, 0.0005, st.size)
+    return SteeringFrames("synthetic", ct, cu, enabled, st, meas, np.ones(st.size, bool))
+
+
+def test_actuator_fit_on_synthetic_frames():
+    frames = _synthetic_frames(0.08, 0.12)
+    segs = following_segments(frames, 0.8)
+    assert len(segs) == 1 and segs[0].t0_s >= 1.0
+    fit = fit_actuator([frames])
+    assert abs(fit.dead_time_s - 0.08) <= 0.004
+    assert abs(fit.time_constant_s - 0.12) <= 0.05 * 0.12
+    assert fit.rms_rad < 0.0007 < fit.rms_static_rad
+    # another actuator: the fit moves with it
+    fit2 = fit_actuator([_synthetic_frames(0.03, 0.05, seed=4)])
+    assert abs(fit2.dead_time_s - 0.03) <= 0.004
+    assert abs(fit2.time_constant_s - 0.05) <= 0.05 * 0.05
+
+
+def test_actuator_fit_refuses_a_log_without_enabled_commands():
+    frames = _synthetic_frames(0.08, 0.12)
+    off = SteeringFrames("off", frames.command_t_s, frames.command_rad,
+                         np.zeros_like(frames.command_enabled), frames.status_t_s,
+                         frames.status_rad, frames.status_active)
+    with pytest.raises(ValueError, match="follows"):
+        fit_actuator([off])
+
+
+@pytest.fixture(scope="module")
+def emulator_recording(tmp_path_factory) -> Path:
+    """6 s of the paper's lane change at 60 km/h with a non-default EPS (80 ms, 120 ms); the
+    controller keeps its default belief (50 ms, 80 ms)."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.scenario import resolve, scenario_from_dict
+
+    doc = tomllib.loads(resolve("paper_60kph_mu04_nominal").read_text())
+    doc["duration_s"] = 6.0
+    doc["actuator"] = {"dead_time_s": PLANT_DEAD_TIME_S, "time_constant_s": PLANT_LAG_S}
+    out = tmp_path_factory.mktemp("identify")
+    text = dump_toml(doc)  # the recording's scenario metadata: identify-w reads the path there
+    run_lockstep(scenario_from_dict(tomllib.loads(text), source="test_identify", text=text),
+                 RunSpec(), out)
+    return out / "traffic.mcap"
+
+
+def test_identify_actuator_on_the_emulator(emulator_recording, tmp_path):
+    out = tmp_path / "a.toml"
+    assert controller_main(["identify-actuator", str(emulator_recording), "--out",
+                            str(out)]) == 0
+    text = out.read_text()
+    assert "identify-actuator" in text.splitlines()[1]
+    actuator = parse_params(text).actuator
+    assert abs(actuator.dead_time_s - PLANT_DEAD_TIME_S) <= 0.010
+    assert abs(actuator.time_constant_s - PLANT_LAG_S) <= 0.10 * PLANT_LAG_S
+    # the bus alone: the same frames through python-can's reader plug-in
+    assert read_bus(emulator_recording).command_t_s.size > 250
+
+
+def test_box_recovered_from_synthetic_residuals():
+    rng = np.random.default_rng(7)
+    box = np.array([0.003, 0.02, 0.001, 0.015, 0.0004])
+    w = rng.uniform(-box, box, size=(20000, 5))
+    for q in (0.99, 1.0):
+        found = box_from_residuals(w, q)
+        np.testing.assert_allclose(found, box, rtol=0.03)
+    # the config file the controller reads
+    samples = [ResidualSamples("synthetic", w, np.full(w.shape[0], 20.0))]
+    text = w_toml(box_from_residuals(w, 0.99), 0.99, samples, "python -m controller identify-w x",
+                  profile_defaults("tubesteer"), "truth")
+    assert "20000 samples" in text and "quantile 0.99" in text
+    np.testing.assert_allclose(parse_params(text).lookahead.w_halfwidth, box, rtol=0.03)
+    with pytest.raises(ValueError):
+        box_from_residuals(w, 0.0)
+
+
+def test_residuals_depend_on_the_actuator_belief(emulator_recording, tmp_path):
+    """With the plant's actuator as the model's belief, the wheel row's residual vanishes; with
+    the default belief it does not (the dead time aligns the stages)."""
+    rec = read_mcap(emulator_recording)
+    default = profile_defaults("tubesteer")
+    true = replace(default, actuator=ActuatorModel(PLANT_DEAD_TIME_S, PLANT_LAG_S))
+    right = one_step_residuals(rec, true, "truth")
+    wrong = one_step_residuals(rec, default, "truth")
+    assert right.residuals.shape[0] > 150
+    box_right = box_from_residuals(right.residuals, 0.99)
+    box_wrong = box_from_residuals(wrong.residuals, 0.99)
+    assert box_right[4] < 1e-5 < 1e-3 < box_wrong[4]
+    assert box_right[0] < 2e-3 and box_right[2] < 2e-3
+    est = one_step_residuals(rec, true, "estimate")
+    assert est.residuals.shape[0] > 150 and np.all(np.isfinite(est.residuals))
+
+
+def test_identify_w_command(emulator_recording, tmp_path):
+    out = tmp_path / "w.toml"
+    assert controller_main(["identify-w", str(emulator_recording), "--out", str(out),
+                            "--quantile", "0.95"]) == 0
+    text = out.read_text()
+    assert "quantile 0.95" in text and "identify-w" in text
+    w = parse_params(text).lookahead.w_halfwidth
+    assert len(w) == 5 and all(math.isfinite(x) and x > 0.0 for x in w)
+    assert controller_main(["identify-w", str(tmp_path / "missing.mcap"), "--out",
+                            str(out)]) == 2
+
+
+def test_shipped_w_is_a_controller_config():
+    text = SHIPPED_W.read_text()
+    assert "tools.make_w" in text and "identify-w" in text and "quantile" in text
+    w = load_params(SHIPPED_W).lookahead.w_halfwidth
+    assert len(w) == 5 and all(math.isfinite(x) and x > 0.0 for x in w)
