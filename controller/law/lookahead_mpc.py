@@ -64,8 +64,10 @@ class LookaheadConfig:
     weights: LookaheadWeights = field(default_factory=LookaheadWeights)
     tube: TubeKind = TubeKind.PROBABILISTIC
     quantile: float = 0.99
-    # residual box (half widths) per sample of z [m, m/s, rad, rad/s, rad]
-    w_halfwidth: tuple[float, float, float, float, float] = (0.002, 0.02, 0.001, 0.01, 0.0005)
+    # the residual box W (half widths) per sample of z [m, m/s, rad, rad/s, rad]: the default
+    # car's, made by `python -m tools.make_w` (configs/w_default_car.toml, 99 % quantile)
+    w_halfwidth: tuple[float, float, float, float, float] = (0.000961, 0.0198, 0.000195,
+                                                             0.0169, 0.0)
     lateral_acceleration_max_mps2: float = 0.4 * G_MPS2
     steering_angle_max_rad: float = math.radians(25.0)
     steering_rate_max_radps: float = math.radians(15.0)
