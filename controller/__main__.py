@@ -15,23 +15,24 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from statistics import NormalDist
 
 import numpy as np
 
 from controller.identify import actuator as identify_actuator
 from controller.identify import residuals as identify_w
 from controller.law.disturbance import DisturbanceBox
-from controller.law.mpc_config import TubeKind
+from controller.law.lookahead_mpc import LookaheadMpc
+from controller.law.mpc_config import PROFILES, TubeKind
 from controller.law.mpc_design import design_speed_point
 from controller.law.tube import EmptySetError
 from controller.node import run as node_run
-from controller.node.params import ControllerParams, ParamsError, load_params
+from controller.node.params import ControllerParams, ParamsError
 
 
 def _params(args: argparse.Namespace) -> ControllerParams:
-    params = load_params(args.param) if args.param else ControllerParams()
-    if getattr(args, "tube", None):
-        params = replace(params, mpc=replace(params.mpc, tube=TubeKind(args.tube)))
+    params = node_run.with_tube(node_run.load_config(args.param, args.profile),
+                                getattr(args, "tube", None))
     if getattr(args, "w_box", None):
         try:
             params = replace(params, disturbance=DisturbanceBox(tuple(args.w_box)))
@@ -42,16 +43,65 @@ def _params(args: argparse.Namespace) -> ControllerParams:
 
 def _tube_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, required=True, help="longitudinal speed Vx [m/s] (> 0)")
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help="controller profile (default: the parameter file's, else tubesteer)")
     p.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
-                   help="tube kind (default: the parameter file's, else paper)")
-    p.add_argument("--param", metavar="FILE.toml", help="controller parameter file")
+                   help="tube kind (default: the parameter file's, else the profile's)")
+    p.add_argument("--config", "--param", dest="param", metavar="FILE.toml",
+                   help="controller parameter file")
     p.add_argument("--w-box", type=float, nargs=4, metavar=("EY", "DEY", "EPSI", "DEPSI"),
                    help="per-sample W half-widths [m, m/s, rad, rad/s] instead of the file's")
     p.add_argument("--json", action="store_true", help="print JSON (default: a short summary)")
 
 
+def lookahead_tube_report(params: ControllerParams, speed_mps: float) -> dict[str, object]:
+    """The tubesteer profile's design at the grid speed nearest ``speed_mps``: the margins its
+    tube takes off |a_y| and |delta| at each stage of the horizon, and whether the tube exists
+    (every margin below its bound). A probabilistic margin is the quantile of the residuals'
+    share alone, z_q sqrt(var_k); the filter's share is added per cycle."""
+    t0 = time.perf_counter()
+    cfg = params.lookahead
+    mpc = LookaheadMpc(params.vehicle, params.actuator, cfg)
+    d = mpc.design_at(speed_mps)
+    build_s = time.perf_counter() - t0
+    if cfg.tube is TubeKind.PROBABILISTIC:
+        z_q = NormalDist().inv_cdf(cfg.quantile)
+        margin_ay = z_q * np.sqrt(np.maximum(d.margin_ay, 0.0))
+    else:
+        margin_ay = np.asarray(d.margin_ay, dtype=float)
+    margin_angle = np.asarray(d.margin_angle, dtype=float)
+    dm = d.model.discrete(cfg.sample_time_s)
+    a_k = dm.Ad + np.outer(dm.Bu, d.K)
+    exists = bool(np.all(margin_ay < cfg.lateral_acceleration_max_mps2)
+                  and np.all(margin_angle < cfg.steering_angle_max_rad))
+    return {
+        "profile": "tubesteer",
+        "speed_mps": speed_mps,
+        "grid_speed_mps": d.speed_mps,
+        "tube": cfg.tube.value,
+        "horizon": cfg.horizon,
+        "sample_time_s": cfg.sample_time_s,
+        "quantile": cfg.quantile if cfg.tube is TubeKind.PROBABILISTIC else None,
+        "w_halfwidth": list(cfg.w_halfwidth),
+        "K": np.asarray(d.K, dtype=float).tolist(),
+        "eig_abs_AK": sorted(np.abs(np.linalg.eigvals(a_k)).tolist(), reverse=True),
+        "margin_ay_mps2": margin_ay.tolist(),
+        "margin_angle_rad": margin_angle.tolist(),
+        "lateral_acceleration_max_mps2": cfg.lateral_acceleration_max_mps2,
+        "steering_angle_max_rad": cfg.steering_angle_max_rad,
+        "tube_exists": exists,
+        "actuator": {"dead_time_s": params.actuator.dead_time_s,
+                     "time_constant_s": params.actuator.time_constant_s},
+        "vehicle": {f: getattr(params.vehicle, f) for f in params.vehicle.__dataclass_fields__},
+        "build_time_s": build_s,
+    }
+
+
 def tube_report(params: ControllerParams, speed_mps: float) -> dict[str, object]:
-    """The offline design at exactly ``speed_mps`` as plain JSON-able values (units in names)."""
+    """The offline design at exactly ``speed_mps`` as plain JSON-able values (units in names):
+    the paper profile's tube MPC, or the tubesteer profile's (:func:`lookahead_tube_report`)."""
+    if params.profile == "tubesteer":
+        return lookahead_tube_report(params, speed_mps)
     t0 = time.perf_counter()
     d = design_speed_point(params.vehicle, params.disturbance, params.mpc, speed_mps)
     build_s = time.perf_counter() - t0
@@ -60,6 +110,7 @@ def tube_report(params: ControllerParams, speed_mps: float) -> dict[str, object]
     z_minus = d.tube_set.support(-eye)
     b = params.mpc.bounds
     return {
+        "profile": "paper",
         "speed_mps": speed_mps,
         "tube": d.tube.value,
         "horizon": params.mpc.horizon,
@@ -103,11 +154,21 @@ def _tube_run(args: argparse.Namespace) -> int:
         return 2
     try:
         report = tube_report(_params(args), args.speed)
-    except (ParamsError, EmptySetError) as exc:
+    except (ParamsError, EmptySetError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(report, indent=2))
+    elif report["profile"] == "tubesteer":
+        ay, ang = report["margin_ay_mps2"], report["margin_angle_rad"]
+        print(f"tubesteer {report['tube']} tube at {report['speed_mps']} m/s (grid "
+              f"{report['grid_speed_mps']} m/s), N = {report['horizon']}: K = "
+              f"{np.round(report['K'], 4).tolist()}, |eig A_K| <= {report['eig_abs_AK'][0]:.4f}")
+        print(f"  a_y margin {ay[0]:.3f} .. {max(ay):.3f} m/s^2 of "
+              f"{report['lateral_acceleration_max_mps2']:.3f}, angle margin {ang[0]:.4f} .. "
+              f"{max(ang):.4f} rad of {report['steering_angle_max_rad']:.4f}")
+        print(f"  tube {'exists' if report['tube_exists'] else 'DOES NOT EXIST'} "
+              "(every margin below its bound)")
     else:
         print(f"{report['tube']} tube at {report['speed_mps']} m/s, N = {report['horizon']}: "
               f"K = {np.round(report['K'], 4).tolist()}, |eig A_K| <= "

@@ -1,8 +1,10 @@
 """``python -m hil``: run, record and judge experiments.
 
     python -m hil run --scenario NAME_OR_FILE --controller robust|conventional
-                      [--tube paper|rigorous] --out DIR
-    python -m hil paper --out DIR        the paper's matrix: six scenarios x two controllers
+                      [--profile tubesteer|paper] [--tube KIND] [--config FILE.toml]
+                      [--speed-kmh V] --out DIR
+    python -m hil paper --out DIR        the paper's matrix: six scenarios x both profiles x
+                                         robust and conventional (--profile restricts it)
     python -m hil list                   the packaged scenarios
 """
 
@@ -10,40 +12,85 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 from controller.law.mpc_config import PROFILES
 from controller.law.tube import EmptySetError
-from controller.node.params import ParamsError
-from hil.harness import RunData, RunSpec, run_lockstep
+from controller.node.params import ControllerParams, ParamsError
+from controller.node.run import load_config
+from hil.harness import PROFILE_TUBES, RunData, RunSpec, run_lockstep
+from hil.paper import paper_report
 from hil.plots import paper_figures, run_figure
 from hil.realtime import run_processes
-from hil.report import A_Y_LIMIT_MPS2, run_metrics, write_json
-from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario
+from hil.report import run_metrics, write_json
+from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, with_speed
+
+
+class UsageError(ValueError):
+    """A command-line value that cannot be used; the message names the argument."""
 
 
 def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = None,
-             external_controller: bool = False,
-             duration_s: float | None = None) -> tuple[RunData, dict]:
+             external_controller: bool = False, duration_s: float | None = None,
+             setup: ControllerParams | None = None,
+             speed_mps: float | None = None) -> tuple[RunData, dict]:
     scenario = load_scenario(scenario_name)
+    if speed_mps is not None:
+        scenario = with_speed(scenario, speed_mps)
     if duration_s is not None:
         scenario = replace(scenario, duration_s=duration_s)
     if bus is None:
-        data = run_lockstep(scenario, spec, out)
+        data = run_lockstep(scenario, spec, out, setup=setup)
     else:
-        data = run_processes(scenario, spec, out, bus, external_controller=external_controller)
+        data = run_processes(scenario, spec, out, bus, setup=setup,
+                             external_controller=external_controller)
     metrics = run_metrics(data)
     write_json(metrics, out / "report.json")
     run_figure(data, out)
     return data, metrics
 
 
+def _file_profile(config: str | None) -> str | None:
+    """The ``[mpc] profile`` a config file names itself, if it does."""
+    if config is None:
+        return None
+    try:
+        doc = tomllib.loads(Path(config).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None  # load_config says what is wrong with it
+    mpc = doc.get("mpc")
+    profile = mpc.get("profile") if isinstance(mpc, dict) else None
+    return profile if isinstance(profile, str) else None
+
+
+def _setup(config: str | None, profile: str) -> ControllerParams | None:
+    """The config file laid over ``profile``'s defaults (None without a file)."""
+    if config is None:
+        return None
+    try:
+        return load_config(config, profile)
+    except ParamsError as exc:
+        raise UsageError(f"--config: {exc}") from None
+
+
+def _spec(controller: str, args: argparse.Namespace, profile: str) -> RunSpec:
+    tube = args.tube if controller == "robust" else None
+    if tube is not None and tube not in PROFILE_TUBES[profile]:
+        raise UsageError(f"--tube {tube}: not a tube of the {profile} profile (one of "
+                         f"{', '.join(PROFILE_TUBES[profile])})")
+    try:
+        return RunSpec(controller, tube, args.disturbance, profile)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    spec = RunSpec(args.controller, args.tube, args.disturbance, args.profile)
     t0 = time.perf_counter()
     if (args.bus is None) != (not args.realtime):
         print("error: --realtime needs --bus SPEC (a bus that separate processes share: "
@@ -53,10 +100,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.external_controller and not args.realtime:
         print("error: --external-controller needs --bus SPEC --realtime", file=sys.stderr)
         return 2
-    _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller, args.duration)
-    print(f"{m['scenario']} / {m['controller']}: max|e_y| {m['max_abs_e_y_m']:.3f} m, "
+    speed = None
+    if args.speed_kmh is not None:
+        if not math.isfinite(args.speed_kmh) or args.speed_kmh <= 0.0:
+            raise UsageError(f"--speed-kmh {args.speed_kmh}: the speed must be finite and > 0")
+        speed = args.speed_kmh / 3.6
+    profile = args.profile or _file_profile(args.config) or "tubesteer"
+    if profile not in PROFILES:
+        raise UsageError(f"--config: mpc.profile: expected one of {', '.join(PROFILES)}, got "
+                         f"{profile!r}")
+    spec = _spec(args.controller, args, profile)
+    setup = _setup(args.config, profile)
+    _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller, args.duration,
+                    setup, speed)
+    print(f"{m['scenario']} / {m['label']}: max|e_y| {m['max_abs_e_y_m']:.3f} m, "
           f"max|a_y| {m['max_abs_a_y_mps2']:.2f} m/s^2 ({m['time_above_0p4g_s']:.2f} s above "
-          f"0.4 g), max|delta| {m['max_abs_command_deg']:.2f} deg, max|rate| "
+          f"0.4 g; the path's own {m['path_time_above_0p4g_s']:.2f} s), max|delta| "
+          f"{m['max_abs_command_deg']:.2f} deg, max|rate| "
           f"{m['max_abs_command_rate_degps']:.2f} deg/s  [{time.perf_counter() - t0:.1f} s]")
     print(f"wrote {out / 'traffic.mcap'}, {out / 'report.json'}, {out / 'run.png'}")
     return 0
@@ -66,108 +126,52 @@ def _progress(i: int, n: int, label: str, t0: float) -> None:
     width = 30
     done = int(width * i / n)
     sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} "
-                     f"{time.perf_counter() - t0:5.1f} s  {label:<48}")
+                     f"{time.perf_counter() - t0:5.1f} s  {label:<56}")
     sys.stderr.flush()
+
+
+def paper_profiles(args: argparse.Namespace) -> tuple[str, ...]:
+    """The profiles ``hil paper`` runs: ``--profile``'s, else the one the config file names,
+    else both."""
+    if args.profile:
+        return (args.profile,)
+    named = _file_profile(args.config)
+    if named is not None:
+        if named not in PROFILES:
+            raise UsageError(f"--config: mpc.profile: expected one of {', '.join(PROFILES)}, "
+                             f"got {named!r}")
+        return (named,)
+    return PROFILES
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    specs = [RunSpec("robust", args.tube, args.disturbance, args.profile),
-             RunSpec("conventional", disturbance=args.disturbance, profile=args.profile)]
-    jobs = [(s, spec) for s in PAPER_MATRIX for spec in specs]
+    profiles = paper_profiles(args)
+    plan = []
+    for profile in profiles:
+        setup = _setup(args.config, profile)
+        plan += [(_spec(c, args, profile), setup) for c in ("robust", "conventional")]
+    jobs = [(s, spec, setup) for s in PAPER_MATRIX for spec, setup in plan]
     runs: list[RunData] = []
     metrics: list[dict] = []
     t0 = time.perf_counter()
-    for i, (name, spec) in enumerate(jobs):
-        _progress(i, len(jobs), f"{name} {spec.label}", t0)
-        data, m = _run_one(name, spec, out / name / spec.label)
+    for i, (name, spec, setup) in enumerate(jobs):
+        _progress(i, len(jobs), f"{name} {spec.run_id}", t0)
+        data, m = _run_one(name, spec, out / name / spec.run_id, setup=setup)
         runs.append(data)
         metrics.append(m)
     _progress(len(jobs), len(jobs), "figures", t0)
-    figures = paper_figures(runs, out / "figures")
+    figures = []
+    for profile in profiles:
+        figures += paper_figures([r for r in runs if r.spec.profile == profile],
+                                 out / "figures" / profile)
     elapsed = time.perf_counter() - t0
     sys.stderr.write("\n")
     (out / "summary.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
-    report = paper_report(metrics, figures, out, elapsed)
+    report = paper_report(metrics, figures, out, elapsed, profiles)
     (out / "report.md").write_text(report)
     print(f"{len(jobs)} runs in {elapsed:.1f} s; report: {out / 'report.md'}")
     return 0
-
-
-def _fmt(v: object, digits: int = 3) -> str:
-    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
-
-
-ROWS = (
-    ("max |e_y| [m]", "max_abs_e_y_m", 3),
-    ("RMS e_y [m]", "rms_e_y_m", 3),
-    ("max |e_psi| [deg]", "max_abs_e_psi_deg", 2),
-    ("max |a_y| [m/s^2]", "max_abs_a_y_mps2", 2),
-    ("time |a_y| > 0.4 g [s]", "time_above_0p4g_s", 2),
-    ("max |delta| cmd [deg]", "max_abs_command_deg", 2),
-    ("max |d delta/dt| cmd [deg/s]", "max_abs_command_rate_degps", 2),
-    ("fallbacks", "fallbacks", 0),
-    ("solve time p50 [ms]", None, 3),
-    ("solve time p99 [ms]", None, 3),
-    ("bus load [%]", "bus_load_percent", 1),
-)
-
-
-def paper_report(metrics: list[dict], figures: list[Path], out: Path, elapsed_s: float) -> str:
-    by = {(m["scenario"], m["controller"].split("-")[0]): m for m in metrics}
-    lines = ["# The paper's experiments, measured", "",
-             f"Six scenarios x two controllers, lockstep on the virtual CAN bus, {elapsed_s:.0f} s "
-             "in all. Every number below is computed from the recording (command frames) and "
-             "the plant's ground truth; rerun with `python -m hil paper --out DIR`.", ""]
-    for name in PAPER_MATRIX:
-        r, c = by[(name, "robust")], by[(name, "conventional")]
-        lines += [f"## {name}", "",
-                  f"speed {r['speed_mps']:.1f} m/s, mu {r['friction']}, true mass "
-                  f"{r['mass_kg']:.0f} kg, bank tan {r['bank_tan']}; the reference itself "
-                  f"demands {r['reference_peak_lat_accel_mps2']:.2f} m/s^2 "
-                  f"({r['reference_peak_lat_accel_g']:.2f} g).", "",
-                  f"| metric | {r['controller']} | {c['controller']} |", "|---|---|---|"]
-        for label, key, digits in ROWS:
-            if key is None:
-                q = "p50" if "p50" in label else "p99"
-                vals = [1e3 * m["wall_time_s"][q] for m in (r, c)]
-            else:
-                vals = [m[key] for m in (r, c)]
-            cell = label.replace("|", "\\|")  # a bare | would end the Markdown cell
-            lines.append(f"| {cell} | {_fmt(vals[0], digits)} | {_fmt(vals[1], digits)} |")
-        lines.append("")
-        for m in (r, c):
-            act = m["constraint_active_fraction"]
-            active = ", ".join(f"{k} {100 * v:.0f} %" for k, v in act.items() if v > 0)
-            lines.append(f"{m['controller']}: share of cycles with a constraint active: "
-                         f"{active or 'none'}.  ")
-        lines.append("")
-    lines += ["## The paper's claims", "", *claims(by), "", "## Figures", ""]
-    lines += [f"![{p.stem}]({p.relative_to(out)})" for p in figures]
-    return "\n".join(lines) + "\n"
-
-
-def claims(by: dict) -> list[str]:
-    out = []
-    for name in PAPER_MATRIX[:3]:
-        r, c = by[(name, "robust")], by[(name, "conventional")]
-        held = r["max_abs_e_y_m"] < c["max_abs_e_y_m"]
-        out.append(f"- {name}: robust MPC has the smaller lateral error: "
-                   f"{'HELD' if held else 'NOT HELD'} (max |e_y| {r['max_abs_e_y_m']:.3f} m vs "
-                   f"{c['max_abs_e_y_m']:.3f} m).")
-    over = [(n, by[(n, "robust")]["time_above_0p4g_s"]) for n in PAPER_MATRIX]
-    held = all(t == 0.0 for _, t in over)
-    out.append(f"- Robust MPC keeps |a_y| under 0.4 g ({A_Y_LIMIT_MPS2:.2f} m/s^2): "
-               f"{'HELD' if held else 'NOT HELD'} (time above: "
-               + ", ".join(f"{n} {t:.2f} s" for n, t in over) + ").")
-    r, c = by[("paper_80kph_mu06_light", "robust")], by[("paper_80kph_mu06_light", "conventional")]
-    smaller = c["max_abs_e_y_m"] < r["max_abs_e_y_m"]
-    over_c = c["time_above_0p4g_s"]
-    out.append(f"- 80 km/h, light car: conventional MPC has the smaller lateral error: "
-               f"{'HELD' if smaller else 'NOT HELD'} ({c['max_abs_e_y_m']:.3f} m vs "
-               f"{r['max_abs_e_y_m']:.3f} m); and its |a_y| exceeds 0.4 g for about 2 s: "
-               f"{'HELD' if 1.0 <= over_c <= 3.0 else 'NOT HELD'} ({over_c:.2f} s above).")
-    return out
 
 
 def cmd_list(_: argparse.Namespace) -> int:
@@ -179,9 +183,23 @@ def cmd_list(_: argparse.Namespace) -> int:
 
 def _disturbance_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--disturbance", choices=("per_sample", "continuous"), default=None,
-                        help="how Table 1's W is read: a box per 20 ms sample (default for the "
-                             "paper tube) or a bound on the continuous w(t) (default for the "
-                             "rigorous tube, which has no tube for the per-sample box)")
+                        help="paper profile: how Table 1's W is read: a box per 20 ms sample "
+                             "(default for the paper tube) or a bound on the continuous w(t) "
+                             "(default for the rigorous tube, which has no tube for the "
+                             "per-sample box)")
+
+
+def _controller_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--profile", choices=PROFILES, default=None,
+                        help=f"tubesteer: the actuator- and road-aware MPC; paper: SAE "
+                             f"2019-01-0693 as published (default: {what})")
+    parser.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None,
+                        help="the robust controller's tube (default: the profile's: "
+                             "probabilistic for tubesteer, the paper's Z_N for paper)")
+    parser.add_argument("--config", default=None, metavar="FILE.toml",
+                        help="controller configuration (controller/node/params.py), laid over "
+                             "the profile's defaults; lockstep and real-time runs alike")
+    _disturbance_argument(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -191,16 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", required=True, help="packaged scenario name or TOML file")
     run.add_argument("--controller", choices=("robust", "conventional"), default="robust",
                      help="robust: the tube MPC; conventional: the same QP without tightening")
-    run.add_argument("--profile", choices=PROFILES, default="tubesteer",
-                     help="tubesteer (default): the actuator- and road-aware MPC; paper: "
-                          "SAE 2019-01-0693 as published")
-    run.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None,
-                     help="the robust controller's tube (default: the profile's: "
-                          "probabilistic for tubesteer, the paper's Z_N for paper)")
+    _controller_arguments(run, "the config file's, else tubesteer")
     run.add_argument("--out", required=True, help="output directory")
-    _disturbance_argument(run)
     run.add_argument("--duration", type=float, default=None,
                      help="override the scenario's duration [s]")
+    run.add_argument("--speed-kmh", type=float, default=None, metavar="V",
+                     help="override the scenario's speed [km/h]: the initial speed and the "
+                          "driver's set speed")
     run.add_argument("--bus", default=None,
                      help="with --realtime: the shared bus, e.g. socketcan:vcan0 or "
                           "udp_multicast (default: lockstep in this process on a virtual bus)")
@@ -211,9 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
     paper = sub.add_parser("paper", help="the paper's matrix, with report.md and figures")
     paper.add_argument("--out", default="out/paper", help="output directory")
-    paper.add_argument("--profile", choices=PROFILES, default="tubesteer")
-    paper.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None)
-    _disturbance_argument(paper)
+    _controller_arguments(paper, "both; a config file that names one restricts it to that one")
     paper.set_defaults(func=cmd_paper)
     lst = sub.add_parser("list", help="list the packaged scenarios")
     lst.set_defaults(func=cmd_list)
@@ -224,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, ParamsError, EmptySetError) as exc:
+    except (UsageError, ScenarioError, ParamsError, EmptySetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:  # a node process of a real-time run failed

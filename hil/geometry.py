@@ -279,6 +279,18 @@ def peak_lateral_acceleration_mps2(path: ReferencePath, speed_mps: float | None 
     return float(speed_mps**2 * np.max(np.abs(path.curvature_1pm)))
 
 
+def time_above_lateral_acceleration_s(path: ReferencePath, speed_mps: float, limit_mps2: float,
+                                      step_m: float = 0.05) -> float:
+    """How long the reference itself demands more than ``limit_mps2`` (v^2 |kappa| > limit) when
+    driven at the constant ``speed_mps`` from its start to its end [s]."""
+    _require_non_negative(speed_mps=speed_mps)
+    if speed_mps == 0.0 or path.length_m <= 0.0:
+        return 0.0
+    s = np.arange(0.5 * step_m, path.length_m, step_m)
+    kappa = np.interp(s, path.s_m, path.curvature_1pm)
+    return float(np.count_nonzero(speed_mps**2 * np.abs(kappa) > limit_mps2) * step_m / speed_mps)
+
+
 # --- ISO 3888-1 layout and cone strikes -------------------------------------------------------
 
 

@@ -136,6 +136,13 @@ class RunSpec:
         default = "continuous" if self.tube_kind is TubeKind.RIGOROUS else "per_sample"
         return name if self.disturbance_reading == default else f"{name}-w-{self.disturbance}"
 
+    @property
+    def run_id(self) -> str:
+        """The label with the profile always in front: a directory name unique per profile and
+        controller ("paper-conventional", "tubesteer-robust-probabilistic", ...)."""
+        label = self.label
+        return label if label.startswith(f"{self.profile}-") else f"{self.profile}-{label}"
+
 
 @dataclass
 class RunData:
@@ -158,7 +165,8 @@ class RunData:
 def controller_setup(scenario: Scenario, spec: RunSpec,
                      base: ControllerParams | None = None) -> ControllerParams:
     """The controller's parameters for one run: ``base`` (a config file's, or the profile's
-    defaults) with the spec's tube."""
+    defaults) with the spec's tube (and, for the paper profile, its reading of W and the
+    scenario's offset-free request, which adds to the file's)."""
     base = base or profile_defaults(spec.profile)
     if base.profile != spec.profile:
         base = replace(base, mpc=replace(base.mpc, profile=spec.profile))
@@ -167,8 +175,9 @@ def controller_setup(scenario: Scenario, spec: RunSpec,
     if spec.disturbance_reading == "continuous":
         base = replace(base, disturbance=ContinuousDisturbance())
     mpc = replace(base.mpc, tube=spec.tube_kind)
-    estimator = replace(base.estimator, disturbance_state=scenario.offset_free)
-    node = replace(base.node, offset_free=scenario.offset_free)
+    estimator = replace(base.estimator, disturbance_state=scenario.offset_free
+                        or base.estimator.disturbance_state)
+    node = replace(base.node, offset_free=scenario.offset_free or base.node.offset_free)
     return replace(base, mpc=mpc, estimator=estimator, node=node)
 
 
@@ -278,3 +287,11 @@ def truth_arrays(data: RunData) -> dict[str, np.ndarray]:
     cols["s_m"] = np.array(s_m)
     cols["off_end"] = np.array(off_end, dtype=bool)
     return cols
+
+
+def judged_mask(data: RunData, truth: dict[str, np.ndarray]) -> np.ndarray:
+    """The samples a run is judged on: engaged, and on the reference path (after its start,
+    more than 1 m before its end, not past it)."""
+    length = data.scenario.path.length_m
+    on_path = (truth["s_m"] > 0.0) & (truth["s_m"] < length - 1.0) & ~truth["off_end"]
+    return on_path & (truth["engaged"] > 0.5)

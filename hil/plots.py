@@ -2,6 +2,8 @@
 
 One figure per quantity and speed: both controllers overlaid (robust solid, conventional
 dashed), the three variants of the car coloured (nominal, light, bank). PNG, no display needed.
+Every curve shows the judged window only (engaged, on the reference path; see
+:func:`hil.harness.judged_mask`): the run-out past the path's end is not tracking.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from controller.law.model import G_MPS2
-from hil.harness import RunData, truth_arrays
+from hil.harness import RunData, judged_mask, truth_arrays
 
 VARIANT_COLOURS = {"nominal": "tab:blue", "light": "tab:orange", "bank": "tab:green"}
 QUANTITIES = (
@@ -24,6 +26,15 @@ QUANTITIES = (
     ("steering", "Front steering angle", "time [s]", "delta [deg]"),
     ("lateral_acceleration", "Lateral acceleration", "time [s]", "a_y [m/s^2]"),
 )
+
+
+def judged_truth(run: RunData) -> dict[str, np.ndarray]:
+    """The ground truth with every sample outside the judged window set to NaN (a gap in the
+    plot), the time axis kept."""
+    t = truth_arrays(run)
+    judged = judged_mask(run, t)
+    return {k: (v if k == "time_s" else np.where(judged, v.astype(float), np.nan))
+            for k, v in t.items()}
 
 
 def _variant(name: str) -> str:
@@ -46,7 +57,7 @@ def paper_figures(runs: list[RunData], out_dir: Path) -> list[Path]:
                 ref = group[0].scenario.path
                 ax.plot(ref.x_m, ref.y_m, color="black", lw=1.0, label="reference")
             for r in group:
-                t = truth_arrays(r)
+                t = judged_truth(r)
                 colour = VARIANT_COLOURS[_variant(r.scenario.name)]
                 style = "-" if r.spec.controller == "robust" else "--"
                 label = f"{r.spec.label}, {_variant(r.scenario.name)}"
@@ -76,8 +87,8 @@ def paper_figures(runs: list[RunData], out_dir: Path) -> list[Path]:
 
 
 def run_figure(run: RunData, out_dir: Path) -> Path:
-    """The four quantities of one run on one page."""
-    t = truth_arrays(run)
+    """The four quantities of one run on one page, over its judged window."""
+    t = judged_truth(run)
     fig, axes = plt.subplots(4, 1, figsize=(8, 9), dpi=100)
     ref = run.scenario.path
     axes[0].plot(ref.x_m, ref.y_m, "k-", lw=0.8, label="reference")

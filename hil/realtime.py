@@ -19,15 +19,15 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
 
 import can
+import tomli_w
 
-from controller.law.disturbance import ContinuousDisturbance
 from controller.law.path import write_csv
-from controller.node.params import ControllerParams
+from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import load_database
 from hil.harness import RunData, RunSpec, controller_setup
@@ -36,55 +36,46 @@ from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(float(value)) if isinstance(value, float) else str(value)
-    return json.dumps(str(value))
-
-
 def plant_toml(scenario: Scenario) -> str:
     """The plant tables of the scenario, with the start pose resolved, as TOML."""
-    import tomllib
-
     doc = tomllib.loads(scenario.text) if scenario.text else {}
     init = scenario.plant.initial
     initial = {k: v for k, v in doc.get("initial", {}).items()
                if k not in ("x_m", "y_m", "yaw_deg", "yaw_rad")}
     initial.update({"x_m": init.x_m, "y_m": init.y_m, "yaw_rad": init.yaw_rad})
     doc["initial"] = initial
-    lines = [f"# plant tables of {scenario.source}"]
-    for table in ("vehicle", "road", "actuator", "sensors", "initial", "driver"):
-        if table in doc:
-            lines.append(f"\n[{table}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in doc[table].items()]
-    return "\n".join(lines) + "\n"
+    tables = {t: doc[t] for t in ("vehicle", "road", "actuator", "sensors", "initial", "driver")
+              if t in doc}
+    return f"# plant tables of {scenario.source}\n" + tomli_w.dumps(tables)
 
 
 def controller_toml(setup: ControllerParams, spec: RunSpec) -> str:
-    """The parameter file that gives the controller process the run's settings."""
-    lines = [f"# controller settings of a {spec.label} run", "", "[mpc]",
-             f'tube = "{setup.mpc.tube.value}"', "", "[estimator]",
-             f"disturbance_state = {_toml_value(setup.estimator.disturbance_state)}", "",
-             "[node]", f"offset_free = {_toml_value(setup.node.offset_free)}"]
-    if isinstance(setup.disturbance, ContinuousDisturbance):
-        values = ", ".join(repr(float(v)) for v in setup.disturbance.rate_halfwidth)
-        lines += ["", "[disturbance]", f"continuous = [{values}]"]
-    return "\n".join(lines) + "\n"
+    """The parameter file that gives the controller process the run's settings: all of them
+    (:func:`controller.node.params.dump_params`), so that the process runs what lockstep would."""
+    return f"# controller settings of a {spec.run_id} run\n" + dump_params(setup)
+
+
+def write_inputs(scenario: Scenario, spec: RunSpec, out_dir: Path,
+                 setup: ControllerParams | None = None) -> dict[str, Path]:
+    """The files the node processes start from (path, plant tables, controller parameters)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {"path": out_dir / "path.csv", "plant": out_dir / "plant.toml",
+             "config": out_dir / "controller.toml"}
+    write_csv(scenario.path, files["path"], [f"reference path of {scenario.name}"])
+    files["plant"].write_text(plant_toml(scenario))
+    files["config"].write_text(controller_toml(controller_setup(scenario, spec, setup), spec))
+    return files
 
 
 def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: str, *,
-                  external_controller: bool = False, start_timeout_s: float = 120.0) -> RunData:
-    """Run the scenario in real time with the nodes as processes; record to ``out_dir``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+                  setup: ControllerParams | None = None, external_controller: bool = False,
+                  start_timeout_s: float = 120.0) -> RunData:
+    """Run the scenario in real time with the nodes as processes; record to ``out_dir``.
+    ``setup`` is the controller's base parameters (a config file's; default the profile's)."""
     db = load_database()
-    path_file, plant_file = out_dir / "path.csv", out_dir / "plant.toml"
-    config_file = out_dir / "controller.toml"
+    files = write_inputs(scenario, spec, out_dir, setup)
+    path_file, plant_file, config_file = files["path"], files["plant"], files["config"]
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
-    write_csv(scenario.path, path_file, [f"reference path of {scenario.name}"])
-    plant_file.write_text(plant_toml(scenario))
-    config_file.write_text(controller_toml(controller_setup(scenario, spec), spec))
     data = RunData(scenario, spec, recording=out_dir / "traffic.mcap")
     py = [sys.executable, "-m"]
     # the recorder listens before any node speaks, so that nothing sent goes unrecorded

@@ -15,13 +15,18 @@ from typing import Any
 
 import numpy as np
 
+from controller.law.limiter import SteeringLimits
 from controller.law.model import G_MPS2
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
 from hil import geometry
-from hil.harness import RunData, truth_arrays
+from hil.harness import RunData, judged_mask, truth_arrays
 from hil.recorder import iter_frames
 
 A_Y_LIMIT_MPS2 = 0.4 * G_MPS2
+#: a command step counts as at the rate limit within this much of the largest admissible step
+RATE_LIMIT_TOLERANCE_RAD = 1e-6
+#: a QP solution is hard-feasible when every slack is at most this (in the slack's own unit)
+SLACK_TOLERANCE = 1e-9
 CAN_BITRATE = 500_000
 
 
@@ -35,7 +40,7 @@ def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
     """Max |angle| and max |rate| of the SteeringCommand frames as recorded [deg, deg/s]."""
     spec = db.spec("SteeringCommand")
     rx = Receiver(db)
-    angles, times = [], []
+    angles, times, enabled = [], [], []
     for msg in frames:
         if msg.arbitration_id != spec.frame_id:
             continue
@@ -43,7 +48,13 @@ def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
         if isinstance(d, Decoded):
             angles.append(d.values["SteerAngleCmd"])
             times.append(msg.timestamp)
+            enabled.append(bool(d.values["SteerEnable"]))
     a, t = np.array(angles), np.array(times)
+    # enabled frames whose step from the frame before is the limiter's largest admissible one
+    # (15 deg/s x 20 ms on the wire's 2e-5 rad grid), within RATE_LIMIT_TOLERANCE_RAD
+    on = np.array(enabled[1:], dtype=bool)
+    at_limit = (np.abs(np.diff(a)) >= SteeringLimits().max_step_rad - RATE_LIMIT_TOLERANCE_RAD
+                if a.size > 1 else np.zeros(0, dtype=bool))
     cycle = spec.cycle_time_s or 0.02
     if a.size > 1:
         max_step = float(np.degrees(np.abs(np.diff(a)).max()))
@@ -65,6 +76,8 @@ def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
         "max_abs_command_step_deg": max_step,
         "max_abs_command_rate_timestamped_degps": stamped_rate,
         "min_command_spacing_s": min_gap,
+        "enabled_command_frames": int(sum(enabled)),
+        "rate_limited_fraction": float(at_limit[on].mean()) if on.any() else 0.0,
     }
 
 
@@ -76,14 +89,34 @@ def _percentiles(values: list[float]) -> dict[str, float]:
             "max": float(v.max())}
 
 
+def hard_feasible_fraction(data: RunData) -> float:
+    """The share of ACTIVE cycles whose QP was solved (no fallback) with zero slack: the hard
+    QP was feasible there. Cycles of a real-time run come from its internals rows."""
+    ok = total = 0
+    for c in data.cycles:
+        if c.mode.name != "ACTIVE":
+            continue
+        total += 1
+        m = c.mpc
+        ok += bool(m is not None and not m.fallback and m.status.value == "solved"
+                   and all(getattr(m.slack, f) <= SLACK_TOLERANCE
+                           for f in m.slack.__dataclass_fields__))
+    for r in data.internals:
+        if r.get("mode") != "ACTIVE":
+            continue
+        total += 1
+        slack = [v for v in (r.get("slack") or []) if v is not None]
+        ok += bool(r.get("solver_status") == "solved" and not r.get("fallback")
+                   and all(v <= SLACK_TOLERANCE for v in slack))
+    return ok / total if total else math.nan
+
+
 def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, Any]:
     db = db or load_database()
     sc = data.scenario
     truth = truth_arrays(data)
     t = truth["time_s"]
-    on_path = (truth["s_m"] > 0.0) & (truth["s_m"] < sc.path.length_m - 1.0) & ~truth["off_end"]
-    engaged = truth["engaged"] > 0.5
-    judged = on_path & engaged
+    judged = judged_mask(data, truth)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
     e_y = np.abs(truth["e_y_m"][judged])
     e_psi = np.abs(truth["e_psi_rad"][judged])
@@ -114,8 +147,11 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     modes = Counter([c.mode.name for c in data.cycles] + [r["mode"] for r in data.internals])
     return {
         "scenario": sc.name,
+        "profile": data.spec.profile,
+        "controller": data.spec.controller,
+        "label": data.spec.label,
+        "tube": data.spec.tube_kind.value,
         "group": sc.group,
-        "controller": data.spec.label,
         "speed_mps": sc.speed_mps,
         "friction": sc.plant.road.friction,
         "mass_kg": sc.plant.vehicle.mass_kg,
@@ -128,6 +164,9 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "max_abs_e_psi_deg": float(np.degrees(e_psi.max())) if e_psi.size else math.nan,
         "max_abs_a_y_mps2": float(a_y.max()) if a_y.size else math.nan,
         "time_above_0p4g_s": float((a_y > A_Y_LIMIT_MPS2).sum() * dt),
+        "path_time_above_0p4g_s": geometry.time_above_lateral_acceleration_s(
+            sc.path, sc.speed_mps, A_Y_LIMIT_MPS2),
+        "hard_feasible_fraction": hard_feasible_fraction(data),
         "stayed_on_road": bool(e_y.size and e_y.max() < 1.75),
         **limits,
         "steering_limits_respected": bool(limits["max_abs_command_deg"] <= 25.0

@@ -23,6 +23,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from controller.law.path import ReferencePath, load_csv
 from hil import geometry
 from plant_emulator.config import PlantConfig, plant_config_from_dict
@@ -102,6 +104,26 @@ def load_scenario(name_or_file: str) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
     return scenario_from_dict(doc, source=str(path), text=text)
+
+
+def with_speed(scenario: Scenario, speed_mps: float) -> Scenario:
+    """The scenario driven at ``speed_mps`` [m/s]: the initial speed and the driver's set speed
+    both, rebuilt from the scenario's text (which then says so, for a real-time plant)."""
+    where = f"--speed-kmh {speed_mps * 3.6:g}"
+    if isinstance(speed_mps, bool) or not math.isfinite(speed_mps) or speed_mps <= 0.0:
+        raise ScenarioError(f"{where}: the speed must be finite and > 0")
+    if not scenario.text:
+        raise ScenarioError(f"{where}: scenario {scenario.name!r} has no text to rebuild from")
+    doc = tomllib.loads(scenario.text)
+    for table in ("initial", "driver"):
+        sub = {k: v for k, v in doc.get(table, {}).items() if k not in ("speed_mps", "speed_kmh")}
+        doc[table] = {**sub, "speed_mps": float(speed_mps)}
+    text = f"# {scenario.source} at {speed_mps:g} m/s\n" + tomli_w.dumps(doc)
+    try:
+        out = scenario_from_dict(doc, source=scenario.source, text=text)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    return replace(out, duration_s=scenario.duration_s)
 
 
 def _number(doc: dict[str, Any], key: str, source: str, positive: bool = True) -> float:

@@ -85,3 +85,36 @@ def test_a_signal_stops_the_node_cleanly(tmp_path: Path, sig: signal.Signals):
     assert summary["cycles"] >= 10
     assert summary["mode"] == "OFF"
     assert summary["counts"].get("internal_errors", 0) == 0
+
+
+def test_profiles_and_tubes_of_the_command_line(tmp_path: Path):
+    path = str(_path_file(tmp_path))
+    bus = f"virtual:{uuid.uuid4().hex}"
+    r = _run("--path", path, "--profile", "tubesteer", "--tube", "paper", "--bus", bus)
+    assert r.returncode == 2 and "--tube paper" in r.stderr and "tubesteer" in r.stderr
+    r = _run("--path", path, "--profile", "paper", "--tube", "probabilistic", "--bus", bus)
+    assert r.returncode == 2 and "--tube probabilistic" in r.stderr
+
+
+def _tube(*args: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "controller", "tube", "--speed", "22.2", "--json",
+                        *args], env=ENV, capture_output=True, text=True, timeout=100)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_tube_prints_the_profile_s_design(tmp_path: Path):
+    out = _tube()  # the default profile: tubesteer, its probabilistic tube
+    assert out["profile"] == "tubesteer" and out["tube"] == "probabilistic"
+    assert len(out["margin_ay_mps2"]) == out["horizon"] == len(out["margin_angle_rad"])
+    assert 0.0 < out["margin_ay_mps2"][0] < out["lateral_acceleration_max_mps2"]
+    assert out["tube_exists"] and len(out["K"]) == 5
+    rigorous = _tube("--tube", "rigorous")
+    assert rigorous["margin_ay_mps2"][-1] > rigorous["margin_ay_mps2"][0] > 0.0
+    assert rigorous["margin_angle_rad"][-1] > 0.0
+    cfg = tmp_path / "car.toml"
+    cfg.write_text('[mpc]\nprofile = "paper"\nhorizon = 6\n[lookahead]\nhorizon = 12\n')
+    assert _tube("--config", str(cfg))["horizon"] == 6  # the file's profile: paper
+    over = _tube("--config", str(cfg), "--profile", "tubesteer")
+    assert over["profile"] == "tubesteer" and over["horizon"] == 12
+    assert _tube("--profile", "paper")["tube"] == "paper"

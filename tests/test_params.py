@@ -149,7 +149,7 @@ def test_malformed_toml_names_the_file_and_line(tmp_path) -> None:
 
 
 def test_tube_command_prints_the_design_consistent_with_table1(capsys) -> None:
-    assert main(["tube", "--speed", "22.2", "--json"]) == 0
+    assert main(["tube", "--profile", "paper", "--speed", "22.2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("speed_mps", "Ad", "Bd", "K", "eig_abs_AK", "w_box", "horizon", "z_halfwidth",
                 "u_tightening_rad", "x_bar", "u_bar", "terminal_halfspaces"):
@@ -167,7 +167,8 @@ def test_tube_command_prints_the_design_consistent_with_table1(capsys) -> None:
 
 
 def test_tube_command_rigorous_with_a_small_w(capsys) -> None:
-    code = main(["tube", "--speed", "22.2", "--json", "--tube", "rigorous",
+    code = main(["tube", "--profile", "paper", "--speed", "22.2", "--json", "--tube",
+                 "rigorous",
                  "--w-box", "0.0006", "0.001", "0.0004", "0.0006"])
     assert code == 0
     out = json.loads(capsys.readouterr().out)
@@ -177,13 +178,14 @@ def test_tube_command_rigorous_with_a_small_w(capsys) -> None:
 def test_tube_command_refuses_what_cannot_be(tmp_path, capsys) -> None:
     # the rigorous tube for the per-sample Table 1 W is empty (its minimal RPI set is wider
     # than the lane): refused, with the constraint named
-    assert main(["tube", "--speed", "22.2", "--tube", "rigorous"]) == 2
+    assert main(["tube", "--profile", "paper", "--speed", "22.2", "--tube", "rigorous"]) == 2
     assert "lateral_error_max_m" in capsys.readouterr().err
     f = tmp_path / "neg.toml"
     f.write_text("[vehicle]\nmass_kg = -5.0\n")
-    assert main(["tube", "--speed", "22.2", "--param", str(f)]) == 2
+    assert main(["tube", "--profile", "paper", "--speed", "22.2", "--param", str(f)]) == 2
     assert "mass_kg" in capsys.readouterr().err
-    assert main(["tube", "--speed", "0"]) == 2
+    assert main(["tube", "--profile", "paper", "--speed", "0"]) == 2
     assert "--speed" in capsys.readouterr().err
-    assert main(["tube", "--speed", "22.2", "--w-box", "0.1", "-0.1", "0", "0"]) == 2
+    assert main(["tube", "--profile", "paper", "--speed", "22.2", "--w-box", "0.1", "-0.1", "0",
+                 "0"]) == 2
     assert "halfwidth" in capsys.readouterr().err

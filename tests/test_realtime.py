@@ -14,16 +14,21 @@ from pathlib import Path
 
 import pytest
 
+from controller.node.params import load_params
+
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(180)]
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: Path):
     out = tmp_path / "rt"
+    # a non-default horizon, set through the harness's --config, must reach the process
+    config = tmp_path / "car.toml"
+    config.write_text("[lookahead]\nhorizon = 12\n")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
     proc = netns.popen([sys.executable, "-m", "hil", "run", "--scenario",
                         "paper_60kph_mu04_nominal", "--bus", "udp_multicast", "--realtime",
-                        "--duration", "6", "--out", str(out)],
+                        "--config", str(config), "--duration", "6", "--out", str(out)],
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     _, stderr = proc.communicate(timeout=170)
     assert proc.returncode == 0, stderr
@@ -38,3 +43,11 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     assert report["rejected_by_plant"] == {}
     truth = (out / "truth.jsonl").read_text().splitlines()
     assert len(truth) >= 550
+    # the file the controller process was started with, parsed back, and its plans
+    written = load_params(out / "controller.toml")
+    assert written.profile == "tubesteer" and written.lookahead.horizon == 12
+    rows = [json.loads(line) for line in (out / "internals.jsonl").read_text().splitlines()]
+    plans = {len(r["nominal_inputs"]) for r in rows if r["mode"] == "ACTIVE"}
+    assert plans == {12}, plans
+    assert report["profile"] == "tubesteer" and report["controller"] == "robust"
+    assert 0.0 <= report["hard_feasible_fraction"] <= 1.0

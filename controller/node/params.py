@@ -48,6 +48,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import tomli_w
+
 from controller.law.actuator_model import ActuatorModel
 from controller.law.disturbance import (
     ContinuousDisturbance,
@@ -263,3 +265,69 @@ def load_params(path: str | Path) -> ControllerParams:
     except (OSError, UnicodeDecodeError) as exc:
         raise ParamsError(f"{path}: cannot read: {exc}") from None
     return parse_params(text, str(path))
+
+
+def _dump_value(value: object, annotation: object, where: str) -> object:
+    """A field's value as the TOML value :func:`_convert` reads back."""
+    if isinstance(value, enum.Enum):
+        return value.value
+    if dataclasses.is_dataclass(annotation):
+        return _dump_table(annotation, value, where)
+    if isinstance(value, tuple):
+        return [_dump_value(v, type(v), f"{where}[{i}]") for i, v in enumerate(value)]
+    return value
+
+
+def _dump_table(cls: type, obj: object, where: str, default: object | None = None) -> dict:
+    """The init fields of the dataclass ``obj`` as a TOML table. A variadic tuple
+    (``tuple[float, ...]``) is not read by :func:`parse_params`: it is left out when it equals
+    ``default``'s (the profile keeps it) and refused otherwise."""
+    hints = typing.get_type_hints(cls)
+    table: dict[str, object] = {}
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        value, annotation = getattr(obj, f.name), hints[f.name]
+        sub_default = getattr(default, f.name) if default is not None else None
+        if typing.get_origin(annotation) is tuple and typing.get_args(annotation)[-1:] == (...,):
+            if default is not None and value == sub_default:
+                continue
+            raise ParamsError(f"{where}.{f.name}: a parameter file cannot set this field yet, "
+                              f"so {value!r} cannot be written")
+        if dataclasses.is_dataclass(annotation):
+            table[f.name] = _dump_table(annotation, value, f"{where}.{f.name}", sub_default)
+        else:
+            table[f.name] = _dump_value(value, annotation, f"{where}.{f.name}")
+    return table
+
+
+def _dump_disturbance(w: Disturbance) -> dict:
+    if isinstance(w, DisturbanceBox):
+        return {"per_sample": list(w.halfwidth)}
+    if isinstance(w, ContinuousDisturbance):
+        return {"continuous": list(w.rate_halfwidth)}
+    if isinstance(w, ParameterRangeDisturbance):
+        ranges = _dump_table(ParameterRanges, w.ranges, "disturbance.parameter_ranges")
+        return {"parameter_ranges": {**ranges, "state_halfwidth": list(w.state_halfwidth),
+                                     "input_halfwidth_rad": w.input_halfwidth_rad}}
+    raise ParamsError(f"disturbance: cannot write a {type(w).__name__}")
+
+
+def dump_params(params: ControllerParams) -> str:
+    """``params`` as a complete parameter file, the inverse of :func:`parse_params`:
+    ``parse_params(dump_params(p)) == p``. Every field is written (tuples as lists, enums by
+    their value, W as the one ``[disturbance]`` key that gives it), with ``[mpc] profile``
+    first among the MPC's keys."""
+    base = profile_defaults(params.profile)
+    hints = typing.get_type_hints(ControllerParams)
+    doc: dict[str, object] = {}
+    for f in dataclasses.fields(ControllerParams):
+        if f.name == "disturbance":
+            doc[f.name] = _dump_disturbance(params.disturbance)
+        else:
+            doc[f.name] = _dump_table(hints[f.name], getattr(params, f.name), f.name,
+                                      getattr(base, f.name))
+    mpc = doc["mpc"]
+    assert isinstance(mpc, dict)
+    doc["mpc"] = {"profile": mpc.pop("profile"), **mpc}
+    return tomli_w.dumps(doc)

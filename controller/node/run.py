@@ -1,8 +1,8 @@
 """``python -m controller run``: the controller node on a CAN bus, in real time.
 
     python -m controller run --bus SPEC --path PATH.csv [--config FILE.toml]
-                             [--tube paper|rigorous|none] [--duration S] [--internals FILE.jsonl]
-                             [--cpu-latency-us US]
+                             [--profile tubesteer|paper] [--tube KIND] [--duration S]
+                             [--internals FILE.jsonl] [--cpu-latency-us US]
 
 Loads and checks the path and the configuration before it opens the bus (a bad file is refused
 with a message naming the line or field, exit status 2), builds the MPC's speed points before
@@ -20,17 +20,26 @@ import math
 import sys
 import threading
 import time
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import can
+import tomli_w
 
-from controller.law.mpc_config import TubeKind
+from controller.law.lookahead_mpc import TUBES as LOOKAHEAD_TUBES
+from controller.law.mpc_config import PROFILES, TubeKind
 from controller.law.path import load_csv
 from controller.node.clock import run_loop, stop_on_signals
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
-from controller.node.params import ControllerParams, ParamsError, load_params
+from controller.node.params import (
+    ControllerParams,
+    ParamsError,
+    load_params,
+    parse_params,
+    profile_defaults,
+)
 from dbc.bus import open_bus
 
 
@@ -43,9 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
     parser.add_argument("--config", default=None,
                         help="controller configuration TOML (see controller/node/params.py)")
+    parser.add_argument("--profile", choices=PROFILES, default=None,
+                        help="controller profile: tubesteer or paper (default: the config "
+                             "file's, else tubesteer); the file is laid over its defaults")
     parser.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
-                        help="tube: the paper's Z_N, the rigorous mRPI set, or none "
-                             "(the conventional MPC); overrides the config file")
+                        help="tube of the profile's MPC (tubesteer: probabilistic, rigorous, "
+                             "none; paper: paper, rigorous, none; none is the conventional "
+                             "MPC); overrides the config file")
     parser.add_argument("--speeds", default=None,
                         help="speeds [m/s] to prepare before the loop, e.g. 10:25 "
                              "(default: the path's speed range, or the whole grid)")
@@ -57,6 +70,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="hold a Linux PM QoS request for at most US microseconds of CPU "
                              "wake-up latency while running (0: idle CPUs poll; needs root; "
                              "see controller/node/cpu_latency.py)")
+
+
+def load_config(path: str | Path | None, profile: str | None = None) -> ControllerParams:
+    """The controller's parameters: the file laid over its profile's defaults, or over
+    ``profile``'s when given (the file's ``[mpc] profile`` is then overridden); without a file
+    the defaults of ``profile`` (tubesteer if None)."""
+    if path is None:
+        return profile_defaults(profile or "tubesteer")
+    params = load_params(path)  # checks the file as it is, naming its fields
+    if profile is None or profile == params.profile:
+        return params
+    doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    doc["mpc"] = {**doc.get("mpc", {}), "profile": profile}
+    return parse_params(tomli_w.dumps(doc), f"{path} (with profile {profile})")
+
+
+def with_tube(params: ControllerParams, tube: str | None) -> ControllerParams:
+    """``params`` with the tube of its profile's MPC set to ``tube`` (None: unchanged)."""
+    if tube is None:
+        return params
+    kind = TubeKind(tube)
+    if params.profile == "tubesteer":
+        if kind not in LOOKAHEAD_TUBES:
+            names = ", ".join(k.value for k in LOOKAHEAD_TUBES)
+            raise ParamsError(f"--tube {tube}: not a tube of the tubesteer profile ({names})")
+        return replace(params, lookahead=replace(params.lookahead, tube=kind))
+    try:
+        return replace(params, mpc=replace(params.mpc, tube=kind))
+    except ValueError as exc:
+        raise ParamsError(f"--tube {tube}: {exc}") from None
 
 
 def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
@@ -80,9 +123,7 @@ def main(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise ValueError(f"--cpu-latency-us: {exc}") from None
         path = load_csv(args.path)
-        setup = load_params(args.config) if args.config else ControllerParams()
-        if args.tube:
-            setup = replace(setup, mpc=replace(setup.mpc, tube=TubeKind(args.tube)))
+        setup = with_tube(load_config(args.config, args.profile), args.tube)
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
         prepare = _speeds(args.speeds, speeds)
         core = ControllerCore(path, setup)
@@ -91,8 +132,13 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if setup.profile == "tubesteer":
+        tube, horizon = setup.lookahead.tube, setup.lookahead.horizon
+    else:
+        tube, horizon = setup.mpc.tube, setup.mpc.horizon
     print(f"prepared {len(core.mpc.build_times_s)} speed points in "
-          f"{time.perf_counter() - t0:.1f} s; tube {setup.mpc.tube.value}", file=sys.stderr)
+          f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
+          f"N = {horizon}", file=sys.stderr)
     try:
         bus = open_bus(args.bus, bitrate=args.bitrate)
     except (ValueError, OSError, ImportError, can.CanError) as exc:
