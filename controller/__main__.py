@@ -15,7 +15,6 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import replace
-from statistics import NormalDist
 
 import numpy as np
 
@@ -64,11 +63,7 @@ def lookahead_tube_report(params: ControllerParams, speed_mps: float) -> dict[st
     mpc = LookaheadMpc(params.vehicle, params.actuator, cfg)
     d = mpc.design_at(speed_mps)
     build_s = time.perf_counter() - t0
-    if cfg.tube is TubeKind.PROBABILISTIC:
-        z_q = NormalDist().inv_cdf(cfg.quantile)
-        margin_ay = z_q * np.sqrt(np.maximum(d.margin_ay, 0.0))
-    else:
-        margin_ay = np.asarray(d.margin_ay, dtype=float)
+    margin_ay = mpc.lateral_acceleration_margin(d)
     margin_angle = np.asarray(d.margin_angle, dtype=float)
     dm = d.model.discrete(cfg.sample_time_s)
     a_k = dm.Ad + np.outer(dm.Bu, d.K)

@@ -468,7 +468,7 @@ def test_an_error_inside_the_cycle_latches_fault_and_still_reports_it(bench, mon
     def broken(*args, **kwargs):
         raise RuntimeError("a bug in the solver path")
 
-    monkeypatch.setattr(bench.core.mpc, "solve", broken)
+    monkeypatch.setattr(bench.core.law.mpc, "solve", broken)
     broken_cycles = bench.run(0.2)  # every cycle checked: frames valid, limits kept
     assert {(c.mode, c.record.reason) for c in broken_cycles} == {
         (Mode.FAULT, FaultReason.INTERNAL_ERROR)}
@@ -504,7 +504,7 @@ def test_a_non_finite_number_in_the_record_is_null_in_its_json_not_zero(bench):
     """JSON has no NaN: as_dict gives None for a NaN or infinity, in a list or alone, and the
     internals schema takes it."""
     from hil.harness import INTERNALS_SCHEMA
-    from hil.recorder import conform
+    from hil.json_schema import conform
 
     bench.run(0.3)
     record = dataclasses.replace(bench.core.last_record,

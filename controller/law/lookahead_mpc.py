@@ -25,7 +25,8 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from statistics import NormalDist
 
 import numpy as np
 import scipy.linalg as sla
@@ -33,15 +34,12 @@ import scipy.linalg as sla
 from controller.law.actuator_model import ActuatorModel
 from controller.law.lookahead_model import STATE_DIM, LookaheadModel, lookahead_model
 from controller.law.model import G_MPS2, SteadyState, VehicleParams
-from controller.law.mpc_config import SpeedGrid, TubeKind
+from controller.law.mpc_config import PROFILE_TUBES, SpeedGrid, TubeKind
 from controller.law.mpc_design import TubeMargin
 from controller.law.mpc_result import ActiveConstraints, MpcResult, SlackUsed, SolveStatus
-from controller.law.qp_backend import QpBackend, QpStatus, make_backend
+from controller.law.qp_backend import SOLVED, QpBackend, make_backend
 
-TUBES = (TubeKind.PROBABILISTIC, TubeKind.RIGOROUS, TubeKind.NONE)
-_STATUS = {QpStatus.SOLVED: SolveStatus.SOLVED, QpStatus.INFEASIBLE: SolveStatus.INFEASIBLE,
-           QpStatus.NOT_CONVERGED: SolveStatus.MAX_ITERATIONS,
-           QpStatus.TIME_LIMIT: SolveStatus.TIME_LIMIT, QpStatus.ERROR: SolveStatus.SOLVER_ERROR}
+TUBES = PROFILE_TUBES["tubesteer"]
 
 
 @dataclass(frozen=True)
@@ -56,9 +54,29 @@ class LookaheadWeights:
     slack_linear_weight: float = 1.0e3
     slack_quadratic_weight: float = 1.0e2
 
+    def __post_init__(self) -> None:
+        if len(self.state_weights) != 5 or not all(_non_negative(q) for q in self.state_weights):
+            raise ValueError("LookaheadWeights.state_weights must be 5 finite numbers >= 0, "
+                             f"got {self.state_weights!r}")
+        for f in fields(self)[1:]:
+            value = getattr(self, f.name)
+            if not _non_negative(value) or value == 0.0:
+                raise ValueError(f"LookaheadWeights.{f.name} must be a finite number > 0, "
+                                 f"got {value!r}")
+
+
+#: the longest horizon a config may ask for: 2 s at 20 ms, beyond the road a car can see
+MAX_HORIZON = 100
+
 
 @dataclass(frozen=True)
 class LookaheadConfig:
+    """The tubesteer MPC (see the module docstring): horizon N [stages] of ``sample_time_s``
+    [s], weights, the tube and, for the probabilistic one, the ``quantile`` each a_y row holds
+    with; the residual box W ``w_halfwidth``; the a_y bound [m/s^2], the angle [rad] and rate
+    [rad/s] limits at the road wheel; the QP solver ("daqp" or "osqp") and its time limit per
+    solve [s] (0: none); the speed grid of the offline design."""
+
     horizon: int = 15
     sample_time_s: float = 0.02
     weights: LookaheadWeights = field(default_factory=LookaheadWeights)
@@ -75,6 +93,38 @@ class LookaheadConfig:
     time_limit_s: float = 0.01
     grid: SpeedGrid = field(default_factory=SpeedGrid)
 
+    def __post_init__(self) -> None:
+        n = self.horizon
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_HORIZON:
+            raise ValueError(f"LookaheadConfig.horizon must be an integer in [1, {MAX_HORIZON}], "
+                             f"got {n!r}")
+        if self.tube not in TUBES:
+            raise ValueError(f"LookaheadConfig.tube must be one of "
+                             f"{', '.join(t.value for t in TUBES)}, got {self.tube!r}")
+        q = self.quantile
+        if not _non_negative(q) or not 0.5 <= q < 1.0:
+            raise ValueError(f"LookaheadConfig.quantile must be in [0.5, 1), got {q!r}")
+        if len(self.w_halfwidth) != 5 or not all(_non_negative(w) for w in self.w_halfwidth):
+            raise ValueError("LookaheadConfig.w_halfwidth must be 5 finite numbers >= 0, got "
+                             f"{self.w_halfwidth!r}")
+        for name in ("sample_time_s", "lateral_acceleration_max_mps2", "steering_angle_max_rad",
+                     "steering_rate_max_radps"):
+            value = getattr(self, name)
+            if not _non_negative(value) or value == 0.0:
+                raise ValueError(f"LookaheadConfig.{name} must be a finite number > 0, "
+                                 f"got {value!r}")
+        if not _non_negative(self.time_limit_s):
+            raise ValueError(f"LookaheadConfig.time_limit_s must be >= 0 s, "
+                             f"got {self.time_limit_s!r}")
+        if self.solver not in ("daqp", "osqp"):
+            raise ValueError(f"LookaheadConfig.solver must be 'daqp' or 'osqp', "
+                             f"got {self.solver!r}")
+
+
+def _non_negative(value: object) -> bool:
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value) and value >= 0.0)
+
 
 def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
     """How many stages' a_y the QP leaves unconstrained: those up to the one at which the first
@@ -83,30 +133,36 @@ def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
     return max(1, math.ceil(actuator.time_constant_s * math.log(2.0) / sample_time_s - 1e-9))
 
 
-def _normal_quantile(q: float) -> float:
-    from statistics import NormalDist
-    return NormalDist().inv_cdf(q)
-
-
 @dataclass(frozen=True, eq=False)
 class LookaheadDesign:
+    """The offline part at one grid speed [m/s]: the condensed QP in the parameters
+    p = [z_0 (5), r_0..r_N (N + 1), d, u_prev] and the tube's margins.
+
+    The QP's variables are the inputs u_0..u_(N-1) and one a_y slack; its cost is
+    1/2 v'Hv + (F p)'v. States: Z = Su u + Zp p (stages 1..N). a_y at the constrained stages
+    (those after ``free_stages``): ay_u u + ay_p p. Steady cornering (z_ss, u_ss) per unit of
+    r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins per stage 1..N: a_y
+    [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves (probabilistic) and the rows
+    c' A_K^k that carry the filter's covariance into it.
+    """
+
     speed_mps: float
     model: LookaheadModel
     K: np.ndarray
-    P: np.ndarray
-    H: np.ndarray
-    A_rows: np.ndarray       # general rows (rate, a_y upper, a_y lower)
-    F: np.ndarray            # f = F p
-    Zp: np.ndarray           # predicted states: Z = Su U + Zp p
+    F: np.ndarray
+    Zp: np.ndarray
     Su: np.ndarray
-    rate_rows_p: np.ndarray  # rate row bounds' dependence on p
-    ay_p: np.ndarray         # a_y = Ay_u U + ay_p p
+    rate_p: np.ndarray
     ay_u: np.ndarray
-    margin_ay: np.ndarray    # static margins per stage [m/s^2] (rigorous / noise part)
+    ay_p: np.ndarray
+    steady_per_r: tuple[np.ndarray, float]
+    steady_per_d: tuple[np.ndarray, float]
+    margin_ay: np.ndarray
     margin_angle: np.ndarray
-    ay_gain_rows: np.ndarray  # c_k' for Sigma_0 (probabilistic)
+    variance_ay: np.ndarray
+    covariance_rows: np.ndarray
+    free_stages: int
     backend: QpBackend
-    free_lateral_acceleration_stages: int
 
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
@@ -158,23 +214,27 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     H = (H + H.T) / 2.0
     F = np.zeros((N + 1, npar))
     F[:N] = 2.0 * Fu
-    # a_y at stages 1..N
+    # a_y at the constrained stages: those the free ones leave (stages free + 1..N)
+    free = free_stages(actuator, T)
     Cbar = np.kron(np.eye(N), model.Ca[None, :])
-    ay_u = Cbar @ Su
+    ay_u = (Cbar @ Su)[free:]
     ay_p = Cbar @ Zp
     for k in range(N):
         ay_p[k, i_r + k + 1] += model.ca_r
         ay_p[k, i_d] += 1.0
+    ay_p = ay_p[free:]
+    m = N - free
     A_rows = np.vstack([
         np.hstack([D, np.zeros((N, 1))]),
-        np.hstack([ay_u, -np.ones((N, 1))]),
-        np.hstack([ay_u, np.ones((N, 1))]),
+        np.hstack([ay_u, -np.ones((m, 1))]),
+        np.hstack([ay_u, np.ones((m, 1))]),
     ])
     # tube margins
     wbox = np.asarray(config.w_halfwidth, dtype=float)
     gain_rows = np.zeros((N, n))   # c' A_K^k, k = 1..N
     margin_ay = np.zeros(N)
     margin_angle = np.zeros(N)
+    variance_ay = np.zeros(N)
     AKp = np.eye(n)
     support_ay = 0.0
     support_u = 0.0
@@ -190,11 +250,11 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         if config.tube is TubeKind.RIGOROUS:
             margin_ay[k], margin_angle[k] = support_ay, support_u
         elif config.tube is TubeKind.PROBABILISTIC:
-            margin_ay[k] = var_w  # variance; the filter's share is added per cycle
+            variance_ay[k] = var_w  # the filter's share is added per cycle
     backend = make_backend(config.solver, H, A_rows, config.time_limit_s)
-    return LookaheadDesign(speed_mps, model, K, P, H, A_rows, F, Zp, Su, Dp, ay_p, ay_u,
-                           margin_ay, margin_angle, gain_rows, backend,
-                           free_stages(actuator, T))
+    return LookaheadDesign(speed_mps, model, K, F, Zp, Su, Dp, ay_u, ay_p, (z_r, u_r),
+                           (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
+                           backend)
 
 
 class LookaheadMpc:
@@ -204,10 +264,8 @@ class LookaheadMpc:
                  config: LookaheadConfig | None = None) -> None:
         self.vehicle, self.actuator = vehicle, actuator
         self.config = config or LookaheadConfig()
-        if self.config.tube not in TUBES:
-            raise ValueError(f"tube must be one of {TUBES}, got {self.config.tube!r}")
         self._designs: dict[float, LookaheadDesign] = {}
-        self._zq = _normal_quantile(self.config.quantile)
+        self._zq = NormalDist().inv_cdf(self.config.quantile)
         self._plan: np.ndarray | None = None
 
     def design_at(self, speed_mps: float) -> LookaheadDesign:
@@ -222,8 +280,26 @@ class LookaheadMpc:
         for v in speeds if speeds is not None else self.config.grid.speeds():
             self.design_at(float(v))
 
+    @property
+    def design_count(self) -> int:
+        """How many speed points are built."""
+        return len(self._designs)
+
     def reset(self) -> None:
         self._plan = None
+
+    def lateral_acceleration_margin(self, d: LookaheadDesign,
+                                    error_covariance: np.ndarray | None = None) -> np.ndarray:
+        """What the tube takes off |a_y| at stages 1..N [m/s^2]: the rigorous support, or the
+        probabilistic quantile z_q sqrt(var_k) of W's share plus, if given, the filter's
+        (``error_covariance`` of z, 5 x 5); zeros without a tube."""
+        if self.config.tube is not TubeKind.PROBABILISTIC:
+            return d.margin_ay
+        var = d.variance_ay
+        if error_covariance is not None:
+            var = var + np.einsum("ij,jk,ik->i", d.covariance_rows, error_covariance,
+                                  d.covariance_rows)
+        return self._zq * np.sqrt(np.maximum(var, 0.0))
 
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray, disturbance_mps2: float,
               last_command_rad: float, speed_mps: float,
@@ -239,50 +315,37 @@ class LookaheadMpc:
                                   last_command_rad)
         f = d.F @ p
         dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
-        amax = cfg.lateral_acceleration_max_mps2
-        if cfg.tube is TubeKind.PROBABILISTIC:
-            var = d.margin_ay.copy()
-            if error_covariance is not None:
-                var += np.einsum("ij,jk,ik->i", d.ay_gain_rows, error_covariance, d.ay_gain_rows)
-            margin = self._zq * np.sqrt(np.maximum(var, 0.0))
-        else:
-            margin = d.margin_ay
+        margin = self.lateral_acceleration_margin(d, error_covariance)
         # the road's own demand is never cut (the car would leave the road to keep it): the
-        # bound limits what the feedback adds to it; the stages before the first command has
-        # moved the wheel halfway are not the QP's to change
-        a_lim = np.maximum(amax - margin, speed_mps * np.abs(yaw_rates_radps[1:]))
-        a_lim[:d.free_lateral_acceleration_stages] = np.inf
+        # bound limits what the feedback adds to it
+        free = d.free_stages
+        a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[free:],
+                           speed_mps * np.abs(yaw_rates_radps[free + 1:]))
         ay_c = d.ay_p @ p
         angle = np.maximum(cfg.steering_angle_max_rad - d.margin_angle, 0.0)
-        rate_c = d.rate_rows_p @ p
-        inf = np.full(N, np.inf)
+        rate_c = d.rate_p @ p
+        inf = np.full(a_lim.size, np.inf)
         lower = np.concatenate([-angle, [0.0], rate_c - dmax, -inf, -a_lim - ay_c])
         upper = np.concatenate([angle, [np.inf], rate_c + dmax, a_lim - ay_c, inf])
         sol = d.backend.solve(f, lower, upper)
-        ok = sol.status is QpStatus.SOLVED and bool(np.all(np.isfinite(sol.v)))
-        z_ss, u_ss = d.model.steady_state(float(yaw_rates_radps[0]), disturbance_mps2)
-        steady = SteadyState(heading_error_rad=float(z_ss[2]), steering_rad=u_ss)
-        margin_now = TubeMargin(0.0, 0.0, float(margin[0]), float(d.margin_angle[0]))
-        status = _STATUS[sol.status] if ok else (
-            SolveStatus.NON_FINITE_SOLUTION if sol.status is QpStatus.SOLVED
-            else _STATUS[sol.status])
-        if ok:
+        r0 = float(yaw_rates_radps[0])
+        steady = SteadyState(
+            heading_error_rad=float(r0 * d.steady_per_r[0][2]
+                                    + disturbance_mps2 * d.steady_per_d[0][2]),
+            steering_rad=r0 * d.steady_per_r[1] + disturbance_mps2 * d.steady_per_d[1])
+        if sol.status in SOLVED and bool(np.all(np.isfinite(sol.v))):
             plan = sol.v[:N].copy()
             self._plan = plan
             slack = max(float(sol.v[N]), 0.0)
-            ay = d.ay_u @ plan + ay_c
-            tol = 1e-3 * amax
-            active_ay = bool(np.any(np.abs(ay) >= a_lim - tol))
-            at_angle = bool(np.any(np.abs(plan) >= angle - 1e-6))
-            steps = np.diff(np.concatenate([[last_command_rad], plan]))
-            at_rate = bool(np.any(np.abs(steps) >= dmax - 1e-7))
-            activity = (ActiveConstraints(False, False, active_ay, at_angle, at_rate, at_rate,
-                                          False),
-                        SlackUsed(0.0, 0.0, slack if slack > 1e-9 else 0.0, 0.0, 0.0))
-            return MpcResult(float(plan[0]), steady, status, False, sol.iterations,
-                             sol.solve_time_s, time.perf_counter() - t0,
-                             self._states(d, plan, p), plan, margin_now, d.speed_mps,
-                             cfg.tube, True, "", functools.partial(_activity, activity))
+            activity = functools.partial(_activity, d.ay_u, plan, ay_c, a_lim,
+                                         1e-3 * cfg.lateral_acceleration_max_mps2, angle,
+                                         last_command_rad, dmax, slack)
+            return MpcResult(float(plan[0]), steady, sol.status, False,
+                             sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
+                             self._states(d, plan, p), plan,
+                             TubeMargin(0.0, 0.0, float(margin[0]), float(d.margin_angle[0])),
+                             d.speed_mps, cfg.tube, True, "", activity)
+        status = SolveStatus.NON_FINITE_SOLUTION if sol.status in SOLVED else sol.status
         return self._fallback(d, status, sol.iterations, sol.solve_time_s, t0,
                               sol.status.value, last_command_rad, steady)
 
@@ -310,6 +373,14 @@ class LookaheadMpc:
         return np.vstack([p[:STATE_DIM], z.reshape(-1, STATE_DIM)])
 
 
-def _activity(activity: tuple[ActiveConstraints, SlackUsed]) -> tuple[ActiveConstraints,
-                                                                      SlackUsed]:
-    return activity
+def _activity(ay_u: np.ndarray, plan: np.ndarray, ay_c: np.ndarray, a_lim: np.ndarray,
+              a_tol: float, angle: np.ndarray, last_command_rad: float, step_rad: float,
+              slack: float) -> tuple[ActiveConstraints, SlackUsed]:
+    """Which constraints bind in a solved plan, worked out after the command has gone out."""
+    ay = ay_u @ plan + ay_c
+    active_ay = bool(np.any(np.abs(ay) >= a_lim - a_tol))
+    at_angle = bool(np.any(np.abs(plan) >= angle - 1e-6))
+    steps = np.diff(np.concatenate([[last_command_rad], plan]))
+    at_rate = bool(np.any(np.abs(steps) >= step_rad - 1e-7))
+    return (ActiveConstraints(False, False, active_ay, at_angle, at_rate, at_rate, False),
+            SlackUsed(0.0, 0.0, slack if slack > 1e-9 else 0.0, 0.0, 0.0))

@@ -17,6 +17,7 @@ Timing (the frame of every time here is the node's clock [s]):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,7 @@ from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc
 from controller.law.model import VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
+from controller.law.steering_law import CycleInputs, SteeringDecision
 
 # durations of the dead-time segments are cached at this resolution [s]
 _SEGMENT_QUANTUM_S = 1e-4
@@ -53,8 +55,9 @@ class LookaheadSteering:
         self.history = CommandHistory(actuator.dead_time_s + 0.2)
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
 
-    def prepare(self, speeds_mps: list[float] | None = None) -> None:
+    def prepare(self, speeds_mps: list[float] | None = None) -> int:
         self.mpc.prepare(speeds_mps)
+        return self.mpc.design_count
 
     def covers(self, speed_mps: float) -> bool:
         grid = self.config.grid
@@ -68,6 +71,20 @@ class LookaheadSteering:
     def sent(self, t_s: float, command_rad: float) -> None:
         """A command the actuator follows was sent at ``t_s``."""
         self.history.add(t_s, command_rad)
+
+    def decide(self, inputs: CycleInputs) -> SteeringDecision:
+        """The cycle's request: :meth:`step` on the node's inputs (the last command stands in
+        for a wheel angle not yet measured)."""
+        disturbance = float(inputs.state[4]) if inputs.has_disturbance else 0.0
+        steer, steer_t = inputs.steer_rad, inputs.steer_time_s
+        if not (math.isfinite(steer) and math.isfinite(steer_t)):
+            steer, steer_t = inputs.last_command_rad, inputs.now_s
+        s_m = inputs.projection.s_m if inputs.projection is not None else 0.0
+        result = self.step(inputs.now_s, inputs.state[:4], disturbance, steer, steer_t,
+                           inputs.speed_mps, inputs.path, s_m, inputs.last_command_rad,
+                           inputs.covariance).result
+        return SteeringDecision(result.delta_feedback_rad, result.delta_feedback_rad, math.nan,
+                                disturbance, result, result.nominal_inputs.tolist()[1:])
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""

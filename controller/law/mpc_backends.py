@@ -16,6 +16,7 @@ import osqp
 
 from controller.law.mpc_config import MpcConfig, OsqpSettings, TubeKind
 from controller.law.mpc_result import SolveStatus
+from controller.law.qp_backend import DAQP_STATUS, OSQP_STATUS
 from controller.law.qp_layout import QpLayout, RawSolution
 
 
@@ -29,15 +30,6 @@ class MpcBackend(Protocol):
         ...
 
 
-_OSQP_STATUS = {
-    osqp.SolverStatus.OSQP_SOLVED: SolveStatus.SOLVED,
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE: SolveStatus.SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED: SolveStatus.MAX_ITERATIONS,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: SolveStatus.INFEASIBLE,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
-    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE: SolveStatus.INFEASIBLE,
-    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
-}
 
 
 class OsqpBackend:
@@ -54,7 +46,7 @@ class OsqpBackend:
         lower, upper = lay.bounds(p)
         self.solver.update(l=lower, u=upper)
         res = self.solver.solve(raise_error=False)
-        status = _OSQP_STATUS.get(res.info.status_val, SolveStatus.SOLVER_ERROR)
+        status = OSQP_STATUS.get(res.info.status_val, SolveStatus.SOLVER_ERROR)
         z = np.full(lay.nv, math.nan) if res.x is None else np.asarray(res.x, dtype=float)
         return RawSolution(lay.states(z).copy(), lay.inputs(z).copy(),
                            bool(np.all(np.isfinite(z))), status, int(res.info.iter),
@@ -62,8 +54,6 @@ class OsqpBackend:
 
 
 _DAQP_INF = 1e30
-_DAQP_STATUS = {1: SolveStatus.SOLVED, 2: SolveStatus.SOLVED, -1: SolveStatus.INFEASIBLE,
-                -4: SolveStatus.MAX_ITERATIONS, -7: SolveStatus.TIME_LIMIT}
 
 
 class DaqpBackend:
@@ -169,7 +159,7 @@ class DaqpBackend:
         else:
             self.model.update(f=f, bupper=upper, blower=lower)
         v, _, flag, info = self.model.solve()
-        status = _DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR)
+        status = DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR)
         states = self.M_x @ v
         states += x_free
         # (np.add.reduce: the reduction v.sum() runs, without its Python-level wrapper)

@@ -31,6 +31,14 @@ class TubeKind(enum.Enum):
     """Chance-constraint tightening: the tubesteer profile's (controller.law.lookahead_mpc)."""
 
 
+#: The tubes of each profile's MPC, its robust controller's default first; NONE is the
+#: conventional MPC of the same QP.
+PROFILE_TUBES = {
+    "tubesteer": (TubeKind.PROBABILISTIC, TubeKind.RIGOROUS, TubeKind.NONE),
+    "paper": (TubeKind.PAPER, TubeKind.RIGOROUS, TubeKind.NONE),
+}
+
+
 def _positive(owner: str, name: str, value: object, allow_zero: bool = False) -> None:
     ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or value < 0.0 or (value == 0.0 and not allow_zero):
@@ -216,9 +224,10 @@ class MpcConfig:
                              f"{self.discretisation!r}")
         if not isinstance(self.tube, TubeKind):
             object.__setattr__(self, "tube", _tube_kind(self.tube))
-        if self.tube is TubeKind.PROBABILISTIC:
-            raise ValueError("MpcConfig.tube 'probabilistic' is the tubesteer profile's "
-                             "([lookahead] tube); the paper MPC has paper, rigorous, none")
+        if self.tube not in PROFILE_TUBES["paper"]:
+            raise ValueError(f"MpcConfig.tube {self.tube.value!r} is not the paper MPC's (it has "
+                             f"{', '.join(t.value for t in PROFILE_TUBES['paper'])}; "
+                             "'probabilistic' is [lookahead] tube)")
         if self.profile not in PROFILES:
             raise ValueError(f"MpcConfig.profile must be one of {', '.join(PROFILES)}, "
                              f"got {self.profile!r}")

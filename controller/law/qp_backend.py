@@ -4,32 +4,43 @@
 
 H and A are fixed when a back end is built (one per speed point); f, lower and upper change every
 cycle. The first ``n`` rows of the bounds are simple bounds on v, the rest belong to the rows of A.
-Infinite bounds are given as +-inf.
+Infinite bounds are given as +-inf. The solvers' exit codes, as :class:`SolveStatus`, are here
+too (:data:`DAQP_STATUS`, :data:`OSQP_STATUS`), for this QP and for the paper MPC's.
 """
 
 from __future__ import annotations
 
-import enum
-import time
 from typing import NamedTuple, Protocol
 
 import numpy as np
+import osqp
 import scipy.sparse as sp
 
+from controller.law.mpc_result import SolveStatus
+
+#: DAQP's exit flags (daqp/include/constants.h)
+DAQP_STATUS = {1: SolveStatus.SOLVED, 2: SolveStatus.SOLVED, -1: SolveStatus.INFEASIBLE,
+               -4: SolveStatus.MAX_ITERATIONS, -7: SolveStatus.TIME_LIMIT}
+OSQP_STATUS = {
+    osqp.SolverStatus.OSQP_SOLVED: SolveStatus.SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE: SolveStatus.SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED: SolveStatus.MAX_ITERATIONS,
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: SolveStatus.TIME_LIMIT,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: SolveStatus.INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
+    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE: SolveStatus.INFEASIBLE,
+    osqp.SolverStatus.OSQP_DUAL_INFEASIBLE_INACCURATE: SolveStatus.INFEASIBLE,
+}
+#: the statuses whose solution is used
+SOLVED = (SolveStatus.SOLVED, SolveStatus.SOLVED_INACCURATE)
 _DAQP_INF = 1e30
 
 
-class QpStatus(enum.Enum):
-    SOLVED = "solved"
-    INFEASIBLE = "infeasible"
-    NOT_CONVERGED = "not_converged"
-    TIME_LIMIT = "time_limit"
-    ERROR = "error"
-
-
 class QpSolution(NamedTuple):
+    """The solver's v (NaN where it has none), its status, iterations and solve time [s]."""
+
     v: np.ndarray
-    status: QpStatus
+    status: SolveStatus
     iterations: int
     solve_time_s: float
 
@@ -69,74 +80,49 @@ class DaqpBackend:
         else:
             self._model.update(f=f, bupper=up, blower=lo)
         v, _, flag, info = self._model.solve()
-        status = {1: QpStatus.SOLVED, 2: QpStatus.SOLVED, -1: QpStatus.INFEASIBLE,
-                  -2: QpStatus.NOT_CONVERGED, -4: QpStatus.TIME_LIMIT}.get(int(flag),
-                                                                          QpStatus.ERROR)
-        return QpSolution(np.array(v, dtype=float), status, int(info["iterations"]),
-                          float(info["solve_time"]))
+        return QpSolution(np.array(v, dtype=float),
+                          DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR),
+                          int(info["iterations"]), float(info["solve_time"]))
 
 
 class OsqpBackend:
     """OSQP (Stellato et al. 2020): ADMM on the same condensed QP, warm-started.
 
     Settings: eps 1e-3 with termination checked on the scaled problem, over-relaxation 1.8, no
-    duality-gap check and no polishing: the command is a steering angle quantised at 1e-4 rad,
-    and an ADMM iterate within 1e-3 of a normalised optimum is closer than that.
+    duality-gap check and no polishing: the command is a steering angle quantised at 2e-5 rad,
+    and an ADMM iterate within 1e-3 of a normalised optimum is close enough for it.
     """
 
     name = "osqp"
 
     def __init__(self, H: np.ndarray, A: np.ndarray, *, eps: float = 1e-3,
                  max_iter: int = 4000, time_limit_s: float = 0.0) -> None:
-        import osqp
-
         n = H.shape[0]
+        self._n = n
         self._A_full = sp.csc_matrix(np.vstack([np.eye(n), A]))
         self._P = sp.csc_matrix(np.triu(H))
         self._solver = osqp.OSQP()
-        self._kwargs = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "alpha": 1.8,
-                        "scaled_termination": True, "check_dualgap": False,
-                        "polishing": False, "warm_starting": True, "verbose": False,
-                        "time_limit": time_limit_s}
+        self._settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "alpha": 1.8,
+                          "scaled_termination": True, "check_dualgap": False,
+                          "polishing": False, "warm_starting": True, "verbose": False,
+                          "time_limit": time_limit_s}
         self._set_up = False
 
     def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
-        import osqp
-
         if not self._set_up:
-            kwargs = dict(self._kwargs)
-            try:
-                self._solver.setup(self._P, f, self._A_full, lower, upper, **kwargs)
-            except (TypeError, ValueError):
-                kwargs.pop("check_dualgap", None)
-                self._solver.setup(self._P, f, self._A_full, lower, upper, **kwargs)
+            self._solver.setup(self._P, f, self._A_full, lower, upper, **self._settings)
             self._set_up = True
         else:
             self._solver.update(q=f, l=lower, u=upper)
-        t0 = time.perf_counter()
-        res = self._solver.solve()
-        elapsed = time.perf_counter() - t0
-        val = res.info.status_val
-        if val in (osqp.constant("OSQP_SOLVED"), osqp.constant("OSQP_SOLVED_INACCURATE")):
-            status = QpStatus.SOLVED
-        elif val in (osqp.constant("OSQP_PRIMAL_INFEASIBLE"),
-                     osqp.constant("OSQP_PRIMAL_INFEASIBLE_INACCURATE")):
-            status = QpStatus.INFEASIBLE
-        elif val == osqp.constant("OSQP_MAX_ITER_REACHED"):
-            status = QpStatus.NOT_CONVERGED
-        elif val == osqp.constant("OSQP_TIME_LIMIT_REACHED"):
-            status = QpStatus.TIME_LIMIT
-        else:
-            status = QpStatus.ERROR
-        v = np.array(res.x, dtype=float) if res.x is not None else np.full(_rows(self._P), np.nan)
-        return QpSolution(v, status, int(res.info.iter), elapsed)
-
-
-def _rows(P: sp.csc_matrix) -> int:
-    return int(P.shape[0])
+        res = self._solver.solve(raise_error=False)
+        v = (np.full(self._n, np.nan) if res.x is None
+             else np.asarray(res.x, dtype=float))
+        return QpSolution(v, OSQP_STATUS.get(res.info.status_val, SolveStatus.SOLVER_ERROR),
+                          int(res.info.iter), float(res.info.solve_time))
 
 
 def make_backend(solver: str, H: np.ndarray, A: np.ndarray, time_limit_s: float) -> QpBackend:
+    """The back end named ``solver`` ("daqp" or "osqp") for H and A."""
     if solver == "daqp":
         return DaqpBackend(H, A, time_limit_s=time_limit_s)
     if solver == "osqp":

@@ -14,10 +14,10 @@ One cycle:
    distance to the path and the end of the path;
 2. move the mode state machine (:mod:`controller.node.modes`);
 3. ACTIVE: predict the Kalman filter to now (unless it stands within
-   ``NodeConfig.estimate_max_age_s`` of now, as after a pose fused on arrival), solve the tube
-   MPC on the estimate (offset-free: with the estimated disturbance folded into the steady
-   state), add the preview feed-forward (eq. 36); DEGRADED: hold the last nominal plan;
-   otherwise follow the measured wheel angle;
+   ``NodeConfig.estimate_max_age_s`` of now, as after a pose fused on arrival) and ask the
+   profile's steering law (:mod:`controller.law.steering_law`: the tubesteer MPC, or the paper's
+   tube MPC with its preview); DEGRADED: hold the last plan; otherwise follow the measured
+   wheel angle;
 4. pass the request through the one limiter (:mod:`controller.law.limiter`), whatever happened;
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
@@ -38,20 +38,14 @@ import can
 import numpy as np
 
 from controller.law.estimator import ErrorStateEstimator
-from controller.law.estimator_model import disturbance_steady_state
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.lookahead_steering import LookaheadSteering
-from controller.law.model import error_model, steady_state
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult, SolveStatus
+from controller.law.paper_steering import PaperSteering
 from controller.law.path import Projection, ReferencePath
-from controller.law.preview import (
-    PreviewGain,
-    SteeringBlend,
-    blend_steering,
-    preview_hints,
-    preview_steering,
-)
+from controller.law.preview import preview_hints
+from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams
@@ -143,6 +137,16 @@ _Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, 
                   MpcResult | None]
 
 
+def steering_law(setup: ControllerParams, mpc: TubeMpc | None = None) -> SteeringLaw:
+    """The steering law of ``setup``'s profile (``mpc``: the paper profile's, if built)."""
+    if setup.profile == "tubesteer":
+        return LookaheadSteering(setup.vehicle, setup.actuator, setup.lookahead)
+    return PaperSteering(setup.vehicle, mpc or TubeMpc(setup.vehicle, setup.disturbance,
+                                                       setup.mpc),
+                         setup.preview, setup.blend, offset_free=setup.node.offset_free,
+                         preview_in_qp=setup.node.preview_in_qp)
+
+
 class ControllerCore:
     """The node's state and logic; no bus, no clock (see the module docstring)."""
 
@@ -164,14 +168,9 @@ class ControllerCore:
         self._lateral_error_range = self.db.signal_range("ControllerStatus", "LateralErrorEst")
         self._solve_time_range = self.db.signal_range("ControllerStatus", "SolveTime")
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
-        self.mpc = mpc or TubeMpc(self.setup.vehicle, self.setup.disturbance, self.setup.mpc)
-        #: the tubesteer profile's law (None in the paper profile, which steers with self.mpc)
-        self.lookahead: LookaheadSteering | None = None
-        if self.setup.profile == "tubesteer":
-            self.lookahead = LookaheadSteering(self.setup.vehicle, self.setup.actuator,
-                                               self.setup.lookahead)
+        #: the profile's steering law (``mpc``: the paper profile's TubeMpc, built if not given)
+        self.law: SteeringLaw = steering_law(self.setup, mpc)
         self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
-        self._preview_gain = PreviewGain.of(self.setup.vehicle, self.setup.preview)
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
@@ -201,12 +200,10 @@ class ControllerCore:
             "PoseHeading": self._on_heading,
         }
 
-    def prepare(self, speeds_mps: list[float] | None = None) -> None:
-        """Build the MPC's speed points before the loop starts (no set computation in it)."""
-        if self.lookahead is not None:
-            self.lookahead.prepare(speeds_mps)
-        else:
-            self.mpc.prepare(speeds_mps)
+    def prepare(self, speeds_mps: list[float] | None = None) -> int:
+        """Build the MPC's speed points before the loop starts (no set computation in it);
+        returns how many are built."""
+        return self.law.prepare(speeds_mps)
 
     # ---- frames in ---------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now_s: float) -> None:
@@ -339,7 +336,7 @@ class ControllerCore:
     def _internal_error(self) -> None:
         self.counts["internal_errors"] += 1
         self.mode = ModeState(Mode.FAULT, FaultReason.INTERNAL_ERROR)
-        self._reset_law()
+        self.law.reset()
         self._plan_hold = []
         self._pending = None
 
@@ -371,7 +368,7 @@ class ControllerCore:
             self.counts[f"mode_{before.name}_to_{mode.name}"] += 1
         if before.steering and not mode.steering:
             # an old plan must not be shifted into a later engagement
-            self._reset_law()
+            self.law.reset()
             self._plan_hold = []
 
         feedback = preview = math.nan
@@ -379,51 +376,19 @@ class ControllerCore:
         disturbance = 0.0
         solver_trouble = (mode is Mode.DEGRADED
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
-        if (mode is Mode.ACTIVE or solver_trouble) and self.lookahead is not None:
-            age = now_s - self.estimator.time_s
-            if not 0.0 <= age <= cfg.estimate_max_age_s:
-                self._predict(now_s)
-            requested, disturbance, result = self._lookahead(now_s)
-            feedback = requested
-            self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
-            self.counts["fallbacks"] += int(result.fallback)
-            self._plan_hold = result.nominal_inputs.tolist()[1:]
-        elif mode is Mode.ACTIVE or solver_trouble:
+        if mode is Mode.ACTIVE or solver_trouble:
             # a solver in trouble keeps being asked: its own fallback is the held plan
             age = now_s - self.estimator.time_s
             if not 0.0 <= age <= cfg.estimate_max_age_s:
                 self._predict(now_s)
-            state = self.estimator.state()
-            x = state[:4]
-            shift_delta = 0.0
-            if cfg.offset_free and self.estimator.params.disturbance_state:
-                disturbance = float(state[4])
-                x, shift_delta = self._offset_free_shift(x, disturbance)
-            preview = self._preview()
-            blend = self.setup.blend
-            if not math.isfinite(preview):
-                # a failed preview: the feedback alone, at full weight, rather than 70 % of it
-                blend = SteeringBlend(feedback_weight=1.0, preview_weight=0.0)
-            feedforward = blend.preview_weight * preview if math.isfinite(preview) else 0.0
-            if cfg.preview_in_qp:
-                # the QP rate-limits the blended command, preview share included (eq. 36)
-                result = self.mpc.solve(x, self._speed_mps, self._curvature(),
-                                        self.last_sent_rad,
-                                        feedforward_rad=feedforward + blend.feedback_weight
-                                        * shift_delta, feedback_weight=blend.feedback_weight)
-            else:
-                result = self.mpc.solve(x, self._speed_mps, self._curvature(),
-                                        self.last_sent_rad)
-            feedback = result.delta_feedback_rad + shift_delta
-            requested = blend_steering(feedback, preview if math.isfinite(preview) else 0.0,
-                                       blend)
+            decision = self.law.decide(self._cycle_inputs(now_s))
+            requested, feedback = decision.requested_rad, decision.feedback_rad
+            preview, disturbance = decision.preview_rad, decision.disturbance_mps2
+            result = decision.result
+            self.counts["preview_errors"] += int(decision.preview_failed)
             self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
             self.counts["fallbacks"] += int(result.fallback)
-            # the plan to hold if an input is lost: the blended command the QP planned
-            steady = result.steady_state.steering_rad + shift_delta
-            weight = blend.feedback_weight  # (Python floats: tolist, not numpy scalars)
-            self._plan_hold = [weight * (steady + u) + feedforward
-                               for u in result.nominal_inputs.tolist()[1:]]
+            self._plan_hold = decision.plan_hold
         elif mode is Mode.DEGRADED:
             # hold the plan: the rest of the last nominal input sequence, then its last value
             requested = self._plan_hold.pop(0) if len(self._plan_hold) > 1 else (
@@ -444,24 +409,12 @@ class ControllerCore:
                                        disturbance, result)
         return [steer]
 
-    def _lookahead(self, now_s: float) -> tuple[float, float, MpcResult]:
-        """The tubesteer law's request [rad], the disturbance [m/s^2] it used, its result."""
-        law = self.lookahead
-        assert law is not None
+    def _cycle_inputs(self, now_s: float) -> CycleInputs:
         state, covariance = self.estimator.estimate()
-        disturbance = float(state[4]) if self.estimator.params.disturbance_state else 0.0
-        steer, steer_t = self._steer_meas, self._steer_time_s
-        if not (math.isfinite(steer) and math.isfinite(steer_t)):
-            steer, steer_t = self.last_sent_rad, now_s
-        s_m = self._projection.s_m if self._projection is not None else 0.0
-        cycle = law.step(now_s, state[:4], disturbance, steer, steer_t, self._speed_mps,
-                         self.path, s_m, self.last_sent_rad, covariance)
-        return cycle.result.delta_feedback_rad, disturbance, cycle.result
-
-    def _reset_law(self) -> None:
-        self.mpc.reset()
-        if self.lookahead is not None:
-            self.lookahead.reset()
+        return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_state,
+                           self._speed_mps, self.path, self._projection, self._pose_xy_psi,
+                           self._preview_hints, self._steer_meas, self._steer_time_s,
+                           self.last_sent_rad)
 
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
                   feedback: float = math.nan, preview: float = math.nan,
@@ -497,9 +450,9 @@ class ControllerCore:
         command = limit(requested, self.last_sent_rad, self.setup.limits, elapsed_s=elapsed)
         self.last_sent_rad = command.angle_rad
         self._last_sent_s = now_s
-        if self.lookahead is not None and self.mode.mode.steering:
-            # the actuator follows an enabled command: its dead time replays it
-            self.lookahead.sent(now_s, command.angle_rad)
+        if self.mode.mode.steering:
+            # the actuator follows an enabled command (the tubesteer law replays its dead time)
+            self.law.sent(now_s, command.angle_rad)
         return command
 
     def _problem(self, now_s: float) -> FaultReason:
@@ -520,8 +473,7 @@ class ControllerCore:
             return FaultReason.OFF_PATH
         if not self._speed_mps > 0.0:
             return FaultReason.DYNAMICS_STALE
-        law = self.lookahead if self.lookahead is not None else self.mpc
-        if not law.covers(self._speed_mps):
+        if not self.law.covers(self._speed_mps):
             return FaultReason.SPEED_OUT_OF_RANGE
         return FaultReason.NONE
 
@@ -533,30 +485,6 @@ class ControllerCore:
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
         kappa = self._curvature() if curvature_1pm is None else curvature_1pm
         self.estimator.predict_to(now_s, speed, kappa, steer)
-
-    def _offset_free_shift(self, x: np.ndarray, d_mps2: float) -> tuple[np.ndarray, float]:
-        """Fold the disturbance into the target (Pannocchia & Rawlings): shift the state by the
-        change of the steady heading error and the command by that of the steady steering."""
-        model = error_model(self.setup.vehicle, max(self._speed_mps, 1.0))
-        kappa = self._curvature()
-        plain = steady_state(model, kappa)
-        with_d = disturbance_steady_state(model, kappa, d_mps2)
-        shifted = x.copy()
-        shifted[2] -= with_d.heading_error_rad - plain.heading_error_rad
-        return shifted, with_d.steering_rad - plain.steering_rad
-
-    def _preview(self) -> float:
-        if self._pose_xy_psi is None:
-            return math.nan
-        x, y, psi = self._pose_xy_psi
-        try:
-            result = preview_steering(x, y, psi, self._speed_mps, self.path, self.setup.vehicle,
-                                      self.setup.preview, cg=self._projection,
-                                      hints=self._preview_hints, gain=self._preview_gain)
-        except ValueError:
-            self.counts["preview_errors"] += 1
-            return math.nan
-        return result.steering_rad
 
     # ---- frames out --------------------------------------------------------------------------
     def _status_frame(self, rec: CycleRecord, now_s: float) -> can.Message:

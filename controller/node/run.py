@@ -128,7 +128,7 @@ def main(args: argparse.Namespace) -> int:
         prepare = _speeds(args.speeds, speeds)
         core = ControllerCore(path, setup)
         t0 = time.perf_counter()
-        core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
+        built = core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -136,7 +136,7 @@ def main(args: argparse.Namespace) -> int:
         tube, horizon = setup.lookahead.tube, setup.lookahead.horizon
     else:
         tube, horizon = setup.mpc.tube, setup.mpc.horizon
-    print(f"prepared {len(core.mpc.build_times_s)} speed points in "
+    print(f"prepared {built} speed points in "
           f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
           f"N = {horizon}", file=sys.stderr)
     try:

@@ -1,0 +1,88 @@
+"""What a node's steering law is: one object per profile that turns a cycle's inputs into the
+request the final limiter gates (:mod:`controller.law.paper_steering`,
+:mod:`controller.law.lookahead_steering`).
+
+Frames and units: the error state of :mod:`controller.law.model` ([e_y, de_y, e_psi, de_psi]
+[m, m/s, rad, rad/s], then the disturbance d [m/s^2] when the filter has it), angles at the road
+wheel [rad], times on the node's clock [s].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from controller.law.mpc_result import MpcResult
+from controller.law.path import Projection, ReferencePath
+
+
+@dataclass(frozen=True, slots=True)
+class CycleInputs:
+    """One ACTIVE cycle's inputs, as the node has them at ``now_s``.
+
+    ``state`` and ``covariance`` are the filter's (4 or 5 rows, ``has_disturbance`` with the
+    fifth); ``projection`` is the car's on ``path`` and ``pose_xy_psi`` the pose it came from
+    (x, y [m], heading [rad]), ``preview_hints`` its preview points' starting segments;
+    ``steer_rad`` the measured wheel angle received at ``steer_time_s``; ``last_command_rad``
+    the last command sent.
+    """
+
+    now_s: float
+    state: np.ndarray
+    covariance: np.ndarray
+    has_disturbance: bool
+    speed_mps: float
+    path: ReferencePath
+    projection: Projection | None
+    pose_xy_psi: tuple[float, float, float] | None
+    preview_hints: tuple[int, ...] | None
+    steer_rad: float
+    steer_time_s: float
+    last_command_rad: float
+
+    @property
+    def curvature_1pm(self) -> float:
+        """The path's curvature at the car [1/m] (0 before the first pose)."""
+        return self.projection.curvature_1pm if self.projection is not None else 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SteeringDecision:
+    """What the law decided: the request [rad] (before the limiter), its feedback and preview
+    shares [rad] (NaN where the law has none), the disturbance it used [m/s^2], the MPC's
+    result, the requests to hold if an input is lost [rad], and whether the preview failed."""
+
+    requested_rad: float
+    feedback_rad: float
+    preview_rad: float
+    disturbance_mps2: float
+    result: MpcResult
+    plan_hold: list[float]
+    preview_failed: bool = False
+
+
+class SteeringLaw(Protocol):
+    """The steering law of one profile (no bus, no clock)."""
+
+    def prepare(self, speeds_mps: list[float] | None = None) -> int:
+        """Build the offline design of these speeds (default: the whole grid) before the
+        loop; returns how many speed points are built."""
+        ...
+
+    def covers(self, speed_mps: float) -> bool:
+        """Whether a speed point serves ``speed_mps``."""
+        ...
+
+    def reset(self) -> None:
+        """Forget the plan (and what the actuator still has to apply): steering stopped."""
+        ...
+
+    def sent(self, t_s: float, command_rad: float) -> None:
+        """A command the actuator follows left at ``t_s``."""
+        ...
+
+    def decide(self, inputs: CycleInputs) -> SteeringDecision:
+        """The cycle's request."""
+        ...
