@@ -30,15 +30,15 @@ from controller.node.core import ControllerCore, CycleRecord
 from controller.node.params import ControllerParams, profile_defaults
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
-from hil.recorder import (
-    Recorder,
+from hil.json_schema import (
     nullable,
     number_array_field,
     number_field,
     object_schema,
-    seconds_to_ns,
     string_field,
 )
+from hil.mcap_format import seconds_to_ns
+from hil.recorder import Recorder
 from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth, PlantNode
 

@@ -25,7 +25,8 @@ import can
 from can.io.generic import MessageReader, MessageWriter
 
 from dbc.codec import load_database
-from hil.recorder import Recorder, RecorderConfig, iter_frames
+from hil.mcap_reader import iter_frames
+from hil.recorder import Recorder, RecorderConfig
 
 _WRITER_OPTIONS = ("append", "dbc", "decode", "chunk_size_bytes", "flush_interval_s",
                    "compression")
@@ -78,7 +79,7 @@ class MCAPReader(MessageReader):
 
     Iterating yields every frame in file order; a file cut short (the recorder killed) yields
     every complete chunk and ends. ``strict=True`` raises
-    :class:`hil.recorder.TruncatedRecordingError` at the end of such a file instead.
+    :class:`hil.mcap_reader.TruncatedRecordingError` at the end of such a file instead.
     """
 
     def __init__(self, file: str | Path | IO[bytes], **kwargs: Any) -> None:

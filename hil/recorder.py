@@ -1,29 +1,8 @@
-"""The MCAP recording of a HIL run: every CAN frame, its decoded signals, the harness's own topics.
+"""The writer of a HIL run's MCAP recording (:class:`Recorder`); layout: :mod:`hil.mcap_format`.
 
-Every channel is JSON-encoded (message encoding ``json``) with a ``jsonschema`` schema, so Foxglove
-lists, shows and plots a recording as it is:
-
-``/can/frames``
-    every frame seen, whatever its id, length or kind (error and remote frames too): fields
-    ``arbitration_id``, ``is_extended_id``, ``is_remote_frame``, ``is_error_frame``, ``dlc``,
-    ``data`` (base64, the way Foxglove expects bytes in JSON), ``channel`` (a string, ``""``
-    when the bus gave none), and ``is_fd``, ``bitrate_switch``, ``error_state_indicator``,
-    ``is_rx`` so that a frame reads back exactly. Log time and publish time are the frame's bus
-    time stamp in integer nanoseconds.
-``/can/decoded/<MessageName>``
-    for each frame that passes the DBC's stateless checks (:meth:`dbc.codec.VehicleDatabase
-    .decode`: id, frame type, length, E2E CRC, signal ranges) its physical signal values as
-    numbers and its ``E2E_Counter``, at the frame's log time. The schema's ``title`` and
-    ``description`` of each signal carry the unit and the DBC comment. A frame that does not
-    decode is only on ``/can/frames`` and is counted by reason in :class:`RecorderStats`.
-    Alive-counter sequencing is a receiver's business, not the recorder's: a repeated counter
-    still decodes.
-any topic made with :meth:`Recorder.add_topic`
-    e.g. ``/plant/truth`` and ``/controller/internals``; each message is checked against the
-    topic's schema before it is written.
-
-Metadata records (:meth:`Recorder.add_metadata`) carry the scenario, the parameters and the
-project version; on close the recorder adds one named ``recorder`` with its own counts.
+Every CAN frame goes to ``/can/frames`` and, when it decodes, to ``/can/decoded/<MessageName>``;
+the harness adds its own typed topics (checked with :mod:`hil.json_schema`) and metadata records;
+on close the recorder adds one metadata record named ``recorder`` with its own counts.
 
 Durability. Messages are grouped in chunks (zstd-compressed when ``zstandard`` is installed,
 else lz4, else none). The recorder closes the open chunk once it holds ``chunk_size_bytes`` of
@@ -32,15 +11,12 @@ old (default 1 s, checked at each write), and hands a closed chunk to the operat
 once (:meth:`mcap.writer.Writer.flush`). A process killed with SIGKILL therefore loses at most the
 open chunk: the HIL's bus traffic (420 frames/s, about 160 kB/s of records uncompressed, 26 kB/s
 of file with zstd) fills a chunk in about 0.8 s of bus time. The summary (statistics, chunk and
-message indexes) is written on close. The reader (:func:`iter_messages`, :func:`iter_frames`,
-:func:`inspect_recording`) reads the file front to back and stops quietly where a killed
-recorder cut it, returning every complete chunk.
+message indexes) is written on close. The reader (:mod:`hil.mcap_reader`) reads the file front to
+back and stops quietly where a killed recorder cut it, returning every complete chunk.
 """
 
 from __future__ import annotations
 
-import base64
-import binascii
 import importlib.util
 import json
 import logging
@@ -48,317 +24,39 @@ import math
 import numbers
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import IO, Any
 
 import can
-import numpy as np
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from dbc.codec import COUNTER_SIGNAL, MessageSpec, Rejected, VehicleDatabase
+from dbc.codec import COUNTER_SIGNAL, Rejected, VehicleDatabase
+from hil.json_schema import check_schema, conform
+from hil.mcap_format import (
+    FRAME_SCHEMA,
+    FRAME_SCHEMA_NAME,
+    FRAMES_TOPIC,
+    MAX_LOG_TIME_NS,
+    MESSAGE_ENCODING,
+    RECORDER_METADATA,
+    RESERVED_TOPIC_PREFIX,
+    SCHEMA_ENCODING,
+    decoded_schema,
+    decoded_topic,
+    frame_to_json,
+    seconds_to_ns,
+)
 
 _log = logging.getLogger(__name__)
 
-FRAMES_TOPIC = "/can/frames"
-DECODED_TOPIC_PREFIX = "/can/decoded/"
-RESERVED_TOPIC_PREFIX = "/can/"
-RECORDER_METADATA = "recorder"
-MESSAGE_ENCODING = "json"
-SCHEMA_ENCODING = "jsonschema"
-FRAME_SCHEMA_NAME = "tubesteer.CanFrame"
-
-_NS_PER_S = 1_000_000_000
-_MAX_LOG_TIME_NS = 2**64 - 1
 # Opcode, record length, channel id, sequence, log time, publish time: what an MCAP message
 # record adds to its payload, so that chunk_size_bytes counts what the chunk really holds.
 _MESSAGE_RECORD_OVERHEAD_BYTES = 1 + 8 + 2 + 4 + 8 + 8
 _SEQUENCE_MODULUS = 2**32
-_LEAF_TYPES = ("number", "integer", "string", "boolean")
 _COMPRESSIONS = ("auto", "zstd", "lz4", "none")
-
-
-def decoded_topic(message_name: str) -> str:
-    """The topic of a DBC message's decoded signals."""
-    return DECODED_TOPIC_PREFIX + message_name
-
-
-# --------------------------------------------------------------------------------------------
-# Time stamps
-
-
-def seconds_to_ns(timestamp_s: float) -> int:
-    """A bus time stamp in seconds as integer nanoseconds, exactly rounded.
-
-    Splitting off the whole seconds first keeps the rounding exact: ``t * 1e9`` on a Unix time
-    stamp (about 1.7e18 ns) has a float spacing of 256 ns. Raises ValueError for a time MCAP
-    cannot hold (negative, not finite, beyond 2**64 ns).
-    """
-    t = float(timestamp_s)
-    if not math.isfinite(t) or t < 0.0:
-        raise ValueError(f"time stamp {timestamp_s!r} s is not a finite time >= 0")
-    whole = math.floor(t)
-    ns = whole * _NS_PER_S + round((t - whole) * _NS_PER_S)
-    if ns > _MAX_LOG_TIME_NS:
-        raise ValueError(f"time stamp {timestamp_s!r} s is beyond 2**64 ns")
-    return ns
-
-
-def ns_to_seconds(log_time_ns: int) -> float:
-    """Integer nanoseconds as float seconds, correctly rounded (int / int division)."""
-    return log_time_ns / _NS_PER_S
-
-
-# --------------------------------------------------------------------------------------------
-# The frame record
-
-
-FRAME_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "title": "CAN frame",
-    "description": "One frame as seen on the bus; log time is its bus time stamp in ns.",
-    "properties": {
-        "arbitration_id": {"type": "integer", "title": "arbitration id",
-                           "description": "11-bit or 29-bit identifier"},
-        "is_extended_id": {"type": "boolean", "description": "29-bit identifier"},
-        "is_remote_frame": {"type": "boolean", "description": "remote transmission request"},
-        "is_error_frame": {"type": "boolean", "description": "error frame"},
-        "dlc": {"type": "integer", "title": "dlc [bytes]",
-                "description": "data length as python-can reports it, in bytes"},
-        "data": {"type": "string", "contentEncoding": "base64",
-                 "description": "payload bytes, base64"},
-        "channel": {"type": "string",
-                    "description": "bus channel the frame was seen on; empty when unknown"},
-        "is_fd": {"type": "boolean", "description": "CAN FD frame"},
-        "bitrate_switch": {"type": "boolean", "description": "CAN FD bit rate switch"},
-        "error_state_indicator": {"type": "boolean", "description": "CAN FD ESI"},
-        "is_rx": {"type": "boolean", "description": "received (true) or sent by this node"},
-    },
-    "required": ["arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
-                 "dlc", "data", "channel"],
-}
-
-
-def frame_to_json(msg: can.Message) -> dict[str, Any]:
-    """The ``/can/frames`` record of a frame (its time stamp goes in the MCAP log time)."""
-    return {
-        "arbitration_id": int(msg.arbitration_id),
-        "is_extended_id": bool(msg.is_extended_id),
-        "is_remote_frame": bool(msg.is_remote_frame),
-        "is_error_frame": bool(msg.is_error_frame),
-        "dlc": int(msg.dlc),
-        "data": base64.b64encode(bytes(msg.data)).decode("ascii"),
-        "channel": "" if msg.channel is None else str(msg.channel),
-        "is_fd": bool(msg.is_fd),
-        "bitrate_switch": bool(msg.bitrate_switch),
-        "error_state_indicator": bool(msg.error_state_indicator),
-        "is_rx": bool(msg.is_rx),
-    }
-
-
-def frame_from_json(record: Mapping[str, Any], log_time_ns: int) -> can.Message:
-    """A ``/can/frames`` record back as a :class:`can.Message` (time stamp in s).
-
-    The channel comes back as the string recorded, ``None`` when it was empty. The frame is
-    rebuilt unchecked, so a malformed frame reads back as malformed as it was recorded. Raises
-    ValueError naming the field for a record that is not a frame record.
-    """
-    where = f"{FRAMES_TOPIC} at {log_time_ns} ns"
-
-    def get(name: str, kind: type, default: Any = None) -> Any:
-        if name not in record:
-            if default is None:
-                raise ValueError(f"{where}: field {name!r} is missing")
-            return default
-        value = record[name]
-        if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-            raise ValueError(f"{where}: field {name!r} = {value!r} is not an integer")
-        if not isinstance(value, kind):
-            raise ValueError(f"{where}: field {name!r} = {value!r} is not a {kind.__name__}")
-        return value
-
-    try:
-        data = base64.b64decode(get("data", str), validate=True)
-    except binascii.Error as exc:
-        raise ValueError(f"{where}: field 'data' is not base64: {exc}") from None
-    channel = get("channel", str)
-    return can.Message(
-        timestamp=ns_to_seconds(log_time_ns),
-        arbitration_id=get("arbitration_id", int),
-        is_extended_id=get("is_extended_id", bool),
-        is_remote_frame=get("is_remote_frame", bool),
-        is_error_frame=get("is_error_frame", bool),
-        dlc=get("dlc", int),
-        data=data,
-        channel=channel or None,
-        is_fd=get("is_fd", bool, False),
-        bitrate_switch=get("bitrate_switch", bool, False),
-        error_state_indicator=get("error_state_indicator", bool, False),
-        is_rx=get("is_rx", bool, True),
-        check=False,
-    )
-
-
-def decoded_schema(spec: MessageSpec) -> dict[str, Any]:
-    """The JSON schema of ``/can/decoded/<spec.name>``: one number per payload signal."""
-    properties: dict[str, Any] = {}
-    for s in spec.payload_signals:
-        unit = s.unit or "no unit"
-        properties[s.name] = {
-            "type": "number",
-            "title": f"{s.name} [{s.unit}]" if s.unit else s.name,
-            "description": f"{s.comment} Unit: {unit}; DBC range [{s.minimum:g}, "
-                           f"{s.maximum:g}], resolution {s.scale:g}.".strip(),
-        }
-    counter = next(s for s in spec.signals if s.name == COUNTER_SIGNAL)
-    properties[COUNTER_SIGNAL] = {"type": "integer", "title": COUNTER_SIGNAL,
-                                  "description": counter.comment}
-    return {
-        "type": "object",
-        "title": spec.name,
-        "description": f"{spec.comment} CAN id 0x{spec.frame_id:03X}; physical values of "
-                       f"the frames that passed the DBC checks.".strip(),
-        "properties": properties,
-        "required": list(properties),
-    }
-
-
-# --------------------------------------------------------------------------------------------
-# Typed topics: JSON schemas Foxglove can plot, and messages checked against them
-
-
-def number_field(description: str, unit: str = "") -> dict[str, Any]:
-    """A number property; ``unit`` goes in the title Foxglove shows."""
-    return {"type": "number", "description": description, **({"title": unit} if unit else {})}
-
-
-def number_array_field(description: str, unit: str = "") -> dict[str, Any]:
-    """An array-of-numbers property (a state vector, a plan)."""
-    return {"type": "array", "items": {"type": "number"}, "description": description,
-            **({"title": unit} if unit else {})}
-
-
-def nullable(field: Mapping[str, Any]) -> dict[str, Any]:
-    """``field`` (a number property or an array of numbers) that also takes null where the
-    producer has no finite value (JSON has no NaN): ``"type": ["number", "null"]``."""
-    out = dict(field)
-    if out["type"] == "array":
-        out["items"] = {**out["items"], "type": [out["items"]["type"], "null"]}
-    else:
-        out["type"] = [out["type"], "null"]
-    return out
-
-
-def string_field(description: str) -> dict[str, Any]:
-    """A string property."""
-    return {"type": "string", "description": description}
-
-
-def object_schema(title: str, description: str, properties: Mapping[str, Mapping[str, Any]],
-                  required: Iterable[str] | None = None) -> dict[str, Any]:
-    """A top-level topic schema; every property required unless ``required`` says otherwise."""
-    props = {k: dict(v) for k, v in properties.items()}
-    return {"type": "object", "title": title, "description": description, "properties": props,
-            "required": list(props) if required is None else list(required)}
-
-
-def check_schema(schema: Mapping[str, Any], path: str = "") -> None:
-    """Raise ValueError naming the property if ``schema`` is not one Foxglove can show.
-
-    Accepted: objects with ``properties`` (and optional ``required``), arrays with ``items``,
-    and the leaf types number, integer, string, boolean, each with one ``type``; the only union
-    is a leaf type or null (``["number", "null"]``). Annotations (title, description,
-    contentEncoding, ...) are free.
-    """
-    where = path or "the schema"
-    if not isinstance(schema, Mapping):
-        raise ValueError(f"{where}: a schema node must be an object, got {schema!r}")
-    kind = schema.get("type")
-    if isinstance(kind, list):
-        if len(kind) != 2 or kind[1] != "null" or kind[0] not in _LEAF_TYPES:
-            raise ValueError(f"{where}: type {kind!r}: the only union is [leaf type, 'null']")
-        return
-    if kind == "object":
-        props = schema.get("properties")
-        if not isinstance(props, Mapping):
-            raise ValueError(f"{where}: an object needs a 'properties' object")
-        for name, sub in props.items():
-            if not isinstance(name, str) or not name:
-                raise ValueError(f"{where}: property name {name!r} is not a non-empty string")
-            check_schema(sub, f"{path}.{name}" if path else name)
-        required = schema.get("required", [])
-        if not isinstance(required, list) or not all(isinstance(r, str) for r in required):
-            raise ValueError(f"{where}: 'required' must be a list of property names")
-        unknown = sorted(set(required) - set(props))
-        if unknown:
-            raise ValueError(f"{where}: 'required' names unknown properties {unknown}")
-    elif kind == "array":
-        check_schema(schema.get("items"), f"{path}[]")
-    elif kind not in _LEAF_TYPES:
-        raise ValueError(f"{where}: type {kind!r} is not one of object, array, "
-                         f"{', '.join(_LEAF_TYPES)}")
-
-
-def conform(schema: Mapping[str, Any], value: Any, path: str = "") -> Any:
-    """``value`` as plain JSON data checked against a schema that passed :func:`check_schema`.
-
-    numpy scalars and arrays are accepted and converted. Raises ValueError naming the field for
-    a wrong type, a missing required or an unknown property, and for NaN or infinity (JSON has
-    neither; a field typed ``[leaf, "null"]`` takes None for them).
-    """
-    kind = schema["type"]
-    where = path or "the message"
-    if isinstance(kind, list):
-        if value is None:
-            return None
-        kind = kind[0]
-    if kind == "number":
-        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
-            raise ValueError(f"{where} = {value!r} is not a number")
-        number = float(value)
-        if not math.isfinite(number):
-            raise ValueError(f"{where} is {number!r}: JSON has no NaN or infinity")
-        return number
-    if kind == "integer":
-        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
-            raise ValueError(f"{where} = {value!r} is not an integer")
-        return int(value)
-    if kind == "string":
-        if not isinstance(value, str):
-            raise ValueError(f"{where} = {value!r} is not a string")
-        return value
-    if kind == "boolean":
-        if not isinstance(value, bool | np.bool_):
-            raise ValueError(f"{where} = {value!r} is not a boolean")
-        return bool(value)
-    if kind == "array":
-        if isinstance(value, np.ndarray):
-            if value.ndim == 0:
-                raise ValueError(f"{where} is a 0-d array, not an array")
-            value = list(value)
-        if not isinstance(value, list | tuple):
-            raise ValueError(f"{where} = {value!r} is not an array")
-        items = schema["items"]
-        return [conform(items, v, f"{path}[{i}]") for i, v in enumerate(value)]
-    if not isinstance(value, Mapping):
-        raise ValueError(f"{where} = {value!r} is not an object")
-    props = schema["properties"]
-    unknown = sorted(set(value) - set(props))
-    if unknown:
-        raise ValueError(f"{where}: unknown fields {unknown} (the schema has {sorted(props)})")
-    missing = [r for r in schema.get("required", []) if r not in value]
-    if missing:
-        raise ValueError(f"{where}: missing required fields {missing}")
-    return {k: conform(props[k], v, f"{path}.{k}" if path else k) for k, v in value.items()}
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
 
 
 def _available_compression(name: str) -> CompressionType:
@@ -602,7 +300,7 @@ class Recorder(can.Listener):
         or a message that does not match the schema.
         """
         if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, numbers.Integral) \
-                or not 0 <= log_time_ns <= _MAX_LOG_TIME_NS:
+                or not 0 <= log_time_ns <= MAX_LOG_TIME_NS:
             raise ValueError(f"{topic}: log_time_ns = {log_time_ns!r} must be an integer in "
                              f"[0, 2**64) ns")
         entry = self._topics.get(topic)
@@ -734,196 +432,3 @@ class Recorder(can.Listener):
 
 def _dumps(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-
-
-# --------------------------------------------------------------------------------------------
-# Reading
-
-
-class TruncatedRecordingError(ValueError):
-    """A recording ended before its footer (the recorder was killed) or is corrupt."""
-
-
-@dataclass(frozen=True)
-class TopicMessage:
-    """One message read back: topic, log time (ns) and the decoded JSON object."""
-
-    topic: str
-    log_time_ns: int
-    data: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class RecordingInfo:
-    """What one pass over a recording found.
-
-    complete: the file ends with its footer (the recorder was closed).
-    problem: why reading stopped before the footer (cut short, corrupt record), else None.
-    message_counts: messages read per topic.
-    metadata: the metadata records by name.
-    schemas: the JSON schema of each JSON topic.
-    start_ns, end_ns: first and last log time read (None when no message was read).
-    """
-
-    complete: bool
-    problem: str | None
-    message_counts: Mapping[str, int]
-    metadata: Mapping[str, Mapping[str, str]]
-    schemas: Mapping[str, Mapping[str, Any]]
-    start_ns: int | None
-    end_ns: int | None
-
-
-class _Scan:
-    """One front-to-back pass over an MCAP file that stops without raising where it was cut.
-
-    Iterate :meth:`records`; afterwards ``complete`` and ``problem`` say how the pass ended.
-    Only a file that does not start as an MCAP file raises (ValueError).
-    """
-
-    def __init__(self, source: str | Path | IO[bytes]) -> None:
-        self._source = source
-        self.complete = False
-        self.problem: str | None = None
-
-    def records(self) -> Iterator[Schema | Channel | Message | Metadata]:
-        if isinstance(self._source, str | Path):
-            with Path(self._source).open("rb") as stream:
-                yield from self._records(stream, str(self._source))
-        else:
-            yield from self._records(self._source, "the stream")
-
-    def _records(self, stream: IO[bytes], name: str) -> Iterator[Schema | Channel | Message
-                                                                  | Metadata]:
-        reader = StreamReader(_WholeReads(stream), validate_crcs=True)
-        started = False
-        try:
-            for record in reader.records:
-                started = True
-                if isinstance(record, Schema | Channel | Message | Metadata):
-                    yield record
-                elif isinstance(record, Footer):
-                    self.complete = True
-        except InvalidMagic as exc:
-            if not started:
-                raise ValueError(f"{name} is not an MCAP file ({exc})") from None
-            self.problem = f"bad closing magic after the footer: {exc}"
-            self.complete = False
-        except EndOfFile:
-            self.complete = False
-            self.problem = f"{name} ends inside a record at byte {_position(stream)}: cut short"
-        except (McapError, ValueError) as exc:
-            self.complete = False
-            self.problem = f"{name}: corrupt record before byte {_position(stream)}: {exc}"
-
-
-class _WholeReads:
-    """A byte stream whose ``read(n)`` returns ``n`` bytes or raises :class:`EndOfFile`.
-
-    mcap's stream reader reads each field with one ``read`` and accepts a short string or
-    payload; behind this a record cut by a kill ends the scan instead of reading back short.
-    """
-
-    def __init__(self, stream: IO[bytes]) -> None:
-        self._stream = stream
-
-    def read(self, size: int = -1) -> bytes:
-        if size < 0:
-            return self._stream.read()
-        data = self._stream.read(size)
-        if len(data) == size:
-            return data
-        parts = [data]
-        missing = size - len(data)
-        while missing > 0:
-            more = self._stream.read(missing)
-            if not more:
-                raise EndOfFile()
-            parts.append(more)
-            missing -= len(more)
-        return b"".join(parts)
-
-    def tell(self) -> int:
-        return self._stream.tell()
-
-
-def _position(stream: IO[bytes]) -> str:
-    try:
-        return str(stream.tell())
-    except (OSError, ValueError):
-        return "?"
-
-
-def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
-               strict: bool, info: dict[str, Any] | None = None) -> Iterator[TopicMessage]:
-    wanted = None if topics is None else set(topics)
-    scan = _Scan(source)
-    channels: dict[int, Channel] = {}
-    schemas: dict[int, Schema] = {}
-    for record in scan.records():
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Metadata):
-            if info is not None:
-                info["metadata"][record.name] = dict(record.metadata)
-        else:
-            channel = channels.get(record.channel_id)
-            if channel is None:
-                raise ValueError(f"corrupt recording: a message on channel "
-                                 f"{record.channel_id}, which no channel record defines")
-            if channel.message_encoding != MESSAGE_ENCODING:
-                continue
-            if wanted is not None and channel.topic not in wanted:
-                continue
-            try:
-                data = json.loads(record.data)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise ValueError(f"{channel.topic} at {record.log_time} ns: not JSON: "
-                                 f"{exc}") from None
-            if info is not None:
-                schema = schemas.get(channel.schema_id)
-                if schema is not None and channel.topic not in info["schemas"]:
-                    info["schemas"][channel.topic] = json.loads(schema.data)
-            yield TopicMessage(channel.topic, record.log_time, data)
-    if info is not None:
-        info["complete"], info["problem"] = scan.complete, scan.problem
-    if strict and not scan.complete:
-        raise TruncatedRecordingError(scan.problem or "the recording has no footer")
-
-
-def iter_messages(source: str | Path | IO[bytes], topics: Iterable[str] | None = None, *,
-                  strict: bool = False) -> Iterator[TopicMessage]:
-    """The JSON messages of a recording in file order, optionally only ``topics``.
-
-    A file cut short (the recorder killed) yields every complete chunk and stops; with
-    ``strict`` it then raises :class:`TruncatedRecordingError`. Channels not JSON-encoded are
-    skipped. Raises ValueError for a file that is not MCAP.
-    """
-    return _iter_json(source, topics, strict)
-
-
-def iter_frames(source: str | Path | IO[bytes], *, strict: bool = False
-                ) -> Iterator[can.Message]:
-    """The frames of ``/can/frames`` as :class:`can.Message` (time stamp in s), in file order.
-
-    Same truncation behaviour as :func:`iter_messages`.
-    """
-    for m in _iter_json(source, (FRAMES_TOPIC,), strict):
-        yield frame_from_json(m.data, m.log_time_ns)
-
-
-def inspect_recording(source: str | Path | IO[bytes]) -> RecordingInfo:
-    """Read a whole recording once: whether it is complete, counts, metadata, schemas."""
-    info: dict[str, Any] = {"metadata": {}, "schemas": {}}
-    counts: dict[str, int] = {}
-    start: int | None = None
-    end: int | None = None
-    for m in _iter_json(source, None, False, info):
-        counts[m.topic] = counts.get(m.topic, 0) + 1
-        start = m.log_time_ns if start is None else min(start, m.log_time_ns)
-        end = m.log_time_ns if end is None else max(end, m.log_time_ns)
-    return RecordingInfo(complete=info["complete"], problem=info["problem"],
-                         message_counts=counts, metadata=info["metadata"],
-                         schemas=info["schemas"], start_ns=start, end_ns=end)

@@ -20,7 +20,7 @@ from controller.law.model import G_MPS2
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
 from hil import geometry
 from hil.harness import RunData, judged_mask, truth_arrays
-from hil.recorder import iter_frames
+from hil.mcap_reader import iter_frames
 
 A_Y_LIMIT_MPS2 = 0.4 * G_MPS2
 #: a command step counts as at the rate limit within this much of the largest admissible step

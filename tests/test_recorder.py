@@ -25,24 +25,18 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from dbc.codec import COUNTER_SIGNAL, Sender, load_database
-from hil.mcap_io import MCAPReader, MCAPWriter
-from hil.recorder import (
-    FRAME_SCHEMA,
-    FRAMES_TOPIC,
-    Recorder,
-    RecorderConfig,
-    TruncatedRecordingError,
+from hil.json_schema import (
     check_schema,
-    decoded_topic,
-    inspect_recording,
-    iter_frames,
-    iter_messages,
     nullable,
     number_array_field,
     number_field,
     object_schema,
     string_field,
 )
+from hil.mcap_format import FRAME_SCHEMA, FRAMES_TOPIC, decoded_topic
+from hil.mcap_io import MCAPReader, MCAPWriter
+from hil.mcap_reader import TruncatedRecordingError, inspect_recording, iter_frames, iter_messages
+from hil.recorder import Recorder, RecorderConfig
 
 DB = load_database()
 REPO = Path(__file__).resolve().parents[1]
@@ -464,7 +458,8 @@ _KILLED_WRITER = textwrap.dedent("""
     import sys
     import can
     from dbc.codec import Sender, load_database
-    from hil.recorder import Recorder, RecorderConfig, object_schema
+    from hil.json_schema import object_schema
+    from hil.recorder import Recorder, RecorderConfig
     db = load_database(); tx = Sender(db)
     rec = Recorder(sys.argv[1], db, config=RecorderConfig(chunk_size_bytes=4096,
                                                           flush_interval_s=3600.0))
