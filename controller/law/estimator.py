@@ -32,13 +32,12 @@ from __future__ import annotations
 
 import functools
 import math
-from collections import OrderedDict, deque
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
-from scipy.stats import chi2
 
 from controller.law.estimator_counters import (
     EstimatorSnapshot,
@@ -46,17 +45,22 @@ from controller.law.estimator_counters import (
     Tally,
     Verdict,
 )
-from controller.law.estimator_model import (
-    Transition,
-    error_state_transition,
-    process_noise_covariance,
+from controller.law.estimator_history import PredictionHistory, Segment
+from controller.law.estimator_innovation import (
+    InnovationGate,
+    SmallInverse,
+    nis_2,
+    wrap_angle,
+    wrap_rows,
 )
+from controller.law.estimator_model import HeldInputs
 from controller.law.estimator_params import (
     ERROR_STATE_DIM,
     EstimatorParams,
     all_finite,
     is_real,
 )
+from controller.law.estimator_transitions import TransitionCache
 from controller.law.model import VehicleParams, error_model
 
 _HEADING_ROW = 2  # e_psi's index in the state: the one angle, whose innovation is wrapped
@@ -108,45 +112,6 @@ def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
     return quiet
 
 
-def _lru_get(cache: OrderedDict[tuple[int, int], Transition],
-             key: tuple[int, int]) -> Transition | None:
-    found = cache.get(key)
-    if found is not None:
-        cache.move_to_end(key)
-    return found
-
-
-def _lru_put(cache: OrderedDict[tuple[int, int], Transition], key: tuple[int, int],
-             value: Transition, entries: int) -> None:
-    cache[key] = value
-    if len(cache) > entries:
-        cache.popitem(last=False)
-
-
-def _nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
-    """v' S^-1 v for S = [[a, b], [b, c]] in closed form (S symmetric positive definite, as
-    R > 0 makes it); a non-positive determinant is a broken S, never a measurement to fuse."""
-    det = a * c - b * b
-    return (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0 else math.inf
-
-
-def _wrap_angle(angle_rad: float) -> float:
-    """Angle in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
-@dataclass(frozen=True)
-class _Inputs:
-    speed_mps: float
-    curvature_1pm: float
-    steering_rad: float
-
-    @property
-    def vector(self) -> np.ndarray:
-        """[delta rad, psi_des_dot rad/s] as a column, the B input of :class:`Transition`."""
-        return np.array([[self.steering_rad], [self.speed_mps * self.curvature_1pm]])
-
-
 @dataclass
 class _RowSet:
     """What the updates of one set of measured state entries reuse (see
@@ -161,21 +126,6 @@ class _RowSet:
     R: np.ndarray | None = None
     """diag(variances) of the latest update (read-only): a pose's std fields seldom change, and
     np.diag costs about a tenth of the update."""
-
-
-@dataclass(frozen=True)
-class _Segment:
-    """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P)."""
-
-    start: int
-    steps: int
-    inputs: _Inputs
-    x: np.ndarray
-    P: np.ndarray
-
-    @property
-    def end(self) -> int:
-        return self.start + self.steps
 
 
 class ErrorStateEstimator:
@@ -208,27 +158,20 @@ class ErrorStateEstimator:
         n = self.params.state_dim
         self._n = n
         self._kf = KalmanFilter(dim_x=n, dim_z=2)
-        # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form,
-        # the 2x2 one written into this array through a flat view of it (see _small_inverse)
-        self._inverse_2 = np.zeros((2, 2))
-        self._inverse_2_flat = self._inverse_2.reshape(4)
-        self._kf.inv = self._small_inverse
+        # filterpy's hook for inverting S: the 1x1 and 2x2 S of these updates in closed form
+        self._kf.inv = SmallInverse().inverse
         # what the updates of a pose with both rows, e_y only or e_psi only, and of the yaw rate
         # reuse, by the state entries they measure
         self._row_sets = {rows: _RowSet(self._rows(*rows), np.zeros((len(rows), 1)))
                           for rows in ((0, 2), (0,), (2,), (3,))}
-        self._gate = {m: float(chi2.ppf(self.params.gate_probability, m)) for m in (1, 2)}
-        self._lag_ticks = round(self.params.max_measurement_lag_s / self.params.dt_quantum_s)
-        # LRU caches of F, B, Q: steps of 2^k quanta, and the steps actually taken.
-        self._powers: OrderedDict[tuple[int, int], Transition] = OrderedDict()
-        self._composed: OrderedDict[tuple[int, int], Transition] = OrderedDict()
-        self._model_evaluations = 0
-        self._inputs: _Inputs | None = None
+        self._gate = InnovationGate(self.params.gate_probability)
+        self._transitions = TransitionCache(self.vehicle, self.params)
+        self._inputs: HeldInputs | None = None
         self._initialised = False
         self._origin_s = 0.0
         self._ticks = 0
-        self._newest_fused_tick = 0
-        self._segments: deque[_Segment] = deque()
+        self._history = PredictionHistory(
+            round(self.params.max_measurement_lag_s / self.params.dt_quantum_s))
         self._tallies = {kind: Tally() for kind in ("pose", "yaw_rate", "lateral_acceleration")}
         self._input_tally = {"accepted": 0, "invalid": 0, "too_old": 0, "not_ready": 0}
         self._initialisations = 0
@@ -267,7 +210,7 @@ class ErrorStateEstimator:
                 or not self._speed_ok(speed_mps)):
             self._input_tally["invalid"] += 1
             return Verdict.INVALID
-        self._inputs = _Inputs(float(speed_mps), float(curvature_1pm), float(steering_rad))
+        self._inputs = HeldInputs(float(speed_mps), float(curvature_1pm), float(steering_rad))
         if not self._initialised:
             self._input_tally["not_ready"] += 1
             return Verdict.NOT_READY
@@ -420,7 +363,7 @@ class ErrorStateEstimator:
             gap_resets=self._gap_resets,
             gated_reinitialisations=self._gated_reinitialisations,
             numerical_faults=self._numerical_faults,
-            model_evaluations=self._model_evaluations,
+            model_evaluations=self._transitions.model_evaluations,
         )
 
     # ---- internals ---------------------------------------------------------------------------
@@ -455,7 +398,7 @@ class ErrorStateEstimator:
                     std_epsi: float) -> None:
         p = self.params
         x = np.zeros(self._n)
-        x[0], x[2] = e_y_m, _wrap_angle(e_psi_rad)
+        x[0], x[2] = e_y_m, wrap_angle(e_psi_rad)
         variances = [std_ey * std_ey, p.initial_lateral_speed_std_mps**2, std_epsi * std_epsi,
                      p.initial_heading_rate_std_radps**2]
         if p.disturbance_state:
@@ -464,62 +407,9 @@ class ErrorStateEstimator:
         self._kf.P = np.diag(variances)
         self._origin_s = float(t_s)
         self._ticks = 0
-        self._newest_fused_tick = 0
-        self._segments.clear()
+        self._history.clear()
         self._initialised = True
         self._initialisations += 1
-
-    def _transition(self, speed_mps: float, steps: int) -> Transition:
-        """F, B, Q over ``steps`` clock quanta at ``speed_mps`` rounded to its quantum.
-
-        With ZOH, F and B over any number of quanta are composed from cached steps of 2^k quanta
-        (exact: x+ = F_b (F_a x + B_a u) + B_b u at one speed), so the irregular steps between
-        jittered events cost a few 5x5 products instead of a matrix exponential each; Q is
-        formed for the whole step (it is not the composition of its parts, see
-        :class:`EstimatorParams`). Euler steps are cheap to form directly.
-        """
-        p = self.params
-        speed_key = round(max(speed_mps, p.min_model_speed_mps) / p.speed_quantum_mps)
-        if p.discretisation != "zoh":
-            return error_state_transition(self.vehicle, p, speed_key * p.speed_quantum_mps,
-                                          steps * p.dt_quantum_s)
-        key = (speed_key, steps)
-        cached = _lru_get(self._composed, key)
-        if cached is not None:
-            return cached
-        F, B = np.eye(self._n), np.zeros((self._n, 2))
-        for k in range(steps.bit_length()):
-            if steps >> k & 1:
-                part = self._power_step(speed_key, k)
-                F, B = part.F @ F, part.F @ B + part.B
-        composed = Transition(speed_mps=speed_key * p.speed_quantum_mps,
-                              dt_s=steps * p.dt_quantum_s, F=F, B=B,
-                              Q=process_noise_covariance(p, steps * p.dt_quantum_s))
-        _lru_put(self._composed, key, composed, p.model_cache_entries)
-        return composed
-
-    def _power_step(self, speed_key: int, k: int) -> Transition:
-        """The ZOH step of 2^k quanta at speed ``speed_key`` quanta, from an LRU cache.
-
-        One matrix exponential per speed (k = 0); each larger step is the smaller one applied
-        twice, F2 = F F and B2 = F B + B, as scaling and squaring inside expm would do anyway.
-        """
-        p = self.params
-        key = (speed_key, k)
-        cached = _lru_get(self._powers, key)
-        if cached is not None:
-            return cached
-        if k == 0:
-            step = error_state_transition(self.vehicle, p, speed_key * p.speed_quantum_mps,
-                                          p.dt_quantum_s)
-            self._model_evaluations += 1
-        else:
-            half = self._power_step(speed_key, k - 1)
-            dt_s = (1 << k) * p.dt_quantum_s
-            step = Transition(speed_mps=half.speed_mps, dt_s=dt_s, F=half.F @ half.F,
-                              B=half.F @ half.B + half.B, Q=process_noise_covariance(p, dt_s))
-        _lru_put(self._powers, key, step, p.model_cache_entries)
-        return step
 
     def _advance(self, t_s: float) -> Verdict:
         """Predict from the filter time to ``t_s`` (no-op if not later) with the held inputs."""
@@ -539,28 +429,21 @@ class ErrorStateEstimator:
         x, P = self._kf.x, self._kf.P
         self._step(self._inputs, steps)
         if not self._finite_or_restore(x, P):
-            self._segments.pop()
+            self._history.drop_newest()
             self._ticks -= steps
             return Verdict.INVALID
-        self._prune_segments()
+        self._history.prune(self._ticks)
         return Verdict.ACCEPTED
 
-    def _step(self, inputs: _Inputs, steps: int) -> None:
+    def _step(self, inputs: HeldInputs, steps: int) -> None:
         """One recorded prediction step of ``steps`` quanta with ``inputs``."""
-        self._segments.append(_Segment(self._ticks, steps, inputs, self._kf.x.copy(),
-                                       self._kf.P.copy()))
+        self._history.record(self._ticks, steps, inputs, self._kf.x, self._kf.P)
         self._predict(inputs, steps)
         self._ticks += steps
 
-    def _predict(self, inputs: _Inputs, steps: int) -> None:
-        transition = self._transition(inputs.speed_mps, steps)
+    def _predict(self, inputs: HeldInputs, steps: int) -> None:
+        transition = self._transitions.get(inputs.speed_mps, steps)
         self._kf.predict(u=inputs.vector, B=transition.B, F=transition.F, Q=transition.Q)
-
-    def _prune_segments(self) -> None:
-        """Keep only the predictions a still-acceptable late measurement can fall into."""
-        oldest = max(self._newest_fused_tick, self._ticks - self._lag_ticks)
-        while self._segments and self._segments[0].end <= oldest:
-            self._segments.popleft()
 
     def _fuse_rows(self, tally: Tally, t_s: float, z: tuple[float, ...], rows: tuple[int, ...],
                    variances: tuple[float, ...]) -> Verdict:
@@ -587,7 +470,7 @@ class ErrorStateEstimator:
         dof = len(rows)
         i = rows[0]
         h0 = x.item(i, 0)
-        v0 = _wrap_angle(z[0] - h0) if i == _HEADING_ROW else z[0] - h0
+        v0 = wrap_angle(z[0] - h0) if i == _HEADING_ROW else z[0] - h0
         if dof == 1:
             # v * v, not v**2, and no division by a broken S: absurd but finite values are gated
             s = P.item(i, i) + variances[0]
@@ -595,10 +478,10 @@ class ErrorStateEstimator:
         else:
             j = rows[1]
             h1 = x.item(j, 0)
-            v1 = _wrap_angle(z[1] - h1) if j == _HEADING_ROW else z[1] - h1
-            nis = _nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
-                         v0, v1)
-        if not self._gate_passes(tally, nis, dof):
+            v1 = wrap_angle(z[1] - h1) if j == _HEADING_ROW else z[1] - h1
+            nis = nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
+                        v0, v1)
+        if not self._gate.passes(tally, nis, dof):
             return Verdict.GATED
         # filterpy forms y = z - H x itself: H x + innovation keeps a wrapped heading wrapped
         z_column = row_set.z
@@ -621,8 +504,7 @@ class ErrorStateEstimator:
         if lag_steps > 0:
             tick = self._ticks - lag_steps
             if (lag_steps * self.params.dt_quantum_s > self.params.max_measurement_lag_s
-                    or tick < self._newest_fused_tick
-                    or not self._segments or self._segments[0].start > tick):
+                    or not self._history.covers(tick)):
                 tally.too_old += 1
                 return Verdict.TOO_OLD
             return self._fuse_late(tally, tick, z, H, R, offset, wrap)
@@ -632,8 +514,8 @@ class ErrorStateEstimator:
             return verdict
         x, P = self._kf.x, self._kf.P
         hx = H @ x[:, 0]
-        innovation = self._innovation(z - offset - hx, wrap)
-        if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
+        innovation = wrap_rows(z - offset - hx, wrap)
+        if not self._gate.passes_innovation(tally, innovation, H @ P @ H.T + R):
             return Verdict.GATED
         self._update((hx + innovation)[:, None], R, H)
         return self._fused(tally, self._ticks, x, P)  # no copies: see _fuse_rows
@@ -641,33 +523,30 @@ class ErrorStateEstimator:
     def _fuse_late(self, tally: Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
                    offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
-        saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks, deque(self._segments))
-        while self._segments[-1].start > tick:
-            self._segments.pop()
-        cut = self._segments.pop()
-        later = [s for s in saved[3] if s.start > tick]
+        saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks)
+        cut, later, saved_history = self._history.rewind(tick)
         self._kf.x, self._kf.P, self._ticks = cut.x.copy(), cut.P.copy(), cut.start
         if tick > cut.start:
             self._predict(cut.inputs, tick - cut.start)
             self._ticks = tick
         x, P = self._kf.x, self._kf.P
-        innovation = self._innovation(z - offset - H @ x[:, 0], wrap)
-        if not self._passes_gate(tally, innovation, H @ P @ H.T + R):
-            self._restore(saved)
+        innovation = wrap_rows(z - offset - H @ x[:, 0], wrap)
+        if not self._gate.passes_innovation(tally, innovation, H @ P @ H.T + R):
+            self._restore(saved, saved_history)
             return Verdict.GATED
         self._update((H @ x[:, 0] + innovation)[:, None], R, H)
         self._step(cut.inputs, cut.end - tick)
         for segment in later:
             self._step(segment.inputs, segment.steps)
         if not _finite_sum(self._kf.x, self._kf.P):
-            self._restore(saved)
+            self._restore(saved, saved_history)
             self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
         tally.accepted += 1
         tally.consecutive_gated = 0
-        self._newest_fused_tick = tick
-        self._prune_segments()
+        self._history.newest_fused_tick = tick
+        self._history.prune(self._ticks)
         return Verdict.ACCEPTED
 
     def _update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
@@ -687,57 +566,10 @@ class ErrorStateEstimator:
         P = kf.P
         kf.P = (P + P.T.copy()) * _HALF
 
-    def _small_inverse(self, S: np.ndarray) -> np.ndarray:
-        """S^-1, in closed form for 1x1 and 2x2. A non-invertible S gives inf or NaN instead of
-        np.linalg.inv's exception; the NIS gate refuses such an S before filterpy inverts it.
-
-        The 2x2 inverse (the pose's, on the latency path) is worked out in Python floats, the
-        same IEEE operations as the array expression of the det == 0 branch (where a Python
-        division would raise), and written into an array this estimator owns rather than a new
-        one: filterpy forms K from it at once and keeps it only as ``KalmanFilter.SI``, which
-        stays the inverse of the latest update's S (a 1x1 update binds a new array to it).
-        """
-        shape = S.shape
-        if shape == (2, 2):
-            (a, b), (c, d) = S.tolist()
-            det = a * d - b * c
-            if det == 0.0:
-                return np.array([[d, -b], [-c, a]]) / det
-            flat = self._inverse_2_flat
-            flat[0], flat[1], flat[2], flat[3] = d / det, -b / det, -c / det, a / det
-            return self._inverse_2
-        if shape == (1, 1):
-            return 1.0 / S
-        return np.linalg.inv(S)
-
-    def _restore(self, saved: tuple[np.ndarray, np.ndarray, int, deque[_Segment]]) -> None:
-        self._kf.x, self._kf.P, self._ticks, self._segments = saved
-
-    @staticmethod
-    def _innovation(residual: np.ndarray, wrap: list[bool]) -> np.ndarray:
-        """The residual with its angle rows wrapped to [-pi, pi), in place (a fresh array)."""
-        for i, is_angle in enumerate(wrap):
-            if is_angle:
-                residual[i] = _wrap_angle(float(residual[i]))
-        return residual
-
-    def _passes_gate(self, tally: Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
-        if len(innovation) == 1:
-            nis = float(innovation[0] ** 2 / S[0, 0])
-        elif len(innovation) == 2:
-            nis = _nis_2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), float(innovation[0]),
-                         float(innovation[1]))
-        else:
-            nis = float(innovation @ np.linalg.solve(S, innovation))
-        return self._gate_passes(tally, nis, len(innovation))
-
-    def _gate_passes(self, tally: Tally, nis: float, dof: int) -> bool:
-        tally.last_nis, tally.last_nis_dof = nis, dof
-        if math.isfinite(nis) and nis <= self._gate[dof]:
-            return True
-        tally.gated += 1
-        tally.consecutive_gated += 1
-        return False
+    def _restore(self, saved: tuple[np.ndarray, np.ndarray, int],
+                 saved_history: deque[Segment]) -> None:
+        self._kf.x, self._kf.P, self._ticks = saved
+        self._history.restore(saved_history)
 
     def _fused(self, tally: Tally, tick: int, x_before: np.ndarray,
                P_before: np.ndarray) -> Verdict:
@@ -752,10 +584,11 @@ class ErrorStateEstimator:
             return Verdict.INVALID
         tally.accepted += 1
         tally.consecutive_gated = 0
-        if tick > self._newest_fused_tick:
-            self._newest_fused_tick = tick
-        if self._segments:
-            self._prune_segments()
+        history = self._history
+        if tick > history.newest_fused_tick:
+            history.newest_fused_tick = tick
+        if history.segments:
+            history.prune(self._ticks)
         return _ACCEPTED
 
     def _finite_or_restore(self, x: np.ndarray, P: np.ndarray) -> bool:

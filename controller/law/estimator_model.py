@@ -68,6 +68,20 @@ class Transition:
     Q: np.ndarray
 
 
+@dataclass(frozen=True)
+class HeldInputs:
+    """The inputs held (zero-order) over a prediction step."""
+
+    speed_mps: float
+    curvature_1pm: float
+    steering_rad: float
+
+    @property
+    def vector(self) -> np.ndarray:
+        """[delta rad, psi_des_dot rad/s] as a column, the B input of :class:`Transition`."""
+        return np.array([[self.steering_rad], [self.speed_mps * self.curvature_1pm]])
+
+
 def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, speed_mps: float,
                            dt_s: float) -> Transition:
     """F, B, Q of the (optionally augmented) error model over ``dt_s`` [s] at ``speed_mps``.

@@ -1,0 +1,85 @@
+"""The late-measurement history of the error-state Kalman filter: the prediction steps it made
+since its newest fused measurement, no older than ``max_measurement_lag_s``, each with the state
+before it and its inputs, so that a measurement stamped before the filter time can be fused at
+its own time (see :class:`controller.law.estimator.ErrorStateEstimator`).
+
+Times are ticks: whole clock quanta since the filter's origin. The history only keeps the steps;
+the filter rewinds, predicts and fuses with them.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.law.estimator_model import HeldInputs
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P)."""
+
+    start: int
+    steps: int
+    inputs: HeldInputs
+    x: np.ndarray
+    P: np.ndarray
+
+    @property
+    def end(self) -> int:
+        return self.start + self.steps
+
+
+class PredictionHistory:
+    """The prediction steps a still-acceptable late measurement can fall into, oldest first."""
+
+    def __init__(self, lag_ticks: int) -> None:
+        self._lag_ticks = lag_ticks
+        self.segments: deque[Segment] = deque()
+        self.newest_fused_tick = 0
+        """Tick of the newest fused measurement: no measurement before it is fused any more."""
+
+    def clear(self) -> None:
+        """Forget every step and fused measurement (the filter starts again at tick 0)."""
+        self.segments.clear()
+        self.newest_fused_tick = 0
+
+    def record(self, start: int, steps: int, inputs: HeldInputs, x: np.ndarray,
+               P: np.ndarray) -> None:
+        """Keep a step of ``steps`` quanta from tick ``start`` and state (copies of) (x, P)."""
+        self.segments.append(Segment(start, steps, inputs, x.copy(), P.copy()))
+
+    def drop_newest(self) -> None:
+        """Forget the step recorded last (a prediction undone)."""
+        self.segments.pop()
+
+    def prune(self, tick: int) -> None:
+        """Keep only the steps a late measurement still acceptable at filter tick ``tick`` can
+        fall into."""
+        oldest = max(self.newest_fused_tick, tick - self._lag_ticks)
+        while self.segments and self.segments[0].end <= oldest:
+            self.segments.popleft()
+
+    def covers(self, tick: int) -> bool:
+        """A measurement at ``tick`` can be fused late: not before the newest fused one, and
+        within a kept step."""
+        return (tick >= self.newest_fused_tick and bool(self.segments)
+                and self.segments[0].start <= tick)
+
+    def rewind(self, tick: int) -> tuple[Segment, list[Segment], deque[Segment]]:
+        """Drop the steps from the one ``tick`` falls in on (``tick`` covered).
+
+        Returns that step, the steps after it, and the steps as they were, for :meth:`restore`.
+        """
+        saved = deque(self.segments)
+        while self.segments[-1].start > tick:
+            self.segments.pop()
+        cut = self.segments.pop()
+        later = [s for s in saved if s.start > tick]
+        return cut, later, saved
+
+    def restore(self, saved: deque[Segment]) -> None:
+        """The steps as :meth:`rewind` returned them (a late fusion undone)."""
+        self.segments = saved

@@ -1,0 +1,93 @@
+"""The innovation of the error-state Kalman filter's updates and its covariance S = H P H' + R:
+angle rows wrapped, the chi-square gate on the normalised innovation squared v' S^-1 v, and
+S^-1 for filterpy, in closed form for the 1x1 and 2x2 S of these updates.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from controller.law.estimator_counters import Tally
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Angle in [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def wrap_rows(residual: np.ndarray, wrap: list[bool]) -> np.ndarray:
+    """The residual with its angle rows wrapped to [-pi, pi), in place (a fresh array)."""
+    for i, is_angle in enumerate(wrap):
+        if is_angle:
+            residual[i] = wrap_angle(float(residual[i]))
+    return residual
+
+
+def nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
+    """v' S^-1 v for S = [[a, b], [b, c]] in closed form (S symmetric positive definite, as
+    R > 0 makes it); a non-positive determinant is a broken S, never a measurement to fuse."""
+    det = a * c - b * b
+    return (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0 else math.inf
+
+
+class InnovationGate:
+    """The chi-square gate at ``gate_probability`` on the NIS of 1- and 2-row updates, counted
+    in the measurement's :class:`Tally`."""
+
+    def __init__(self, gate_probability: float) -> None:
+        self._threshold = {m: float(chi2.ppf(gate_probability, m)) for m in (1, 2)}
+
+    def passes_innovation(self, tally: Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
+        """:meth:`passes` for the NIS of ``innovation`` with covariance ``S``."""
+        if len(innovation) == 1:
+            nis = float(innovation[0] ** 2 / S[0, 0])
+        elif len(innovation) == 2:
+            nis = nis_2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), float(innovation[0]),
+                        float(innovation[1]))
+        else:
+            nis = float(innovation @ np.linalg.solve(S, innovation))
+        return self.passes(tally, nis, len(innovation))
+
+    def passes(self, tally: Tally, nis: float, dof: int) -> bool:
+        """``nis`` finite and within the gate for ``dof`` rows; recorded, and counted if not."""
+        tally.last_nis, tally.last_nis_dof = nis, dof
+        if math.isfinite(nis) and nis <= self._threshold[dof]:
+            return True
+        tally.gated += 1
+        tally.consecutive_gated += 1
+        return False
+
+
+class SmallInverse:
+    """filterpy's hook for inverting S (:meth:`inverse`), with the array the 2x2 inverse is
+    written into."""
+
+    def __init__(self) -> None:
+        self._inverse_2 = np.zeros((2, 2))
+        self._inverse_2_flat = self._inverse_2.reshape(4)
+
+    def inverse(self, S: np.ndarray) -> np.ndarray:
+        """S^-1, in closed form for 1x1 and 2x2. A non-invertible S gives inf or NaN instead of
+        np.linalg.inv's exception; the NIS gate refuses such an S before filterpy inverts it.
+
+        The 2x2 inverse (the pose's, on the latency path) is worked out in Python floats, the
+        same IEEE operations as the array expression of the det == 0 branch (where a Python
+        division would raise), and written into an array this object owns rather than a new
+        one: filterpy forms K from it at once and keeps it only as ``KalmanFilter.SI``, which
+        stays the inverse of the latest update's S (a 1x1 update binds a new array to it).
+        """
+        shape = S.shape
+        if shape == (2, 2):
+            (a, b), (c, d) = S.tolist()
+            det = a * d - b * c
+            if det == 0.0:
+                return np.array([[d, -b], [-c, a]]) / det
+            flat = self._inverse_2_flat
+            flat[0], flat[1], flat[2], flat[3] = d / det, -b / det, -c / det, a / det
+            return self._inverse_2
+        if shape == (1, 1):
+            return 1.0 / S
+        return np.linalg.inv(S)
