@@ -25,6 +25,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m tools.qp_bench
+	# the tubesteer QP in closed loop on the six paper scenarios, DAQP and OSQP
+	$(PY) -m tools.lookahead_bench
 	$(PY) -m tools.loop_bench
 	# the same loop holding a PM QoS request (needs root; see controller/node/cpu_latency.py)
 	$(PY) -m tools.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json

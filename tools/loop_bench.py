@@ -44,11 +44,12 @@ from pathlib import Path
 import can
 import numpy as np
 
+from controller.law.mpc_config import PROFILES
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import hold_cpu_latency
-from controller.node.params import ControllerParams
+from controller.node.params import profile_defaults
 from dbc.bus import open_bus
 from dbc.codec import Sender, load_database
 from tools import host_stalls
@@ -144,15 +145,17 @@ class _PickupDelays:
 
 
 def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
-          frame_time_s: float = FRAME_TIME_S, watch_host: bool = True) -> dict:
+          frame_time_s: float = FRAME_TIME_S, watch_host: bool = True,
+          profile: str = "tubesteer") -> dict:
     """One run of the loop; with ``watch_host``, beside it the watchers of
     :mod:`tools.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
     path = bench_path()
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
-    base = ControllerParams()
+    base = profile_defaults(profile)
     params = replace(base, limits=replace(base.limits, sample_time_s=period_s),
                      node=replace(base.node, sample_time_s=period_s),
-                     mpc=replace(base.mpc, solver=solver, sample_time_s=period_s))
+                     mpc=replace(base.mpc, solver=solver, sample_time_s=period_s),
+                     lookahead=replace(base.lookahead, solver=solver, sample_time_s=period_s))
     core = ControllerCore(path, params)
     core.prepare([speed_mps])
     pickup = _PickupDelays(core)
@@ -196,7 +199,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
     sends = np.array(stats.send_times_s)
     jitter = (np.diff(sends) - period_s) * 1e3 if sends.size > 1 else np.zeros(1)
     return {
-        "solver": solver, "period_ms": period_s * 1e3, "cycles": stats.cycles,
+        "profile": profile, "solver": solver, "period_ms": period_s * 1e3, "cycles": stats.cycles,
         "mode": core.mode.mode.name,
         "reason": core.mode.reason.name, "modes": dict(modes),
         "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
@@ -239,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cycles", type=int, default=30_000, help="cycles per run")
     parser.add_argument("--period-s", type=float, action="append", default=None,
                         help="loop period(s) to measure (default: 0.02 and 0.005)")
+    parser.add_argument("--profile", choices=PROFILES, default="tubesteer",
+                        help="the controller profile the node runs (default: %(default)s)")
     parser.add_argument("--solver", action="append", choices=("osqp", "daqp"), default=None,
                         help="QP solver(s) of the node (default: daqp, the node's default)")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
@@ -280,7 +285,7 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
             for period in args.period_s or [0.02, 0.005]]
     for solver, period in runs:
         r = bench(args.cycles, period, solver=solver, frame_time_s=args.frame_time_s,
-                  watch_host=args.watch_host)
+                  profile=args.profile, watch_host=args.watch_host)
         results["runs"].append(r)
         lat, jit = r["latency_ms"], r["jitter_ms"]
         print(f"{solver}: period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): "

@@ -81,10 +81,12 @@ def _run_windows(windows: int, warm_up: int, counting: list[bool], whole: bool) 
     import can
 
     from controller.node.core import ControllerCore
+    from controller.node.params import profile_defaults
     from dbc.codec import Sender, load_database
     from tools.loop_bench import bench_path, car_frames, driver_cycle
 
-    core = ControllerCore(bench_path())
+    # the paper profile, as bench/window_instructions.json records it
+    core = ControllerCore(bench_path(), profile_defaults("paper"))
     core.prepare([_SPEED_MPS])
     tx = Sender(load_database())
     channel = f"window-count-{uuid.uuid4().hex}"

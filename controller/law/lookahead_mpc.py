@@ -37,7 +37,7 @@ from controller.law.model import G_MPS2, SteadyState, VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, SpeedGrid, TubeKind
 from controller.law.mpc_design import TubeMargin
 from controller.law.mpc_result import ActiveConstraints, MpcResult, SlackUsed, SolveStatus
-from controller.law.qp_backend import SOLVED, QpBackend, make_backend
+from controller.law.qp_backend import QP_INF, SOLVED, QpBackend, make_backend
 
 TUBES = PROFILE_TUBES["tubesteer"]
 
@@ -138,23 +138,25 @@ class LookaheadDesign:
     """The offline part at one grid speed [m/s]: the condensed QP in the parameters
     p = [z_0 (5), r_0..r_N (N + 1), d, u_prev] and the tube's margins.
 
-    The QP's variables are the inputs u_0..u_(N-1) and one a_y slack; its cost is
-    1/2 v'Hv + (F p)'v. States: Z = Su u + Zp p (stages 1..N). a_y at the constrained stages
-    (those after ``free_stages``): ay_u u + ay_p p. Steady cornering (z_ss, u_ss) per unit of
-    r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins per stage 1..N: a_y
-    [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves (probabilistic) and the rows
-    c' A_K^k that carry the filter's covariance into it.
+    The QP's variables are the inputs u_0..u_(N-1) and one a_y slack. Everything of it that
+    moves with p is one product, ``parametric @ p``, whose rows are, in order: the linear cost
+    f (N + 1), the rate rows' offset u_prev (N), the a_y of the constrained stages (those after
+    ``free_stages``) at u = 0 (m), and the states of stages 1..N at u = 0 (5 N); with the
+    inputs, a_y = ay_u u + that, and Z = Su u + that. ``lower_head``, ``upper_head``: the
+    bounds of u (the angle, less the rigorous margin) and of the slack. Steady cornering
+    (z_ss, u_ss) per unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins
+    per stage 1..N: a_y [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves
+    (probabilistic) and the rows c' A_K^k that carry the filter's covariance into it.
     """
 
     speed_mps: float
     model: LookaheadModel
     K: np.ndarray
-    F: np.ndarray
-    Zp: np.ndarray
+    parametric: np.ndarray
     Su: np.ndarray
-    rate_p: np.ndarray
     ay_u: np.ndarray
-    ay_p: np.ndarray
+    lower_head: np.ndarray
+    upper_head: np.ndarray
     steady_per_r: tuple[np.ndarray, float]
     steady_per_d: tuple[np.ndarray, float]
     margin_ay: np.ndarray
@@ -252,7 +254,9 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         elif config.tube is TubeKind.PROBABILISTIC:
             variance_ay[k] = var_w  # the filter's share is added per cycle
     backend = make_backend(config.solver, H, A_rows, config.time_limit_s)
-    return LookaheadDesign(speed_mps, model, K, F, Zp, Su, Dp, ay_u, ay_p, (z_r, u_r),
+    angle = np.maximum(config.steering_angle_max_rad - margin_angle, 0.0)
+    return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p, Zp]), Su, ay_u,
+                           np.append(-angle, 0.0), np.append(angle, QP_INF), (z_r, u_r),
                            (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
                            backend)
 
@@ -308,41 +312,41 @@ class LookaheadMpc:
         cfg = self.config
         d = self.design_at(speed_mps)
         N = cfg.horizon
-        p = np.concatenate([z0, yaw_rates_radps, [disturbance_mps2, last_command_rad]])
-        if not np.all(np.isfinite(p)):
+        p = np.concatenate((z0, yaw_rates_radps, (disturbance_mps2, last_command_rad)))
+        if not np.isfinite(p).all():
             return self._fallback(d, SolveStatus.NON_FINITE_INPUT, 0, 0.0, t0,
                                   "non-finite state, curvature, disturbance or last command",
                                   last_command_rad)
-        f = d.F @ p
+        out = d.parametric @ p
+        free = d.free_stages
+        m = N - free
+        f, rate_c = out[:N + 1], out[N + 1:2 * N + 1]
+        ay_c, z_free = out[2 * N + 1:2 * N + 1 + m], out[2 * N + 1 + m:]
         dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
         margin = self.lateral_acceleration_margin(d, error_covariance)
         # the road's own demand is never cut (the car would leave the road to keep it): the
         # bound limits what the feedback adds to it
-        free = d.free_stages
         a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[free:],
                            speed_mps * np.abs(yaw_rates_radps[free + 1:]))
-        ay_c = d.ay_p @ p
-        angle = np.maximum(cfg.steering_angle_max_rad - d.margin_angle, 0.0)
-        rate_c = d.rate_p @ p
-        inf = np.full(a_lim.size, np.inf)
-        lower = np.concatenate([-angle, [0.0], rate_c - dmax, -inf, -a_lim - ay_c])
-        upper = np.concatenate([angle, [np.inf], rate_c + dmax, a_lim - ay_c, inf])
+        no_bound = np.full(m, QP_INF)
+        lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
+        upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
         sol = d.backend.solve(f, lower, upper)
         r0 = float(yaw_rates_radps[0])
         steady = SteadyState(
             heading_error_rad=float(r0 * d.steady_per_r[0][2]
                                     + disturbance_mps2 * d.steady_per_d[0][2]),
             steering_rad=r0 * d.steady_per_r[1] + disturbance_mps2 * d.steady_per_d[1])
-        if sol.status in SOLVED and bool(np.all(np.isfinite(sol.v))):
+        if sol.status in SOLVED and np.isfinite(sol.v).all():
             plan = sol.v[:N].copy()
             self._plan = plan
             slack = max(float(sol.v[N]), 0.0)
             activity = functools.partial(_activity, d.ay_u, plan, ay_c, a_lim,
-                                         1e-3 * cfg.lateral_acceleration_max_mps2, angle,
-                                         last_command_rad, dmax, slack)
+                                         1e-3 * cfg.lateral_acceleration_max_mps2,
+                                         d.upper_head[:N], last_command_rad, dmax, slack)
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
-                             self._states(d, plan, p), plan,
+                             _states(d, plan, z0, z_free), plan,
                              TubeMargin(0.0, 0.0, float(margin[0]), float(d.margin_angle[0])),
                              d.speed_mps, cfg.tube, True, "", activity)
         status = SolveStatus.NON_FINITE_SOLUTION if sol.status in SOLVED else sol.status
@@ -366,11 +370,11 @@ class LookaheadMpc:
                          TubeMargin(0.0, 0.0, 0.0, 0.0), d.speed_mps, self.config.tube, True,
                          detail)
 
-    @staticmethod
-    def _states(d: LookaheadDesign, plan: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The nominal plan's states z_0..z_N (N + 1, 5)."""
-        z = d.Su @ plan + d.Zp @ p
-        return np.vstack([p[:STATE_DIM], z.reshape(-1, STATE_DIM)])
+
+def _states(d: LookaheadDesign, plan: np.ndarray, z0: np.ndarray,
+            z_free: np.ndarray) -> np.ndarray:
+    """The nominal plan's states z_0..z_N (N + 1, 5)."""
+    return np.concatenate((z0, d.Su @ plan + z_free)).reshape(-1, STATE_DIM)
 
 
 def _activity(ay_u: np.ndarray, plan: np.ndarray, ay_c: np.ndarray, a_lim: np.ndarray,

@@ -4,8 +4,9 @@
 
 H and A are fixed when a back end is built (one per speed point); f, lower and upper change every
 cycle. The first ``n`` rows of the bounds are simple bounds on v, the rest belong to the rows of A.
-Infinite bounds are given as +-inf. The solvers' exit codes, as :class:`SolveStatus`, are here
-too (:data:`DAQP_STATUS`, :data:`OSQP_STATUS`), for this QP and for the paper MPC's.
+A side without a bound is +-:data:`QP_INF` (1e30, which both solvers read as infinite). The
+solvers' exit codes, as :class:`SolveStatus`, are here too (:data:`DAQP_STATUS`,
+:data:`OSQP_STATUS`), for this QP and for the paper MPC's.
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ OSQP_STATUS = {
 }
 #: the statuses whose solution is used
 SOLVED = (SolveStatus.SOLVED, SolveStatus.SOLVED_INACCURATE)
-_DAQP_INF = 1e30
+#: "no bound" (DAQP's and OSQP's infinity)
+QP_INF = 1e30
 
 
 class QpSolution(NamedTuple):
@@ -69,16 +71,13 @@ class DaqpBackend:
         self._set_up = False
 
     def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
-        f = np.ascontiguousarray(f, dtype=float)
-        lo = np.clip(lower, -_DAQP_INF, _DAQP_INF)
-        up = np.clip(upper, -_DAQP_INF, _DAQP_INF)
         if not self._set_up:
-            sense = np.zeros(lo.size, dtype=np.int32)
-            self._model.setup(self._H, f, self._A, up, lo, sense)
+            sense = np.zeros(lower.size, dtype=np.int32)
+            self._model.setup(self._H, f, self._A, upper, lower, sense)
             self._model.settings = {**self._model.settings, **self._settings}
             self._set_up = True
         else:
-            self._model.update(f=f, bupper=up, blower=lo)
+            self._model.update(f=f, bupper=upper, blower=lower)
         v, _, flag, info = self._model.solve()
         return QpSolution(np.array(v, dtype=float),
                           DAQP_STATUS.get(int(flag), SolveStatus.SOLVER_ERROR),

@@ -48,7 +48,7 @@ from controller.law.preview import preview_hints
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
-from controller.node.params import ControllerParams
+from controller.node.params import ControllerParams, profile_defaults
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
 #: DBC value table of ControllerStatus.SolverStatus
@@ -152,7 +152,7 @@ class ControllerCore:
 
     def __init__(self, path: ReferencePath, setup: ControllerParams | None = None,
                  db: VehicleDatabase | None = None, mpc: TubeMpc | None = None) -> None:
-        self.setup = setup or ControllerParams()
+        self.setup = setup or profile_defaults()
         self.path = path
         self.db = db or load_database()
         wire = next(s for s in self.db.spec("SteeringCommand").signals
