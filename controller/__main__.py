@@ -1,8 +1,10 @@
 """Command line of the controller: ``python -m controller <subcommand>``.
 
-Subcommands are registered in :data:`SUBCOMMANDS` as name -> (help, add_arguments, run); run
-returns the exit code. ``run`` is the controller node on a CAN bus (controller.node.run), ``tube``
-prints the offline design at one speed. (The solver benchmark is a tool of its own:
+Subcommands are registered in :data:`SUBCOMMANDS` as name -> (help, description, add_arguments,
+run); run returns the exit code; ``--help`` shows :data:`DESCRIPTION` and each subcommand's
+description, not this docstring. ``run`` is the controller node on a CAN bus
+(controller.node.run), ``tube`` prints the offline design at one speed, ``identify-actuator``
+and ``identify-w`` are controller.identify's. (The solver benchmark is a tool of its own:
 ``python -m tools.qp_bench``.) Exit code 2 means bad input (a parameter file refused, a W too large
 for the constraints), with the reason on stderr.
 """
@@ -28,10 +30,21 @@ from controller.law.tube import EmptySetError
 from controller.node import run as node_run
 from controller.node.params import ControllerParams, ParamsError
 
+#: what ``python -m controller --help`` says
+DESCRIPTION = (
+    "The lateral controller: run it on a CAN bus, inspect its offline tube design, or identify "
+    "its actuator and disturbance models from recordings. Bad input (a parameter file refused, "
+    "a W too large for the constraints) exits with status 2 and the reason on stderr.")
+
+TUBE_DESCRIPTION = (
+    "Print the offline design of the controller's MPC at one speed: the feedback gain, the "
+    "tube's margins on the constraints and whether the tube exists, for the profile and the "
+    "parameter file given (--json for every number).")
+
 
 def _params(args: argparse.Namespace) -> ControllerParams:
-    params = node_run.with_tube(node_run.load_config(args.param, args.profile),
-                                getattr(args, "tube", None))
+    params = node_run.with_tube_argument(node_run.load_config(args.param, args.profile),
+                                         getattr(args, "tube", None))
     if getattr(args, "w_box", None):
         try:
             params = replace(params, disturbance=DisturbanceBox(tuple(args.w_box)))
@@ -41,11 +54,13 @@ def _params(args: argparse.Namespace) -> ControllerParams:
 
 
 def _tube_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--speed", type=float, required=True, help="longitudinal speed Vx [m/s] (> 0)")
+    p.add_argument("--speed", type=float, required=True, metavar="MPS",
+                   help="longitudinal speed Vx [m/s] (> 0)")
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help="controller profile (default: the parameter file's, else tubesteer)")
     p.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
-                   help="tube kind (default: the parameter file's, else the profile's)")
+                   help=f"tube of the profile's MPC ({node_run.profile_tubes_text()}; default: "
+                        "the parameter file's, else the profile's)")
     p.add_argument("--config", "--param", dest="param", metavar="FILE.toml",
                    help="controller parameter file")
     p.add_argument("--w-box", type=float, nargs=4, metavar=("EY", "DEY", "EPSI", "DEPSI"),
@@ -175,24 +190,27 @@ def _tube_run(args: argparse.Namespace) -> int:
     return 0
 
 
-SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
+#: name -> (one-line help, description, add_arguments, run); run returns the exit code
+SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None],
                              Callable[[argparse.Namespace], int]]] = {
-    "run": ("run the controller node on a CAN bus (the 50 Hz loop)", node_run.add_arguments,
-            node_run.main),
-    "tube": ("print the offline tube design at one speed", _tube_arguments, _tube_run),
+    "run": ("run the controller node on a CAN bus (the 50 Hz loop)", node_run.DESCRIPTION,
+            node_run.add_arguments, node_run.main),
+    "tube": ("print the offline tube design at one speed", TUBE_DESCRIPTION, _tube_arguments,
+             _tube_run),
     "identify-actuator": ("fit the steering actuator's dead time and lag to bus frames",
-                          identify_actuator.add_arguments, identify_actuator.main),
+                          identify_actuator.DESCRIPTION, identify_actuator.add_arguments,
+                          identify_actuator.main),
     "identify-w": ("the residual box W of the tubesteer model from recordings",
-                   identify_w.add_arguments, identify_w.main),
+                   identify_w.DESCRIPTION, identify_w.add_arguments, identify_w.main),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser with one sub-parser per entry of :data:`SUBCOMMANDS`."""
-    parser = argparse.ArgumentParser(prog="python -m controller", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m controller", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, (help_text, add_arguments, run) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text)
+    for name, (help_text, description, add_arguments, run) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=description)
         add_arguments(p)
         p.set_defaults(run=run)
     return parser

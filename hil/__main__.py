@@ -15,7 +15,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,12 +22,27 @@ from controller.law.mpc_config import PROFILES
 from controller.law.tube import EmptySetError
 from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import load_config
-from hil.harness import PROFILE_TUBES, RunData, RunSpec, run_lockstep
+from hil.harness import RunData, RunSpec, RunSpecError, robust_tubes, run_lockstep
 from hil.paper import paper_report
 from hil.plots import paper_figures, run_figure
 from hil.realtime import run_processes
 from hil.report import run_metrics, write_json
 from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, with_speed
+
+DESCRIPTION = ("Run, record and judge the controller's experiments: the plant emulator and the "
+               "controller node on one CAN bus, every frame recorded to MCAP, each run judged "
+               "from the recording and the plant's ground truth.")
+RUN_DESCRIPTION = (
+    "Run one scenario with one controller and judge it: lockstep in this process on a virtual "
+    "bus (deterministic, faster than real time), or with --realtime as separate processes on a "
+    "shared bus. Writes DIR/traffic.mcap (every frame, the ground truth, the controller's "
+    "internals), DIR/report.json and DIR/run.png. A bad value exits with status 2 and one "
+    "line naming the argument.")
+PAPER_DESCRIPTION = (
+    "Run the paper's matrix (six scenarios x the profiles x the robust and the conventional "
+    "controller), lockstep, and write each run's recording and report, summary.json, the "
+    "figures and report.md, which judges the paper's claims for each profile.")
+LIST_DESCRIPTION = "List the packaged scenarios: name, group and description."
 
 
 class UsageError(ValueError):
@@ -55,21 +69,9 @@ def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = Non
     return data, metrics
 
 
-def _file_profile(config: str | None) -> str | None:
-    """The ``[mpc] profile`` a config file names itself, if it does."""
-    if config is None:
-        return None
-    try:
-        doc = tomllib.loads(Path(config).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return None  # load_config says what is wrong with it
-    mpc = doc.get("mpc")
-    profile = mpc.get("profile") if isinstance(mpc, dict) else None
-    return profile if isinstance(profile, str) else None
-
-
-def _setup(config: str | None, profile: str) -> ControllerParams | None:
-    """The config file laid over ``profile``'s defaults (None without a file)."""
+def _setup(config: str | None, profile: str | None) -> ControllerParams | None:
+    """The config file laid over ``profile``'s defaults (its own profile's if None); None
+    without a file."""
     if config is None:
         return None
     try:
@@ -78,15 +80,12 @@ def _setup(config: str | None, profile: str) -> ControllerParams | None:
         raise UsageError(f"--config: {exc}") from None
 
 
-def _spec(controller: str, args: argparse.Namespace, profile: str) -> RunSpec:
-    tube = args.tube if controller == "robust" else None
-    if tube is not None and tube not in PROFILE_TUBES[profile]:
-        raise UsageError(f"--tube {tube}: not a tube of the {profile} profile (one of "
-                         f"{', '.join(PROFILE_TUBES[profile])})")
+def _spec(controller: str, tube: str | None, disturbance: str | None, profile: str) -> RunSpec:
+    """The RunSpec, or a UsageError naming the argument RunSpec refuses."""
     try:
-        return RunSpec(controller, tube, args.disturbance, profile)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+        return RunSpec(controller, tube, disturbance, profile)
+    except RunSpecError as exc:
+        raise UsageError(f"--{exc.field} {exc.reason}") from None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -100,17 +99,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.external_controller and not args.realtime:
         print("error: --external-controller needs --bus SPEC --realtime", file=sys.stderr)
         return 2
-    speed = None
-    if args.speed_kmh is not None:
-        if not math.isfinite(args.speed_kmh) or args.speed_kmh <= 0.0:
-            raise UsageError(f"--speed-kmh {args.speed_kmh}: the speed must be finite and > 0")
-        speed = args.speed_kmh / 3.6
-    profile = args.profile or _file_profile(args.config) or "tubesteer"
-    if profile not in PROFILES:
-        raise UsageError(f"--config: mpc.profile: expected one of {', '.join(PROFILES)}, got "
-                         f"{profile!r}")
-    spec = _spec(args.controller, args, profile)
-    setup = _setup(args.config, profile)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0.0):
+        raise UsageError(f"--duration {args.duration}: want a positive, finite number of seconds")
+    setup = _setup(args.config, args.profile)
+    profile = setup.profile if setup is not None else args.profile or "tubesteer"
+    spec = _spec(args.controller, args.tube, args.disturbance, profile)
+    speed = None if args.speed_kmh is None else args.speed_kmh / 3.6  # with_speed checks it
     _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller, args.duration,
                     setup, speed)
     print(f"{m['scenario']} / {m['label']}: max|e_y| {m['max_abs_e_y_m']:.3f} m, "
@@ -131,17 +125,12 @@ def _progress(i: int, n: int, label: str, t0: float) -> None:
 
 
 def paper_profiles(args: argparse.Namespace) -> tuple[str, ...]:
-    """The profiles ``hil paper`` runs: ``--profile``'s, else the one the config file names,
-    else both."""
+    """The profiles ``hil paper`` runs: ``--profile``'s, else the config file's (its
+    ``[mpc] profile``, tubesteer if it names none), else both."""
     if args.profile:
         return (args.profile,)
-    named = _file_profile(args.config)
-    if named is not None:
-        if named not in PROFILES:
-            raise UsageError(f"--config: mpc.profile: expected one of {', '.join(PROFILES)}, "
-                             f"got {named!r}")
-        return (named,)
-    return PROFILES
+    setup = _setup(args.config, None)
+    return PROFILES if setup is None else (setup.profile,)
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
@@ -150,7 +139,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
     plan = []
     for profile in profiles:
         setup = _setup(args.config, profile)
-        plan += [(_spec(c, args, profile), setup) for c in ("robust", "conventional")]
+        plan += [(_spec("robust", args.tube, args.disturbance, profile), setup),
+                 (_spec("conventional", None, args.disturbance, profile), setup)]
     jobs = [(s, spec, setup) for s in PAPER_MATRIX for spec, setup in plan]
     runs: list[RunData] = []
     metrics: list[dict] = []
@@ -181,42 +171,46 @@ def cmd_list(_: argparse.Namespace) -> int:
     return 0
 
 
-def _disturbance_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--disturbance", choices=("per_sample", "continuous"), default=None,
-                        help="paper profile: how Table 1's W is read: a box per 20 ms sample "
-                             "(default for the paper tube) or a bound on the continuous w(t) "
-                             "(default for the rigorous tube, which has no tube for the "
-                             "per-sample box)")
+def _tube_help() -> str:
+    tubes = "; ".join(f"{p}: {', '.join(robust_tubes(p))}" for p in PROFILES)
+    return (f"the robust controller's tube, one of its profile's ({tubes}; the first is the "
+            "default); the conventional controller has none")
 
 
-def _controller_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+def _controller_arguments(parser: argparse.ArgumentParser, what: str, config_help: str) -> None:
     parser.add_argument("--profile", choices=PROFILES, default=None,
                         help=f"tubesteer: the actuator- and road-aware MPC; paper: SAE "
                              f"2019-01-0693 as published (default: {what})")
-    parser.add_argument("--tube", choices=("probabilistic", "paper", "rigorous"), default=None,
-                        help="the robust controller's tube (default: the profile's: "
-                             "probabilistic for tubesteer, the paper's Z_N for paper)")
+    parser.add_argument("--tube", choices=sorted({t for p in PROFILES for t in robust_tubes(p)}),
+                        default=None, help=_tube_help())
     parser.add_argument("--config", default=None, metavar="FILE.toml",
                         help="controller configuration (controller/node/params.py), laid over "
-                             "the profile's defaults; lockstep and real-time runs alike")
-    _disturbance_argument(parser)
+                             f"the profile's defaults; {config_help}")
+    parser.add_argument("--disturbance", choices=("per_sample", "continuous"), default=None,
+                        help="paper profile only: how Table 1's W is read: a box per 20 ms "
+                             "sample (default for the paper tube) or a bound on the continuous "
+                             "w(t) (default for the rigorous tube, which has no tube for the "
+                             "per-sample box)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hil", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hil", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run one scenario with one controller")
-    run.add_argument("--scenario", required=True, help="packaged scenario name or TOML file")
+    run = sub.add_parser("run", help="run one scenario with one controller",
+                         description=RUN_DESCRIPTION)
+    run.add_argument("--scenario", required=True, metavar="NAME_OR_FILE",
+                     help="packaged scenario name (python -m hil list) or TOML file")
     run.add_argument("--controller", choices=("robust", "conventional"), default="robust",
                      help="robust: the tube MPC; conventional: the same QP without tightening")
-    _controller_arguments(run, "the config file's, else tubesteer")
-    run.add_argument("--out", required=True, help="output directory")
-    run.add_argument("--duration", type=float, default=None,
-                     help="override the scenario's duration [s]")
+    _controller_arguments(run, "the config file's, else tubesteer",
+                          "lockstep and real-time runs alike")
+    run.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    run.add_argument("--duration", type=float, default=None, metavar="S",
+                     help="override the scenario's duration [s] (positive)")
     run.add_argument("--speed-kmh", type=float, default=None, metavar="V",
                      help="override the scenario's speed [km/h]: the initial speed and the "
                           "driver's set speed")
-    run.add_argument("--bus", default=None,
+    run.add_argument("--bus", default=None, metavar="SPEC",
                      help="with --realtime: the shared bus, e.g. socketcan:vcan0 or "
                           "udp_multicast (default: lockstep in this process on a virtual bus)")
     run.add_argument("--realtime", action="store_true",
@@ -224,11 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external-controller", action="store_true",
                      help="start only the plant and the recorder; the controller runs elsewhere")
     run.set_defaults(func=cmd_run)
-    paper = sub.add_parser("paper", help="the paper's matrix, with report.md and figures")
-    paper.add_argument("--out", default="out/paper", help="output directory")
-    _controller_arguments(paper, "both; a config file that names one restricts it to that one")
+    paper = sub.add_parser("paper", help="the paper's matrix, with report.md and figures",
+                           description=PAPER_DESCRIPTION)
+    paper.add_argument("--out", default="out/paper", metavar="DIR",
+                       help="output directory (default: out/paper)")
+    _controller_arguments(paper, "both; with --config, the file's profile only ([mpc] profile, "
+                                 "tubesteer if it names none)",
+                          "every run of the matrix")
     paper.set_defaults(func=cmd_paper)
-    lst = sub.add_parser("list", help="list the packaged scenarios")
+    lst = sub.add_parser("list", help="list the packaged scenarios", description=LIST_DESCRIPTION)
     lst.set_defaults(func=cmd_list)
     return parser
 

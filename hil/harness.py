@@ -25,9 +25,10 @@ import can
 import numpy as np
 
 from controller.law.disturbance import ContinuousDisturbance
-from controller.law.mpc_config import PROFILES, TubeKind
+from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
+from controller.law.path import format_csv
 from controller.node.core import ControllerCore, CycleRecord
-from controller.node.params import ControllerParams, profile_defaults
+from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from hil.json_schema import (
@@ -40,6 +41,7 @@ from hil.json_schema import (
 from hil.mcap_format import seconds_to_ns
 from hil.recorder import Recorder
 from hil.scenario import Scenario
+from hil.truth import on_path, project_poses
 from plant_emulator.node import GroundTruth, PlantNode
 
 CONTROLLERS = ("robust", "conventional")
@@ -83,18 +85,32 @@ TRUTH_SCHEMA = object_schema(
      for name in TRUTH_FIELDS})
 
 
-#: the robust controller's tubes per profile, the default first
-PROFILE_TUBES = {"tubesteer": ("probabilistic", "rigorous"), "paper": ("paper", "rigorous")}
+def robust_tubes(profile: str) -> tuple[str, ...]:
+    """The tubes of ``profile``'s robust controller, its default first
+    (:data:`controller.law.mpc_config.PROFILE_TUBES` less NONE, the conventional MPC)."""
+    return tuple(k.value for k in PROFILE_TUBES[profile] if k is not TubeKind.NONE)
+
+
+class RunSpecError(ValueError):
+    """A :class:`RunSpec` field that cannot be used: ``field`` names it, ``reason`` says why."""
+
+    def __init__(self, field_name: str, reason: str) -> None:
+        super().__init__(f"{field_name}: {reason}")
+        self.field = field_name
+        self.reason = reason
 
 
 @dataclass(frozen=True)
 class RunSpec:
     """Which controller runs a scenario.
 
-    ``disturbance`` is how Table 1's W is read: "per_sample" (EQUATIONS.md's decision: a box
-    added every 20 ms) or "continuous" (a bound on w(t) of eq. 12, about 50x smaller per
-    sample). None picks per_sample, except for the rigorous tube, which does not exist for the
-    per-sample box on this car (``python -m controller tube --tube rigorous`` says why).
+    ``tube`` is the robust controller's (one of :func:`robust_tubes`; None: the profile's
+    default); the conventional controller has none. ``disturbance`` (paper profile only) is
+    how Table 1's W is read: "per_sample" (EQUATIONS.md's decision: a box added every 20 ms) or
+    "continuous" (a bound on w(t) of eq. 12, about 50x smaller per sample). None picks
+    per_sample, except for the rigorous tube, which does not exist for the per-sample box on
+    this car (``python -m controller tube --tube rigorous`` says why). A field that does not
+    apply raises :class:`RunSpecError` rather than being dropped.
     """
 
     controller: str = "robust"
@@ -104,16 +120,27 @@ class RunSpec:
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+            raise RunSpecError("controller", f"expected one of {', '.join(CONTROLLERS)}, got "
+                                             f"{self.controller!r}")
         if self.profile not in PROFILES:
-            raise ValueError(f"profile must be one of {PROFILES}, got {self.profile!r}")
-        tubes = PROFILE_TUBES[self.profile]
-        if self.tube is not None and self.tube not in tubes:
-            raise ValueError(f"tube of the {self.profile} profile must be one of {tubes}, "
-                             f"got {self.tube!r}")
-        if self.disturbance not in (None, *DISTURBANCE_READINGS):
-            raise ValueError(f"disturbance must be one of {DISTURBANCE_READINGS}, got "
-                             f"{self.disturbance!r}")
+            raise RunSpecError("profile", f"expected one of {', '.join(PROFILES)}, got "
+                                          f"{self.profile!r}")
+        if self.tube is not None:
+            if self.controller == "conventional":
+                raise RunSpecError("tube", f"{self.tube}: the conventional controller has no "
+                                           "tube (it is the same QP without tightening)")
+            tubes = robust_tubes(self.profile)
+            if self.tube not in tubes:
+                raise RunSpecError("tube", f"{self.tube}: not a tube of the {self.profile} "
+                                           f"profile (one of {', '.join(tubes)})")
+        if self.disturbance is not None:
+            if self.disturbance not in DISTURBANCE_READINGS:
+                raise RunSpecError("disturbance", f"{self.disturbance}: expected one of "
+                                                  f"{', '.join(DISTURBANCE_READINGS)}")
+            if self.profile != "paper":
+                raise RunSpecError("disturbance", f"{self.disturbance}: only the paper profile "
+                                                  f"reads Table 1's W; the {self.profile} "
+                                                  "profile has its own W (--profile paper)")
 
     @property
     def disturbance_reading(self) -> str:
@@ -125,7 +152,7 @@ class RunSpec:
     def tube_kind(self) -> TubeKind:
         if self.controller == "conventional":
             return TubeKind.NONE
-        return TubeKind(self.tube or PROFILE_TUBES[self.profile][0])
+        return TubeKind(self.tube or robust_tubes(self.profile)[0])
 
     @property
     def label(self) -> str:
@@ -160,6 +187,8 @@ class RunData:
     recording: Path | None = None
     #: real-time runs: the controller process's per-cycle rows (CycleRecord.as_dict)
     internals: list[dict[str, Any]] = field(default_factory=list)
+    #: the controller's parameters (:func:`controller_setup`), its steering limits among them
+    setup: ControllerParams | None = None
 
 
 def controller_setup(scenario: Scenario, spec: RunSpec,
@@ -170,15 +199,28 @@ def controller_setup(scenario: Scenario, spec: RunSpec,
     base = base or profile_defaults(spec.profile)
     if base.profile != spec.profile:
         base = replace(base, mpc=replace(base.mpc, profile=spec.profile))
+    base = with_tube(base, spec.tube_kind)
     if spec.profile == "tubesteer":
-        return replace(base, lookahead=replace(base.lookahead, tube=spec.tube_kind))
+        return base
     if spec.disturbance_reading == "continuous":
         base = replace(base, disturbance=ContinuousDisturbance())
-    mpc = replace(base.mpc, tube=spec.tube_kind)
     estimator = replace(base.estimator, disturbance_state=scenario.offset_free
                         or base.estimator.disturbance_state)
     node = replace(base.node, offset_free=scenario.offset_free or base.node.offset_free)
-    return replace(base, mpc=mpc, estimator=estimator, node=node)
+    return replace(base, estimator=estimator, node=node)
+
+
+#: the metadata record that holds the run's reference path (``csv``: controller.law.path's
+#: CSV format, the file a real-time controller reads)
+PATH_METADATA = "path"
+
+
+def add_run_metadata(recorder: Recorder, scenario: Scenario) -> None:
+    """The metadata records every recording of a run has: the scenario (``name``, ``source``,
+    its ``toml``) and the reference path (:data:`PATH_METADATA`, ``csv``)."""
+    recorder.add_metadata("scenario", {"name": scenario.name, "source": scenario.source,
+                                       "toml": scenario.text})
+    recorder.add_metadata(PATH_METADATA, {"csv": format_csv(scenario.path)})
 
 
 def _drain(bus: can.BusABC) -> list[can.Message]:
@@ -197,7 +239,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     plant = PlantNode(scenario.plant, db)
     ctrl = ControllerCore(scenario.path, setup, db)
     ctrl.prepare([scenario.speed_mps])
-    data = RunData(scenario, spec)
+    data = RunData(scenario, spec, setup=setup)
     bus_spec = f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
     recorder = None
     if out_dir is not None:
@@ -206,8 +248,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
         recorder = Recorder(data.recording, db)
         recorder.add_topic(TRUTH_TOPIC, "PlantTruth", TRUTH_SCHEMA)
         recorder.add_topic(INTERNALS_TOPIC, "ControllerInternals", INTERNALS_SCHEMA)
-        recorder.add_metadata("scenario", {"name": scenario.name, "source": scenario.source,
-                                           "toml": scenario.text})
+        add_run_metadata(recorder, scenario)
         recorder.add_metadata("run", {"controller": spec.controller, "tube": spec.tube_kind.value,
                                       "profile": spec.profile, "mode": "lockstep", "bus": bus_spec})
         recorder.add_metadata("parameters", {"setup": json.dumps(asdict(setup), default=str)})
@@ -267,31 +308,16 @@ def _version() -> str:
 
 
 def truth_arrays(data: RunData) -> dict[str, np.ndarray]:
-    """The ground truth as arrays, with the true path errors, arc length and off-end flag
-    computed against the reference."""
-    path = data.scenario.path
+    """The ground truth as arrays, with the true path errors, arc length, curvature and off-end
+    flag against the reference (:func:`hil.truth.project_poses`)."""
     cols = {name: np.array([getattr(s, name) for s in data.truth], dtype=float)
             for name in ("time_s", "x_m", "y_m", "yaw_rad", "lat_accel_mps2",
                          "steer_angle_rad", "engaged")}
-    e_y, e_psi, s_m, off_end = [], [], [], []
-    hint = None
-    for x, y, psi in zip(cols["x_m"], cols["y_m"], cols["yaw_rad"], strict=True):
-        p = path.project(float(x), float(y), hint)
-        hint = p.index
-        e_y.append(p.lateral_error_m)
-        e_psi.append(p.heading_error_rad(float(psi)))
-        s_m.append(p.s_m)
-        off_end.append(p.off_end)
-    cols["e_y_m"] = np.array(e_y)
-    cols["e_psi_rad"] = np.array(e_psi)
-    cols["s_m"] = np.array(s_m)
-    cols["off_end"] = np.array(off_end, dtype=bool)
+    cols.update(project_poses(data.scenario.path, cols["x_m"], cols["y_m"], cols["yaw_rad"]))
     return cols
 
 
 def judged_mask(data: RunData, truth: dict[str, np.ndarray]) -> np.ndarray:
-    """The samples a run is judged on: engaged, and on the reference path (after its start,
-    more than 1 m before its end, not past it)."""
-    length = data.scenario.path.length_m
-    on_path = (truth["s_m"] > 0.0) & (truth["s_m"] < length - 1.0) & ~truth["off_end"]
-    return on_path & (truth["engaged"] > 0.5)
+    """The samples a run is judged on: engaged, and on the reference path
+    (:func:`hil.truth.on_path`: after its start, more than 1 m before its end, not past it)."""
+    return on_path(data.scenario.path, truth["s_m"], truth["off_end"]) & (truth["engaged"] > 0.5)

@@ -1,8 +1,8 @@
 """The reader of a HIL run's MCAP recording (the one :class:`hil.recorder.Recorder` writes).
 
-:func:`iter_messages`, :func:`iter_frames` and :func:`inspect_recording` read the file front to
-back (layout: :mod:`hil.mcap_format`) and stop quietly where a killed recorder cut it, returning
-every complete chunk.
+:func:`iter_messages`, :func:`iter_frames`, :func:`inspect_recording` and :func:`read_recording`
+read the file front to back (layout: :mod:`hil.mcap_format`) and stop quietly where a killed
+recorder cut it, returning every complete chunk.
 """
 
 from __future__ import annotations
@@ -197,14 +197,30 @@ def iter_frames(source: str | Path | IO[bytes], *, strict: bool = False
 
 def inspect_recording(source: str | Path | IO[bytes]) -> RecordingInfo:
     """Read a whole recording once: whether it is complete, counts, metadata, schemas."""
+    return _read(source, None, keep=False)[1]
+
+
+def read_recording(source: str | Path | IO[bytes], topics: Iterable[str] | None = None
+                   ) -> tuple[list[TopicMessage], RecordingInfo]:
+    """One pass over a recording: the messages of ``topics`` (all if None) in file order, and
+    what :func:`inspect_recording` finds (its counts are of those topics). A file cut short
+    reads up to the cut (``complete`` False, ``problem`` says where)."""
+    return _read(source, topics, keep=True)
+
+
+def _read(source: str | Path | IO[bytes], topics: Iterable[str] | None, keep: bool
+          ) -> tuple[list[TopicMessage], RecordingInfo]:
     info: dict[str, Any] = {"metadata": {}, "schemas": {}}
     counts: dict[str, int] = {}
+    kept: list[TopicMessage] = []
     start: int | None = None
     end: int | None = None
-    for m in _iter_json(source, None, False, info):
+    for m in _iter_json(source, topics, False, info):
         counts[m.topic] = counts.get(m.topic, 0) + 1
         start = m.log_time_ns if start is None else min(start, m.log_time_ns)
         end = m.log_time_ns if end is None else max(end, m.log_time_ns)
-    return RecordingInfo(complete=info["complete"], problem=info["problem"],
-                         message_counts=counts, metadata=info["metadata"],
-                         schemas=info["schemas"], start_ns=start, end_ns=end)
+        if keep:
+            kept.append(m)
+    return kept, RecordingInfo(complete=info["complete"], problem=info["problem"],
+                               message_counts=counts, metadata=info["metadata"],
+                               schemas=info["schemas"], start_ns=start, end_ns=end)

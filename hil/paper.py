@@ -13,22 +13,23 @@ from hil.scenario import PAPER_MATRIX
 
 CONTROLLERS = ("robust", "conventional")
 
-ROWS = (
-    ("max |e_y| [m]", "max_abs_e_y_m", 3),
-    ("RMS e_y [m]", "rms_e_y_m", 3),
-    ("max |e_psi| [deg]", "max_abs_e_psi_deg", 2),
-    ("max |a_y| [m/s^2]", "max_abs_a_y_mps2", 2),
-    ("time |a_y| > 0.4 g [s]", "time_above_0p4g_s", 2),
-    ("the path's own time > 0.4 g [s]", "path_time_above_0p4g_s", 2),
-    ("max |delta| cmd [deg]", "max_abs_command_deg", 2),
-    ("max |d delta/dt| cmd [deg/s]", "max_abs_command_rate_degps", 2),
-    ("enabled frames at the rate limit [-]", "rate_limited_fraction", 3),
-    ("steering limits respected", "steering_limits_respected", 0),
-    ("ACTIVE cycles hard-feasible [-]", "hard_feasible_fraction", 3),
-    ("fallbacks", "fallbacks", 0),
-    ("solve time p50 [ms]", None, 3),
-    ("solve time p99 [ms]", None, 3),
-    ("bus load [%]", "bus_load_percent", 1),
+#: (label, key path into a run's metrics, digits, scale of the value)
+ROWS: tuple[tuple[str, tuple[str, ...], int, float], ...] = (
+    ("max |e_y| [m]", ("max_abs_e_y_m",), 3, 1.0),
+    ("RMS e_y [m]", ("rms_e_y_m",), 3, 1.0),
+    ("max |e_psi| [deg]", ("max_abs_e_psi_deg",), 2, 1.0),
+    ("max |a_y| [m/s^2]", ("max_abs_a_y_mps2",), 2, 1.0),
+    ("time |a_y| > 0.4 g [s]", ("time_above_0p4g_s",), 2, 1.0),
+    ("the path's own time > 0.4 g [s]", ("path_time_above_0p4g_s",), 2, 1.0),
+    ("max |delta| cmd [deg]", ("max_abs_command_deg",), 2, 1.0),
+    ("max |d delta/dt| cmd [deg/s]", ("max_abs_command_rate_degps",), 2, 1.0),
+    ("enabled frames at the rate limit [-]", ("rate_limited_fraction",), 3, 1.0),
+    ("steering limits respected", ("steering_limits_respected",), 0, 1.0),
+    ("ACTIVE cycles hard-feasible [-]", ("hard_feasible_fraction",), 3, 1.0),
+    ("fallbacks", ("fallbacks",), 0, 1.0),
+    ("MPC update + solve wall time p50 [ms]", ("wall_time_s", "p50"), 3, 1e3),
+    ("MPC update + solve wall time p99 [ms]", ("wall_time_s", "p99"), 3, 1e3),
+    ("bus load [%]", ("bus_load_percent",), 1, 1.0),
 )
 
 
@@ -36,11 +37,13 @@ def _fmt(v: object, digits: int = 3) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
-def _cell(m: dict, key: str | None, label: str, digits: int) -> str:
-    if key is None:
-        q = "p50" if "p50" in label else "p99"
-        return _fmt(1e3 * m["wall_time_s"][q], digits)
-    return _fmt(m.get(key), digits)
+def _cell(m: dict, key: tuple[str, ...], digits: int, scale: float) -> str:
+    v: object = m
+    for k in key:
+        v = v.get(k) if isinstance(v, dict) else None
+    if isinstance(v, float):
+        v *= scale
+    return _fmt(v, digits)
 
 
 def paper_report(metrics: list[dict], figures: list[Path], out: Path, elapsed_s: float,
@@ -65,10 +68,10 @@ def paper_report(metrics: list[dict], figures: list[Path], out: Path, elapsed_s:
                   f"({r['reference_peak_lat_accel_g']:.2f} g).", "",
                   "| metric | " + " | ".join(m["label"] for m in runs) + " |",
                   "|---|" + "---|" * len(runs)]
-        for label, key, digits in ROWS:
+        for label, key, digits, scale in ROWS:
             cell = label.replace("|", "\\|")  # a bare | would end the Markdown cell
             lines.append(f"| {cell} | "
-                         + " | ".join(_cell(m, key, label, digits) for m in runs) + " |")
+                         + " | ".join(_cell(m, key, digits, scale) for m in runs) + " |")
         lines.append("")
         for m in runs:
             act = m["constraint_active_fraction"]

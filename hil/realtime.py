@@ -30,7 +30,7 @@ from controller.law.path import write_csv
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import load_database
-from hil.harness import RunData, RunSpec, controller_setup
+from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup
 from hil.recorder import Recorder
 from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth
@@ -76,11 +76,12 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     files = write_inputs(scenario, spec, out_dir, setup)
     path_file, plant_file, config_file = files["path"], files["plant"], files["config"]
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
-    data = RunData(scenario, spec, recording=out_dir / "traffic.mcap")
+    data = RunData(scenario, spec, recording=out_dir / "traffic.mcap",
+                   setup=controller_setup(scenario, spec, setup))
     py = [sys.executable, "-m"]
     # the recorder listens before any node speaks, so that nothing sent goes unrecorded
     recorder = Recorder(data.recording, db)
-    recorder.add_metadata("scenario", {"name": scenario.name, "toml": scenario.text})
+    add_run_metadata(recorder, scenario)
     recorder.add_metadata("run", {"controller": "external" if external_controller
                                   else spec.label, "mode": "realtime", "bus": bus_spec})
     bus = open_bus(bus_spec)

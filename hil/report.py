@@ -36,8 +36,11 @@ def frame_bits(dlc: int) -> int:
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
-def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
-    """Max |angle| and max |rate| of the SteeringCommand frames as recorded [deg, deg/s]."""
+def command_limits(frames: list, db: VehicleDatabase,
+                   limits: SteeringLimits | None = None) -> dict[str, Any]:
+    """Max |angle| and max |rate| of the SteeringCommand frames as recorded [deg, deg/s], and
+    the share of enabled frames at ``limits``' rate limit (the run's; default SteeringLimits)."""
+    limits = limits or SteeringLimits()
     spec = db.spec("SteeringCommand")
     rx = Receiver(db)
     angles, times, enabled = [], [], []
@@ -51,9 +54,9 @@ def command_limits(frames: list, db: VehicleDatabase) -> dict[str, Any]:
             enabled.append(bool(d.values["SteerEnable"]))
     a, t = np.array(angles), np.array(times)
     # enabled frames whose step from the frame before is the limiter's largest admissible one
-    # (15 deg/s x 20 ms on the wire's 2e-5 rad grid), within RATE_LIMIT_TOLERANCE_RAD
+    # (by default 15 deg/s x 20 ms on the wire's 2e-5 rad grid), within RATE_LIMIT_TOLERANCE_RAD
     on = np.array(enabled[1:], dtype=bool)
-    at_limit = (np.abs(np.diff(a)) >= SteeringLimits().max_step_rad - RATE_LIMIT_TOLERANCE_RAD
+    at_limit = (np.abs(np.diff(a)) >= limits.max_step_rad - RATE_LIMIT_TOLERANCE_RAD
                 if a.size > 1 else np.zeros(0, dtype=bool))
     cycle = spec.cycle_time_s or 0.02
     if a.size > 1:
@@ -91,17 +94,10 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 def hard_feasible_fraction(data: RunData) -> float:
     """The share of ACTIVE cycles whose QP was solved (no fallback) with zero slack: the hard
-    QP was feasible there. Cycles of a real-time run come from its internals rows."""
+    QP was feasible there. Lockstep cycles and a real-time run's internals rows alike, as rows
+    (CycleRecord.as_dict)."""
     ok = total = 0
-    for c in data.cycles:
-        if c.mode.name != "ACTIVE":
-            continue
-        total += 1
-        m = c.mpc
-        ok += bool(m is not None and not m.fallback and m.status.value == "solved"
-                   and all(getattr(m.slack, f) <= SLACK_TOLERANCE
-                           for f in m.slack.__dataclass_fields__))
-    for r in data.internals:
+    for r in [c.as_dict() for c in data.cycles] + data.internals:
         if r.get("mode") != "ACTIVE":
             continue
         total += 1
@@ -122,7 +118,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     e_psi = np.abs(truth["e_psi_rad"][judged])
     a_y = np.abs(truth["lat_accel_mps2"][judged])
     frames = list(iter_frames(data.recording)) if data.recording is not None else []
-    limits = command_limits(frames, db)
+    limits = command_limits(frames, db, data.setup.limits if data.setup is not None else None)
     bits = sum(frame_bits(len(m.data)) for m in frames)
     # the span the frames cover (a real-time run has start-up and tear-down around it)
     duration = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else sc.duration_s

@@ -1,6 +1,6 @@
 """``python -m plant_emulator run``: the plant emulator as a node on a CAN bus.
 
-    python -m plant_emulator run --bus SPEC --scenario FILE [--realtime | --lockstep]
+    python -m plant_emulator run --bus SPEC --scenario FILE.toml [--realtime | --lockstep]
                                  [--duration S] [--truth FILE_OR_ADDR]
 
 ``--scenario`` is a TOML file; only its plant tables are read (see :mod:`plant_emulator.config`).
@@ -30,20 +30,28 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m plant_emulator",
                                      description="The plant emulator (the car) on a CAN bus.")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run the plant on a bus")
-    run.add_argument("--bus", default="virtual",
+    run = sub.add_parser(
+        "run", help="run the plant on a bus",
+        description="Run the plant emulator (the car: vehicle, tyres, steering actuator and "
+                    "sensors) as a node on a CAN bus: it sends the car's sensor frames and "
+                    "follows the controller's SteeringCommand frames. Lockstep (the default) "
+                    "runs in simulated time, one command cycle at a time; --realtime is paced "
+                    "by the wall clock. Prints a JSON summary on exit; a bad scenario or option "
+                    "exits with status 2 and a message naming it.")
+    run.add_argument("--bus", default="virtual", metavar="SPEC",
                      help="bus spec, e.g. virtual:NAME, socketcan:vcan0 (default: virtual)")
     run.add_argument("--bitrate", type=int, default=None, help="bit rate for the interface")
-    run.add_argument("--scenario", required=True, help="scenario TOML file")
+    run.add_argument("--scenario", required=True, metavar="FILE.toml",
+                     help="scenario TOML file (only its plant tables are read)")
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--realtime", action="store_true", help="pace by the wall clock")
     mode.add_argument("--lockstep", action="store_true",
                       help="simulated time, one command cycle at a time (default)")
-    run.add_argument("--duration", type=float, default=30.0,
+    run.add_argument("--duration", type=float, default=30.0, metavar="S",
                      help="simulated seconds to run (default: 30)")
-    run.add_argument("--truth", default=None,
+    run.add_argument("--truth", default=None, metavar="FILE_OR_ADDR",
                      help="ground truth to a JSON-lines FILE or to udp://HOST:PORT")
-    run.add_argument("--command-wait", type=float, default=0.5,
+    run.add_argument("--command-wait", type=float, default=0.5, metavar="S",
                      help="lockstep: wall seconds to wait for each command (default: 0.5)")
     return parser
 

@@ -118,3 +118,26 @@ def test_tube_prints_the_profile_s_design(tmp_path: Path):
     over = _tube("--config", str(cfg), "--profile", "tubesteer")
     assert over["profile"] == "tubesteer" and over["horizon"] == 12
     assert _tube("--profile", "paper")["tube"] == "paper"
+
+
+@pytest.mark.parametrize("command", ["", "run", "tube", "identify-actuator", "identify-w"])
+def test_every_subcommand_says_what_it_does(capsys, command: str):
+    from controller.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"] if command else ["--help"])
+    out = capsys.readouterr().out
+    description = out.split("\n\n")[1]
+    assert not description.startswith(("options", "usage", "positional")), out
+    assert len(description) > 40
+    for developer_text in ("SUBCOMMANDS", ":data:", ":mod:", "registered"):
+        assert developer_text not in out, developer_text
+
+
+def test_plant_emulator_run_says_what_it_does(capsys):
+    from plant_emulator.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    description = capsys.readouterr().out.split("\n\n")[1]
+    assert description.startswith("Run the plant emulator")

@@ -45,6 +45,12 @@ def _config(tmp_path: Path, text: str) -> Path:
     (["--speed-kmh", "nan"], "--speed-kmh"),
     (["--speed-kmh", "1"], "--speed-kmh"),  # below the plant model's validity
     (["--profile", "tubesteer", "--tube", "paper"], "--tube"),
+    (["--duration", "-1"], "--duration"),
+    (["--duration", "nan"], "--duration"),
+    (["--duration", "inf"], "--duration"),
+    (["--controller", "conventional", "--tube", "rigorous"], "--tube"),
+    (["--disturbance", "continuous"], "--disturbance"),
+    (["--profile", "tubesteer", "--disturbance", "per_sample"], "--disturbance"),
 ])
 def test_bad_values_exit_2_with_one_line_naming_the_argument(tmp_path: Path, capsys,
                                                              args: list[str], names: str):
@@ -168,3 +174,63 @@ def test_the_paper_report_judges_each_profile(tmp_path: Path):
         "## The paper's claims, paper profile")
     held = "paper_60kph_mu04_nominal: robust MPC has the smaller lateral error: HELD"
     assert held in tube and held not in paper
+
+
+def test_the_rate_limit_share_is_judged_on_the_run_s_own_limits(tmp_path: Path):
+    from controller.law.limiter import SteeringLimits
+    from dbc.codec import load_database
+    from hil.mcap_reader import iter_frames
+    from hil.report import command_limits
+
+    tight = SteeringLimits(max_rate_radps=math.radians(2.0))
+    scenario = replace(load_scenario("paper_80kph_mu06_nominal"), duration_s=4.0)
+    setup = replace(profile_defaults("tubesteer"), limits=tight)
+    data = run_lockstep(scenario, RunSpec("robust"), tmp_path, setup=setup)
+    assert data.setup is not None and data.setup.limits == tight
+    frames = list(iter_frames(data.recording))
+    db = load_database()
+    own = command_limits(frames, db, tight)["rate_limited_fraction"]
+    default = command_limits(frames, db)["rate_limited_fraction"]
+    assert own > default == 0.0
+    assert run_metrics(data)["rate_limited_fraction"] == own
+
+
+def test_the_paper_report_shows_the_wall_time_under_its_name(tmp_path: Path):
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=0.5)
+    one = run_metrics(run_lockstep(scenario, RunSpec("robust"), tmp_path))
+    one["wall_time_s"] = {"p50": 0.00125, "p99": 0.0025, "max": 0.003}
+    one["solve_time_s"] = {"p50": 0.5, "p99": 0.5, "max": 0.5}
+    rows = [{**one, "scenario": name, "profile": "tubesteer", "controller": c}
+            for name in PAPER_MATRIX for c in ("robust", "conventional")]
+    text = paper_report(rows, [], tmp_path, 1.0, ("tubesteer",))
+    assert "| MPC update + solve wall time p50 [ms] | 1.250 | 1.250 |" in text
+    assert "| MPC update + solve wall time p99 [ms] | 2.500 | 2.500 |" in text
+    assert "solve time p50" not in text.replace("update + solve wall time p50", "")
+
+
+def test_a_recording_holds_the_reference_path(tmp_path: Path):
+    from controller.law.path import parse_csv
+    from hil.mcap_reader import inspect_recording
+
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=0.2)
+    data = run_lockstep(scenario, RunSpec("robust"), tmp_path)
+    meta = inspect_recording(data.recording).metadata
+    path = parse_csv(meta["path"]["csv"])
+    np.testing.assert_array_equal(path.x_m, scenario.path.x_m)
+    np.testing.assert_array_equal(path.y_m, scenario.path.y_m)
+    assert meta["scenario"]["toml"] == scenario.text
+
+
+@pytest.mark.parametrize("command", ["run", "paper", "list"])
+def test_every_subcommand_says_what_it_does(capsys, command: str):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    out = capsys.readouterr().out
+    description = out.split("\n\n")[1]
+    assert not description.startswith(("options", "usage")) and len(description) > 40, out
+    assert ":data:" not in out and ":mod:" not in out
+    if command == "paper":
+        assert "real-time" not in out
+    if command == "run":
+        assert "tubesteer: probabilistic, rigorous; paper: paper, rigorous" in " ".join(
+            out.split())

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from controller.__main__ import main as controller_main
 from controller.identify.actuator import fit_actuator, following_segments
@@ -21,7 +22,6 @@ from controller.identify.residuals import (
 )
 from controller.law.actuator_model import ActuatorModel
 from controller.node.params import load_params, parse_params, profile_defaults
-from tools.make_w import dump_toml
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_W = REPO / "configs" / "w_default_car.toml"
@@ -87,7 +87,7 @@ def emulator_recording(tmp_path_factory) -> Path:
     doc["duration_s"] = 6.0
     doc["actuator"] = {"dead_time_s": PLANT_DEAD_TIME_S, "time_constant_s": PLANT_LAG_S}
     out = tmp_path_factory.mktemp("identify")
-    text = dump_toml(doc)  # the recording's scenario metadata: identify-w reads the path there
+    text = tomli_w.dumps(doc)  # the recording's scenario metadata: identify-w reads the path there
     run_lockstep(scenario_from_dict(tomllib.loads(text), source="test_identify", text=text),
                  RunSpec(), out)
     return out / "traffic.mcap"
@@ -157,3 +157,36 @@ def test_shipped_w_is_a_controller_config():
     assert "tools.make_w" in text and "identify-w" in text and "quantile" in text
     w = load_params(SHIPPED_W).lookahead.w_halfwidth
     assert len(w) == 5 and all(math.isfinite(x) and x > 0.0 for x in w)
+
+
+@pytest.mark.parametrize(("args", "flag"), [
+    (["identify-w", "--quantile", "0"], "--quantile"),
+    (["identify-w", "--quantile", "1.5"], "--quantile"),
+    (["identify-w", "--quantile", "nan"], "--quantile"),
+    (["identify-actuator", "--max-dead-time", "0"], "--max-dead-time"),
+    (["identify-actuator", "--max-dead-time", "2"], "--max-dead-time"),
+    (["identify-actuator", "--dead-time-step", "0.5", "--max-dead-time", "0.3"],
+     "--dead-time-step"),
+    (["identify-actuator", "--dead-time-step", "nan"], "--dead-time-step"),
+])
+def test_identify_checks_its_arguments_before_the_recordings(tmp_path, capsys, args, flag):
+    missing = str(tmp_path / "missing.mcap")
+    assert controller_main([args[0], missing, "--out", str(tmp_path / "o.toml"), *args[1:]]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "missing" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o.toml").exists()
+
+
+def test_identify_w_reads_the_path_the_recording_holds(emulator_recording):
+    from controller.identify.residuals import scenario_path
+    from hil.scenario import resolve, scenario_from_dict
+
+    rec = read_mcap(emulator_recording)
+    assert rec.info.complete and "csv" in rec.metadata["path"]
+    doc = tomllib.loads(resolve("paper_60kph_mu04_nominal").read_text())
+    expected = scenario_from_dict(doc).path
+    np.testing.assert_array_equal(scenario_path(rec).x_m, expected.x_m)
+    np.testing.assert_array_equal(scenario_path(rec).y_m, expected.y_m)
+    # an older recording, without the path: the scenario's TOML
+    old = replace(rec, info=replace(rec.info, metadata={"scenario": rec.metadata["scenario"]}))
+    np.testing.assert_array_equal(scenario_path(old).x_m, expected.x_m)

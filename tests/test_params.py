@@ -189,3 +189,36 @@ def test_tube_command_refuses_what_cannot_be(tmp_path, capsys) -> None:
     assert main(["tube", "--profile", "paper", "--speed", "22.2", "--w-box", "0.1", "-0.1", "0",
                  "0"]) == 2
     assert "halfwidth" in capsys.readouterr().err
+
+
+def test_a_profile_override_lays_the_file_over_that_profile(tmp_path) -> None:
+    from controller.node.params import load_params, parse_params, profile_defaults
+
+    text = '[mpc]\nprofile = "paper"\nhorizon = 6\n[lookahead]\nhorizon = 12\n'
+    assert parse_params(text).profile == "paper"
+    p = parse_params(text, profile="tubesteer")
+    assert p.profile == "tubesteer" and p.mpc.horizon == 6 and p.lookahead.horizon == 12
+    assert p.estimator == profile_defaults("tubesteer").estimator
+    assert parse_params("[vehicle]\nmass_kg = 1300.0\n", profile="paper").profile == "paper"
+    f = tmp_path / "car.toml"
+    f.write_text(text)
+    assert load_params(f, profile="tubesteer") == p
+    # the file's own profile is still checked, and an unknown override refused
+    with pytest.raises(ParamsError, match=r"mpc\.profile"):
+        parse_params('[mpc]\nprofile = "fast"\n', profile="paper")
+    with pytest.raises(ParamsError, match=r"mpc\.profile"):
+        parse_params("", profile="fast")
+
+
+def test_with_tube_takes_the_tubes_of_the_profile() -> None:
+    from controller.law.mpc_config import TubeKind
+    from controller.node.params import profile_defaults, with_tube
+
+    tube = profile_defaults("tubesteer")
+    assert with_tube(tube, None) is tube
+    assert with_tube(tube, "rigorous").lookahead.tube is TubeKind.RIGOROUS
+    assert with_tube(profile_defaults("paper"), TubeKind.NONE).mpc.tube is TubeKind.NONE
+    with pytest.raises(ParamsError, match="tube paper: not a tube of the tubesteer profile"):
+        with_tube(tube, "paper")
+    with pytest.raises(ParamsError, match="tube probabilistic"):
+        with_tube(profile_defaults("paper"), "probabilistic")

@@ -22,9 +22,15 @@ import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import tomli_w
 
 from controller.identify import residuals
 from controller.node.params import profile_defaults
+
+if TYPE_CHECKING:
+    from hil.scenario import Scenario
 
 NOMINAL_MASS_KG = 1412.0
 NOMINAL_YAW_INERTIA_KGM2 = 1523.0
@@ -67,60 +73,40 @@ RUNS: tuple[WRun, ...] = (
 )
 
 
-def _toml_value(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    raise TypeError(f"cannot write {value!r} as TOML here")
+def run_scenario(run: WRun, seed: int, base: Scenario) -> Scenario:
+    """The scenario of ``run``: its ``base`` (the packaged scenario, loaded) with the run's car,
+    road, sensor seed and duration, driven at the run's speed (:func:`hil.scenario.with_speed`)."""
+    from hil.scenario import scenario_from_dict, with_speed
 
-
-def dump_toml(doc: dict) -> str:
-    """A scenario document (scalars and one level of tables) as TOML."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
-    for name, table in doc.items():
-        if isinstance(table, dict):
-            lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-    return "\n".join(lines) + "\n"
-
-
-def scenario_doc(run: WRun, seed: int) -> dict:
-    """The scenario TOML document of ``run`` (its base with the run's plant and speed)."""
-    from hil.scenario import load_scenario, resolve
-
-    doc = tomllib.loads(resolve(run.base).read_text())
-    length_m = load_scenario(run.base).path.length_m
-    speed_mps = run.speed_kmh / 3.6
+    doc = tomllib.loads(base.text)
     doc["name"] = run.name
     doc["description"] = (f"W identification: {run.base} at {run.speed_kmh:g} km/h, "
                           f"{run.mass_kg:g} kg, mu {run.friction:g}, bank {run.bank_tan:g}")
     # to the path's end (the cycles beyond it are not used)
-    doc["duration_s"] = round(math.floor(length_m / speed_mps * 10.0) / 10.0, 1)
+    doc["duration_s"] = round(math.floor(base.path.length_m / (run.speed_kmh / 3.6) * 10.0)
+                              / 10.0, 1)
     doc["vehicle"] = {**doc.get("vehicle", {}), "mass_kg": run.mass_kg,
                       "yaw_inertia_kgm2": round(NOMINAL_YAW_INERTIA_KGM2 * run.mass_kg
                                                 / NOMINAL_MASS_KG, 1)}
     doc["road"] = {**doc.get("road", {}), "friction": run.friction, "bank_tan": run.bank_tan}
-    doc["initial"] = {**doc.get("initial", {}), "speed_kmh": run.speed_kmh}
     doc["sensors"] = {**doc.get("sensors", {}), "seed": seed}
-    return doc
+    scenario = scenario_from_dict(doc, source=f"tools.make_w:{run.name}",
+                                  text=tomli_w.dumps(doc))
+    return with_speed(scenario, run.speed_kmh / 3.6)
 
 
 def run_matrix(runs_dir: Path, reuse: bool = False) -> list[Path]:
     """Run :data:`RUNS` into ``runs_dir``; the recordings' paths."""
     from hil.harness import RunSpec, run_lockstep
-    from hil.scenario import scenario_from_dict
+    from hil.scenario import load_scenario
 
+    bases = {name: load_scenario(name) for name in LABELS}
     out = []
     for i, run in enumerate(RUNS):
         rec = runs_dir / run.name / "traffic.mcap"
         if not (reuse and rec.exists()):
-            doc = scenario_doc(run, seed=i + 1)
-            text = dump_toml(doc)
-            scenario = scenario_from_dict(tomllib.loads(text), source=f"tools.make_w:{run.name}",
-                                          text=text)
-            data = run_lockstep(scenario, RunSpec(), runs_dir / run.name)
+            data = run_lockstep(run_scenario(run, i + 1, bases[run.base]), RunSpec(),
+                                runs_dir / run.name)
             print(f"  {run.name}: {len(data.cycles)} cycles", file=sys.stderr)
         out.append(rec)
     return out
@@ -129,24 +115,29 @@ def run_matrix(runs_dir: Path, reuse: bool = False) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.make_w", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="configs/w_default_car.toml")
-    parser.add_argument("--runs-dir", default="out/w_runs")
-    parser.add_argument("--quantile", type=float, default=0.99)
-    parser.add_argument("--source", choices=residuals.SOURCES, default="truth")
+    parser.add_argument("--out", default="configs/w_default_car.toml", metavar="FILE.toml",
+                        help="where the W goes (default: configs/w_default_car.toml)")
+    parser.add_argument("--runs-dir", default="out/w_runs", metavar="DIR",
+                        help="the runs' recordings (default: out/w_runs)")
+    parser.add_argument("--quantile", type=float, default=0.99, metavar="Q",
+                        help="share of |residual| the box covers, per state (default 0.99)")
+    parser.add_argument("--source", choices=residuals.SOURCES, default="truth",
+                        help="z from the plant's truth (default) or the controller's estimate")
     parser.add_argument("--reuse", action="store_true",
                         help="keep recordings that exist instead of running them again")
     args = parser.parse_args(argv)
+    try:
+        residuals.check_quantile(args.quantile)
+    except ValueError as exc:
+        parser.error(str(exc))
     recordings = [str(p) for p in run_matrix(Path(args.runs_dir), args.reuse)]
     params = profile_defaults("tubesteer")
     box, samples = residuals.identify(recordings, params, args.quantile, args.source)
-    ns = argparse.Namespace(recordings=recordings, out=args.out, quantile=args.quantile,
-                            source=args.source, config=None, scenario=None, dbc=None,
-                            disturbance="estimate")
     mine = ["python", "-m", "tools.make_w", *(argv if argv is not None else sys.argv[1:])]
     header = (f"# made by: {shlex.join(mine)} (the runs: tools/make_w.py RUNS, "
               "docs/identification.md)\n")
-    text = header + residuals.w_toml(box, args.quantile, samples, residuals.command_line(ns),
-                                     params, args.source)
+    command = residuals.command_line(recordings, args.out, args.quantile, args.source)
+    text = header + residuals.w_toml(box, args.quantile, samples, command, params, args.source)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text, encoding="utf-8")
     print(text)

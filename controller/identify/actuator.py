@@ -37,8 +37,12 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.signal import lfilter
 
-from controller.identify.recording import RecordingError, SteeringFrames, read_bus
-from controller.law.actuator_model import ActuatorModel
+from controller.identify.recording import (
+    RecordingError,
+    SteeringFrames,
+    last_at_or_before,
+    read_bus,
+)
 from dbc.codec import load_database
 
 #: simulation step of the lag [s]
@@ -73,10 +77,6 @@ class ActuatorFit:
     #: RMS of the command itself as the prediction of the angle (no dynamics), for scale
     rms_static_rad: float
 
-    def model(self) -> ActuatorModel:
-        return ActuatorModel(dead_time_s=self.dead_time_s,
-                             time_constant_s=max(self.time_constant_s, 1e-3))
-
 
 def following_segments(frames: SteeringFrames, min_duration_s: float) -> list[Segment]:
     """The stretches of ``frames`` in which the actuator follows (module docstring), each at
@@ -89,11 +89,10 @@ def following_segments(frames: SteeringFrames, min_duration_s: float) -> list[Se
         return []
     c_period = float(np.median(np.diff(ct)))
     s_period = float(np.median(np.diff(st)))
-    idx = np.searchsorted(ct, st, side="right") - 1
-    in_force = np.where(idx >= 0, idx, 0)
+    in_force = last_at_or_before(ct, st)
     # the command in force must be enabled and recent (no hole in the command stream)
     age = st - ct[in_force]
-    usable = (idx >= 0) & ce[in_force] & frames.status_active & (age <= 2.5 * c_period)
+    usable = (st >= ct[0]) & ce[in_force] & frames.status_active & (age <= 2.5 * c_period)
     segments: list[Segment] = []
     start = None
     for i in range(st.size + 1):
@@ -122,8 +121,7 @@ def _inputs(seg: Segment, theta_s: float) -> tuple[np.ndarray, np.ndarray, float
     t_start = seg.t0_s + theta_s
     n = max(math.floor((seg.t1_s - t_start) / SIM_STEP_S) + 2, 2)
     tg = t_start + SIM_STEP_S * np.arange(n)
-    j = np.searchsorted(seg.command_t_s, tg - theta_s + 1e-9, side="right") - 1
-    u = seg.command_rad[np.clip(j, 0, None)]
+    u = seg.command_rad[last_at_or_before(seg.command_t_s, tg - theta_s + 1e-9)]
     d0 = float(np.interp(t_start, seg.status_t_s, seg.status_rad))
     return tg, u, d0
 
@@ -171,12 +169,19 @@ class _Problem:
         return float(np.sqrt(np.mean((r - b) ** 2))), b
 
 
+def check_dead_time_grid(max_dead_time_s: float, dead_time_step_s: float) -> None:
+    """ValueError naming the flag unless 0 < step <= max <= 1 s (both finite)."""
+    if not (math.isfinite(max_dead_time_s) and 0.0 < max_dead_time_s <= 1.0):
+        raise ValueError(f"--max-dead-time {max_dead_time_s}: want a dead time in (0, 1] s")
+    if not (math.isfinite(dead_time_step_s) and 0.0 < dead_time_step_s <= max_dead_time_s):
+        raise ValueError(f"--dead-time-step {dead_time_step_s}: want a step in "
+                         f"(0, --max-dead-time = {max_dead_time_s}] s")
+
+
 def fit_actuator(frames: list[SteeringFrames], max_dead_time_s: float = 0.3,
                  dead_time_step_s: float = 0.002, fit_offset: bool = False) -> ActuatorFit:
     """The dead time and lag of least RMS over the following stretches of ``frames``."""
-    if not (0.0 < dead_time_step_s <= max_dead_time_s <= 1.0):
-        raise ValueError(f"need 0 < dead_time_step ({dead_time_step_s}) <= max_dead_time "
-                         f"({max_dead_time_s}) <= 1 s")
+    check_dead_time_grid(max_dead_time_s, dead_time_step_s)
     segments = [seg for f in frames
                 for seg in following_segments(f, max_dead_time_s + MIN_SCORED_S)]
     if not segments:
@@ -205,8 +210,7 @@ def fit_actuator(frames: list[SteeringFrames], max_dead_time_s: float = 0.3,
             best = (rms, theta, tau, offset)
     rms, theta, tau, offset = best
     static = np.concatenate([
-        seg.status_rad[m] - seg.command_rad[np.clip(np.searchsorted(
-            seg.command_t_s, seg.status_t_s[m], side="right") - 1, 0, None)]
+        seg.status_rad[m] - seg.command_rad[last_at_or_before(seg.command_t_s, seg.status_t_s[m])]
         for seg, m in zip(segments, problem.masks, strict=True)])
     return ActuatorFit(theta, tau, rms, offset, problem.samples, len(segments),
                        float(np.sqrt(np.mean(static**2))))
@@ -224,14 +228,22 @@ def actuator_toml(fit: ActuatorFit, command: str) -> str:
         lines.append(f"# measured angle offset {fit.offset_rad:.3g} rad (fitted, not applied)")
     lines += ["[actuator]",
               f"dead_time_s = {fit.dead_time_s:.4f}",
-              f"time_constant_s = {max(fit.time_constant_s, 1e-3):.4f}", ""]
+              f"time_constant_s = {fit.time_constant_s:.4f}", ""]
     return "\n".join(lines)
+
+
+#: what ``python -m controller identify-actuator --help`` says the command does
+DESCRIPTION = (
+    "Fit the steering actuator's dead time and first-order lag to bus frames: SteeringCommand "
+    "(the angle asked for) against SteeringStatus (the angle measured), over the stretches in "
+    "which the actuator follows enabled commands. Reads any log python-can reads, a real car's "
+    "included, and writes the [actuator] table of a controller parameter file.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", metavar="RECORDING",
                         help="logs python-can reads (.mcap of the harness, .asc, .blf, ...)")
-    parser.add_argument("--out", required=True, metavar="A.toml",
+    parser.add_argument("--out", required=True, metavar="FILE.toml",
                         help="write [actuator] dead_time_s, time_constant_s here")
     parser.add_argument("--dbc", metavar="FILE.dbc", default=None,
                         help="the DBC to decode the frames with (default: the project's)")
@@ -259,6 +271,7 @@ def command_line(args: argparse.Namespace) -> str:
 
 def main(args: argparse.Namespace) -> int:
     try:
+        check_dead_time_grid(args.max_dead_time, args.dead_time_step)
         db = load_database(args.dbc) if args.dbc else load_database()
         frames = [read_bus(p, db) for p in args.recordings]
         fit = fit_actuator(frames, args.max_dead_time, args.dead_time_step, args.fit_offset)

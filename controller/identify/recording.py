@@ -5,29 +5,31 @@ Two readers:
 * :func:`read_bus`: any log python-can reads (``.mcap`` through the harness's reader plug-in,
   ``.asc``, ``.blf``, ``.log``, ``.csv``, ...), decoded with the DBC. Only bus frames: this is
   what a real car's log holds.
-* :func:`read_mcap`: one pass over a harness recording (``python -m hil run``): the bus frames of
-  ``/can/frames`` (decoded here with the DBC, not taken from ``/can/decoded``), ``/plant/truth``,
-  ``/controller/internals`` and the metadata records (the scenario's TOML among them). A file cut
-  short (the recorder killed) is read up to the cut.
+* :func:`read_mcap`: one pass over a harness recording (``python -m hil run``) with the harness's
+  reader (:func:`hil.mcap_reader.read_recording`, imported when called: controller does not
+  depend on hil): the bus frames of ``/can/frames`` (decoded here with the DBC, not taken from
+  ``/can/decoded``), ``/plant/truth``, ``/controller/internals`` and the metadata records (the
+  scenario and the reference path among them). A file cut short (the recorder killed) is read
+  up to the cut.
 
 Times are in seconds (the frames' bus time stamps, the topics' log times).
 """
 
 from __future__ import annotations
 
-import base64
-import json
-from collections.abc import Iterable
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader
 
 from dbc.codec import Rejected, VehicleDatabase, load_database
+
+if TYPE_CHECKING:
+    from hil.mcap_reader import RecordingInfo
 
 FRAMES_TOPIC = "/can/frames"
 TRUTH_TOPIC = "/plant/truth"
@@ -58,7 +60,12 @@ class SteeringFrames:
     status_t_s: np.ndarray
     status_rad: np.ndarray
     status_active: np.ndarray
-    rejected: int = 0
+
+
+def last_at_or_before(times_s: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+    """The index of the last of the sorted ``times_s`` at or before each ``t_s`` (0 for a time
+    before the first): the command (or status) in force at ``t_s``."""
+    return np.maximum(np.searchsorted(times_s, t_s, side="right") - 1, 0)
 
 
 @dataclass
@@ -66,7 +73,6 @@ class _SteeringBuilder:
     db: VehicleDatabase
     cmd: list[tuple[float, float, bool]] = field(default_factory=list)
     status: list[tuple[float, float, bool]] = field(default_factory=list)
-    rejected: int = 0
 
     def add(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -76,7 +82,6 @@ class _SteeringBuilder:
             return
         decoded = self.db.decode(msg)
         if isinstance(decoded, Rejected):
-            self.rejected += 1
             return
         _, values, _ = decoded
         t = float(msg.timestamp)
@@ -95,7 +100,7 @@ class _SteeringBuilder:
         c = np.array(cmd, dtype=float)
         s = np.array(status, dtype=float)
         return SteeringFrames(source, c[:, 0], c[:, 1], c[:, 2] > 0.5, s[:, 0], s[:, 1],
-                              s[:, 2] > 0.5, self.rejected)
+                              s[:, 2] > 0.5)
 
 
 def read_bus(path: str | Path, db: VehicleDatabase | None = None) -> SteeringFrames:
@@ -119,11 +124,11 @@ def read_bus(path: str | Path, db: VehicleDatabase | None = None) -> SteeringFra
 
 @dataclass(frozen=True)
 class HarnessRecording:
-    """One harness recording: its steering frames, truth and internals, and its metadata.
+    """One harness recording: its steering frames, truth and internals, and what the reader
+    found (:class:`hil.mcap_reader.RecordingInfo`: the metadata records among it).
 
-    truth: column name -> array (the fields of ``/plant/truth``), empty without that topic;
-    internals: the ``/controller/internals`` rows (JSON objects), in time order;
-    metadata: the metadata records by name (``scenario`` has ``toml``).
+    truth: column name -> array (the fields of ``/plant/truth``, in time order), empty without
+    that topic; internals: the ``/controller/internals`` rows (JSON objects), in time order.
     """
 
     source: str
@@ -131,56 +136,35 @@ class HarnessRecording:
     truth: dict[str, np.ndarray]
     internals: list[dict]
     internals_t_s: np.ndarray
-    metadata: dict[str, dict[str, str]]
-    complete: bool
+    info: RecordingInfo
+
+    @property
+    def metadata(self) -> Mapping[str, Mapping[str, str]]:
+        """The metadata records by name (``scenario`` has ``toml``, ``path`` has ``csv``)."""
+        return self.info.metadata
 
 
-def _frame(data: dict, log_time_ns: int) -> can.Message:
-    return can.Message(timestamp=log_time_ns * 1e-9, arbitration_id=int(data["arbitration_id"]),
-                       is_extended_id=bool(data.get("is_extended_id", False)),
-                       is_remote_frame=bool(data.get("is_remote_frame", False)),
-                       is_error_frame=bool(data.get("is_error_frame", False)),
-                       dlc=int(data["dlc"]), data=base64.b64decode(data["data"]),
-                       is_fd=bool(data.get("is_fd", False)))
-
-
-def read_mcap(path: str | Path, db: VehicleDatabase | None = None,
-              topics: Iterable[str] = (FRAMES_TOPIC, TRUTH_TOPIC, INTERNALS_TOPIC)
-              ) -> HarnessRecording:
+def read_mcap(path: str | Path, db: VehicleDatabase | None = None) -> HarnessRecording:
     """One pass over a harness recording (see the module docstring)."""
-    wanted = set(topics)
+    from hil.mcap_format import frame_from_json
+    from hil.mcap_reader import read_recording
+
     builder = _SteeringBuilder(db or load_database())
-    channels: dict[int, str] = {}
     truth_rows: list[dict] = []
     internals: list[tuple[int, dict]] = []
-    metadata: dict[str, dict[str, str]] = {}
-    complete = False
     try:
-        with Path(path).open("rb") as stream:
-            try:
-                for record in StreamReader(stream, validate_crcs=True).records:
-                    if isinstance(record, Channel):
-                        channels[record.id] = record.topic
-                    elif isinstance(record, Metadata):
-                        metadata[record.name] = dict(record.metadata)
-                    elif isinstance(record, Message):
-                        topic = channels.get(record.channel_id)
-                        if topic not in wanted:
-                            continue
-                        data = json.loads(record.data)
-                        if topic == FRAMES_TOPIC:
-                            builder.add(_frame(data, record.log_time))
-                        elif topic == TRUTH_TOPIC:
-                            truth_rows.append(data)
-                        else:
-                            internals.append((record.log_time, data))
-                    elif isinstance(record, Footer):
-                        complete = True
-            except (McapError, EOFError, ValueError) as exc:
-                if not channels:
-                    raise RecordingError(f"{path}: not a readable MCAP file: {exc}") from None
+        messages, info = read_recording(path, (FRAMES_TOPIC, TRUTH_TOPIC, INTERNALS_TOPIC))
+        for m in messages:
+            if m.topic == FRAMES_TOPIC:
+                builder.add(frame_from_json(m.data, m.log_time_ns))
+            elif m.topic == TRUTH_TOPIC:
+                truth_rows.append(m.data)
+            else:
+                internals.append((m.log_time_ns, m.data))
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read: {exc}") from None
+    except ValueError as exc:
+        raise RecordingError(f"{path}: not a readable harness recording: {exc}") from None
     truth: dict[str, np.ndarray] = {}
     if truth_rows:
         truth_rows.sort(key=lambda r: r["time_s"])
@@ -189,4 +173,4 @@ def read_mcap(path: str | Path, db: VehicleDatabase | None = None,
     internals.sort(key=lambda item: item[0])
     return HarnessRecording(str(path), builder.build(str(path)), truth,
                             [row for _, row in internals],
-                            np.array([t * 1e-9 for t, _ in internals]), metadata, complete)
+                            np.array([t * 1e-9 for t, _ in internals]), info)

@@ -21,8 +21,9 @@ is on the path.
 
 z = [e_y m, de_y m/s, e_psi rad, de_psi rad/s, delta rad]:
 
-* ``--source truth`` (default): from ``/plant/truth`` against the scenario's path (the
-  recording's ``scenario`` metadata, or ``--scenario``): e_y and e_psi of the projection,
+* ``--source truth`` (default): from ``/plant/truth`` against the run's path (the recording's
+  ``path`` metadata, else its ``scenario`` metadata, or ``--scenario``): e_y and e_psi of the
+  projection (:func:`hil.truth.project_poses`, the harness's own, on the path by its rule),
   de_y = vx sin e_psi + vy cos e_psi, de_psi = r - vx kappa (what the estimator's yaw-rate row
   measures), delta the true road-wheel angle;
 * ``--source estimate``: the controller's estimate of ``/controller/internals`` for the first
@@ -40,14 +41,20 @@ import math
 import shlex
 import sys
 import tomllib
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from controller.identify.recording import HarnessRecording, RecordingError, read_mcap
-from controller.law.lookahead_model import STATE_DIM, DiscreteLookahead, lookahead_model
-from controller.law.path import ReferencePath
+from controller.identify.recording import (
+    HarnessRecording,
+    RecordingError,
+    last_at_or_before,
+    read_mcap,
+)
+from controller.law.lookahead_model import DiscreteLookahead, lookahead_model
+from controller.law.path import ReferencePath, parse_csv
 from controller.node.params import ControllerParams, ParamsError, load_params, profile_defaults
 from dbc.codec import load_database
 
@@ -66,8 +73,12 @@ class ResidualSamples:
     source: str
     residuals: np.ndarray
     speeds_mps: np.ndarray
-    cycles_considered: int = 0
-    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def check_quantile(quantile: float) -> None:
+    """ValueError naming ``--quantile`` unless it is in (0, 1]."""
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"--quantile {quantile!r}: want a share in (0, 1]")
 
 
 def box_from_residuals(residuals: np.ndarray, quantile: float) -> np.ndarray:
@@ -75,14 +86,20 @@ def box_from_residuals(residuals: np.ndarray, quantile: float) -> np.ndarray:
     r = np.asarray(residuals, dtype=float)
     if r.ndim != 2 or r.shape[0] == 0:
         raise ValueError("no residual samples")
-    if not 0.0 < quantile <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
+    check_quantile(quantile)
     return np.quantile(np.abs(r), quantile, axis=0)
 
 
 def scenario_path(rec: HarnessRecording, scenario: str | None = None) -> ReferencePath:
-    """The reference path of the run: ``scenario`` (a name or a TOML file), else the
-    recording's ``scenario`` metadata."""
+    """The reference path of the run: ``scenario``'s (a name or a TOML file), else the
+    recording's ``path`` metadata (the CSV the harness stores), else the path of its
+    ``scenario`` metadata (recordings made before the path was stored)."""
+    meta = rec.metadata.get("path", {})
+    if scenario is None and meta.get("csv"):
+        try:
+            return parse_csv(meta["csv"], source=f"{rec.source} (path metadata)")
+        except ValueError as exc:
+            raise RecordingError(str(exc)) from None
     # the harness's scenario reader (hil depends on controller, not the reverse: import late)
     from hil.scenario import ScenarioError, load_scenario, scenario_from_dict
 
@@ -92,7 +109,7 @@ def scenario_path(rec: HarnessRecording, scenario: str | None = None) -> Referen
         meta = rec.metadata.get("scenario", {})
         text = meta.get("toml")
         if not text:
-            raise RecordingError(f"{rec.source}: no scenario metadata; give --scenario")
+            raise RecordingError(f"{rec.source}: no path or scenario metadata; give --scenario")
         return scenario_from_dict(tomllib.loads(text), source=meta.get("source", rec.source),
                                   text=text).path
     except (ScenarioError, tomllib.TOMLDecodeError) as exc:
@@ -105,26 +122,20 @@ def _column(rows: list[dict], key: str) -> np.ndarray:
 
 def truth_states(rec: HarnessRecording, path: ReferencePath
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t, z (n x 5), vx, kappa at the car, usable) from ``/plant/truth``."""
+    """(t, z (n x 5), vx, kappa at the car, usable) from ``/plant/truth``; usable: engaged and
+    on the path, by the harness's rule (:func:`hil.truth.on_path`)."""
+    # the harness's projection of the truth (hil depends on controller: import late)
+    from hil.truth import on_path, project_poses
+
     tr = rec.truth
     if not tr:
         raise RecordingError(f"{rec.source}: no /plant/truth topic (use --source estimate)")
-    n = tr["time_s"].size
-    z = np.empty((n, STATE_DIM))
-    kappa = np.empty(n)
-    usable = np.ones(n, dtype=bool)
-    hint = None
-    for i in range(n):
-        p = path.project(float(tr["x_m"][i]), float(tr["y_m"][i]), hint)
-        hint = p.index
-        e_psi = p.heading_error_rad(float(tr["yaw_rad"][i]))
-        vx, vy = float(tr["vx_mps"][i]), float(tr["vy_mps"][i])
-        kappa[i] = p.curvature_1pm
-        z[i] = (p.lateral_error_m, vx * math.sin(e_psi) + vy * math.cos(e_psi), e_psi,
-                float(tr["yaw_rate_radps"][i]) - vx * p.curvature_1pm,
-                float(tr["steer_angle_rad"][i]))
-        usable[i] = not p.off_end and bool(tr.get("engaged", np.ones(n))[i])
-    return tr["time_s"], z, tr["vx_mps"], kappa, usable
+    p = project_poses(path, tr["x_m"], tr["y_m"], tr["yaw_rad"])
+    vx, vy, e_psi = tr["vx_mps"], tr["vy_mps"], p["e_psi_rad"]
+    z = np.column_stack([p["e_y_m"], vx * np.sin(e_psi) + vy * np.cos(e_psi), e_psi,
+                         tr["yaw_rate_radps"] - vx * p["curvature_1pm"], tr["steer_angle_rad"]])
+    engaged = tr.get("engaged", np.ones(vx.size)) > 0.5
+    return tr["time_s"], z, vx, p["curvature_1pm"], on_path(path, p["s_m"], p["off_end"]) & engaged
 
 
 def estimate_states(rec: HarnessRecording
@@ -177,7 +188,6 @@ def one_step_residuals(rec: HarnessRecording, params: ControllerParams, source: 
     # stage k: command k in force over [tau_k, tau_k + T]
     nxt = np.abs(np.diff(ct) - T) <= PERIOD_TOLERANCE_S
     k = np.flatnonzero(nxt & ce[:-1] & ce[1:])
-    notes = []
     if rec.internals:
         it = rec.internals_t_s
         active = np.array([r.get("mode") == "ACTIVE" for r in rec.internals])
@@ -189,18 +199,15 @@ def one_step_residuals(rec: HarnessRecording, params: ControllerParams, source: 
         ok = matched & active[j]
         k = k[ok[k] & ok[k + 1]]
         d = np.where(np.isfinite(dist[j]), dist[j], 0.0)
-    else:
+    else:  # no internals: d = 0 and the mode not checked
         d = np.zeros(ct.size)
-        notes.append("no /controller/internals: d = 0 and the mode not checked")
     if disturbance == "zero":
         d = np.zeros(ct.size)
-    considered = int(k.size)
     tau0 = ct[k] + theta
     tau1 = tau0 + T
     # the actuator reports Active at both ends
-    sj0 = np.clip(np.searchsorted(st.status_t_s, tau0, side="right") - 1, 0, None)
-    sj1 = np.clip(np.searchsorted(st.status_t_s, tau1, side="right") - 1, 0, None)
-    keep = st.status_active[sj0] & st.status_active[sj1]
+    keep = (st.status_active[last_at_or_before(st.status_t_s, tau0)]
+            & st.status_active[last_at_or_before(st.status_t_s, tau1)])
     if source == "truth":
         ts, z, vx, kappa, usable = truth_states(rec, path or scenario_path(rec))
     else:
@@ -221,7 +228,7 @@ def one_step_residuals(rec: HarnessRecording, params: ControllerParams, source: 
             models[vg] = m
         pred = m.Ad @ z0[i] + m.Bu * cu[k[i]] + m.Br * r[i] + m.Bd * d[k[i]]
         w[i] = z1[i] - pred
-    return ResidualSamples(rec.source, w, v, considered, tuple(notes))
+    return ResidualSamples(rec.source, w, v)
 
 
 def w_toml(box: np.ndarray, quantile: float, samples: list[ResidualSamples], command: str,
@@ -250,12 +257,21 @@ def w_toml(box: np.ndarray, quantile: float, samples: list[ResidualSamples], com
     return "\n".join(lines)
 
 
+#: what ``python -m controller identify-w --help`` says the command does
+DESCRIPTION = (
+    "Measure the residual box W of the tubesteer profile's model from harness recordings "
+    "(python -m hil run): the one-step prediction error of the controller's own model over the "
+    "cycles in which it steered, per state, at the --quantile asked for. Writes the "
+    "[lookahead] w_halfwidth of a controller parameter file, with a comment header saying how "
+    "it was made.")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", metavar="RECORDING.mcap",
                         help="harness recordings (python -m hil run)")
-    parser.add_argument("--out", required=True, metavar="W.toml",
+    parser.add_argument("--out", required=True, metavar="FILE.toml",
                         help="write [lookahead] w_halfwidth here")
-    parser.add_argument("--quantile", type=float, default=0.99,
+    parser.add_argument("--quantile", type=float, default=0.99, metavar="Q",
                         help="share of |residual| the box covers, per state (default 0.99)")
     parser.add_argument("--source", choices=SOURCES, default="truth",
                         help="z from the plant's truth (default) or the controller's estimate")
@@ -271,14 +287,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the DBC to decode the frames with (default: the project's)")
 
 
-def command_line(args: argparse.Namespace) -> str:
-    parts = ["python", "-m", "controller", "identify-w", *args.recordings, "--out", args.out,
-             "--quantile", str(args.quantile), "--source", args.source]
-    for name in ("config", "scenario", "dbc"):
-        if getattr(args, name, None):
-            parts += [f"--{name}", getattr(args, name)]
-    if args.disturbance != "estimate":
-        parts += ["--disturbance", args.disturbance]
+def command_line(recordings: Sequence[str], out: str, quantile: float, source: str, *,
+                 config: str | None = None, scenario: str | None = None, dbc: str | None = None,
+                 disturbance: str = "estimate") -> str:
+    """The ``python -m controller identify-w`` command with these arguments, for the header."""
+    parts = ["python", "-m", "controller", "identify-w", *recordings, "--out", out,
+             "--quantile", str(quantile), "--source", source]
+    for flag, value in (("--config", config), ("--scenario", scenario), ("--dbc", dbc)):
+        if value:
+            parts += [flag, value]
+    if disturbance != "estimate":
+        parts += ["--disturbance", disturbance]
     return shlex.join(parts)
 
 
@@ -300,14 +319,18 @@ def identify(recordings: list[str], params: ControllerParams, quantile: float, s
 
 def main(args: argparse.Namespace) -> int:
     try:
+        check_quantile(args.quantile)
         params = load_params(args.config) if args.config else profile_defaults("tubesteer")
         box, samples = identify(args.recordings, params, args.quantile, args.source,
                                 args.disturbance, args.scenario, args.dbc)
     except (RecordingError, ParamsError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    Path(args.out).write_text(w_toml(box, args.quantile, samples, command_line(args), params,
-                                     args.source), encoding="utf-8")
+    command = command_line(args.recordings, args.out, args.quantile, args.source,
+                           config=args.config, scenario=args.scenario, dbc=args.dbc,
+                           disturbance=args.disturbance)
+    Path(args.out).write_text(w_toml(box, args.quantile, samples, command, params, args.source),
+                              encoding="utf-8")
     n = sum(s.residuals.shape[0] for s in samples)
     print(f"W ({args.quantile} quantile of |w|, {n} samples from {len(samples)} recording(s)): "
           + ", ".join(f"{s} {x:.3g} {u}" for s, x, u in zip(STATES, box, UNITS, strict=True))

@@ -62,7 +62,7 @@ from controller.law.estimator_params import EstimatorParams
 from controller.law.limiter import SteeringLimits
 from controller.law.lookahead_mpc import LookaheadConfig
 from controller.law.model import VehicleParams
-from controller.law.mpc_config import MpcConfig
+from controller.law.mpc_config import PROFILE_TUBES, MpcConfig, TubeKind
 from controller.law.preview import PreviewParams, SteeringBlend
 from controller.node.modes import NodeConfig
 
@@ -226,8 +226,10 @@ def _disturbance(table: dict) -> Disturbance:
         raise ParamsError(f"{where}: {exc}") from None
 
 
-def parse_params(text: str, source: str = "<string>") -> ControllerParams:
-    """Parameters from TOML text; ``source`` names it in error messages."""
+def parse_params(text: str, source: str = "<string>", *,
+                 profile: str | None = None) -> ControllerParams:
+    """Parameters from TOML text; ``source`` names it in error messages. ``profile`` overrides
+    the text's ``[mpc] profile``: the text is then laid over that profile's defaults."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -241,10 +243,14 @@ def parse_params(text: str, source: str = "<string>") -> ControllerParams:
         for name in data:
             if not isinstance(data[name], dict):
                 raise ParamsError(f"{name}: expected a table, got {data[name]!r}")
-        profile = data.get("mpc", {}).get("profile", "tubesteer")
-        if not isinstance(profile, str):
-            raise ParamsError(f"mpc.profile: expected a string, got {profile!r}")
-        base = profile_defaults(profile)
+        named = data.get("mpc", {}).get("profile", "tubesteer")
+        if not isinstance(named, str):
+            raise ParamsError(f"mpc.profile: expected a string, got {named!r}")
+        base = profile_defaults(named if profile is None else profile)
+        if profile is not None:
+            profile_defaults(named)  # the file's own profile must still be one
+            if "mpc" in data:
+                data["mpc"] = {**data["mpc"], "profile": profile}
         hints = typing.get_type_hints(ControllerParams)
         parts = {name: _build(hints[name], table, name, getattr(base, name))
                  for name, table in data.items() if name != "disturbance"}
@@ -257,14 +263,32 @@ def parse_params(text: str, source: str = "<string>") -> ControllerParams:
         raise ParamsError(f"{source}: {exc}") from None
 
 
-def load_params(path: str | Path) -> ControllerParams:
-    """Parameters from a TOML file (see the module docstring for the format)."""
+def load_params(path: str | Path, *, profile: str | None = None) -> ControllerParams:
+    """Parameters from a TOML file (see the module docstring for the format); ``profile`` as
+    in :func:`parse_params`."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ParamsError(f"{path}: cannot read: {exc}") from None
-    return parse_params(text, str(path))
+    return parse_params(text, str(path), profile=profile)
+
+
+def with_tube(params: ControllerParams, tube: str | TubeKind | None) -> ControllerParams:
+    """``params`` with the tube of its profile's MPC set to ``tube`` (None: unchanged), one of
+    :data:`controller.law.mpc_config.PROFILE_TUBES` of its profile (``none`` is the
+    conventional MPC); another gives a ParamsError that starts ``tube KIND:``."""
+    if tube is None:
+        return params
+    kind = TubeKind(tube)
+    tubes = PROFILE_TUBES[params.profile]
+    if kind not in tubes:
+        raise ParamsError(f"tube {kind.value}: not a tube of the {params.profile} profile "
+                          f"(one of {', '.join(k.value for k in tubes)})")
+    if params.profile == "tubesteer":
+        return dataclasses.replace(params, lookahead=dataclasses.replace(params.lookahead,
+                                                                         tube=kind))
+    return dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, tube=kind))
 
 
 def _dump_value(value: object, annotation: object, where: str) -> object:

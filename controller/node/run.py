@@ -1,6 +1,6 @@
 """``python -m controller run``: the controller node on a CAN bus, in real time.
 
-    python -m controller run --bus SPEC --path PATH.csv [--config FILE.toml]
+    python -m controller run --bus SPEC --path FILE.csv [--config FILE.toml]
                              [--profile tubesteer|paper] [--tube KIND] [--duration S]
                              [--internals FILE.jsonl] [--cpu-latency-us US]
 
@@ -20,15 +20,11 @@ import math
 import sys
 import threading
 import time
-import tomllib
-from dataclasses import replace
 from pathlib import Path
 
 import can
-import tomli_w
 
-from controller.law.lookahead_mpc import TUBES as LOOKAHEAD_TUBES
-from controller.law.mpc_config import PROFILES, TubeKind
+from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path import load_csv
 from controller.node.clock import run_loop, stop_on_signals
 from controller.node.core import ControllerCore
@@ -37,34 +33,47 @@ from controller.node.params import (
     ControllerParams,
     ParamsError,
     load_params,
-    parse_params,
     profile_defaults,
+    with_tube,
 )
 from dbc.bus import open_bus
 
+#: what ``python -m controller run --help`` says the command does
+DESCRIPTION = (
+    "Run the controller node on a CAN bus in real time: it reads the plant's frames, runs the "
+    "MPC every 20 ms and sends SteeringCommand frames until SIGINT or SIGTERM (or --duration). "
+    "The path and the configuration are checked, and the MPC's speed points built, before the "
+    "bus is opened; a bad file or value exits with status 2 and a message naming it. On the "
+    "way out a last, not enabled, SteeringCommand is sent.")
+
+
+def profile_tubes_text() -> str:
+    """Which tubes belong to which profile, for a ``--tube`` help text."""
+    return "; ".join(f"{p}: {', '.join(k.value for k in PROFILE_TUBES[p])}" for p in PROFILES)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bus", default="virtual",
+    parser.add_argument("--bus", default="virtual", metavar="SPEC",
                         help="bus spec: virtual[:NAME], socketcan:can0, udp_multicast, "
                              "INTERFACE:CHANNEL, config[:SECTION] (default: virtual)")
-    parser.add_argument("--bitrate", type=int, default=None, help="bit rate, where settable")
-    parser.add_argument("--path", required=True,
+    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS",
+                        help="bit rate, where settable")
+    parser.add_argument("--path", required=True, metavar="FILE.csv",
                         help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
-    parser.add_argument("--config", default=None,
+    parser.add_argument("--config", default=None, metavar="FILE.toml",
                         help="controller configuration TOML (see controller/node/params.py)")
     parser.add_argument("--profile", choices=PROFILES, default=None,
                         help="controller profile: tubesteer or paper (default: the config "
                              "file's, else tubesteer); the file is laid over its defaults")
     parser.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
-                        help="tube of the profile's MPC (tubesteer: probabilistic, rigorous, "
-                             "none; paper: paper, rigorous, none; none is the conventional "
-                             "MPC); overrides the config file")
-    parser.add_argument("--speeds", default=None,
+                        help=f"tube of the profile's MPC ({profile_tubes_text()}; none is the "
+                             "conventional MPC); overrides the config file")
+    parser.add_argument("--speeds", default=None, metavar="LOW:HIGH",
                         help="speeds [m/s] to prepare before the loop, e.g. 10:25 "
                              "(default: the path's speed range, or the whole grid)")
-    parser.add_argument("--duration", type=float, default=None,
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
-    parser.add_argument("--internals", default=None,
+    parser.add_argument("--internals", default=None, metavar="FILE.jsonl",
                         help="write each cycle's internals as JSON lines to this file")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                         help="hold a Linux PM QoS request for at most US microseconds of CPU "
@@ -78,28 +87,21 @@ def load_config(path: str | Path | None, profile: str | None = None) -> Controll
     the defaults of ``profile`` (tubesteer if None)."""
     if path is None:
         return profile_defaults(profile or "tubesteer")
-    params = load_params(path)  # checks the file as it is, naming its fields
-    if profile is None or profile == params.profile:
-        return params
-    doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    doc["mpc"] = {**doc.get("mpc", {}), "profile": profile}
-    return parse_params(tomli_w.dumps(doc), f"{path} (with profile {profile})")
+    return load_params(path, profile=profile)
 
 
-def with_tube(params: ControllerParams, tube: str | None) -> ControllerParams:
-    """``params`` with the tube of its profile's MPC set to ``tube`` (None: unchanged)."""
-    if tube is None:
-        return params
-    kind = TubeKind(tube)
-    if params.profile == "tubesteer":
-        if kind not in LOOKAHEAD_TUBES:
-            names = ", ".join(k.value for k in LOOKAHEAD_TUBES)
-            raise ParamsError(f"--tube {tube}: not a tube of the tubesteer profile ({names})")
-        return replace(params, lookahead=replace(params.lookahead, tube=kind))
+def with_tube_argument(params: ControllerParams, tube: str | None) -> ControllerParams:
+    """:func:`controller.node.params.with_tube` for ``--tube``: the error names the flag."""
     try:
-        return replace(params, mpc=replace(params.mpc, tube=kind))
-    except ValueError as exc:
-        raise ParamsError(f"--tube {tube}: {exc}") from None
+        return with_tube(params, tube)
+    except ParamsError as exc:
+        raise ParamsError(f"--{exc}") from None
+
+
+def profile_mpc(params: ControllerParams) -> tuple[TubeKind, int]:
+    """The tube and the horizon of the MPC ``params``'s profile runs."""
+    mpc = params.lookahead if params.profile == "tubesteer" else params.mpc
+    return mpc.tube, mpc.horizon
 
 
 def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
@@ -123,7 +125,7 @@ def main(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise ValueError(f"--cpu-latency-us: {exc}") from None
         path = load_csv(args.path)
-        setup = with_tube(load_config(args.config, args.profile), args.tube)
+        setup = with_tube_argument(load_config(args.config, args.profile), args.tube)
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
         prepare = _speeds(args.speeds, speeds)
         core = ControllerCore(path, setup)
@@ -132,10 +134,7 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if setup.profile == "tubesteer":
-        tube, horizon = setup.lookahead.tube, setup.lookahead.horizon
-    else:
-        tube, horizon = setup.mpc.tube, setup.mpc.horizon
+    tube, horizon = profile_mpc(setup)
     print(f"prepared {built} speed points in "
           f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
           f"N = {horizon}", file=sys.stderr)
