@@ -1,6 +1,5 @@
 """The QP of eq. 23 on OSQP (and DAQP) against an independent solver, and the MPC's behaviour."""
 
-import dataclasses
 import inspect
 import math
 from dataclasses import replace
@@ -413,16 +412,16 @@ def test_parameters_that_overflow_fall_back_instead_of_a_nan_qp() -> None:
 
 
 def test_an_mpc_result_takes_every_field_with_its_defaults_and_stays_frozen():
-    """MpcResult (a slotted frozen dataclass) takes every field in order, by position and by
-    name, keeps its defaults and stays frozen; the activity cache is not a parameter."""
-    fields = [f for f in dataclasses.fields(MpcResult) if f.init]
+    """MpcResult (a NamedTuple) takes every field in order, by position and by name, keeps its
+    defaults and stays frozen; its activity is worked out once, when first asked."""
+    names = list(MpcResult._fields)
     params = inspect.signature(MpcResult).parameters
-    assert list(params) == [f.name for f in fields]
-    assert [params[f.name].default for f in fields if f.default is not dataclasses.MISSING] == [
-        f.default for f in fields if f.default is not dataclasses.MISSING]
+    assert list(params) == names
+    assert {n: p.default for n, p in params.items()
+            if p.default is not inspect.Parameter.empty} == MpcResult._field_defaults
     mpc = TubeMpc(VehicleParams())
     result = mpc.solve(np.array([0.1, 0.0, 0.01, 0.0]), 20.0, 0.0, 0.0)
-    values = {f.name: getattr(result, f.name) for f in fields}
+    values = {n: getattr(result, n) for n in names}
     by_position = MpcResult(*values.values())
     by_name = MpcResult(**values)
     for made in (by_position, by_name):
@@ -430,5 +429,6 @@ def test_an_mpc_result_takes_every_field_with_its_defaults_and_stays_frozen():
         assert made.active == result.active and made.slack == result.slack
     defaults = MpcResult(*list(values.values())[:-2])
     assert defaults.detail == "" and not defaults.active.any and not defaults.slack.any
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):
         by_name.delta_feedback_rad = 0.0  # type: ignore[misc]
+    assert result.activity_of() is result.activity_of()  # worked out once

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import math
 
@@ -102,17 +101,17 @@ def test_the_gain_is_eq_33_generalised_bit_for_bit_whatever_vehicle_and_points_c
 
 
 def test_a_preview_result_takes_every_field_and_stays_frozen():
-    """PreviewResult has its own __init__ (the dataclass's, but cheaper): it must take every
-    field, by position and by name, and the result must stay frozen and compare by value."""
-    names = [f.name for f in dataclasses.fields(PreviewResult)]
+    """PreviewResult (a NamedTuple) must take every field, by position and by name, and the
+    result must stay frozen and compare by value."""
+    names = list(PreviewResult._fields)
     assert list(inspect.signature(PreviewResult).parameters) == names
     values = (0.01, 0.2, (0.1, 0.2, 0.3), (4, 5, 6), 3, True)
     by_position = PreviewResult(*values)
     by_name = PreviewResult(**dict(zip(names, values, strict=True)))
-    assert by_position == by_name and dataclasses.astuple(by_name) == values
+    assert by_position == by_name and tuple(by_name) == values
     assert hash(by_position) == hash(by_name)
-    assert dataclasses.replace(by_name, cg_index=7).cg_index == 7
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    assert by_name._replace(cg_index=7).cg_index == 7
+    with pytest.raises(AttributeError):
         by_name.steering_rad = 0.0  # type: ignore[misc]
 
 

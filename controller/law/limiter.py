@@ -43,7 +43,7 @@ import functools
 import math
 import numbers
 from dataclasses import dataclass, fields
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 _Num = TypeVar("_Num", int, float)
 
@@ -103,8 +103,7 @@ class SteeringLimits:
         return self.max_step_quanta * self.quantum_rad
 
 
-@dataclass(frozen=True, slots=True)
-class LimitedCommand:
+class LimitedCommand(NamedTuple):
     """The gated command and why it differs from the request.
 
     Attributes:

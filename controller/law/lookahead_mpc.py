@@ -36,7 +36,13 @@ from controller.law.lookahead_model import STATE_DIM, LookaheadModel, lookahead_
 from controller.law.model import G_MPS2, SteadyState, VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, SpeedGrid, TubeKind
 from controller.law.mpc_design import TubeMargin
-from controller.law.mpc_result import ActiveConstraints, MpcResult, SlackUsed, SolveStatus
+from controller.law.mpc_result import (
+    ActiveConstraints,
+    MpcResult,
+    SlackUsed,
+    SolveStatus,
+    WorkedOutOnce,
+)
 from controller.law.qp_backend import QP_INF, SOLVED, QpBackend, make_backend
 
 TUBES = PROFILE_TUBES["tubesteer"]
@@ -341,9 +347,9 @@ class LookaheadMpc:
             plan = sol.v[:N].copy()
             self._plan = plan
             slack = max(float(sol.v[N]), 0.0)
-            activity = functools.partial(_activity, d.ay_u, plan, ay_c, a_lim,
-                                         1e-3 * cfg.lateral_acceleration_max_mps2,
-                                         d.upper_head[:N], last_command_rad, dmax, slack)
+            activity = WorkedOutOnce(functools.partial(
+                _activity, d.ay_u, plan, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
+                d.upper_head[:N], last_command_rad, dmax, slack))
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
                              _states(d, plan, z0, z_free), plan,

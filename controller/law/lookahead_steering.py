@@ -46,6 +46,8 @@ class LookaheadCycle:
 class LookaheadSteering:
     """The tubesteer law of one node: MPC, actuator model and the commands in the dead time."""
 
+    uses_covariance = True
+
     def __init__(self, vehicle: VehicleParams, actuator: ActuatorModel,
                  config: LookaheadConfig) -> None:
         self.actuator = actuator
@@ -111,18 +113,21 @@ class LookaheadSteering:
         z[STEER] = delta_now
         design = self.mpc.design_at(speed_mps)
         v = speed_mps
-        elapsed = 0.0
-        for duration, command in self.history.applied_segments(now_s, now_s + theta, theta,
-                                                               delta_now):
-            if duration <= 0.0:
-                continue
-            kappa = float(np.interp(s_m + v * (elapsed + duration / 2), path.s_m,
-                                    path.curvature_1pm))
+        segments = [(duration, command) for duration, command
+                    in self.history.applied_segments(now_s, now_s + theta, theta, delta_now)
+                    if duration > 0.0]
+        # where the car is in the middle of each dead-time segment, then at each stage: the
+        # road's curvature at all of them in one look-up
+        starts = np.cumsum([0.0] + [duration for duration, _ in segments])
+        mids = [start + duration / 2 for start, (duration, _) in zip(starts, segments,
+                                                                     strict=False)]
+        at = np.concatenate((s_m + v * np.asarray(mids), s_m + v * theta
+                             + v * T * np.arange(N + 1)))
+        yaw_rates = v * np.interp(at, path.s_m, path.curvature_1pm)
+        for (duration, command), r in zip(segments, yaw_rates.tolist(), strict=False):
             step = self._segment(design.speed_mps, design.model, duration)
-            z = step.Ad @ z + step.Bu * command + step.Br * (v * kappa) + step.Bd * disturbance_mps2
-            elapsed += duration
-        s0 = s_m + v * theta
-        r = v * np.interp(s0 + v * T * np.arange(N + 1), path.s_m, path.curvature_1pm)
+            z = step.Ad @ z + step.Bu * command + step.Br * r + step.Bd * disturbance_mps2
+        r = yaw_rates[len(segments):]
         cov = None
         if error_covariance is not None:
             cov = np.zeros((5, 5))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
@@ -85,8 +86,7 @@ def error_model(params: VehicleParams, speed_mps: float) -> ErrorModel:
     return ErrorModel(speed_mps=vx, A=A, B1=B1, B2=B2)
 
 
-@dataclass(frozen=True, slots=True)
-class SteadyState:
+class SteadyState(NamedTuple):
     """Steady cornering on constant curvature: e_y = de_y = de_psi = 0."""
 
     heading_error_rad: float

@@ -66,7 +66,7 @@ import functools
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,7 +75,13 @@ from controller.law.model import SteadyState, VehicleParams
 from controller.law.mpc_backends import DaqpBackend, MpcBackend, OsqpBackend
 from controller.law.mpc_config import MpcConfig
 from controller.law.mpc_design import SpeedPointDesign, TubeMargin, design_speed_point
-from controller.law.mpc_result import ActiveConstraints, MpcResult, SlackUsed, SolveStatus
+from controller.law.mpc_result import (
+    ActiveConstraints,
+    MpcResult,
+    SlackUsed,
+    SolveStatus,
+    WorkedOutOnce,
+)
 from controller.law.qp_layout import QpLayout
 
 
@@ -92,8 +98,7 @@ class _Problem:
             self.backend = OsqpBackend(self.layout, config.osqp)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class _Plan:
+class _Plan(NamedTuple):
     """A nominal plan kept for the fallback: states (N+1, 4), inputs (N,), gain, closed loop."""
 
     states: np.ndarray
@@ -272,14 +277,14 @@ class TubeMpc:
         delta = ss.steering_rad + feedback + inputs.item(0)
         self._plan = _Plan(states, inputs, d.K, d.A_K)
         # worked out later, from the solution and this cycle's parameters
-        activity = functools.partial(_activity, lay, raw.primal, p,
-                                     self.config.active_tolerance)
+        activity = WorkedOutOnce(functools.partial(_activity, lay, raw.primal, p,
+                                                   self.config.active_tolerance))
         return MpcResult(delta_feedback_rad=delta, steady_state=ss, status=status, fallback=False,
                          iterations=raw.iterations, solve_time_s=raw.solve_time_s,
                          wall_time_s=wall, nominal_states=states, nominal_inputs=inputs,
                          tube_margin=d.margin, grid_speed_mps=grid_speed, tube=self.config.tube,
                          curvature_within_design=abs(kappa) <= d.terminal_curvature_1pm,
-                         _activity_of=activity)
+                         activity_of=activity)
 
     def _fallback(self, problem: _Problem | None, x: np.ndarray, curvature_1pm: float,
                   last_command_rad: float, grid_speed: float, status: SolveStatus,

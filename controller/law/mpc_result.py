@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
@@ -73,8 +74,23 @@ def _no_activity() -> tuple[ActiveConstraints, SlackUsed]:
     return _NOTHING_ACTIVE, _NO_SLACK
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class MpcResult:
+class WorkedOutOnce:
+    """A callable that calls ``fn`` on first use and returns that value ever after (cheaper to
+    make, on the latency path, than functools.cache)."""
+
+    __slots__ = ("_fn", "_value")
+
+    def __init__(self, fn: Callable[[], tuple[ActiveConstraints, SlackUsed]]) -> None:
+        self._fn = fn
+        self._value: tuple[ActiveConstraints, SlackUsed] | None = None
+
+    def __call__(self) -> tuple[ActiveConstraints, SlackUsed]:
+        if self._value is None:
+            self._value = self._fn()
+        return self._value
+
+
+class MpcResult(NamedTuple):
     """One cycle of the MPC. Angles [rad]; states as the error state, in deviation variables.
 
     delta_feedback_rad is eq. 25, raw: the node passes it through controller/law/limiter.py.
@@ -82,7 +98,9 @@ class MpcResult:
     (N+1, 4) and nominal_inputs (N,) are the nominal plan (dx_i, dd_i). solve_time_s is the
     solver's own solve time, wall_time_s the update + solve wall time [s]; both 0 when no QP
     was solved. curvature_within_design: |kappa| <= kappa_f, where X_f is inside the tightened
-    sets. detail: a reason for SOLVER_ERROR and NON_FINITE_INPUT.
+    sets. detail: a reason for SOLVER_ERROR and NON_FINITE_INPUT. activity_of: what binds in the
+    plan and the slack it uses, worked out when first asked (after the command has gone out);
+    the MPCs pass a :class:`WorkedOutOnce`.
     """
 
     delta_feedback_rad: float
@@ -99,28 +117,14 @@ class MpcResult:
     tube: TubeKind
     curvature_within_design: bool
     detail: str = ""
-    _activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = field(
-        default=_no_activity, repr=False)
-    #: the cache of _worked_out_activity (a slotted class has no instance dict for
-    #: functools.cached_property)
-    _activity: tuple[ActiveConstraints, SlackUsed] | None = field(
-        default=None, init=False, repr=False)
-
-    @property
-    def _worked_out_activity(self) -> tuple[ActiveConstraints, SlackUsed]:
-        # worked out on first use, after the command has gone out, not inside the cycle
-        activity = self._activity
-        if activity is None:
-            activity = self._activity_of()
-            object.__setattr__(self, "_activity", activity)
-        return activity
+    activity_of: Callable[[], tuple[ActiveConstraints, SlackUsed]] = _no_activity
 
     @property
     def active(self) -> ActiveConstraints:
         """Which constraints bind in the returned plan (nothing for a fallback)."""
-        return self._worked_out_activity[0]
+        return self.activity_of()[0]
 
     @property
     def slack(self) -> SlackUsed:
         """The slack the returned plan uses (none for a fallback)."""
-        return self._worked_out_activity[1]
+        return self.activity_of()[1]

@@ -28,6 +28,8 @@ class PaperSteering:
     ``preview_in_qp``: let the QP rate-limit the blended command (NodeConfig.preview_in_qp).
     """
 
+    uses_covariance = False
+
     def __init__(self, vehicle: VehicleParams, mpc: TubeMpc, preview: PreviewParams,
                  blend: SteeringBlend, *, offset_free: bool, preview_in_qp: bool) -> None:
         self.vehicle = vehicle

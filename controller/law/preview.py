@@ -46,6 +46,7 @@ import functools
 import math
 import numbers
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from controller.law.model import VehicleParams
 from controller.law.path import PROJECTION_WINDOW_M, Projection, ReferencePath
@@ -110,8 +111,7 @@ class PreviewParams:
         return tuple(k * self.distance_m for k in self.multipliers)
 
 
-@dataclass(frozen=True, slots=True)
-class PreviewResult:
+class PreviewResult(NamedTuple):
     """The feed-forward of one cycle.
 
     Attributes:

@@ -9,8 +9,7 @@ wheel [rad], times on the node's clock [s].
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -18,20 +17,19 @@ from controller.law.mpc_result import MpcResult
 from controller.law.path import Projection, ReferencePath
 
 
-@dataclass(frozen=True, slots=True)
-class CycleInputs:
+class CycleInputs(NamedTuple):
     """One ACTIVE cycle's inputs, as the node has them at ``now_s``.
 
     ``state`` and ``covariance`` are the filter's (4 or 5 rows, ``has_disturbance`` with the
-    fifth); ``projection`` is the car's on ``path`` and ``pose_xy_psi`` the pose it came from
-    (x, y [m], heading [rad]), ``preview_hints`` its preview points' starting segments;
-    ``steer_rad`` the measured wheel angle received at ``steer_time_s``; ``last_command_rad``
-    the last command sent.
+    fifth; the covariance only for a law that ``uses_covariance``, else None); ``projection``
+    is the car's on ``path`` and ``pose_xy_psi`` the pose it came from (x, y [m], heading
+    [rad]), ``preview_hints`` its preview points' starting segments; ``steer_rad`` the measured
+    wheel angle received at ``steer_time_s``; ``last_command_rad`` the last command sent.
     """
 
     now_s: float
     state: np.ndarray
-    covariance: np.ndarray
+    covariance: np.ndarray | None
     has_disturbance: bool
     speed_mps: float
     path: ReferencePath
@@ -48,8 +46,7 @@ class CycleInputs:
         return self.projection.curvature_1pm if self.projection is not None else 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class SteeringDecision:
+class SteeringDecision(NamedTuple):
     """What the law decided: the request [rad] (before the limiter), its feedback and preview
     shares [rad] (NaN where the law has none), the disturbance it used [m/s^2], the MPC's
     result, the requests to hold if an input is lost [rad], and whether the preview failed."""
@@ -65,6 +62,9 @@ class SteeringDecision:
 
 class SteeringLaw(Protocol):
     """The steering law of one profile (no bus, no clock)."""
+
+    #: whether :meth:`decide` reads ``CycleInputs.covariance`` (copying it costs a cycle time)
+    uses_covariance: bool
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
         """Build the offline design of these speeds (default: the whole grid) before the

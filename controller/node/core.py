@@ -385,7 +385,8 @@ class ControllerCore:
             requested, feedback = decision.requested_rad, decision.feedback_rad
             preview, disturbance = decision.preview_rad, decision.disturbance_mps2
             result = decision.result
-            self.counts["preview_errors"] += int(decision.preview_failed)
+            if decision.preview_failed:
+                self.counts["preview_errors"] += 1
             self._fallbacks_in_row = self._fallbacks_in_row + 1 if result.fallback else 0
             self.counts["fallbacks"] += int(result.fallback)
             self._plan_hold = decision.plan_hold
@@ -410,7 +411,10 @@ class ControllerCore:
         return [steer]
 
     def _cycle_inputs(self, now_s: float) -> CycleInputs:
-        state, covariance = self.estimator.estimate()
+        if self.law.uses_covariance:
+            state, covariance = self.estimator.estimate()
+        else:
+            state, covariance = self.estimator.state(), None
         return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_state,
                            self._speed_mps, self.path, self._projection, self._pose_xy_psi,
                            self._preview_hints, self._steer_meas, self._steer_time_s,

@@ -31,6 +31,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
 class Mode(enum.IntEnum):
@@ -67,8 +68,7 @@ class FaultReason(enum.IntEnum):
     SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
 
 
-@dataclass(frozen=True, slots=True)
-class ModeInputs:
+class ModeInputs(NamedTuple):
     """What the state machine looks at in one cycle."""
 
     now_s: float
@@ -80,8 +80,7 @@ class ModeInputs:
     ready_to_engage: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class ModeState:
+class ModeState(NamedTuple):
     mode: Mode = Mode.OFF
     reason: FaultReason = FaultReason.NONE
     degraded_since_s: float | None = None
