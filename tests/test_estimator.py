@@ -853,3 +853,38 @@ def test_a_prediction_that_overflows_is_undone_exactly():
     assert after.numerical_faults == before.numerical_faults + 1
     assert after.inputs.invalid == before.inputs.invalid + 1
     assert est.predict_to(t, SPEED_MPS, 0.0, 0.0) is Verdict.ACCEPTED
+
+
+def test_bank_and_tyre_disturbances_are_told_apart_by_the_accelerometer() -> None:
+    """A bank (gravity the accelerometer does not feel) and a tyre-force error (which it does)
+    push the car alike; with both states and LatAccel fused the filter finds each."""
+    from controller.law.estimator_model import error_state_transition
+    from controller.law.model import error_model
+
+    params = EstimatorParams(disturbance_state=True, bank_state=True)
+    vehicle = VehicleParams()
+    speed, kappa, steer, dt = 20.0, 0.002, 0.01, 0.01
+    tr = error_state_transition(vehicle, params, speed, dt)
+    model = error_model(vehicle, speed)
+    truth = np.zeros(6)
+    truth[4], truth[5] = -0.4, -0.98  # tyres short by 0.4 m/s^2, a bank of tan 0.1
+    est = ErrorStateEstimator(vehicle, params)
+    est.update_pose(0.0, 0.0, 0.0)
+    for i in range(1, 301):
+        t = i * dt
+        truth = tr.F @ truth + (tr.B @ np.array([[steer], [speed * kappa]]))[:, 0]
+        est.predict_to(t, speed, kappa, steer)
+        est.update_pose(t, truth[0], truth[2])
+        est.update_yaw_rate(t, truth[3] + speed * kappa, speed, kappa)
+        accel = (model.A[1] @ truth[:4] + model.B1[1] * steer
+                 + (model.B2[1] + speed) * speed * kappa + truth[4])
+        est.update_lateral_acceleration(t, accel, speed, kappa, steer)
+    snap = est.snapshot()
+    assert snap.disturbance_mps2 == pytest.approx(-0.4, abs=0.1)
+    assert snap.bank_mps2 == pytest.approx(-0.98, abs=0.15)
+
+
+def test_bank_state_needs_the_disturbance_state() -> None:
+    with pytest.raises(ValueError, match="bank_state"):
+        EstimatorParams(bank_state=True)
+    assert EstimatorParams(disturbance_state=True, bank_state=True).state_dim == 6

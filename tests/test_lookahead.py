@@ -10,10 +10,16 @@ import pytest
 
 from controller.law.actuator_model import ActuatorModel, CommandHistory
 from controller.law.lookahead_model import lookahead_model
-from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc, free_stages
+from controller.law.lookahead_mpc import (
+    LookaheadConfig,
+    LookaheadMpc,
+    LookaheadWeights,
+    free_stages,
+)
 from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.model import VehicleParams
 from controller.law.path import ReferencePath
+from controller.law.tyre_saturation import TyreSaturationConfig
 from plant_emulator.actuator import ActuatorParams, actuator_step, initial_actuator_state
 
 T = 0.02
@@ -50,10 +56,12 @@ def test_the_lag_model_follows_the_plant_actuator_in_open_loop() -> None:
 
 
 def test_dead_time_compensation_is_exact_on_a_noise_free_delayed_plant() -> None:
-    """The state the QP starts from is the one the delayed linear plant reaches a dead time on."""
+    """The state the QP starts from is the one the delayed linear plant reaches a dead time on
+    (linear tyres: no tyre forecast)."""
     vehicle, actuator = VehicleParams(), ActuatorModel(dead_time_s=0.05, time_constant_s=0.08)
     speed = 20.0
-    law = LookaheadSteering(vehicle, actuator, LookaheadConfig(horizon=10))
+    law = LookaheadSteering(vehicle, actuator,
+                            LookaheadConfig(horizon=10, tyre=TyreSaturationConfig(enabled=False)))
     model = lookahead_model(vehicle, law.config.grid.nearest(speed), actuator.time_constant_s)
     step = model.discrete(0.001)
     x = np.linspace(0.0, 400.0, 801)
@@ -125,3 +133,26 @@ def test_a_short_closed_loop_run_of_each_profile_tracks(profile: str, bound_m: f
     m = run_metrics(data)
     assert m["max_abs_e_y_m"] <= bound_m
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+
+
+def test_slack_is_zero_where_the_hard_qp_is_feasible() -> None:
+    """The car outside a curve that asks for the whole 0.4 g: the a_y rows bind, but holding
+    the road's demand is feasible, so the exact penalty leaves the slack at zero (a quadratic
+    penalty alone would trade some slack for tracking)."""
+    vehicle, actuator = VehicleParams(), ActuatorModel()
+    slack = {}
+    for rho in (10.0, 1e-6):
+        cfg = LookaheadConfig(weights=LookaheadWeights(slack_linear_weight=rho),
+                              tyre=TyreSaturationConfig(enabled=False))
+        mpc = LookaheadMpc(vehicle, actuator, cfg)
+        design = mpc.design_at(22.0)
+        r = 22.0 * np.full(cfg.horizon + 1, 0.0081)
+        z_ss, _ = design.steady_per_r
+        z0 = z_ss * r[0] + np.array([-0.1, 0.0, 0.0, 0.0, 0.0])
+        result = mpc.solve(z0, r, 0.0, float(z0[4]), 22.0)
+        assert not result.fallback
+        active, used = result.active, result.slack
+        assert active.lateral_acceleration
+        slack[rho] = used.lateral_acceleration_mps2
+    assert slack[10.0] == 0.0
+    assert slack[1e-6] > 0.0

@@ -294,11 +294,12 @@ class ErrorStateEstimator:
         """Fuse an accelerometer's lateral acceleration [m/s^2] (left positive) taken at ``t_s``.
 
         Model: a_y = A[1] x + B1[1] delta + (B2[1] + Vx) Vx kappa (+ d if
-        ``accelerometer_sees_disturbance``), with ``steering_rad`` the road-wheel angle at that
-        time. It relies on the linear tyre model: near the friction limit the node should not
-        pass it. With the plain filter on a banked road it contradicts the pose (it says the
-        tyres do not push the car sideways while the car drifts): expect gated poses and
-        restarts there, or use the disturbance state.
+        ``accelerometer_feels_disturbance``; never the bank's b), with ``steering_rad`` the
+        road-wheel angle at that time. It relies on the linear tyre model: near the friction
+        limit only a tyre disturbance state (which takes up the shortfall) makes it right.
+        With the plain filter on a banked road it contradicts the pose (it says the tyres do
+        not push the car sideways while the car drifts): expect gated poses and restarts
+        there, or use the bank's disturbance state.
         """
         tally = self._tallies["lateral_acceleration"]
         if (not all_finite(t_s, lateral_acceleration_mps2, speed_mps, curvature_1pm,
@@ -312,7 +313,7 @@ class ErrorStateEstimator:
         vx = model.speed_mps
         H = np.zeros((1, self._n))
         H[0, :ERROR_STATE_DIM] = model.A[1]
-        if self.params.disturbance_state and self.params.accelerometer_sees_disturbance:
+        if self.params.accelerometer_feels_disturbance:
             H[0, ERROR_STATE_DIM] = 1.0
         offset = np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
         R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
@@ -354,6 +355,7 @@ class ErrorStateEstimator:
             state=state,
             covariance=covariance,
             disturbance_state=self.params.disturbance_state,
+            bank_state=self.params.bank_state,
             pose=self._tallies["pose"].frozen(),
             yaw_rate=self._tallies["yaw_rate"].frozen(),
             lateral_acceleration=self._tallies["lateral_acceleration"].frozen(),
@@ -403,6 +405,8 @@ class ErrorStateEstimator:
                      p.initial_heading_rate_std_radps**2]
         if p.disturbance_state:
             variances.append(p.disturbance_initial_std_mps2**2)
+        if p.bank_state:
+            variances.append(p.bank_initial_std_mps2**2)
         self._kf.x = x[:, None]
         self._kf.P = np.diag(variances)
         self._origin_s = float(t_s)

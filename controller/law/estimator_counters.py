@@ -76,6 +76,7 @@ class EstimatorSnapshot:
     state: np.ndarray
     covariance: np.ndarray
     disturbance_state: bool
+    bank_state: bool
     pose: MeasurementCounters
     yaw_rate: MeasurementCounters
     lateral_acceleration: MeasurementCounters
@@ -108,6 +109,11 @@ class EstimatorSnapshot:
     def disturbance_mps2(self) -> float | None:
         """d_hat [m/s^2]; None for the plain filter."""
         return float(self.state[ERROR_STATE_DIM]) if self.disturbance_state else None
+
+    @property
+    def bank_mps2(self) -> float | None:
+        """b_hat [m/s^2], the bank's gravity; None without the bank state."""
+        return float(self.state[ERROR_STATE_DIM + 1]) if self.bank_state else None
 
     @property
     def disturbance_std_mps2(self) -> float | None:

@@ -50,6 +50,8 @@ def process_noise_covariance(params: EstimatorParams, dt_s: float) -> np.ndarray
     variances = list(w**2 / 3.0 * dt_s / params.process_noise_step_s)
     if params.disturbance_state:
         variances.append(params.disturbance_random_walk_mps2_per_sqrt_s**2 * dt_s)
+    if params.bank_state:
+        variances.append(params.bank_random_walk_mps2_per_sqrt_s**2 * dt_s)
     return np.diag(variances)
 
 
@@ -86,17 +88,21 @@ def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, spee
                            dt_s: float) -> Transition:
     """F, B, Q of the (optionally augmented) error model over ``dt_s`` [s] at ``speed_mps``.
 
-    The augmented model is discretised as one system (d a state with dd/dt = 0), so with ZOH the
-    disturbance column of F is the exact integral of e^{A tau} Bd over the step.
+    The augmented model is discretised as one system (each disturbance a state with zero
+    derivative, entering along :func:`disturbance_input`), so with ZOH the disturbance columns of
+    F are the exact integral of e^{A tau} Bd over the step.
     """
     model = error_model(vehicle, max(speed_mps, params.min_model_speed_mps))
-    if params.disturbance_state:
-        n = ERROR_STATE_DIM + 1
+    extra = params.disturbance_dim
+    if extra:
+        n = ERROR_STATE_DIM + extra
         A = np.zeros((n, n))
         A[:ERROR_STATE_DIM, :ERROR_STATE_DIM] = model.A
-        A[:ERROR_STATE_DIM, ERROR_STATE_DIM] = disturbance_input()
-        model = ErrorModel(speed_mps=model.speed_mps, A=A, B1=np.append(model.B1, 0.0),
-                           B2=np.append(model.B2, 0.0))
+        for j in range(extra):
+            A[:ERROR_STATE_DIM, ERROR_STATE_DIM + j] = disturbance_input()
+        zeros = np.zeros(extra)
+        model = ErrorModel(speed_mps=model.speed_mps, A=A, B1=np.append(model.B1, zeros),
+                           B2=np.append(model.B2, zeros))
     discrete = discretise(model, dt_s, params.discretisation)
     return Transition(speed_mps=model.speed_mps, dt_s=dt_s, F=discrete.Ad,
                       B=np.hstack([discrete.Bd, discrete.Ed]),

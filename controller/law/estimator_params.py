@@ -63,6 +63,16 @@ class EstimatorParams:
     force, as the DBC's LatAccel does) does not feel; True when d is a tyre-force error (wrong
     mass, wrong stiffness), which it does feel.
 
+    Split option (``bank_state``, needs ``disturbance_state``): the two causes as two states, both
+    entering the de_y row: d (row 4) the tyre-force mismatch, which the accelerometer feels (so
+    ``accelerometer_sees_disturbance`` is implied), and b (row 5) the gravity on a bank, which it
+    does not. With the lateral acceleration fused, d is seen directly (the accelerometer against
+    the linear tyre model) and can follow the tyres near their limit, where the mismatch changes
+    as fast as the lateral acceleration does: ``disturbance_random_walk_mps2_per_sqrt_s`` is then
+    that of the tyres; b, seen only through the drift it causes, is a slower random walk of
+    intensity ``bank_random_walk_mps2_per_sqrt_s`` starting at 0 with
+    ``bank_initial_std_mps2``.
+
     Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
     the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
     measurement in a thousand is refused).
@@ -107,6 +117,9 @@ class EstimatorParams:
     disturbance_random_walk_mps2_per_sqrt_s: float = 0.3
     disturbance_initial_std_mps2: float = 1.0
     accelerometer_sees_disturbance: bool = False
+    bank_state: bool = False
+    bank_random_walk_mps2_per_sqrt_s: float = 0.3
+    bank_initial_std_mps2: float = 1.0
     initial_lateral_speed_std_mps: float = 0.5
     initial_heading_rate_std_radps: float = 0.1
     max_measurement_lag_s: float = 0.05
@@ -120,7 +133,7 @@ class EstimatorParams:
     reinitialise_after_gated_poses: int = 10
 
     def __post_init__(self) -> None:
-        flags = {"disturbance_state", "accelerometer_sees_disturbance"}
+        flags = {"disturbance_state", "accelerometer_sees_disturbance", "bank_state"}
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in flags:
@@ -148,10 +161,24 @@ class EstimatorParams:
                 raise ValueError(f"EstimatorParams.{f.name} must be a finite positive number "
                                  f"(with a finite square), got {value!r}")
 
+        if self.bank_state and not self.disturbance_state:
+            raise ValueError("EstimatorParams.bank_state needs disturbance_state = true")
+
+    @property
+    def disturbance_dim(self) -> int:
+        """How many disturbance rows follow the error state: 0, 1 (d) or 2 (d, b)."""
+        return (1 if self.disturbance_state else 0) + (1 if self.bank_state else 0)
+
     @property
     def state_dim(self) -> int:
-        """4, or 5 with the disturbance state."""
-        return ERROR_STATE_DIM + (1 if self.disturbance_state else 0)
+        """4, 5 with the disturbance state, 6 with the bank's too."""
+        return ERROR_STATE_DIM + self.disturbance_dim
+
+    @property
+    def accelerometer_feels_disturbance(self) -> bool:
+        """Whether d (row 4) shows in the lateral acceleration measurement."""
+        return self.disturbance_state and (self.bank_state
+                                           or self.accelerometer_sees_disturbance)
 
 
 def is_real(value: object) -> bool:

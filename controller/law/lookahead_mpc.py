@@ -44,6 +44,7 @@ from controller.law.mpc_result import (
     WorkedOutOnce,
 )
 from controller.law.qp_backend import QP_INF, SOLVED, QpBackend, make_backend
+from controller.law.tyre_saturation import TyreSaturationConfig
 
 TUBES = PROFILE_TUBES["tubesteer"]
 
@@ -52,12 +53,15 @@ TUBES = PROFILE_TUBES["tubesteer"]
 class LookaheadWeights:
     """Q diagonal for z = [e_y, de_y, e_psi, de_psi, delta] in [1/m^2, s^2/m^2, 1/rad^2,
     s^2/rad^2, 1/rad^2], R on the command's deviation from the steady steering [1/rad^2],
-    R_rate on its change per sample [1/rad^2], slack penalties per m/s^2 of a_y."""
+    R_rate on its change per sample [1/rad^2], slack penalties per m/s^2 of a_y: the linear
+    (exact) one above the a_y rows' multipliers of the hard QP, so that the slack is zero
+    whenever the hard QP is feasible (10 is already exact on the paper scenarios; a much larger
+    one only makes the QP badly scaled for OSQP), the quadratic one for the rest."""
 
     state_weights: tuple[float, float, float, float, float] = (1.0, 0.0, 1.0, 0.0, 0.0)
     input_weight: float = 3.0
     input_rate_weight: float = 100.0
-    slack_linear_weight: float = 1.0e3
+    slack_linear_weight: float = 10.0
     slack_quadratic_weight: float = 1.0e2
 
     def __post_init__(self) -> None:
@@ -81,7 +85,8 @@ class LookaheadConfig:
     [s], weights, the tube and, for the probabilistic one, the ``quantile`` each a_y row holds
     with; the residual box W ``w_halfwidth``; the a_y bound [m/s^2], the angle [rad] and rate
     [rad/s] limits at the road wheel; the QP solver ("daqp" or "osqp") and its time limit per
-    solve [s] (0: none); the speed grid of the offline design."""
+    solve [s] (0: none); the speed grid of the offline design; the tyre forecast of the
+    disturbance along the horizon."""
 
     horizon: int = 15
     sample_time_s: float = 0.02
@@ -90,14 +95,15 @@ class LookaheadConfig:
     quantile: float = 0.99
     # the residual box W (half widths) per sample of z [m, m/s, rad, rad/s, rad]: the default
     # car's, made by `python -m tools.make_w` (configs/w_default_car.toml, 99 % quantile)
-    w_halfwidth: tuple[float, float, float, float, float] = (0.000961, 0.0198, 0.000195,
-                                                             0.0169, 0.0)
+    w_halfwidth: tuple[float, float, float, float, float] = (0.000982, 0.0155, 0.000201,
+                                                             0.0172, 0.0)
     lateral_acceleration_max_mps2: float = 0.4 * G_MPS2
     steering_angle_max_rad: float = math.radians(25.0)
     steering_rate_max_radps: float = math.radians(15.0)
     solver: str = "daqp"
     time_limit_s: float = 0.01
     grid: SpeedGrid = field(default_factory=SpeedGrid)
+    tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
 
     def __post_init__(self) -> None:
         n = self.horizon
@@ -142,7 +148,7 @@ def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
 @dataclass(frozen=True, eq=False)
 class LookaheadDesign:
     """The offline part at one grid speed [m/s]: the condensed QP in the parameters
-    p = [z_0 (5), r_0..r_N (N + 1), d, u_prev] and the tube's margins.
+    p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev] and the tube's margins.
 
     The QP's variables are the inputs u_0..u_(N-1) and one a_y slack. Everything of it that
     moves with p is one product, ``parametric @ p``, whose rows are, in order: the linear cost
@@ -171,6 +177,7 @@ class LookaheadDesign:
     covariance_rows: np.ndarray
     free_stages: int
     backend: QpBackend
+    slack_linear_weight: float
 
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
@@ -185,9 +192,9 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     P = sla.solve_discrete_are(Ad, Bu[:, None], Q, np.array([[R]]))
     K = -np.linalg.solve(np.array([[R + Bu @ P @ Bu]]), (Bu @ P @ Ad)[None, :])[0]
     AK = Ad + np.outer(Bu, K)
-    # parameters p = [z0 (5), r_0..r_N (N + 1), d, u_prev]
-    npar = n + N + 3
-    i_r, i_d, i_up = n, n + N + 1, n + N + 2
+    # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev]
+    npar = n + 2 * N + 3
+    i_r, i_d, i_up = n, n + N + 1, n + 2 * N + 2
     Su = np.zeros((N * n, N))
     Zp = np.zeros((N * n, npar))
     powers = [np.eye(n)]
@@ -199,16 +206,16 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         for j in range(k + 1):
             Su[rows, j] = powers[k - j] @ Bu
             Zp[rows, i_r + j] = powers[k - j] @ Br
-            Zp[rows, i_d] += powers[k - j] @ Bd
+            Zp[rows, i_d + j] = powers[k - j] @ Bd
     z_r, u_r = model.steady_state(1.0, 0.0)
     z_d, u_d = model.steady_state(0.0, 1.0)
     Zss = np.zeros((N * n, npar))
     Uss = np.zeros((N, npar))
     for k in range(N):
         Zss[k * n:(k + 1) * n, i_r + k + 1] = z_r
-        Zss[k * n:(k + 1) * n, i_d] = z_d
+        Zss[k * n:(k + 1) * n, i_d + k + 1] = z_d
         Uss[k, i_r + k] = u_r
-        Uss[k, i_d] = u_d
+        Uss[k, i_d + k] = u_d
     Qbar = sla.block_diag(*([Q] * (N - 1) + [P]))
     D = np.eye(N) - np.eye(N, k=-1)
     Dp = np.zeros((N, npar))
@@ -229,7 +236,7 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     ay_p = Cbar @ Zp
     for k in range(N):
         ay_p[k, i_r + k + 1] += model.ca_r
-        ay_p[k, i_d] += 1.0
+        ay_p[k, i_d + k + 1] += 1.0
     ay_p = ay_p[free:]
     m = N - free
     A_rows = np.vstack([
@@ -264,7 +271,7 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p, Zp]), Su, ay_u,
                            np.append(-angle, 0.0), np.append(angle, QP_INF), (z_r, u_r),
                            (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
-                           backend)
+                           backend, w.slack_linear_weight)
 
 
 class LookaheadMpc:
@@ -311,14 +318,18 @@ class LookaheadMpc:
                                   d.covariance_rows)
         return self._zq * np.sqrt(np.maximum(var, 0.0))
 
-    def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray, disturbance_mps2: float,
-              last_command_rad: float, speed_mps: float,
+    def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
+              disturbances_mps2: np.ndarray | float, last_command_rad: float, speed_mps: float,
               error_covariance: np.ndarray | None = None) -> MpcResult:
+        """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
+        [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
+        every stage)."""
         t0 = time.perf_counter()
         cfg = self.config
         d = self.design_at(speed_mps)
         N = cfg.horizon
-        p = np.concatenate((z0, yaw_rates_radps, (disturbance_mps2, last_command_rad)))
+        dist = np.broadcast_to(np.asarray(disturbances_mps2, dtype=float), (N + 1,))
+        p = np.concatenate((z0, yaw_rates_radps, dist, (last_command_rad,)))
         if not np.isfinite(p).all():
             return self._fallback(d, SolveStatus.NON_FINITE_INPUT, 0, 0.0, t0,
                                   "non-finite state, curvature, disturbance or last command",
@@ -327,6 +338,8 @@ class LookaheadMpc:
         free = d.free_stages
         m = N - free
         f, rate_c = out[:N + 1], out[N + 1:2 * N + 1]
+        # the slack's exact (l1) penalty: a constant of the linear cost, not a parameter's
+        f[N] += d.slack_linear_weight
         ay_c, z_free = out[2 * N + 1:2 * N + 1 + m], out[2 * N + 1 + m:]
         dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
         margin = self.lateral_acceleration_margin(d, error_covariance)
@@ -338,11 +351,10 @@ class LookaheadMpc:
         lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
         upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
         sol = d.backend.solve(f, lower, upper)
-        r0 = float(yaw_rates_radps[0])
+        r0, d0 = float(yaw_rates_radps[0]), float(dist[0])
         steady = SteadyState(
-            heading_error_rad=float(r0 * d.steady_per_r[0][2]
-                                    + disturbance_mps2 * d.steady_per_d[0][2]),
-            steering_rad=r0 * d.steady_per_r[1] + disturbance_mps2 * d.steady_per_d[1])
+            heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]),
+            steering_rad=r0 * d.steady_per_r[1] + d0 * d.steady_per_d[1])
         if sol.status in SOLVED and np.isfinite(sol.v).all():
             plan = sol.v[:N].copy()
             self._plan = plan

@@ -12,7 +12,10 @@ Timing (the frame of every time here is the node's clock [s]):
   (Autoware's mpc_lateral_controller does the same): the first input the QP chooses is the first
   that can still act;
 * the curvature at each stage k is the path's at the arc length the car reaches then,
-  s + Vx (dead_time + k T), entering as the known yaw-rate input r_k = Vx kappa_k.
+  s + Vx (dead_time + k T), entering as the known yaw-rate input r_k = Vx kappa_k;
+* the lateral-acceleration disturbance at each stage is the filter's, plus the change of the
+  tyres' shortfall from where the car is to the road's demand there
+  (:mod:`controller.law.tyre_saturation`), fitted to what the car has shown.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from controller.law.model import VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringDecision
+from controller.law.tyre_saturation import TyreFit, forecast_mps2
 
 # durations of the dead-time segments are cached at this resolution [s]
 _SEGMENT_QUANTUM_S = 1e-4
@@ -56,6 +60,8 @@ class LookaheadSteering:
         # commands older than the dead time plus the oldest wheel measurement still matter
         self.history = CommandHistory(actuator.dead_time_s + 0.2)
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
+        self.tyres = TyreFit(config.tyre)
+        self._fit_time_s = math.nan
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
         self.mpc.prepare(speeds_mps)
@@ -77,14 +83,14 @@ class LookaheadSteering:
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         """The cycle's request: :meth:`step` on the node's inputs (the last command stands in
         for a wheel angle not yet measured)."""
-        disturbance = float(inputs.state[4]) if inputs.has_disturbance else 0.0
+        disturbance = inputs.disturbance_mps2
         steer, steer_t = inputs.steer_rad, inputs.steer_time_s
         if not (math.isfinite(steer) and math.isfinite(steer_t)):
             steer, steer_t = inputs.last_command_rad, inputs.now_s
         s_m = inputs.projection.s_m if inputs.projection is not None else 0.0
         result = self.step(inputs.now_s, inputs.state[:4], disturbance, steer, steer_t,
                            inputs.speed_mps, inputs.path, s_m, inputs.last_command_rad,
-                           inputs.covariance).result
+                           inputs.covariance, inputs.bank_mps2).result
         return SteeringDecision(result.delta_feedback_rad, result.delta_feedback_rad, math.nan,
                                 disturbance, result, result.nominal_inputs.tolist()[1:])
 
@@ -102,9 +108,11 @@ class LookaheadSteering:
     def step(self, now_s: float, error_state: np.ndarray, disturbance_mps2: float,
              steer_rad: float, steer_time_s: float, speed_mps: float, path: ReferencePath,
              s_m: float, last_command_rad: float,
-             error_covariance: np.ndarray | None = None) -> LookaheadCycle:
+             error_covariance: np.ndarray | None = None,
+             bank_mps2: float = 0.0) -> LookaheadCycle:
         """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
-        ``now_s``, ``s_m`` the car's arc length on ``path`` then."""
+        ``now_s``, ``s_m`` the car's arc length on ``path`` then, ``disturbance_mps2`` the
+        filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it."""
         theta = self.actuator.dead_time_s
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
@@ -124,16 +132,36 @@ class LookaheadSteering:
         at = np.concatenate((s_m + v * np.asarray(mids), s_m + v * theta
                              + v * T * np.arange(N + 1)))
         yaw_rates = v * np.interp(at, path.s_m, path.curvature_1pm)
-        for (duration, command), r in zip(segments, yaw_rates.tolist(), strict=False):
+        dists = self._disturbances(now_s, z, yaw_rates, disturbance_mps2, bank_mps2, design)
+        for (duration, command), r, dk in zip(segments, yaw_rates.tolist(), dists.tolist(),
+                                              strict=False):
             step = self._segment(design.speed_mps, design.model, duration)
-            z = step.Ad @ z + step.Bu * command + step.Br * r + step.Bd * disturbance_mps2
+            z = step.Ad @ z + step.Bu * command + step.Br * r + step.Bd * dk
         r = yaw_rates[len(segments):]
+        disturbance_mps2 = dists[len(segments):]
         cov = None
         if error_covariance is not None:
             cov = np.zeros((5, 5))
             cov[:4, :4] = error_covariance[:4, :4]
         result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad, speed_mps, cov)
         return LookaheadCycle(result, z, delta_now)
+
+    def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,
+                      disturbance_mps2: float, bank_mps2: float, design) -> np.ndarray:
+        """The disturbance [m/s^2] at each look-up of ``yaw_rates`` (the dead-time segments,
+        then stages 0..N): the tyre forecast, once the fit has taken in where the car is."""
+        if not (self.config.tyre.enabled and math.isfinite(disturbance_mps2)):
+            return np.full(yaw_rates.shape, disturbance_mps2)
+        tyre_d = disturbance_mps2 - bank_mps2
+        model = design.model
+        # the linear tyres' lateral acceleration now (the yaw-rate input of the car's own
+        # position is the first look-up's, the nearest the law has)
+        linear = float(model.Ca @ z_now + model.ca_r * yaw_rates[0])
+        dt = now_s - self._fit_time_s
+        self.tyres.update(linear, tyre_d, dt if math.isfinite(dt) else 0.0)
+        self._fit_time_s = now_s
+        demand = np.concatenate(([linear + tyre_d], design.speed_mps * yaw_rates - bank_mps2))
+        return forecast_mps2(disturbance_mps2, demand, self.tyres)[1:]
 
     def _segment(self, grid_speed: float, model, duration_s: float) -> DiscreteLookahead:
         key = (grid_speed, round(duration_s / _SEGMENT_QUANTUM_S))
@@ -144,4 +172,5 @@ class LookaheadSteering:
             step = model.discrete(key[1] * _SEGMENT_QUANTUM_S)
             self._segments[key] = step
         return step
+
 

@@ -53,12 +53,16 @@ class PaperSteering:
     def sent(self, t_s: float, command_rad: float) -> None:
         """The paper's model has no actuator: nothing to keep."""
 
+    def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
+        """No actuator model: the measured angle stands for the wheel's now."""
+        return measured_rad
+
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         x = inputs.state[:4]
         shift_delta = 0.0
         disturbance = 0.0
-        if self.offset_free and inputs.has_disturbance:
-            disturbance = float(inputs.state[4])
+        if self.offset_free and inputs.disturbance_rows:
+            disturbance = inputs.disturbance_mps2
             x, shift_delta = self._offset_free_shift(x, disturbance, inputs)
         preview, preview_error = self._preview(inputs)
         failed = not math.isfinite(preview)

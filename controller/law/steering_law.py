@@ -4,7 +4,9 @@ request the final limiter gates (:mod:`controller.law.paper_steering`,
 
 Frames and units: the error state of :mod:`controller.law.model` ([e_y, de_y, e_psi, de_psi]
 [m, m/s, rad, rad/s], then the disturbance d [m/s^2] when the filter has it), angles at the road
-wheel [rad], times on the node's clock [s].
+wheel [rad], times on the node's clock [s]. After the error state come the filter's
+disturbances [m/s^2], each entering de_y/dt: none, d (tyre-force mismatch and bank lumped), or
+d (the tyres', felt by the accelerometer) and b (the bank's gravity, not felt).
 """
 
 from __future__ import annotations
@@ -20,17 +22,18 @@ from controller.law.path import Projection, ReferencePath
 class CycleInputs(NamedTuple):
     """One ACTIVE cycle's inputs, as the node has them at ``now_s``.
 
-    ``state`` and ``covariance`` are the filter's (4 or 5 rows, ``has_disturbance`` with the
-    fifth; the covariance only for a law that ``uses_covariance``, else None); ``projection``
-    is the car's on ``path`` and ``pose_xy_psi`` the pose it came from (x, y [m], heading
-    [rad]), ``preview_hints`` its preview points' starting segments; ``steer_rad`` the measured
-    wheel angle received at ``steer_time_s``; ``last_command_rad`` the last command sent.
+    ``state`` and ``covariance`` are the filter's: 4 error rows, then ``disturbance_rows``
+    disturbances (0, 1 or 2, see the module docstring); the covariance only for a law that
+    ``uses_covariance``, else None. ``projection`` is the car's on ``path`` and
+    ``pose_xy_psi`` the pose it came from (x, y [m], heading [rad]), ``preview_hints`` its
+    preview points' starting segments; ``steer_rad`` the measured wheel angle received at
+    ``steer_time_s``; ``last_command_rad`` the last command sent.
     """
 
     now_s: float
     state: np.ndarray
     covariance: np.ndarray | None
-    has_disturbance: bool
+    disturbance_rows: int
     speed_mps: float
     path: ReferencePath
     projection: Projection | None
@@ -39,6 +42,18 @@ class CycleInputs(NamedTuple):
     steer_rad: float
     steer_time_s: float
     last_command_rad: float
+
+    @property
+    def disturbance_mps2(self) -> float:
+        """The whole disturbance on de_y/dt [m/s^2]: the disturbance rows' sum (0 without)."""
+        if self.disturbance_rows == 0:
+            return 0.0
+        return float(self.state[4:4 + self.disturbance_rows].sum())
+
+    @property
+    def bank_mps2(self) -> float:
+        """The bank's share of it [m/s^2] (0 unless the filter has the bank's row)."""
+        return float(self.state[5]) if self.disturbance_rows == 2 else 0.0
 
     @property
     def curvature_1pm(self) -> float:
@@ -85,4 +100,9 @@ class SteeringLaw(Protocol):
 
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         """The cycle's request."""
+        ...
+
+    def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
+        """The road-wheel angle [rad] at ``now_s`` as the law's actuator model has it, from
+        one measured at ``measured_at_s`` (the measurement itself for a law without one)."""
         ...

@@ -232,8 +232,11 @@ class ControllerCore:
         if self._speed_mps > 0.0:
             self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
             if self.setup.node.fuse_lateral_acceleration and math.isfinite(self._steer_meas):
+                # the wheel when the car had this acceleration, not when it was last measured:
+                # at 15 deg/s a 20 ms old angle is 0.3 deg, about 0.4 m/s^2 of tyre force
+                wheel = self.law.wheel_angle_at(now_s, self._steer_meas, self._steer_time_s)
                 self.estimator.update_lateral_acceleration(
-                    now_s, d.values["LatAccel"], self._speed_mps, kappa, self._steer_meas)
+                    now_s, d.values["LatAccel"], self._speed_mps, kappa, wheel)
 
     def _on_steering(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
@@ -415,7 +418,7 @@ class ControllerCore:
             state, covariance = self.estimator.estimate()
         else:
             state, covariance = self.estimator.state(), None
-        return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_state,
+        return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_dim,
                            self._speed_mps, self.path, self._projection, self._pose_xy_psi,
                            self._preview_hints, self._steer_meas, self._steer_time_s,
                            self.last_sent_rad)
@@ -485,7 +488,10 @@ class ControllerCore:
         return self._projection.curvature_1pm if self._projection is not None else 0.0
 
     def _predict(self, now_s: float, curvature_1pm: float | None = None) -> None:
-        steer = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
+        if math.isfinite(self._steer_meas):
+            steer = self.law.wheel_angle_at(now_s, self._steer_meas, self._steer_time_s)
+        else:
+            steer = self.last_sent_rad
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
         kappa = self._curvature() if curvature_1pm is None else curvature_1pm
         self.estimator.predict_to(now_s, speed, kappa, steer)

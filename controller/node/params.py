@@ -104,10 +104,15 @@ class ControllerParams:
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
 
 
-#: The tubesteer profile's estimator: the offset-free disturbance state (tyre-force mismatch and
-#: the bank's gravity enter the prediction and its a_y constraint) and a process noise on the
-#: scale of the identified one-step residuals rather than Table 1's W.
-TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True)
+#: The tubesteer profile's estimator: two disturbance states, the tyres' force mismatch (which
+#: the accelerometer feels: its LatAccel is fused, see TUBESTEER_NODE) and the bank's gravity
+#: (which it does not), both entering the prediction and its a_y constraint. The tyres' random
+#: walk is faster than the bank's: their mismatch changes with the lateral acceleration, as
+#: fast as the car corners, the bank with the road.
+TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
+                                      disturbance_random_walk_mps2_per_sqrt_s=0.5)
+#: The tubesteer profile's node: the accelerometer fused, for the tyres' disturbance.
+TUBESTEER_NODE = NodeConfig(fuse_lateral_acceleration=True)
 
 
 def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
@@ -117,7 +122,7 @@ def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
         return ControllerParams()
     if profile == "tubesteer":
         return ControllerParams(mpc=MpcConfig(profile="tubesteer"),
-                                estimator=TUBESTEER_ESTIMATOR)
+                                estimator=TUBESTEER_ESTIMATOR, node=TUBESTEER_NODE)
     raise ParamsError(f"mpc.profile: expected one of tubesteer, paper, got {profile!r}")
 
 

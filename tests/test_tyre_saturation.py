@@ -1,0 +1,108 @@
+"""The tyre forecast of the tubesteer MPC: the brush tyre's inverse, the fit, the forecast."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.law.model import G_MPS2
+from controller.law.tyre_saturation import (
+    TyreFit,
+    TyreSaturationConfig,
+    forecast_mps2,
+    linear_equivalent_mps2,
+    shortfall_mps2,
+)
+from plant_emulator.tyre import fiala_lateral_force_n
+
+
+@pytest.mark.parametrize("friction", [0.3, 0.6, 1.0])
+@pytest.mark.parametrize("use", [0.05, 0.4, 0.65, 0.9])
+def test_linear_equivalent_inverts_the_plants_brush_tyre(friction: float, use: float) -> None:
+    """An axle at ``use`` of its friction: the linear tyre at the same slip gives a_lin."""
+    stiffness, load = 120000.0, 8000.0  # N/rad, N: any axle, the relation is per unit load
+    limit = friction * load
+    # the slip at which the brush tyre gives use * mu Fz
+    lo, hi = 0.0, math.atan(3.0 * limit / stiffness)
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if fiala_lateral_force_n(mid, stiffness, limit) < use * limit \
+            else (lo, mid)
+    slip = (lo + hi) / 2
+    # accelerations per unit mass of the load's share: a = F / (Fz / g)
+    actual = fiala_lateral_force_n(slip, stiffness, limit) * G_MPS2 / load
+    linear = stiffness * math.tan(slip) * G_MPS2 / load
+    assert linear_equivalent_mps2(np.array([actual]), friction * G_MPS2)[0] \
+        == pytest.approx(linear, rel=1e-6)
+    assert shortfall_mps2(np.array([-actual]), friction * G_MPS2)[0] \
+        == pytest.approx(linear - actual, rel=1e-6)
+
+
+def test_shortfall_is_small_far_from_the_limit_and_odd() -> None:
+    a = np.array([-3.0, -0.1, 0.0, 0.1, 3.0])
+    short = shortfall_mps2(a, 0.6 * G_MPS2)
+    assert np.allclose(short, -short[::-1])
+    assert abs(short[3]) < 1e-3 * 0.1 * 10
+    assert short[4] < -0.5  # half the friction: about a fifth of the linear model's force
+
+
+def _drive(fit: TyreFit, scale: float, friction: float, seconds: float = 6.0) -> None:
+    """Curves that sweep the lateral acceleration 0..80 % of the friction, the filter's d the
+    exact brush tyre's (scaled) shortfall."""
+    mu_g = friction * G_MPS2
+    for i in range(round(seconds / 0.02)):
+        a = 0.8 * mu_g * math.sin(2 * math.pi * i * 0.02 / 2.0)
+        linear = float(linear_equivalent_mps2(np.array([a]), mu_g)[0]) / scale
+        fit.update(linear, a - linear, 0.02)
+
+
+@pytest.mark.parametrize(("scale", "friction"), [(1.0, 0.6), (1.0, 0.4), (1.28, 0.6),
+                                                 (0.85, 1.0)])
+def test_fit_reads_the_friction_and_tells_a_stiffness_error_from_it(scale: float,
+                                                                    friction: float) -> None:
+    fit = TyreFit(TyreSaturationConfig())
+    _drive(fit, scale, friction)
+    assert fit.stiffness_scale == pytest.approx(scale, rel=0.05)
+    assert fit.friction == pytest.approx(friction, rel=0.08)
+
+
+def test_fit_keeps_the_prior_without_excitation_and_on_bad_numbers() -> None:
+    cfg = TyreSaturationConfig(friction_prior=0.9)
+    fit = TyreFit(cfg)
+    for _ in range(500):  # straight road: |a_lin| below the reading threshold
+        fit.update(0.3, -0.01, 0.02)
+    fit.update(math.nan, 0.0, 0.02)
+    fit.update(3.0, math.inf, 0.02)
+    assert fit.friction == pytest.approx(0.9, rel=1e-6)
+    assert fit.stiffness_scale == pytest.approx(1.0, rel=1e-6)
+
+
+def test_fit_forgets_towards_the_prior() -> None:
+    fit = TyreFit(TyreSaturationConfig(time_constant_s=1.0))
+    _drive(fit, 1.0, 0.4)
+    low = fit.friction
+    for _ in range(500):  # 10 s of straight road
+        fit.update(0.0, 0.0, 0.02)
+    assert low < 0.5 and fit.friction > 0.9
+
+
+def test_forecast_is_the_change_of_the_shortfall_along_the_horizon() -> None:
+    fit = TyreFit(TyreSaturationConfig(friction_prior=0.6))
+    demand = np.array([0.0, 1.0, 2.0, 3.0, 3.0])
+    d = forecast_mps2(0.2, demand, fit)
+    assert d[0] == pytest.approx(0.2)
+    expected = 0.2 + shortfall_mps2(demand, 0.6 * G_MPS2)
+    assert np.allclose(d, expected)
+    # a steady demand: the filter's d at every stage
+    steady = forecast_mps2(-0.7, np.full(5, 3.0), fit)
+    assert np.allclose(steady, -0.7)
+
+
+@pytest.mark.parametrize("field,value", [("friction_prior", 0.0), ("friction_prior", 2.0),
+                                         ("time_constant_s", math.nan), ("enabled", 1)])
+def test_config_refuses_bad_values(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field if field != "friction_prior" or value == 0.0
+                       else "friction_min"):
+        TyreSaturationConfig(**{field: value})
