@@ -27,7 +27,7 @@ import numpy as np
 
 from controller.law.actuator_model import ActuatorModel, CommandHistory, lag_step
 from controller.law.lookahead_model import STEER, DiscreteLookahead
-from controller.law.lookahead_mpc import LookaheadConfig, LookaheadMpc
+from controller.law.lookahead_mpc import LookaheadConfig, LookaheadDesign, LookaheadMpc
 from controller.law.model import VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
@@ -147,7 +147,8 @@ class LookaheadSteering:
         return LookaheadCycle(result, z, delta_now)
 
     def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,
-                      disturbance_mps2: float, bank_mps2: float, design) -> np.ndarray:
+                      disturbance_mps2: float, bank_mps2: float,
+                      design: LookaheadDesign) -> np.ndarray:
         """The disturbance [m/s^2] at each look-up of ``yaw_rates`` (the dead-time segments,
         then stages 0..N): the tyre forecast, once the fit has taken in where the car is."""
         if not (self.config.tyre.enabled and math.isfinite(disturbance_mps2)):
