@@ -88,7 +88,7 @@ class LookaheadConfig:
     solve [s] (0: none); the speed grid of the offline design; the tyre forecast of the
     disturbance along the horizon."""
 
-    horizon: int = 15
+    horizon: int = 30
     sample_time_s: float = 0.02
     weights: LookaheadWeights = field(default_factory=LookaheadWeights)
     tube: TubeKind = TubeKind.PROBABILISTIC
@@ -178,6 +178,11 @@ class LookaheadDesign:
     free_stages: int
     backend: QpBackend
     slack_linear_weight: float
+
+    @functools.cached_property
+    def no_bound(self) -> np.ndarray:
+        """The a_y rows' open side: QP_INF for each constrained stage."""
+        return np.full(self.Su.shape[1] - self.free_stages, QP_INF)
 
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
@@ -314,8 +319,8 @@ class LookaheadMpc:
             return d.margin_ay
         var = d.variance_ay
         if error_covariance is not None:
-            var = var + np.einsum("ij,jk,ik->i", d.covariance_rows, error_covariance,
-                                  d.covariance_rows)
+            rows = d.covariance_rows
+            var = var + ((rows @ error_covariance) * rows).sum(axis=1)
         return self._zq * np.sqrt(np.maximum(var, 0.0))
 
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
@@ -328,8 +333,13 @@ class LookaheadMpc:
         cfg = self.config
         d = self.design_at(speed_mps)
         N = cfg.horizon
-        dist = np.broadcast_to(np.asarray(disturbances_mps2, dtype=float), (N + 1,))
-        p = np.concatenate((z0, yaw_rates_radps, dist, (last_command_rad,)))
+        # p = [z0, r_0..r_N, d_0..d_N, u_prev], filled in place (a scalar d fills its block)
+        p = np.empty(STATE_DIM + 2 * N + 3)
+        p[:STATE_DIM] = z0
+        p[STATE_DIM:STATE_DIM + N + 1] = yaw_rates_radps
+        dist = p[STATE_DIM + N + 1:STATE_DIM + 2 * N + 2]
+        dist[:] = disturbances_mps2
+        p[-1] = last_command_rad
         if not np.isfinite(p).all():
             return self._fallback(d, SolveStatus.NON_FINITE_INPUT, 0, 0.0, t0,
                                   "non-finite state, curvature, disturbance or last command",
@@ -347,7 +357,7 @@ class LookaheadMpc:
         # bound limits what the feedback adds to it
         a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[free:],
                            speed_mps * np.abs(yaw_rates_radps[free + 1:]))
-        no_bound = np.full(m, QP_INF)
+        no_bound = d.no_bound
         lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
         upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
         sol = d.backend.solve(f, lower, upper)
