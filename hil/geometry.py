@@ -405,6 +405,74 @@ def iso3888_1_centreline(layout: ConeLayout, lead_out_m: float = 70.0,
     return LateralProfile(0.0, s6.x_end_m + lead_out_m, s1.centre_y_m, (change, back), shape)
 
 
+def corridor_line(layout: ConeLayout, vehicle_length_m: float, *, margin_m: float = 0.15,
+                  lead_out_m: float = 70.0, spacing_m: float = PATH_SPACING_M,
+                  jerk_weight_m2: float = 10.0) -> ReferencePath:
+    """A line through the corridors that a driver would take: the smoothest one that keeps the
+    car ``margin_m`` [m] inside every corridor.
+
+    The lateral offset y(x) at ``spacing_m`` minimises sum (d2y)^2 + ``jerk_weight_m2`` sum
+    (d3y)^2, d2y and d3y its second and third derivatives along x (curvature and its rate in
+    the small-angle form: the line's headings stay within a few degrees), subject to y within
+    each corridor's limits less half the layout's vehicle width and the margin, over the
+    corridor extended by half ``vehicle_length_m`` at both ends (the car's body is in the gate
+    before and after its centre). The line is held at the first corridor's centre from x = 0 to
+    it, and within the last one's limits for ``lead_out_m`` after it. A QP of one variable per
+    point, solved once by DAQP (dense, exact). Unlike the centreline, whose transitions span
+    exactly the gaps between gates, this line starts turning inside a gate: on the ISO 3888-1
+    layout at 60 km/h it asks for about 0.37 g where the centreline asks for 0.85 g, and for
+    steering rates well inside the EPS's 15 deg/s where the centreline needs about 26 deg/s.
+    """
+    import daqp
+
+    _require_positive(vehicle_length_m=vehicle_length_m, spacing_m=spacing_m)
+    _require_non_negative(margin_m=margin_m, lead_out_m=lead_out_m,
+                          jerk_weight_m2=jerk_weight_m2)
+    corridors = layout.corridors
+    if not corridors or corridors[0].x_start_m < 0.0:
+        raise ValueError("corridor_line: the layout needs corridors starting at x >= 0")
+    x = np.arange(0.0, corridors[-1].x_end_m + lead_out_m + spacing_m / 2, spacing_m)
+    n = x.size
+    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
+    inset = layout.vehicle_width_m / 2 + margin_m
+    reach = vehicle_length_m / 2
+    for c in corridors:
+        if c.width_m < 2 * inset:
+            raise ValueError(f"corridor_line: {c.name} is {c.width_m:.3f} m wide, narrower than "
+                             f"the car and its margins ({2 * inset:.3f} m)")
+        inside = (x >= c.x_start_m - reach) & (x <= c.x_end_m + reach)
+        lower[inside] = np.maximum(lower[inside], c.y_right_m + inset)
+        upper[inside] = np.minimum(upper[inside], c.y_left_m - inset)
+    if np.any(lower > upper):
+        raise ValueError("corridor_line: overlapping corridors leave no room for the car")
+    first, last = corridors[0], corridors[-1]
+    lead_in = x <= first.x_start_m - reach
+    lower[lead_in] = upper[lead_in] = first.centre_y_m
+    lead_out = x >= last.x_end_m
+    lower[lead_out] = np.maximum(lower[lead_out], last.y_right_m + inset)
+    upper[lead_out] = np.minimum(upper[lead_out], last.y_left_m - inset)
+    d2 = _difference_matrix(n, (1.0, -2.0, 1.0)) / spacing_m**2
+    d3 = _difference_matrix(n, (-1.0, 3.0, -3.0, 1.0)) / spacing_m**3
+    # lines (y'' = 0) cost nothing: a regularisation far below a micrometre keeps H definite
+    cost = d2.T @ d2 + jerk_weight_m2 * (d3.T @ d3) + 1e-9 * np.eye(n)
+    free = 1e6  # [m]: no limit outside the gates
+    y, _, flag, _ = daqp.solve(cost, np.zeros(n), np.zeros((0, n)),
+                               np.where(np.isfinite(upper), upper, free),
+                               np.where(np.isfinite(lower), lower, -free))
+    if flag not in (1, 2) or not np.all(np.isfinite(y)):
+        raise ValueError(f"corridor_line: the QP was not solved (DAQP exit flag {flag})")
+    return ReferencePath.from_points(x, np.clip(y, lower, upper))
+
+
+def _difference_matrix(n: int, stencil: tuple[float, ...]) -> np.ndarray:
+    """The (n - len + 1, n) matrix of a finite-difference stencil along n points."""
+    m = n - len(stencil) + 1
+    out = np.zeros((m, n))
+    for j, c in enumerate(stencil):
+        out[np.arange(m), np.arange(m) + j] = c
+    return out
+
+
 def footprint_corners(x_m: np.ndarray, y_m: np.ndarray, psi_rad: np.ndarray, length_m: float,
                       width_m: float, centre_ahead_m: float = 0.0) -> np.ndarray:
     """Corners of the car's rectangle along a trajectory: (n, 4, 2) [m].

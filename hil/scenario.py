@@ -5,7 +5,10 @@ A scenario file holds the harness's own keys and the plant's tables:
     name, group ("paper" | "stress" | "check"), description, duration_s   harness
     [path]        kind = "double_lane_change" | "falcone_tanh" | "circle" | "lateral_step"
                   | "iso3888_1" | "csv" (with file = "path.csv", relative to the scenario file),
-                  and the keyword arguments of the matching generator in :mod:`hil.geometry`
+                  and the keyword arguments of the matching generator in :mod:`hil.geometry`;
+                  iso3888_1 also takes line = "centre" (default) | "planned" (the
+                  smoothest line inside the cones, :func:`hil.geometry.corridor_line`,
+                  line_margin_m from each gate's limits, 0.15 m by default)
     [controller]  optional: offset_free = true (the estimator's disturbance state)
     [vehicle] [road] [actuator] [sensors] [initial] [driver]
                   the plant emulator's tables (:mod:`plant_emulator.config`)
@@ -186,9 +189,16 @@ def _build_path(table: dict[str, Any], source: str,
         if kind == "iso3888_1":
             length = float(table.pop("vehicle_length_m", 4.6))
             width = float(table.get("vehicle_width_m", 1.8))
+            line = table.pop("line", "centre")
+            margin = table.pop("line_margin_m", 0.15)
             layout = geometry.iso3888_1_layout(**table)
-            return (geometry.iso3888_1_centreline(layout).path(),
-                    Corridors(layout, length, width))
+            if line == "centre":
+                path = geometry.iso3888_1_centreline(layout).path()
+            elif line == "planned":
+                path = geometry.corridor_line(layout, length, margin_m=margin)
+            else:
+                raise ScenarioError(f"{where}: line must be 'centre' or 'planned', got {line!r}")
+            return path, Corridors(layout, length, width)
         if kind == "csv":
             file = table.pop("file", None)
             if not isinstance(file, str):

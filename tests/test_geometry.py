@@ -14,6 +14,7 @@ from hil.geometry import (
     circle,
     cone_strikes,
     cone_strikes_from_corners,
+    corridor_line,
     corridors_left,
     double_lane_change,
     footprint_corners,
@@ -294,3 +295,36 @@ def test_bad_trajectories_are_refused():
         cone_strikes_from_corners(layout, corners)
     with pytest.raises(ValueError, match="vehicle_width_m"):
         iso3888_1_layout(0.0)
+
+
+# --- a line planned inside the cones --------------------------------------------------------
+
+
+def test_the_planned_iso_line_keeps_the_whole_car_inside_the_cones():
+    layout = iso3888_1_layout(1.8)
+    path = corridor_line(layout, 4.6, margin_m=0.15)
+    strikes = cone_strikes(layout, path.x_m, path.y_m, path.heading_rad, length_m=4.6,
+                           width_m=1.8)
+    assert strikes.count == 0
+    corners = footprint_corners(path.x_m, path.y_m, path.heading_rad, 4.6, 1.8)
+    assert corridors_left(layout, corners) == ()
+    # it starts on the first gate's centre and ends inside the last gate
+    assert path.y_m[0] == pytest.approx(layout.corridors[0].centre_y_m, abs=1e-6)
+    last = layout.corridors[-1]
+    assert last.y_right_m + 0.9 <= path.y_m[-1] <= last.y_left_m - 0.9
+
+
+def test_the_planned_iso_line_asks_less_than_0_4_g_at_60_kmh_where_the_centreline_asks_0_85():
+    layout = iso3888_1_layout(1.8)
+    planned = corridor_line(layout, 4.6)
+    centre = iso3888_1_centreline(layout).path()
+    assert KMH60**2 * np.abs(planned.curvature_1pm).max() < 0.4 * G
+    assert KMH60**2 * np.abs(centre.curvature_1pm).max() > 0.8 * G
+
+
+def test_a_line_through_a_gate_narrower_than_the_car_is_refused():
+    layout = iso3888_1_layout(1.8)
+    with pytest.raises(ValueError, match="narrower than the car"):
+        corridor_line(layout, 4.6, margin_m=0.3)
+    with pytest.raises(ValueError, match="vehicle_length_m"):
+        corridor_line(layout, 0.0)
