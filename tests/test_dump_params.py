@@ -16,7 +16,7 @@ from controller.law.disturbance import (
     ParameterRanges,
 )
 from controller.law.mpc_config import TubeKind
-from controller.node.params import ParamsError, dump_params, parse_params, profile_defaults
+from controller.node.params import dump_params, parse_params, profile_defaults
 
 
 @pytest.mark.parametrize("profile", ["tubesteer", "paper"])
@@ -60,13 +60,11 @@ def test_non_default_parameters_round_trip():
     assert parse_params(dump_params(r)) == r
 
 
-def test_a_field_a_parameter_file_cannot_set_is_refused_not_lost():
-    # tuple[float, ...] fields (the preview's points) are not read by parse_params: a changed
-    # one cannot be written, and dump_params says so instead of dropping it
+def test_a_changed_variable_length_field_is_written_and_read_back():
+    # tuple[float, ...] fields (the preview's points): any length round-trips
     p = profile_defaults("paper")
     p = replace(p, preview=replace(p.preview, multipliers=(1.0, 2.0), weights=(0.6, 0.4)))
-    with pytest.raises(ParamsError, match=r"preview\.multipliers"):
-        dump_params(p)
+    assert parse_params(dump_params(p)) == p
 
 
 def test_floats_are_written_exactly():

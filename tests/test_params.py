@@ -17,6 +17,7 @@ from controller.law.mpc_config import MpcConfig, TubeKind
 from controller.node.params import (
     ControllerParams,
     ParamsError,
+    dump_params,
     load_params,
     parse_params,
     profile_defaults,
@@ -222,3 +223,16 @@ def test_with_tube_takes_the_tubes_of_the_profile() -> None:
         with_tube(tube, "paper")
     with pytest.raises(ParamsError, match="tube probabilistic"):
         with_tube(profile_defaults("paper"), "probabilistic")
+
+
+def test_variable_length_tuples_are_read_and_written() -> None:
+    """The preview's points (any number of them) round-trip through a parameter file."""
+    setup = parse_params('[mpc]\nprofile = "paper"\n[preview]\nmultipliers = [1.0, 2.5]\n'
+                         "weights = [0.6, 0.4]\n")
+    assert setup.preview.multipliers == (1.0, 2.5)
+    assert setup.preview.weights == (0.6, 0.4)
+    assert parse_params(dump_params(setup)) == setup
+    with pytest.raises(ParamsError, match=r"preview.multipliers\[1\]: expected a number"):
+        parse_params('[preview]\nmultipliers = [1.0, "x"]\nweights = [0.5, 0.5]\n')
+    with pytest.raises(ParamsError, match=r"preview\.multipliers: expected a list"):
+        parse_params("[preview]\nmultipliers = 3\n")

@@ -159,6 +159,10 @@ def _convert(value: object, annotation: object, where: str) -> object:
             raise ParamsError(f"{where}: expected one of {choices}, got {value!r}") from None
     if origin is tuple:
         args = typing.get_args(annotation)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]: any length
+            if not isinstance(value, list):
+                raise ParamsError(f"{where}: expected a list, got {value!r}")
+            return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if not isinstance(value, list):
             raise ParamsError(f"{where}: expected a list of {len(args)} numbers, got {value!r}")
         if len(value) != len(args):
@@ -308,9 +312,8 @@ def _dump_value(value: object, annotation: object, where: str) -> object:
 
 
 def _dump_table(cls: type, obj: object, where: str, default: object | None = None) -> dict:
-    """The init fields of the dataclass ``obj`` as a TOML table. A variadic tuple
-    (``tuple[float, ...]``) is not read by :func:`parse_params`: it is left out when it equals
-    ``default``'s (the profile keeps it) and refused otherwise."""
+    """The init fields of the dataclass ``obj`` as a TOML table (``default``: the same
+    dataclass of the profile, passed down to the nested tables)."""
     hints = typing.get_type_hints(cls)
     table: dict[str, object] = {}
     for f in dataclasses.fields(cls):
@@ -318,11 +321,6 @@ def _dump_table(cls: type, obj: object, where: str, default: object | None = Non
             continue
         value, annotation = getattr(obj, f.name), hints[f.name]
         sub_default = getattr(default, f.name) if default is not None else None
-        if typing.get_origin(annotation) is tuple and typing.get_args(annotation)[-1:] == (...,):
-            if default is not None and value == sub_default:
-                continue
-            raise ParamsError(f"{where}.{f.name}: a parameter file cannot set this field yet, "
-                              f"so {value!r} cannot be written")
         if dataclasses.is_dataclass(annotation):
             table[f.name] = _dump_table(annotation, value, f"{where}.{f.name}", sub_default)
         else:
