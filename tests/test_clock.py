@@ -265,3 +265,11 @@ def test_a_caller_who_turned_the_collector_off_gets_no_collections():
     finally:
         gc.enable()
         gc.collect()
+
+
+def test_the_real_time_loop_runs_on_the_monotonic_clock():
+    """The node's timers take differences of this clock: a wall clock steps (NTP, the user)."""
+    import inspect
+    import time
+
+    assert inspect.signature(run_loop).parameters["clock"].default is time.monotonic

@@ -45,7 +45,8 @@ from controller.law.mpc import TubeMpc
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
 from controller.node.core import SOLVER_STATUS_CODE, ControllerCore, CycleRecord
-from controller.node.modes import FaultReason, Mode, NodeConfig
+from controller.node.inputs import InputMonitor
+from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, NodeConfig, next_mode
 from controller.node.params import ControllerParams
 from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
@@ -576,6 +577,7 @@ ACTIONS = st.one_of(
     })),
     st.tuples(st.just("step")),
     st.tuples(st.just("wait"), st.integers(1, 30)),
+    st.tuples(st.just("rewind"), st.integers(1, 100)),
 )
 
 
@@ -660,6 +662,8 @@ class _Fuzz:
                 self.t_ms += 10
                 if self.t_ms % 20 == 0:
                     self.step()
+        elif kind == "rewind":  # the clock steps back by up to a second
+            self.t_ms = max(0, self.t_ms - 10 * action[1])
 
 
 @settings(max_examples=40, deadline=None)
@@ -800,10 +804,12 @@ def test_a_yaw_rate_between_the_two_halves_of_a_pose_does_not_lose_the_pose(benc
         t0 = frames[position].timestamp
         frames[late_dynamics].timestamp = t0 + 0.0003  # won the bus after the position
         frames[heading].timestamp = t0 + 0.0006
-        order = ([f for i, f in enumerate(frames) if i < position and i != late_dynamics]
+        rest = [f for i, f in enumerate(frames) if i not in (position, late_dynamics, heading)]
+        # arrivals in time order (a clock that steps back is a fault): the rest of the pose's
+        # tick, then the position, the late yaw rate and the heading, then the next tick
+        order = ([f for f in rest if f.timestamp <= t0]
                  + [frames[position], frames[late_dynamics], frames[heading]]
-                 + [f for i, f in enumerate(frames)
-                    if i > position and i not in (late_dynamics, heading)])
+                 + [f for f in rest if f.timestamp > t0])
         before = bench.core.estimator.snapshot()
         for f in order[:order.index(frames[heading]) + 1]:
             bench._feed(f)
@@ -816,3 +822,103 @@ def test_a_yaw_rate_between_the_two_halves_of_a_pose_does_not_lose_the_pose(benc
         for f in order[order.index(frames[heading]) + 1:]:
             bench._feed(f)
         bench.k += 1
+
+
+# ---- a clock that steps back ---------------------------------------------------------------
+
+#: how far the tests' clock steps back [s]: far beyond the fault time and every input's timeout
+CLOCK_STEP_BACK_S = 1.0
+
+
+def _step_clock_back(bench: Bench, seconds: float = CLOCK_STEP_BACK_S) -> None:
+    """The bench's clock (the car's frames and the core's cycles) goes back ``seconds``."""
+    bench.k -= round(seconds / CYCLE_S)
+    assert bench.k >= 0
+
+
+def test_a_clock_stepped_back_while_degraded_faults_at_once(bench):
+    """``now - last`` of a clock stepped back is negative: without a check DEGRADED outlasts its
+    fault time by the step (here 1 s instead of 0.2 s)."""
+    assert bench.run(1.5)[-1].mode is Mode.ACTIVE
+    lost = bench.run(0.1, Faults(skip=POSE))
+    assert lost[-1].mode is Mode.DEGRADED
+    _step_clock_back(bench)
+    after = bench.run(0.6, Faults(skip=POSE))
+    assert (after[0].mode, after[0].record.reason) == (Mode.FAULT, FaultReason.CLOCK_BACKWARDS)
+    assert not any(c.enabled for c in after)
+    assert {c.mode for c in after} == {Mode.FAULT}
+    assert bench.core.counts["clock_backwards"] == 1
+
+
+def test_a_clock_stepped_back_as_every_input_is_lost_faults_at_once(bench):
+    """Stepped back the moment the car goes silent, the inputs' times lie in the future: without
+    a check they read as fresh and the node stays ACTIVE for the whole step."""
+    assert bench.run(1.5)[-1].mode is Mode.ACTIVE
+    _step_clock_back(bench)
+    silent = bench.idle(0.5)
+    assert (silent[0].mode, silent[0].record.reason) == (Mode.FAULT, FaultReason.CLOCK_BACKWARDS)
+    assert not any(c.enabled for c in silent)
+    assert_within_limits([c.angle_rad for c in bench.cycles])
+
+
+def test_a_frame_stamped_before_the_last_cycle_faults_the_next_one(bench):
+    """The core's time runs through its frames as well as its cycles: a frame earlier than the
+    last time taken is the clock stepping back too."""
+    assert bench.run(1.5)[-1].mode is Mode.ACTIVE
+    back = bench.t_s - CLOCK_STEP_BACK_S
+    frame = bench.car_tx.cycle(back, bench.car())[0]
+    bench.core.on_frame(frame, back)
+    cycle = bench._step(bench.t_s + STEP_LATENCY_S)
+    assert (cycle.mode, cycle.record.reason) == (Mode.FAULT, FaultReason.CLOCK_BACKWARDS)
+
+
+def test_after_a_clock_fault_the_node_works_on_the_new_time_line(bench):
+    """The times taken before the step are forgotten: the inputs count as fresh again only once
+    they arrive on the new time line, and after the request drops the node engages again."""
+    bench.run(1.5)
+    _step_clock_back(bench)
+    assert {c.mode for c in bench.run(0.3)} == {Mode.FAULT}
+    assert bench.run(0.2, engage=False)[-1].mode is Mode.STANDBY
+    again = bench.run(0.4)
+    assert again[-1].mode is Mode.ACTIVE and again[-1].record.mpc is not None
+    assert modes_in_order(bench.cycles) == [Mode.ACTIVE, Mode.FAULT, Mode.STANDBY, Mode.ACTIVE]
+    assert_within_limits([c.angle_rad for c in bench.cycles])
+
+
+@pytest.mark.parametrize("when", [math.nan, math.inf, -math.inf])
+def test_a_time_that_is_not_a_number_is_a_clock_fault(bench, when):
+    assert bench.run(1.5)[-1].mode is Mode.ACTIVE
+    frames = bench.core.step(when) + bench.core.finish(when)
+    command = bench.rx.check(frames[0])
+    assert isinstance(command, Decoded) and not command.values["SteerEnable"]
+    assert abs(command.values["SteerAngleCmd"] - bench.cycles[-1].angle_rad) <= MAX_STEP_RAD
+    assert bench.core.mode == (Mode.FAULT, FaultReason.CLOCK_BACKWARDS, None)
+    frame = bench.car_tx.cycle(bench.t_s, bench.car())[0]
+    bench.core.on_frame(frame, when)  # refused, never raises
+    assert bench.core.counts["frame_errors"] == 0
+
+
+def test_the_mode_machine_faults_on_a_time_before_degraded_began():
+    """next_mode's own timer: ``now - since`` of a clock stepped back is negative, never the
+    fault time, and would hold DEGRADED (and the plan) until the clock caught up."""
+    degraded = ModeState(Mode.DEGRADED, FaultReason.POSE_STALE, degraded_since_s=10.0)
+    lost = ModeInputs(10.1, FaultReason.POSE_STALE, engage_requested=True, actuator_fault=False)
+    assert next_mode(degraded, lost, FAULT_TIME_S).mode is Mode.DEGRADED
+    stepped_back = lost._replace(now_s=5.0)
+    assert next_mode(degraded, stepped_back, FAULT_TIME_S) == (
+        Mode.FAULT, FaultReason.CLOCK_BACKWARDS, None)
+    active = next_mode(ModeState(Mode.ACTIVE), lost._replace(problem=FaultReason.CLOCK_BACKWARDS),
+                       FAULT_TIME_S)
+    assert active == (Mode.FAULT, FaultReason.CLOCK_BACKWARDS, None)
+
+
+def test_an_input_stamped_after_now_is_not_fresh():
+    monitor = InputMonitor(DB)
+    spec = DB.spec("SteeringStatus")
+    for name in ("PosePosition", "PoseHeading", "VehicleDynamics", "SteeringStatus",
+                 "DriverRequest"):
+        monitor.last_accepted_s[name] = 10.0
+    assert monitor.stale(10.0 + 0.5 * spec.cycle_time_s) is FaultReason.NONE
+    assert monitor.stale(5.0) is FaultReason.POSE_STALE
+    monitor.forget()
+    assert monitor.stale(10.0) is FaultReason.POSE_STALE and not monitor.last_accepted_s

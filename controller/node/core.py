@@ -21,6 +21,15 @@ One cycle:
 4. pass the request through the one limiter (:mod:`controller.law.limiter`), whatever happened;
 5. pack SteeringCommand (``step`` ends here), then the record and ControllerStatus (``finish``).
 
+Every time the core is handed (a frame's arrival, a cycle's, a send's) must be finite and no
+earlier than the last it took: the freshness of the inputs, DEGRADED's fault time and the
+limiter's rate step all compute ``now - last``, which a clock stepped back makes negative, fresh
+and within every timeout for as long as the step. A time earlier than the last is a fault
+(``FaultReason.CLOCK_BACKWARDS``: FAULT at once from ACTIVE or DEGRADED, latched as any fault);
+every time taken before it is forgotten (the inputs are stale until they arrive again, the filter
+starts anew) and the core carries on from the earlier time. A time that is not a number is the
+same fault; the frame that came with it is dropped, the cycle runs at the last good time.
+
 A pose is two frames with one counter, taken at the arrival of its first half (the position), or
 at a later measurement's time if one was fused between the halves.
 The position is projected on the path, the preview points' starting segments are found and the
@@ -175,6 +184,10 @@ class ControllerCore:
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
         self._last_sent_s: float | None = None
+        #: the latest time taken [s, the caller's clock]: an earlier one is a clock fault
+        self._latest_s = -math.inf
+        #: a clock fault seen since the last cycle, for that cycle's mode machine
+        self._clock_fault = False
         self._speed_mps = math.nan
         self._yaw_rate = math.nan
         self._steer_meas = math.nan
@@ -209,7 +222,8 @@ class ControllerCore:
     def on_frame(self, msg: can.Message, now_s: float) -> None:
         """Check and take in one received frame; never raises (a handler error is counted)."""
         try:
-            self._on_frame(msg, now_s)
+            if self._take_time(now_s):
+                self._on_frame(msg, now_s)
         except Exception:  # a bad frame must not take the node down
             self.counts["frame_errors"] += 1
 
@@ -302,6 +316,7 @@ class ControllerCore:
         raises: an unexpected error inside the cycle latches FAULT (INTERNAL_ERROR) and the
         command, not enabled, follows the measured wheel angle through the limiter.
         """
+        now_s = self._cycle_time(now_s)
         try:
             return self._step(now_s)
         except Exception:  # the barrier: a node must not die mid-drive
@@ -335,6 +350,48 @@ class ControllerCore:
     def cycle(self, now_s: float) -> list[can.Message]:
         """:meth:`step` and :meth:`finish` at once, for a caller without a deadline."""
         return self.step(now_s) + self.finish(now_s)
+
+    # ---- the clock ---------------------------------------------------------------------------
+    def _take_time(self, now_s: float) -> bool:
+        """Take ``now_s`` [s] as the latest time; False if it cannot be used (not finite).
+
+        A time earlier than the latest is a clock fault for the next cycle: the core starts a
+        new time line at ``now_s`` (:meth:`_restart_time_line`) and takes it.
+        """
+        if math.isfinite(now_s) and now_s >= self._latest_s:
+            self._latest_s = now_s
+            return True
+        self.counts["clock_backwards"] += 1
+        self._clock_fault = True
+        if not math.isfinite(now_s):
+            return False
+        self._restart_time_line(now_s)
+        return True
+
+    def _cycle_time(self, now_s: float) -> float:
+        """The time a cycle (or the last frame) runs at: ``now_s`` once taken, else, for a time
+        that is not a number, the latest good one (0 before any)."""
+        if self._take_time(now_s):
+            return now_s
+        return self._latest_s if math.isfinite(self._latest_s) else 0.0
+
+    def _restart_time_line(self, now_s: float) -> None:
+        """Forget every time taken on a clock that stepped back to ``now_s`` [s]."""
+        self._latest_s = now_s
+        # each input is stale until it arrives again, rather than fresh until the clock is back
+        self.monitor.forget()
+        # the filter's time, the pose half and the plan are all on the old time line
+        self.estimator.reset()
+        self._position = None
+        self._pose_new = False
+        self.law.reset()
+        self._plan_hold = []
+        self._fallbacks_in_row = 0
+        self._steer_time_s = now_s
+        if self._last_sent_s is not None:
+            # the last command left at the latest at the new "now": the next one is measured
+            # from here, so it moves no more than the time that really passed allows
+            self._last_sent_s = now_s
 
     def _internal_error(self) -> None:
         self.counts["internal_errors"] += 1
@@ -447,9 +504,11 @@ class ControllerCore:
 
         The next command's rate step is then measured from the send, not from the start of
         the cycle, so that a slow cycle followed by a fast one cannot exceed the rate at the
-        actuator: the next frame leaves at least ``now - t_s`` after this one.
+        actuator: the next frame leaves at least ``now - t_s`` after this one. A send time
+        that is not a number lets the next command not move at all (the limiter's rule for an
+        unknown elapsed time); an earlier one than the core has seen is a clock fault.
         """
-        self._last_sent_s = t_s
+        self._last_sent_s = t_s if self._take_time(t_s) else math.nan
 
     def _limit(self, requested: float, now_s: float) -> LimitedCommand:
         """The one gate, with the time since the last command sent (rate over time)."""
@@ -464,6 +523,10 @@ class ControllerCore:
 
     def _problem(self, now_s: float) -> FaultReason:
         cfg = self.setup.node
+        if self._clock_fault:
+            # seen once, by the first cycle after it: FAULT if steering (modes.next_mode)
+            self._clock_fault = False
+            return FaultReason.CLOCK_BACKWARDS
         stale = self.monitor.stale(now_s)
         if stale is not FaultReason.NONE:
             return stale
@@ -521,7 +584,7 @@ class ControllerCore:
 
     def shutdown_frames(self, now_s: float) -> list[can.Message]:
         """The last frames on leaving: not enabled, the wheel left where it is."""
-        return [self._hold_wheel(now_s)[1]]
+        return [self._hold_wheel(self._cycle_time(now_s))[1]]
 
     def _hold_wheel(self, now_s: float) -> tuple[LimitedCommand, can.Message]:
         """A command that is not enabled and follows the measured wheel angle, limited."""

@@ -6,6 +6,9 @@ pose, 150 ms for the driver request). A rejected frame (bad CRC, repeated or jum
 wrong length, value out of range) does not refresh anything: a frozen counter or a stream of
 corrupted frames makes the input stale as surely as silence does. Rejections are counted by
 reason, and so are frames the controller does not listen to.
+
+An input stamped later than ``now_s`` is not fresh either: that is a clock that stepped back, and
+``now - last`` would be negative, below any timeout, for as long as the step.
 """
 
 from __future__ import annotations
@@ -50,6 +53,12 @@ class InputMonitor:
         # worked out once: stale() runs on every cycle
         self._timeouts = {name: self.timeout_s(name) for name in REQUIRED}
 
+    def forget(self) -> None:
+        """Drop every time taken (the clock they were taken on stepped back): each input is
+        stale until its next accepted frame. The counters are kept."""
+        self.last_accepted_s.clear()
+        self.last_rejected_s.clear()
+
     def timeout_s(self, name: str) -> float:
         cycle = self.db.spec(name).cycle_time_s or 0.1
         return self.stale_after_cycles * cycle
@@ -57,13 +66,14 @@ class InputMonitor:
     def stale(self, now_s: float) -> FaultReason:
         """The first required input that is not fresh at ``now_s`` (NONE if all are).
 
-        A stale input whose own frames were recently rejected is reported as an E2E error.
+        A stale input whose own frames were recently rejected is reported as an E2E error. An
+        input accepted after ``now_s`` (the clock stepped back) is not fresh.
         """
         timeouts = self._timeouts
         for name, reason in REQUIRED.items():
             last = self.last_accepted_s.get(name)
-            if last is None or now_s - last > timeouts[name]:
+            if last is None or not 0.0 <= now_s - last <= timeouts[name]:
                 refused = self.last_rejected_s.get(name)
-                recent_reject = refused is not None and now_s - refused <= timeouts[name]
+                recent_reject = refused is not None and 0.0 <= now_s - refused <= timeouts[name]
                 return FaultReason.E2E_ERROR if recent_reject and last is not None else reason
         return FaultReason.NONE

@@ -5,8 +5,9 @@
     ACTIVE    engage requested and every input valid: the tube MPC steers.
     DEGRADED  ACTIVE, but an input went stale or invalid less than ``fault_time_s`` ago: the last
               nominal plan is held (through the limiter) while the input may come back.
-    FAULT     an input stayed lost for ``fault_time_s``, or the actuator reported a fault while
-              ACTIVE; latched until the engage request drops.
+    FAULT     an input stayed lost for ``fault_time_s``, the actuator reported a fault while
+              ACTIVE, or the clock stepped back (no timer can be trusted: at once, from ACTIVE
+              or DEGRADED); latched until the engage request drops.
 
 Transitions (evaluated once per control cycle):
     OFF/STANDBY -> ACTIVE     inputs valid, engage requested, the actuator Ready or Active and
@@ -15,9 +16,10 @@ Transitions (evaluated once per control cycle):
     STANDBY -> OFF            inputs invalid
     ACTIVE -> STANDBY/OFF     engage request dropped (OFF if an input is invalid too)
     ACTIVE -> DEGRADED        an input invalid
-    ACTIVE -> FAULT           actuator fault
+    ACTIVE -> FAULT           actuator fault, or the clock stepped back
     DEGRADED -> ACTIVE        inputs valid again within fault_time_s (engage still requested)
-    DEGRADED -> FAULT         inputs still invalid after fault_time_s
+    DEGRADED -> FAULT         inputs still invalid after fault_time_s, or the clock stepped back
+                              (a time before DEGRADED began counts as that too)
     DEGRADED -> STANDBY/OFF   engage request dropped
     FAULT -> STANDBY/OFF      engage request dropped (the only way out)
 
@@ -66,6 +68,8 @@ class FaultReason(enum.IntEnum):
     POSE_INVALID = 10
     INTERNAL_ERROR = 11
     SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
+    #: a time earlier than one already taken (or not a number): every ``now - last`` is wrong
+    CLOCK_BACKWARDS = 13
 
 
 class ModeInputs(NamedTuple):
@@ -101,10 +105,17 @@ def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> Mode
         return ModeState(Mode.FAULT, FaultReason.ACTUATOR_FAULT)
     if ok:
         return ModeState(Mode.ACTIVE)
+    if inputs.problem is FaultReason.CLOCK_BACKWARDS:
+        # DEGRADED's grace is a timer, and the clock that would end it cannot be trusted
+        return ModeState(Mode.FAULT, FaultReason.CLOCK_BACKWARDS)
     since = state.degraded_since_s
     if mode is not Mode.DEGRADED or since is None:
         since = inputs.now_s
-    if inputs.now_s - since >= fault_time_s:
+    elapsed = inputs.now_s - since
+    if not elapsed >= 0.0:
+        # a time before DEGRADED began (or NaN) would hold DEGRADED until the clock caught up
+        return ModeState(Mode.FAULT, FaultReason.CLOCK_BACKWARDS)
+    if elapsed >= fault_time_s:
         return ModeState(Mode.FAULT, state.reason if mode is Mode.DEGRADED else inputs.problem)
     reason = state.reason if mode is Mode.DEGRADED else inputs.problem
     return ModeState(Mode.DEGRADED, reason, since)
