@@ -353,7 +353,7 @@ def test_commands_within_limits_across_every_mode_change(bench):
     bench.run(0.4, Faults(corrupt=POSE), steer_angle_rad=far)    # DEGRADED, FAULT
     bench.run(0.2, Faults(corrupt=POSE), engage=False, steer_angle_rad=-far)  # OFF
     bench.run(3.6, engage=False, steer_angle_rad=0.5)            # STANDBY, wheel beyond 25 deg
-    bench.run(0.3, steer_angle_rad=0.5)                          # ACTIVE
+    bench.run(0.3, steer_angle_rad=0.5)                          # STANDBY: no command reaches
     bench.run(0.2, engage=False, steer_angle_rad=-0.5)           # STANDBY
     assert {c.mode for c in bench.cycles} == set(Mode)
     assert_within_limits([c.angle_rad for c in bench.cycles])
@@ -384,6 +384,26 @@ def test_first_enabled_command_starts_from_the_measured_angle(bench, start):
     assert abs(first.angle_rad - first.measured_rad) <= 2 * MAX_STEP_RAD + 1e-12, (
         f"first enabled command {math.degrees(first.angle_rad):.3f} deg with the wheel at "
         f"{math.degrees(first.measured_rad):.3f} deg")
+
+
+def test_no_engaging_with_the_wheel_beyond_the_angle_limit(bench):
+    """A wheel at 30 deg (inside the DBC's range) is beyond every command (25 deg at most):
+    engaging there would step the wheel to the limit. The gate compares the command with the
+    measured angle as it is, not as the limiter would clamp it; once the driver brings the
+    wheel back within reach, the command catches up and the node engages without a step."""
+    thirty = math.radians(30.0)
+    waiting = bench.run(2.0, engage=False, steer_angle_rad=thirty)
+    assert waiting[-1].angle_rad >= MAX_ANGLE_RAD - QUANTUM_RAD  # the command is at the limit
+    requested = bench.run(0.5, steer_angle_rad=thirty)
+    assert not any(c.enabled for c in requested), (
+        f"engaged with the wheel at 30 deg and the command at "
+        f"{math.degrees(next(c for c in requested if c.enabled).angle_rad):.3f} deg")
+    assert {c.mode for c in requested} == {Mode.STANDBY}
+    back = bench.run(1.0, steer_angle_rad=math.radians(20.0))
+    enabled = [c for c in back if c.enabled]
+    assert enabled and abs(enabled[0].angle_rad - enabled[0].measured_rad) <= (
+        2 * MAX_STEP_RAD + 1e-12)
+    assert_within_limits([c.angle_rad for c in bench.cycles])
 
 
 def _measured_profile(t_s: float) -> float:

@@ -414,8 +414,10 @@ class ControllerCore:
             # whether engaging would step the wheel matters only to a mode that may engage
             # (next_mode reads it in OFF and STANDBY alone): a steering cycle skips the gate
             if not steering:
-                at_wheel = limit(self._steer_meas, self._steer_meas, self.setup.limits).angle_rad
-                ready = (abs(self.last_sent_rad - at_wheel)
+                # the measured angle as it is, not as the limiter would clamp it: a wheel
+                # beyond the angle limit is beyond every command, and engaging there would
+                # step it to the limit; the driver brings it back within reach first
+                ready = (abs(self.last_sent_rad - self._steer_meas)
                          <= self.setup.limits.max_step_rad + 1e-12)
         elif steering and problem is FaultReason.NONE:
             # steering, and the actuator stopped following (off, holding, returning to centre)

@@ -11,7 +11,8 @@
 
 Transitions (evaluated once per control cycle):
     OFF/STANDBY -> ACTIVE     inputs valid, engage requested, the actuator Ready or Active and
-                              the (not enabled) command already at the measured wheel angle
+                              the (not enabled) command already at the measured wheel angle,
+                              unclamped (a wheel beyond the angle limit cannot be engaged)
     OFF -> STANDBY            inputs valid, no engage request
     STANDBY -> OFF            inputs invalid
     ACTIVE -> STANDBY/OFF     engage request dropped (OFF if an input is invalid too)
