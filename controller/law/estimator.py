@@ -42,7 +42,7 @@ from filterpy.kalman import KalmanFilter
 from controller.law.estimator_counters import (
     EstimatorSnapshot,
     InputCounters,
-    Tally,
+    MeasurementCounters,
     Verdict,
 )
 from controller.law.estimator_history import PredictionHistory, Segment
@@ -172,7 +172,8 @@ class ErrorStateEstimator:
         self._ticks = 0
         self._history = PredictionHistory(
             round(self.params.max_measurement_lag_s / self.params.dt_quantum_s))
-        self._tallies = {kind: Tally() for kind in ("pose", "yaw_rate", "lateral_acceleration")}
+        self._tallies = {kind: MeasurementCounters()
+                         for kind in ("pose", "yaw_rate", "lateral_acceleration")}
         self._input_tally = {"accepted": 0, "invalid": 0, "too_old": 0, "not_ready": 0}
         self._initialisations = 0
         self._resets = 0
@@ -356,9 +357,9 @@ class ErrorStateEstimator:
             covariance=covariance,
             disturbance_state=self.params.disturbance_state,
             bank_state=self.params.bank_state,
-            pose=self._tallies["pose"].frozen(),
-            yaw_rate=self._tallies["yaw_rate"].frozen(),
-            lateral_acceleration=self._tallies["lateral_acceleration"].frozen(),
+            pose=self._tallies["pose"].copy(),
+            yaw_rate=self._tallies["yaw_rate"].copy(),
+            lateral_acceleration=self._tallies["lateral_acceleration"].copy(),
             inputs=InputCounters(**self._input_tally),
             initialisations=self._initialisations,
             resets=self._resets,
@@ -449,8 +450,8 @@ class ErrorStateEstimator:
         transition = self._transitions.get(inputs.speed_mps, steps)
         self._kf.predict(u=inputs.vector, B=transition.B, F=transition.F, Q=transition.Q)
 
-    def _fuse_rows(self, tally: Tally, t_s: float, z: tuple[float, ...], rows: tuple[int, ...],
-                   variances: tuple[float, ...]) -> Verdict:
+    def _fuse_rows(self, tally: MeasurementCounters, t_s: float, z: tuple[float, ...],
+                   rows: tuple[int, ...], variances: tuple[float, ...]) -> Verdict:
         """:meth:`_fuse` of a measurement of state entries themselves (H made of unit rows,
         R diagonal), with the innovation and the gate worked out in floats: x[rows] and
         P[rows, rows] are what H x and H P H' are then, exactly, at a fraction of the cost.
@@ -501,8 +502,8 @@ class ErrorStateEstimator:
         # arrays to x and P (a test checks that a non-finite update restores the prior exactly)
         return self._fused(tally, self._ticks, x, P)
 
-    def _fuse(self, tally: Tally, t_s: float, z: np.ndarray, H: np.ndarray, R: np.ndarray,
-              offset: np.ndarray, wrap: list[bool]) -> Verdict:
+    def _fuse(self, tally: MeasurementCounters, t_s: float, z: np.ndarray, H: np.ndarray,
+              R: np.ndarray, offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R)."""
         lag_steps = -self._steps_from_now(t_s)
         if lag_steps > 0:
@@ -524,8 +525,8 @@ class ErrorStateEstimator:
         self._update((hx + innovation)[:, None], R, H)
         return self._fused(tally, self._ticks, x, P)  # no copies: see _fuse_rows
 
-    def _fuse_late(self, tally: Tally, tick: int, z: np.ndarray, H: np.ndarray, R: np.ndarray,
-                   offset: np.ndarray, wrap: list[bool]) -> Verdict:
+    def _fuse_late(self, tally: MeasurementCounters, tick: int, z: np.ndarray, H: np.ndarray,
+                   R: np.ndarray, offset: np.ndarray, wrap: list[bool]) -> Verdict:
         """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
         saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks)
         cut, later, saved_history = self._history.rewind(tick)
@@ -575,7 +576,7 @@ class ErrorStateEstimator:
         self._kf.x, self._kf.P, self._ticks = saved
         self._history.restore(saved_history)
 
-    def _fused(self, tally: Tally, tick: int, x_before: np.ndarray,
+    def _fused(self, tally: MeasurementCounters, tick: int, x_before: np.ndarray,
                P_before: np.ndarray) -> Verdict:
         """Count an update at ``tick``, or undo it (restore x_before, P_before) if not finite."""
         # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -29,13 +29,15 @@ class Verdict(StrEnum):
 
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class MeasurementCounters:
     """Per measurement kind: how many calls ended how, and the last NIS computed.
 
     ``last_nis`` is NaN before the first gate test; ``last_nis_dof`` is its degrees of freedom
     (rows fused). ``consecutive_gated`` is reset by the next fused measurement of the kind: the
     node can treat a long run of rejections (a real jump the filter will not follow) as a fault.
+    The estimator counts in its own instance per kind; a snapshot holds :meth:`copy` of it, so
+    what a snapshot says never changes, and changing it changes nothing in the filter.
     """
 
     accepted: int = 0
@@ -46,6 +48,10 @@ class MeasurementCounters:
     consecutive_gated: int = 0
     last_nis: float = math.nan
     last_nis_dof: int = 0
+
+    def copy(self) -> MeasurementCounters:
+        """The counts as they are now, in an object of their own."""
+        return replace(self)
 
 
 @dataclass(frozen=True)
@@ -121,21 +127,3 @@ class EstimatorSnapshot:
             return None
         return (math.sqrt(self.covariance[ERROR_STATE_DIM, ERROR_STATE_DIM])
                 if self.initialised else math.nan)
-
-
-@dataclass
-class Tally:
-    """Mutable counterpart of :class:`MeasurementCounters`, owned by one estimator."""
-
-    accepted: int = 0
-    gated: int = 0
-    invalid: int = 0
-    too_old: int = 0
-    not_ready: int = 0
-    consecutive_gated: int = 0
-    last_nis: float = math.nan
-    last_nis_dof: int = 0
-
-    def frozen(self) -> MeasurementCounters:
-        return MeasurementCounters(**self.__dict__)
-

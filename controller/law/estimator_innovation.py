@@ -10,7 +10,7 @@ import math
 import numpy as np
 from scipy.stats import chi2
 
-from controller.law.estimator_counters import Tally
+from controller.law.estimator_counters import MeasurementCounters
 
 
 def wrap_angle(angle_rad: float) -> float:
@@ -35,12 +35,13 @@ def nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
 
 class InnovationGate:
     """The chi-square gate at ``gate_probability`` on the NIS of 1- and 2-row updates, counted
-    in the measurement's :class:`Tally`."""
+    in the measurement's :class:`MeasurementCounters`."""
 
     def __init__(self, gate_probability: float) -> None:
         self._threshold = {m: float(chi2.ppf(gate_probability, m)) for m in (1, 2)}
 
-    def passes_innovation(self, tally: Tally, innovation: np.ndarray, S: np.ndarray) -> bool:
+    def passes_innovation(self, tally: MeasurementCounters, innovation: np.ndarray,
+                          S: np.ndarray) -> bool:
         """:meth:`passes` for the NIS of ``innovation`` with covariance ``S``."""
         if len(innovation) == 1:
             nis = float(innovation[0] ** 2 / S[0, 0])
@@ -51,7 +52,7 @@ class InnovationGate:
             nis = float(innovation @ np.linalg.solve(S, innovation))
         return self.passes(tally, nis, len(innovation))
 
-    def passes(self, tally: Tally, nis: float, dof: int) -> bool:
+    def passes(self, tally: MeasurementCounters, nis: float, dof: int) -> bool:
         """``nis`` finite and within the gate for ``dof`` rows; recorded, and counted if not."""
         tally.last_nis, tally.last_nis_dof = nis, dof
         if math.isfinite(nis) and nis <= self._threshold[dof]:
