@@ -48,7 +48,8 @@ class ActuatorParams:
     """The EPS angle loop and its command interface; angles at the road wheel.
 
     ``command_angle_limit_rad`` and ``command_rate_limit_radps`` are what the EPS accepts from the
-    controller (25 deg, 15 deg/s: the paper's eq. 37); a command beyond them is rejected.
+    controller (25 deg, 15 deg/s: the paper's eq. 37); a command beyond them is rejected (the
+    rule, on the plant's clock and from which reference: :mod:`plant_emulator.node`).
     ``command_timeout_s``: with no valid command for longer than this while active, the EPS holds
     the wheel for ``hold_time_s`` and then returns it towards zero at its rate limit.
     """

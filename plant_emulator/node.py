@@ -19,12 +19,29 @@ The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
 
 A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
 length, range) and, when SteerEnable = 1, the driver has engaged, the actuator is not faulty,
-|angle| <= ``command_angle_limit_rad`` and the change from the previous valid SteeringCommand is
-at most ``command_rate_limit_radps`` times the elapsed whole command cycles plus one quantum of
-the signal. Everything else is rejected and counted by reason (:meth:`PlantNode.rejections`);
-rejected commands also count in SteeringStatus.CmdRejectCount and set ActuatorFault to
-CommandRejected (or NotEngaged). ActuatorFault keeps the latest reason until the driver engages
-anew. A valid frame with SteerEnable = 0 is not a rejection: it releases the wheel (Ready).
+|angle| <= ``command_angle_limit_rad`` and the command keeps to ``command_rate_limit_radps``
+("rate" below) on the plant's clock (``now_s`` of :meth:`PlantNode.on_frame`):
+
+* always: |angle - a| <= rate x (now - t), with a and t the angle and time of the last accepted
+  enabled command (no bound before the first). A frame early by half a cycle may move half a
+  step, frames at one time stamp add up to no step at all, a frame after a lost one may catch
+  up the lost one's step, and no sequence of frames moves the command faster than the rate.
+* and, unless the EPS is following that command (Active, at most ``command_timeout_s`` after
+  it): |angle - wheel| <= rate x 2 command cycles, the wheel being the EPS's own angle. This is
+  the check after a release, before the first command, in HoldOnTimeout and ReturnToCentre:
+  the wheel has left the last command (or never had one), and however long the silence the
+  command starts from where the wheel is. Two cycles: one step, and one for the controller's
+  released frames following the *measured* angle (sensor noise, its own rate limit), from
+  which the DBC lets its first enabled frame move a step.
+
+A released frame's angle is never a reference. There is no tolerance beyond float rounding:
+the wire carries whole quanta (2e-5 rad), so at 15 deg/s a step of 261 quanta per 20 ms cycle
+(0.29908 deg) is accepted and one of 262 refused, as the controller's limiter sends them.
+Everything else is rejected and counted by reason (:meth:`PlantNode.rejections`); rejected
+commands also count in SteeringStatus.CmdRejectCount and set ActuatorFault to CommandRejected
+(or NotEngaged). A rejected command changes neither the reference nor its time. ActuatorFault
+keeps the latest reason until the driver engages anew. A valid frame with SteerEnable = 0 is not
+a rejection: it releases the wheel (Ready).
 
 Ground truth never goes on the vehicle bus. In the same process it is :meth:`PlantNode.ground_truth`
 and :meth:`PlantNode.pop_truth_samples`; across processes the shells write it to a side channel
@@ -183,12 +200,11 @@ class PlantNode:
         self._mode = ActuatorMode.OFF
         self._fault = ActuatorFaultCode.NONE
         self._engaged = False
+        # the last accepted enabled command: its angle [rad] and plant time [s]
         self._cmd_angle = 0.0
         self._last_cmd_s = -math.inf
         self._hold_angle = 0.0
         self._hold_since_s = 0.0
-        # (angle [rad], time [s]) of the last valid SteeringCommand, the step check's reference
-        self._ref: tuple[float, float] | None = None
         self._reject_count = 0
         self._rejections: Counter[str] = Counter()
         self._ignored: Counter[str] = Counter()
@@ -198,7 +214,6 @@ class PlantNode:
         if cmd.cycle_time_s is None:
             raise ValueError(f"the DBC gives {COMMAND_MESSAGE} no cycle time")
         self._cmd_cycle_s = cmd.cycle_time_s
-        self._cmd_quantum = next(s.scale for s in cmd.signals if s.name == "SteerAngleCmd")
 
         sens = config.sensors
         latency = {"VehicleDynamics": sens.dynamics_latency_s,
@@ -422,7 +437,6 @@ class PlantNode:
         act_p = self._cfg.actuator
         angle = cmd.values["SteerAngleCmd"]
         if cmd.values["SteerEnable"] < 0.5:
-            self._ref = (angle, now_s)
             if self._mode in (ActuatorMode.ACTIVE, ActuatorMode.HOLD_ON_TIMEOUT,
                               ActuatorMode.RETURN_TO_CENTRE):
                 self._mode = ActuatorMode.READY
@@ -437,19 +451,37 @@ class PlantNode:
             return self._reject(CommandRejection.ANGLE_LIMIT,
                                 f"|{angle:.6f}| rad > {act_p.command_angle_limit_rad:.6f} rad",
                                 ActuatorFaultCode.COMMAND_REJECTED)
-        ref_angle, ref_s = self._ref if self._ref is not None \
-            else (self._act.angle_rad, now_s - self._cmd_cycle_s)
-        cycles = max(1, round((now_s - ref_s) / self._cmd_cycle_s))
-        allowed = act_p.command_rate_limit_radps * cycles * self._cmd_cycle_s + self._cmd_quantum
-        if abs(angle - ref_angle) > allowed + _LIMIT_TOL_RAD:
-            return self._reject(CommandRejection.STEP_LIMIT,
-                                f"step {angle - ref_angle:+.6f} rad over {cycles} cycle(s), "
-                                f"allowed {allowed:.6f} rad", ActuatorFaultCode.COMMAND_REJECTED)
-        self._ref = (angle, now_s)
+        too_fast = self._step_excess(angle, now_s)
+        if too_fast:
+            return self._reject(CommandRejection.STEP_LIMIT, too_fast,
+                                ActuatorFaultCode.COMMAND_REJECTED)
         self._cmd_angle = angle
         self._last_cmd_s = now_s
         self._mode = ActuatorMode.ACTIVE
         return FrameVerdict("accepted")
+
+    def _step_excess(self, angle: float, now_s: float) -> str:
+        """Why an enabled command at ``angle`` [rad] and plant time ``now_s`` [s] steps too far,
+        or "" if it does not; the rule is in the module docstring."""
+        rate = self._cfg.actuator.command_rate_limit_radps
+        # A frame stamped before the last accepted one (a clock gone back) gets no time at all;
+        # before the first accepted command the time is infinite and the wheel alone limits.
+        elapsed_s = max(0.0, now_s - self._last_cmd_s)
+        allowed = rate * elapsed_s
+        step = angle - self._cmd_angle
+        if abs(step) > allowed + _LIMIT_TOL_RAD:
+            return (f"step {step:+.6f} rad from the last accepted command {elapsed_s:.6f} s "
+                    f"ago, allowed {allowed:.6f} rad")
+        if self._mode is ActuatorMode.ACTIVE and \
+                elapsed_s <= self._cfg.actuator.command_timeout_s + 1e-9:
+            return ""  # the wheel follows that command
+        # The wheel has stopped following it (released, holding, returning to centre): the
+        # command starts from the wheel, however long ago the last one was.
+        allowed = rate * 2.0 * self._cmd_cycle_s
+        step = angle - self._act.angle_rad
+        if abs(step) > allowed + _LIMIT_TOL_RAD:
+            return f"step {step:+.6f} rad from the wheel, allowed {allowed:.6f} rad"
+        return ""
 
     def _reject(self, reason: CommandRejection, detail: str,
                 fault: ActuatorFaultCode) -> FrameVerdict:

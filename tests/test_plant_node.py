@@ -232,8 +232,10 @@ def test_timeout_holds_then_returns_to_centre_at_the_rate_limit_then_resumes():
     assert abs(ret[-1][1]) < 1e-3
     assert all(v["ActuatorFault"] == ActuatorFaultCode.COMMAND_TIMEOUT
                for t, v in status if t >= t_hold)
-    # A valid command (within its step from the last valid one) resumes.
-    assert d.send(angle - STEP_RAD).outcome == "accepted"
+    # The wheel has left the last valid command: a step from that command would slew it back
+    # (5 deg at 30 deg/s); a valid command within its step from the wheel resumes.
+    assert d.send(angle - STEP_RAD).reason == "STEP_LIMIT"
+    assert d.send(d.node.ground_truth().steer_angle_loop_rad + STEP_RAD).outcome == "accepted"
     assert d.node.mode is ActuatorMode.ACTIVE
 
 
