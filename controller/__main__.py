@@ -55,7 +55,7 @@ def _params(args: argparse.Namespace) -> ControllerParams:
 
 def _tube_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, required=True, metavar="MPS",
-                   help="longitudinal speed Vx [m/s] (> 0)")
+                   help=f"longitudinal speed Vx [m/s] (> 0, <= {node_run.MAX_SPEED_MPS:g})")
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help="controller profile (default: the parameter file's, else tubesteer)")
     p.add_argument("--tube", choices=[k.value for k in TubeKind], default=None,
@@ -159,8 +159,9 @@ def tube_report(params: ControllerParams, speed_mps: float) -> dict[str, object]
 
 
 def _tube_run(args: argparse.Namespace) -> int:
-    if not np.isfinite(args.speed) or args.speed <= 0.0:
-        print(f"error: --speed must be finite and > 0 m/s, got {args.speed}", file=sys.stderr)
+    if not (np.isfinite(args.speed) and 0.0 < args.speed <= node_run.MAX_SPEED_MPS):
+        print(f"error: --speed must be finite, > 0 and <= {node_run.MAX_SPEED_MPS:g} m/s, got "
+              f"{args.speed}", file=sys.stderr)
         return 2
     try:
         report = tube_report(_params(args), args.speed)

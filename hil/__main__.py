@@ -14,6 +14,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -22,10 +23,11 @@ from controller.law.mpc_config import PROFILES
 from controller.law.tube import EmptySetError
 from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import load_config
+from dbc.bus import BusSpec
 from hil.harness import RunData, RunSpec, RunSpecError, robust_tubes, run_lockstep
 from hil.paper import paper_report
 from hil.plots import paper_figures, run_figure
-from hil.realtime import run_processes
+from hil.realtime import BusOpenError, run_processes
 from hil.report import run_metrics, write_json
 from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, with_speed
 
@@ -45,8 +47,26 @@ PAPER_DESCRIPTION = (
 LIST_DESCRIPTION = "List the packaged scenarios: name, group and description."
 
 
+#: the longest ``hil run --duration`` [s]: an hour of driving (a lockstep run keeps every
+#: cycle in memory, about 0.25 MB a simulated second, and runs at some 7 times real time)
+MAX_DURATION_S = 3600.0
+
+
 class UsageError(ValueError):
     """A command-line value that cannot be used; the message names the argument."""
+
+
+def out_dir(text: str) -> Path:
+    """``--out``: the directory (made if need be) once a file can be written in it, else a
+    UsageError naming the argument."""
+    out = Path(text)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise UsageError(f"--out {text}: cannot write there: {exc.strerror or exc}") from None
+    return out
 
 
 def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = None,
@@ -89,7 +109,6 @@ def _spec(controller: str, tube: str | None, disturbance: str | None, profile: s
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
     t0 = time.perf_counter()
     if (args.bus is None) != (not args.realtime):
         print("error: --realtime needs --bus SPEC (a bus that separate processes share: "
@@ -99,14 +118,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.external_controller and not args.realtime:
         print("error: --external-controller needs --bus SPEC --realtime", file=sys.stderr)
         return 2
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0.0):
-        raise UsageError(f"--duration {args.duration}: want a positive, finite number of seconds")
+    duration = args.duration
+    if duration is not None and not (math.isfinite(duration) and 0.0 < duration <= MAX_DURATION_S):
+        raise UsageError(f"--duration {duration}: want a finite number of seconds, "
+                         f"0 < S <= {MAX_DURATION_S:g}")
+    if args.bus is not None:
+        try:
+            BusSpec.parse(args.bus)
+        except ValueError as exc:
+            raise UsageError(f"--bus {args.bus!r}: {exc}") from None
     setup = _setup(args.config, args.profile)
     profile = setup.profile if setup is not None else args.profile or "tubesteer"
     spec = _spec(args.controller, args.tube, args.disturbance, profile)
     speed = None if args.speed_kmh is None else args.speed_kmh / 3.6  # with_speed checks it
-    _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller, args.duration,
-                    setup, speed)
+    out = out_dir(args.out)
+    try:
+        _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller,
+                        args.duration, setup, speed)
+    except BusOpenError as exc:
+        raise UsageError(f"--bus {args.bus!r}: {exc}") from None
     print(f"{m['scenario']} / {m['label']}: max|e_y| {m['max_abs_e_y_m']:.3f} m, "
           f"max|a_y| {m['max_abs_a_y_mps2']:.2f} m/s^2 ({m['time_above_0p4g_s']:.2f} s above "
           f"0.4 g; the path's own {m['path_time_above_0p4g_s']:.2f} s), max|delta| "
@@ -134,13 +164,13 @@ def paper_profiles(args: argparse.Namespace) -> tuple[str, ...]:
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    out = Path(args.out)
     profiles = paper_profiles(args)
     plan = []
     for profile in profiles:
         setup = _setup(args.config, profile)
         plan += [(_spec("robust", args.tube, args.disturbance, profile), setup),
                  (_spec("conventional", None, args.disturbance, profile), setup)]
+    out = out_dir(args.out)
     jobs = [(s, spec, setup) for s in PAPER_MATRIX for spec, setup in plan]
     runs: list[RunData] = []
     metrics: list[dict] = []
@@ -206,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "lockstep and real-time runs alike")
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--duration", type=float, default=None, metavar="S",
-                     help="override the scenario's duration [s] (positive)")
+                     help=f"override the scenario's duration [s] (0 < S <= {MAX_DURATION_S:g})")
     run.add_argument("--speed-kmh", type=float, default=None, metavar="V",
                      help="override the scenario's speed [km/h]: the initial speed and the "
                           "driver's set speed")

@@ -29,11 +29,15 @@ import tomli_w
 from controller.law.path import write_csv
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
-from dbc.codec import load_database
+from dbc.codec import VehicleDatabase, load_database
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup
 from hil.recorder import Recorder
 from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth
+
+
+class BusOpenError(RuntimeError):
+    """The shared bus cannot be opened (a bad spec, no such interface); nothing was started."""
 
 
 def plant_toml(scenario: Scenario) -> str:
@@ -71,8 +75,24 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
                   setup: ControllerParams | None = None, external_controller: bool = False,
                   start_timeout_s: float = 120.0) -> RunData:
     """Run the scenario in real time with the nodes as processes; record to ``out_dir``.
-    ``setup`` is the controller's base parameters (a config file's; default the profile's)."""
+    ``setup`` is the controller's base parameters (a config file's; default the profile's).
+    A bus that cannot be opened raises :class:`BusOpenError` before any file is written."""
     db = load_database()
+    try:
+        bus = open_bus(bus_spec)
+    except (ValueError, OSError, ImportError, can.CanError) as exc:
+        raise BusOpenError(str(exc)) from None
+    try:
+        return _record_processes(scenario, spec, out_dir, bus, bus_spec, db, setup,
+                                 external_controller, start_timeout_s)
+    finally:
+        bus.shutdown()
+
+
+def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can.BusABC,
+                      bus_spec: str, db: VehicleDatabase, setup: ControllerParams | None,
+                      external_controller: bool, start_timeout_s: float) -> RunData:
+    """:func:`run_processes` on the open ``bus`` (its caller shuts it down)."""
     files = write_inputs(scenario, spec, out_dir, setup)
     path_file, plant_file, config_file = files["path"], files["plant"], files["config"]
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
@@ -84,7 +104,6 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     add_run_metadata(recorder, scenario)
     recorder.add_metadata("run", {"controller": "external" if external_controller
                                   else spec.label, "mode": "realtime", "bus": bus_spec})
-    bus = open_bus(bus_spec)
     notifier = can.Notifier(bus, [recorder])
     controller = None
     controller_err: list[str] = []
@@ -111,7 +130,6 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
         if controller is not None:
             failure = _stop_controller(controller, data, controller_err) or failure
         notifier.stop()
-        bus.shutdown()
         recorder.close()
     if failure is not None:
         raise RuntimeError(failure)

@@ -57,6 +57,46 @@ def test_a_bad_configuration_is_refused_naming_the_field(tmp_path: Path, config:
     assert field in r.stderr
 
 
+@pytest.mark.parametrize(("args", "name"), [
+    (["--duration", "nan"], "--duration"),  # ran forever
+    (["--duration", "-1"], "--duration"),  # was taken: no cycle, exit 0
+    (["--duration", "inf"], "--duration"),
+    (["--duration", "1e9"], "--duration"),
+    (["--internals", "/nonexistent/x.jsonl"], "--internals"),  # opened after the bus: traceback
+    (["--speeds", "abc"], "--speeds"),
+    (["--speeds", "1:1e7"], "--speeds"),  # 20 million speeds, every grid point built
+    (["--bitrate", "0"], "--bitrate"),
+    (["--bus", "bogus:x"], "--bus"),
+])
+def test_a_bad_value_exits_2_with_one_line_naming_the_argument(tmp_path: Path, args: list[str],
+                                                               name: str):
+    # the last of a repeated option wins: a good run of 0.2 s but for the one bad value
+    r = _run("--path", str(_path_file(tmp_path)), "--speeds", "20", "--duration", "0.2",
+             "--bus", f"virtual:{uuid.uuid4().hex}", *args)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert name in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_mpc_horizon_of_either_profile_is_bounded(tmp_path: Path):
+    """``[mpc] horizon = 100000`` (the paper profile's MPC) asked for 5.7 GB; the tubesteer
+    profile does not run that MPC but takes the same file."""
+    for text in ('[mpc]\nprofile = "paper"\nhorizon = 101\n', "[mpc]\nhorizon = 101\n"):
+        cfg = tmp_path / "car.toml"
+        cfg.write_text(text)
+        r = _run("--path", str(_path_file(tmp_path)), "--config", str(cfg), "--speeds", "20",
+                 "--duration", "0.2", "--bus", f"virtual:{uuid.uuid4().hex}")
+        assert r.returncode == 2 and "mpc.horizon" in r.stderr, r.stderr
+        assert r.stderr.count("\n") == 1, r.stderr
+
+
+def test_tube_refuses_a_speed_beyond_the_bound(capsys):
+    from controller.__main__ import main
+
+    assert main(["tube", "--speed", "1e9"]) == 2
+    assert "--speed" in capsys.readouterr().err
+
+
 def test_a_negative_cpu_latency_is_refused_before_the_bus(tmp_path: Path):
     r = _run("--path", str(_path_file(tmp_path)), "--cpu-latency-us", "-1",
              "--bus", f"virtual:{uuid.uuid4().hex}")

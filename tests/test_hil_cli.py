@@ -48,6 +48,11 @@ def _config(tmp_path: Path, text: str) -> Path:
     (["--duration", "-1"], "--duration"),
     (["--duration", "nan"], "--duration"),
     (["--duration", "inf"], "--duration"),
+    (["--duration", "1e9"], "--duration"),
+    (["--out", "/proc/x"], "--out"),
+    (["--out", "/proc"], "--out"),
+    (["--realtime", "--bus", "bogus:x"], "--bus"),
+    (["--realtime", "--bus", "bogus:x", "--duration", "nan"], "--duration"),
     (["--controller", "conventional", "--tube", "rigorous"], "--tube"),
     (["--disturbance", "continuous"], "--disturbance"),
     (["--profile", "tubesteer", "--disturbance", "per_sample"], "--disturbance"),
@@ -62,6 +67,22 @@ def test_bad_values_exit_2_with_one_line_naming_the_argument(tmp_path: Path, cap
     assert code == 2
     assert err.startswith("error: ") and err.count("\n") == 1 and names in err, err
     assert "Traceback" not in err
+
+
+def test_a_real_time_bus_that_cannot_be_opened_exits_2_before_any_file(tmp_path: Path,
+                                                                        capsys):
+    out = tmp_path / "o"
+    code = main(["run", "--scenario", "paper_60kph_mu04_nominal", "--out", str(out),
+                 "--realtime", "--bus", "socketcan:nosuch0", "--duration", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: --bus 'socketcan:nosuch0'"), err
+    assert err.count("\n") == 1
+    assert list(out.iterdir()) == []  # no recording of a run that never started
+
+
+def test_paper_refuses_an_output_directory_it_cannot_write(capsys):
+    assert main(["paper", "--out", "/proc/x"]) == 2
+    assert "--out /proc/x" in capsys.readouterr().err
 
 
 def test_paper_refuses_a_tube_one_of_its_profiles_lacks(tmp_path: Path, capsys):

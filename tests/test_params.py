@@ -119,6 +119,8 @@ def test_the_other_ways_to_give_w() -> None:
     ("[mpc.grid]\nmin_mps = 20.0\nmax_mps = 10.0", "max_mps"),
     ("[mpc]\nhorizon = 0", "horizon"),
     ("[mpc]\nhorizon = 4.5", "mpc.horizon"),
+    ("[mpc]\nhorizon = 100000", "mpc.horizon"),
+    ("[mpc]\nprofile = \"paper\"\nhorizon = 101", "mpc.horizon"),
     ("[mpc]\ntube = \"robust\"", "mpc.tube"),
     ("[mpc]\nsample_time_s = -0.02", "sample_time_s"),
     ("[mpc.bounds]\nsteering_angle_max_rad = -0.4", "steering_angle_max_rad"),

@@ -60,7 +60,7 @@ from controller.law.disturbance import (
 )
 from controller.law.estimator_params import EstimatorParams
 from controller.law.limiter import SteeringLimits
-from controller.law.lookahead_mpc import LookaheadConfig
+from controller.law.lookahead_mpc import MAX_HORIZON, LookaheadConfig
 from controller.law.model import VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, MpcConfig, TubeKind
 from controller.law.preview import PreviewParams, SteeringBlend
@@ -102,6 +102,11 @@ class ControllerParams:
         if max(periods.values()) - min(periods.values()) > 1e-12:
             raise ValueError("the control period must be the same everywhere, got "
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
+        # the paper MPC's own check has no upper bound: N = 100000 asked for 5.7 GB before
+        # the bus was opened; both profiles' horizons share the tubesteer MPC's bound
+        if self.mpc.horizon > MAX_HORIZON:
+            raise ValueError(f"mpc.horizon must be an integer in [1, {MAX_HORIZON}], "
+                             f"got {self.mpc.horizon!r}")
 
 
 #: The tubesteer profile's estimator: two disturbance states, the tyres' force mismatch (which

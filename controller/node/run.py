@@ -4,11 +4,13 @@
                              [--profile tubesteer|paper] [--tube KIND] [--duration S]
                              [--internals FILE.jsonl] [--cpu-latency-us US]
 
-Loads and checks the path and the configuration before it opens the bus (a bad file is refused
-with a message naming the line or field, exit status 2), builds the MPC's speed points before
-the loop (no set computation inside it), then runs the 20 ms loop of :mod:`controller.node.clock`
-until SIGINT or SIGTERM (or ``--duration``). On the way out it sends a last, not enabled,
-SteeringCommand and shuts the bus down.
+Checks the command line's own values first (:func:`check_arguments`: finite, positive, bounded),
+then loads and checks the path and the configuration, builds the MPC's speed points (no set
+computation inside the loop) and opens the ``--internals`` file, all before it opens the bus: a
+bad value or file is refused with one line naming the argument, line or field, exit status 2.
+Then it runs the 20 ms loop of :mod:`controller.node.clock` until SIGINT or SIGTERM (or
+``--duration``). On the way out it sends a last, not enabled, SteeringCommand and shuts the bus
+down.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TextIO
 
 import can
 
@@ -36,7 +39,7 @@ from controller.node.params import (
     profile_defaults,
     with_tube,
 )
-from dbc.bus import open_bus
+from dbc.bus import BusSpec, open_bus
 
 #: what ``python -m controller run --help`` says the command does
 DESCRIPTION = (
@@ -45,6 +48,14 @@ DESCRIPTION = (
     "The path and the configuration are checked, and the MPC's speed points built, before the "
     "bus is opened; a bad file or value exits with status 2 and a message naming it. On the "
     "way out a last, not enabled, SteeringCommand is sent.")
+
+
+#: the longest ``--duration`` [s]: a day (without ``--duration`` the node runs until a signal)
+MAX_DURATION_S = 86400.0
+#: the highest speed a command line may ask for [m/s]: 360 km/h, the plant emulator's own bound
+MAX_SPEED_MPS = 100.0
+#: the highest ``--bitrate`` [bit/s]: classical CAN's
+MAX_BITRATE_BPS = 1_000_000
 
 
 def profile_tubes_text() -> str:
@@ -104,12 +115,46 @@ def profile_mpc(params: ControllerParams) -> tuple[TubeKind, int]:
     return mpc.tube, mpc.horizon
 
 
-def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
-    if arg:
-        lo, _, hi = arg.partition(":")
+def check_arguments(args: argparse.Namespace) -> None:
+    """The command line's own values, before any file or bus is opened: a ValueError whose
+    message names the argument."""
+    duration = args.duration
+    if duration is not None and not (math.isfinite(duration) and 0.0 < duration <= MAX_DURATION_S):
+        raise ValueError(f"--duration {duration}: want a finite number of seconds, "
+                         f"0 < S <= {MAX_DURATION_S:g} (leave it out to run until a signal)")
+    if args.bitrate is not None and not 0 < args.bitrate <= MAX_BITRATE_BPS:
+        raise ValueError(f"--bitrate {args.bitrate}: want 0 < BPS <= {MAX_BITRATE_BPS}")
+    if args.cpu_latency_us is not None:
+        try:
+            check_cpu_latency_us(args.cpu_latency_us)
+        except ValueError as exc:
+            raise ValueError(f"--cpu-latency-us: {exc}") from None
+    _speed_range(args.speeds)
+    try:
+        BusSpec.parse(args.bus)
+    except ValueError as exc:
+        raise ValueError(f"--bus {args.bus!r}: {exc}") from None
+
+
+def _speed_range(arg: str | None) -> tuple[float, float] | None:
+    """``--speeds LOW:HIGH`` [m/s] (one speed: LOW), or None without it; ValueError naming it."""
+    if not arg:
+        return None
+    lo, _, hi = arg.partition(":")
+    try:
         lo_v, hi_v = float(lo), float(hi or lo)
-        if not (math.isfinite(lo_v) and math.isfinite(hi_v) and 0 < lo_v <= hi_v):
-            raise ValueError(f"--speeds {arg!r}: want LOW:HIGH in m/s, 0 < LOW <= HIGH")
+    except ValueError:
+        lo_v = hi_v = math.nan
+    if not (math.isfinite(lo_v) and math.isfinite(hi_v) and 0 < lo_v <= hi_v <= MAX_SPEED_MPS):
+        raise ValueError(f"--speeds {arg!r}: want LOW:HIGH in m/s, "
+                         f"0 < LOW <= HIGH <= {MAX_SPEED_MPS:g}")
+    return lo_v, hi_v
+
+
+def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
+    given = _speed_range(arg)
+    if given is not None:
+        lo_v, hi_v = given
         n = max(1, int((hi_v - lo_v) / 0.5) + 1)
         return [lo_v + (hi_v - lo_v) * i / max(n - 1, 1) for i in range(n)]
     if path_speeds:
@@ -119,11 +164,7 @@ def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | N
 
 def main(args: argparse.Namespace) -> int:
     try:
-        if args.cpu_latency_us is not None:
-            try:
-                check_cpu_latency_us(args.cpu_latency_us)
-            except ValueError as exc:
-                raise ValueError(f"--cpu-latency-us: {exc}") from None
+        check_arguments(args)
         path = load_csv(args.path)
         setup = with_tube_argument(load_config(args.config, args.profile), args.tube)
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
@@ -131,6 +172,7 @@ def main(args: argparse.Namespace) -> int:
         core = ControllerCore(path, setup)
         t0 = time.perf_counter()
         built = core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
+        log = _open_internals(args.internals)
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -141,9 +183,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         bus = open_bus(args.bus, bitrate=args.bitrate)
     except (ValueError, OSError, ImportError, can.CanError) as exc:
+        if log is not None:
+            log.close()
         print(f"error: --bus {args.bus!r}: {exc}", file=sys.stderr)
         return 2
-    log = Path(args.internals).open("w") if args.internals else None  # noqa: SIM115
     stop = threading.Event()
 
     def on_cycle(_: float) -> None:
@@ -173,3 +216,14 @@ def main(args: argparse.Namespace) -> int:
                "counts": dict(core.counts), "mode": core.mode.mode.name}
     print(json.dumps(summary))
     return 0
+
+
+def _open_internals(name: str | None) -> TextIO | None:
+    """The ``--internals`` JSON-lines file, opened for writing (None without it); a ValueError
+    naming the argument if it cannot be."""
+    if not name:
+        return None
+    try:
+        return Path(name).open("w")  # closed by main, after the loop
+    except OSError as exc:
+        raise ValueError(f"--internals {name!r}: cannot write: {exc.strerror or exc}") from None
