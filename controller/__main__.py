@@ -12,6 +12,7 @@ for the constraints), with the reason on stderr.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import sys
 import time
@@ -27,6 +28,7 @@ from controller.law.lookahead_mpc import LookaheadMpc
 from controller.law.mpc_config import PROFILES, TubeKind
 from controller.law.mpc_design import design_speed_point
 from controller.law.tube import EmptySetError
+from controller.node import log_setup
 from controller.node import run as node_run
 from controller.node.params import ControllerParams, ParamsError
 
@@ -206,9 +208,19 @@ SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None]
 }
 
 
+def package_version() -> str:
+    """The installed tubesteer's version (the source tree's when it is not installed)."""
+    try:
+        return importlib.metadata.version("tubesteer")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The parser with one sub-parser per entry of :data:`SUBCOMMANDS`."""
     parser = argparse.ArgumentParser(prog="python -m controller", description=DESCRIPTION)
+    parser.add_argument("--version", action="version",
+                        version=f"tubesteer {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, description, add_arguments, run) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=description)
@@ -219,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    log_setup.configure()
     return int(args.run(args))
 
 

@@ -10,7 +10,9 @@ computation inside the loop) and opens the ``--internals`` file, all before it o
 bad value or file is refused with one line naming the argument, line or field, exit status 2.
 Then it runs the 20 ms loop of :mod:`controller.node.clock` until SIGINT or SIGTERM (or
 ``--duration``). On the way out it sends a last, not enabled, SteeringCommand and shuts the bus
-down.
+down. Under systemd it tells the service manager READY, WATCHDOG, STATUS and STOPPING
+(:mod:`controller.node.sd_notify`, ``deploy/tubesteer-controller.service``) and logs its mode
+changes through stdlib logging to the journal.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import sys
 import threading
@@ -39,7 +42,10 @@ from controller.node.params import (
     profile_defaults,
     with_tube,
 )
+from controller.node.sd_notify import Notifier, ServiceReport
 from dbc.bus import BusSpec, open_bus
+
+log = logging.getLogger(__name__)
 
 #: what ``python -m controller run --help`` says the command does
 DESCRIPTION = (
@@ -172,7 +178,7 @@ def main(args: argparse.Namespace) -> int:
         core = ControllerCore(path, setup)
         t0 = time.perf_counter()
         built = core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
-        log = _open_internals(args.internals)
+        internals = _open_internals(args.internals)
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -183,15 +189,27 @@ def main(args: argparse.Namespace) -> int:
     try:
         bus = open_bus(args.bus, bitrate=args.bitrate)
     except (ValueError, OSError, ImportError, can.CanError) as exc:
-        if log is not None:
-            log.close()
+        if internals is not None:
+            internals.close()
         print(f"error: --bus {args.bus!r}: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    # systemd (Type=notify): ready now that the bus is open and the design built
+    notifier = Notifier()
+    report = ServiceReport(notifier, setup.node.sample_time_s)
+    notifier.ready(core.mode.mode.name)
+    mode = core.mode.mode
 
-    def on_cycle(_: float) -> None:
-        if log is not None and core.last_record is not None:
-            log.write(json.dumps(core.last_record.as_dict()) + "\n")
+    def on_cycle(now: float) -> None:
+        nonlocal mode
+        if core.mode.mode is not mode:
+            log.log(logging.WARNING if core.mode.mode.name == "FAULT" else logging.INFO,
+                    "mode %s -> %s (%s)", mode.name, core.mode.mode.name,
+                    core.mode.reason.name)
+            mode = core.mode.mode
+        report.on_cycle(now, mode.name)
+        if internals is not None and core.last_record is not None:
+            internals.write(json.dumps(core.last_record.as_dict()) + "\n")
 
     qos = (hold_cpu_latency(args.cpu_latency_us) if args.cpu_latency_us is not None
            else contextlib.nullcontext())
@@ -202,14 +220,16 @@ def main(args: argparse.Namespace) -> int:
             stats = run_loop(bus, core, period_s=setup.node.sample_time_s, stop=stop,
                              duration_s=args.duration, on_cycle=on_cycle)
     finally:
+        notifier.stopping()
         # the last frame keeps the loop's spacing from the last cycle's command
         time.sleep(0.5 * setup.node.sample_time_s)
         for frame in core.shutdown_frames(time.monotonic()):
             with contextlib.suppress(can.CanError):
                 bus.send(frame)
         bus.shutdown()
-        if log is not None:
-            log.close()
+        notifier.close()
+        if internals is not None:
+            internals.close()
     summary = {"cycles": stats.cycles, "missed_deadlines": stats.missed_deadlines,
                "frames_in": stats.frames_in, "deferred_frames": stats.deferred_frames,
                "send_errors": stats.send_errors, "rejected": dict(core.monitor.rejected),
