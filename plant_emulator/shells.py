@@ -8,15 +8,13 @@ clock). Both stop on SIGINT/SIGTERM (when run in the main thread), on a ``stop``
 
 from __future__ import annotations
 
-import contextlib
-import signal
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import can
 
+from dbc.node_signals import stop_on_signals
 from plant_emulator.node import PlantNode
 from plant_emulator.truth_sink import TruthSink
 
@@ -39,27 +37,6 @@ class RunSummary:
     max_lateness_s: float = 0.0
     stop_reason: str = ""
     rejections: dict[str, int] = field(default_factory=dict)
-
-
-@contextlib.contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside; only the main thread may install handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.getsignal(s) for s in sigs}
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    for s in sigs:
-        signal.signal(s, handler)
-    try:
-        yield
-    finally:
-        for s in sigs:
-            signal.signal(s, previous[s])
 
 
 def _send(bus: can.BusABC, frames: list[can.Message], summary: RunSummary) -> None:
@@ -90,7 +67,7 @@ def run_lockstep(bus: can.BusABC, node: PlantNode, *, duration_s: float,
     """
     stop = stop or threading.Event()
     summary = RunSummary()
-    with _stop_on_signals(stop):
+    with stop_on_signals(stop):
         frames = node.advance(node.time_s)
         while True:
             _send(bus, frames, summary)
@@ -143,7 +120,7 @@ def run_realtime(bus: can.BusABC, node: PlantNode, *, duration_s: float, tick_s:
     start_s = node.time_s
     t0 = time.monotonic()
     k = 0
-    with _stop_on_signals(stop):
+    with stop_on_signals(stop):
         while True:
             frames = node.advance(start_s + k * tick_s)
             _send(bus, frames, summary)

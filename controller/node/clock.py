@@ -30,11 +30,9 @@ not a Notifier thread, so that receiving and stepping never race:
 from __future__ import annotations
 
 import gc
-import signal
 import threading
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -66,22 +64,6 @@ class LoopStats:
     latencies_s: list[float] = field(default_factory=list)
     send_times_s: list[float] = field(default_factory=list)
     late_s: list[tuple[float, float]] = field(default_factory=list)
-
-
-@contextmanager
-def stop_on_signals(stop: threading.Event):
-    """Set ``stop`` on SIGINT and SIGTERM while inside the block (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in previous:
-        signal.signal(s, lambda *_: stop.set())
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 def run_loop(bus: can.BusABC, core: NodeCore, *, period_s: float = 0.02,

@@ -32,7 +32,7 @@ import can
 
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path import load_csv
-from controller.node.clock import run_loop, stop_on_signals
+from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
 from controller.node.params import (
@@ -44,6 +44,7 @@ from controller.node.params import (
 )
 from controller.node.sd_notify import Notifier, ServiceReport
 from dbc.bus import BusSpec, open_bus
+from dbc.node_signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
