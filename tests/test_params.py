@@ -135,6 +135,12 @@ def test_the_other_ways_to_give_w() -> None:
     ("[disturbance.parameter_ranges]\nmass_kg = [1100, 1500]", "state_halfwidth"),
     ("[controller]\nhorizon = 4", "controller"),
     ("vehicle = 3", "vehicle"),
+    # bounds on what is built before the loop: a grid, the mRPI terms, the preview points
+    ("[lookahead.grid]\nstep_mps = 0.001", "lookahead.grid"),
+    ("[mpc.grid]\nstep_mps = 0.01", "mpc.grid"),
+    ("[mpc]\nprofile = \"paper\"\nrpi_max_terms = 100000", "rpi_max_terms"),
+    ("[preview]\nmultipliers = [" + ", ".join(["1.0"] * 21) + "]\nweights = ["
+     + ", ".join(["0.1"] * 21) + "]", "preview"),
 ])
 def test_malformed_or_impossible_values_are_refused_naming_the_field(text: str, field: str
                                                                      ) -> None:

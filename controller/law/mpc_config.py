@@ -143,9 +143,18 @@ class OsqpSettings:
                 "verbose": 0}
 
 
+#: the most terms of the mRPI outer approximation a config may ask for (the default 2000 is
+#: reached only by a tube that does not converge)
+MAX_RPI_TERMS = 10000
+#: the most speed points a grid may have: 0.1 m/s steps over 0-100 m/s
+MAX_GRID_POINTS = 1001
+
+
 @dataclass(frozen=True)
 class SpeedGrid:
-    """Grid speeds min_mps, min_mps + step_mps, ..., max_mps [m/s] (the last one included)."""
+    """Grid speeds min_mps, min_mps + step_mps, ..., max_mps [m/s] (the last one included), at
+    most :data:`MAX_GRID_POINTS` of them (each is an offline design the node builds before its
+    loop: a grid too fine would keep it from ever starting)."""
 
     min_mps: float = 3.0
     max_mps: float = 40.0
@@ -155,6 +164,11 @@ class SpeedGrid:
         _check_all_positive(self)
         if self.max_mps < self.min_mps:
             raise ValueError(f"SpeedGrid.max_mps {self.max_mps} is below min_mps {self.min_mps}")
+        points = (self.max_mps - self.min_mps) / self.step_mps + 1
+        if points > MAX_GRID_POINTS:
+            raise ValueError(f"SpeedGrid: {self.min_mps:g}..{self.max_mps:g} m/s in steps of "
+                             f"{self.step_mps:g} m/s is {math.floor(points)} points, more than "
+                             f"{MAX_GRID_POINTS}")
 
     @functools.cached_property  # asked on every cycle (nearest), of frozen fields
     def size(self) -> int:
@@ -243,6 +257,10 @@ class MpcConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"MpcConfig.{name} must be an integer >= 1, got {v!r}")
+        if self.rpi_max_terms > MAX_RPI_TERMS:
+            raise ValueError(f"MpcConfig.rpi_max_terms must be at most {MAX_RPI_TERMS} (each "
+                             f"term is a set operation before the loop), got "
+                             f"{self.rpi_max_terms!r}")
         if self.iteration_budget > self.osqp.max_iter:
             raise ValueError(f"MpcConfig.iteration_budget {self.iteration_budget} exceeds "
                              f"osqp.max_iter {self.osqp.max_iter}")

@@ -51,6 +51,9 @@ from typing import NamedTuple
 from controller.law.model import VehicleParams
 from controller.law.path import PROJECTION_WINDOW_M, Projection, ReferencePath
 
+#: the most preview points a config may ask for (eq. 36 uses three)
+MAX_PREVIEW_POINTS = 20
+
 
 @dataclass(frozen=True)
 class PreviewParams:
@@ -84,6 +87,9 @@ class PreviewParams:
                              f"{self.window_m!r}")
         if not isinstance(self.multipliers, tuple) or not isinstance(self.weights, tuple):
             raise ValueError("PreviewParams.multipliers and weights must be tuples")
+        if len(self.multipliers) > MAX_PREVIEW_POINTS:
+            raise ValueError(f"PreviewParams: at most {MAX_PREVIEW_POINTS} preview points, got "
+                             f"{len(self.multipliers)}")
         if len(self.multipliers) == 0 or len(self.multipliers) != len(self.weights):
             raise ValueError(f"PreviewParams: need one weight per multiplier and at least one "
                              f"point, got {len(self.multipliers)} multipliers and "
