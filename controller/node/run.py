@@ -2,7 +2,8 @@
 
     python -m controller run --bus SPEC --path FILE.csv [--config FILE.toml]
                              [--profile tubesteer|paper] [--tube KIND] [--duration S]
-                             [--internals FILE.jsonl] [--cpu-latency-us US]
+                             [--internals FILE.jsonl [--internals-max-mb MB]]
+                             [--cpu-latency-us US]
 
 Checks the command line's own values first (:func:`check_arguments`: finite, positive, bounded),
 then loads and checks the path and the configuration, builds the MPC's speed points (no set
@@ -26,7 +27,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TextIO
 
 import can
 
@@ -35,6 +35,7 @@ from controller.law.path import load_csv
 from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
+from controller.node.internals_log import InternalsLog
 from controller.node.params import (
     ControllerParams,
     ParamsError,
@@ -61,6 +62,8 @@ DESCRIPTION = (
 MAX_DURATION_S = 86400.0
 #: the highest speed a command line may ask for [m/s]: 360 km/h, the plant emulator's own bound
 MAX_SPEED_MPS = 100.0
+#: the largest ``--internals-max-mb``: 100 GB
+MAX_INTERNALS_MB = 100_000.0
 #: the highest ``--bitrate`` [bit/s]: classical CAN's
 MAX_BITRATE_BPS = 1_000_000
 
@@ -93,6 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
     parser.add_argument("--internals", default=None, metavar="FILE.jsonl",
                         help="write each cycle's internals as JSON lines to this file")
+    parser.add_argument("--internals-max-mb", type=float, default=100.0, metavar="MB",
+                        help="rotate the internals file to FILE.jsonl.1 when it reaches this "
+                             "size (default 100 MB: about 15 minutes of cycles)")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                         help="hold a Linux PM QoS request for at most US microseconds of CPU "
                              "wake-up latency while running (0: idle CPUs poll; needs root; "
@@ -129,6 +135,9 @@ def check_arguments(args: argparse.Namespace) -> None:
     if duration is not None and not (math.isfinite(duration) and 0.0 < duration <= MAX_DURATION_S):
         raise ValueError(f"--duration {duration}: want a finite number of seconds, "
                          f"0 < S <= {MAX_DURATION_S:g} (leave it out to run until a signal)")
+    cap = args.internals_max_mb
+    if not (math.isfinite(cap) and 0.001 <= cap <= MAX_INTERNALS_MB):
+        raise ValueError(f"--internals-max-mb {cap}: want 0.001 <= MB <= {MAX_INTERNALS_MB:g}")
     if args.bitrate is not None and not 0 < args.bitrate <= MAX_BITRATE_BPS:
         raise ValueError(f"--bitrate {args.bitrate}: want 0 < BPS <= {MAX_BITRATE_BPS}")
     if args.cpu_latency_us is not None:
@@ -179,7 +188,7 @@ def main(args: argparse.Namespace) -> int:
         core = ControllerCore(path, setup)
         t0 = time.perf_counter()
         built = core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
-        internals = _open_internals(args.internals)
+        internals = _open_internals(args.internals, args.internals_max_mb)
     except (ValueError, ParamsError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -210,7 +219,7 @@ def main(args: argparse.Namespace) -> int:
             mode = core.mode.mode
         report.on_cycle(now, mode.name)
         if internals is not None and core.last_record is not None:
-            internals.write(json.dumps(core.last_record.as_dict()) + "\n")
+            internals.write_line(json.dumps(core.last_record.as_dict()))
 
     qos = (hold_cpu_latency(args.cpu_latency_us) if args.cpu_latency_us is not None
            else contextlib.nullcontext())
@@ -239,12 +248,12 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_internals(name: str | None) -> TextIO | None:
-    """The ``--internals`` JSON-lines file, opened for writing (None without it); a ValueError
-    naming the argument if it cannot be."""
+def _open_internals(name: str | None, max_mb: float) -> InternalsLog | None:
+    """The ``--internals`` JSON-lines file, opened for writing with its size cap (None without
+    it); a ValueError naming the argument if it cannot be."""
     if not name:
         return None
     try:
-        return Path(name).open("w")  # closed by main, after the loop
+        return InternalsLog(name, round(max_mb * 1e6))  # closed by main, after the loop
     except OSError as exc:
         raise ValueError(f"--internals {name!r}: cannot write: {exc.strerror or exc}") from None
