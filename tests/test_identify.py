@@ -190,3 +190,25 @@ def test_identify_w_reads_the_path_the_recording_holds(emulator_recording):
     # an older recording, without the path: the scenario's TOML
     old = replace(rec, info=replace(rec.info, metadata={"scenario": rec.metadata["scenario"]}))
     np.testing.assert_array_equal(scenario_path(old).x_m, expected.x_m)
+
+
+def test_the_rigorous_tube_exists_at_every_scheduled_speed_with_the_shipped_w():
+    """Every margin of the rigorous tube (the support of the reachable set of W under the
+    ancillary law) below its bound at every grid speed (3-40 m/s): the tube exists across the
+    whole schedule (at 40 m/s it leaves 0.8 of the 3.92 m/s^2); and the tubesteer defaults
+    carry the shipped W."""
+    from dataclasses import replace
+
+    from controller.law.lookahead_mpc import design
+    from controller.law.mpc_config import TubeKind
+    from controller.node.params import profile_defaults
+
+    setup = load_params(SHIPPED_W)
+    cfg = replace(setup.lookahead, tube=TubeKind.RIGOROUS)
+    for v in cfg.grid.speeds():
+        d = design(setup.vehicle, setup.actuator, cfg, float(v))
+        assert d.margin_ay.max() < cfg.lateral_acceleration_max_mps2, v
+        assert d.margin_angle.max() < 0.1 * cfg.steering_angle_max_rad, v
+    shipped = setup.lookahead.w_halfwidth
+    default = profile_defaults("tubesteer").lookahead.w_halfwidth
+    assert default[:4] == pytest.approx(shipped[:4], rel=2e-3)
