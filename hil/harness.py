@@ -16,6 +16,7 @@ runs when, which makes a run deterministic (same seed -> same frames) and faster
 from __future__ import annotations
 
 import json
+import time
 import uuid
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -223,24 +224,54 @@ def add_run_metadata(recorder: Recorder, scenario: Scenario) -> None:
     recorder.add_metadata(PATH_METADATA, {"csv": format_csv(scenario.path)})
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
+class LockstepBusError(RuntimeError):
+    """A frame sent in a lockstep step did not come back from the bus in time."""
+
+
+#: how long a lockstep step waits for a frame it sent to arrive at the other end [s]
+LOCKSTEP_RECEIVE_TIMEOUT_S = 2.0
+
+
+def _exchange(sent: list[can.Message], bus: can.BusABC,
+              timeout_s: float = LOCKSTEP_RECEIVE_TIMEOUT_S) -> list[can.Message]:
+    """The frames ``sent`` in this step as ``bus`` receives them, every one of them before the
+    step goes on (a real bus delivers them later than the send returns), each stamped with its
+    send time: the lockstep clock's, not the receiver's, so the run is the same on any bus.
+    A bus keeps each sender's order, and a step's frames come from one sender."""
     out = []
-    while (msg := bus.recv(timeout=0.0)) is not None:
+    deadline = time.monotonic() + timeout_s
+    for frame in sent:
+        msg = bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            raise LockstepBusError(f"{len(out)} of the {len(sent)} frames sent in a step came "
+                                   f"back from the bus within {timeout_s:g} s")
+        if msg.arbitration_id != frame.arbitration_id or bytes(msg.data) != bytes(frame.data):
+            raise LockstepBusError(f"the bus delivered 0x{msg.arbitration_id:X} where "
+                                   f"0x{frame.arbitration_id:X} was sent: another sender is on "
+                                   "it (a lockstep run needs a bus of its own)")
+        msg.timestamp = frame.timestamp
         out.append(msg)
     return out
 
 
 def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
                  setup: ControllerParams | None = None, db: VehicleDatabase | None = None,
-                 period_s: float = 0.02) -> RunData:
-    """Run one scenario with one controller; record to ``out_dir/traffic.mcap`` if given."""
+                 period_s: float = 0.02, bus: str | None = None) -> RunData:
+    """Run one scenario with one controller; record to ``out_dir/traffic.mcap`` if given.
+
+    Plant, controller and recorder run in this process, one 20 ms step after another, each
+    with a bus of its own on ``bus`` (a spec for :func:`dbc.bus.open_bus`; default: a virtual
+    bus of this run alone): every frame goes through the bus and is received by the other
+    node and by the recorder before the step goes on, stamped with the lockstep time. The
+    same seed gives the same frames and metrics on any bus; ``socketcan:vcan0`` takes them
+    through the kernel. Nothing else may send on that bus during the run."""
     db = db or load_database()
     setup = controller_setup(scenario, spec, setup)
     plant = PlantNode(scenario.plant, db)
     ctrl = ControllerCore(scenario.path, setup, db)
     ctrl.prepare([scenario.speed_mps])
     data = RunData(scenario, spec, setup=setup)
-    bus_spec = f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
+    bus_spec = bus or f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
     recorder = None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -266,15 +297,16 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 for f in frames:
                     plant_bus.send(f)
                 data.frames_sent += len(frames)
-                for msg in _drain(ctrl_bus):
+                seen = _exchange(frames, rec_bus)
+                for msg in _exchange(frames, ctrl_bus):
                     ctrl.on_frame(msg, msg.timestamp)
                 out = ctrl.cycle(t)
                 for f in out:
                     ctrl_bus.send(f)
                 data.frames_sent += len(out)
-                for msg in _drain(plant_bus):
+                seen += _exchange(out, rec_bus)
+                for msg in _exchange(out, plant_bus):
                     plant.on_frame(msg, msg.timestamp)
-                seen = _drain(rec_bus)
                 data.frames_recorded += len(seen)
                 truth = plant.pop_truth_samples()
                 data.truth.extend(truth)
