@@ -12,7 +12,6 @@ for the constraints), with the reason on stderr.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import json
 import sys
 import time
@@ -29,7 +28,9 @@ from controller.law.mpc_config import PROFILES, TubeKind
 from controller.law.mpc_design import design_speed_point
 from controller.law.tube import EmptySetError
 from controller.node import log_setup
+from controller.node import prepare as node_prepare
 from controller.node import run as node_run
+from controller.node.identity import package_version
 from controller.node.params import ControllerParams, ParamsError
 
 #: what ``python -m controller --help`` says
@@ -198,6 +199,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None]
                              Callable[[argparse.Namespace], int]]] = {
     "run": ("run the controller node on a CAN bus (the 50 Hz loop)", node_run.DESCRIPTION,
             node_run.add_arguments, node_run.main),
+    "prepare": ("build the offline design into a file that run --design loads",
+                node_prepare.DESCRIPTION, node_prepare.add_arguments, node_prepare.main),
     "tube": ("print the offline tube design at one speed", TUBE_DESCRIPTION, _tube_arguments,
              _tube_run),
     "identify-actuator": ("fit the steering actuator's dead time and lag to bus frames",
@@ -206,14 +209,6 @@ SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None]
     "identify-w": ("the residual box W of the tubesteer model from recordings",
                    identify_w.DESCRIPTION, identify_w.add_arguments, identify_w.main),
 }
-
-
-def package_version() -> str:
-    """The installed tubesteer's version (the source tree's when it is not installed)."""
-    try:
-        return importlib.metadata.version("tubesteer")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown (not installed)"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -155,7 +155,9 @@ class LookaheadDesign:
     f (N + 1), the rate rows' offset u_prev (N), the a_y of the constrained stages (those after
     ``free_stages``) at u = 0 (m), and the states of stages 1..N at u = 0 (5 N); with the
     inputs, a_y = ay_u u + that, and Z = Su u + that. ``lower_head``, ``upper_head``: the
-    bounds of u (the angle, less the rigorous margin) and of the slack. Steady cornering
+    bounds of u (the angle, less the rigorous margin) and of the slack; ``H`` and
+    ``A_rows``, the QP's Hessian and constraint rows (the solver's workspace is
+    :class:`LookaheadMpc`'s, set up from them). Steady cornering
     (z_ss, u_ss) per unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins
     per stage 1..N: a_y [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves
     (probabilistic) and the rows c' A_K^k that carry the filter's covariance into it.
@@ -176,7 +178,8 @@ class LookaheadDesign:
     variance_ay: np.ndarray
     covariance_rows: np.ndarray
     free_stages: int
-    backend: QpBackend
+    H: np.ndarray
+    A_rows: np.ndarray
     slack_linear_weight: float
 
     @functools.cached_property
@@ -271,12 +274,11 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
             margin_ay[k], margin_angle[k] = support_ay, support_u
         elif config.tube is TubeKind.PROBABILISTIC:
             variance_ay[k] = var_w  # the filter's share is added per cycle
-    backend = make_backend(config.solver, H, A_rows, config.time_limit_s)
     angle = np.maximum(config.steering_angle_max_rad - margin_angle, 0.0)
     return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p, Zp]), Su, ay_u,
                            np.append(-angle, 0.0), np.append(angle, QP_INF), (z_r, u_r),
                            (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
-                           backend, w.slack_linear_weight)
+                           H, A_rows, w.slack_linear_weight)
 
 
 class LookaheadMpc:
@@ -287,6 +289,7 @@ class LookaheadMpc:
         self.vehicle, self.actuator = vehicle, actuator
         self.config = config or LookaheadConfig()
         self._designs: dict[float, LookaheadDesign] = {}
+        self._backends: dict[float, QpBackend] = {}
         self._zq = NormalDist().inv_cdf(self.config.quantile)
         self._plan: np.ndarray | None = None
 
@@ -295,8 +298,23 @@ class LookaheadMpc:
         d = self._designs.get(v)
         if d is None:
             d = design(self.vehicle, self.actuator, self.config, v)
-            self._designs[v] = d
+            self.add_designs({v: d})
         return d
+
+    @property
+    def designs(self) -> dict[float, LookaheadDesign]:
+        """The speed points built so far (grid speed [m/s] -> design), for a design file."""
+        return dict(self._designs)
+
+    def add_designs(self, designs: dict[float, LookaheadDesign]) -> None:
+        """Take designs built before (a design file), each with its solver set up now."""
+        for v, d in designs.items():
+            self._designs[float(v)] = d
+            self._backends[float(v)] = make_backend(self.config.solver, d.H, d.A_rows,
+                                                    self.config.time_limit_s)
+
+    def _backend(self, d: LookaheadDesign) -> QpBackend:
+        return self._backends[d.speed_mps]
 
     def prepare(self, speeds: list[float] | None = None) -> None:
         for v in speeds if speeds is not None else self.config.grid.speeds():
@@ -360,7 +378,7 @@ class LookaheadMpc:
         no_bound = d.no_bound
         lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
         upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
-        sol = d.backend.solve(f, lower, upper)
+        sol = self._backend(d).solve(f, lower, upper)
         r0, d0 = float(yaw_rates_radps[0]), float(dist[0])
         steady = SteadyState(
             heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]),

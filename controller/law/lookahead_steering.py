@@ -67,6 +67,16 @@ class LookaheadSteering:
         self.mpc.prepare(speeds_mps)
         return self.mpc.design_count
 
+    @property
+    def designs(self) -> dict:
+        """The offline design built so far, per grid speed (for a design file)."""
+        return self.mpc.designs
+
+    def add_designs(self, designs: dict) -> int:
+        """Take a design built before; returns how many speed points the law has then."""
+        self.mpc.add_designs(designs)
+        return len(self.mpc.designs)
+
     def covers(self, speed_mps: float) -> bool:
         grid = self.config.grid
         return grid.min_mps - grid.step_mps / 2 <= speed_mps <= grid.max_mps + grid.step_mps / 2

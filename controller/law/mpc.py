@@ -159,6 +159,18 @@ class TubeMpc:
             self._problem(float(v))
         self._prepared = True
 
+    @property
+    def designs(self) -> dict[float, SpeedPointDesign]:
+        """The speed points built so far (grid speed [m/s] -> design), for a design file."""
+        return {v: p.design for v, p in self._problems.items()}
+
+    def add_designs(self, designs: dict[float, SpeedPointDesign]) -> None:
+        """Take designs built before (a design file), each with its QP set up now; the node is
+        then prepared for them (as after :meth:`prepare`)."""
+        for v, d in designs.items():
+            self._problems[float(v)] = _Problem(d, self.config)
+        self._prepared = True
+
     def covers(self, speed_mps: float) -> bool:
         """Whether a built point lies within one grid step of ``speed_mps`` (always true before
         :meth:`prepare`, when points are built on demand)."""

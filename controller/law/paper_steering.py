@@ -44,6 +44,16 @@ class PaperSteering:
         self.mpc.prepare(speeds_mps)
         return len(self.mpc.build_times_s)
 
+    @property
+    def designs(self) -> dict:
+        """The offline design built so far, per grid speed (for a design file)."""
+        return self.mpc.designs
+
+    def add_designs(self, designs: dict) -> int:
+        """Take a design built before; returns how many speed points the law has then."""
+        self.mpc.add_designs(designs)
+        return len(self.mpc.designs)
+
     def covers(self, speed_mps: float) -> bool:
         return self.mpc.covers(speed_mps)
 

@@ -86,6 +86,17 @@ class SteeringLaw(Protocol):
         loop; returns how many speed points are built."""
         ...
 
+    @property
+    def designs(self) -> dict:
+        """The offline design built so far: grid speed [m/s] -> the profile's design
+        dataclass (what :mod:`controller.law.design_cache` writes)."""
+        ...
+
+    def add_designs(self, designs: dict) -> int:
+        """Take a design built before (a design file) instead of building it; returns how
+        many speed points the law has then."""
+        ...
+
     def covers(self, speed_mps: float) -> bool:
         """Whether a speed point serves ``speed_mps``."""
         ...

@@ -30,11 +30,13 @@ from pathlib import Path
 
 import can
 
+from controller.law.design_cache import load_designs
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path import load_csv
 from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
+from controller.node.identity import design_key
 from controller.node.internals_log import InternalsLog
 from controller.node.params import (
     ControllerParams,
@@ -73,14 +75,9 @@ def profile_tubes_text() -> str:
     return "; ".join(f"{p}: {', '.join(k.value for k in PROFILE_TUBES[p])}" for p in PROFILES)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bus", default="virtual", metavar="SPEC",
-                        help="bus spec: virtual[:NAME], socketcan:can0, udp_multicast, "
-                             "INTERFACE:CHANNEL, config[:SECTION] (default: virtual)")
-    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS",
-                        help="bit rate, where settable")
-    parser.add_argument("--path", required=True, metavar="FILE.csv",
-                        help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that say which configuration and which speed points (shared with
+    ``controller prepare``)."""
     parser.add_argument("--config", default=None, metavar="FILE.toml",
                         help="controller configuration TOML (see controller/node/params.py)")
     parser.add_argument("--profile", choices=PROFILES, default=None,
@@ -92,6 +89,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speeds", default=None, metavar="LOW:HIGH",
                         help="speeds [m/s] to prepare before the loop, e.g. 10:25 "
                              "(default: the path's speed range, or the whole grid)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", default="virtual", metavar="SPEC",
+                        help="bus spec: virtual[:NAME], socketcan:can0, udp_multicast, "
+                             "INTERFACE:CHANNEL, config[:SECTION] (default: virtual)")
+    parser.add_argument("--bitrate", type=int, default=None, metavar="BPS",
+                        help="bit rate, where settable")
+    parser.add_argument("--path", required=True, metavar="FILE.csv",
+                        help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
+    add_config_arguments(parser)
+    parser.add_argument("--design", default=None, metavar="FILE.npz",
+                        help="load the offline design from this file (python -m controller "
+                             "prepare) instead of building it; refused if it was built from "
+                             "another configuration")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
     parser.add_argument("--internals", default=None, metavar="FILE.jsonl",
@@ -122,6 +134,11 @@ def with_tube_argument(params: ControllerParams, tube: str | None) -> Controller
         raise ParamsError(f"--{exc}") from None
 
 
+def config_from_arguments(args: argparse.Namespace) -> ControllerParams:
+    """The configuration ``--config``, ``--profile`` and ``--tube`` say."""
+    return with_tube_argument(load_config(args.config, args.profile), args.tube)
+
+
 def profile_mpc(params: ControllerParams) -> tuple[TubeKind, int]:
     """The tube and the horizon of the MPC ``params``'s profile runs."""
     mpc = params.lookahead if params.profile == "tubesteer" else params.mpc
@@ -146,6 +163,9 @@ def check_arguments(args: argparse.Namespace) -> None:
         except ValueError as exc:
             raise ValueError(f"--cpu-latency-us: {exc}") from None
     _speed_range(args.speeds)
+    if args.design and args.speeds:
+        raise ValueError("--speeds with --design: the design file holds the speed points it "
+                         "was built for (give --speeds to controller prepare)")
     try:
         BusSpec.parse(args.bus)
     except ValueError as exc:
@@ -167,7 +187,9 @@ def _speed_range(arg: str | None) -> tuple[float, float] | None:
     return lo_v, hi_v
 
 
-def _speeds(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
+def speed_points(arg: str | None, path_speeds: list[float] | None) -> list[float] | None:
+    """The speeds [m/s] to build: ``--speeds``'s, else those of the path (and 2 m/s beside),
+    else None (the whole grid)."""
     given = _speed_range(arg)
     if given is not None:
         lo_v, hi_v = given
@@ -182,18 +204,21 @@ def main(args: argparse.Namespace) -> int:
     try:
         check_arguments(args)
         path = load_csv(args.path)
-        setup = with_tube_argument(load_config(args.config, args.profile), args.tube)
+        setup = config_from_arguments(args)
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
-        prepare = _speeds(args.speeds, speeds)
+        prepare = speed_points(args.speeds, speeds)
         core = ControllerCore(path, setup)
         t0 = time.perf_counter()
-        built = core.prepare(prepare)  # an impossible W or limit is refused here, before the bus
+        if args.design:
+            built = core.law.add_designs(load_designs(args.design, design_key(setup)))
+        else:
+            built = core.prepare(prepare)  # an impossible W or limit is refused here
         internals = _open_internals(args.internals, args.internals_max_mb)
-    except (ValueError, ParamsError, OSError) as exc:
+    except (ValueError, ParamsError, OSError) as exc:  # DesignCacheError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     tube, horizon = profile_mpc(setup)
-    print(f"prepared {built} speed points in "
+    print(f"{'loaded' if args.design else 'prepared'} {built} speed points in "
           f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
           f"N = {horizon}", file=sys.stderr)
     try:

@@ -1,0 +1,112 @@
+"""The offline design of a controller in a file: built once (``python -m controller prepare``),
+loaded at start-up (``controller run --design``), so that a node is ready in about the time of
+its imports.
+
+The file is a NumPy ``.npz`` archive (no pickle: it loads with ``allow_pickle=False``): every
+array of the designs as an entry of its own, and one JSON entry ``meta`` that holds the rest,
+each frozen dataclass as its class's name (only classes of ``controller.law``) and its fields,
+so loading rebuilds the same objects through their constructors and their checks. ``meta``
+also holds the key of what the design was built from (a hash of the configuration and the
+software version): a file built from another configuration is refused, never used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import importlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: the file layout's version: a file of another one is refused
+FORMAT = 1
+_ALLOWED_PREFIX = "controller.law."
+
+
+class DesignCacheError(ValueError):
+    """A design file that cannot be used: unreadable, of another format, or of another
+    configuration; the message says which and what to do."""
+
+
+def save_designs(path: str | Path, designs: dict[float, Any], key: str) -> None:
+    """Write ``designs`` (speed [m/s] -> design dataclass) with the configuration's ``key``."""
+    arrays: dict[str, np.ndarray] = {}
+    encoded = {repr(float(v)): _encode(d, arrays) for v, d in designs.items()}
+    meta = json.dumps({"format": FORMAT, "key": key, "designs": encoded})
+    with Path(path).open("wb") as f:
+        np.savez_compressed(f, meta=np.array(meta), **arrays)
+
+
+def load_designs(path: str | Path, key: str) -> dict[float, Any]:
+    """The designs of ``path``, if it was built for ``key``; else a DesignCacheError."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as archive:
+            meta = json.loads(str(archive["meta"]))
+            if meta.get("format") != FORMAT:
+                raise DesignCacheError(f"{path}: design file format {meta.get('format')!r}, "
+                                       f"this software reads {FORMAT}: build it again "
+                                       "(python -m controller prepare)")
+            if meta.get("key") != key:
+                raise DesignCacheError(f"{path}: built for another configuration or software "
+                                       "version than this one: build it again with the same "
+                                       "--config (python -m controller prepare)")
+            arrays = {name: archive[name] for name in archive.files if name != "meta"}
+    except DesignCacheError:
+        raise
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise DesignCacheError(f"{path}: not a design file ({exc})") from None
+    try:
+        return {float(v): _decode(d, arrays) for v, d in meta["designs"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DesignCacheError(f"{path}: a design in it cannot be rebuilt ({exc})") from None
+
+
+def _name(cls: type) -> str:
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _class(name: str) -> type:
+    module, _, qualname = name.partition(":")
+    if not module.startswith(_ALLOWED_PREFIX):
+        raise ValueError(f"class {name!r} is not one of controller.law's")
+    return getattr(importlib.import_module(module), qualname)
+
+
+def _encode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
+    if isinstance(value, np.ndarray):
+        name = f"a{len(arrays)}"
+        arrays[name] = value
+        return {"__array__": name}
+    if isinstance(value, enum.Enum):
+        return {"__enum__": _name(type(value)), "value": value.value}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        fields = {f.name: _encode(getattr(value, f.name), arrays)
+                  for f in dataclasses.fields(value) if f.init}
+        return {"__dataclass__": _name(type(value)), "fields": fields}
+    if isinstance(value, tuple):
+        return {"__tuple__": [_encode(v, arrays) for v in value]}
+    if isinstance(value, list):
+        return [_encode(v, arrays) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise TypeError(f"a design holds a {type(value).__name__}, which a design file cannot")
+
+
+def _decode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
+    if isinstance(value, dict):
+        if "__array__" in value:
+            return arrays[value["__array__"]]
+        if "__enum__" in value:
+            return _class(value["__enum__"])(value["value"])
+        if "__tuple__" in value:
+            return tuple(_decode(v, arrays) for v in value["__tuple__"])
+        cls = _class(value["__dataclass__"])
+        return cls(**{k: _decode(v, arrays) for k, v in value["fields"].items()})
+    if isinstance(value, list):
+        return [_decode(v, arrays) for v in value]
+    return value
