@@ -141,3 +141,16 @@ def test_a_value_table_entry_outside_the_range_is_encodable_as_cantools_has_it(t
         else:
             with pytest.raises(ValueError, match="Level"):
                 db.encode("Probe", {"Level": value}, 0)
+
+
+def test_the_dbc_names_the_package_version_it_belongs_to():
+    """The bus contract's VERSION is the software's: a recording or a car says which it is."""
+    import tomllib
+    from pathlib import Path
+
+    import cantools
+
+    root = Path(__file__).resolve().parent.parent
+    version = tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
+    assert cantools.database.load_file(root / "dbc" / "vehicle.dbc").version == \
+        f"tubesteer {version}"
