@@ -6,6 +6,8 @@
     python -m hil paper --out DIR        the paper's matrix: six scenarios x both profiles x
                                          robust and conventional (--profile restricts it)
     python -m hil list                   the packaged scenarios
+    python -m hil recover IN OUT         a recording cut short (the recorder killed) rewritten
+                                         as a complete MCAP file, saying what it kept
 """
 
 from __future__ import annotations
@@ -19,12 +21,16 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from mcap.records import Header
+
 from controller.law.mpc_config import PROFILES
 from controller.law.tube import EmptySetError
 from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import load_config
 from dbc.bus import BusSpec
 from hil.harness import RunData, RunSpec, RunSpecError, robust_tubes, run_lockstep
+from hil.mcap_reader import RecordScan
+from hil.mcap_recover import recover_recording
 from hil.paper import paper_report
 from hil.plots import paper_figures, run_figure
 from hil.realtime import BusOpenError, run_processes
@@ -45,6 +51,12 @@ PAPER_DESCRIPTION = (
     "controller), lockstep, and write each run's recording and report, summary.json, the "
     "figures and report.md, which judges the paper's claims for each profile.")
 LIST_DESCRIPTION = "List the packaged scenarios: name, group and description."
+RECOVER_DESCRIPTION = (
+    "Rewrite a recording that ends before its summary (the recorder was killed) as a complete "
+    "MCAP file: every message up to the last complete chunk, in order, with its schemas, "
+    "channels and metadata, and the summary that tools which seek need; says how many messages "
+    "it kept. A complete recording is copied. A bad IN or OUT exits with status 2 and one line "
+    "naming it.")
 
 
 #: the longest ``hil run --duration`` [s]: an hour of driving (a lockstep run keeps every
@@ -60,13 +72,20 @@ def out_dir(text: str) -> Path:
     """``--out``: the directory (made if need be) once a file can be written in it, else a
     UsageError naming the argument."""
     out = Path(text)
+    _writable_dir(out, f"--out {text}", make=True)
+    return out
+
+
+def _writable_dir(directory: Path, argument: str, make: bool = False) -> None:
+    """A UsageError naming ``argument`` unless a file can be made in ``directory`` (made first
+    if ``make``)."""
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
+        if make:
+            directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
             pass
     except OSError as exc:
-        raise UsageError(f"--out {text}: cannot write there: {exc.strerror or exc}") from None
-    return out
+        raise UsageError(f"{argument}: cannot write there: {exc.strerror or exc}") from None
 
 
 def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = None,
@@ -201,6 +220,50 @@ def cmd_list(_: argparse.Namespace) -> int:
     return 0
 
 
+def recover_input(text: str) -> Path:
+    """``IN``: a readable MCAP file with at least its header, else a UsageError naming it."""
+    scan = RecordScan(text)
+    records = scan.records()
+    try:
+        first = next(records, None)
+    except OSError as exc:
+        raise UsageError(f"IN {text}: cannot read it: {exc.strerror or exc}") from None
+    except ValueError:
+        raise UsageError(f"IN {text}: not an MCAP file (it does not start with the MCAP "
+                         f"magic)") from None
+    finally:
+        records.close()
+    if not isinstance(first, Header):
+        raise UsageError(f"IN {text}: nothing to recover: {scan.problem}")
+    return Path(text)
+
+
+def recover_output(text: str, source: Path) -> Path:
+    """``OUT``: a file that can be written and is not ``IN``, else a UsageError naming it."""
+    out = Path(text)
+    if out.is_dir():
+        raise UsageError(f"OUT {text}: is a directory; name the file to write")
+    if out.exists() and out.samefile(source):
+        raise UsageError(f"OUT {text}: is IN; write the recovered recording to another file")
+    _writable_dir(out.parent, f"OUT {text}")
+    return out
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    source = recover_input(args.input)
+    out = recover_output(args.output, source)
+    try:
+        kept = recover_recording(source, out)
+    except OSError as exc:
+        print(f"error: recovering {source} into {out}: {exc}", file=sys.stderr)
+        return 1
+    topics = ", ".join(f"{t} {n}" for t, n in sorted(kept.messages_by_topic.items()))
+    print(f"{source}: complete, with its footer" if kept.complete else kept.problem)
+    print(f"kept {kept.messages} messages{f' ({topics})' if topics else ''}, {kept.metadata} "
+          f"metadata records, {kept.attachments} attachments; wrote {out}")
+    return 0
+
+
 def _tube_help() -> str:
     tubes = "; ".join(f"{p}: {', '.join(robust_tubes(p))}" for p in PROFILES)
     return (f"the robust controller's tube, one of its profile's ({tubes}; the first is the "
@@ -258,6 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
     paper.set_defaults(func=cmd_paper)
     lst = sub.add_parser("list", help="list the packaged scenarios", description=LIST_DESCRIPTION)
     lst.set_defaults(func=cmd_list)
+    rec = sub.add_parser("recover", help="rewrite a recording cut short as a complete MCAP file",
+                         description=RECOVER_DESCRIPTION)
+    rec.add_argument("input", metavar="IN", help="the recording to recover (.mcap)")
+    rec.add_argument("output", metavar="OUT",
+                     help="the file to write (replaced if it exists; never IN)")
+    rec.set_defaults(func=cmd_recover)
     return parser
 
 

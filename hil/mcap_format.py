@@ -24,7 +24,8 @@ any topic made with :meth:`hil.recorder.Recorder.add_topic`
 
 Metadata records (:meth:`hil.recorder.Recorder.add_metadata`) carry the scenario, the parameters
 and the project version; on close the recorder adds one named ``recorder`` with its own counts.
-The writer is :mod:`hil.recorder`, the reader :mod:`hil.mcap_reader`.
+The writer is :mod:`hil.recorder`, the reader :mod:`hil.mcap_reader`; :mod:`hil.mcap_recover`
+makes a recording cut short (the recorder killed) a complete file again.
 """
 
 from __future__ import annotations

@@ -78,7 +78,7 @@ class MCAPReader(MessageReader):
     """python-can :class:`~can.io.generic.MessageReader` for ``.mcap``: the ``/can/frames``.
 
     Iterating yields every frame in file order; a file cut short (the recorder killed) yields
-    every complete chunk and ends. ``strict=True`` raises
+    every complete chunk and ends, logging a warning. ``strict=True`` raises
     :class:`hil.mcap_reader.TruncatedRecordingError` at the end of such a file instead.
     """
 

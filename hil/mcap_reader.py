@@ -1,13 +1,19 @@
 """The reader of a HIL run's MCAP recording (the one :class:`hil.recorder.Recorder` writes).
 
 :func:`iter_messages`, :func:`iter_frames`, :func:`inspect_recording` and :func:`read_recording`
-read the file front to back (layout: :mod:`hil.mcap_format`) and stop quietly where a killed
-recorder cut it, returning every complete chunk.
+read the file front to back (layout: :mod:`hil.mcap_format`) and stop where a killed recorder
+cut it, returning every complete chunk. A file cut short is never read back as if it were whole:
+:func:`iter_messages`, :func:`iter_frames` and :func:`read_recording` log a warning (logger
+``hil.mcap_reader``) naming the file, where it ends and how many messages were read (with
+``strict``, the iterators raise :class:`TruncatedRecordingError` instead), and
+:func:`inspect_recording` says so in ``complete`` and ``problem``. ``python -m hil recover IN
+OUT`` (:mod:`hil.mcap_recover`) turns such a file into a complete one.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,10 +21,15 @@ from typing import IO, Any
 
 import can
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from hil.mcap_format import FRAMES_TOPIC, MESSAGE_ENCODING, frame_from_json
+
+_log = logging.getLogger(__name__)
+
+#: the records a :class:`RecordScan` yields: what a recording holds besides its indexes
+ScannedRecord = Header | Schema | Channel | Message | Metadata | Attachment
 
 
 class TruncatedRecordingError(ValueError):
@@ -55,33 +66,46 @@ class RecordingInfo:
     end_ns: int | None
 
 
-class _Scan:
+class RecordScan:
     """One front-to-back pass over an MCAP file that stops without raising where it was cut.
 
-    Iterate :meth:`records`; afterwards ``complete`` and ``problem`` say how the pass ended.
-    Only a file that does not start as an MCAP file raises (ValueError).
+    Iterate :meth:`records` (the header, schemas, channels, messages, metadata and attachments
+    in file order, a chunk's records once the whole chunk has been read and its CRC checked);
+    afterwards ``complete`` and ``problem`` say how the pass ended and ``header`` is the header
+    record (None if the file ends before it). Only a file that does not start as an MCAP file
+    raises (ValueError).
     """
 
     def __init__(self, source: str | Path | IO[bytes]) -> None:
         self._source = source
         self.complete = False
         self.problem: str | None = None
+        self.header: Header | None = None
 
-    def records(self) -> Iterator[Schema | Channel | Message | Metadata]:
+    @property
+    def name(self) -> str:
+        """The file's name in messages (``the stream`` for a stream)."""
+        return str(self._source) if isinstance(self._source, str | Path) else "the stream"
+
+    def records(self) -> Iterator[ScannedRecord]:
         if isinstance(self._source, str | Path):
             with Path(self._source).open("rb") as stream:
-                yield from self._records(stream, str(self._source))
+                yield from self._records(stream)
         else:
-            yield from self._records(self._source, "the stream")
+            yield from self._records(self._source)
 
-    def _records(self, stream: IO[bytes], name: str) -> Iterator[Schema | Channel | Message
-                                                                  | Metadata]:
+    def _records(self, stream: IO[bytes]) -> Iterator[ScannedRecord]:
+        name = self.name
         reader = StreamReader(_WholeReads(stream), validate_crcs=True)
         started = False
+        end = _position(stream)  # where the last complete record ends
         try:
             for record in reader.records:
                 started = True
-                if isinstance(record, Schema | Channel | Message | Metadata):
+                end = _position(stream)
+                if isinstance(record, Header):
+                    self.header = record
+                if isinstance(record, ScannedRecord):
                     yield record
                 elif isinstance(record, Footer):
                     self.complete = True
@@ -92,7 +116,16 @@ class _Scan:
             self.complete = False
         except EndOfFile:
             self.complete = False
-            self.problem = f"{name} ends inside a record at byte {_position(stream)}: cut short"
+            if self.header is None:
+                self.problem = (f"{name} ends at byte {_position(stream)}, before the end of "
+                                f"its MCAP header: cut short (by a recorder killed as it "
+                                f"started?), no schema, channel or message")
+            elif _position(stream) == end:
+                self.problem = (f"{name} ends at byte {end}, after a complete record but "
+                                f"before its summary and footer: cut short")
+            else:
+                self.problem = (f"{name} ends inside a record at byte {_position(stream)} (the "
+                                f"last complete record ends at byte {end}): cut short")
         except (McapError, ValueError) as exc:
             self.complete = False
             self.problem = f"{name}: corrupt record before byte {_position(stream)}: {exc}"
@@ -136,9 +169,12 @@ def _position(stream: IO[bytes]) -> str:
 
 
 def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
-               strict: bool, info: dict[str, Any] | None = None) -> Iterator[TopicMessage]:
+               strict: bool, info: dict[str, Any] | None = None, warn: bool = True
+               ) -> Iterator[TopicMessage]:
+    """The JSON messages; a file cut short raises with ``strict``, else is logged if ``warn``."""
     wanted = None if topics is None else set(topics)
-    scan = _Scan(source)
+    scan = RecordScan(source)
+    read = 0
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
     for record in scan.records():
@@ -149,7 +185,7 @@ def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
         elif isinstance(record, Metadata):
             if info is not None:
                 info["metadata"][record.name] = dict(record.metadata)
-        else:
+        elif isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None:
                 raise ValueError(f"corrupt recording: a message on channel "
@@ -167,20 +203,28 @@ def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
                 schema = schemas.get(channel.schema_id)
                 if schema is not None and channel.topic not in info["schemas"]:
                     info["schemas"][channel.topic] = json.loads(schema.data)
+            read += 1
             yield TopicMessage(channel.topic, record.log_time, data)
     if info is not None:
         info["complete"], info["problem"] = scan.complete, scan.problem
-    if strict and not scan.complete:
-        raise TruncatedRecordingError(scan.problem or "the recording has no footer")
+    if scan.complete:
+        return
+    problem = scan.problem or f"{scan.name} has no footer"
+    if strict:
+        raise TruncatedRecordingError(problem)
+    if warn:
+        _log.warning("%s: read %d messages%s up to there, not a whole recording (python -m hil "
+                     "recover IN OUT rewrites them as a complete file)", problem, read,
+                     "" if wanted is None else f" of {', '.join(sorted(wanted))}")
 
 
 def iter_messages(source: str | Path | IO[bytes], topics: Iterable[str] | None = None, *,
                   strict: bool = False) -> Iterator[TopicMessage]:
     """The JSON messages of a recording in file order, optionally only ``topics``.
 
-    A file cut short (the recorder killed) yields every complete chunk and stops; with
-    ``strict`` it then raises :class:`TruncatedRecordingError`. Channels not JSON-encoded are
-    skipped. Raises ValueError for a file that is not MCAP.
+    A file cut short (the recorder killed) yields every complete chunk and stops, logging a
+    warning; with ``strict`` it raises :class:`TruncatedRecordingError` there instead. Channels
+    not JSON-encoded are skipped. Raises ValueError for a file that is not MCAP.
     """
     return _iter_json(source, topics, strict)
 
@@ -196,7 +240,9 @@ def iter_frames(source: str | Path | IO[bytes], *, strict: bool = False
 
 
 def inspect_recording(source: str | Path | IO[bytes]) -> RecordingInfo:
-    """Read a whole recording once: whether it is complete, counts, metadata, schemas."""
+    """Read a whole recording once: whether it is complete, counts, metadata, schemas.
+
+    A file cut short is not logged: ``complete`` and ``problem`` say so."""
     return _read(source, None, keep=False)[1]
 
 
@@ -204,7 +250,7 @@ def read_recording(source: str | Path | IO[bytes], topics: Iterable[str] | None 
                    ) -> tuple[list[TopicMessage], RecordingInfo]:
     """One pass over a recording: the messages of ``topics`` (all if None) in file order, and
     what :func:`inspect_recording` finds (its counts are of those topics). A file cut short
-    reads up to the cut (``complete`` False, ``problem`` says where)."""
+    reads up to the cut (``complete`` False, ``problem`` says where) and logs a warning."""
     return _read(source, topics, keep=True)
 
 
@@ -215,7 +261,7 @@ def _read(source: str | Path | IO[bytes], topics: Iterable[str] | None, keep: bo
     kept: list[TopicMessage] = []
     start: int | None = None
     end: int | None = None
-    for m in _iter_json(source, topics, False, info):
+    for m in _iter_json(source, topics, False, info, warn=keep):
         counts[m.topic] = counts.get(m.topic, 0) + 1
         start = m.log_time_ns if start is None else min(start, m.log_time_ns)
         end = m.log_time_ns if end is None else max(end, m.log_time_ns)

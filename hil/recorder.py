@@ -4,20 +4,32 @@ Every CAN frame goes to ``/can/frames`` and, when it decodes, to ``/can/decoded/
 the harness adds its own typed topics (checked with :mod:`hil.json_schema`) and metadata records;
 on close the recorder adds one metadata record named ``recorder`` with its own counts.
 
-Durability. Messages are grouped in chunks (zstd-compressed when ``zstandard`` is installed,
-else lz4, else none). The recorder closes the open chunk once it holds ``chunk_size_bytes`` of
-uncompressed message records (default 128 KiB) or once its first message is ``flush_interval_s``
-old (default 1 s, checked at each write), and hands a closed chunk to the operating system at
-once (:meth:`mcap.writer.Writer.flush`). A process killed with SIGKILL therefore loses at most the
+Durability: the file is a readable MCAP prefix from the first moment. The header and every
+schema and channel go to the operating system as they are made, before any message on them:
+the writer (:class:`mcap.writer.Writer`) puts schema and channel records only into the open chunk
+(and the summary), so the recorder also writes each pair as records of its own outside the
+chunks, the way the MCAP spec allows (a reader sees the same record twice, the same id and
+content). Metadata records are handed over as they are written too. A recorder killed right
+after it started therefore leaves a file with its header, schemas, channels and metadata and no
+message, not an empty file.
+
+Messages are grouped in chunks (zstd-compressed when ``zstandard`` is installed, else lz4, else
+none). The recorder closes the open chunk once it holds ``chunk_size_bytes`` of uncompressed
+message records (default 128 KiB) or once its first message is ``flush_interval_s`` old
+(default 1 s, checked at each write), and hands a closed chunk to the operating system at once
+(:meth:`mcap.writer.Writer.flush`). A process killed with SIGKILL therefore loses at most the
 open chunk: the HIL's bus traffic (420 frames/s, about 160 kB/s of records uncompressed, 26 kB/s
 of file with zstd) fills a chunk in about 0.8 s of bus time. The summary (statistics, chunk and
-message indexes) is written on close. The reader (:mod:`hil.mcap_reader`) reads the file front to
-back and stops quietly where a killed recorder cut it, returning every complete chunk.
+message indexes) is written on close. The reader (:mod:`hil.mcap_reader`) reads a file cut short
+front to back up to the cut, returning every complete chunk and logging a warning;
+``python -m hil recover IN OUT`` (:mod:`hil.mcap_recover`) rewrites that prefix as a complete
+MCAP file with its summary.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import io
 import json
 import logging
 import math
@@ -31,6 +43,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import can
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from dbc.codec import COUNTER_SIGNAL, Rejected, VehicleDatabase
@@ -59,7 +73,9 @@ _SEQUENCE_MODULUS = 2**32
 _COMPRESSIONS = ("auto", "zstd", "lz4", "none")
 
 
-def _available_compression(name: str) -> CompressionType:
+def available_compression(name: str) -> CompressionType:
+    """The chunk compression ``name`` ("auto", "zstd", "lz4", "none") stands for here; raises
+    ValueError when its package is not installed."""
     have_zstd = importlib.util.find_spec("zstandard") is not None
     have_lz4 = importlib.util.find_spec("lz4") is not None
     if name == "auto":
@@ -102,7 +118,7 @@ class RecorderConfig:
         if self.compression not in _COMPRESSIONS:
             raise ValueError(f"compression = {self.compression!r} must be one of "
                              f"{', '.join(_COMPRESSIONS)}")
-        _available_compression(self.compression)
+        available_compression(self.compression)
 
 
 @dataclass(frozen=True)
@@ -182,16 +198,22 @@ class Recorder(can.Listener):
         self._db = db
         self._clock = clock
         self._lock = threading.Lock()
+        self._wrapped_raw = False
         if isinstance(output, str | Path):
             self._stream: IO[bytes] = Path(output).open("wb")  # noqa: SIM115 (closed in close)
             self._owns_stream = True
         else:
+            # an unbuffered stream gets one buffer, ours: the writer would otherwise wrap it in
+            # its own, and the records written outside chunks (below) would overtake its bytes
             self._stream = output
+            if isinstance(output, io.RawIOBase):
+                self._stream = io.BufferedWriter(output)
+                self._wrapped_raw = True
             self._owns_stream = False
         # The recorder closes chunks itself (below); the writer's own size trigger is a backstop
         # set beyond it so that every chunk is closed through flush() and reaches the OS at once.
         self._writer = Writer(self._stream, chunk_size=2 * self._config.chunk_size_bytes,
-                              compression=_available_compression(self._config.compression))
+                              compression=available_compression(self._config.compression))
         self._writer.start(profile="", library=_library_identifier())
         self._topics: dict[str, _Topic] = {}
         self._metadata_names: set[str] = set()
@@ -202,10 +224,8 @@ class Recorder(can.Listener):
         self._last_frame_ns = 0
         self._closed = False
         self._warned_lost = False
-        frame_schema = self._writer.register_schema(
-            FRAME_SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(FRAME_SCHEMA).encode())
-        self._topics[FRAMES_TOPIC] = _Topic(
-            self._writer.register_channel(FRAMES_TOPIC, MESSAGE_ENCODING, frame_schema), None)
+        self._topics[FRAMES_TOPIC] = _Topic(self._register(
+            FRAMES_TOPIC, FRAME_SCHEMA_NAME, json.dumps(FRAME_SCHEMA).encode()), None)
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -249,11 +269,9 @@ class Recorder(can.Listener):
         spec, values, counter = result
         topic = self._topics.get(decoded_topic(spec.name))
         if topic is None:
-            schema_id = self._writer.register_schema(
-                f"tubesteer.decoded.{spec.name}", SCHEMA_ENCODING,
-                json.dumps(decoded_schema(spec)).encode())
-            topic = _Topic(self._writer.register_channel(
-                decoded_topic(spec.name), MESSAGE_ENCODING, schema_id,
+            topic = _Topic(self._register(
+                decoded_topic(spec.name), f"tubesteer.decoded.{spec.name}",
+                json.dumps(decoded_schema(spec)).encode(),
                 {"frame_id": f"0x{spec.frame_id:03X}"}), None)
             self._topics[decoded_topic(spec.name)] = topic
         self._add(topic, log_ns, _dumps({**values, COUNTER_SIGNAL: counter}))
@@ -287,10 +305,8 @@ class Recorder(can.Listener):
             self._require_open()
             if topic in self._topics:
                 raise ValueError(f"topic {topic} is already registered")
-            schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, encoded)
-            self._topics[topic] = _Topic(
-                self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id),
-                json.loads(encoded))
+            self._topics[topic] = _Topic(self._register(topic, schema_name, encoded),
+                                         json.loads(encoded))
 
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
         """Write one message on a topic made with :meth:`add_topic`.
@@ -337,8 +353,29 @@ class Recorder(can.Listener):
                 raise ValueError(f"metadata {name!r} was already written")
             self._metadata_names.add(name)
             self._writer.add_metadata(name, dict(data))
+            self._stream.flush()
 
-    # -- chunks, stats, closing ---------------------------------------------------------------
+    # -- records outside chunks, chunks, stats, closing ---------------------------------------
+
+    def _register(self, topic: str, schema_name: str, schema: bytes,
+                  metadata: Mapping[str, str] | None = None) -> int:
+        """Register a JSON topic's schema and channel; returns the channel id.
+
+        The writer holds both in the open chunk until it closes; they are also written here as
+        records outside the chunks and handed to the OS at once, so that a file cut at any
+        moment has the schema and channel of every message in it, and of every topic made.
+        """
+        schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema)
+        channel_id = self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id,
+                                                   dict(metadata or {}))
+        records = RecordBuilder()
+        Schema(id=schema_id, data=schema, encoding=SCHEMA_ENCODING, name=schema_name
+               ).write(records)
+        Channel(id=channel_id, topic=topic, message_encoding=MESSAGE_ENCODING,
+                metadata=dict(metadata or {}), schema_id=schema_id).write(records)
+        self._stream.write(records.end())
+        self._stream.flush()
+        return channel_id
 
     def _add(self, topic: _Topic, log_ns: int, payload: bytes) -> None:
         self._writer.add_message(topic.channel_id, log_time=log_ns, data=payload,
@@ -417,6 +454,8 @@ class Recorder(can.Listener):
             self._stream.flush()
             if self._owns_stream:
                 self._stream.close()
+            elif self._wrapped_raw:
+                self._stream.detach()  # the caller's raw stream stays open, as given
             self._closed = True
 
     def stop(self) -> None:

@@ -242,7 +242,7 @@ def test_a_recording_holds_the_reference_path(tmp_path: Path):
     assert meta["scenario"]["toml"] == scenario.text
 
 
-@pytest.mark.parametrize("command", ["run", "paper", "list"])
+@pytest.mark.parametrize("command", ["run", "paper", "list", "recover"])
 def test_every_subcommand_says_what_it_does(capsys, command: str):
     with pytest.raises(SystemExit):
         main([command, "--help"])

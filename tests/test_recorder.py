@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -22,7 +23,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
+from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 
 from dbc.codec import COUNTER_SIGNAL, Sender, load_database
 from hil.json_schema import (
@@ -36,6 +40,7 @@ from hil.json_schema import (
 from hil.mcap_format import FRAME_SCHEMA, FRAMES_TOPIC, decoded_topic
 from hil.mcap_io import MCAPReader, MCAPWriter
 from hil.mcap_reader import TruncatedRecordingError, inspect_recording, iter_frames, iter_messages
+from hil.mcap_recover import recover_recording
 from hil.recorder import Recorder, RecorderConfig
 
 DB = load_database()
@@ -508,6 +513,67 @@ def test_a_recorder_killed_with_sigkill_leaves_its_complete_chunks(tmp_path: Pat
     truth = [m.data["i"] for m in iter_messages(path, ["/plant/truth"])]
     assert truth == list(range(len(truth))) and len(truth) >= len(ids) - 1
     assert len(list(iter_messages(path, [decoded_topic("SteeringCommand")]))) >= len(ids) - 1
+
+
+_STARTED_WRITER = textwrap.dedent("""
+    import sys, time
+    import can
+    from dbc.codec import Sender, load_database
+    from hil.json_schema import object_schema
+    from hil.recorder import Recorder, RecorderConfig
+    db = load_database(); tx = Sender(db)
+    rec = Recorder(sys.argv[1], db, config=RecorderConfig(flush_interval_s=3600.0))
+    rec.add_topic("/plant/truth", "Truth", object_schema("Truth", "step", {
+        "i": {"type": "integer", "description": "step"}}))
+    rec.add_metadata("scenario", {"name": "started"})
+    for i in range(int(sys.argv[2])):  # frames that stay in the open chunk
+        rec.record_frame(tx.pack("SteeringCommand", {"SteerEnable": 1, "SteerAngleCmd": 0.0},
+                                 timestamp=i * 0.02))
+    print("started", flush=True)
+    time.sleep(60)
+""")
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("frames", [0, 5])
+def test_a_recorder_killed_before_its_first_chunk_leaves_header_schemas_and_channels(
+        tmp_path: Path, caplog, frames: int):
+    path = tmp_path / "started.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _STARTED_WRITER, str(path), str(frames)],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline() == "started\n", proc.stderr.read()
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    # mcap's own stream reader: the records up to the cut, none of them cut
+    records = []
+    with path.open("rb") as f, pytest.raises(EndOfFile):
+        for record in StreamReader(f).records:
+            records.append(record)
+    assert isinstance(records[0], Header) and records[0].library.startswith("tubesteer")
+    topics = {FRAMES_TOPIC, "/plant/truth"} | ({decoded_topic("SteeringCommand")} if frames
+                                                else set())
+    assert {r.topic for r in records if isinstance(r, Channel)} == topics
+    schemas = {r.id for r in records if isinstance(r, Schema)}
+    assert len(schemas) == len(topics)
+    assert all(r.schema_id in schemas for r in records if isinstance(r, Channel))
+    assert not any(isinstance(r, Message) for r in records)  # the open chunk is lost
+    assert [r.metadata for r in records if isinstance(r, Metadata)] == [{"name": "started"}]
+    # the project's reader reads it as what it is: cut short, said out loud
+    with caplog.at_level(logging.WARNING, logger="hil.mcap_reader"):
+        assert list(iter_frames(path)) == []
+    assert "cut short" in caplog.text and "read 0 messages" in caplog.text
+    # and recovered it is a complete, valid MCAP file: no message, every schema and channel
+    out = tmp_path / "recovered.mcap"
+    report = recover_recording(path, out)
+    assert report.messages == 0 and report.metadata == 1
+    with out.open("rb") as f:
+        summary = make_reader(f, validate_crcs=True).get_summary()
+    assert {c.topic for c in summary.channels.values()} == topics
+    assert len(summary.schemas) == len(topics) and summary.statistics.message_count == 0
+    assert inspect_recording(out).complete
 
 
 # ---------------------------------------------------------------------------------------------
