@@ -33,13 +33,19 @@ def test_configure_twice_adds_one_handler() -> None:
     from controller.node import log_setup
 
     root = logging.getLogger()
-    before = list(root.handlers)
-    level = root.level
+    saved, level = list(root.handlers), root.level
+    # a command line run earlier in this process may have configured it already
+    for h in saved:
+        if getattr(h, "_tubesteer", False):
+            root.removeHandler(h)
+    others = list(root.handlers)
     try:
         log_setup.configure()
         log_setup.configure()
-        assert len(root.handlers) == len(before) + 1
+        assert len(root.handlers) == len(others) + 1
     finally:
-        for h in root.handlers[len(before):]:
+        for h in list(root.handlers):
             root.removeHandler(h)
+        for h in saved:
+            root.addHandler(h)
         root.setLevel(level)
