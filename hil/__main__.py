@@ -8,6 +8,8 @@
     python -m hil list                   the packaged scenarios
     python -m hil recover IN OUT         a recording cut short (the recorder killed) rewritten
                                          as a complete MCAP file, saying what it kept
+    python -m hil campaign SPEC.toml --out DIR [--workers N | --scheduler ADDRESS]
+                                         a Monte-Carlo or sweep study on Dask (hil/campaign.py)
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from controller.law.tube import EmptySetError
 from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import load_config
 from dbc.bus import BusSpec
+from hil import campaign
 from hil.harness import RunData, RunSpec, RunSpecError, robust_tubes, run_lockstep
 from hil.mcap_reader import RecordScan
 from hil.mcap_recover import recover_recording
@@ -327,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("output", metavar="OUT",
                      help="the file to write (replaced if it exists; never IN)")
     rec.set_defaults(func=cmd_recover)
+    camp = sub.add_parser("campaign", help="a Monte-Carlo or sweep study on Dask, with "
+                          "results.parquet and report.md", description=campaign.DESCRIPTION)
+    campaign.add_arguments(camp)
+    camp.set_defaults(func=campaign.main)
     return parser
 
 

@@ -186,6 +186,9 @@ class RunData:
     plant_rejections: dict[str, int] = field(default_factory=dict)
     controller_counts: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
+    #: a lockstep run without a recording: every frame the recorder's handle saw, kept in
+    #: memory for the report (which judges the commands as sent on the bus)
+    frames: list[can.Message] = field(default_factory=list)
     #: real-time runs: the controller process's per-cycle rows (CycleRecord.as_dict)
     internals: list[dict[str, Any]] = field(default_factory=list)
     #: the controller's parameters (:func:`controller_setup`), its steering limits among them
@@ -312,7 +315,9 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 data.truth.extend(truth)
                 assert ctrl.last_record is not None
                 data.cycles.append(ctrl.last_record)
-                if recorder is not None:
+                if recorder is None:
+                    data.frames.extend(seen)
+                else:
                     for msg in seen:
                         recorder.on_message_received(msg)
                     for sample in truth:

@@ -117,7 +117,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     e_y = np.abs(truth["e_y_m"][judged])
     e_psi = np.abs(truth["e_psi_rad"][judged])
     a_y = np.abs(truth["lat_accel_mps2"][judged])
-    frames = list(iter_frames(data.recording)) if data.recording is not None else []
+    frames = list(iter_frames(data.recording)) if data.recording is not None else data.frames
     limits = command_limits(frames, db, data.setup.limits if data.setup is not None else None)
     bits = sum(frame_bits(len(m.data)) for m in frames)
     # the span the frames cover (a real-time run has start-up and tear-down around it)

@@ -109,24 +109,51 @@ def load_scenario(name_or_file: str) -> Scenario:
     return scenario_from_dict(doc, source=str(path), text=text)
 
 
+#: plant keys that set the same field as another: setting one drops the other from its table
+SAME_FIELD = {"speed_kmh": "speed_mps", "speed_mps": "speed_kmh",
+              "yaw_deg": "yaw_rad", "yaw_rad": "yaw_deg"}
+#: the top-level keys :func:`with_values` sets; every other key is ``TABLE.KEY``
+VALUE_KEYS = {"duration_s"}
+
+
+def with_values(scenario: Scenario, values: dict[str, Any]) -> Scenario:
+    """The scenario with ``values`` set by dotted key into its tables (``road.friction``,
+    ``vehicle.mass_kg``, ``initial.speed_kmh``, ``path.offset_m``, ``sensors.seed``) or as a
+    top-level key (``duration_s``), rebuilt from its text (which then says so, for a real-time
+    plant). A key that sets the same field as one the table has (speed_kmh for speed_mps)
+    replaces it. A key outside the tables, or a value the scenario refuses, gives a
+    ScenarioError."""
+    if not scenario.text:
+        raise ScenarioError(f"scenario {scenario.name!r} has no text to rebuild from")
+    doc = tomllib.loads(scenario.text)
+    doc["duration_s"] = scenario.duration_s  # a duration set on the Scenario itself holds
+    tables = PLANT_TABLES | {"path"}
+    for dotted, value in values.items():
+        table, _, key = dotted.partition(".")
+        if dotted in VALUE_KEYS:
+            doc[dotted] = value
+            continue
+        if table not in tables or not key or "." in key:
+            raise ScenarioError(f"{dotted}: not a scenario key: want TABLE.KEY with TABLE one "
+                                f"of {', '.join(sorted(tables))}, or {', '.join(VALUE_KEYS)}")
+        sub = doc.get(table, {})
+        doc[table] = {**{k: v for k, v in sub.items() if k != SAME_FIELD.get(key)}, key: value}
+    said = ", ".join(f"{k} = {v!r}" for k, v in values.items())
+    text = f"# {scenario.source} with {said}\n" + tomli_w.dumps(doc)
+    return scenario_from_dict(doc, source=scenario.source, text=text)
+
+
 def with_speed(scenario: Scenario, speed_mps: float) -> Scenario:
     """The scenario driven at ``speed_mps`` [m/s]: the initial speed and the driver's set speed
-    both, rebuilt from the scenario's text (which then says so, for a real-time plant)."""
+    both (:func:`with_values`)."""
     where = f"--speed-kmh {speed_mps * 3.6:g}"
     if isinstance(speed_mps, bool) or not math.isfinite(speed_mps) or speed_mps <= 0.0:
         raise ScenarioError(f"{where}: the speed must be finite and > 0")
-    if not scenario.text:
-        raise ScenarioError(f"{where}: scenario {scenario.name!r} has no text to rebuild from")
-    doc = tomllib.loads(scenario.text)
-    for table in ("initial", "driver"):
-        sub = {k: v for k, v in doc.get(table, {}).items() if k not in ("speed_mps", "speed_kmh")}
-        doc[table] = {**sub, "speed_mps": float(speed_mps)}
-    text = f"# {scenario.source} at {speed_mps:g} m/s\n" + tomli_w.dumps(doc)
+    speed = float(speed_mps)
     try:
-        out = scenario_from_dict(doc, source=scenario.source, text=text)
+        return with_values(scenario, {"initial.speed_mps": speed, "driver.speed_mps": speed})
     except ScenarioError as exc:
         raise ScenarioError(f"{where}: {exc}") from None
-    return replace(out, duration_s=scenario.duration_s)
 
 
 def _number(doc: dict[str, Any], key: str, source: str, positive: bool = True) -> float:
