@@ -31,7 +31,14 @@ from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import load_config
 from dbc.bus import BusSpec
 from hil import campaign
-from hil.harness import RunData, RunSpec, RunSpecError, robust_tubes, run_lockstep
+from hil.harness import (
+    LockstepBusError,
+    RunData,
+    RunSpec,
+    RunSpecError,
+    robust_tubes,
+    run_lockstep,
+)
 from hil.mcap_reader import RecordScan
 from hil.mcap_recover import recover_recording
 from hil.paper import paper_report
@@ -94,14 +101,14 @@ def _writable_dir(directory: Path, argument: str, make: bool = False) -> None:
 def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = None,
              external_controller: bool = False, duration_s: float | None = None,
              setup: ControllerParams | None = None,
-             speed_mps: float | None = None) -> tuple[RunData, dict]:
+             speed_mps: float | None = None, realtime: bool = True) -> tuple[RunData, dict]:
     scenario = load_scenario(scenario_name)
     if speed_mps is not None:
         scenario = with_speed(scenario, speed_mps)
     if duration_s is not None:
         scenario = replace(scenario, duration_s=duration_s)
-    if bus is None:
-        data = run_lockstep(scenario, spec, out, setup=setup)
+    if bus is None or not realtime:
+        data = run_lockstep(scenario, spec, out, setup=setup, bus=bus)
     else:
         data = run_processes(scenario, spec, out, bus, setup=setup,
                              external_controller=external_controller)
@@ -132,10 +139,9 @@ def _spec(controller: str, tube: str | None, disturbance: str | None, profile: s
 
 def cmd_run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    if (args.bus is None) != (not args.realtime):
+    if args.realtime and args.bus is None:
         print("error: --realtime needs --bus SPEC (a bus that separate processes share: "
-              "socketcan:vcan0, or udp_multicast in a network namespace), and --bus needs "
-              "--realtime", file=sys.stderr)
+              "socketcan:vcan0, or udp_multicast in a network namespace)", file=sys.stderr)
         return 2
     if args.external_controller and not args.realtime:
         print("error: --external-controller needs --bus SPEC --realtime", file=sys.stderr)
@@ -156,8 +162,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = out_dir(args.out)
     try:
         _, m = _run_one(args.scenario, spec, out, args.bus, args.external_controller,
-                        args.duration, setup, speed)
-    except BusOpenError as exc:
+                        args.duration, setup, speed, realtime=args.realtime)
+    except (BusOpenError, LockstepBusError) as exc:
         raise UsageError(f"--bus {args.bus!r}: {exc}") from None
     print(f"{m['scenario']} / {m['label']}: max|e_y| {m['max_abs_e_y_m']:.3f} m, "
           f"max|a_y| {m['max_abs_a_y_mps2']:.2f} m/s^2 ({m['time_above_0p4g_s']:.2f} s above "
@@ -307,8 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override the scenario's speed [km/h]: the initial speed and the "
                           "driver's set speed")
     run.add_argument("--bus", default=None, metavar="SPEC",
-                     help="with --realtime: the shared bus, e.g. socketcan:vcan0 or "
-                          "udp_multicast (default: lockstep in this process on a virtual bus)")
+                     help="the bus: with --realtime the one the processes share (socketcan:vcan0, "
+                          "or udp_multicast in a network namespace); without it the lockstep "
+                          "run's, every frame through it (default: a virtual bus of the run)")
     run.add_argument("--realtime", action="store_true",
                      help="run the plant and the controller as separate real-time processes")
     run.add_argument("--external-controller", action="store_true",

@@ -15,6 +15,7 @@ runs when, which makes a run deterministic (same seed -> same frames) and faster
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 import uuid
@@ -288,8 +289,12 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
         recorder.add_metadata("parameters", {"setup": json.dumps(asdict(setup), default=str)})
         recorder.add_metadata("version", {"tubesteer": _version()})
     try:
-        with open_bus(bus_spec) as plant_bus, open_bus(bus_spec) as ctrl_bus, \
-                open_bus(bus_spec) as rec_bus:
+        with contextlib.ExitStack() as stack:
+            try:
+                plant_bus, ctrl_bus, rec_bus = (stack.enter_context(open_bus(bus_spec))
+                                                for _ in range(3))
+            except (ValueError, OSError, ImportError, can.CanError) as exc:
+                raise LockstepBusError(f"cannot open the bus: {exc}") from exc
             t = 0.0
             frames = plant.advance(t)
             n_cycles = round(scenario.duration_s / period_s)

@@ -72,3 +72,17 @@ def test_socketcan_vcan0_gives_the_same_run_as_the_virtual_bus() -> None:
             pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
         pytest.skip(reason)
     assert _fingerprint(_short_run("socketcan:vcan0")) == _fingerprint(_short_run(None))
+
+
+def test_hil_run_takes_a_bus_for_its_lockstep_and_names_one_it_cannot_open(tmp_path,
+                                                                          capsys) -> None:
+    from hil.__main__ import main
+
+    args = ["run", "--scenario", "check_step_1m_60kph", "--duration", "1"]
+    assert main([*args, "--bus", f"virtual:cli-{os.getpid()}", "--out",
+                 str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "report.json").exists()
+    capsys.readouterr()
+    assert main([*args, "--bus", "socketcan:no-such-can9", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--bus 'socketcan:no-such-can9'" in err[0]
