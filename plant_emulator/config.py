@@ -244,8 +244,11 @@ def _number(value: Any, key: _Key, where: str) -> float:
             raise PlantConfigError(f"{where} = {value!r}: must be an integer")
     elif isinstance(value, bool) or not isinstance(value, int | float):
         raise PlantConfigError(f"{where} = {value!r}: must be a number")
-    v = float(value)
-    if not math.isfinite(v):
+    try:
+        v = float(value)
+    except OverflowError:  # an integer past the floats (tomllib reads integers of any size)
+        v = math.inf if value > 0 else -math.inf
+    if not math.isfinite(v) and isinstance(value, float):
         raise PlantConfigError(f"{where} = {value!r}: must be finite")
     low_ok = v > key.lo if key.lo_open else v >= key.lo
     if not (low_ok and v <= key.hi):
@@ -331,4 +334,10 @@ def load_plant_config(path: str | Path) -> PlantConfig:
         raise PlantConfigError(f"{p}: cannot read: {exc.strerror or exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise PlantConfigError(f"{p}: not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise PlantConfigError(f"{p}: not UTF-8 text: {exc.reason} at byte {exc.start}") \
+            from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise PlantConfigError(f"{p}: not valid TOML: arrays or tables nested too deep") \
+            from None
     return plant_config_from_dict(doc, source=str(p))

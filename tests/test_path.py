@@ -394,6 +394,9 @@ def test_csv_allows_comments_blank_lines_spaces_and_a_bom(tmp_path):
         ("x_m,y_m,speed_mps\n0,0,1\n5,0,-2\n20,0,1\n", 3, "speed_mps is negative"),
         ("x_m,y_m\n0,0\n50,0\n", 3, "at least 3 points"),
         ("x_m,y_m\n0,0\n1,0\n2,0\n", 4, "shorter than the minimum"),
+        # finite, but the arc length overflowed (inf) and the headings were NaN: accepted
+        ("x_m,y_m\n0,0\n1e308,0\n-1e308,0\n", 3, r"x_m is beyond \+-1e\+06 m"),
+        ("x_m,y_m\n0,0\n5,0\n10,-1000000.5\n", 4, "y_m is beyond"),
     ],
 )
 def test_csv_errors_name_the_line(text, line, reason):

@@ -93,6 +93,25 @@ def test_file_errors_name_the_file(tmp_path):
         load_plant_config(wrong)
 
 
+@pytest.mark.parametrize(("text", "words"), [
+    # an integer past the floats (TOML's are 64-bit, tomllib reads any): was an OverflowError
+    (b"[vehicle]\nmass_kg = 1" + b"0" * 400 + b"\n", ["[vehicle] mass_kg", "within"]),
+    (b"[sensors]\nseed = -1" + b"0" * 400 + b"\n", ["[sensors] seed", "within"]),
+    # not UTF-8: was a UnicodeDecodeError
+    (b"[vehicle]\nmass_kg = 1412.0  # \xff\xfe\n", ["not UTF-8", "byte 30"]),
+    # nested deeper than the parser's recursion: was a RecursionError
+    (b"[road]\nfriction = " + b"[" * 5000 + b"]" * 5000 + b"\n", ["not valid TOML", "deep"]),
+], ids=["huge-integer", "huge-seed", "not-utf8", "deep-nesting"])
+def test_a_file_that_broke_the_parser_is_refused_naming_why(tmp_path, text, words):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(text)
+    with pytest.raises(PlantConfigError) as err:
+        load_plant_config(bad)
+    assert str(err.value).startswith(f"{bad}: ")
+    for word in words:
+        assert word in str(err.value)
+
+
 def test_base_config_supplies_what_the_tables_leave_out():
     base = plant_config_from_dict({"road": {"friction": 0.4}})
     cfg = plant_config_from_dict({"vehicle": {"mass_kg": 1100}}, base=base)

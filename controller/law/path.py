@@ -28,9 +28,10 @@ CSV format (read by :func:`load_csv`, written by :func:`write_csv`). UTF-8 text,
 line. Lines whose first non-blank character is ``#`` are comments and blank lines are ignored,
 anywhere in the file. The first other line is the header, exactly ``x_m,y_m`` or
 ``x_m,y_m,speed_mps`` (spaces around names allowed). Every following line holds that many
-comma-separated decimal numbers: x and y [m] in the local frame and, if present, the reference
-speed [m/s] (finite, >= 0). A file is refused with a ValueError naming the line when: the header
-is wrong; a line has the wrong number of fields or a field is not a finite number; a point repeats
+comma-separated decimal numbers: x and y [m] in the local frame (within +-``MAX_COORDINATE_M``)
+and, if present, the reference speed [m/s] (finite, >= 0). A file is refused with a ValueError
+naming the line when: the header is wrong; a line has the wrong number of fields or a field is
+not a finite number; a coordinate lies beyond +-``MAX_COORDINATE_M``; a point repeats
 the previous point (a zero-length segment, shorter than ``DUPLICATE_TOLERANCE_M``); a speed is
 negative; or the path has fewer than 3 points or is shorter than ``min_length_m``. Points that are
 not consecutive may coincide (a closed loop, a crossing).
@@ -49,6 +50,12 @@ import numpy as np
 #: Consecutive points closer than this [m] are refused as duplicates (a zero-length segment has
 #: no heading). 1 micrometre is far below any survey resolution and far above float noise.
 DUPLICATE_TOLERANCE_M = 1e-6
+
+#: The largest |x| and |y| of a point [m]: 1000 km, far beyond any local metric frame (the bus's
+#: PoseX and PoseY reach 80 km). Past it the arc length's sums and the curvature fit's moments
+#: lose the path to float rounding, and near the float maximum overflow: a point at 1e308 m made
+#: a path of infinite length with headings that are not numbers.
+MAX_COORDINATE_M = 1e6
 
 #: Default minimum path length [m]: a shorter path is a truncated file or a unit mistake (mm for
 #: m); it is less than the 0.5 s a car covers at the lowest scheduled speed (3 m/s) times ten.
@@ -197,9 +204,9 @@ class ReferencePath:
                     min_length_m: float = MIN_PATH_LENGTH_M) -> ReferencePath:
         """Validate the points and compute arc length, heading and curvature.
 
-        Raises ValueError naming the offending point (0-based) for non-finite values, a point
-        equal to its predecessor, a negative speed, fewer than 3 points or a length below
-        ``min_length_m``.
+        Raises ValueError naming the offending point (0-based) for non-finite values, a
+        coordinate beyond +-``MAX_COORDINATE_M``, a point equal to its predecessor, a negative
+        speed, fewer than 3 points or a length below ``min_length_m``.
         """
         x = np.asarray(x_m, dtype=float)
         y = np.asarray(y_m, dtype=float)
@@ -494,6 +501,11 @@ def _build(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[str]
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             raise ValueError(f"{labels[bad[0]]}: {name} is not finite: {values[bad[0]]!r}")
+    for name, values in columns[:2]:
+        bad = np.flatnonzero(np.abs(values) > MAX_COORDINATE_M)
+        if bad.size:
+            raise ValueError(f"{labels[bad[0]]}: {name} is beyond +-{MAX_COORDINATE_M:g} m: "
+                             f"{values[bad[0]]!r}")
     if v is not None:
         bad = np.flatnonzero(v < 0.0)
         if bad.size:
