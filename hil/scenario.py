@@ -104,8 +104,12 @@ def load_scenario(name_or_file: str) -> Scenario:
         doc = tomllib.loads(text)
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ScenarioError(f"{path}: not valid TOML: arrays or tables nested too deep") from None
     return scenario_from_dict(doc, source=str(path), text=text)
 
 
@@ -158,11 +162,17 @@ def with_speed(scenario: Scenario, speed_mps: float) -> Scenario:
 
 def _number(doc: dict[str, Any], key: str, source: str, positive: bool = True) -> float:
     value = doc.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(f"{source}: {key} must be a finite number, got {value!r}")
-    if positive and value <= 0:
+    try:
+        number = float(value)
+    except OverflowError:  # TOML's integers are 64-bit, tomllib's are not
+        raise ScenarioError(f"{source}: {key} is out of range") from None
+    if not math.isfinite(number):
+        raise ScenarioError(f"{source}: {key} must be a finite number, got {value!r}")
+    if positive and number <= 0:
         raise ScenarioError(f"{source}: {key} must be positive, got {value!r}")
-    return float(value)
+    return number
 
 
 def scenario_from_dict(doc: dict[str, Any], source: str = "scenario", text: str = "") -> Scenario:

@@ -1091,10 +1091,6 @@ def test_a_hostile_path_file_is_refused_naming_the_line_or_is_a_finite_path(
     assert path.speed_mps is None or np.isfinite(path.speed_mps).all()
 
 
-@pytest.mark.xfail(strict=True, raises=(OverflowError, RecursionError), reason=(
-    "controller/node/params.py converts a TOML integer to float unguarded (float(10**400) "
-    "raises OverflowError) and lets tomllib's RecursionError through; not fixed here, the "
-    "file is being edited elsewhere: the fix is to refuse both with a ParamsError"))
 @pytest.mark.parametrize("text", [
     "[vehicle]\nmass_kg = 1" + "0" * 400 + "\n",  # TOML's integers are 64-bit, tomllib's not
     "[vehicle]\nmass_kg = " + "[" * 5000 + "]" * 5000 + "\n",

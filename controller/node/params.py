@@ -141,9 +141,14 @@ def _convert(value: object, annotation: object, where: str) -> object:
     if annotation is float:
         if not _is_number(value):
             raise ParamsError(f"{where}: expected a number, got {value!r}")
-        if not math.isfinite(float(value)):
+        try:
+            number = float(value)
+        except OverflowError:  # TOML's integers are 64-bit, tomllib's are not
+            raise ParamsError(f"{where}: out of range, got an integer of "
+                              f"{len(str(abs(value)))} digits") from None
+        if not math.isfinite(number):
             raise ParamsError(f"{where}: must be finite, got {value!r}")
-        return float(value)
+        return number
     if annotation is int:
         if not isinstance(value, int) or isinstance(value, bool):
             raise ParamsError(f"{where}: expected an integer, got {value!r}")
@@ -248,6 +253,8 @@ def parse_params(text: str, source: str = "<string>", *,
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ParamsError(f"{source}: malformed TOML: {exc}") from None
+    except RecursionError:
+        raise ParamsError(f"{source}: malformed TOML: arrays or tables nested too deep") from None
     known = {f.name for f in dataclasses.fields(ControllerParams)}
     unknown = set(data) - known
     if unknown:
