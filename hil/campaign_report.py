@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from hil.campaign import CampaignSpec
+    from hil.campaign_spec import CampaignSpec
 
 #: the columns every row has, in front of the varied values and the metrics
 IDENTITY = ("key", "run", "grid", "profile", "controller", "seed")

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from hil import campaign
-from hil.campaign import SpecError, parse_spec, plan, run_case
+from hil.campaign import run_case
+from hil.campaign_spec import SpecError, parse_spec, plan
 from hil.scenario import ScenarioError, load_scenario, with_values
 
 BASE = 'base = "check_step_1m_60kph"\n'
