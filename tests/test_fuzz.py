@@ -500,12 +500,19 @@ def test_hostile_frames_never_break_the_controller_nor_its_limits(seed, plan):
     tally.update({f"rejected_{k}": v for k, v in fuzz.core.monitor.rejected.items()})
 
 
+def _tally(kind: str) -> Counter:
+    """The tally of the node's fuzz test, running that test first if this process has not
+    (a tally test run on its own, -k): a count never skips for want of its data."""
+    if kind not in TALLY:
+        {"controller": test_hostile_frames_never_break_the_controller_nor_its_limits,
+         "plant": test_hostile_frames_never_make_the_eps_exceed_its_limits}[kind]()
+    return TALLY[kind]
+
+
 def test_the_controller_fuzz_fed_enough_frames_and_reached_every_check():
-    """Runs after the fuzz test above (it reads its tally): the frame count, and that the
-    attacks got past each of the codec's checks and into every mode."""
-    tally = TALLY.get("controller")
-    if tally is None:
-        pytest.skip("needs test_hostile_frames_never_break_the_controller_nor_its_limits")
+    """The fuzz test above's tally (run here if it has not run in this process): the frame
+    count, and that the attacks got past each of the codec's checks and into every mode."""
+    tally = _tally("controller")
     assert tally["hostile"] >= MIN_CONTROLLER_FRAMES, tally
     assert tally["hostile_accepted"] >= 0.05 * tally["hostile"], tally
     for reason in RejectReason:
@@ -780,11 +787,10 @@ def test_hostile_frames_never_make_the_eps_exceed_its_limits(seed, variant, dise
 
 
 def test_the_plant_fuzz_fed_enough_frames_and_reached_every_check():
-    """Runs after the fuzz test above: the frame count, and that the attacks reached each of
-    the codec's and the EPS's checks and got commands accepted."""
-    tally = TALLY.get("plant")
-    if tally is None:
-        pytest.skip("needs test_hostile_frames_never_make_the_eps_exceed_its_limits")
+    """The fuzz test above's tally (run here if it has not run in this process): the frame
+    count, and that the attacks reached each of the codec's and the EPS's checks and got
+    commands accepted."""
+    tally = _tally("plant")
     assert tally["hostile"] >= MIN_PLANT_FRAMES, tally
     for reason in [*RejectReason, *CommandRejection]:
         assert tally[f"rejected_{reason.name}"] > 0, (reason, tally)
@@ -793,10 +799,8 @@ def test_the_plant_fuzz_fed_enough_frames_and_reached_every_check():
 
 
 def test_at_least_100000_hostile_frames_per_run():
-    """The issue's count, over both nodes' fuzz tests (run with the whole module)."""
-    if set(TALLY) != {"controller", "plant"}:
-        pytest.skip("needs both fuzz tests of this module")
-    assert TALLY["controller"]["hostile"] + TALLY["plant"]["hostile"] >= MIN_FRAMES
+    """The issue's count, over both nodes' fuzz tests."""
+    assert _tally("controller")["hostile"] + _tally("plant")["hostile"] >= MIN_FRAMES
 
 
 # ---- config files ----------------------------------------------------------------------------
