@@ -18,7 +18,7 @@ import numpy as np
 from controller.law.limiter import SteeringLimits
 from controller.law.model import G_MPS2
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
-from hil import geometry
+from hil import cones, geometry
 from hil.harness import RunData, judged_mask, truth_arrays
 from hil.mcap_reader import iter_frames
 
@@ -136,7 +136,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     status = Counter(c.mpc.status.value for c in cycles)
     corridors = None
     if sc.corridors is not None:
-        strikes = geometry.cone_strikes(sc.corridors.layout, truth["x_m"], truth["y_m"],
+        strikes = cones.cone_strikes(sc.corridors.layout, truth["x_m"], truth["y_m"],
                                         truth["yaw_rad"], sc.corridors.vehicle_length_m,
                                         sc.corridors.vehicle_width_m)
         corridors = {"cone_strikes": int(strikes.count)}

@@ -7,7 +7,7 @@ A scenario file holds the harness's own keys and the plant's tables:
                   | "iso3888_1" | "csv" (with file = "path.csv", relative to the scenario file),
                   and the keyword arguments of the matching generator in :mod:`hil.geometry`;
                   iso3888_1 also takes line = "centre" (default) | "planned" (the
-                  smoothest line inside the cones, :func:`hil.geometry.corridor_line`,
+                  smoothest line inside the cones, :func:`hil.cones.corridor_line`,
                   line_margin_m from each gate's limits, 0.15 m by default)
     [controller]  optional: offset_free = true (the estimator's disturbance state)
     [vehicle] [road] [actuator] [sensors] [initial] [driver]
@@ -29,7 +29,7 @@ from typing import Any
 import tomli_w
 
 from controller.law.path import ReferencePath, load_csv
-from hil import geometry
+from hil import cones, geometry
 from plant_emulator.config import PlantConfig, plant_config_from_dict
 
 PAPER_MATRIX = (
@@ -49,7 +49,7 @@ class ScenarioError(ValueError):
 class Corridors:
     """Cone corridors of the scenario (ISO 3888-1) and the car's footprint for strikes."""
 
-    layout: geometry.ConeLayout
+    layout: cones.ConeLayout
     vehicle_length_m: float
     vehicle_width_m: float
 
@@ -228,11 +228,11 @@ def _build_path(table: dict[str, Any], source: str,
             width = float(table.get("vehicle_width_m", 1.8))
             line = table.pop("line", "centre")
             margin = table.pop("line_margin_m", 0.15)
-            layout = geometry.iso3888_1_layout(**table)
+            layout = cones.iso3888_1_layout(**table)
             if line == "centre":
-                path = geometry.iso3888_1_centreline(layout).path()
+                path = cones.iso3888_1_centreline(layout).path()
             elif line == "planned":
-                path = geometry.corridor_line(layout, length, margin_m=margin)
+                path = cones.corridor_line(layout, length, margin_m=margin)
             else:
                 raise ScenarioError(f"{where}: line must be 'centre' or 'planned', got {line!r}")
             return path, Corridors(layout, length, width)

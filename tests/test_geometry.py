@@ -7,19 +7,21 @@ import math
 import numpy as np
 import pytest
 
+from hil.cones import (
+    cone_strikes,
+    cone_strikes_from_corners,
+    corridor_line,
+    corridors_left,
+    footprint_corners,
+    iso3888_1_centreline,
+    iso3888_1_layout,
+)
 from hil.geometry import (
     FalconeTanhPath,
     LateralProfile,
     Transition,
     circle,
-    cone_strikes,
-    cone_strikes_from_corners,
-    corridor_line,
-    corridors_left,
     double_lane_change,
-    footprint_corners,
-    iso3888_1_centreline,
-    iso3888_1_layout,
     lateral_step,
     peak_lateral_acceleration_mps2,
 )
