@@ -28,7 +28,7 @@ import numpy as np
 
 from controller.law.disturbance import ContinuousDisturbance
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
-from controller.law.path import format_csv
+from controller.law.path_file import format_csv
 from controller.node.core import ControllerCore, CycleRecord
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus

@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 import tomli_w
 
-from controller.law.path import write_csv
+from controller.law.path_file import write_csv
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database

@@ -28,7 +28,8 @@ from typing import Any
 
 import tomli_w
 
-from controller.law.path import ReferencePath, load_csv
+from controller.law.path import ReferencePath
+from controller.law.path_file import load_csv
 from hil import cones, geometry
 from plant_emulator.config import PlantConfig, plant_config_from_dict
 

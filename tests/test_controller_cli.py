@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.law.path import ReferencePath, write_csv
+from controller.law.path import ReferencePath
+from controller.law.path_file import write_csv
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(120)]
 ROOT = Path(__file__).resolve().parents[1]

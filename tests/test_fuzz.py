@@ -61,7 +61,8 @@ from hypothesis import strategies as st
 from node_script import CarState, ScriptedSender, car_on_path
 
 from controller.law.limiter import SteeringLimits
-from controller.law.path import ReferencePath, format_csv, load_csv
+from controller.law.path import ReferencePath
+from controller.law.path_file import format_csv, load_csv
 from controller.node.core import ControllerCore
 from controller.node.modes import Mode
 from controller.node.params import ParamsError, dump_params, parse_params, profile_defaults

@@ -230,7 +230,7 @@ def test_the_paper_report_shows_the_wall_time_under_its_name(tmp_path: Path):
 
 
 def test_a_recording_holds_the_reference_path(tmp_path: Path):
-    from controller.law.path import parse_csv
+    from controller.law.path_file import parse_csv
     from hil.mcap_reader import inspect_recording
 
     scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=0.2)

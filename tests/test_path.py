@@ -9,14 +9,8 @@ import numpy as np
 import pytest
 from scipy.special import fresnel
 
-from controller.law.path import (
-    ReferencePath,
-    format_csv,
-    load_csv,
-    parse_csv,
-    wrap_angle_rad,
-    write_csv,
-)
+from controller.law.path import ReferencePath, wrap_angle_rad
+from controller.law.path_file import format_csv, load_csv, parse_csv, write_csv
 
 
 def arc(radius: float, length: float, spacing: float = 0.5, left: bool = True):

@@ -54,7 +54,8 @@ from controller.identify.recording import (
     read_mcap,
 )
 from controller.law.lookahead_model import DiscreteLookahead, lookahead_model
-from controller.law.path import ReferencePath, parse_csv
+from controller.law.path import ReferencePath
+from controller.law.path_file import parse_csv
 from controller.node.params import ControllerParams, ParamsError, load_params, profile_defaults
 from dbc.codec import load_database
 

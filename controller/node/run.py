@@ -32,7 +32,7 @@ import can
 
 from controller.law.design_cache import load_designs
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
-from controller.law.path import load_csv
+from controller.law.path_file import load_csv
 from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
