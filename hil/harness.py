@@ -29,7 +29,8 @@ import numpy as np
 from controller.law.disturbance import ContinuousDisturbance
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path_file import format_csv
-from controller.node.core import ControllerCore, CycleRecord
+from controller.node.core import ControllerCore
+from controller.node.cycle_record import CycleRecord
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database

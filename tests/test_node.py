@@ -44,7 +44,8 @@ from node_script import (
 from controller.law.mpc import TubeMpc
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
-from controller.node.core import SOLVER_STATUS_CODE, ControllerCore, CycleRecord
+from controller.node.core import SOLVER_STATUS_CODE, ControllerCore
+from controller.node.cycle_record import CycleRecord
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, NodeConfig, next_mode
 from controller.node.params import ControllerParams

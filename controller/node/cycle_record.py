@@ -1,0 +1,65 @@
+"""What one control cycle decided (:class:`CycleRecord`): the record the node's status frame,
+its ``--internals`` JSON lines and the harness's ``/controller/internals`` topic are made of."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from controller.law.limiter import LimitedCommand
+from controller.law.mpc_result import MpcResult
+from controller.node.modes import FaultReason, Mode
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """What one cycle decided, for the status frame, the log and the harness."""
+
+    time_s: float
+    mode: Mode
+    reason: FaultReason
+    enabled: bool
+    command: LimitedCommand
+    requested_rad: float
+    feedback_rad: float
+    preview_rad: float
+    speed_mps: float
+    curvature_1pm: float
+    estimate: np.ndarray
+    covariance_diag: np.ndarray
+    disturbance_mps2: float
+    mpc: MpcResult | None
+
+    def as_dict(self) -> dict[str, object]:
+        """The record as JSON-ready values (the harness's /controller/internals topic and the
+        ``--internals`` JSON lines). JSON has no NaN: a non-finite number, alone or in a list,
+        becomes None (null)."""
+        m = self.mpc
+        row: dict[str, object] = {
+            "time_s": self.time_s, "mode": self.mode.name, "reason": self.reason.name,
+            "enabled": int(self.enabled), "command_rad": self.command.angle_rad,
+            "requested_rad": self.requested_rad, "feedback_rad": self.feedback_rad,
+            "preview_rad": self.preview_rad, "speed_mps": self.speed_mps,
+            "curvature_1pm": self.curvature_1pm, "estimate": self.estimate.tolist(),
+            "covariance_diag": self.covariance_diag.tolist(),
+            "disturbance_mps2": self.disturbance_mps2,
+            "solver_status": "not_run" if m is None else m.status.value,
+            "fallback": int(m is not None and m.fallback),
+            "iterations": 0 if m is None else m.iterations,
+            "solve_time_s": 0.0 if m is None else m.solve_time_s,
+            "wall_time_s": 0.0 if m is None else m.wall_time_s,
+            "active": [] if m is None else [int(v) for v in asdict(m.active).values()],
+            "slack": [] if m is None else list(asdict(m.slack).values()),
+            "tube_margin": [] if m is None else list(asdict(m.tube_margin).values()),
+            "nominal_inputs": [] if m is None else [float(u) for u in m.nominal_inputs],
+        }
+        return {k: ([_finite_or_none(x) for x in v] if isinstance(v, list)
+                    else _finite_or_none(v) if isinstance(v, float) else v)
+                for k, v in row.items()}
+
+
+def _finite_or_none(x: float) -> float | None:
+    """``x``, or None for NaN and infinity (JSON has neither)."""
+    return x if math.isfinite(x) else None
