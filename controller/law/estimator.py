@@ -58,7 +58,8 @@ from controller.law.estimator_params import (
     ERROR_STATE_DIM,
     EstimatorParams,
     all_finite,
-    is_real,
+    finite_sum,
+    pose_arguments_ok,
 )
 from controller.law.estimator_transitions import TransitionCache
 from controller.law.model import VehicleParams, error_model
@@ -71,29 +72,6 @@ _HALF = np.array(0.5)
 # hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
 # on the latency path
 _ACCEPTED = Verdict.ACCEPTED
-
-
-def _pose_arguments_ok(t_s: float, e_y_m: float | None, e_psi_rad: float | None,
-                       e_y_std_m: float | None, e_psi_std_rad: float | None) -> bool:
-    """The arguments of :meth:`ErrorStateEstimator.update_pose` well-formed: ``t_s`` and every
-    value given a finite real number (not a bool), at least one of the errors given, and each
-    standard deviation given >= 0 with a finite square."""
-    if t_s is None or (e_y_m is None and e_psi_rad is None):
-        return False
-    for v in (t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):  # a loop, as in all_finite
-        if v is not None and not ((type(v) is float or is_real(v)) and math.isfinite(v)):
-            return False
-    for v in (e_y_std_m, e_psi_std_rad):
-        # v * v, not v**2: a float power overflows with an exception, a product to inf.
-        if v is not None and not (v >= 0.0 and math.isfinite(v * v)):
-            return False
-    return True
-
-
-def _finite_sum(x: np.ndarray, P: np.ndarray) -> bool:
-    """All entries finite: NaN and inf survive a sum, and one reduction is cheaper than isfinite."""
-    # np.add.reduce(a, None) is the reduction ndarray.sum() runs, without its Python wrapper.
-    return math.isfinite(np.add.reduce(x, None) + np.add.reduce(P, None))
 
 
 def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
@@ -234,7 +212,7 @@ class ErrorStateEstimator:
         angle. The first pose with both rows initialises the filter at ``t_s``.
         """
         tally = self._tallies["pose"]
-        if not _pose_arguments_ok(t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):
+        if not pose_arguments_ok(t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):
             tally.invalid += 1
             return Verdict.INVALID
         p = self.params
@@ -543,7 +521,7 @@ class ErrorStateEstimator:
         self._step(cut.inputs, cut.end - tick)
         for segment in later:
             self._step(segment.inputs, segment.steps)
-        if not _finite_sum(self._kf.x, self._kf.P):
+        if not finite_sum(self._kf.x, self._kf.P):
             self._restore(saved, saved_history)
             self._numerical_faults += 1
             tally.invalid += 1
@@ -582,7 +560,7 @@ class ErrorStateEstimator:
         # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update
         # ends here on the latency path, where a Python call costs as much as the work around it
         kf = self._kf
-        if not _finite_sum(kf.x, kf.P):
+        if not finite_sum(kf.x, kf.P):
             kf.x, kf.P = x_before, P_before
             self._numerical_faults += 1
             tally.invalid += 1
@@ -597,7 +575,7 @@ class ErrorStateEstimator:
         return _ACCEPTED
 
     def _finite_or_restore(self, x: np.ndarray, P: np.ndarray) -> bool:
-        if _finite_sum(self._kf.x, self._kf.P):
+        if finite_sum(self._kf.x, self._kf.P):
             return True
         self._kf.x, self._kf.P = x, P
         self._numerical_faults += 1

@@ -1,6 +1,7 @@
 """The parameters of the error-state Kalman filter (controller.law.estimator): EstimatorParams.
 
-Also the value checks the filter and its model share (:func:`is_real`, :func:`all_finite`).
+Also the value checks the filter and its model share (:func:`is_real`, :func:`all_finite`,
+:func:`pose_arguments_ok`, :func:`finite_sum`).
 """
 
 from __future__ import annotations
@@ -200,3 +201,26 @@ def all_finite(*values: float) -> bool:
         if not ((type(v) is float or is_real(v)) and math.isfinite(v)):
             return False
     return True
+
+
+def pose_arguments_ok(t_s: float, e_y_m: float | None, e_psi_rad: float | None,
+                       e_y_std_m: float | None, e_psi_std_rad: float | None) -> bool:
+    """The arguments of :meth:`ErrorStateEstimator.update_pose` well-formed: ``t_s`` and every
+    value given a finite real number (not a bool), at least one of the errors given, and each
+    standard deviation given >= 0 with a finite square."""
+    if t_s is None or (e_y_m is None and e_psi_rad is None):
+        return False
+    for v in (t_s, e_y_m, e_psi_rad, e_y_std_m, e_psi_std_rad):  # a loop, as in all_finite
+        if v is not None and not ((type(v) is float or is_real(v)) and math.isfinite(v)):
+            return False
+    for v in (e_y_std_m, e_psi_std_rad):
+        # v * v, not v**2: a float power overflows with an exception, a product to inf.
+        if v is not None and not (v >= 0.0 and math.isfinite(v * v)):
+            return False
+    return True
+
+
+def finite_sum(x: np.ndarray, P: np.ndarray) -> bool:
+    """All entries finite: NaN and inf survive a sum, and one reduction is cheaper than isfinite."""
+    # np.add.reduce(a, None) is the reduction ndarray.sum() runs, without its Python wrapper.
+    return math.isfinite(np.add.reduce(x, None) + np.add.reduce(P, None))
