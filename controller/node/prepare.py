@@ -18,8 +18,7 @@ import sys
 import time
 
 from controller.law.design_cache import DesignCacheError, save_designs
-from controller.law.path import ReferencePath
-from controller.node.core import ControllerCore
+from controller.node.core import steering_law
 from controller.node.identity import design_key
 from controller.node.params import ControllerParams, ParamsError
 from controller.node.run import add_config_arguments, config_from_arguments, speed_points
@@ -41,11 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build(setup: ControllerParams, speeds_mps: list[float] | None) -> dict:
     """The law's designs at ``speeds_mps`` (default: the whole grid) for ``setup``."""
-    # the design does not depend on the path: any path will do to build the node's law
-    path = ReferencePath.from_points([0.0, 10.0, 20.0, 30.0], [0.0, 0.0, 0.0, 0.0])
-    core = ControllerCore(path, setup)
-    core.prepare(speeds_mps)
-    return core.law.designs
+    law = steering_law(setup)
+    law.prepare(speeds_mps)
+    return law.designs
 
 
 def main(args: argparse.Namespace) -> int:
