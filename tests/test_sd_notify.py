@@ -66,6 +66,21 @@ def test_a_send_that_fails_is_counted_not_raised(tmp_path) -> None:
     assert n.failures == 2
 
 
+def test_a_manager_that_does_not_read_costs_messages_not_a_stalled_loop(listener) -> None:
+    """The kernel queues a few datagrams per unix socket (``net.unix.max_dgram_qlen``, 10 by
+    default); past that a blocking send would wait forever. The notifier drops and counts."""
+    import threading
+
+    path, sock = listener
+    n = Notifier(path, watchdog_usec="")
+    sent = threading.Thread(target=lambda: [n.watchdog() for _ in range(5000)], daemon=True)
+    sent.start()
+    sent.join(timeout=10.0)
+    assert not sent.is_alive(), "a send blocked on a full queue"
+    assert 0 < n.failures < 5000  # some queued, the rest dropped
+    assert sock.recv(4096) == b"WATCHDOG=1"
+
+
 @pytest.mark.parametrize(("usec", "interval"), [("1000000", 0.5), ("200000", 0.1), ("0", math.inf),
                                                 ("x", math.inf), ("-5", math.inf)])
 def test_the_watchdog_interval_is_half_systemds_timeout(usec: str, interval: float) -> None:
@@ -118,21 +133,32 @@ def test_the_node_tells_systemd_ready_watchdog_and_stopping(listener, tmp_path) 
     import os
     import subprocess
     import sys
+    import threading
 
     path, sock = listener
     csv = tmp_path / "path.csv"
     csv.write_text("x_m,y_m\n" + "".join(f"{x},0.0\n" for x in range(0, 200, 2)))
     env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000",
            "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "controller", "run", "--bus", "virtual",
-                           "--path", str(csv), "--duration", "1.0"], env=env,
-                          capture_output=True, text=True, timeout=60)
+    messages: list[str] = []
+    done = threading.Event()
+
+    def listen() -> None:  # as systemd does: read while the service runs
+        sock.settimeout(0.1)
+        while not done.is_set():
+            with contextlib.suppress(TimeoutError):
+                messages.append(sock.recv(4096).decode())
+
+    listening = threading.Thread(target=listen, daemon=True)
+    listening.start()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "controller", "run", "--bus", "virtual",
+                               "--path", str(csv), "--duration", "1.0"], env=env,
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        done.set()
+        listening.join()
     assert proc.returncode == 0, proc.stderr
-    messages = []
-    sock.settimeout(0.5)
-    with contextlib.suppress(TimeoutError):
-        while True:
-            messages.append(sock.recv(4096).decode())
     assert messages[0] == "READY=1\nSTATUS=OFF"  # no engage request yet
     assert messages.count("WATCHDOG=1") >= 5  # 1 s at one ping per 0.1 s, less start-up
     assert messages[-1] == "STOPPING=1"

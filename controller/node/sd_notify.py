@@ -7,8 +7,10 @@ says READY=1 once the bus is open and the design is built, WATCHDOG=1 while its 
 their deadlines (systemd restarts it when they stop for ``WatchdogSec=``), STATUS= with its mode,
 and STOPPING=1 on the way out. Outside systemd (no ``NOTIFY_SOCKET``) every call does nothing.
 
-A failed send never reaches the caller: the node keeps steering whether or not systemd hears it.
-It is counted in :attr:`Notifier.failures` and logged once.
+A failed send never reaches the caller and never waits: the node keeps steering whether or not
+systemd hears it. The socket is non-blocking, so a manager that does not read (a full queue: the
+kernel keeps ``net.unix.max_dgram_qlen`` datagrams, 10 by default) costs a dropped message, not
+a stalled control loop. Failures are counted in :attr:`Notifier.failures` and logged once.
 """
 
 from __future__ import annotations
@@ -74,8 +76,8 @@ class Notifier:
         message = "\n".join(f"{k}={v}" for k, v in fields.items()).encode()
         try:
             if self._socket is None:
-                self._socket = socket.socket(socket.AF_UNIX,
-                                             socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                self._socket = socket.socket(
+                    socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             self._socket.sendto(message, self._address)
         except OSError as exc:
             self.failures += 1
