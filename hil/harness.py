@@ -45,7 +45,7 @@ from hil.mcap_format import seconds_to_ns
 from hil.recorder import Recorder
 from hil.scenario import Scenario
 from hil.truth import on_path, project_poses
-from plant_emulator.node import GroundTruth, PlantNode
+from plant_emulator.node import ActuatorMode, GroundTruth, PlantNode
 
 CONTROLLERS = ("robust", "conventional")
 DISTURBANCE_READINGS = ("per_sample", "continuous")
@@ -355,12 +355,18 @@ def truth_arrays(data: RunData) -> dict[str, np.ndarray]:
     flag against the reference (:func:`hil.truth.project_poses`)."""
     cols = {name: np.array([getattr(s, name) for s in data.truth], dtype=float)
             for name in ("time_s", "x_m", "y_m", "yaw_rad", "lat_accel_mps2",
-                         "steer_angle_rad", "engaged")}
+                         "steer_angle_rad", "engaged", "actuator_state")}
     cols.update(project_poses(data.scenario.path, cols["x_m"], cols["y_m"], cols["yaw_rad"]))
     return cols
 
 
 def judged_mask(data: RunData, truth: dict[str, np.ndarray]) -> np.ndarray:
-    """The samples a run is judged on: engaged, and on the reference path
-    (:func:`hil.truth.on_path`: after its start, more than 1 m before its end, not past it)."""
-    return on_path(data.scenario.path, truth["s_m"], truth["off_end"]) & (truth["engaged"] > 0.5)
+    """The samples a run is judged on: engaged, on the reference path
+    (:func:`hil.truth.on_path`: after its start, more than 1 m before its end, not past it), and
+    not given back to the driver: once the EPS has followed the controller, the samples where
+    it stands Ready again (the controller released the wheel, after a driver's takeover or a
+    fault) are the driver's steering, not the controller's tracking."""
+    ready = truth["actuator_state"] == ActuatorMode.READY
+    followed = np.cumsum(truth["actuator_state"] == ActuatorMode.ACTIVE) > 0
+    return (on_path(data.scenario.path, truth["s_m"], truth["off_end"])
+            & (truth["engaged"] > 0.5) & ~(ready & followed))

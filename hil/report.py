@@ -17,6 +17,7 @@ import numpy as np
 
 from controller.law.limiter import SteeringLimits
 from controller.law.model import G_MPS2
+from controller.node.modes import NodeConfig
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
 from hil import cones, geometry
 from hil.harness import RunData, judged_mask, truth_arrays
@@ -84,6 +85,48 @@ def command_limits(frames: list, db: VehicleDatabase,
     }
 
 
+def driver_override_releases(frames: list, db: VehicleDatabase,
+                             torque_threshold_nm: float) -> list[dict[str, Any]]:
+    """Each takeover by the driver while the controller steered, and how long the controller
+    took to let go, from the frames as recorded: the action's time is the first DriverRequest
+    frame that shows it (BrakePressed rising, or |DriverSteerTorque| reaching
+    ``torque_threshold_nm`` [N m]) while the last SteeringCommand was enabled; the release is the
+    first SteeringCommand after it with SteerEnable clear. ``at_s`` counts from the first frame;
+    ``released_after_s`` [s] is None when the controller never let go."""
+    names = {db.spec(n).frame_id: n for n in ("DriverRequest", "SteeringCommand")}
+    rx = Receiver(db)
+    t0 = frames[0].timestamp if frames else 0.0
+    enabled = braking = over = False
+    waiting: list[dict[str, Any]] = []
+    out: list[dict[str, Any]] = []
+    for msg in frames:
+        name = names.get(msg.arbitration_id)
+        if name is None:
+            continue
+        d = rx.check(msg)
+        if not isinstance(d, Decoded):
+            continue
+        if name == "SteeringCommand":
+            enabled = bool(d.values["SteerEnable"])
+            if not enabled:
+                for event in waiting:
+                    event["released_after_s"] = msg.timestamp - event.pop("_t")
+                waiting = []
+            continue
+        brake = bool(d.values["BrakePressed"])
+        torque = abs(d.values["DriverSteerTorque"]) >= torque_threshold_nm
+        for action, now, before in (("brake", brake, braking), ("steer_torque", torque, over)):
+            if now and not before and enabled:
+                event = {"action": action, "at_s": msg.timestamp - t0,
+                         "released_after_s": None, "_t": msg.timestamp}
+                out.append(event)
+                waiting.append(event)
+        braking, over = brake, torque
+    for event in waiting:
+        event.pop("_t")
+    return out
+
+
 def _percentiles(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": 0.0, "p99": 0.0, "max": 0.0}
@@ -141,6 +184,8 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
                                         sc.corridors.vehicle_width_m)
         corridors = {"cone_strikes": int(strikes.count)}
     modes = Counter([c.mode.name for c in data.cycles] + [r["mode"] for r in data.internals])
+    node = data.setup.node if data.setup is not None else NodeConfig()
+    overrides = driver_override_releases(frames, db, node.driver_torque_threshold_nm)
     return {
         "scenario": sc.name,
         "profile": data.spec.profile,
@@ -186,6 +231,11 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "rejected_by_plant": data.plant_rejections,
         "bus_load_percent": 100.0 * bits / (duration * CAN_BITRATE) if duration else 0.0,
         "corridors": corridors,
+        "driver_overrides": overrides,
+        "driver_overrides_not_released": sum(o["released_after_s"] is None for o in overrides),
+        "driver_override_max_release_s": max(
+            (o["released_after_s"] for o in overrides if o["released_after_s"] is not None),
+            default=None),
     }
 
 

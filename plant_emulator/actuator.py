@@ -26,6 +26,13 @@ Faults (for fault-injection tests), from ``fault_at_s`` on:
 * ``OFFSET``: the road wheel sits ``fault_offset_rad`` away from where the angle loop believes it
   is, as after a bad calibration; the angle sensor reports the loop's belief, so the fault is only
   visible through the car's motion.
+
+The driver's hands: a torque on the steering wheel moves the angle loop's equilibrium by
+``steer_compliance_radpnm`` per N m (the loop is stiff, not rigid), and from
+``driver_override_torque_nm`` on the EPS gives the wheel to the driver: it stops following the
+controller (back to Ready) and refuses enabled commands while the torque lasts, as production
+EPS do whatever the controller asks. 0.003 rad/N m (0.17 deg at the road wheel) and 3 N m are
+assumptions of this emulator, like the rest.
 """
 
 from __future__ import annotations
@@ -52,6 +59,8 @@ class ActuatorParams:
     rule, on the plant's clock and from which reference: :mod:`plant_emulator.node`).
     ``command_timeout_s``: with no valid command for longer than this while active, the EPS holds
     the wheel for ``hold_time_s`` and then returns it towards zero at its rate limit.
+    ``steer_compliance_radpnm`` [rad/(N m)] and ``driver_override_torque_nm`` [N m]: the
+    driver's torque, in the module docstring.
     """
 
     dead_time_s: float = 0.05
@@ -65,11 +74,14 @@ class ActuatorParams:
     fault: ActuatorFaultMode = ActuatorFaultMode.NONE
     fault_at_s: float = 0.0
     fault_offset_rad: float = 0.0
+    steer_compliance_radpnm: float = 0.003
+    driver_override_torque_nm: float = 3.0
 
     def __post_init__(self) -> None:
-        non_negative = ("dead_time_s", "time_constant_s", "hold_time_s", "fault_at_s")
+        non_negative = ("dead_time_s", "time_constant_s", "hold_time_s", "fault_at_s",
+                        "steer_compliance_radpnm")
         positive = ("rate_limit_radps", "angle_limit_rad", "command_angle_limit_rad",
-                    "command_rate_limit_radps", "command_timeout_s")
+                    "command_rate_limit_radps", "command_timeout_s", "driver_override_torque_nm")
         for name in (*non_negative, *positive, "fault_offset_rad"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) \

@@ -14,7 +14,8 @@ Keys (unit in the name; where two keys set one quantity, give at most one of the
     [road]      friction, bank_tan | bank_deg   (positive raises the +Y side; gravity pulls to -Y)
     [actuator]  dead_time_s, time_constant_s, rate_limit_degps, angle_limit_deg,
                 command_angle_limit_deg, command_rate_limit_degps, command_timeout_s,
-                hold_time_s, fault ("none" | "stuck" | "offset"), fault_at_s, fault_offset_deg
+                hold_time_s, fault ("none" | "stuck" | "offset"), fault_at_s, fault_offset_deg,
+                steer_compliance_radpnm, driver_override_torque_nm
     [sensors]   speed_noise_mps, speed_bias_mps, yaw_rate_noise_radps, yaw_rate_bias_radps,
                 lat_accel_noise_mps2, lat_accel_bias_mps2, steer_angle_noise_rad,
                 steer_angle_bias_rad, steer_rate_noise_radps, position_noise_m,
@@ -23,6 +24,8 @@ Keys (unit in the name; where two keys set one quantity, give at most one of the
     [initial]   x_m, y_m, yaw_deg | yaw_rad, speed_mps | speed_kmh
     [driver]    engage_at_s, disengage_at_s, speed_mps | speed_kmh (set point of the speed
                 hold; default the initial speed), speed_loop_bandwidth_radps
+    [[driver.events]]   at_s, duration_s, and one of steer_torque_nm, brake = true,
+                engage_request = false; brake_decel_mps2 (:mod:`plant_emulator.driver`)
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from pathlib import Path
 from typing import Any
 
 from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
+from plant_emulator.driver import DriverEvent, DriverParams
 from plant_emulator.sensors import SensorParams
+from plant_emulator.value_checks import require_finite
 from plant_emulator.vehicle import (
     MIN_SLIP_SPEED_MPS,
     RoadParams,
@@ -50,15 +55,6 @@ class PlantConfigError(ValueError):
     """A plant table of a scenario holds a bad value; the message names table and key."""
 
 
-def _require_finite(obj: object, names: tuple[str, ...]) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if isinstance(value, bool) or not isinstance(value, int | float) \
-                or not math.isfinite(value):
-            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number, "
-                             f"got {value!r}")
-
-
 @dataclass(frozen=True)
 class InitialState:
     """Pose in the road-plane frame [m, rad] and longitudinal speed [m/s] at t = 0."""
@@ -69,41 +65,10 @@ class InitialState:
     speed_mps: float = 60.0 / 3.6
 
     def __post_init__(self) -> None:
-        _require_finite(self, ("x_m", "y_m", "yaw_rad", "speed_mps"))
+        require_finite(self, ("x_m", "y_m", "yaw_rad", "speed_mps"))
         if self.speed_mps < MIN_SLIP_SPEED_MPS:
             raise ValueError(f"InitialState.speed_mps must be >= {MIN_SLIP_SPEED_MPS} m/s (the "
                              f"model's validity), got {self.speed_mps!r}")
-
-
-@dataclass(frozen=True)
-class DriverParams:
-    """The driver: the engage switch's schedule [s] and the speed hold.
-
-    The engage request is set from ``engage_at_s`` until ``disengage_at_s`` (never, if None).
-    ``speed_mps`` is the speed-hold set point [m/s]; None holds the initial speed.
-    """
-
-    engage_at_s: float = 0.5
-    disengage_at_s: float | None = None
-    speed_mps: float | None = None
-    speed_loop_bandwidth_radps: float = 1.0
-
-    def __post_init__(self) -> None:
-        names = ["engage_at_s", "speed_loop_bandwidth_radps"]
-        names += [n for n in ("disengage_at_s", "speed_mps") if getattr(self, n) is not None]
-        _require_finite(self, tuple(names))
-        if self.engage_at_s < 0.0 or self.speed_loop_bandwidth_radps <= 0.0:
-            raise ValueError("DriverParams: engage_at_s must be >= 0 and "
-                             "speed_loop_bandwidth_radps > 0")
-        if self.speed_mps is not None and self.speed_mps < MIN_SLIP_SPEED_MPS:
-            raise ValueError(f"DriverParams.speed_mps must be >= {MIN_SLIP_SPEED_MPS} m/s, "
-                             f"got {self.speed_mps!r}")
-
-    def engaged(self, t_s: float) -> bool:
-        """Whether the driver requests automatic steering at time ``t_s`` [s]."""
-        if t_s < self.engage_at_s:
-            return False
-        return self.disengage_at_s is None or t_s < self.disengage_at_s
 
 
 @dataclass(frozen=True)
@@ -194,6 +159,8 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
         _k("fault", 0.0, 0.0, kind="fault"),
         _k("fault_at_s", 0.0, 1e6),
         _k("fault_offset_deg", -25.0, 25.0, fld="fault_offset_rad", to_si=math.radians),
+        _k("steer_compliance_radpnm", 0.0, 0.1),
+        _k("driver_override_torque_nm", 0.0, 30.0, lo_open=True),
     ),
     "sensors": (
         _k("speed_noise_mps", 0.0, 10.0),
@@ -231,7 +198,18 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
         _k("speed_kmh", 3.6, 360.0, fld="speed_mps", to_si=lambda v: v / 3.6),
         _k("speed_loop_bandwidth_radps", 0.0, 20.0, lo_open=True),
     ),
+    "driver.events": (
+        _k("at_s", 0.0, 1e6),
+        _k("duration_s", 0.0, 1e6, lo_open=True),
+        _k("steer_torque_nm", -30.0, 30.0),
+        _k("brake", 0.0, 0.0, kind="bool"),
+        _k("engage_request", 0.0, 0.0, kind="bool"),
+        _k("brake_decel_mps2", 0.0, 15.0, lo_open=True),
+    ),
 }
+
+#: at most this many driver events in a scenario (each is looked at every plant step)
+MAX_DRIVER_EVENTS = 100
 
 
 def _where(source: str, table: str, key: str | None = None) -> str:
@@ -258,11 +236,13 @@ def _number(value: Any, key: _Key, where: str) -> float:
     return v
 
 
-def _parse_table(source: str, table: str, raw: Any) -> dict[str, Any]:
-    """The dataclass field values that a table sets, in SI units."""
+def _parse_table(source: str, table: str, raw: Any, label: str | None = None) -> dict[str, Any]:
+    """The dataclass field values that a table sets, in SI units; ``label`` names the table in
+    messages (default: ``table``)."""
+    keys = {k.name: k for k in _TABLES[table]}
+    table = label or table
     if not isinstance(raw, Mapping):
         raise PlantConfigError(f"{_where(source, table)} must be a table, got {raw!r}")
-    keys = {k.name: k for k in _TABLES[table]}
     out: dict[str, Any] = {}
     set_by: dict[str, str] = {}
     for name, value in raw.items():
@@ -276,7 +256,11 @@ def _parse_table(source: str, table: str, raw: Any) -> dict[str, Any]:
                                    f"{set_by[key.field]} and {name}")
         set_by[key.field] = name
         where = _where(source, table, name)
-        if key.kind == "fault":
+        if key.kind == "bool":
+            if not isinstance(value, bool):
+                raise PlantConfigError(f"{where} = {value!r}: must be true or false")
+            out[key.field] = value
+        elif key.kind == "fault":
             choices = [m.value for m in ActuatorFaultMode]
             if not isinstance(value, str) or value not in choices:
                 raise PlantConfigError(f"{where} = {value!r}: must be one of {choices}")
@@ -289,6 +273,28 @@ def _parse_table(source: str, table: str, raw: Any) -> dict[str, Any]:
     return out
 
 
+def _parse_events(source: str, raw: Any) -> tuple[DriverEvent, ...]:
+    """``[[driver.events]]``: an array of tables, each one :class:`DriverEvent`."""
+    if not isinstance(raw, list) or not all(isinstance(e, Mapping) for e in raw):
+        raise PlantConfigError(f"{_where(source, 'driver', 'events')} must be an array of "
+                               f"tables ([[driver.events]]), got {raw!r}")
+    if len(raw) > MAX_DRIVER_EVENTS:
+        raise PlantConfigError(f"{_where(source, 'driver', 'events')}: {len(raw)} events, "
+                               f"at most {MAX_DRIVER_EVENTS}")
+    events = []
+    for i, table in enumerate(raw):
+        name = f"driver.events[{i}]"
+        for required in ("at_s", "duration_s"):
+            if required not in table:
+                raise PlantConfigError(f"{_where(source, name, required)}: missing")
+        values = _parse_table(source, "driver.events", table, label=name)
+        try:
+            events.append(DriverEvent(**values))
+        except ValueError as exc:
+            raise PlantConfigError(f"{_where(source, name)}: {exc}") from exc
+    return tuple(events)
+
+
 def plant_config_from_dict(doc: Mapping[str, Any], source: str = "scenario",
                            base: PlantConfig | None = None) -> PlantConfig:
     """The PlantConfig of an already-parsed TOML document (other tables are ignored).
@@ -299,7 +305,14 @@ def plant_config_from_dict(doc: Mapping[str, Any], source: str = "scenario",
     if not isinstance(doc, Mapping):
         raise PlantConfigError(f"{source}: the scenario must be a TOML table, got {doc!r}")
     cfg = base or PlantConfig()
-    parsed = {t: _parse_table(source, t, doc[t]) for t in PLANT_TABLES if t in doc}
+    tables = dict(doc)
+    events = None
+    if isinstance(tables.get("driver"), Mapping) and "events" in tables["driver"]:
+        tables["driver"] = dict(tables["driver"])
+        events = _parse_events(source, tables["driver"].pop("events"))
+    parsed = {t: _parse_table(source, t, tables[t]) for t in PLANT_TABLES if t in tables}
+    if events is not None:
+        parsed["driver"]["events"] = events
 
     def build(table: str, current: Any) -> Any:
         values = parsed.get(table)

@@ -16,6 +16,10 @@ The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
 * ReturnToCentre: ... and then returns towards zero at the actuator's rate limit.
   A new valid command resumes Active from either state.
 * Fault: the actuator is stuck (an injected fault).
+* The driver's hands: from ``driver_override_torque_nm`` of hand torque on, the EPS gives the
+  wheel to the driver (Active, HoldOnTimeout and ReturnToCentre drop to Ready, ActuatorFault
+  DriverOverride) and refuses enabled commands while the torque lasts. Below it, the torque
+  moves the wheel by the angle loop's compliance (:mod:`plant_emulator.actuator`).
 
 A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
 length, range) and, when SteerEnable = 1, the driver has engaged, the actuator is not faulty,
@@ -62,7 +66,7 @@ import heapq
 import json
 import math
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import can
 
@@ -99,6 +103,11 @@ class ActuatorMode(enum.IntEnum):
     FAULT = 5
 
 
+#: the modes in which the EPS follows (or holds, or centres after) the controller's command
+_FOLLOWING = frozenset((ActuatorMode.ACTIVE, ActuatorMode.HOLD_ON_TIMEOUT,
+                        ActuatorMode.RETURN_TO_CENTRE))
+
+
 class ActuatorFaultCode(enum.IntEnum):
     """SteeringStatus.ActuatorFault (the DBC's value table)."""
 
@@ -107,6 +116,7 @@ class ActuatorFaultCode(enum.IntEnum):
     COMMAND_REJECTED = 2
     STUCK = 3
     NOT_ENGAGED = 4
+    DRIVER_OVERRIDE = 5
 
 
 class CommandRejection(enum.Enum):
@@ -116,6 +126,7 @@ class CommandRejection(enum.Enum):
     ACTUATOR_FAULT = "actuator_fault"
     ANGLE_LIMIT = "angle_limit"
     STEP_LIMIT = "step_limit"
+    DRIVER_OVERRIDE = "driver_override"
 
 
 @dataclass(frozen=True)
@@ -191,6 +202,10 @@ class PlantNode:
         self._rx = Receiver(self._db)
         self._rng = config.sensors.generator()
         self._speed = config.speed_hold
+        #: the speed hold as it acts now: with the driver's brake when the pedal is pressed
+        self._hold = self._speed
+        #: the driver's hand torque on the steering wheel now [N m, left positive]
+        self._torque_nm = 0.0
         init = config.initial
         self._vehicle = VehicleState(init.x_m, init.y_m, init.yaw_rad, init.speed_mps, 0.0, 0.0)
         self._act = initial_actuator_state(config.actuator, self._dt)
@@ -283,7 +298,7 @@ class PlantNode:
         act_p = self._cfg.actuator
         delta = road_wheel_angle_rad(self._act, act_p, t)
         v = self._vehicle
-        out = outputs(v, delta, self._cfg.vehicle, self._cfg.road, self._speed)
+        out = outputs(v, delta, self._cfg.vehicle, self._cfg.road, self._hold)
 
         def use(force: float, limit: float) -> float:
             return abs(force) / limit if limit > 0.0 else 1.0
@@ -336,10 +351,16 @@ class PlantNode:
     def _update_mode(self) -> None:
         t = self.time_s
         act_p = self._cfg.actuator
-        engaged = self._cfg.driver.engaged(t)
+        driver = self._cfg.driver
+        engaged = driver.engaged(t)
         if engaged and not self._engaged:
             self._fault = ActuatorFaultCode.NONE  # a new engagement clears the latched reason
         self._engaged = engaged
+        if driver.events:
+            self._torque_nm = driver.steer_torque_nm(t)
+            decel = driver.brake_decel_mps2(t)
+            self._hold = self._speed if decel == 0.0 else \
+                replace(self._speed, brake_decel_mps2=decel)
         if act_p.fault_active(ActuatorFaultMode.STUCK, t):
             self._mode, self._fault = ActuatorMode.FAULT, ActuatorFaultCode.STUCK
             return
@@ -348,6 +369,9 @@ class PlantNode:
             return
         if self._mode is ActuatorMode.OFF:
             self._mode = ActuatorMode.READY
+        if self._driver_overrides() and self._mode in _FOLLOWING:
+            self._mode = ActuatorMode.READY
+            self._latch(ActuatorFaultCode.DRIVER_OVERRIDE)
         if self._mode is ActuatorMode.ACTIVE and \
                 t - self._last_cmd_s > act_p.command_timeout_s + 1e-9:
             self._mode = ActuatorMode.HOLD_ON_TIMEOUT
@@ -368,10 +392,12 @@ class PlantNode:
             target = self._act.angle_rad
         else:  # Off and Ready (the driver holds straight), ReturnToCentre
             target = 0.0
+        if self._torque_nm and self._mode is not ActuatorMode.FAULT:
+            target += act_p.steer_compliance_radpnm * self._torque_nm
         # The wheel angle is held over the step (zero-order hold at the plant rate).
         delta = road_wheel_angle_rad(self._act, act_p, t)
         self._vehicle = step_rk4(self._vehicle, delta, self._cfg.vehicle, self._cfg.road,
-                                 self._speed, self._dt)
+                                 self._hold, self._dt)
         self._act = actuator_step(self._act, target, act_p, t, self._dt)
 
     def _due(self, name: str) -> bool:
@@ -407,7 +433,8 @@ class PlantNode:
             self._emit("PosePosition", position)
             self._emit("PoseHeading", heading)
         if "DriverRequest" in due:
-            self._emit("DriverRequest", driver_request_values(db, self._engaged))
+            self._emit("DriverRequest", driver_request_values(
+                db, self._engaged, self._torque_nm, self._hold.brake_decel_mps2 > 0.0))
 
     # ----------------------------------------------------------------------------- commands
     def on_frame(self, msg: can.Message, now_s: float) -> FrameVerdict:
@@ -437,8 +464,7 @@ class PlantNode:
         act_p = self._cfg.actuator
         angle = cmd.values["SteerAngleCmd"]
         if cmd.values["SteerEnable"] < 0.5:
-            if self._mode in (ActuatorMode.ACTIVE, ActuatorMode.HOLD_ON_TIMEOUT,
-                              ActuatorMode.RETURN_TO_CENTRE):
+            if self._mode in _FOLLOWING:
                 self._mode = ActuatorMode.READY
             return FrameVerdict("released")
         if self._mode is ActuatorMode.FAULT:
@@ -447,6 +473,11 @@ class PlantNode:
         if self._mode is ActuatorMode.OFF:
             return self._reject(CommandRejection.NOT_ENGAGED, "the driver has not engaged",
                                 ActuatorFaultCode.NOT_ENGAGED)
+        if self._driver_overrides():
+            return self._reject(CommandRejection.DRIVER_OVERRIDE,
+                                f"the driver's torque {self._torque_nm:+.2f} N m is past the "
+                                f"EPS's {act_p.driver_override_torque_nm:.2f} N m",
+                                ActuatorFaultCode.DRIVER_OVERRIDE)
         if abs(angle) > act_p.command_angle_limit_rad + _LIMIT_TOL_RAD:
             return self._reject(CommandRejection.ANGLE_LIMIT,
                                 f"|{angle:.6f}| rad > {act_p.command_angle_limit_rad:.6f} rad",
@@ -482,6 +513,10 @@ class PlantNode:
         if abs(step) > allowed + _LIMIT_TOL_RAD:
             return f"step {step:+.6f} rad from the wheel, allowed {allowed:.6f} rad"
         return ""
+
+    def _driver_overrides(self) -> bool:
+        """Whether the driver's hands hold the wheel hard enough for the EPS to give it up."""
+        return abs(self._torque_nm) >= self._cfg.actuator.driver_override_torque_nm
 
     def _reject(self, reason: CommandRejection, detail: str,
                 fault: ActuatorFaultCode) -> FrameVerdict:

@@ -155,6 +155,13 @@ def pose_values(db: VehicleDatabase, truth: TrueMotion, params: SensorParams,
     return position, heading_frame
 
 
-def driver_request_values(db: VehicleDatabase, engaged: bool) -> dict[str, float]:
-    """DriverRequest: the driver's engage switch."""
-    return quantise(db, "DriverRequest", {"EngageRequest": 1.0 if engaged else 0.0})
+def driver_request_values(db: VehicleDatabase, engaged: bool, steer_torque_nm: float = 0.0,
+                          brake_pressed: bool = False) -> dict[str, float]:
+    """DriverRequest: the driver's engage switch, brake pedal and hand torque [N m] (clamped
+    to the signal's range, as a saturated torque sensor reads)."""
+    spec = next(s for s in db.spec("DriverRequest").payload_signals
+                if s.name == "DriverSteerTorque")
+    torque = min(max(steer_torque_nm, spec.minimum), spec.maximum)
+    return quantise(db, "DriverRequest", {"EngageRequest": 1.0 if engaged else 0.0,
+                                          "BrakePressed": 1.0 if brake_pressed else 0.0,
+                                          "DriverSteerTorque": torque})

@@ -132,14 +132,17 @@ class SpeedHoldParams:
     """The longitudinal PI loop: drive force = m (kp e + ki integral(e)), e = set point - vx.
 
     ``bandwidth_radps`` is the natural frequency of the critically damped speed loop
-    (kp = 2 w, ki = w^2 for dvx/dt = Fx / m).
+    (kp = 2 w, ki = w^2 for dvx/dt = Fx / m). ``brake_decel_mps2`` > 0 is the driver's foot on
+    the brake: the force is then -m times it (within the tyres' limit) and the loop's integral
+    is held, so that the loop takes over again where it left off when the pedal is released.
     """
 
     setpoint_mps: float
     bandwidth_radps: float = 1.0
+    brake_decel_mps2: float = 0.0
 
     def __post_init__(self) -> None:
-        _require_finite_positive(self)
+        _require_finite_positive(self, allow_zero=("brake_decel_mps2",))
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,9 +202,12 @@ def _evaluate(s: _Vec, steer_rad: float, car: VehicleParams, road: RoadParams,
     err = speed.setpoint_mps - vx
     fx_cmd = m * (2.0 * w * err + w * w * e_int)
     fx_cap = DRIVE_FORCE_FRICTION_FRACTION * mu * weight_n * lf / L
-    fx = min(max(fx_cmd, -fx_cap), fx_cap)
-    saturated_same_way = (fx_cmd > fx_cap and err > 0.0) or (fx_cmd < -fx_cap and err < 0.0)
-    de_int = 0.0 if saturated_same_way else err
+    if speed.brake_decel_mps2 > 0.0:
+        fx, de_int = max(-m * speed.brake_decel_mps2, -fx_cap), 0.0
+    else:
+        fx = min(max(fx_cmd, -fx_cap), fx_cap)
+        saturated_same_way = (fx_cmd > fx_cap and err > 0.0) or (fx_cmd < -fx_cap and err < 0.0)
+        de_int = 0.0 if saturated_same_way else err
 
     # Normal loads; the pitch moment of the drive force at the contact patch moves load rearwards.
     fz_f = max((weight_n * lr - car.cg_height_m * fx) / L, 0.0)

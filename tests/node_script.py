@@ -47,6 +47,8 @@ class CarState:
     yaw_rate_radps [rad/s], lat_accel_mps2 [m/s^2]. steer_angle_rad: measured road-wheel angle
     [rad]. actuator_state: the DBC's ActuatorState value (1 Ready, 2 Active, 5 Fault, ...).
     engage: DriverRequest.EngageRequest. pose_status: 0 Invalid, 1 Degraded, 2 Valid.
+    brake: DriverRequest.BrakePressed. steer_torque_nm: the driver's hand torque [N m].
+    actuator_fault: the DBC's ActuatorFault value (5 DriverOverride: the EPS gave up the wheel).
     """
 
     x_m: float
@@ -59,6 +61,9 @@ class CarState:
     actuator_state: int = ACTUATOR_ACTIVE
     engage: bool = True
     pose_status: int = POSE_VALID
+    brake: bool = False
+    steer_torque_nm: float = 0.0
+    actuator_fault: int = 0
 
     def but(self, **changes: object) -> CarState:
         return replace(self, **changes)
@@ -134,7 +139,7 @@ class ScriptedSender:
                                  "LatAccel": car.lat_accel_mps2}),
             ("SteeringStatus", {"ActuatorState": car.actuator_state,
                                 "SteerAngleMeas": car.steer_angle_rad, "SteerRateMeas": 0.0,
-                                "ActuatorFault": 0, "CmdRejectCount": 0}),
+                                "ActuatorFault": car.actuator_fault, "CmdRejectCount": 0}),
         ]
         if t_ms % 20 == 0:
             x = car.x_m + self._rng.normal(0.0, self.position_noise_m)
@@ -144,7 +149,9 @@ class ScriptedSender:
                     ("PoseHeading", {"PoseStatus": car.pose_status, "PoseHeading": psi,
                                      "PoseStdDevXY": 0.03, "PoseStdDevHeading": 0.003})]
         if t_ms % 50 == 0:
-            due.append(("DriverRequest", {"EngageRequest": int(car.engage)}))
+            due.append(("DriverRequest", {"EngageRequest": int(car.engage),
+                                          "BrakePressed": int(car.brake),
+                                          "DriverSteerTorque": car.steer_torque_nm}))
         frames = []
         for name, values in due:
             frame = self._frame(name, values, t, faults)

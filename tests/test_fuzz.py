@@ -76,6 +76,7 @@ from plant_emulator.config import (
     load_plant_config,
     plant_config_from_dict,
 )
+from plant_emulator.driver import DriverEvent
 from plant_emulator.node import ActuatorMode, CommandRejection, PlantNode
 
 DB = load_database()
@@ -551,12 +552,17 @@ class PlantFuzz:
     """A plant node engaged by its driver, a legitimate controller sending limited commands
     every 20 ms, and hostile frames in between, on the plant's own (monotonic) clock."""
 
-    def __init__(self, seed: int, variant: str, disengage_at_s: float | None) -> None:
+    def __init__(self, seed: int, variant: str, disengage_at_s: float | None,
+                 grab_at_s: float | None = None) -> None:
         self.eps = EPS_VARIANTS[variant]
         self.ideal = variant == "ideal"
+        # the driver's hard pull, past the EPS's own override, for 0.3 s
+        grab = () if grab_at_s is None else (DriverEvent(
+            grab_at_s, 0.3, steer_torque_nm=1.5 * self.eps.driver_override_torque_nm),)
         self.node = PlantNode(PlantConfig(
             actuator=self.eps, driver=DriverParams(engage_at_s=0.05,
-                                                   disengage_at_s=disengage_at_s)))
+                                                   disengage_at_s=disengage_at_s,
+                                                   events=grab)))
         self.hostile = Hostile(np.random.default_rng(seed))
         self.tx = Sender(DB)  # the legitimate controller
         self.target_q = 0  # where it wants the wheel [quanta]
@@ -583,6 +589,12 @@ class PlantFuzz:
             self.truth = self.node.ground_truth()
             self.observe(command)
 
+    def _hands_on(self, t_s: float) -> bool:
+        """Whether the driver's torque moves the wheel at ``t_s`` [s] (through the dead time)."""
+        late = self.eps.dead_time_s + 0.01
+        return any(e.at_s <= t_s < e.at_s + e.duration_s + late
+                   for e in self.node.config.driver.events)
+
     def observe(self, command_rad: float | None = None) -> None:
         """The wheel after the node moved on (following ``command_rad`` if given): within its
         end stop and its motor's rate; for the ideal EPS, towards the command it follows and
@@ -599,7 +611,8 @@ class PlantFuzz:
             assert lo - 1e-12 <= w <= hi + 1e-12, (t0, w0, t, w, command_rad)
         if mode is not ActuatorMode.ACTIVE:
             self.stretch = None
-            if mode0 is not ActuatorMode.ACTIVE:  # not following: only towards the centre
+            if mode0 is not ActuatorMode.ACTIVE and not self._hands_on(t):
+                # not following: only towards the centre (unless the driver's hands move it)
                 assert abs(w) <= abs(w0) + 1e-12, (t0, w0, t, w, mode)
             return
         up, down = w - RATE * t, -w - RATE * t
@@ -775,11 +788,12 @@ class PlantFuzz:
 @settings(FUZZ, max_examples=PLANT_EXAMPLES)
 @given(seed=st.integers(0, 2**32 - 1), variant=st.sampled_from(sorted(EPS_VARIANTS)),
        disengage_at_s=st.one_of(st.none(), st.floats(2.0, 4.0)),
+       grab_at_s=st.one_of(st.none(), st.floats(0.6, 3.0)),
        plan=st.lists(st.tuples(st.sampled_from(PLANT_KINDS), st.integers(1, 8)),
                      min_size=25, max_size=50))
 def test_hostile_frames_never_make_the_eps_exceed_its_limits(seed, variant, disengage_at_s,
-                                                               plan):
-    fuzz = PlantFuzz(seed, variant, disengage_at_s)
+                                                               grab_at_s, plan):
+    fuzz = PlantFuzz(seed, variant, disengage_at_s, grab_at_s)
     fuzz.run_to(0.5)
     _run_plan(fuzz, plan, PLANT_BUDGET)
     tally = TALLY.setdefault("plant", Counter())

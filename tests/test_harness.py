@@ -90,3 +90,29 @@ def test_every_packaged_scenario_loads_and_reports_its_reference_demand():
 def test_bad_scenarios_are_refused_naming_the_field(doc: dict, match: str):
     with pytest.raises(ScenarioError, match=match):
         scenario_from_dict(doc, source="test.toml")
+
+
+def test_the_driver_takes_over_three_ways_and_the_controller_lets_go_each_time(tmp_path: Path):
+    """driver_takeover_60kph in lockstep: a firm hand (2 N m, under the EPS's own 3 N m), the
+    brake, and a hard pull past the EPS's threshold, each while the controller steers. The
+    report finds all three on the recording; each is released within the hold time and one
+    DriverRequest period plus a cycle (the brake and the EPS's override within a cycle of being
+    seen), the EPS refuses nothing (the controller let go first, or at once), the controller
+    engages again after each new engage edge, and the commands keep to the limits throughout."""
+    data = run_lockstep(load_scenario("driver_takeover_60kph"), RunSpec("robust"), tmp_path)
+    m = run_metrics(data)
+    node = data.setup.node
+    overrides = m["driver_overrides"]
+    assert [o["action"] for o in overrides] == ["steer_torque", "brake", "steer_torque"]
+    assert [round(o["at_s"], 2) for o in overrides] == [3.0, 6.0, 9.0]
+    torque, brake, pull = (o["released_after_s"] for o in overrides)
+    assert node.driver_torque_time_s <= torque <= node.driver_torque_time_s + 0.05 + 0.02 + 1e-9
+    assert brake <= 0.02 and pull <= 0.02
+    assert m["driver_overrides_not_released"] == 0
+    assert m["rejected_by_plant"] == {}
+    assert m["steering_limits_respected"]
+    modes = [c.mode.name for c in data.cycles]
+    changes = [a for a, _ in itertools.groupby(modes)]
+    assert changes[-6:] == ["ACTIVE", "STANDBY", "ACTIVE", "STANDBY", "ACTIVE", "STANDBY"]
+    reasons = [c.reason.name for c in data.cycles if c.mode.name == "STANDBY"]
+    assert {"DRIVER_TORQUE", "DRIVER_BRAKE"} <= set(reasons)

@@ -68,6 +68,7 @@ POSE_TIMEOUT_S = SETUP.node.stale_after_cycles * DB.spec("PosePosition").cycle_t
 FAULT_TIME_S = SETUP.node.fault_time_s
 
 M = Mode
+TAKEOVERS = (FaultReason.DRIVER_TORQUE, FaultReason.DRIVER_BRAKE)
 #: the transitions modes.py documents (ACTIVE -> OFF: the request dropped while an input was lost)
 ALLOWED = {
     (M.OFF, M.STANDBY), (M.OFF, M.ACTIVE), (M.STANDBY, M.ACTIVE), (M.STANDBY, M.OFF),
@@ -200,7 +201,7 @@ class Bench:
         if previous is not None and previous.mode != record.mode:
             change = (previous.mode, record.mode)
             assert change in ALLOWED, f"undocumented transition {change} at {now_s} s"
-            if previous.mode is Mode.FAULT:
+            if previous.mode is Mode.FAULT and record.reason not in TAKEOVERS:
                 assert not self.engage_seen, f"left FAULT with the engage request on at {now_s}"
             if record.mode is Mode.ACTIVE and previous.mode in (Mode.OFF, Mode.STANDBY):
                 assert self.engage_seen
@@ -451,6 +452,76 @@ def test_not_steering_the_command_follows_the_measured_angle_through_the_limiter
     assert any(c.angle_rad == pytest.approx(twenty, abs=QUANTUM_RAD) for c in cycles)
     assert cycles[int(3.0 / CYCLE_S)].angle_rad >= MAX_ANGLE_RAD - QUANTUM_RAD
     assert cycles[-1].angle_rad <= MAX_ANGLE_RAD - 0.4 / CYCLE_S * (MAX_STEP_RAD - QUANTUM_RAD)
+
+
+# ---- the driver's takeover ------------------------------------------------------------------
+
+def _released(cycles: list[Cycle], reason: FaultReason) -> Cycle:
+    first = next(c for c in cycles if not c.enabled)
+    assert first.mode is Mode.STANDBY and first.record.reason is reason
+    assert first.status["FaultReason"] == int(reason)
+    return first
+
+
+def _assert_needs_a_new_edge(bench: Bench, reason: FaultReason) -> None:
+    held = bench.run(0.6)  # hands off, pedal up, the request still on: stays released
+    assert {(c.mode, c.record.reason) for c in held} == {(Mode.STANDBY, reason)}
+    bench.run(0.1, engage=False)
+    again = bench.run(0.2)
+    assert again[-1].mode is Mode.ACTIVE
+    assert modes_in_order(bench.cycles) == [Mode.ACTIVE, Mode.STANDBY, Mode.ACTIVE]
+
+
+def test_the_driver_s_torque_held_releases_without_a_step_and_needs_a_new_edge(bench):
+    """The hands turn the wheel (measured 2 deg away from the plan) with 2 N m: the node lets go
+    once the torque has been seen for the hold time, the command then follows the measured angle
+    through the limiter, and it engages again only after the request drops and comes back."""
+    bench.run(0.5)
+    turned = math.radians(2.0)
+    start = bench.t_s
+    cycles = bench.run(0.5, steer_torque_nm=2.0, steer_angle_rad=turned)
+    first = _released(cycles, FaultReason.DRIVER_TORQUE)
+    # the torque is on the DriverRequest every 50 ms: first seen at the next 50 ms mark
+    seen = math.ceil(start / 0.05 - 1e-9) * 0.05
+    hold = SETUP.node.driver_torque_time_s
+    assert hold <= first.time_s - seen <= hold + CYCLE_S + STEP_LATENCY_S + 1e-9
+    _assert_follows_measured([c for c in cycles if c.time_s >= first.time_s])
+    assert_within_limits([c.angle_rad for c in bench.cycles])
+    _assert_needs_a_new_edge(bench, FaultReason.DRIVER_TORQUE)
+
+
+def test_a_torque_below_the_threshold_keeps_the_controller_steering(bench):
+    bench.run(0.5)
+    cycles = bench.run(1.0, steer_torque_nm=SETUP.node.driver_torque_threshold_nm - 0.01)
+    assert all(c.enabled and c.mode is Mode.ACTIVE for c in cycles)
+
+
+def test_the_brake_releases_on_the_first_cycle_that_sees_it(bench):
+    bench.run(0.5)
+    start = bench.t_s
+    cycles = bench.run(0.3, brake=True)
+    first = _released(cycles, FaultReason.DRIVER_BRAKE)
+    seen = math.ceil(start / 0.05 - 1e-9) * 0.05
+    assert first.time_s == pytest.approx(seen + STEP_LATENCY_S)
+    _assert_needs_a_new_edge(bench, FaultReason.DRIVER_BRAKE)
+
+
+def test_the_eps_giving_the_wheel_to_the_driver_releases_at_once(bench):
+    """SteeringStatus says DriverOverride (the EPS's own threshold, a hard pull): the node
+    releases on the next cycle, before its own torque timer would."""
+    bench.run(0.5)
+    cycles = bench.run(0.2, actuator_state=1, actuator_fault=5, steer_torque_nm=4.0)
+    assert not cycles[0].enabled
+    _released(cycles, FaultReason.DRIVER_TORQUE)
+
+
+def test_a_takeover_ends_a_latched_fault(bench):
+    bench.run(0.3)
+    bench.run(0.1, actuator_state=5)
+    assert bench.cycles[-1].mode is Mode.FAULT
+    cycles = bench.run(0.2, actuator_state=5, brake=True)
+    assert cycles[-1].mode is Mode.STANDBY
+    assert cycles[-1].record.reason is FaultReason.DRIVER_BRAKE
 
 
 # ---- the status frame ----------------------------------------------------------------------

@@ -70,6 +70,28 @@ def test_a_paper_scenario_parses_with_units_converted():
     ({"driver": {"engage_at_s": 2.0, "disengage_at_s": 1.0}},
      ["[driver] disengage_at_s", "after engage_at_s"]),
     ({"driver": 3}, ["[driver]", "must be a table"]),
+    ({"driver": {"events": {"at_s": 1.0}}}, ["[driver] events", "array of tables"]),
+    ({"driver": {"events": [{"duration_s": 1.0, "brake": True}]}},
+     ["[driver.events[0]] at_s", "missing"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 1.0}]}},
+     ["[driver.events[0]]", "exactly one action"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 1.0, "brake": True,
+                             "steer_torque_nm": 2.0}]}},
+     ["[driver.events[0]]", "exactly one action"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 1.0, "brake": 1}]}},
+     ["[driver.events[0]] brake", "true or false"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 0.5, "steer_torque_nm": 2.0},
+                            {"at_s": 1.0, "duration_s": 0.0, "brake": True}]}},
+     ["[driver.events[1]] duration_s", "within (0"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 1.0, "steer_torque_nm": 40.0}]}},
+     ["[driver.events[0]] steer_torque_nm", "within [-30, 30]"]),
+    ({"driver": {"events": [{"at_s": 1.0, "duration_s": 1.0, "brake": True,
+                             "brake_decel": 3.0}]}},
+     ["[driver.events[0]] brake_decel", "unknown key"]),
+    ({"driver": {"events": [{"at_s": float(i), "duration_s": 1.0, "brake": True}
+                            for i in range(101)]}}, ["[driver] events", "at most 100"]),
+    ({"actuator": {"driver_override_torque_nm": 0.0}},
+     ["[actuator] driver_override_torque_nm", "within (0"]),
 ])
 def test_bad_values_are_refused_naming_table_and_key(doc, words):
     with pytest.raises(PlantConfigError) as err:
@@ -116,3 +138,18 @@ def test_base_config_supplies_what_the_tables_leave_out():
     base = plant_config_from_dict({"road": {"friction": 0.4}})
     cfg = plant_config_from_dict({"vehicle": {"mass_kg": 1100}}, base=base)
     assert cfg.road.friction == 0.4 and cfg.vehicle.mass_kg == 1100
+
+
+def test_driver_events_parse_into_the_schedule():
+    cfg = plant_config_from_dict({"driver": {"engage_at_s": 0.2, "events": [
+        {"at_s": 3.0, "duration_s": 0.5, "steer_torque_nm": -2.0},
+        {"at_s": 3.2, "duration_s": 0.5, "steer_torque_nm": 0.5},
+        {"at_s": 5.0, "duration_s": 0.5, "brake": True, "brake_decel_mps2": 2.0},
+        {"at_s": 6.0, "duration_s": 0.3, "engage_request": False}]}})
+    d = cfg.driver
+    assert len(d.events) == 4 and d.engage_at_s == 0.2
+    assert d.steer_torque_nm(3.1) == -2.0 and d.steer_torque_nm(3.3) == -1.5  # overlaps add
+    assert d.steer_torque_nm(3.5) == 0.5 and d.steer_torque_nm(3.7) == 0.0
+    assert d.brake_decel_mps2(4.99) == 0.0 and d.brake_decel_mps2(5.0) == 2.0
+    assert d.brake_decel_mps2(5.5) == 0.0
+    assert d.engaged(5.99) and not d.engaged(6.0) and not d.engaged(6.29) and d.engaged(6.3)

@@ -56,6 +56,7 @@ from controller.law.path import Projection, ReferencePath
 from controller.law.preview import preview_hints
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.cycle_record import CycleRecord
+from controller.node.driver_override import OverrideState, next_override
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams, profile_defaults
@@ -76,6 +77,8 @@ SOLVER_STATUS_CODE = {
 }
 ACTUATOR_STATE_FAULT = 5
 ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
+#: SteeringStatus.ActuatorFault: the EPS gave the wheel to the driver's hands
+ACTUATOR_FAULT_DRIVER_OVERRIDE = 5
 POSE_STATUS_INVALID = 0
 
 
@@ -142,7 +145,11 @@ class ControllerCore:
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
         self._actuator_state = 0
+        self._actuator_fault_code = 0
         self._engage = False
+        self._brake = False
+        self._driver_torque_nm = 0.0
+        self.override = OverrideState()
         self._pose_status = POSE_STATUS_INVALID
         self._position: _Pose | None = None
         self._pose_xy_psi: tuple[float, float, float] | None = None
@@ -206,10 +213,13 @@ class ControllerCore:
         self._steer_meas = d.values["SteerAngleMeas"]
         self._steer_time_s = now_s
         self._actuator_state = int(d.values["ActuatorState"])
+        self._actuator_fault_code = int(d.values["ActuatorFault"])
 
     def _on_driver(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
         self._engage = bool(d.values["EngageRequest"])
+        self._brake = bool(d.values["BrakePressed"])
+        self._driver_torque_nm = d.values["DriverSteerTorque"]
 
     def _on_position(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
@@ -329,6 +339,8 @@ class ControllerCore:
         self._latest_s = now_s
         # each input is stale until it arrives again, rather than fresh until the clock is back
         self.monitor.forget()
+        # the torque's hold time was taken on the old time line too
+        self.override = OverrideState(None, self.override.released_by)
         # the filter's time, the pose half and the plan are all on the old time line
         self.estimator.reset()
         self._position = None
@@ -371,9 +383,15 @@ class ControllerCore:
         elif steering and problem is FaultReason.NONE:
             # steering, and the actuator stopped following (off, holding, returning to centre)
             problem = FaultReason.ACTUATOR_FAULT
+        # the EPS's own override while it followed this controller: the driver has the wheel
+        eps_override = steering and self._actuator_fault_code == ACTUATOR_FAULT_DRIVER_OVERRIDE
+        self.override = next_override(self.override, now_s, self._engage, self._brake,
+                                      self._driver_torque_nm, cfg.driver_torque_threshold_nm,
+                                      cfg.driver_torque_time_s, eps_override)
         before = self.mode.mode
         self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self._engage, actuator_fault,
-                                                    ready), cfg.fault_time_s)
+                                                    ready, self.override.released_by),
+                              cfg.fault_time_s)
         mode = self.mode.mode
         if mode != before:
             self.counts[f"mode_{before.name}_to_{mode.name}"] += 1

@@ -1,7 +1,9 @@
 """The controller's operating modes and the state machine that moves between them.
 
     OFF       no valid inputs yet (or the path is not usable); the command is not enabled.
-    STANDBY   every input fresh and valid, the driver has not requested engagement.
+    STANDBY   every input fresh and valid, the driver has not requested engagement, or the
+              driver took over (:mod:`controller.node.driver_override`; the reason says how)
+              and has not let go of the engage request since.
     ACTIVE    engage requested and every input valid: the tube MPC steers.
     DEGRADED  ACTIVE, but an input went stale or invalid less than ``fault_time_s`` ago: the last
               nominal plan is held (through the limiter) while the input may come back.
@@ -10,6 +12,9 @@
               or DEGRADED); latched until the engage request drops.
 
 Transitions (evaluated once per control cycle):
+    any -> STANDBY/OFF        the driver took over (brake, or hand torque held): STANDBY with
+                              reason DRIVER_BRAKE or DRIVER_TORQUE (OFF if an input is invalid),
+                              until the engage request drops; first of all, FAULT included
     OFF/STANDBY -> ACTIVE     inputs valid, engage requested, the actuator Ready or Active and
                               the (not enabled) command already at the measured wheel angle,
                               unclamped (a wheel beyond the angle limit cannot be engaged)
@@ -71,6 +76,10 @@ class FaultReason(enum.IntEnum):
     SPEED_OUT_OF_RANGE = 12  # no MPC speed point was prepared near the measured speed
     #: a time earlier than one already taken (or not a number): every ``now - last`` is wrong
     CLOCK_BACKWARDS = 13
+    #: the driver's hand torque held above the threshold: released to STANDBY
+    DRIVER_TORQUE = 14
+    #: the driver pressed the brake: released to STANDBY
+    DRIVER_BRAKE = 15
 
 
 class ModeInputs(NamedTuple):
@@ -83,6 +92,8 @@ class ModeInputs(NamedTuple):
     #: the actuator is Ready/Active and the last command equals the measured angle, so that
     #: engaging cannot step the wheel; False unless the caller has checked
     ready_to_engage: bool = False
+    #: the driver took over (DRIVER_TORQUE or DRIVER_BRAKE), NONE if not
+    override: FaultReason = FaultReason.NONE
 
 
 class ModeState(NamedTuple):
@@ -94,6 +105,9 @@ class ModeState(NamedTuple):
 def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> ModeState:
     """One transition of the state machine (pure)."""
     ok = inputs.problem is FaultReason.NONE
+    if inputs.override is not FaultReason.NONE:
+        return ModeState(Mode.STANDBY, inputs.override) if ok else \
+            ModeState(Mode.OFF, inputs.problem)
     if not inputs.engage_requested:
         return _idle(ok, inputs.problem)
     mode = state.mode
@@ -151,6 +165,10 @@ class NodeConfig:
     command. 0 always predicts.
     fuse_lateral_acceleration: pass the accelerometer's LatAccel to the estimator (its linear
     tyre model; with the disturbance state it tells a tyre-force error from a bank).
+    driver_torque_threshold_nm, driver_torque_time_s: the driver takes over when the hand
+    torque on the steering wheel stays at or above the threshold [N m] for the time [s]
+    (:mod:`controller.node.driver_override`); 1.5 N m is a firm hand, above the torque of hands
+    resting on the wheel and below a production EPS's own override (the emulator's: 3 N m).
     """
 
     sample_time_s: float = 0.02
@@ -163,10 +181,13 @@ class NodeConfig:
     preview_in_qp: bool = False
     estimate_max_age_s: float = 0.001
     fuse_lateral_acceleration: bool = False
+    driver_torque_threshold_nm: float = 1.5
+    driver_torque_time_s: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
-                     "max_lateral_error_m", "path_end_margin_m"):
+                     "max_lateral_error_m", "path_end_margin_m", "driver_torque_threshold_nm",
+                     "driver_torque_time_s"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")

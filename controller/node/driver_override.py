@@ -1,0 +1,54 @@
+"""The driver's override, as openpilot's panda safety code treats it: the driver can always take
+the wheel back, and the controller does not take it again by itself.
+
+The brake pedal pressed releases the steering at once; the driver's hand torque releases it once
+it has stayed at or above a threshold for a set time (a hand brushing the wheel is not a takeover).
+The EPS's own override (SteeringStatus.ActuatorFault DriverOverride while the controller
+steered: a production EPS gives the wheel up to a hard pull at once) releases at once too, as a
+torque takeover. Released, the controller stays released (STANDBY, the command following the
+measured angle) until the driver lets go of the engage request: it engages again only on a new
+0 -> 1 edge. The same holds before an engagement: the brake, or the torque held, while the
+request is on latches the release, so that a driver holding the wheel is never surprised by the
+controller taking it.
+
+:func:`next_override` is pure and runs once per control cycle on the DriverRequest values last
+accepted; times are the node's clock [s].
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from controller.node.modes import FaultReason
+
+
+class OverrideState(NamedTuple):
+    """Since when the torque is above the threshold [s] (None: it is not), and what released
+    the steering (NONE, DRIVER_TORQUE or DRIVER_BRAKE), latched until the engage request drops."""
+
+    torque_since_s: float | None = None
+    released_by: FaultReason = FaultReason.NONE
+
+
+def next_override(state: OverrideState, now_s: float, engage_requested: bool,
+                  brake_pressed: bool, steer_torque_nm: float, torque_threshold_nm: float,
+                  torque_time_s: float, eps_override: bool = False) -> OverrideState:
+    """The override state after one cycle at ``now_s`` [s], with the driver's engage request,
+    brake pedal and hand torque [N m]; the torque counts from ``torque_threshold_nm`` on (its
+    magnitude, either direction) once held ``torque_time_s`` [s]. ``eps_override``: the EPS
+    says it gave the wheel to the driver."""
+    over = not abs(steer_torque_nm) < torque_threshold_nm  # a torque that is not a number too
+    since = state.torque_since_s
+    if not over:
+        since = None
+    elif since is None or not now_s >= since:  # a clock gone back restarts the count
+        since = now_s
+    if not engage_requested:
+        return OverrideState(since)
+    if state.released_by is not FaultReason.NONE:
+        return OverrideState(since, state.released_by)
+    if brake_pressed:
+        return OverrideState(since, FaultReason.DRIVER_BRAKE)
+    if eps_override or (since is not None and now_s - since >= torque_time_s):
+        return OverrideState(since, FaultReason.DRIVER_TORQUE)
+    return OverrideState(since)
