@@ -61,6 +61,14 @@ PAPER_DESCRIPTION = (
     "controller), lockstep, and write each run's recording and report, summary.json, the "
     "figures and report.md, which judges the paper's claims for each profile.")
 LIST_DESCRIPTION = "List the packaged scenarios: name, group and description."
+FAULTS_DESCRIPTION = (
+    "Run the fault catalogue (hil/fault_catalogue.toml, or --catalogue FILE): each case injects "
+    "faults into a lockstep run of the base scenario (lost, late, duplicated, reordered, "
+    "corrupted, frozen or replayed frames, stuck or biased sensor values, a silent node, a "
+    "babbling or forging sender, an EPS fault) and is judged against the reaction it states: "
+    "detection time, modes and EPS states, worst e_y, commands beyond 25 deg / 15 deg/s (must "
+    "be none), frames the recorder lost (none). Writes DIR/faults.md and DIR/faults.json; exits "
+    "1 if a case fails.")
 RECOVER_DESCRIPTION = (
     "Rewrite a recording that ends before its summary (the recorder was killed) as a complete "
     "MCAP file: every message up to the last complete chunk, in order, with its schemas, "
@@ -129,10 +137,11 @@ def _setup(config: str | None, profile: str | None) -> ControllerParams | None:
         raise UsageError(f"--config: {exc}") from None
 
 
-def _spec(controller: str, tube: str | None, disturbance: str | None, profile: str) -> RunSpec:
+def _spec(controller: str, tube: str | None, disturbance: str | None, profile: str,
+          shadow: bool = False) -> RunSpec:
     """The RunSpec, or a UsageError naming the argument RunSpec refuses."""
     try:
-        return RunSpec(controller, tube, disturbance, profile)
+        return RunSpec(controller, tube, disturbance, profile, shadow)
     except RunSpecError as exc:
         raise UsageError(f"--{exc.field} {exc.reason}") from None
 
@@ -157,7 +166,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise UsageError(f"--bus {args.bus!r}: {exc}") from None
     setup = _setup(args.config, args.profile)
     profile = setup.profile if setup is not None else args.profile or "tubesteer"
-    spec = _spec(args.controller, args.tube, args.disturbance, profile)
+    spec = _spec(args.controller, args.tube, args.disturbance, profile, args.shadow)
     speed = None if args.speed_kmh is None else args.speed_kmh / 3.6  # with_speed checks it
     out = out_dir(args.out)
     try:
@@ -170,6 +179,11 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"0.4 g; the path's own {m['path_time_above_0p4g_s']:.2f} s), max|delta| "
           f"{m['max_abs_command_deg']:.2f} deg, max|rate| "
           f"{m['max_abs_command_rate_degps']:.2f} deg/s  [{time.perf_counter() - t0:.1f} s]")
+    if spec.shadow:
+        s = m["shadow"]
+        print(f"shadow: the driver steered (max|e_y| above is the driver's); the controller's "
+              f"plan against the driver's wheel over {s['cycles']} cycles: RMS "
+              f"{s['rms_difference_deg']:.2f} deg, max {s['max_difference_deg']:.2f} deg")
     print(f"wrote {out / 'traffic.mcap'}, {out / 'report.json'}, {out / 'run.png'}")
     return 0
 
@@ -220,6 +234,38 @@ def cmd_paper(args: argparse.Namespace) -> int:
     (out / "report.md").write_text(report)
     print(f"{len(jobs)} runs in {elapsed:.1f} s; report: {out / 'report.md'}")
     return 0
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from hil.fault_matrix import CatalogueError, load_catalogue, run_matrix, write_outputs
+
+    out = out_dir(args.out)
+    try:
+        catalogue = load_catalogue(args.catalogue)
+    except CatalogueError as exc:
+        raise UsageError(f"--catalogue: {exc}") from None
+    setup = _setup(args.config, args.profile)
+    profile = setup.profile if setup is not None else args.profile or "tubesteer"
+    spec = _spec(args.controller, args.tube, args.disturbance, profile)
+    t0 = time.perf_counter()
+    count = len(catalogue.cases)
+
+    def on_row(row: dict) -> None:
+        done = sum(1 for _ in rows) + 1
+        rows.append(row)
+        _progress(done, count, f"{row['fault']}: {row['verdict']}", t0)
+
+    rows: list[dict] = []
+    try:
+        run_matrix(catalogue, spec, on_row)
+    except CatalogueError as exc:
+        raise UsageError(f"--catalogue: {exc}") from None
+    sys.stderr.write("\n")
+    write_outputs(rows, catalogue, spec.run_id, out)
+    passed = sum(r["verdict"] == "pass" for r in rows)
+    print(f"{passed} of {len(rows)} fault cases pass in {time.perf_counter() - t0:.1f} s; "
+          f"{out / 'faults.md'}, {out / 'faults.json'}")
+    return 0 if passed == len(rows) else 1
 
 
 def cmd_list(_: argparse.Namespace) -> int:
@@ -318,6 +364,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "run's, every frame through it (default: a virtual bus of the run)")
     run.add_argument("--realtime", action="store_true",
                      help="run the plant and the controller as separate real-time processes")
+    run.add_argument("--shadow", action="store_true",
+                     help="shadow mode: the emulated driver steers along the path and never "
+                          "engages; the controller runs its law in SHADOW, never enabled, and "
+                          "the report compares its plan with the driver's steering")
     run.add_argument("--external-controller", action="store_true",
                      help="start only the plant and the recorder; the controller runs elsewhere")
     run.set_defaults(func=cmd_run)
@@ -329,6 +379,17 @@ def build_parser() -> argparse.ArgumentParser:
                                  "tubesteer if it names none)",
                           "every run of the matrix")
     paper.set_defaults(func=cmd_paper)
+    faults = sub.add_parser("faults", help="the fault matrix: every fault of the catalogue, "
+                            "judged against its expected reaction", description=FAULTS_DESCRIPTION)
+    faults.add_argument("--out", default="out/faults", metavar="DIR",
+                        help="output directory for faults.md and faults.json "
+                             "(default: out/faults)")
+    faults.add_argument("--catalogue", default=None, metavar="FILE.toml",
+                        help="the fault catalogue (default: hil/fault_catalogue.toml)")
+    faults.add_argument("--controller", choices=("robust", "conventional"), default="robust",
+                        help="robust: the tube MPC; conventional: the same QP without tightening")
+    _controller_arguments(faults, "the config file's, else tubesteer", "every case")
+    faults.set_defaults(func=cmd_faults)
     lst = sub.add_parser("list", help="list the packaged scenarios", description=LIST_DESCRIPTION)
     lst.set_defaults(func=cmd_list)
     rec = sub.add_parser("recover", help="rewrite a recording cut short as a complete MCAP file",

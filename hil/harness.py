@@ -34,6 +34,7 @@ from controller.node.cycle_record import CycleRecord
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
+from hil.faults import FaultInjector
 from hil.json_schema import (
     nullable,
     number_array_field,
@@ -43,7 +44,7 @@ from hil.json_schema import (
 )
 from hil.mcap_format import seconds_to_ns
 from hil.recorder import Recorder
-from hil.scenario import Scenario
+from hil.scenario import Scenario, as_shadow
 from hil.truth import on_path, project_poses
 from plant_emulator.node import ActuatorMode, GroundTruth, PlantNode
 
@@ -61,6 +62,7 @@ INTERNALS_SCHEMA = object_schema(
         "enabled": number_field("SteerEnable of the command (0/1)"),
         "command_rad": number_field("SteerAngleCmd sent, after the limiter", "rad"),
         "requested_rad": nullable(number_field("request before the limiter", "rad")),
+        "measured_rad": nullable(number_field("measured road-wheel angle", "rad")),
         "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
         "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
         "speed_mps": nullable(number_field("measured speed", "m/s")),
@@ -120,6 +122,8 @@ class RunSpec:
     tube: str | None = None
     disturbance: str | None = None
     profile: str = "tubesteer"
+    #: the controller in the shadow of the driver (:func:`driven_scenario`): it never steers
+    shadow: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -161,10 +165,12 @@ class RunSpec:
     def label(self) -> str:
         name = ("conventional" if self.controller == "conventional"
                 else f"robust-{self.tube_kind.value}")
+        suffix = "-shadow" if self.shadow else ""
         if self.profile == "tubesteer":
-            return f"tubesteer-{name}"
+            return f"tubesteer-{name}{suffix}"
         default = "continuous" if self.tube_kind is TubeKind.RIGOROUS else "per_sample"
-        return name if self.disturbance_reading == default else f"{name}-w-{self.disturbance}"
+        return (name if self.disturbance_reading == default
+                else f"{name}-w-{self.disturbance}") + suffix
 
     @property
     def run_id(self) -> str:
@@ -206,6 +212,8 @@ def controller_setup(scenario: Scenario, spec: RunSpec,
     if base.profile != spec.profile:
         base = replace(base, mpc=replace(base.mpc, profile=spec.profile))
     base = with_tube(base, spec.tube_kind)
+    if spec.shadow:
+        base = replace(base, node=replace(base.node, shadow=True))
     if spec.profile == "tubesteer":
         return base
     if spec.disturbance_reading == "continuous":
@@ -259,6 +267,12 @@ def _exchange(sent: list[can.Message], bus: can.BusABC,
     return out
 
 
+def driven_scenario(scenario: Scenario, spec: RunSpec) -> Scenario:
+    """The scenario as ``spec`` runs it: for a shadow run, driven by the driver along the path
+    (:func:`hil.scenario.as_shadow`), else as it is."""
+    return as_shadow(scenario) if spec.shadow else scenario
+
+
 def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
                  setup: ControllerParams | None = None, db: VehicleDatabase | None = None,
                  period_s: float = 0.02, bus: str | None = None) -> RunData:
@@ -271,8 +285,10 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     same seed gives the same frames and metrics on any bus; ``socketcan:vcan0`` takes them
     through the kernel. Nothing else may send on that bus during the run."""
     db = db or load_database()
+    scenario = driven_scenario(scenario, spec)
     setup = controller_setup(scenario, spec, setup)
     plant = PlantNode(scenario.plant, db)
+    injector = FaultInjector(scenario.faults, db) if scenario.faults else None
     ctrl = ControllerCore(scenario.path, setup, db)
     ctrl.prepare([scenario.speed_mps])
     data = RunData(scenario, spec, setup=setup)
@@ -286,14 +302,15 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
         recorder.add_topic(INTERNALS_TOPIC, "ControllerInternals", INTERNALS_SCHEMA)
         add_run_metadata(recorder, scenario)
         recorder.add_metadata("run", {"controller": spec.controller, "tube": spec.tube_kind.value,
-                                      "profile": spec.profile, "mode": "lockstep", "bus": bus_spec})
+                                      "profile": spec.profile, "mode": "lockstep", "bus": bus_spec,
+                                      "shadow": str(spec.shadow).lower()})
         recorder.add_metadata("parameters", {"setup": json.dumps(asdict(setup), default=str)})
         recorder.add_metadata("version", {"tubesteer": _version()})
     try:
         with contextlib.ExitStack() as stack:
             try:
-                plant_bus, ctrl_bus, rec_bus = (stack.enter_context(open_bus(bus_spec))
-                                                for _ in range(3))
+                plant_bus, ctrl_bus, rec_bus, intruder_bus = (
+                    stack.enter_context(open_bus(bus_spec)) for _ in range(4))
             except (ValueError, OSError, ImportError, can.CanError) as exc:
                 raise LockstepBusError(f"cannot open the bus: {exc}") from exc
             t = 0.0
@@ -303,13 +320,25 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 t = k * period_s
                 if k:
                     frames = plant.advance(t)
+                foreign: list[can.Message] = []
+                if injector is not None:
+                    frames = injector.plant_frames(frames, t)
+                    # a third sender's frames, in time order with the plant's, as a bus
+                    # would carry them: both nodes and the recorder hear them
+                    foreign = injector.intruder_frames(t - period_s, t)
+                    frames = sorted(frames + foreign, key=lambda f: f.timestamp)
+                intruder = {id(f) for f in foreign}
                 for f in frames:
-                    plant_bus.send(f)
+                    (intruder_bus if id(f) in intruder else plant_bus).send(f)
                 data.frames_sent += len(frames)
                 seen = _exchange(frames, rec_bus)
                 for msg in _exchange(frames, ctrl_bus):
                     ctrl.on_frame(msg, msg.timestamp)
+                for msg in _exchange(foreign, plant_bus):
+                    plant.on_frame(msg, msg.timestamp)
                 out = ctrl.cycle(t)
+                if injector is not None:
+                    out = injector.controller_frames(out, t)
                 for f in out:
                     ctrl_bus.send(f)
                 data.frames_sent += len(out)
@@ -365,8 +394,11 @@ def judged_mask(data: RunData, truth: dict[str, np.ndarray]) -> np.ndarray:
     (:func:`hil.truth.on_path`: after its start, more than 1 m before its end, not past it), and
     not given back to the driver: once the EPS has followed the controller, the samples where
     it stands Ready again (the controller released the wheel, after a driver's takeover or a
-    fault) are the driver's steering, not the controller's tracking."""
+    fault) are the driver's steering, not the controller's tracking. A shadow run judges the
+    driver's tracking, on the path alone."""
+    on = on_path(data.scenario.path, truth["s_m"], truth["off_end"])
+    if data.spec.shadow:
+        return on  # the driver's own tracking: the controller only watches
     ready = truth["actuator_state"] == ActuatorMode.READY
     followed = np.cumsum(truth["actuator_state"] == ActuatorMode.ACTIVE) > 0
-    return (on_path(data.scenario.path, truth["s_m"], truth["off_end"])
-            & (truth["engaged"] > 0.5) & ~(ready & followed))
+    return on & (truth["engaged"] > 0.5) & ~(ready & followed)

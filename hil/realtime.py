@@ -30,7 +30,7 @@ from controller.law.path_file import write_csv
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
-from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup
+from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
 from hil.scenario import Scenario
 from plant_emulator.node import GroundTruth
@@ -48,6 +48,10 @@ def plant_toml(scenario: Scenario) -> str:
                if k not in ("x_m", "y_m", "yaw_deg", "yaw_rad")}
     initial.update({"x_m": init.x_m, "y_m": init.y_m, "yaw_rad": init.yaw_rad})
     doc["initial"] = initial
+    driver = scenario.plant.driver
+    if driver.route_x_m:  # the route hil.scenario made from the path (driver_steers = "path")
+        doc["driver"] = {**doc.get("driver", {}), "route_x_m": list(driver.route_x_m),
+                         "route_y_m": list(driver.route_y_m)}
     tables = {t: doc[t] for t in ("vehicle", "road", "actuator", "sensors", "initial", "driver")
               if t in doc}
     return f"# plant tables of {scenario.source}\n" + tomli_w.dumps(tables)
@@ -78,6 +82,7 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     ``setup`` is the controller's base parameters (a config file's; default the profile's).
     A bus that cannot be opened raises :class:`BusOpenError` before any file is written."""
     db = load_database()
+    scenario = driven_scenario(scenario, spec)
     try:
         bus = open_bus(bus_spec)
     except (ValueError, OSError, ImportError, can.CanError) as exc:

@@ -127,6 +127,22 @@ def driver_override_releases(frames: list, db: VehicleDatabase,
     return out
 
 
+def shadow_comparison(data: RunData) -> dict[str, Any]:
+    """How the controller's plan compared with the driver's steering over the SHADOW cycles:
+    the law's request (before the limiter) against the wheel angle measured in the same
+    cycle [deg], RMS and max of the difference. Lockstep cycles and a real-time run's
+    internals rows alike."""
+    rows = [c.as_dict() for c in data.cycles] + data.internals
+    diffs = np.array([r["requested_rad"] - r["measured_rad"] for r in rows
+                      if r.get("mode") == "SHADOW" and r.get("requested_rad") is not None
+                      and r.get("measured_rad") is not None])
+    if not diffs.size:
+        return {"cycles": 0, "rms_difference_deg": math.nan, "max_difference_deg": math.nan}
+    return {"cycles": int(diffs.size),
+            "rms_difference_deg": float(np.degrees(np.sqrt(np.mean(diffs**2)))),
+            "max_difference_deg": float(np.degrees(np.abs(diffs).max()))}
+
+
 def _percentiles(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": 0.0, "p99": 0.0, "max": 0.0}
@@ -231,6 +247,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         "rejected_by_plant": data.plant_rejections,
         "bus_load_percent": 100.0 * bits / (duration * CAN_BITRATE) if duration else 0.0,
         "corridors": corridors,
+        "shadow": shadow_comparison(data) if data.spec.shadow else None,
         "driver_overrides": overrides,
         "driver_overrides_not_released": sum(o["released_after_s"] is None for o in overrides),
         "driver_override_max_release_s": max(

@@ -3,6 +3,9 @@
 A scenario file holds the harness's own keys and the plant's tables:
 
     name, group ("paper" | "stress" | "check"), description, duration_s   harness
+    driver_steers = "straight" (default) | "path": what the emulated driver's hands do where
+                  the EPS does not follow the controller: hold the wheel straight, or steer
+                  along the reference path (the plant's route, :mod:`plant_emulator.driver`)
     [path]        kind = "double_lane_change" | "falcone_tanh" | "circle" | "lateral_step"
                   | "iso3888_1" | "csv" (with file = "path.csv", relative to the scenario file),
                   and the keyword arguments of the matching generator in :mod:`hil.geometry`;
@@ -10,6 +13,7 @@ A scenario file holds the harness's own keys and the plant's tables:
                   smoothest line inside the cones, :func:`hil.cones.corridor_line`,
                   line_margin_m from each gate's limits, 0.15 m by default)
     [controller]  optional: offset_free = true (the estimator's disturbance state)
+    [[faults]]    faults injected on the bus of a lockstep run (:mod:`hil.faults`)
     [vehicle] [road] [actuator] [sensors] [initial] [driver]
                   the plant emulator's tables (:mod:`plant_emulator.config`)
 
@@ -30,7 +34,9 @@ import tomli_w
 
 from controller.law.path import ReferencePath
 from controller.law.path_file import load_csv
+from dbc.codec import load_database
 from hil import cones, geometry
+from hil.faults import Fault, FaultError, parse_faults
 from plant_emulator.config import PlantConfig, plant_config_from_dict
 
 PAPER_MATRIX = (
@@ -38,7 +44,11 @@ PAPER_MATRIX = (
     "paper_80kph_mu06_nominal", "paper_80kph_mu06_light", "paper_80kph_mu06_bank",
 )
 GROUPS = ("paper", "stress", "check")
-HARNESS_KEYS = {"name", "group", "description", "duration_s", "path", "controller"}
+HARNESS_KEYS = {"name", "group", "description", "duration_s", "path", "controller",
+                "driver_steers", "faults"}
+DRIVER_STEERS = ("straight", "path")
+#: at most this many route points go to the plant (a longer path is thinned evenly)
+MAX_ROUTE_POINTS = 20_000
 PLANT_TABLES = {"vehicle", "road", "actuator", "sensors", "initial", "driver"}
 
 
@@ -68,6 +78,8 @@ class Scenario:
     corridors: Corridors | None
     source: str
     text: str
+    #: faults injected on the bus (lockstep runs)
+    faults: tuple[Fault, ...] = ()
 
     @property
     def speed_mps(self) -> float:
@@ -118,7 +130,7 @@ def load_scenario(name_or_file: str) -> Scenario:
 SAME_FIELD = {"speed_kmh": "speed_mps", "speed_mps": "speed_kmh",
               "yaw_deg": "yaw_rad", "yaw_rad": "yaw_deg"}
 #: the top-level keys :func:`with_values` sets; every other key is ``TABLE.KEY``
-VALUE_KEYS = {"duration_s"}
+VALUE_KEYS = {"duration_s", "driver_steers"}
 
 
 def with_values(scenario: Scenario, values: dict[str, Any]) -> Scenario:
@@ -146,6 +158,26 @@ def with_values(scenario: Scenario, values: dict[str, Any]) -> Scenario:
     said = ", ".join(f"{k} = {v!r}" for k, v in values.items())
     text = f"# {scenario.source} with {said}\n" + tomli_w.dumps(doc)
     return scenario_from_dict(doc, source=scenario.source, text=text)
+
+
+def as_shadow(scenario: Scenario) -> Scenario:
+    """The scenario driven by the driver with a controller in its shadow: the driver never
+    engages and steers along the path (``driver_steers = "path"``); the driver's scheduled
+    actions and the disengage time are dropped (there is nothing to take over)."""
+    if not scenario.text:
+        raise ScenarioError(f"scenario {scenario.name!r} has no text to rebuild from")
+    doc = tomllib.loads(scenario.text)
+    doc["duration_s"] = scenario.duration_s
+    doc["driver_steers"] = "path"
+    driver = {k: v for k, v in doc.get("driver", {}).items()
+              if k not in ("events", "disengage_at_s")}
+    doc["driver"] = {**driver, "engage_at_s": NEVER_S}
+    text = f"# {scenario.source}, driven by the driver (shadow mode)\n" + tomli_w.dumps(doc)
+    return scenario_from_dict(doc, source=scenario.source, text=text)
+
+
+#: an engage time that never comes (the plant's largest)
+NEVER_S = 1e6
 
 
 def with_speed(scenario: Scenario, speed_mps: float) -> Scenario:
@@ -200,15 +232,35 @@ def scenario_from_dict(doc: dict[str, Any], source: str = "scenario", text: str 
         start = path.sample(0.0)
         plant = replace(plant, initial=replace(plant.initial, x_m=start.x_m, y_m=start.y_m,
                                                yaw_rad=start.heading_rad))
+    steers = doc.get("driver_steers", "straight")
+    if steers not in DRIVER_STEERS:
+        raise ScenarioError(f"{source}: driver_steers must be one of {DRIVER_STEERS}, "
+                            f"got {steers!r}")
+    if steers == "path":
+        step = max(1, -(-len(path.x_m) // MAX_ROUTE_POINTS))
+        xs = [float(v) for v in path.x_m[::step]]
+        ys = [float(v) for v in path.y_m[::step]]
+        if step > 1 and xs[-1] != float(path.x_m[-1]):
+            xs.append(float(path.x_m[-1]))
+            ys.append(float(path.y_m[-1]))
+        plant = replace(plant, driver=replace(plant.driver, route_x_m=tuple(xs),
+                                              route_y_m=tuple(ys)))
     ctrl = doc.get("controller", {})
     if not isinstance(ctrl, dict) or set(ctrl) - {"offset_free"}:
         raise ScenarioError(f"{source}: [controller] takes only offset_free")
     offset_free = ctrl.get("offset_free", False)
     if not isinstance(offset_free, bool):
         raise ScenarioError(f"{source}: controller.offset_free must be true or false")
+    faults: tuple[Fault, ...] = ()
+    if "faults" in doc:
+        try:
+            faults = parse_faults(doc["faults"], load_database(), source)
+        except FaultError as exc:
+            raise ScenarioError(str(exc)) from None
     return Scenario(name=name, group=group, description=str(doc.get("description", "")),
                     duration_s=duration, path=path, path_table=table, plant=plant,
-                    offset_free=offset_free, corridors=corridors, source=source, text=text)
+                    offset_free=offset_free, corridors=corridors, source=source, text=text,
+                    faults=faults)
 
 
 def _build_path(table: dict[str, Any], source: str,

@@ -24,6 +24,8 @@ Keys (unit in the name; where two keys set one quantity, give at most one of the
     [initial]   x_m, y_m, yaw_deg | yaw_rad, speed_mps | speed_kmh
     [driver]    engage_at_s, disengage_at_s, speed_mps | speed_kmh (set point of the speed
                 hold; default the initial speed), speed_loop_bandwidth_radps
+                route_x_m, route_y_m (arrays: the route the driver's hands steer along where
+                the EPS does not follow the controller), route_preview_s
     [[driver.events]]   at_s, duration_s, and one of steer_torque_nm, brake = true,
                 engage_request = false; brake_decel_mps2 (:mod:`plant_emulator.driver`)
 """
@@ -119,7 +121,7 @@ class _Key:
     hi: float
     to_si: Callable[[float], float] = _identity
     lo_open: bool = False
-    kind: str = "float"  # "float", "int" or "fault"
+    kind: str = "float"  # "float", "floats" (an array), "int", "bool" or "fault"
 
 
 def _k(name: str, lo: float, hi: float, *, fld: str | None = None,
@@ -197,6 +199,9 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
         _k("speed_mps", 1.0, 100.0),
         _k("speed_kmh", 3.6, 360.0, fld="speed_mps", to_si=lambda v: v / 3.6),
         _k("speed_loop_bandwidth_radps", 0.0, 20.0, lo_open=True),
+        _k("route_x_m", -80000.0, 80000.0, kind="floats"),
+        _k("route_y_m", -80000.0, 80000.0, kind="floats"),
+        _k("route_preview_s", 0.1, 10.0),
     ),
     "driver.events": (
         _k("at_s", 0.0, 1e6),
@@ -210,6 +215,8 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
 
 #: at most this many driver events in a scenario (each is looked at every plant step)
 MAX_DRIVER_EVENTS = 100
+#: at most this many points in an array key (a route of 100 km at 1 m)
+MAX_ARRAY_POINTS = 100_000
 
 
 def _where(source: str, table: str, key: str | None = None) -> str:
@@ -256,7 +263,13 @@ def _parse_table(source: str, table: str, raw: Any, label: str | None = None) ->
                                    f"{set_by[key.field]} and {name}")
         set_by[key.field] = name
         where = _where(source, table, name)
-        if key.kind == "bool":
+        if key.kind == "floats":
+            if not isinstance(value, list) or not 2 <= len(value) <= MAX_ARRAY_POINTS:
+                raise PlantConfigError(f"{where}: must be an array of 2 to {MAX_ARRAY_POINTS} "
+                                       f"numbers")
+            out[key.field] = tuple(key.to_si(_number(v, key, f"{where}[{i}]"))
+                                   for i, v in enumerate(value))
+        elif key.kind == "bool":
             if not isinstance(value, bool):
                 raise PlantConfigError(f"{where} = {value!r}: must be true or false")
             out[key.field] = value

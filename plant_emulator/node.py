@@ -8,7 +8,8 @@ start of the run, kept internally as whole integration steps so that it never dr
 The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
 
 * Off: the driver has not engaged (DriverRequest.EngageRequest = 0); the driver holds the wheel
-  straight (the wheel goes to zero at the actuator's rate limit).
+  straight (the wheel goes to zero at the actuator's rate limit), or steers along the route
+  where the driver has one (:mod:`plant_emulator.driver`), in Ready too.
 * Ready: engaged, but the controller does not request steering (SteerEnable = 0, or nothing yet).
 * Active: following the commanded angle.
 * HoldOnTimeout: active, and no valid command for more than ``command_timeout_s`` (0.1 s, five
@@ -78,6 +79,7 @@ from plant_emulator.actuator import (
     road_wheel_angle_rad,
 )
 from plant_emulator.config import PlantConfig
+from plant_emulator.driver import RouteFollower
 from plant_emulator.sensors import (
     TrueMotion,
     driver_request_values,
@@ -206,6 +208,12 @@ class PlantNode:
         self._hold = self._speed
         #: the driver's hand torque on the steering wheel now [N m, left positive]
         self._torque_nm = 0.0
+        driver = config.driver
+        #: the driver's hands along a route where the EPS does not follow (else straight)
+        self._route = RouteFollower(driver.route_x_m, driver.route_y_m,
+                                    config.vehicle.wheelbase_m, driver.route_preview_s,
+                                    config.actuator.angle_limit_rad) \
+            if driver.route_x_m else None
         init = config.initial
         self._vehicle = VehicleState(init.x_m, init.y_m, init.yaw_rad, init.speed_mps, 0.0, 0.0)
         self._act = initial_actuator_state(config.actuator, self._dt)
@@ -390,6 +398,9 @@ class PlantNode:
             target = self._hold_angle
         elif self._mode is ActuatorMode.FAULT:
             target = self._act.angle_rad
+        elif self._route is not None and self._mode is not ActuatorMode.RETURN_TO_CENTRE:
+            v = self._vehicle  # Off and Ready: the driver steers along the route
+            target = self._route.wheel_angle_rad(v.x_m, v.y_m, v.yaw_rad, v.vx_mps)
         else:  # Off and Ready (the driver holds straight), ReturnToCentre
             target = 0.0
         if self._torque_nm and self._mode is not ActuatorMode.FAULT:

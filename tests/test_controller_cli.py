@@ -182,3 +182,16 @@ def test_plant_emulator_run_says_what_it_does(capsys):
         main(["run", "--help"])
     description = capsys.readouterr().out.split("\n\n")[1]
     assert description.startswith("Run the plant emulator")
+
+
+def test_shadow_mode_is_said_at_start_and_never_enables_a_command(tmp_path: Path):
+    """``--shadow`` on a bus with no car: the node says so at start, runs, and the internals
+    file holds no enabled cycle (the mode machine of a shadow node: tests/test_node.py)."""
+    internals = tmp_path / "internals.jsonl"
+    r = _run("--path", str(_path_file(tmp_path)), "--speeds", "20", "--shadow",
+             "--duration", "0.5", "--internals", str(internals),
+             "--bus", f"virtual:{uuid.uuid4().hex}")
+    assert r.returncode == 0, r.stderr
+    assert "shadow mode: never steers" in r.stderr
+    rows = [json.loads(line) for line in internals.read_text().splitlines()]
+    assert len(rows) >= 10 and not any(row["enabled"] for row in rows)

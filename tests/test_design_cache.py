@@ -48,6 +48,9 @@ def test_a_design_of_another_configuration_or_a_bad_file_is_refused(tmp_path) ->
     with pytest.raises(DesignCacheError, match="another configuration"):
         load_designs(path, design_key(other))
     assert design_key(setup, "9.9") != design_key(setup)
+    # shadow mode changes what the node does with the law's output, not the law
+    shadow = dataclasses.replace(setup, node=dataclasses.replace(setup.node, shadow=True))
+    assert design_key(shadow) == design_key(setup)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a design")
     with pytest.raises(DesignCacheError, match="not a design file"):

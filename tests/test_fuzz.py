@@ -56,7 +56,7 @@ import can
 import numpy as np
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 from node_script import CarState, ScriptedSender, car_on_path
 
@@ -520,7 +520,8 @@ def test_the_controller_fuzz_fed_enough_frames_and_reached_every_check():
     for reason in RejectReason:
         assert tally[f"rejected_{reason.value}"] > 0, (reason, tally)
     for mode in Mode:
-        assert tally[f"mode_{mode.name}"] > 0, (mode, tally)
+        if mode is not Mode.SHADOW:  # a shadow node's own (tests/test_node.py)
+            assert tally[f"mode_{mode.name}"] > 0, (mode, tally)
     assert tally["at_rate_bound"] > 0  # the rate check is exact, not vacuous
 
 
@@ -791,6 +792,9 @@ class PlantFuzz:
        grab_at_s=st.one_of(st.none(), st.floats(0.6, 3.0)),
        plan=st.lists(st.tuples(st.sampled_from(PLANT_KINDS), st.integers(1, 8)),
                      min_size=25, max_size=50))
+# the ideal EPS with no driver event, always: its "following" checks need a stretch of it
+@example(seed=1, variant="ideal", disengage_at_s=None, grab_at_s=None,
+         plan=[(kind, 4) for kind in PLANT_KINDS] * 2)
 def test_hostile_frames_never_make_the_eps_exceed_its_limits(seed, variant, disengage_at_s,
                                                                grab_at_s, plan):
     fuzz = PlantFuzz(seed, variant, disengage_at_s, grab_at_s)

@@ -116,3 +116,24 @@ def test_the_driver_takes_over_three_ways_and_the_controller_lets_go_each_time(t
     assert changes[-6:] == ["ACTIVE", "STANDBY", "ACTIVE", "STANDBY", "ACTIVE", "STANDBY"]
     reasons = [c.reason.name for c in data.cycles if c.mode.name == "STANDBY"]
     assert {"DRIVER_TORQUE", "DRIVER_BRAKE"} <= set(reasons)
+
+
+def test_a_shadow_run_never_steers_and_compares_the_plan_with_the_driver(tmp_path: Path):
+    """hil run --shadow in lockstep: the driver never engages and steers along the path; the
+    controller solves every cycle in SHADOW, no SteeringCommand on the recording is enabled,
+    the EPS never follows it, and the report compares the plan with the driver's wheel."""
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=8.0)
+    data = run_lockstep(scenario, RunSpec("robust", shadow=True), tmp_path)
+    m = run_metrics(data)
+    assert m["label"] == "tubesteer-robust-probabilistic-shadow"
+    assert m["enabled_command_frames"] == 0 and m["command_frames"] >= 399
+    assert {s.actuator_state for s in data.truth} == {0}  # Off: the driver's hands only
+    assert m["modes"]["SHADOW"] >= 0.95 * len(data.cycles)
+    assert all(c.mpc is not None for c in data.cycles if c.mode.name == "SHADOW")
+    shadow = m["shadow"]
+    assert shadow["cycles"] == m["modes"]["SHADOW"]
+    assert 0.0 < shadow["rms_difference_deg"] <= shadow["max_difference_deg"] < 5.0
+    # the driver's own tracking (judged on the path, not engaged), on the road
+    assert 0.05 < m["max_abs_e_y_m"] < 1.0
+    assert m["rejected_by_plant"] == {}
+    assert run_metrics(run_lockstep(scenario, RunSpec("robust"), None))["shadow"] is None

@@ -75,6 +75,7 @@ ALLOWED = {
     (M.ACTIVE, M.STANDBY), (M.ACTIVE, M.OFF), (M.ACTIVE, M.DEGRADED), (M.ACTIVE, M.FAULT),
     (M.DEGRADED, M.ACTIVE), (M.DEGRADED, M.FAULT), (M.DEGRADED, M.STANDBY), (M.DEGRADED, M.OFF),
     (M.FAULT, M.STANDBY), (M.FAULT, M.OFF),
+    (M.OFF, M.SHADOW), (M.SHADOW, M.OFF),  # a shadow node's only modes
 }
 
 
@@ -357,7 +358,7 @@ def test_commands_within_limits_across_every_mode_change(bench):
     bench.run(3.6, engage=False, steer_angle_rad=0.5)            # STANDBY, wheel beyond 25 deg
     bench.run(0.3, steer_angle_rad=0.5)                          # STANDBY: no command reaches
     bench.run(0.2, engage=False, steer_angle_rad=-0.5)           # STANDBY
-    assert {c.mode for c in bench.cycles} == set(Mode)
+    assert {c.mode for c in bench.cycles} == set(Mode) - {Mode.SHADOW}  # a shadow node's own
     assert_within_limits([c.angle_rad for c in bench.cycles])
     assert max(c.angle_rad for c in bench.cycles) >= MAX_ANGLE_RAD - QUANTUM_RAD
 
@@ -522,6 +523,87 @@ def test_a_takeover_ends_a_latched_fault(bench):
     cycles = bench.run(0.2, actuator_state=5, brake=True)
     assert cycles[-1].mode is Mode.STANDBY
     assert cycles[-1].record.reason is FaultReason.DRIVER_BRAKE
+
+
+# ---- a pose that jumps --------------------------------------------------------------------
+
+def test_a_pose_that_jumps_while_steering_is_refused_and_the_node_faults(bench):
+    """2 m sideways from one pose to the next (a localisation jump, or a replayed old pose):
+    refused while steering, so the pose goes stale, DEGRADED, FAULT; the commands stay within
+    the limits throughout."""
+    bench.run(0.5)
+    jumped = bench.run(0.5, lateral_offset_m=2.0)
+    assert bench.core.counts["pose_jumps"] > 0
+    assert [m for m in modes_in_order(jumped)] == [Mode.ACTIVE, Mode.DEGRADED, Mode.FAULT]
+    assert jumped[-1].record.reason is FaultReason.POSE_STALE
+
+
+def test_a_pose_within_the_jump_bound_is_taken(bench):
+    bench.run(0.5)
+    moved = bench.run(0.5, lateral_offset_m=SETUP.node.max_pose_jump_m * 0.8)
+    assert {c.mode for c in moved} == {Mode.ACTIVE}
+    assert bench.core.counts["pose_jumps"] == 0
+
+
+def test_not_steering_a_jumped_pose_is_the_new_start(bench):
+    bench.run(0.5, engage=False)
+    moved = bench.run(0.5, engage=False, lateral_offset_m=2.0)
+    assert {c.mode for c in moved} == {Mode.STANDBY}
+    assert bench.core.counts["pose_jumps"] == 0
+
+
+# ---- shadow mode ----------------------------------------------------------------------------
+
+@pytest.fixture
+def shadow_bench(mpc: TubeMpc) -> Bench:
+    bench = Bench(mpc)
+    mpc.reset()
+    setup = dataclasses.replace(SETUP, node=dataclasses.replace(SETUP.node, shadow=True))
+    bench.core = ControllerCore(PATH, setup, DB, mpc)
+    return bench
+
+
+def test_a_shadow_node_solves_every_cycle_and_never_steers(shadow_bench):
+    """With or without the engage request the node runs its law in SHADOW (the MPC solved, the
+    request recorded) while every command goes out not enabled, following the driver's wheel
+    through the limiter; the status frame says Shadow (5)."""
+    bench = shadow_bench
+    start = len(bench.cycles)
+    t0 = bench.t_s
+    while bench.t_s - t0 < 3.6 - 1e-9:
+        bench.run(CYCLE_S, engage=bench.k % 50 < 25,
+                  steer_angle_rad=_measured_profile(bench.t_s - t0),
+                  lateral_offset_m=0.3)
+    cycles = bench.cycles[start:]
+    assert {c.mode for c in cycles} == {Mode.SHADOW}
+    assert all(c.status["ControllerMode"] == 5 for c in cycles)
+    assert all(c.record.mpc is not None and math.isfinite(c.record.requested_rad)
+               for c in cycles)
+    # the car is 0.3 m left of the path: the law would steer it back
+    assert max(abs(c.record.requested_rad - c.measured_rad) for c in cycles) > 1e-3
+    _assert_follows_measured(cycles)
+    assert all(c.record.measured_rad == c.measured_rad for c in cycles[1:])
+
+
+def test_a_shadow_node_is_off_while_an_input_is_lost_and_shadows_again_after(shadow_bench):
+    bench = shadow_bench
+    bench.run(0.4)
+    lost = bench.run(0.4, Faults(skip=POSE))
+    assert lost[-1].mode is Mode.OFF and lost[-1].record.reason is FaultReason.POSE_STALE
+    back = bench.run(0.2)
+    assert back[-1].mode is Mode.SHADOW
+    assert modes_in_order(bench.cycles) == [Mode.SHADOW, Mode.OFF, Mode.SHADOW]
+    assert not any(c.enabled for c in bench.cycles)
+
+
+@pytest.mark.parametrize("engage", [True, False])
+def test_the_mode_machine_of_a_shadow_node(engage: bool):
+    for state in (ModeState(), ModeState(Mode.SHADOW)):
+        assert next_mode(state, ModeInputs(0.0, FaultReason.NONE, engage, False, True,
+                                           shadow=True), 0.2) == ModeState(Mode.SHADOW)
+        assert next_mode(state, ModeInputs(0.0, FaultReason.DYNAMICS_STALE, engage, False, True,
+                                           shadow=True), 0.2) == \
+            ModeState(Mode.OFF, FaultReason.DYNAMICS_STALE)
 
 
 # ---- the status frame ----------------------------------------------------------------------

@@ -90,6 +90,14 @@ def test_a_paper_scenario_parses_with_units_converted():
      ["[driver.events[0]] brake_decel", "unknown key"]),
     ({"driver": {"events": [{"at_s": float(i), "duration_s": 1.0, "brake": True}
                             for i in range(101)]}}, ["[driver] events", "at most 100"]),
+    ({"driver": {"route_x_m": [0.0, 1.0], "route_y_m": [0.0]}},
+     ["[driver] route_y_m", "array of 2 to"]),
+    ({"driver": {"route_x_m": [0.0, 1.0, 2.0], "route_y_m": [0.0, 0.0]}},
+     ["[driver]", "one length"]),
+    ({"driver": {"route_x_m": [0.0, "a"], "route_y_m": [0.0, 0.0]}},
+     ["[driver] route_x_m[1]", "must be a number"]),
+    ({"driver": {"route_x_m": [0.0, 9e9], "route_y_m": [0.0, 0.0]}},
+     ["[driver] route_x_m[1]", "within"]),
     ({"actuator": {"driver_override_torque_nm": 0.0}},
      ["[actuator] driver_override_torque_nm", "within (0"]),
 ])
@@ -153,3 +161,20 @@ def test_driver_events_parse_into_the_schedule():
     assert d.brake_decel_mps2(4.99) == 0.0 and d.brake_decel_mps2(5.0) == 2.0
     assert d.brake_decel_mps2(5.5) == 0.0
     assert d.engaged(5.99) and not d.engaged(6.0) and not d.engaged(6.29) and d.engaged(6.3)
+
+
+def test_a_scenario_whose_driver_steers_along_the_path_gives_the_plant_process_its_route(
+        tmp_path):
+    """driver_steers = "path" makes the route from the path (hil.scenario); the plant tables a
+    real-time plant process reads (hil.realtime.plant_toml) carry it, and parse back to the
+    same plant."""
+    from hil.realtime import plant_toml
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("check_step_1m_60kph"), {"driver_steers": "path"})
+    route = scenario.plant.driver
+    assert len(route.route_x_m) == len(scenario.path.x_m) >= 2
+    assert route.route_y_m[-1] == pytest.approx(1.0)
+    file = tmp_path / "plant.toml"
+    file.write_text(plant_toml(scenario))
+    assert load_plant_config(file) == scenario.plant

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from dbc.codec import Decoded, Receiver, Sender, load_database
@@ -109,3 +110,46 @@ def test_no_events_no_torque_no_brake() -> None:
     steering.run(1.0)
     assert node.ground_truth().steer_angle_rad == 0.0
     assert math.isclose(node.ground_truth().vx_mps, 60.0 / 3.6, rel_tol=1e-9)
+
+
+def _route_node(xs, ys, speed_kmh: float = 60.0, **initial: float) -> PlantNode:
+    from plant_emulator.config import InitialState
+
+    driver = DriverParams(engage_at_s=1e6, route_x_m=tuple(xs), route_y_m=tuple(ys))
+    return PlantNode(PlantConfig(sensors=QUIET, driver=driver,
+                                 initial=InitialState(speed_mps=speed_kmh / 3.6, **initial)))
+
+
+def test_the_driver_steers_onto_a_route_and_along_it() -> None:
+    """Never engaged, 1 m right of a straight route: the driver's hands bring the car onto it
+    and keep it there."""
+    xs = [float(x) for x in range(0, 400, 2)]
+    node = _route_node(xs, [1.0] * len(xs))
+    node.advance(8.0)
+    truth = node.ground_truth()
+    assert node.mode is ActuatorMode.OFF
+    assert truth.y_m == pytest.approx(1.0, abs=0.05)
+    assert abs(truth.yaw_rad) < 0.01
+
+
+def test_the_driver_follows_a_curve_within_a_lane() -> None:
+    """A circle of 100 m at 50 km/h (0.2 g): the pure-pursuit driver settles a little outside
+    the line (its aim is kinematic; the car understeers), within a quarter of a metre."""
+    r = 100.0
+    angles = np.linspace(0.0, 1.5 * math.pi, 1000)
+    xs, ys = r * np.sin(angles), r - r * np.cos(angles)
+    node = _route_node(xs, ys, speed_kmh=50.0)
+    worst = 0.0
+    for k in range(1, 21):
+        node.advance(1.0 * k)
+        if k >= 5:
+            t = node.ground_truth()
+            worst = max(worst, abs(math.hypot(t.x_m, t.y_m - r) - r))
+    assert worst < 0.25
+
+
+def test_without_a_route_the_driver_holds_the_wheel_straight() -> None:
+    node = _route_node([], [], y_m=1.0)
+    node.advance(3.0)
+    assert node.ground_truth().steer_angle_rad == 0.0
+    assert node.ground_truth().y_m == pytest.approx(1.0, abs=1e-9)

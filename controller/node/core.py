@@ -95,7 +95,7 @@ class _Pose:
 
 #: what :meth:`ControllerCore._decision` keeps of a cycle for :meth:`ControllerCore.finish`
 _Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
-                  MpcResult | None]
+                  MpcResult | None, float]
 
 
 def steering_law(setup: ControllerParams, mpc: TubeMpc | None = None) -> SteeringLaw:
@@ -106,6 +106,11 @@ def steering_law(setup: ControllerParams, mpc: TubeMpc | None = None) -> Steerin
                                                        setup.mpc),
                          setup.preview, setup.blend, offset_free=setup.node.offset_free,
                          preview_in_qp=setup.node.preview_in_qp)
+
+
+def _runs_law(mode: Mode) -> bool:
+    """Whether the steering law decides in ``mode`` (steering, or in the shadow of a driver)."""
+    return mode.steering or mode is Mode.SHADOW
 
 
 class ControllerCore:
@@ -153,6 +158,7 @@ class ControllerCore:
         self._pose_status = POSE_STATUS_INVALID
         self._position: _Pose | None = None
         self._pose_xy_psi: tuple[float, float, float] | None = None
+        self._pose_time_s: float | None = None
         self._pose_new = False
         self._hint: int | None = None
         self._projection = None
@@ -222,8 +228,13 @@ class ControllerCore:
         self._driver_torque_nm = d.values["DriverSteerTorque"]
 
     def _on_position(self, d: Decoded, now_s: float) -> None:
-        self.monitor.accepted(d, now_s)
         x, y = d.values["PoseX"], d.values["PoseY"]
+        if self.mode.mode.steering and self._pose_jumped(x, y, now_s):
+            # refused, as a frame the codec refuses: the pose goes stale, DEGRADED, FAULT
+            self.counts["pose_jumps"] += 1
+            self._position = None
+            return
+        self.monitor.accepted(d, now_s)
         # projected now, not when the heading completes the pose: off the latency path; in the
         # preview's window, since the preview takes this projection as its centre of gravity's,
         # and the preview points' starting segments, which depend on it alone, found now too
@@ -233,6 +244,20 @@ class ControllerCore:
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where this pose lies), so that the heading only has to be fused
         self._predict(now_s, proj.curvature_1pm)
+
+    def _pose_jumped(self, x: float, y: float, now_s: float) -> bool:
+        """Whether a position [m] lies farther than ``NodeConfig.max_pose_jump_m`` from where the
+        last pose, moved on along its heading at the measured speed, puts the car at ``now_s``:
+        a localisation jump, or an old pose replayed (a replay E2E lets through once its
+        counters start over after a silence)."""
+        last = self._pose_xy_psi
+        if last is None or self._pose_time_s is None or not math.isfinite(self._speed_mps):
+            return False
+        dt = now_s - self._pose_time_s
+        ahead = self._speed_mps * dt
+        dx = x - (last[0] + ahead * math.cos(last[2]))
+        dy = y - (last[1] + ahead * math.sin(last[2]))
+        return not math.hypot(dx, dy) <= self.setup.node.max_pose_jump_m
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -249,6 +274,7 @@ class ControllerCore:
         self._projection = proj
         self._preview_hints = pos.preview_hints
         self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
+        self._pose_time_s = pos.t_s
         self._pose_new = True
         if self._pose_status == POSE_STATUS_INVALID:
             return
@@ -344,6 +370,7 @@ class ControllerCore:
         # the filter's time, the pose half and the plan are all on the old time line
         self.estimator.reset()
         self._position = None
+        self._pose_time_s = None
         self._pose_new = False
         self.law.reset()
         self._plan_hold = []
@@ -390,12 +417,13 @@ class ControllerCore:
                                       cfg.driver_torque_time_s, eps_override)
         before = self.mode.mode
         self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self._engage, actuator_fault,
-                                                    ready, self.override.released_by),
+                                                    ready, self.override.released_by,
+                                                    cfg.shadow),
                               cfg.fault_time_s)
         mode = self.mode.mode
         if mode != before:
             self.counts[f"mode_{before.name}_to_{mode.name}"] += 1
-        if before.steering and not mode.steering:
+        if _runs_law(before) and not _runs_law(mode):
             # an old plan must not be shifted into a later engagement
             self.law.reset()
             self._plan_hold = []
@@ -405,7 +433,7 @@ class ControllerCore:
         disturbance = 0.0
         solver_trouble = (mode is Mode.DEGRADED
                           and self.mode.reason is FaultReason.SOLVER_FAILURE)
-        if mode is Mode.ACTIVE or solver_trouble:
+        if mode is Mode.ACTIVE or mode is Mode.SHADOW or solver_trouble:
             # a solver in trouble keeps being asked: its own fallback is the held plan
             age = now_s - self.estimator.time_s
             if not 0.0 <= age <= cfg.estimate_max_age_s:
@@ -427,7 +455,12 @@ class ControllerCore:
             self._fallbacks_in_row = 0
             requested = self._steer_meas if math.isfinite(self._steer_meas) else 0.0
 
-        command = self._limit(requested, now_s)
+        if mode is Mode.SHADOW:
+            # the plan is recorded, the wheel is the driver's: the command follows it
+            command = self._limit(self._steer_meas if math.isfinite(self._steer_meas) else 0.0,
+                                  now_s)
+        else:
+            command = self._limit(requested, now_s)
         self.counts["cycles"] += 1
         self.counts["angle_clipped"] += int(command.angle_clipped)
         self.counts["rate_clipped"] += int(command.rate_clipped)
@@ -456,17 +489,18 @@ class ControllerCore:
         the values as they are now, made into the record's fields only there, after the
         command has gone out."""
         return (now_s, self.mode, command, requested, feedback, preview, self._speed_mps,
-                self._curvature(), disturbance, result)
+                self._curvature(), disturbance, result, self._steer_meas)
 
     @staticmethod
     def _record_fields(decision: _Decision) -> dict[str, object]:
         (now_s, state, command, requested, feedback, preview, speed, curvature, disturbance,
-         result) = decision
+         result, measured) = decision
         return {"time_s": now_s, "mode": state.mode, "reason": state.reason,
                 "enabled": state.mode.steering, "command": command,
                 "requested_rad": float(requested) if _finite(requested) else math.nan,
                 "feedback_rad": feedback, "preview_rad": preview, "speed_mps": speed,
-                "curvature_1pm": curvature, "disturbance_mps2": disturbance, "mpc": result}
+                "curvature_1pm": curvature, "disturbance_mps2": disturbance, "mpc": result,
+                "measured_rad": measured}
 
     def mark_sent(self, t_s: float) -> None:
         """The shell tells when the cycle's command actually left (same clock as ``now_s``).

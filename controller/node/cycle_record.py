@@ -31,6 +31,8 @@ class CycleRecord:
     covariance_diag: np.ndarray
     disturbance_mps2: float
     mpc: MpcResult | None
+    #: the measured road-wheel angle the cycle had [rad] (NaN before the first)
+    measured_rad: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
@@ -44,7 +46,7 @@ class CycleRecord:
             "preview_rad": self.preview_rad, "speed_mps": self.speed_mps,
             "curvature_1pm": self.curvature_1pm, "estimate": self.estimate.tolist(),
             "covariance_diag": self.covariance_diag.tolist(),
-            "disturbance_mps2": self.disturbance_mps2,
+            "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
             "solver_status": "not_run" if m is None else m.status.value,
             "fallback": int(m is not None and m.fallback),
             "iterations": 0 if m is None else m.iterations,

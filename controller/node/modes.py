@@ -10,6 +10,9 @@
     FAULT     an input stayed lost for ``fault_time_s``, the actuator reported a fault while
               ACTIVE, or the clock stepped back (no timer can be trusted: at once, from ACTIVE
               or DEGRADED); latched until the engage request drops.
+    SHADOW    a shadow node (``NodeConfig.shadow``) with every input fresh and valid: the law
+              runs as if ACTIVE, but the command is never enabled; the driver steers. A
+              shadow node knows only OFF and SHADOW, whatever the engage request.
 
 Transitions (evaluated once per control cycle):
     any -> STANDBY/OFF        the driver took over (brake, or hand torque held): STANDBY with
@@ -48,6 +51,7 @@ class Mode(enum.IntEnum):
     ACTIVE = 2
     DEGRADED = 3
     FAULT = 4
+    SHADOW = 5
 
     @property
     def steering(self) -> bool:
@@ -94,6 +98,8 @@ class ModeInputs(NamedTuple):
     ready_to_engage: bool = False
     #: the driver took over (DRIVER_TORQUE or DRIVER_BRAKE), NONE if not
     override: FaultReason = FaultReason.NONE
+    #: a shadow node: SHADOW with valid inputs, else OFF
+    shadow: bool = False
 
 
 class ModeState(NamedTuple):
@@ -105,6 +111,8 @@ class ModeState(NamedTuple):
 def next_mode(state: ModeState, inputs: ModeInputs, fault_time_s: float) -> ModeState:
     """One transition of the state machine (pure)."""
     ok = inputs.problem is FaultReason.NONE
+    if inputs.shadow:
+        return ModeState(Mode.SHADOW) if ok else ModeState(Mode.OFF, inputs.problem)
     if inputs.override is not FaultReason.NONE:
         return ModeState(Mode.STANDBY, inputs.override) if ok else \
             ModeState(Mode.OFF, inputs.problem)
@@ -165,6 +173,11 @@ class NodeConfig:
     command. 0 always predicts.
     fuse_lateral_acceleration: pass the accelerometer's LatAccel to the estimator (its linear
     tyre model; with the disturbance state it tells a tyre-force error from a bank).
+    max_pose_jump_m: while steering, a position farther than this [m] from where the last pose,
+    moved on at the measured speed, puts the car is refused (a localisation jump, or an old
+    pose replayed): the pose goes stale, DEGRADED, FAULT. The pose's own noise is centimetres.
+    shadow: run the law in SHADOW, never steering (:class:`Mode`): to compare the controller
+    with the driver before it is allowed to steer.
     driver_torque_threshold_nm, driver_torque_time_s: the driver takes over when the hand
     torque on the steering wheel stays at or above the threshold [N m] for the time [s]
     (:mod:`controller.node.driver_override`); 1.5 N m is a firm hand, above the torque of hands
@@ -183,11 +196,13 @@ class NodeConfig:
     fuse_lateral_acceleration: bool = False
     driver_torque_threshold_nm: float = 1.5
     driver_torque_time_s: float = 0.1
+    max_pose_jump_m: float = 1.0
+    shadow: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
                      "max_lateral_error_m", "path_end_margin_m", "driver_torque_threshold_nm",
-                     "driver_torque_time_s"):
+                     "driver_torque_time_s", "max_pose_jump_m"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")

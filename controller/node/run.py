@@ -26,6 +26,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -111,6 +112,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--internals-max-mb", type=float, default=100.0, metavar="MB",
                         help="rotate the internals file to FILE.jsonl.1 when it reaches this "
                              "size (default 100 MB: about 15 minutes of cycles)")
+    parser.add_argument("--shadow", action="store_true",
+                        help="shadow mode: estimate, solve and record as if steering, but send "
+                             "every command not enabled (ControllerStatus SHADOW); the driver "
+                             "steers. Also [node] shadow = true in the config file")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                         help="hold a Linux PM QoS request for at most US microseconds of CPU "
                              "wake-up latency while running (0: idle CPUs poll; needs root; "
@@ -135,8 +140,11 @@ def with_tube_argument(params: ControllerParams, tube: str | None) -> Controller
 
 
 def config_from_arguments(args: argparse.Namespace) -> ControllerParams:
-    """The configuration ``--config``, ``--profile`` and ``--tube`` say."""
-    return with_tube_argument(load_config(args.config, args.profile), args.tube)
+    """The configuration ``--config``, ``--profile``, ``--tube`` (and ``--shadow``) say."""
+    params = with_tube_argument(load_config(args.config, args.profile), args.tube)
+    if getattr(args, "shadow", False):
+        params = replace(params, node=replace(params.node, shadow=True))
+    return params
 
 
 def profile_mpc(params: ControllerParams) -> tuple[TubeKind, int]:
@@ -220,7 +228,8 @@ def main(args: argparse.Namespace) -> int:
     tube, horizon = profile_mpc(setup)
     print(f"{'loaded' if args.design else 'prepared'} {built} speed points in "
           f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
-          f"N = {horizon}", file=sys.stderr)
+          f"N = {horizon}{'; shadow mode: never steers' if setup.node.shadow else ''}",
+          file=sys.stderr)
     try:
         bus = open_bus(args.bus, bitrate=args.bitrate)
     except (ValueError, OSError, ImportError, can.CanError) as exc:

@@ -1,0 +1,186 @@
+"""Faults on the bus (hil.faults) frame by frame, and the fault matrix (hil.fault_matrix): every
+case of the packaged catalogue shows the reaction it states, with no command beyond the limits
+and nothing lost by the recorder."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from dbc.codec import Decoded, Receiver, Rejected, RejectReason, Sender, load_database
+from hil.fault_matrix import CatalogueError, load_catalogue, run_matrix
+from hil.faults import FaultError, FaultInjector, parse_faults
+
+DB = load_database()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def dynamics(n: int, t0: float = 0.0) -> list[can.Message]:
+    """``n`` VehicleDynamics frames every 10 ms from ``t0``, yaw rate 0.1 rad/s."""
+    tx = Sender(DB)
+    return [tx.pack("VehicleDynamics", {"VehicleSpeed": 16.0, "YawRate": 0.1, "LatAccel": 1.0},
+                    timestamp=t0 + 0.01 * k) for k in range(n)]
+
+
+def injector(*tables: dict) -> FaultInjector:
+    return FaultInjector(parse_faults(list(tables), DB), DB)
+
+
+def through(inj: FaultInjector, frames: list[can.Message]) -> list[can.Message]:
+    """The frames in 20 ms steps, as the harness hands them over."""
+    steps: dict[int, list[can.Message]] = {}
+    for f in frames:  # the step that ends at or just after the frame
+        steps.setdefault(math.ceil(round(f.timestamp / 0.02, 6)), []).append(f)
+    out: list[can.Message] = []
+    for k in range(0, 200):
+        out += inj.plant_frames(steps.get(k, []), 0.02 * k)
+    return out
+
+
+def test_drop_takes_the_frames_in_the_window_off_the_bus_and_count_caps_it() -> None:
+    frames = dynamics(100)
+    out = through(injector({"kind": "drop", "messages": ["VehicleDynamics"], "at_s": 0.195,
+                            "duration_s": 0.1}), frames)
+    assert len(out) == 90 and not any(0.195 <= f.timestamp < 0.295 for f in out)
+    inj = injector({"kind": "drop", "messages": ["VehicleDynamics"], "at_s": 0.2,
+                    "duration_s": 0.5, "count": 3})
+    assert len(through(inj, frames)) == 97 and inj.dropped == 3
+
+
+def test_delay_stamps_the_frames_when_they_arrive() -> None:
+    out = through(injector({"kind": "delay", "messages": ["VehicleDynamics"], "value": 0.03,
+                            "at_s": 0.2, "duration_s": 0.05}), dynamics(100))
+    assert len(out) == 100
+    times = [round(f.timestamp, 6) for f in out]
+    assert times == sorted(times) and 0.23 in times and 0.2 not in times
+
+
+def test_corrupt_breaks_the_crc_and_duplicate_repeats_the_counter() -> None:
+    rx = Receiver(DB)
+    out = through(injector({"kind": "corrupt", "messages": ["VehicleDynamics"], "at_s": 0.095,
+                            "duration_s": 0.01}), dynamics(20))
+    verdicts = [rx.check(f) for f in out]
+    bad = [v for v in verdicts if isinstance(v, Rejected)]
+    # one frame lost to its CRC: the next one's counter step of 2 is still within E2E's
+    assert [v.reason for v in bad] == [RejectReason.BAD_CRC]
+    rx = Receiver(DB)
+    out = through(injector({"kind": "duplicate", "messages": ["VehicleDynamics"], "at_s": 0.095,
+                            "duration_s": 0.02}), dynamics(20))
+    refused = [rx.check(f) for f in out]
+    assert len(out) == 22
+    assert [v.reason for v in refused if isinstance(v, Rejected)] == \
+        [RejectReason.COUNTER_REPEATED] * 2
+
+
+def test_freeze_and_replay_send_old_bytes_that_the_receiver_refuses() -> None:
+    frames = dynamics(100)
+    out = through(injector({"kind": "freeze", "messages": ["VehicleDynamics"], "at_s": 0.5,
+                            "duration_s": 0.1}), frames)
+    frozen = [f for f in out if 0.5 <= f.timestamp < 0.6 - 1e-12]
+    assert {bytes(f.data) for f in frozen} == {bytes(frames[49].data)}
+    out = through(injector({"kind": "replay", "messages": ["VehicleDynamics"], "value": 0.3,
+                            "at_s": 0.5, "duration_s": 0.1}), frames)
+    replayed = [f for f in out if 0.5 <= f.timestamp < 0.6 - 1e-12]
+    assert [bytes(f.data) for f in replayed] == [bytes(f.data) for f in frames[20:30]]
+
+
+def test_stuck_and_bias_keep_the_frame_valid_and_change_the_value() -> None:
+    rx = Receiver(DB)
+    out = through(injector({"kind": "bias", "messages": ["VehicleDynamics"],
+                            "signal": "YawRate", "value": 0.05, "at_s": 0.1,
+                            "duration_s": 0.1}), dynamics(30))
+    decoded = [rx.check(f) for f in out]
+    assert all(isinstance(d, Decoded) for d in decoded)
+    yaw = {round(f.timestamp, 3): d.values["YawRate"] for f, d in zip(out, decoded, strict=True)}
+    assert yaw[0.09] == pytest.approx(0.1) and yaw[0.1] == pytest.approx(0.15)
+    assert yaw[0.2] == pytest.approx(0.1)
+
+
+def test_babble_and_forge_come_from_a_third_sender_in_time_order() -> None:
+    inj = injector({"kind": "babble", "value": 1000.0, "at_s": 0.1, "duration_s": 0.1},
+                   {"kind": "forge", "value": 5.0, "at_s": 0.1, "duration_s": 0.1})
+    frames = []
+    for k in range(1, 20):
+        step = inj.intruder_frames(0.02 * (k - 1), 0.02 * k)
+        assert all(0.02 * (k - 1) < f.timestamp <= 0.02 * k for f in step)
+        frames += step
+    assert sum(f.arbitration_id == 0x7FF for f in frames) == 100
+    forged = [Receiver(DB).check(f) for f in frames if f.arbitration_id == 0x80]
+    assert len(forged) == 5 and all(isinstance(d, Decoded) for d in forged[:1])
+
+
+@pytest.mark.parametrize(("table", "words"), [
+    ({"kind": "explode", "at_s": 1.0, "duration_s": 1.0}, ["kind", "one of"]),
+    ({"kind": "drop", "at_s": 1.0, "duration_s": 1.0}, ["needs messages"]),
+    ({"kind": "drop", "messages": ["Nope"], "at_s": 1.0, "duration_s": 1.0}, ["'Nope'"]),
+    ({"kind": "stuck", "messages": ["VehicleDynamics"], "signal": "Yaw", "at_s": 1.0,
+      "duration_s": 1.0}, ["signal", "YawRate"]),
+    ({"kind": "silence", "sender": "Moon", "at_s": 1.0, "duration_s": 1.0}, ["sender"]),
+    ({"kind": "babble", "value": 1e6, "at_s": 1.0, "duration_s": 1.0}, ["value"]),
+    ({"kind": "drop", "messages": ["PoseHeading"], "at_s": -1.0, "duration_s": 1.0}, ["at_s"]),
+    ({"kind": "drop", "messages": ["PoseHeading"], "at_s": 1.0, "duration_s": 1.0,
+      "colour": "red"}, ["unknown keys", "colour"]),
+])
+def test_a_bad_fault_is_refused_naming_the_key(table: dict, words: list[str]) -> None:
+    with pytest.raises(FaultError) as err:
+        parse_faults([table], DB, "s.toml")
+    assert str(err.value).startswith("s.toml: faults[0]")
+    for word in words:
+        assert word in str(err.value)
+
+
+def test_every_case_of_the_catalogue_shows_its_reaction_within_the_limits() -> None:
+    """The matrix of ``python -m hil faults``: all pass, no command beyond 25 deg or 15 deg/s,
+    nothing lost by the recorder; and the cases do show different reactions (not all the same
+    row)."""
+    rows = run_matrix(load_catalogue())
+    failed = {r["fault"]: r["failed_checks"] for r in rows if r["verdict"] != "pass"}
+    assert not failed, failed
+    assert all(r["limit_violations"] == 0 and r["recorder_lost_frames"] == 0 for r in rows)
+    by_name = {r["fault"]: r for r in rows}
+    assert by_name["pose_one_frame_lost"]["modes_seen"] == ["ACTIVE"]
+    assert by_name["pose_lost_500ms"]["modes_seen"] == ["ACTIVE", "DEGRADED", "FAULT"]
+    assert "ReturnToCentre" in by_name["controller_silent"]["eps_seen"]
+    assert by_name["pose_replayed"]["first_reason"] is not None
+
+
+def test_a_bad_catalogue_is_refused_naming_the_case(tmp_path: Path) -> None:
+    bad = tmp_path / "c.toml"
+    bad.write_text('base = "paper_60kph_mu04_nominal"\nduration_s = 5.0\n'
+                   '[[case]]\nname = "x"\nmodes = ["SLEEPING"]\n'
+                   'faults = [{ kind = "drop", messages = ["PoseHeading"], at_s = 1.0, '
+                   'duration_s = 0.1 }]\n')
+    with pytest.raises(CatalogueError, match=r"case\[0\] \(x\).*'SLEEPING' is not a mode"):
+        load_catalogue(bad)
+
+
+def test_hil_faults_writes_the_matrix_and_exits_1_when_a_case_fails(tmp_path: Path) -> None:
+    """One case that passes and one whose stated reaction is wrong (a 20 ms pose gap does not
+    fault): exit 1, and faults.md and faults.json say which."""
+    cat = tmp_path / "c.toml"
+    cat.write_text('base = "check_step_1m_60kph"\nduration_s = 2.0\n'
+                   '[[case]]\nname = "ok"\nforbid = ["FAULT"]\n'
+                   'faults = [{ kind = "drop", messages = ["PoseHeading"], at_s = 1.0, '
+                   'duration_s = 0.02 }]\n'
+                   '[[case]]\nname = "wrong"\nmodes = ["FAULT"]\n'
+                   'faults = [{ kind = "drop", messages = ["PoseHeading"], at_s = 1.0, '
+                   'duration_s = 0.02 }]\n')
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "hil", "faults", "--catalogue", str(cat),
+                        "--out", str(out)], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT)
+    assert r.returncode == 1, r.stderr
+    assert "1 of 2 fault cases pass" in r.stdout
+    rows = json.loads((out / "faults.json").read_text())
+    assert [(x["fault"], x["verdict"]) for x in rows] == [("ok", "pass"), ("wrong", "FAIL")]
+    assert "| wrong |" in (out / "faults.md").read_text()
+    bad = subprocess.run([sys.executable, "-m", "hil", "faults", "--catalogue",
+                          str(tmp_path / "none.toml"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: --catalogue")
