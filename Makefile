@@ -7,12 +7,12 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: run test bench lint clean
+.PHONY: run test bench lint clean constraints
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,bench,campaign]'
+	$(PY) -m pip install --quiet -e '.[test,bench,campaign,hil]' -c constraints.txt
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -32,6 +32,11 @@ bench: $(STAMP)
 	$(PY) -m tools.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
 	# instructions per latency window, the host-independent measure (needs valgrind)
 	-$(PY) -m tools.window_count
+
+# the versions the tests passed with, for an install that repeats them (pip install -c)
+constraints: $(STAMP)
+	{ echo '# made by make constraints: the versions make test passed with (pip install -c)'; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v '^-e '; } > constraints.txt
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

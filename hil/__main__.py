@@ -22,6 +22,7 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from types import ModuleType
 
 from mcap.records import Header
 
@@ -42,7 +43,6 @@ from hil.harness import (
 from hil.mcap_reader import RecordScan
 from hil.mcap_recover import recover_recording
 from hil.paper import paper_report
-from hil.plots import paper_figures, run_figure
 from hil.realtime import BusOpenError, run_processes
 from hil.report import run_metrics, write_json
 from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, with_speed
@@ -122,8 +122,27 @@ def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = Non
                              external_controller=external_controller)
     metrics = run_metrics(data)
     write_json(metrics, out / "report.json")
-    run_figure(data, out)
+    plots = _plots()
+    if plots is not None:
+        plots.run_figure(data, out)
     return data, metrics
+
+
+def _plots() -> ModuleType | None:
+    """:mod:`hil.plots`, or None (said once, with the extra to install) without matplotlib:
+    the runs and their reports do not need it, only the figures."""
+    try:
+        from hil import plots
+    except ImportError as exc:
+        if not _PLOTS_MISSING:
+            _PLOTS_MISSING.append(str(exc))
+            print(f"warning: no figures ({exc}): they need matplotlib, "
+                  f"pip install 'tubesteer[hil]'", file=sys.stderr)
+        return None
+    return plots
+
+
+_PLOTS_MISSING: list[str] = []
 
 
 def _setup(config: str | None, profile: str | None) -> ControllerParams | None:
@@ -184,7 +203,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"shadow: the driver steered (max|e_y| above is the driver's); the controller's "
               f"plan against the driver's wheel over {s['cycles']} cycles: RMS "
               f"{s['rms_difference_deg']:.2f} deg, max {s['max_difference_deg']:.2f} deg")
-    print(f"wrote {out / 'traffic.mcap'}, {out / 'report.json'}, {out / 'run.png'}")
+    figure = f", {out / 'run.png'}" if (out / 'run.png').exists() else ""
+    print(f"wrote {out / 'traffic.mcap'}, {out / 'report.json'}{figure}")
     return 0
 
 
@@ -224,9 +244,10 @@ def cmd_paper(args: argparse.Namespace) -> int:
         metrics.append(m)
     _progress(len(jobs), len(jobs), "figures", t0)
     figures = []
-    for profile in profiles:
-        figures += paper_figures([r for r in runs if r.spec.profile == profile],
-                                 out / "figures" / profile)
+    plots = _plots()
+    for profile in profiles if plots is not None else ():
+        figures += plots.paper_figures([r for r in runs if r.spec.profile == profile],
+                                       out / "figures" / profile)
     elapsed = time.perf_counter() - t0
     sys.stderr.write("\n")
     (out / "summary.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")

@@ -255,3 +255,22 @@ def test_every_subcommand_says_what_it_does(capsys, command: str):
     if command == "run":
         assert "tubesteer: probabilistic, rigorous; paper: paper, rigorous" in " ".join(
             out.split())
+
+
+def test_without_matplotlib_a_run_is_judged_and_the_missing_extra_named(tmp_path: Path):
+    """The in-car install has no plotting (matplotlib is the ``hil`` extra): ``hil run`` still
+    runs, writes its recording and report, and says which extra draws the figure."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['matplotlib'] = None\n"  # as if not installed
+            "from hil.__main__ import main\n"
+            "sys.exit(main(sys.argv[1:]))")
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-c", code, "run", "--scenario", "check_step_1m_60kph",
+                        "--duration", "1.0", "--out", str(out)], capture_output=True,
+                       text=True, timeout=100, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert "pip install 'tubesteer[hil]'" in r.stderr
+    assert (out / "report.json").exists() and (out / "traffic.mcap").exists()
+    assert not (out / "run.png").exists()
