@@ -90,6 +90,21 @@ def available_compression(name: str) -> CompressionType:
             "none": CompressionType.NONE}[name]
 
 
+#: the message, and the metadata record, that say which controller is on the bus
+CONTROLLER_INFO = "ControllerInfo"
+
+
+def controller_info_metadata(values: Mapping[str, float]) -> dict[str, str]:
+    """A ControllerInfo frame's values as MCAP metadata (strings): the software version, the
+    profile, shadow mode, and the DBC's and the configuration's hash prefixes (hex)."""
+    return {"version": f"{int(values['SwVersionMajor'])}.{int(values['SwVersionMinor'])}."
+                       f"{int(values['SwVersionPatch'])}",
+            "profile": "tubesteer" if int(values["Profile"]) == 1 else "paper",
+            "shadow": "true" if int(values["Shadow"]) else "false",
+            "dbc_hash": f"{int(values['DbcHash']):04x}",
+            "config_hash": f"{int(values['ConfigHash']):04x}"}
+
+
 @dataclass(frozen=True)
 class RecorderConfig:
     """How the recorder chunks and compresses.
@@ -276,6 +291,10 @@ class Recorder(can.Listener):
             self._topics[decoded_topic(spec.name)] = topic
         self._add(topic, log_ns, _dumps({**values, COUNTER_SIGNAL: counter}))
         self._counts.frames_decoded += 1
+        if spec.name == CONTROLLER_INFO and CONTROLLER_INFO not in self._metadata_names:
+            # which controller the recording heard: the first ControllerInfo, as metadata
+            self._metadata_names.add(CONTROLLER_INFO)
+            self._writer.add_metadata(CONTROLLER_INFO, controller_info_metadata(values))
 
     def _count_undecoded(self, reason: str) -> None:
         self._counts.frames_undecoded[reason] = self._counts.frames_undecoded.get(reason, 0) + 1

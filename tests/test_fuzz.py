@@ -272,7 +272,8 @@ class CommandCheck:
         decoded = [self.rx.check(f) for f in frames]
         assert all(isinstance(d, Decoded) for d in decoded), decoded
         names = [d.name for d in decoded]
-        assert names in (["SteeringCommand", "ControllerStatus"], ["SteeringCommand"]), names
+        assert names in (["SteeringCommand", "ControllerStatus"], ["SteeringCommand"],
+                         ["SteeringCommand", "ControllerStatus", "ControllerInfo"]), names
         angle = decoded[0].values["SteerAngleCmd"]
         quanta = round(angle / Q)
         assert abs(angle - quanta * Q) < 1e-12, angle

@@ -137,3 +137,18 @@ def test_a_shadow_run_never_steers_and_compares_the_plan_with_the_driver(tmp_pat
     assert 0.05 < m["max_abs_e_y_m"] < 1.0
     assert m["rejected_by_plant"] == {}
     assert run_metrics(run_lockstep(scenario, RunSpec("robust"), None))["shadow"] is None
+
+
+def test_the_recording_says_which_controller_was_on_the_bus(tmp_path: Path):
+    """The first ControllerInfo frame becomes the recording's controller_info metadata."""
+    from mcap.reader import make_reader
+
+    from controller.node.identity import config_hash, dbc_hash, package_version
+
+    scenario = replace(load_scenario("check_step_1m_60kph"), duration_s=1.5)
+    data = run_lockstep(scenario, RunSpec("robust"), tmp_path)
+    with open(data.recording, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    info = meta["ControllerInfo"]
+    assert info == {"version": package_version(), "profile": "tubesteer", "shadow": "false",
+                    "dbc_hash": dbc_hash()[:4], "config_hash": config_hash(data.setup)[:4]}

@@ -188,7 +188,10 @@ class Bench:
         record = self.core.last_record
         decoded = [self.rx.check(f) for f in frames]
         assert all(isinstance(d, Decoded) for d in decoded), decoded
-        assert [d.name for d in decoded] == ["SteeringCommand", "ControllerStatus"]
+        names = [d.name for d in decoded]
+        # ControllerInfo with the first cycle's status and every 50th after
+        info = ["ControllerInfo"] if self.k % 50 == 0 else []
+        assert names == ["SteeringCommand", "ControllerStatus", *info], (self.k, names)
         command, status = decoded[0].values, decoded[1].values
         cycle = Cycle(now_s, record, command, status, self.measured_rad)
         previous = self.cycles[-1] if self.cycles else None
@@ -1096,3 +1099,36 @@ def test_an_input_stamped_after_now_is_not_fresh():
     assert monitor.stale(5.0) is FaultReason.POSE_STALE
     monitor.forget()
     assert monitor.stale(10.0) is FaultReason.POSE_STALE and not monitor.last_accepted_s
+
+
+# ---- identity on the bus -------------------------------------------------------------------
+
+def test_controller_info_says_once_a_second_which_software_dbc_and_configuration_run(bench):
+    from controller.node.identity import config_hash, dbc_hash, package_version
+
+    infos = []
+    for _ in range(120):
+        for f in bench.core.cycle(bench.t_s):
+            d = bench.rx.check(f)
+            if isinstance(d, Decoded) and d.name == "ControllerInfo":
+                infos.append((bench.t_s, d.values))
+        bench.k += 1
+    assert [t for t, _ in infos] == pytest.approx([0.0, 1.0, 2.0])
+    values = infos[0][1]
+    major, minor, patch = (int(v) for v in package_version().split(".")[:3])
+    assert (values["SwVersionMajor"], values["SwVersionMinor"], values["SwVersionPatch"]) == \
+        (major, minor, patch)
+    assert values["DbcHash"] == int(dbc_hash()[:4], 16)
+    assert values["ConfigHash"] == int(config_hash(SETUP)[:4], 16)
+    assert values["Profile"] == int(SETUP.profile == "tubesteer") and values["Shadow"] == 0
+    other = dataclasses.replace(SETUP, vehicle=dataclasses.replace(SETUP.vehicle, mass_kg=1500.0))
+    assert config_hash(other) != config_hash(SETUP)
+
+
+@pytest.mark.parametrize(("text", "numbers"), [("0.2.0", (0, 2, 0)), ("1.13.7rc1", (1, 13, 7)),
+                                               ("99.99.99", (15, 63, 63)),
+                                               ("unknown (not installed)", (0, 0, 0))])
+def test_version_numbers_fit_the_frame(text: str, numbers: tuple[int, int, int]):
+    from controller.node.identity import version_numbers
+
+    assert version_numbers(text) == numbers

@@ -57,6 +57,7 @@ from controller.law.preview import preview_hints
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.cycle_record import CycleRecord
 from controller.node.driver_override import OverrideState, next_override
+from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams, profile_defaults
@@ -167,6 +168,10 @@ class ControllerCore:
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
         self._pending: _Decision | None = None
+        #: ControllerInfo's values, sent with the status of every ``_info_every``-th cycle (1 s)
+        self._info = controller_info(self.setup)
+        self._info_every = max(1, round(1.0 / self.setup.node.sample_time_s))
+        self._finished = 0
         # the path builds its per-hint search windows on first use: here, not in the loop
         path.project(float(path.x_m[0]), float(path.y_m[0]), 0, self.setup.preview.window_m)
         self._handlers = {
@@ -313,7 +318,8 @@ class ControllerCore:
 
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
-        [ControllerStatus] ([] if no cycle is pending). Never raises (as :meth:`step`)."""
+        [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
+        pending). Never raises (as :meth:`step`)."""
         pending, self._pending = self._pending, None
         if pending is None:
             return []
@@ -323,7 +329,11 @@ class ControllerCore:
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())
             self.last_record = record
-            return [self._status_frame(record, now_s)]
+            frames = [self._status_frame(record, now_s)]
+            if self._finished % self._info_every == 0:
+                frames.append(self._tx.pack("ControllerInfo", self._info, timestamp=now_s))
+            self._finished += 1
+            return frames
         except Exception:
             self._internal_error()
             # the cycle is still recorded (so no log repeats the last one), without estimate
