@@ -68,6 +68,11 @@ def test_a_bad_configuration_is_refused_naming_the_field(tmp_path: Path, config:
     (["--speeds", "1:1e7"], "--speeds"),  # 20 million speeds, every grid point built
     (["--bitrate", "0"], "--bitrate"),
     (["--bus", "bogus:x"], "--bus"),
+    (["--sched-fifo", "0"], "--sched-fifo"),
+    (["--sched-fifo", "100"], "--sched-fifo"),
+    (["--cpu-affinity", "999"], "--cpu-affinity"),
+    (["--cpu-affinity", "1-0"], "--cpu-affinity"),
+    (["--cpu-affinity", "x"], "--cpu-affinity"),
 ])
 def test_a_bad_value_exits_2_with_one_line_naming_the_argument(tmp_path: Path, args: list[str],
                                                                name: str):
@@ -195,3 +200,12 @@ def test_shadow_mode_is_said_at_start_and_never_enables_a_command(tmp_path: Path
     assert "shadow mode: never steers" in r.stderr
     rows = [json.loads(line) for line in internals.read_text().splitlines()]
     assert len(rows) >= 10 and not any(row["enabled"] for row in rows)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="FIFO scheduling and mlockall need root")
+def test_the_real_time_options_are_applied_and_said_at_start(tmp_path: Path):
+    r = _run("--path", str(_path_file(tmp_path)), "--speeds", "20", "--duration", "0.3",
+             "--sched-fifo", "10", "--cpu-affinity", "0", "--lock-memory",
+             "--bus", f"virtual:{uuid.uuid4().hex}")
+    assert r.returncode == 0, r.stderr
+    assert "real time: CPUs 0, SCHED_FIFO priority 10, memory locked" in r.stderr

@@ -46,6 +46,7 @@ from controller.node.params import (
     profile_defaults,
     with_tube,
 )
+from controller.node.realtime_options import apply_realtime, check_fifo_priority, parse_cpus
 from controller.node.sd_notify import Notifier, ServiceReport
 from dbc.bus import BusSpec, open_bus
 from dbc.node_signals import stop_on_signals
@@ -112,6 +113,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--internals-max-mb", type=float, default=100.0, metavar="MB",
                         help="rotate the internals file to FILE.jsonl.1 when it reaches this "
                              "size (default 100 MB: about 15 minutes of cycles)")
+    parser.add_argument("--sched-fifo", type=int, default=None, metavar="PRIO",
+                        help="run under SCHED_FIFO at this priority (1-99; needs root or "
+                             "CAP_SYS_NICE; see controller/node/realtime_options.py)")
+    parser.add_argument("--cpu-affinity", default=None, metavar="CPUS",
+                        help="pin the node to these CPUs: 3, 2,3 or 0-3")
+    parser.add_argument("--lock-memory", action="store_true",
+                        help="lock the node's memory into RAM (mlockall: no page faults in "
+                             "the loop; needs root or a memlock limit)")
     parser.add_argument("--shadow", action="store_true",
                         help="shadow mode: estimate, solve and record as if steering, but send "
                              "every command not enabled (ControllerStatus SHADOW); the driver "
@@ -170,6 +179,16 @@ def check_arguments(args: argparse.Namespace) -> None:
             check_cpu_latency_us(args.cpu_latency_us)
         except ValueError as exc:
             raise ValueError(f"--cpu-latency-us: {exc}") from None
+    if args.sched_fifo is not None:
+        try:
+            check_fifo_priority(args.sched_fifo)
+        except ValueError as exc:
+            raise ValueError(f"--sched-fifo: {exc}") from None
+    if args.cpu_affinity is not None:
+        try:
+            parse_cpus(args.cpu_affinity)
+        except ValueError as exc:
+            raise ValueError(f"--cpu-affinity {exc}") from None
     _speed_range(args.speeds)
     if args.design and args.speeds:
         raise ValueError("--speeds with --design: the design file holds the speed points it "
@@ -237,6 +256,13 @@ def main(args: argparse.Namespace) -> int:
             internals.close()
         print(f"error: --bus {args.bus!r}: {exc}", file=sys.stderr)
         return 2
+    realtime = apply_realtime(
+        args.sched_fifo, None if args.cpu_affinity is None else parse_cpus(args.cpu_affinity),
+        args.lock_memory)
+    if realtime.applied:
+        print(f"real time: {', '.join(realtime.applied)}", file=sys.stderr)
+    for refused in realtime.refused:
+        print(f"warning: not applied: {refused}", file=sys.stderr)
     stop = threading.Event()
     # systemd (Type=notify): ready now that the bus is open and the design built
     notifier = Notifier()
