@@ -101,6 +101,14 @@ def _database():
     return load_database()
 
 
+@functools.cache
+def _designs() -> Any:
+    """This worker's offline designs, built once per (configuration, speed point)."""
+    from hil.harness import DesignMemo
+
+    return DesignMemo()
+
+
 def flat_metrics(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """``metrics`` (hil.report.run_metrics) as scalar columns: nested tables by dotted name
     (``solve_time_s.p99``), strings, numbers, booleans and None as they are."""
@@ -132,7 +140,7 @@ def run_case(case: Case) -> dict[str, Any]:
         setup = case_setup(case.config, case.values, case.profile)
         db = _database()
         data = run_lockstep(scenario, RunSpec(case.controller, None, None, case.profile), None,
-                            setup=setup, db=db)
+                            setup=setup, db=db, designs=_designs())
         metrics = flat_metrics(run_metrics(data, db))
         row.update({"status": "ok", "error": None})
         row.update({k: v for k, v in metrics.items() if k not in row})
@@ -325,7 +333,8 @@ def _require_dask() -> str | None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", metavar="SPEC.toml", help="the campaign (hil/campaign.py says "
-                        "what it holds; docs/campaigns.md shows examples)")
+                        "what it holds; docs/campaigns.md shows examples), or the name of a "
+                        "packaged one (hil/campaigns: robustness_paper)")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output directory; a rerun into it skips the runs finished there")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
@@ -349,6 +358,7 @@ def run_campaign(spec: CampaignSpec, out: Path, client: Any, cluster_label: str,
     """Run the campaign's runs that DIR has not finished on ``client`` (None: there must be
     none), write results.parquet and report.md; the rows, in plan order. Interrupted (Ctrl-C),
     it still writes what finished."""
+    from hil.campaign_figures import campaign_figures
     from hil.campaign_report import campaign_report, write_results
 
     cases, rows = pending(spec, out)
@@ -371,8 +381,9 @@ def run_campaign(spec: CampaignSpec, out: Path, client: Any, cluster_label: str,
         progress.close()
         ordered = [rows[c.key] for c in cases if c.key in rows]
         write_results(ordered, out / RESULTS, tuple(v.key for v in spec.vary))
+        figures = campaign_figures(spec, ordered, out)
         report = campaign_report(spec, ordered, len(cases), time.perf_counter() - t0,
-                                 len(todo), cluster_label)
+                                 len(todo), cluster_label, [p.relative_to(out) for p in figures])
         (out / REPORT).write_text(report, encoding="utf-8")
     return ordered
 

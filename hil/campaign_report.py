@@ -105,9 +105,11 @@ def _params(spec: CampaignSpec, row: dict[str, Any]) -> str:
 
 
 def campaign_report(spec: CampaignSpec, rows: list[dict[str, Any]], total: int,
-                    elapsed_s: float, ran: int, cluster: str) -> str:
+                    elapsed_s: float, ran: int, cluster: str,
+                    figures: list[Path] | None = None) -> str:
     """report.md of a campaign: what ran, the distributions per profile and controller (and
-    grid point), the worst cases and the failures."""
+    grid point), the worst cases, the failures and the ``figures`` (paths relative to the
+    report; None or empty: none were drawn)."""
     grid_keys = [g.key for g in spec.grids]
     ok = [r for r in rows if r.get("status") == "ok"]
     run_times = _values(ok, "run_time_s")
@@ -129,10 +131,14 @@ def campaign_report(spec: CampaignSpec, rows: list[dict[str, Any]], total: int,
     head = ["profile", "controller", *[f"`{k}`" for k in grid_keys], "ok", "not ok"]
     for _, label, _ in DISTRIBUTED:
         head += [f"{label} p{q}" for q in QUANTILES] + [f"{label} max"]
-    head += [f"time above 0.4 g > {TIME_ABOVE_BUDGET_S:g} s", "steering limits broken",
+    head += [f"time above 0.4 g > {TIME_ABOVE_BUDGET_S:g} s",
+             f"> the path's own + {TIME_ABOVE_BUDGET_S:g} s", "steering limits broken",
              "left the road"]
     lines += ["## Distributions", "",
-              "Over the runs that finished (ok); the shares are of those runs.", "",
+              "Over the runs that finished (ok); the shares are of those runs. The path's own "
+              "is the time the reference itself asks for more than 0.4 g at the run's speed "
+              "(0.32 s for the paper's lane change at 80 km/h): the share beyond it is the one "
+              "a controller answers for.", "",
               "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     groups = _groups(spec, rows)
     worst: list[str] = []
@@ -144,8 +150,13 @@ def campaign_report(spec: CampaignSpec, rows: list[dict[str, Any]], total: int,
             cells += ([_fmt(float(np.percentile(v, q)), digits) for q in QUANTILES]
                       + [_fmt(float(v.max()), digits)] if v.size else ["-"] * (len(QUANTILES) + 1))
         above = _values(good, "time_above_0p4g_s")
+        beyond = [r for r in good if isinstance(r.get("time_above_0p4g_s"), int | float)
+                  and isinstance(r.get("path_time_above_0p4g_s"), int | float)
+                  and r["time_above_0p4g_s"] > r["path_time_above_0p4g_s"]
+                  + TIME_ABOVE_BUDGET_S]
         n = max(len(good), 1)
         cells += [f"{np.sum(above > TIME_ABOVE_BUDGET_S) / n:.1%}" if good else "-",
+                  f"{len(beyond) / n:.1%}" if good else "-",
                   f"{sum(r.get('steering_limits_respected') is False for r in good) / n:.1%}"
                   if good else "-",
                   f"{sum(r.get('stayed_on_road') is False for r in good) / n:.1%}"
@@ -176,6 +187,12 @@ def campaign_report(spec: CampaignSpec, rows: list[dict[str, Any]], total: int,
         if len(counts) > 10:
             lines.append(f"- and {len(counts) - 10} other errors (results.parquet has them all)")
         lines.append("")
+    lines += ["## Figures", ""]
+    if figures:
+        lines += [f"![{p.stem}]({p.as_posix()})" for p in figures] + [""]
+    else:
+        lines += ["None drawn: they need matplotlib (`pip install 'tubesteer[hil]'`), and a "
+                  "run that finished.", ""]
     lines += ["Every row, with every metric, is in `results.parquet`; rerun with "
               f"`python -m hil campaign {spec.source} --out DIR`.", ""]
     return "\n".join(lines)

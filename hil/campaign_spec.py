@@ -10,6 +10,7 @@ import math
 import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -368,9 +369,21 @@ def parse_spec(text: str, source: str = "<spec>", spec_dir: Path | None = None) 
     return spec
 
 
+def packaged_campaigns() -> list[str]:
+    """The names of the campaigns packaged in ``hil/campaigns``."""
+    return sorted(p.stem for p in _campaign_dir().glob("*.toml"))
+
+
+def _campaign_dir() -> Path:
+    return Path(str(resources.files("hil").joinpath("campaigns")))
+
+
 def load_spec(path: str | Path) -> CampaignSpec:
-    """:func:`parse_spec` of a file; the SpecError's message starts with the file's name."""
+    """:func:`parse_spec` of a file, or of a packaged campaign by name (``robustness_paper``);
+    the SpecError's message starts with the file's name."""
     p = Path(path)
+    if not p.exists() and p.suffix != ".toml" and (_campaign_dir() / f"{p}.toml").exists():
+        p = _campaign_dir() / f"{p}.toml"
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:

@@ -19,6 +19,7 @@ import contextlib
 import json
 import time
 import uuid
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path_file import format_csv
 from controller.node.core import ControllerCore
 from controller.node.cycle_record import CycleRecord
+from controller.node.identity import design_key
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
@@ -267,6 +269,36 @@ def _exchange(sent: list[can.Message], bus: can.BusABC,
     return out
 
 
+class DesignMemo:
+    """The offline designs this process has built, by configuration (its design key), so that
+    a process making many runs (a campaign's worker) builds each (configuration, speed point)
+    once: a run takes what is known and builds only the speed points it still lacks. At most
+    ``max_configurations`` are kept, the least recently used dropped."""
+
+    def __init__(self, max_configurations: int = 8) -> None:
+        self.max_configurations = max_configurations
+        self._designs: OrderedDict[str, dict] = OrderedDict()
+        self.built = self.reused = 0
+
+    def prepare(self, ctrl: ControllerCore, speeds_mps: list[float]) -> None:
+        key = design_key(ctrl.setup)
+        known = self._designs.get(key)
+        if known:
+            ctrl.law.add_designs(known)
+            self._designs.move_to_end(key)
+        before = len(ctrl.law.designs)
+        ctrl.prepare(speeds_mps)  # builds only the speed points it was not given
+        new = len(ctrl.law.designs) - before
+        if not new:
+            self.reused += 1
+            return
+        self.built += new
+        self._designs[key] = dict(ctrl.law.designs)
+        self._designs.move_to_end(key)
+        while len(self._designs) > self.max_configurations:
+            self._designs.popitem(last=False)
+
+
 def driven_scenario(scenario: Scenario, spec: RunSpec) -> Scenario:
     """The scenario as ``spec`` runs it: for a shadow run, driven by the driver along the path
     (:func:`hil.scenario.as_shadow`), else as it is."""
@@ -275,7 +307,8 @@ def driven_scenario(scenario: Scenario, spec: RunSpec) -> Scenario:
 
 def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
                  setup: ControllerParams | None = None, db: VehicleDatabase | None = None,
-                 period_s: float = 0.02, bus: str | None = None) -> RunData:
+                 period_s: float = 0.02, bus: str | None = None,
+                 designs: DesignMemo | None = None) -> RunData:
     """Run one scenario with one controller; record to ``out_dir/traffic.mcap`` if given.
 
     Plant, controller and recorder run in this process, one 20 ms step after another, each
@@ -283,14 +316,18 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     bus of this run alone): every frame goes through the bus and is received by the other
     node and by the recorder before the step goes on, stamped with the lockstep time. The
     same seed gives the same frames and metrics on any bus; ``socketcan:vcan0`` takes them
-    through the kernel. Nothing else may send on that bus during the run."""
+    through the kernel. Nothing else may send on that bus during the run. ``designs``: take
+    the offline design from (and add it to) this memo rather than building it anew."""
     db = db or load_database()
     scenario = driven_scenario(scenario, spec)
     setup = controller_setup(scenario, spec, setup)
     plant = PlantNode(scenario.plant, db)
     injector = FaultInjector(scenario.faults, db) if scenario.faults else None
     ctrl = ControllerCore(scenario.path, setup, db)
-    ctrl.prepare([scenario.speed_mps])
+    if designs is None:
+        ctrl.prepare([scenario.speed_mps])
+    else:
+        designs.prepare(ctrl, [scenario.speed_mps])
     data = RunData(scenario, spec, setup=setup)
     bus_spec = bus or f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
     recorder = None

@@ -257,6 +257,11 @@ def test_a_campaign_on_a_local_cluster_writes_its_rows_and_a_rerun_skips_them(
     report = (out / "report.md").read_text()
     assert "# Campaign mu" in report and "| tubesteer | robust | 2 | 1 |" in report
     assert "1 x failed" in report
+    # the figures: each metric's distribution, and max abs e_y against the varied friction
+    figures = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert figures == ["max_abs_e_y_m_histogram.png", "max_abs_e_y_m_vs_road_friction.png",
+                       "time_above_0p4g_s_histogram.png"]
+    assert all(f"(figures/{name})" in report for name in figures)
     journal = (out / "runs.jsonl").read_text().splitlines()
     assert sorted(json.loads(line)["status"] for line in journal) == ["failed", "ok", "ok"]
     # the rerun skips the three (the failed one raises again), without a cluster
@@ -265,3 +270,11 @@ def test_a_campaign_on_a_local_cluster_writes_its_rows_and_a_rerun_skips_them(
     assert "3 done before" in captured.err and "no cluster" in captured.out
     assert len((out / "runs.jsonl").read_text().splitlines()) == 3
     assert pq.read_table(out / "results.parquet").to_pylist() == rows
+
+
+def test_the_packaged_campaign_is_found_by_name():
+    spec = campaign.load_spec("robustness_paper")
+    assert spec.name == "robustness_paper" and spec.profiles == ("tubesteer", "paper")
+    assert {v.key for v in spec.vary} == {"vehicle.mass_kg", "road.friction", "road.bank_tan",
+                                         "initial.speed_kmh"}
+    assert len(plan(spec)) == spec.runs * 2 * 4  # two speeds, two profiles, two controllers

@@ -12,7 +12,7 @@ from dbc.codec import E2E_SIGNALS, Decoded, Receiver, Sender, default_dbc_path, 
 DB = load_database()
 EXPECTED_CYCLES_MS = {
     "SteeringCommand": 20, "VehicleDynamics": 10, "SteeringStatus": 10, "PosePosition": 20,
-    "PoseHeading": 20, "DriverRequest": 50, "ControllerStatus": 20,
+    "PoseHeading": 20, "DriverRequest": 50, "ControllerStatus": 20, "ControllerInfo": 1000,
 }
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -61,19 +62,30 @@ print(json.dumps({"count": len(enables), "last_enable": enables[-1] if enables e
 def venv(tmp_path_factory) -> Path:
     """A fresh venv with the wheel of this checkout installed (module docstring)."""
     where = tmp_path_factory.mktemp("deploy")
+    # built from a copy of the files git knows of: setuptools writes build/ and *.egg-info beside
+    # the sources it builds, and a checkout's egg-info on PYTHONPATH reads as installed
+    source = where / "source"
+    tracked = subprocess.run(["git", "ls-files", "-z", "--cached", "--others",
+                              "--exclude-standard"], cwd=ROOT, capture_output=True,
+                             check=True).stdout.decode().split("\0")
+    for name in (n for n in tracked if n and (ROOT / n).is_file()):
+        (source / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / name, source / name)
+    clean = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
-                            str(where / "dist"), str(ROOT)], capture_output=True, text=True,
-                           timeout=240)
+                            str(where / "dist"), str(source)], capture_output=True, text=True,
+                           timeout=240, env=clean)
     if built.returncode != 0:
         pytest.skip(f"cannot build the wheel here: {built.stderr.strip()[-300:]}")
     wheel = next((where / "dist").glob("tubesteer-*.whl"))
     subprocess.run([sys.executable, "-m", "venv", str(where / "venv")], check=True,
-                   timeout=120)
+                   timeout=120, env=clean)
     py = where / "venv" / "bin" / "python"
     subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
-                    str(wheel)], check=True, capture_output=True, timeout=120)
+                    str(wheel)], check=True, capture_output=True, timeout=120, env=clean)
     site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
-                           "['purelib'])"], capture_output=True, text=True, check=True)
+                           "['purelib'])"], capture_output=True, text=True, check=True,
+                          env=clean)
     (Path(site.stdout.strip()) / "test-dependencies.pth").write_text(
         sysconfig.get_paths()["purelib"] + "\n")
     return where / "venv"

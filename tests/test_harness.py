@@ -152,3 +152,20 @@ def test_the_recording_says_which_controller_was_on_the_bus(tmp_path: Path):
     info = meta["ControllerInfo"]
     assert info == {"version": package_version(), "profile": "tubesteer", "shadow": "false",
                     "dbc_hash": dbc_hash()[:4], "config_hash": config_hash(data.setup)[:4]}
+
+
+def test_a_design_memo_builds_each_speed_point_once_and_the_runs_are_the_same(tmp_path: Path):
+    """A campaign worker's memo: the second run of a configuration builds nothing and gives
+    the same metrics; another configuration builds its own."""
+    from hil.harness import DesignMemo
+
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=2.0)
+    memo = DesignMemo()
+    first = run_metrics(run_lockstep(scenario, RunSpec("robust"), designs=memo))
+    assert (memo.built, memo.reused) == (1, 0)
+    again = run_metrics(run_lockstep(scenario, RunSpec("robust"), designs=memo))
+    assert (memo.built, memo.reused) == (1, 1)
+    plain = run_metrics(run_lockstep(scenario, RunSpec("robust")))
+    assert first["max_abs_e_y_m"] == again["max_abs_e_y_m"] == plain["max_abs_e_y_m"]
+    run_lockstep(scenario, RunSpec("conventional"), designs=memo)
+    assert memo.built == 2
