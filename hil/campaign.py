@@ -86,6 +86,8 @@ MAX_WORKERS = 256
 JOURNAL = "runs.jsonl"
 RESULTS = "results.parquet"
 REPORT = "report.md"
+#: where --record keeps each run's recording: DIR/recordings/KEY/traffic.mcap
+RECORDINGS = "recordings"
 #: statuses a rerun skips (a run that raised raises again); "lost" runs are retried
 FINISHED = ("ok", "failed")
 
@@ -127,9 +129,11 @@ def case_scenario(case: Case) -> Scenario:
     return with_values(base, {**scenario_values(case.values), SEED_KEY: case.seed})
 
 
-def run_case(case: Case) -> dict[str, Any]:
+def run_case(case: Case, record_dir: str | None = None) -> dict[str, Any]:
     """One run, lockstep, judged: the row of results.parquet. A run that raises is a row with
-    status ``failed`` and the error (its type, message and where it was raised)."""
+    status ``failed`` and the error (its type, message and where it was raised). With
+    ``record_dir`` the run's recording is kept as ``record_dir/KEY/traffic.mcap`` (the row's
+    ``recording``)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
 
@@ -139,10 +143,12 @@ def run_case(case: Case) -> dict[str, Any]:
         scenario = case_scenario(case)
         setup = case_setup(case.config, case.values, case.profile)
         db = _database()
-        data = run_lockstep(scenario, RunSpec(case.controller, None, None, case.profile), None,
+        out = None if record_dir is None else Path(record_dir) / case.key
+        data = run_lockstep(scenario, RunSpec(case.controller, None, None, case.profile), out,
                             setup=setup, db=db, designs=_designs())
         metrics = flat_metrics(run_metrics(data, db))
-        row.update({"status": "ok", "error": None})
+        row.update({"status": "ok", "error": None,
+                    "recording": None if out is None else str(out / "traffic.mcap")})
         row.update({k: v for k, v in metrics.items() if k not in row})
     except Exception as exc:
         frame = traceback.extract_tb(exc.__traceback__)[-1:]
@@ -252,13 +258,16 @@ class Progress:
 # --- execution on Dask ----------------------------------------------------------------------
 
 
-def execute(client: Any, cases: list[Case], on_row: Callable[[dict[str, Any]], None]) -> None:
-    """Every case on ``client``'s workers, ``on_row`` called with each row as it comes back."""
+def execute(client: Any, cases: list[Case], on_row: Callable[[dict[str, Any]], None],
+            record_dir: Path | None = None) -> None:
+    """Every case on ``client``'s workers, ``on_row`` called with each row as it comes back;
+    with ``record_dir``, each run's recording kept there (:func:`run_case`)."""
     from distributed import as_completed
 
     if not cases:
         return
-    futures = client.map(run_case, cases, pure=False)
+    record = None if record_dir is None else str(record_dir.resolve())
+    futures = client.map(run_case, cases, [record] * len(cases), pure=False)
     case_of = {f.key: c for f, c in zip(futures, cases, strict=True)}
     for future in as_completed(futures):
         case = case_of[future.key]
@@ -339,6 +348,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output directory; a rerun into it skips the runs finished there")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="worker processes of the LocalCluster (default: one per core)")
+    parser.add_argument("--record", action="store_true",
+                        help="keep each run's recording as DIR/recordings/KEY/traffic.mcap "
+                             "(for identify-w; the workers must see DIR)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="run on the workers of a running Dask scheduler "
                              "(tcp://HOST:8786) instead of a LocalCluster")
@@ -354,7 +366,7 @@ def pending(spec: CampaignSpec, out: Path) -> tuple[list[Case], dict[str, dict[s
 
 
 def run_campaign(spec: CampaignSpec, out: Path, client: Any, cluster_label: str,
-                 stream: Any = None) -> list[dict[str, Any]]:
+                 stream: Any = None, record: bool = False) -> list[dict[str, Any]]:
     """Run the campaign's runs that DIR has not finished on ``client`` (None: there must be
     none), write results.parquet and report.md; the rows, in plan order. Interrupted (Ctrl-C),
     it still writes what finished."""
@@ -375,7 +387,7 @@ def run_campaign(spec: CampaignSpec, out: Path, client: Any, cluster_label: str,
 
     t0 = time.perf_counter()
     try:
-        execute(client, todo, on_row)
+        execute(client, todo, on_row, out / RECORDINGS if record else None)
     finally:
         journal.close()
         progress.close()
@@ -416,7 +428,7 @@ def main(args: argparse.Namespace) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     try:
-        rows = run_campaign(spec, out, client, label)
+        rows = run_campaign(spec, out, client, label, record=args.record)
     except KeyboardInterrupt:
         print(f"interrupted: the finished runs are in {out / RESULTS}; rerun to go on",
               file=sys.stderr)

@@ -112,13 +112,15 @@ def campaign_report(spec: CampaignSpec, rows: list[dict[str, Any]], total: int,
     report; None or empty: none were drawn)."""
     grid_keys = [g.key for g in spec.grids]
     ok = [r for r in rows if r.get("status") == "ok"]
+    recorded = sum(bool(r.get("recording")) for r in ok)
     run_times = _values(ok, "run_time_s")
     lines = [f"# Campaign {spec.name}", "",
              f"Base scenario `{spec.base.name}` ({spec.base.duration_s:g} s), {spec.runs} "
              f"run{'s' * (spec.runs > 1)} x {spec.grid_points} grid point"
              f"{'s' * (spec.grid_points > 1)} x profiles {', '.join(spec.profiles)} x "
              f"controllers {', '.join(spec.controllers)} = {total} runs, seed {spec.seed}; "
-             f"lockstep, no recordings. {len(rows)} of {total} have a row, {len(ok)} ok.",
+             f"lockstep, {recorded} recorded (`--record`: recordings/KEY/traffic.mcap). "
+             f"{len(rows)} of {total} have a row, {len(ok)} ok.",
              "",
              f"This session ran {ran} of them in {elapsed_s:.1f} s on {cluster}"
              + (f"; a run took {np.median(run_times):.2f} s (median; max "

@@ -278,3 +278,21 @@ def test_the_packaged_campaign_is_found_by_name():
     assert {v.key for v in spec.vary} == {"vehicle.mass_kg", "road.friction", "road.bank_tan",
                                          "initial.speed_kmh"}
     assert len(plan(spec)) == spec.runs * 2 * 4  # two speeds, two profiles, two controllers
+
+
+def test_record_keeps_each_run_s_recording(tmp_path: Path, capsys):
+    pytest.importorskip("pyarrow.parquet")
+    pytest.importorskip("distributed")
+    from hil.mcap_reader import iter_frames
+
+    spec = tmp_path / "rec.toml"
+    spec.write_text('name = "rec"\n' + BASE + 'runs = 2\nduration_s = 1.0\n')
+    out = tmp_path / "out"
+    assert _main([str(spec), "--out", str(out), "--workers", "1", "--record"]) == 0
+    rows = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert len(rows) == 2
+    for row in rows:
+        recording = Path(row["recording"])
+        assert recording == out.resolve() / "recordings" / row["key"] / "traffic.mcap"
+        assert len(list(iter_frames(recording))) > 300  # 1 s of the bus
+    assert "2 recorded" in (out / "report.md").read_text()
