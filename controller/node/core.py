@@ -61,6 +61,7 @@ from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams, profile_defaults
+from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
 #: DBC value table of ControllerStatus.SolverStatus
@@ -168,6 +169,12 @@ class ControllerCore:
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
         self._pending: _Decision | None = None
+        node = self.setup.node
+        #: the gyro against the pose's heading (model-free; fed off the latency path)
+        self.yaw_check = YawRateCheck(YawRateCheckConfig(
+            node.yaw_rate_check_window_s, node.yaw_rate_check_sigmas,
+            node.yaw_rate_check_poses))
+        self._check_pose: tuple[float, float, float] | None = None
         #: ControllerInfo's values, sent with the status of every ``_info_every``-th cycle (1 s)
         self._info = controller_info(self.setup)
         self._info_every = max(1, round(1.0 / self.setup.node.sample_time_s))
@@ -209,6 +216,7 @@ class ControllerCore:
         self.monitor.accepted(d, now_s)
         self._speed_mps = d.values["VehicleSpeed"]
         self._yaw_rate = d.values["YawRate"]
+        self.yaw_check.on_yaw_rate(now_s, self._yaw_rate)
         kappa = self._curvature()
         if self._speed_mps > 0.0:
             self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
@@ -283,6 +291,7 @@ class ControllerCore:
         self._pose_new = True
         if self._pose_status == POSE_STATUS_INVALID:
             return
+        self._check_pose = (pos.t_s, psi, d.values["PoseStdDevHeading"])
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
         # rate that came between the two halves, at most a frame time later): never before a
         # fused measurement, which would make the pose a reordered one, refused as too old
@@ -321,6 +330,9 @@ class ControllerCore:
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
         pending). Never raises (as :meth:`step`)."""
         pending, self._pending = self._pending, None
+        if self._check_pose is not None:  # after the command: the check is not urgent
+            self.yaw_check.on_pose(*self._check_pose)
+            self._check_pose = None
         if pending is None:
             return []
         fields = self._record_fields(pending)
@@ -381,6 +393,8 @@ class ControllerCore:
         self.estimator.reset()
         self._position = None
         self._pose_time_s = None
+        self.yaw_check.reset()
+        self._check_pose = None
         self._pose_new = False
         self.law.reset()
         self._plan_hold = []
@@ -545,6 +559,8 @@ class ControllerCore:
             return stale
         if self._pose_status == POSE_STATUS_INVALID:
             return FaultReason.POSE_INVALID
+        if self.yaw_check.implausible:
+            return FaultReason.YAW_RATE_IMPLAUSIBLE
         if not self.estimator.initialised or self._projection is None:
             return FaultReason.POSE_STALE
         if self._fallbacks_in_row >= cfg.solver_failures_to_fault:

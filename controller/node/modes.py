@@ -84,6 +84,8 @@ class FaultReason(enum.IntEnum):
     DRIVER_TORQUE = 14
     #: the driver pressed the brake: released to STANDBY
     DRIVER_BRAKE = 15
+    #: the gyro disagrees with the pose's heading (controller.node.yaw_rate_check)
+    YAW_RATE_IMPLAUSIBLE = 16
 
 
 class ModeInputs(NamedTuple):
@@ -173,6 +175,8 @@ class NodeConfig:
     command. 0 always predicts.
     fuse_lateral_acceleration: pass the accelerometer's LatAccel to the estimator (its linear
     tyre model; with the disturbance state it tells a tyre-force error from a bank).
+    yaw_rate_check_window_s, yaw_rate_check_sigmas, yaw_rate_check_poses: the gyro against
+    the pose's heading change (:mod:`controller.node.yaw_rate_check`); poses 0 turns it off.
     max_pose_jump_m: while steering, a position farther than this [m] from where the last pose,
     moved on at the measured speed, puts the car is refused (a localisation jump, or an old
     pose replayed): the pose goes stale, DEGRADED, FAULT. The pose's own noise is centimetres.
@@ -197,12 +201,16 @@ class NodeConfig:
     driver_torque_threshold_nm: float = 1.5
     driver_torque_time_s: float = 0.1
     max_pose_jump_m: float = 1.0
+    yaw_rate_check_window_s: float = 0.2
+    yaw_rate_check_sigmas: float = 6.0
+    yaw_rate_check_poses: int = 3
     shadow: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
                      "max_lateral_error_m", "path_end_margin_m", "driver_torque_threshold_nm",
-                     "driver_torque_time_s", "max_pose_jump_m"):
+                     "driver_torque_time_s", "max_pose_jump_m", "yaw_rate_check_window_s",
+                     "yaw_rate_check_sigmas"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")
@@ -213,3 +221,6 @@ class NodeConfig:
                              f"got {age!r}")
         if not isinstance(self.solver_failures_to_fault, int) or self.solver_failures_to_fault < 1:
             raise ValueError("NodeConfig.solver_failures_to_fault must be an integer >= 1")
+        poses = self.yaw_rate_check_poses
+        if isinstance(poses, bool) or not isinstance(poses, int) or not 0 <= poses <= 50:
+            raise ValueError("NodeConfig.yaw_rate_check_poses must be an integer in [0, 50]")
