@@ -19,12 +19,10 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import fields
 from pathlib import Path
 
 import can
-import tomli_w
 
 from controller.law.path_file import write_csv
 from controller.node.params import ControllerParams, dump_params
@@ -33,6 +31,7 @@ from dbc.codec import VehicleDatabase, load_database
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
 from hil.scenario import Scenario
+from plant_emulator.config import dump_plant_config
 from plant_emulator.node import GroundTruth
 
 
@@ -41,20 +40,9 @@ class BusOpenError(RuntimeError):
 
 
 def plant_toml(scenario: Scenario) -> str:
-    """The plant tables of the scenario, with the start pose resolved, as TOML."""
-    doc = tomllib.loads(scenario.text) if scenario.text else {}
-    init = scenario.plant.initial
-    initial = {k: v for k, v in doc.get("initial", {}).items()
-               if k not in ("x_m", "y_m", "yaw_deg", "yaw_rad")}
-    initial.update({"x_m": init.x_m, "y_m": init.y_m, "yaw_rad": init.yaw_rad})
-    doc["initial"] = initial
-    driver = scenario.plant.driver
-    if driver.route_x_m:  # the route hil.scenario made from the path (driver_steers = "path")
-        doc["driver"] = {**doc.get("driver", {}), "route_x_m": list(driver.route_x_m),
-                         "route_y_m": list(driver.route_y_m)}
-    tables = {t: doc[t] for t in ("vehicle", "road", "actuator", "sensors", "initial", "driver")
-              if t in doc}
-    return f"# plant tables of {scenario.source}\n" + tomli_w.dumps(tables)
+    """The scenario's plant as the plant process reads it: every table, the start pose and
+    the driver's route as hil.scenario resolved them (:func:`dump_plant_config`)."""
+    return f"# plant tables of {scenario.source}\n" + dump_plant_config(scenario.plant)
 
 
 def controller_toml(setup: ControllerParams, spec: RunSpec) -> str:

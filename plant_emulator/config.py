@@ -5,7 +5,11 @@ the plant's: ``[vehicle]``, ``[road]``, ``[actuator]``, ``[sensors]``, ``[initia
 all optional, every key optional (defaults: the paper's nominal car on a dry flat road, the
 default EPS and sensors of :mod:`plant_emulator.actuator` and :mod:`plant_emulator.sensors`).
 An unknown key, a value of the wrong type, out of its range or not finite is refused with a
-:class:`PlantConfigError` that names the file, the table and the key.
+:class:`PlantConfigError` that names the file, the table and the key. Every quantity also has
+its key in SI units (``bank_angle_rad``, ``rate_limit_radps``, ``angle_limit_rad``,
+``command_angle_limit_rad``, ``command_rate_limit_radps``, ``fault_offset_rad``, ``yaw_rad``,
+``speed_mps``): :func:`dump_plant_config` writes those, and parsing its text gives the same
+PlantConfig back.
 
 Keys (unit in the name; where two keys set one quantity, give at most one of them)::
 
@@ -38,6 +42,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
 from plant_emulator.driver import DriverEvent, DriverParams
@@ -144,6 +150,7 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
         _k("friction", 0.0, 2.0, lo_open=True),
         _k("bank_tan", -0.5, 0.5, fld="bank_angle_rad", to_si=math.atan),
         _k("bank_deg", -25.0, 25.0, fld="bank_angle_rad", to_si=math.radians),
+        _k("bank_angle_rad", math.atan(-0.5), math.atan(0.5)),
     ),
     "actuator": (
         _k("dead_time_s", 0.0, 1.0),
@@ -161,6 +168,12 @@ _TABLES: dict[str, tuple[_Key, ...]] = {
         _k("fault", 0.0, 0.0, kind="fault"),
         _k("fault_at_s", 0.0, 1e6),
         _k("fault_offset_deg", -25.0, 25.0, fld="fault_offset_rad", to_si=math.radians),
+        # the same quantities in SI, as dump_plant_config writes them
+        _k("rate_limit_radps", 0.0, math.radians(1000.0), lo_open=True),
+        _k("angle_limit_rad", 0.0, math.radians(45.0), lo_open=True),
+        _k("command_angle_limit_rad", 0.0, math.radians(45.0), lo_open=True),
+        _k("command_rate_limit_radps", 0.0, math.radians(1000.0), lo_open=True),
+        _k("fault_offset_rad", math.radians(-25.0), math.radians(25.0)),
         _k("steer_compliance_radpnm", 0.0, 0.1),
         _k("driver_override_torque_nm", 0.0, 30.0, lo_open=True),
     ),
@@ -348,6 +361,44 @@ def plant_config_from_dict(doc: Mapping[str, Any], source: str = "scenario",
                                f"({driver.engage_at_s!r})")
     return replace(cfg, vehicle=vehicle, road=road, actuator=actuator, sensors=sensors,
                    initial=initial, driver=driver)
+
+
+def dump_plant_config(config: PlantConfig) -> str:
+    """The plant tables of ``config`` as TOML, every value in its SI key: what
+    :func:`plant_config_from_dict` (and :func:`load_plant_config`) reads back as ``config``
+    (its ``step_s`` and ``truth_period_s`` are not in the tables)."""
+    doc: dict[str, Any] = {}
+    for table in PLANT_TABLES:
+        params = getattr(config, table)
+        out: dict[str, Any] = {}
+        for key in _TABLES[table]:
+            if key.name != key.field:
+                continue  # an alias in other units: its SI key says the same
+            value = getattr(params, key.field)
+            if value is None:
+                continue
+            if key.kind == "fault":
+                value = value.value
+            elif key.kind == "floats":
+                if not value:
+                    continue
+                value = list(value)
+            out[key.name] = value
+        if table == "driver" and params.events:
+            out["events"] = [_event_table(e) for e in params.events]
+        doc[table] = out
+    return tomli_w.dumps(doc)
+
+
+def _event_table(event: DriverEvent) -> dict[str, Any]:
+    table: dict[str, Any] = {"at_s": event.at_s, "duration_s": event.duration_s}
+    if event.brake:
+        table.update(brake=True, brake_decel_mps2=event.brake_decel_mps2)
+    elif not event.engage_request:
+        table["engage_request"] = False
+    else:
+        table["steer_torque_nm"] = event.steer_torque_nm
+    return table
 
 
 def load_plant_config(path: str | Path) -> PlantConfig:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from plant_emulator.actuator import ActuatorFaultMode
+from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
 from plant_emulator.config import (
     PlantConfig,
     PlantConfigError,
@@ -178,3 +178,35 @@ def test_a_scenario_whose_driver_steers_along_the_path_gives_the_plant_process_i
     file = tmp_path / "plant.toml"
     file.write_text(plant_toml(scenario))
     assert load_plant_config(file) == scenario.plant
+
+
+def test_every_field_of_every_table_has_its_si_key():
+    """So that dump_plant_config writes all of a PlantConfig."""
+    from dataclasses import fields
+
+    from plant_emulator.config import _TABLES
+
+    cfg = PlantConfig()
+    for table in ("vehicle", "road", "actuator", "sensors", "initial", "driver"):
+        si = {k.name for k in _TABLES[table] if k.name == k.field}
+        names = {f.name for f in fields(getattr(cfg, table))} - {"events"}
+        assert names <= si, (table, names - si)
+
+
+@pytest.mark.parametrize("name", ["paper_80kph_mu06_bank", "driver_takeover_60kph",
+                                  "iso3888_1_planned_60kph_mu1", "check_circle_r100_50kph"])
+def test_dump_and_parse_are_inverses(name, tmp_path):
+    import tomllib
+
+    from hil.scenario import load_scenario
+    from plant_emulator.config import dump_plant_config
+
+    plant = load_scenario(name).plant
+    assert plant_config_from_dict(tomllib.loads(dump_plant_config(plant))) == plant
+    assert plant_config_from_dict(tomllib.loads(dump_plant_config(PlantConfig()))) == \
+        PlantConfig()
+    odd = PlantConfig(actuator=ActuatorParams(fault=ActuatorFaultMode.STUCK, fault_at_s=2.0,
+                                              rate_limit_radps=0.7, fault_offset_rad=-0.01))
+    file = tmp_path / "plant.toml"
+    file.write_text(dump_plant_config(odd))
+    assert load_plant_config(file) == odd
