@@ -5,8 +5,9 @@ Each case is the catalogue's base scenario with the case's faults (:mod:`hil.fau
 scenario values. What is measured, from the run: the detection time (the first cycle at or
 after the fault's start whose mode is not ACTIVE, less the start), the modes and EPS states
 seen from the start on, the first reason, the worst |e_y| the controller is judged on from the
-start to a second after the last fault ends, the command frames on the bus beyond 25 deg or
-15 deg/s, and the frames the recorder missed of those put on the bus. A case passes when every
+start to a second after the last fault ends, the limit violations (the controller's commands
+beyond 25 deg or a 15 deg/s step, and the commands the EPS took beyond 25 deg), and the frames
+the recorder missed of those put on the bus. A case passes when every
 expectation it states holds, no command breaks a limit and the recorder missed nothing.
 """
 
@@ -224,7 +225,10 @@ def _limit_violations(data: RunData) -> int:
     if angles.size > 1:
         bad += int(np.sum(np.abs(np.diff(angles)) > limits.max_step_rad + tol))
     accepted = np.array([s.command_angle_rad for s in data.truth])
-    return bad + int(np.sum(np.abs(accepted) > limits.max_angle_rad + tol))
+    beyond = np.abs(accepted) > limits.max_angle_rad + tol
+    # each accepted command beyond once, not once per truth sample it lasts
+    return bad + int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[:1].sum() if beyond.size
+                                                          else 0))
 
 
 def run_matrix(catalogue: Catalogue, spec: RunSpec | None = None,

@@ -13,7 +13,9 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
     drop        the frames are lost
     delay       the frames arrive ``value`` seconds late (stamped when they arrive)
     duplicate   each frame arrives twice
-    reorder     the step's frames of ``messages`` arrive in reverse order
+    reorder     the step's frames of ``messages`` arrive in reverse order: frames stamped alike
+                (a pose's two halves) swap places, and the frames of one message swap
+                their contents, each arrival keeping its time (later data first)
     corrupt     byte ``byte`` of each frame is inverted (the CRC no longer matches)
     freeze      the frame sent just before the fault is sent again instead, bytes and alive
                 counter unchanged (a sender whose counter stopped)
@@ -49,6 +51,8 @@ FORGE_RATE_RADPS = math.radians(15.0)
 FORGE_PERIOD_S = 0.02
 #: the most frames a babbling sender puts on the bus per second (about a 500 kbit/s bus full)
 MAX_BABBLE_HZ = 4000.0
+#: the oldest frame a replay can send [s] (the history kept: 3000 frames of a 10 ms message)
+REPLAY_MAX_S = 25.0
 
 
 class FaultError(ValueError):
@@ -128,7 +132,7 @@ def _parse_one(table: Mapping[str, Any], db: VehicleDatabase, where: str) -> Fau
     sender = table.get("sender", "")
     if kind == "silence" and sender not in SENDERS:
         raise FaultError(f"{where}.sender = {sender!r}: must be one of {', '.join(SENDERS)}")
-    limits = {"delay": (0.0, 1.0), "replay": (0.01, 60.0), "bias": (-1e3, 1e3),
+    limits = {"delay": (0.0, 1.0), "replay": (0.01, REPLAY_MAX_S), "bias": (-1e3, 1e3),
               "babble": (1.0, MAX_BABBLE_HZ), "forge": (-25.0, 25.0)}
     value = number("value", None, *limits[kind]) if kind in limits else 0.0
     byte = int(number("byte", 2, 0, 7))
@@ -178,18 +182,28 @@ class FaultInjector:
             out.extend(self._one(frame, sender))
         for i, fault in enumerate(self.faults):
             if fault.kind == "reorder":
-                picked = [k for k, f in enumerate(out) if self._name(f) in fault.messages
-                          and fault.active(f.timestamp)]
-                if len(picked) > 1:
-                    self.touched[i] += len(picked)
-                    for k, f in zip(picked, [out[k] for k in reversed(picked)], strict=True):
-                        out[k] = f
+                out = self._reorder(i, fault, out)
         # frames held back by a delay, due by the end of this step
         due = [f for f in self._held if f.timestamp <= step_s + 1e-9
                and self._senders.get(self._name(f)) == sender]
         if due:
             self._held = [f for f in self._held if f not in due]
             out = sorted(out + due, key=lambda f: f.timestamp)
+        return out
+
+    def _reorder(self, i: int, fault: Fault, frames: list[can.Message]) -> list[can.Message]:
+        """The reorder fault on one step's frames (module docstring), within its count."""
+        picked = [k for k, f in enumerate(frames) if self._name(f) in fault.messages
+                  and fault.active(f.timestamp)]
+        if fault.count is not None:
+            picked = picked[:max(0, fault.count - self.touched[i])]
+        if len(picked) < 2:
+            return frames
+        self.touched[i] += len(picked)
+        out = list(frames)
+        # the arrival order reversed: later frames take the earlier arrival slots (times kept)
+        for slot, source in zip(picked, reversed(picked), strict=True):
+            out[slot] = _copy(frames[source], timestamp=frames[slot].timestamp)
         return out
 
     def _name(self, frame: can.Message) -> str:
@@ -206,6 +220,8 @@ class FaultInjector:
                 continue
             if fault.count is not None and self.touched[i] >= fault.count:
                 continue
+            if fault.kind == "reorder":
+                continue  # a step's frames at once: _apply
             hit = (name in fault.messages) if fault.kind in MESSAGE_KINDS else (
                 fault.kind == "silence" and fault.sender == sender)
             if not hit:

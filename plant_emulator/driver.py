@@ -30,7 +30,9 @@ from plant_emulator.vehicle import MIN_SLIP_SPEED_MPS
 class DriverEvent:
     """One action of the driver over ``[at_s, at_s + duration_s)`` [s]; exactly one of: a hand
     torque ``steer_torque_nm`` [N m] (non-zero), ``brake`` (True), or ``engage_request`` False
-    (the switch let go). ``brake_decel_mps2`` [m/s^2] is how hard a brake event brakes."""
+    (the switch let go). ``brake_decel_mps2`` [m/s^2] is how hard a brake event asks to brake
+    (the plant's brake delivers at most what its tyres give:
+    :class:`plant_emulator.vehicle.SpeedHoldParams`)."""
 
     at_s: float
     duration_s: float

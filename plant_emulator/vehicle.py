@@ -52,6 +52,8 @@ MIN_SLIP_SPEED_MPS = 1.0
 # The speed loop may use at most this fraction of the rear axle's friction for drive or braking,
 # as a traction control would, so that a speed correction never takes away the rear's grip.
 DRIVE_FORCE_FRICTION_FRACTION = 0.5
+#: below this speed [m/s] the driver's brake force fades out (it stops the car, never reverses it)
+BRAKE_FADE_SPEED_MPS = 0.5
 
 
 def _require_finite_positive(obj: object, allow_zero: tuple[str, ...] = ()) -> None:
@@ -133,8 +135,11 @@ class SpeedHoldParams:
 
     ``bandwidth_radps`` is the natural frequency of the critically damped speed loop
     (kp = 2 w, ki = w^2 for dvx/dt = Fx / m). ``brake_decel_mps2`` > 0 is the driver's foot on
-    the brake: the force is then -m times it (within the tyres' limit) and the loop's integral
-    is held, so that the loop takes over again where it left off when the pedal is released.
+    the brake: the force is then -m times it, through the one longitudinal force of the model
+    (the drive axle's), capped as the drive force is (half the rear axle's grip: about 1.9
+    m/s^2 on a dry road, 0.8 on mu 0.4) and fading out below ``BRAKE_FADE_SPEED_MPS``, so that
+    it stops the car and no more; the loop's integral is held, so that the loop takes over
+    again where it left off when the pedal is released.
     """
 
     setpoint_mps: float
@@ -203,7 +208,9 @@ def _evaluate(s: _Vec, steer_rad: float, car: VehicleParams, road: RoadParams,
     fx_cmd = m * (2.0 * w * err + w * w * e_int)
     fx_cap = DRIVE_FORCE_FRICTION_FRACTION * mu * weight_n * lf / L
     if speed.brake_decel_mps2 > 0.0:
-        fx, de_int = max(-m * speed.brake_decel_mps2, -fx_cap), 0.0
+        # fading out towards standstill: the brake stops the car and does not reverse it
+        fade = min(max(vx / BRAKE_FADE_SPEED_MPS, 0.0), 1.0)
+        fx, de_int = fade * max(-m * speed.brake_decel_mps2, -fx_cap), 0.0
     else:
         fx = min(max(fx_cmd, -fx_cap), fx_cap)
         saturated_same_way = (fx_cmd > fx_cap and err > 0.0) or (fx_cmd < -fx_cap and err < 0.0)

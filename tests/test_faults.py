@@ -184,3 +184,52 @@ def test_hil_faults_writes_the_matrix_and_exits_1_when_a_case_fails(tmp_path: Pa
                           str(tmp_path / "none.toml"), "--out", str(out)],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert bad.returncode == 2 and bad.stderr.startswith("error: --catalogue")
+
+
+def test_reorder_swaps_what_arrives_keeping_the_arrival_times_and_its_count() -> None:
+    frames = dynamics(20)
+    inj = injector({"kind": "reorder", "messages": ["VehicleDynamics"], "at_s": 0.105,
+                    "duration_s": 0.04, "count": 2})
+    out = through(inj, frames)
+    times = [f.timestamp for f in out]
+    assert times == sorted(times) and len(out) == 20
+    # the frames stamped 0.11 and 0.12 (one 20 ms step) carry each other's bytes; the count
+    # (2) leaves the next step's pair as it was
+    by_time = {round(f.timestamp, 3): bytes(f.data) for f in out}
+    assert by_time[0.11] == bytes(frames[12].data) and by_time[0.12] == bytes(frames[11].data)
+    assert by_time[0.13] == bytes(frames[13].data) and by_time[0.14] == bytes(frames[14].data)
+    assert inj.touched == [2]
+    rx = Receiver(DB)
+    refused = [rx.check(f) for f in out]
+    assert any(isinstance(v, Rejected) for v in refused)  # the later counter, then the earlier
+
+
+def test_a_pose_latency_step_at_motorway_speed_is_not_a_jump() -> None:
+    """Poses 30 ms later than before at 130 km/h: 1.1 m further than the arrival times say.
+    The jump check allows the distance covered in pose_jump_latency_s (0.05 s), so the node
+    keeps steering; without that allowance it would refuse every pose and fault."""
+    import dataclasses
+    from itertools import groupby
+
+    from controller.node.params import profile_defaults
+    from hil.faults import parse_faults
+    from hil.harness import RunSpec, run_lockstep
+    from hil.scenario import load_scenario, with_speed, with_values
+
+    base = with_values(load_scenario("check_step_1m_60kph"),
+                       {"path.offset_m": 0.2, "path.transition_m": 100.0, "duration_s": 6.0})
+    scenario = dataclasses.replace(with_speed(base, 130.0 / 3.6), faults=parse_faults(
+        [{"kind": "delay", "messages": ["PosePosition", "PoseHeading"], "value": 0.03,
+          "at_s": 3.0, "duration_s": 2.0}], DB))
+
+    def modes_after(setup=None):
+        data = run_lockstep(scenario, RunSpec("robust"), setup=setup)
+        after = [c.mode.name for c in data.cycles if c.time_s >= 3.0]
+        return [m for m, _ in groupby(after)], data.controller_counts.get("pose_jumps", 0)
+
+    assert modes_after() == (["ACTIVE"], 0)
+    strict = profile_defaults("tubesteer")
+    strict = dataclasses.replace(strict, node=dataclasses.replace(strict.node,
+                                                                  pose_jump_latency_s=0.0))
+    modes, jumps = modes_after(strict)
+    assert jumps > 0 and "FAULT" in modes

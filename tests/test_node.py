@@ -519,6 +519,14 @@ def test_the_eps_giving_the_wheel_to_the_driver_releases_at_once(bench):
     _released(cycles, FaultReason.DRIVER_TORQUE)
 
 
+def test_a_latched_override_code_with_the_eps_following_is_not_a_takeover(bench):
+    """ActuatorFault is the EPS's latest reason, latched: DriverOverride from an earlier
+    takeover, with the EPS Active again, must not release the wheel on every engagement."""
+    bench.run(0.5)
+    cycles = bench.run(0.5, actuator_state=2, actuator_fault=5)
+    assert all(c.enabled and c.mode is Mode.ACTIVE for c in cycles)
+
+
 def test_a_takeover_ends_a_latched_fault(bench):
     bench.run(0.3)
     bench.run(0.1, actuator_state=5)

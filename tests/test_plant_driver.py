@@ -95,13 +95,24 @@ def test_the_torque_moves_the_wheel_by_the_angle_loop_s_compliance() -> None:
 
 
 def test_the_brake_slows_the_car_and_the_speed_hold_takes_over_after() -> None:
-    node = node_with(DriverEvent(1.0, 1.0, brake=True, brake_decel_mps2=2.0))
+    """1.5 m/s^2 asked, within what the drive axle gives on a dry road (about 1.9): delivered."""
+    node = node_with(DriverEvent(1.0, 1.0, brake=True, brake_decel_mps2=1.5))
     node.advance(1.0)
     v0 = node.ground_truth().vx_mps
     node.advance(2.0)
-    assert v0 - node.ground_truth().vx_mps == pytest.approx(2.0, rel=0.05)
+    assert v0 - node.ground_truth().vx_mps == pytest.approx(1.5, rel=0.03)
     node.advance(20.0)
     assert node.ground_truth().vx_mps == pytest.approx(v0, abs=0.05)
+
+
+def test_a_long_brake_stops_the_car_and_never_reverses_it() -> None:
+    node = node_with(DriverEvent(1.0, 15.0, brake=True, brake_decel_mps2=8.0))
+    speeds = []
+    for k in range(1, 17):
+        node.advance(float(k))
+        speeds.append(node.ground_truth().vx_mps)
+    assert min(speeds) >= 0.0
+    assert speeds[-1] < 0.6  # stopped (the brake fades out below 0.5 m/s)
 
 
 def test_no_events_no_torque_no_brake() -> None:

@@ -79,6 +79,7 @@ SOLVER_STATUS_CODE = {
 }
 ACTUATOR_STATE_FAULT = 5
 ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
+ACTUATOR_STATE_READY = 1
 #: SteeringStatus.ActuatorFault: the EPS gave the wheel to the driver's hands
 ACTUATOR_FAULT_DRIVER_OVERRIDE = 5
 POSE_STATUS_INVALID = 0
@@ -259,18 +260,22 @@ class ControllerCore:
         self._predict(now_s, proj.curvature_1pm)
 
     def _pose_jumped(self, x: float, y: float, now_s: float) -> bool:
-        """Whether a position [m] lies farther than ``NodeConfig.max_pose_jump_m`` from where the
-        last pose, moved on along its heading at the measured speed, puts the car at ``now_s``:
+        """Whether a position [m] lies farther than ``NodeConfig.max_pose_jump_m`` (and the
+        distance covered in ``pose_jump_latency_s``) from where the last pose, moved on along
+        its heading at the measured speed, puts the car at ``now_s``:
         a localisation jump, or an old pose replayed (a replay E2E lets through once its
         counters start over after a silence)."""
         last = self._pose_xy_psi
         if last is None or self._pose_time_s is None or not math.isfinite(self._speed_mps):
             return False
+        node = self.setup.node
         dt = now_s - self._pose_time_s
         ahead = self._speed_mps * dt
         dx = x - (last[0] + ahead * math.cos(last[2]))
         dy = y - (last[1] + ahead * math.sin(last[2]))
-        return not math.hypot(dx, dy) <= self.setup.node.max_pose_jump_m
+        # times are arrivals: a change of the pose's latency moves it by the speed times that
+        allowed = node.max_pose_jump_m + abs(self._speed_mps) * node.pose_jump_latency_s
+        return not math.hypot(dx, dy) <= allowed
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -435,7 +440,9 @@ class ControllerCore:
             # steering, and the actuator stopped following (off, holding, returning to centre)
             problem = FaultReason.ACTUATOR_FAULT
         # the EPS's own override while it followed this controller: the driver has the wheel
-        eps_override = steering and self._actuator_fault_code == ACTUATOR_FAULT_DRIVER_OVERRIDE
+        # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)
+        eps_override = (steering and self._actuator_fault_code == ACTUATOR_FAULT_DRIVER_OVERRIDE
+                        and self._actuator_state == ACTUATOR_STATE_READY)
         self.override = next_override(self.override, now_s, self._engage, self._brake,
                                       self._driver_torque_nm, cfg.driver_torque_threshold_nm,
                                       cfg.driver_torque_time_s, eps_override)

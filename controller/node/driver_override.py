@@ -49,6 +49,7 @@ def next_override(state: OverrideState, now_s: float, engage_requested: bool,
         return OverrideState(since, state.released_by)
     if brake_pressed:
         return OverrideState(since, FaultReason.DRIVER_BRAKE)
-    if eps_override or (since is not None and now_s - since >= torque_time_s):
+    # (within rounding: cycles 20 ms apart add up to 0.1 s only to within an ulp)
+    if eps_override or (since is not None and now_s - since >= torque_time_s - 1e-9):
         return OverrideState(since, FaultReason.DRIVER_TORQUE)
     return OverrideState(since)

@@ -177,9 +177,12 @@ class NodeConfig:
     tyre model; with the disturbance state it tells a tyre-force error from a bank).
     yaw_rate_check_window_s, yaw_rate_check_sigmas, yaw_rate_check_poses: the gyro against
     the pose's heading change (:mod:`controller.node.yaw_rate_check`); poses 0 turns it off.
-    max_pose_jump_m: while steering, a position farther than this [m] from where the last pose,
-    moved on at the measured speed, puts the car is refused (a localisation jump, or an old
-    pose replayed): the pose goes stale, DEGRADED, FAULT. The pose's own noise is centimetres.
+    max_pose_jump_m, pose_jump_latency_s: while steering, a position farther than
+    max_pose_jump_m [m], plus the distance covered in pose_jump_latency_s [s] (a change of the
+    pose's latency, which the arrival times it is predicted with do not see), from where the
+    last pose, moved on at the measured speed, puts the car is refused (a localisation jump,
+    or an old pose replayed): the pose goes stale, DEGRADED, FAULT. The pose's own noise is
+    centimetres.
     shadow: run the law in SHADOW, never steering (:class:`Mode`): to compare the controller
     with the driver before it is allowed to steer.
     driver_torque_threshold_nm, driver_torque_time_s: the driver takes over when the hand
@@ -201,6 +204,7 @@ class NodeConfig:
     driver_torque_threshold_nm: float = 1.5
     driver_torque_time_s: float = 0.1
     max_pose_jump_m: float = 1.0
+    pose_jump_latency_s: float = 0.05
     yaw_rate_check_window_s: float = 0.2
     yaw_rate_check_sigmas: float = 6.0
     yaw_rate_check_poses: int = 3
@@ -221,6 +225,9 @@ class NodeConfig:
                              f"got {age!r}")
         if not isinstance(self.solver_failures_to_fault, int) or self.solver_failures_to_fault < 1:
             raise ValueError("NodeConfig.solver_failures_to_fault must be an integer >= 1")
+        lag = self.pose_jump_latency_s
+        if isinstance(lag, bool) or not isinstance(lag, int | float) or not 0.0 <= lag <= 1.0:
+            raise ValueError(f"NodeConfig.pose_jump_latency_s must be in [0, 1] s, got {lag!r}")
         poses = self.yaw_rate_check_poses
         if isinstance(poses, bool) or not isinstance(poses, int) or not 0 <= poses <= 50:
             raise ValueError("NodeConfig.yaw_rate_check_poses must be an integer in [0, 50]")

@@ -3,10 +3,12 @@ against the integral of the yaw rate over the same window.
 
 Kinematics alone relate them (d psi / dt = r in the road plane; on a bank of 0.1 the body's
 gyro reads cos 0.1 of it, half a percent), so the check holds at the friction limit, where the
-Kalman filter's linear tyre model does not and its gate refuses good yaw rates. A gyro that is
-stuck, or off by more than a few hundredths of a rad/s, disagrees with the pose within a few
-tenths of a second; a small bias (0.02 rad/s) stays below the threshold and is the filter's to
-absorb.
+Kalman filter's linear tyre model does not and its gate refuses good yaw rates. With the
+emulated pose's heading noise (0.002 rad: a threshold of 0.022 rad over 0.2 s) it finds a gyro
+off by about 0.11 rad/s or more, held over the window: one stuck while the car turns away from
+the stuck rate, within a second in a lane change. A smaller error (a bias of 0.02-0.1 rad/s,
+a gyro stuck at 0 on a gentle curve) stays below it and is the filter's to absorb. A heading
+correction of the localisation larger than the threshold reads as a gyro fault.
 
 Each completed pose is compared with the pose of ``window_s`` before it: the residual is the
 wrapped heading change minus the yaw rate integrated (zero-order hold of each sample) over the
