@@ -296,3 +296,13 @@ def test_record_keeps_each_run_s_recording(tmp_path: Path, capsys):
         assert recording == out.resolve() / "recordings" / row["key"] / "traffic.mcap"
         assert len(list(iter_frames(recording))) > 300  # 1 s of the bus
     assert "2 recorded" in (out / "report.md").read_text()
+
+
+def test_every_packaged_campaign_is_a_valid_spec():
+    from hil.campaign_spec import packaged_campaigns
+
+    names = packaged_campaigns()
+    assert {"robustness_paper", "quantile_at_the_friction_limit"} <= set(names)
+    for name in names:
+        spec = campaign.load_spec(name)
+        assert spec.name == name and plan(spec)
