@@ -607,6 +607,23 @@ def test_a_shadow_node_is_off_while_an_input_is_lost_and_shadows_again_after(sha
     assert not any(c.enabled for c in bench.cycles)
 
 
+def test_a_shadow_node_keeps_watching_through_solver_fallbacks(shadow_bench, monkeypatch):
+    """Every QP falling back: a steering node would count it as a lost input; a shadow node
+    steers nothing, so it stays in SHADOW and its records and status say fallback."""
+    bench = shadow_bench
+    decide = bench.core.law.decide
+
+    def failing(inputs):
+        decision = decide(inputs)
+        return decision._replace(result=decision.result._replace(fallback=True))
+
+    monkeypatch.setattr(bench.core.law, "decide", failing)
+    cycles = bench.run(1.0)
+    assert {c.mode for c in cycles} == {Mode.SHADOW}
+    assert all(c.record.mpc.fallback for c in cycles)
+    assert all(c.status["SolverStatus"] == 5 for c in cycles)  # the DBC's "Fallback"
+
+
 @pytest.mark.parametrize("engage", [True, False])
 def test_the_mode_machine_of_a_shadow_node(engage: bool):
     for state in (ModeState(), ModeState(Mode.SHADOW)):

@@ -570,7 +570,8 @@ class ControllerCore:
             return FaultReason.YAW_RATE_IMPLAUSIBLE
         if not self.estimator.initialised or self._projection is None:
             return FaultReason.POSE_STALE
-        if self._fallbacks_in_row >= cfg.solver_failures_to_fault:
+        if self._fallbacks_in_row >= cfg.solver_failures_to_fault and not cfg.shadow:
+            # (a shadow node steers nothing: its fallbacks are recorded, and it keeps watching)
             return FaultReason.SOLVER_FAILURE
         proj = self._projection
         if proj.s_m >= self.path.length_m - cfg.path_end_margin_m or proj.off_end:

@@ -160,7 +160,8 @@ class NodeConfig:
     own cycle times. fault_time_s: how long DEGRADED may last before FAULT [s].
     max_lateral_error_m: beyond this estimated |e_y| the car is off the path (fault) [m].
     path_end_margin_m: the controller stops steering this far before the path's end [m].
-    solver_failures_to_fault: consecutive fallback cycles treated as a lost input.
+    solver_failures_to_fault: consecutive fallback cycles treated as a lost input (not by a
+    shadow node, which steers nothing and keeps watching).
     offset_free: fold the estimated disturbance into the steady state (needs
     ``EstimatorParams.disturbance_state``).
     preview_in_qp: pass the preview's share into the QP, so that its rate constraint applies
