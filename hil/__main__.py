@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -128,21 +129,17 @@ def _run_one(scenario_name: str, spec: RunSpec, out: Path, bus: str | None = Non
     return data, metrics
 
 
+@functools.cache
 def _plots() -> ModuleType | None:
     """:mod:`hil.plots`, or None (said once, with the extra to install) without matplotlib:
     the runs and their reports do not need it, only the figures."""
     try:
         from hil import plots
     except ImportError as exc:
-        if not _PLOTS_MISSING:
-            _PLOTS_MISSING.append(str(exc))
-            print(f"warning: no figures ({exc}): they need matplotlib, "
-                  f"pip install 'tubesteer[hil]'", file=sys.stderr)
+        print(f"warning: no figures ({exc}): they need matplotlib, "
+              f"pip install 'tubesteer[hil]'", file=sys.stderr)
         return None
     return plots
-
-
-_PLOTS_MISSING: list[str] = []
 
 
 def _setup(config: str | None, profile: str | None) -> ControllerParams | None:

@@ -7,7 +7,7 @@ takes over, and on SIGTERM send a last frame that is not enabled and exit 0.
 
 The venv gets the package from the wheel alone; its dependencies come from this test's own
 environment (a path file in the venv), so that the test needs no second download of numpy and
-the solvers. Skips with the reason where the wheel cannot be built or namespaces are missing.
+the solvers. Skips with the reason where network namespaces are missing (not root, no `ip`).
 """
 
 from __future__ import annotations
@@ -75,8 +75,9 @@ def venv(tmp_path_factory) -> Path:
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
                             str(where / "dist"), str(source)], capture_output=True, text=True,
                            timeout=240, env=clean)
-    if built.returncode != 0:
-        pytest.skip(f"cannot build the wheel here: {built.stderr.strip()[-300:]}")
+    # a wheel that does not build is a packaging failure, not a missing facility: the build
+    # needs what `make test` needs already (the package index, for setuptools)
+    assert built.returncode == 0, f"the wheel did not build: {built.stderr.strip()[-500:]}"
     wheel = next((where / "dist").glob("tubesteer-*.whl"))
     subprocess.run([sys.executable, "-m", "venv", str(where / "venv")], check=True,
                    timeout=120, env=clean)

@@ -44,11 +44,12 @@ from node_script import (
 from controller.law.mpc import TubeMpc
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
-from controller.node.core import SOLVER_STATUS_CODE, ControllerCore
+from controller.node.core import ControllerCore
 from controller.node.cycle_record import CycleRecord
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, NodeConfig, next_mode
 from controller.node.params import ControllerParams
+from controller.node.status_frame import SOLVER_STATUS_CODE
 from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
 

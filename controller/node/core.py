@@ -50,7 +50,7 @@ from controller.law.estimator import ErrorStateEstimator
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.mpc import TubeMpc
-from controller.law.mpc_result import MpcResult, SolveStatus
+from controller.law.mpc_result import MpcResult
 from controller.law.paper_steering import PaperSteering
 from controller.law.path import Projection, ReferencePath
 from controller.law.preview import preview_hints
@@ -61,22 +61,11 @@ from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams, profile_defaults
+from controller.node.pose_jump import pose_jumped
+from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
-#: DBC value table of ControllerStatus.SolverStatus
-SOLVER_STATUS_CODE = {
-    None: 0,
-    SolveStatus.SOLVED: 1,
-    SolveStatus.SOLVED_INACCURATE: 2,
-    SolveStatus.MAX_ITERATIONS: 3,
-    SolveStatus.OVER_BUDGET: 3,
-    SolveStatus.TIME_LIMIT: 3,
-    SolveStatus.INFEASIBLE: 4,
-    SolveStatus.SOLVER_ERROR: 5,
-    SolveStatus.NON_FINITE_INPUT: 6,
-    SolveStatus.NON_FINITE_SOLUTION: 6,
-}
 ACTUATOR_STATE_FAULT = 5
 ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
 ACTUATOR_STATE_READY = 1
@@ -134,8 +123,7 @@ class ControllerCore:
                              f"{wire.scale}, max {wire.maximum})")
         self._rx = Receiver(self.db)
         self._tx = Sender(self.db)
-        self._lateral_error_range = self.db.signal_range("ControllerStatus", "LateralErrorEst")
-        self._solve_time_range = self.db.signal_range("ControllerStatus", "SolveTime")
+        self._status_values = StatusValues(self.db)
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         #: the profile's steering law (``mpc``: the paper profile's TubeMpc, built if not given)
         self.law: SteeringLaw = steering_law(self.setup, mpc)
@@ -243,7 +231,10 @@ class ControllerCore:
 
     def _on_position(self, d: Decoded, now_s: float) -> None:
         x, y = d.values["PoseX"], d.values["PoseY"]
-        if self.mode.mode.steering and self._pose_jumped(x, y, now_s):
+        node = self.setup.node
+        if self.mode.mode.steering and pose_jumped(
+                x, y, now_s, self._pose_xy_psi, self._pose_time_s, self._speed_mps,
+                node.max_pose_jump_m, node.pose_jump_latency_s):
             # refused, as a frame the codec refuses: the pose goes stale, DEGRADED, FAULT
             self.counts["pose_jumps"] += 1
             self._position = None
@@ -258,24 +249,6 @@ class ControllerCore:
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where this pose lies), so that the heading only has to be fused
         self._predict(now_s, proj.curvature_1pm)
-
-    def _pose_jumped(self, x: float, y: float, now_s: float) -> bool:
-        """Whether a position [m] lies farther than ``NodeConfig.max_pose_jump_m`` (and the
-        distance covered in ``pose_jump_latency_s``) from where the last pose, moved on along
-        its heading at the measured speed, puts the car at ``now_s``:
-        a localisation jump, or an old pose replayed (a replay E2E lets through once its
-        counters start over after a silence)."""
-        last = self._pose_xy_psi
-        if last is None or self._pose_time_s is None or not math.isfinite(self._speed_mps):
-            return False
-        node = self.setup.node
-        dt = now_s - self._pose_time_s
-        ahead = self._speed_mps * dt
-        dx = x - (last[0] + ahead * math.cos(last[2]))
-        dy = y - (last[1] + ahead * math.sin(last[2]))
-        # times are arrivals: a change of the pose's latency moves it by the speed times that
-        allowed = node.max_pose_jump_m + abs(self._speed_mps) * node.pose_jump_latency_s
-        return not math.hypot(dx, dy) <= allowed
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         pos = self._position
@@ -598,26 +571,7 @@ class ControllerCore:
 
     # ---- frames out --------------------------------------------------------------------------
     def _status_frame(self, rec: CycleRecord, now_s: float) -> can.Message:
-        mpc = rec.mpc
-        active = 0
-        if mpc is not None:
-            a = mpc.active
-            active = (int(a.lateral_error) | int(a.heading_error) << 1
-                      | int(a.lateral_acceleration) << 2
-                      | int(a.input_bound or a.rate or a.applied_rate) << 3)
-        status_code = 0 if mpc is None else (5 if mpc.fallback else SOLVER_STATUS_CODE.get(
-            mpc.status, 5))
-        lo, hi = self._lateral_error_range
-        e_y = float(rec.estimate[0]) if _finite(rec.estimate[0]) else 0.0
-        solve_lo, solve_hi = self._solve_time_range
-        solve_time = 0.0 if mpc is None else mpc.wall_time_s
-        return self._tx.pack("ControllerStatus", {
-            "ControllerMode": int(rec.mode), "FaultReason": int(rec.reason),
-            "SolverStatus": status_code,
-            "SolveTime": min(max(solve_time, solve_lo), solve_hi),
-            "LateralErrorEst": min(max(e_y, lo), hi),
-            "ActiveConstraints": active,
-            "SlackUsed": int(mpc is not None and mpc.slack.any)}, timestamp=now_s)
+        return self._tx.pack("ControllerStatus", self._status_values(rec), timestamp=now_s)
 
     def shutdown_frames(self, now_s: float) -> list[can.Message]:
         """The last frames on leaving: not enabled, the wheel left where it is."""
