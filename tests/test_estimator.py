@@ -278,6 +278,99 @@ def test_a_yaw_rate_spike_is_gated_per_kind():
     assert snap.yaw_rate.last_nis_dof == 1
 
 
+def _yaw_rate_run(est: ErrorStateEstimator, yaw_rate_radps: float, samples: int,
+                  start_s: float | None = None, late_s: float = 0.0,
+                  ramp_radps2: float = 0.0) -> list[Verdict]:
+    """Feed ``samples`` yaw rates every 10 ms (each ``late_s`` old when it arrives), rising by
+    ``ramp_radps2`` from ``yaw_rate_radps``."""
+    t0 = est.time_s if start_s is None else start_s
+    verdicts = []
+    for k in range(1, samples + 1):
+        t = t0 + 0.01 * k
+        est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+        verdicts.append(est.update_yaw_rate(t - late_s, yaw_rate_radps + ramp_radps2 * 0.01 * k,
+                                            SPEED_MPS, 0.0))
+    return verdicts
+
+
+SOFT = EstimatorParams(soft_gate_after=3)
+#: a filter sure of its model (small process noise): a run beyond the gate stays beyond it
+CONFIDENT = EstimatorParams(process_noise_bound=(1e-4, 1e-4, 1e-4, 1e-4))
+
+
+def test_a_run_beyond_the_gate_is_fused_on_its_edge_after_soft_gate_after():
+    """A yaw rate that runs away from the model at 1 rad/s^2 (the tyres at their limit) in a
+    filter sure of its model: the hard gate locks it out, the soft one refuses the first three
+    and then fuses the rest on the gate's edge (the closed loop at the friction limit is
+    test_lookahead's)."""
+    hard, soft = started(CONFIDENT), started(replace(CONFIDENT, soft_gate_after=3))
+    for est in (hard, soft):
+        verdicts = _yaw_rate_run(est, 0.05, 30, ramp_radps2=1.0)
+        assert verdicts[:3] == [Verdict.GATED] * 3
+    assert hard.snapshot().yaw_rate.gated == 30
+    snap = soft.snapshot()
+    assert snap.yaw_rate.gated == 3 and snap.yaw_rate.softened == 27
+    assert snap.yaw_rate.consecutive_gated == 30   # the run goes on while it is on the edge
+    assert soft.state()[3] > hard.state()[3]       # de_psi gone toward the gyro
+    # once the yaw rate agrees with the estimate again it is fused as usual and ends the run
+    assert _yaw_rate_run(soft, float(soft.state()[3]), 1) == [Verdict.ACCEPTED]
+    assert soft.snapshot().yaw_rate.consecutive_gated == 0
+
+
+def test_a_measurement_on_the_edge_steps_less_than_one_on_the_gate():
+    """On the edge, S is scaled by NIS / threshold: the estimate steps by P threshold /
+    innovation, less than for an innovation exactly on the gate, and its variance shrinks
+    less than for one within."""
+    est = started(SOFT)
+    _yaw_rate_run(est, 0.1, 3)
+    t = est.time_s + 0.01
+    est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+    predicted, P = est.estimate()
+    assert est.update_yaw_rate(t, 0.1, SPEED_MPS, 0.0) is Verdict.ACCEPTED
+    after = est.state()
+    R = est.params.yaw_rate_std_radps**2
+    S = P[3, 3] + R
+    threshold = chi2.ppf(est.params.gate_probability, 1)
+    innovation = 0.1 - predicted[3]
+    assert innovation > math.sqrt(threshold * S)   # beyond the gate
+    step = after[3] - predicted[3]
+    assert step == pytest.approx(P[3, 3] * threshold / innovation, rel=1e-9)
+    assert 0.0 < step < P[3, 3] / S * math.sqrt(threshold * S)
+    within = P[3, 3] - P[3, 3] ** 2 / S           # the variance after one within the gate
+    assert within < est.estimate()[1][3, 3] < P[3, 3]
+
+
+@pytest.mark.parametrize("spike", [1, 2, 3])
+def test_a_short_spike_is_still_refused_with_the_soft_gate(spike):
+    """Up to soft_gate_after samples beyond the gate are outliers: refused, the filter as if
+    they had never come."""
+    soft, predicted = started(SOFT), started(SOFT)
+    t0 = soft.time_s
+    assert _yaw_rate_run(soft, 0.5, spike, t0) == [Verdict.GATED] * spike
+    predicted.predict_to(t0 + 0.01 * spike, SPEED_MPS, 0.0, 0.0)
+    np.testing.assert_allclose(soft.estimate()[0], predicted.estimate()[0])
+    assert soft.snapshot().yaw_rate.softened == 0
+
+
+def test_a_late_run_beyond_the_gate_is_fused_on_its_edge_too():
+    """The replay path (each measurement 5 ms old) softens as the current one does."""
+    est = started(replace(CONFIDENT, soft_gate_after=3))
+    verdicts = _yaw_rate_run(est, 0.05, 10, late_s=0.005, ramp_radps2=1.0)
+    assert verdicts[:3] == [Verdict.GATED] * 3 and verdicts[3:] == [Verdict.ACCEPTED] * 7
+    assert est.snapshot().yaw_rate.softened == 7
+
+
+def test_the_pose_is_never_softened():
+    """A localisation that jumped is refused (and restarts the filter after its run), never
+    dragged in on the gate's edge."""
+    est = started(SOFT)
+    for _ in range(5):
+        t = est.time_s + 0.02
+        est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+        assert est.update_pose(t, 2.1, 0.01) is Verdict.GATED
+    assert est.snapshot().pose.softened == 0 and est.snapshot().pose.gated == 5
+
+
 def test_heading_error_off_by_two_pi_is_the_same_angle():
     wrapped, plain = twins()
     t = wrapped.time_s + 0.02
@@ -452,6 +545,8 @@ def test_a_speed_outside_its_range_is_refused(speed_mps):
     ("discretisation", "rk4"),
     ("model_cache_entries", 0),
     ("reinitialise_after_gated_poses", -1),
+    ("soft_gate_after", -1),
+    ("soft_gate_after", True),
     ("lateral_acceleration_std_mps2", 1e200),
 ])
 def test_bad_parameters_name_the_field(field, value):

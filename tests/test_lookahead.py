@@ -135,6 +135,23 @@ def test_a_short_closed_loop_run_of_each_profile_tracks(profile: str, bound_m: f
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
 
 
+def test_at_the_friction_limit_the_filter_keeps_the_gyro() -> None:
+    """80 km/h on mu 0.48 and a 0.068 bank, a 1138 kg car (a run of the robustness campaign):
+    the lane change takes both axles to their limit, where the linear yaw model is wrong for a
+    second. With the gyro locked out by a hard gate the disturbance estimate froze with the
+    wrong sign and the robust controller ran 0.53 m wide; fused on the gate's edge, 0.08 m."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
+        "vehicle.mass_kg": 1137.6, "road.friction": 0.4797, "road.bank_tan": 0.0679,
+        "sensors.seed": 1271144645, "duration_s": 5.0})
+    m = run_metrics(run_lockstep(scenario, RunSpec(profile="tubesteer")))
+    assert m["max_abs_e_y_m"] <= 0.15
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+
+
 def test_slack_is_zero_where_the_hard_qp_is_feasible() -> None:
     """The car outside a curve that asks for the whole 0.4 g: the a_y rows bind, but holding
     the road's demand is feasible, so the exact penalty leaves the slack at zero (a quadratic

@@ -47,6 +47,8 @@ from controller.law.estimator_counters import (
 )
 from controller.law.estimator_history import PredictionHistory, Segment
 from controller.law.estimator_innovation import (
+    REFUSED,
+    WITHIN_GATE,
     InnovationGate,
     SmallInverse,
     nis_2,
@@ -72,6 +74,21 @@ _HALF = np.array(0.5)
 # hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
 # on the latency path
 _ACCEPTED = Verdict.ACCEPTED
+
+
+def _on_edge(R: np.ndarray, S: np.ndarray, scale: float) -> np.ndarray:
+    """The measurement noise that puts a measurement on the gate's edge: R + (scale - 1) S,
+    so that the update's S is ``scale`` times the one gated (R itself within the gate)."""
+    return R if scale == WITHIN_GATE else R + (scale - 1.0) * S
+
+
+def _count_fused(tally: MeasurementCounters, on_edge: bool) -> None:
+    """Count a fused measurement: on the gate's edge (the run beyond it goes on) or within."""
+    if on_edge:
+        tally.softened += 1
+    else:
+        tally.accepted += 1
+        tally.consecutive_gated = 0
 
 
 def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
@@ -142,7 +159,7 @@ class ErrorStateEstimator:
         # reuse, by the state entries they measure
         self._row_sets = {rows: _RowSet(self._rows(*rows), np.zeros((len(rows), 1)))
                           for rows in ((0, 2), (0,), (2,), (3,))}
-        self._gate = InnovationGate(self.params.gate_probability)
+        self._gate = InnovationGate(self.params.gate_probability, self.params.soft_gate_after)
         self._transitions = TransitionCache(self.vehicle, self.params)
         self._inputs: HeldInputs | None = None
         self._initialised = False
@@ -264,7 +281,7 @@ class ErrorStateEstimator:
             tally.not_ready += 1
             return Verdict.NOT_READY
         return self._fuse_rows(tally, t_s, (yaw_rate_radps - speed_mps * curvature_1pm,), (3,),
-                               (self.params.yaw_rate_std_radps**2,))
+                               (self.params.yaw_rate_std_radps**2,), soft=True)
 
     @_quiet
     def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
@@ -297,7 +314,7 @@ class ErrorStateEstimator:
         offset = np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
         R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
         return self._fuse(tally, t_s, np.array([lateral_acceleration_mps2]), H, R, offset,
-                          [False])
+                          [False], soft=True)
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """(state, covariance) as fresh copies, NaN while not initialised: the part of
@@ -429,11 +446,13 @@ class ErrorStateEstimator:
         self._kf.predict(u=inputs.vector, B=transition.B, F=transition.F, Q=transition.Q)
 
     def _fuse_rows(self, tally: MeasurementCounters, t_s: float, z: tuple[float, ...],
-                   rows: tuple[int, ...], variances: tuple[float, ...]) -> Verdict:
+                   rows: tuple[int, ...], variances: tuple[float, ...],
+                   soft: bool = False) -> Verdict:
         """:meth:`_fuse` of a measurement of state entries themselves (H made of unit rows,
         R diagonal), with the innovation and the gate worked out in floats: x[rows] and
         P[rows, rows] are what H x and H P H' are then, exactly, at a fraction of the cost.
-        ``rows`` is a key of ``_row_sets``; the heading error's row is an angle.
+        ``rows`` is a key of ``_row_sets``; the heading error's row is an angle. ``soft``: the
+        kind may be fused on the gate's edge (one row only).
 
         The pose's update, on the latency path: each step is written for its instructions (one
         clock computation, no copies, no generators, no array but those filterpy needs).
@@ -443,7 +462,7 @@ class ErrorStateEstimator:
         steps = self._steps_from_now(t_s)
         if steps < 0:  # late: the general path rewinds
             return self._fuse(tally, t_s, np.array(z), H, np.diag(variances), np.zeros(len(z)),
-                              [r == _HEADING_ROW for r in rows])
+                              [r == _HEADING_ROW for r in rows], soft)
         if steps > 0:
             verdict = self._advance_steps(steps)
             if verdict is not Verdict.ACCEPTED:
@@ -464,8 +483,12 @@ class ErrorStateEstimator:
             v1 = wrap_angle(z[1] - h1) if j == _HEADING_ROW else z[1] - h1
             nis = nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
                         v0, v1)
-        if not self._gate.passes(tally, nis, dof):
+        scale = self._gate.admit(tally, nis, dof, soft and dof == 1)
+        if scale == REFUSED:
             return Verdict.GATED
+        if scale != WITHIN_GATE:
+            # on the gate's edge (_on_edge): R + (scale - 1) S, S = P[i, i] + R
+            variances = (variances[0] + (scale - 1.0) * (P.item(i, i) + variances[0]),)
         # filterpy forms y = z - H x itself: H x + innovation keeps a wrapped heading wrapped
         z_column = row_set.z
         z_column[0, 0] = h0 + v0
@@ -478,11 +501,13 @@ class ErrorStateEstimator:
         self._update(z_column, row_set.R, H)
         # x and P as they were are the restore point, not copies: filterpy's update binds new
         # arrays to x and P (a test checks that a non-finite update restores the prior exactly)
-        return self._fused(tally, self._ticks, x, P)
+        return self._fused(tally, self._ticks, x, P, scale != WITHIN_GATE)
 
     def _fuse(self, tally: MeasurementCounters, t_s: float, z: np.ndarray, H: np.ndarray,
-              R: np.ndarray, offset: np.ndarray, wrap: list[bool]) -> Verdict:
-        """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R)."""
+              R: np.ndarray, offset: np.ndarray, wrap: list[bool], soft: bool = False
+              ) -> Verdict:
+        """Gate and fuse z = H x(t_s) + offset + v, v ~ N(0, R); ``soft``: on the gate's
+        edge after a run beyond it (:class:`InnovationGate`)."""
         lag_steps = -self._steps_from_now(t_s)
         if lag_steps > 0:
             tick = self._ticks - lag_steps
@@ -490,7 +515,7 @@ class ErrorStateEstimator:
                     or not self._history.covers(tick)):
                 tally.too_old += 1
                 return Verdict.TOO_OLD
-            return self._fuse_late(tally, tick, z, H, R, offset, wrap)
+            return self._fuse_late(tally, tick, z, H, R, offset, wrap, soft)
         verdict = self._advance(t_s)
         if verdict is not Verdict.ACCEPTED:
             setattr(tally, verdict.value, getattr(tally, verdict.value) + 1)
@@ -498,13 +523,17 @@ class ErrorStateEstimator:
         x, P = self._kf.x, self._kf.P
         hx = H @ x[:, 0]
         innovation = wrap_rows(z - offset - hx, wrap)
-        if not self._gate.passes_innovation(tally, innovation, H @ P @ H.T + R):
+        S = H @ P @ H.T + R
+        scale = self._gate.admit_innovation(tally, innovation, S, soft)
+        if scale == REFUSED:
             return Verdict.GATED
-        self._update((hx + innovation)[:, None], R, H)
-        return self._fused(tally, self._ticks, x, P)  # no copies: see _fuse_rows
+        self._update((hx + innovation)[:, None], _on_edge(R, S, scale), H)
+        # no copies: see _fuse_rows
+        return self._fused(tally, self._ticks, x, P, scale != WITHIN_GATE)
 
     def _fuse_late(self, tally: MeasurementCounters, tick: int, z: np.ndarray, H: np.ndarray,
-                   R: np.ndarray, offset: np.ndarray, wrap: list[bool]) -> Verdict:
+                   R: np.ndarray, offset: np.ndarray, wrap: list[bool], soft: bool = False
+                   ) -> Verdict:
         """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
         saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks)
         cut, later, saved_history = self._history.rewind(tick)
@@ -514,10 +543,12 @@ class ErrorStateEstimator:
             self._ticks = tick
         x, P = self._kf.x, self._kf.P
         innovation = wrap_rows(z - offset - H @ x[:, 0], wrap)
-        if not self._gate.passes_innovation(tally, innovation, H @ P @ H.T + R):
+        S = H @ P @ H.T + R
+        scale = self._gate.admit_innovation(tally, innovation, S, soft)
+        if scale == REFUSED:
             self._restore(saved, saved_history)
             return Verdict.GATED
-        self._update((H @ x[:, 0] + innovation)[:, None], R, H)
+        self._update((H @ x[:, 0] + innovation)[:, None], _on_edge(R, S, scale), H)
         self._step(cut.inputs, cut.end - tick)
         for segment in later:
             self._step(segment.inputs, segment.steps)
@@ -526,8 +557,7 @@ class ErrorStateEstimator:
             self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
-        tally.accepted += 1
-        tally.consecutive_gated = 0
+        _count_fused(tally, scale != WITHIN_GATE)
         self._history.newest_fused_tick = tick
         self._history.prune(self._ticks)
         return Verdict.ACCEPTED
@@ -555,8 +585,9 @@ class ErrorStateEstimator:
         self._history.restore(saved_history)
 
     def _fused(self, tally: MeasurementCounters, tick: int, x_before: np.ndarray,
-               P_before: np.ndarray) -> Verdict:
-        """Count an update at ``tick``, or undo it (restore x_before, P_before) if not finite."""
+               P_before: np.ndarray, on_edge: bool = False) -> Verdict:
+        """Count an update at ``tick`` (``on_edge``: one beyond the gate, fused on its edge),
+        or undo it (restore x_before, P_before) if not finite."""
         # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update
         # ends here on the latency path, where a Python call costs as much as the work around it
         kf = self._kf
@@ -565,8 +596,7 @@ class ErrorStateEstimator:
             self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
-        tally.accepted += 1
-        tally.consecutive_gated = 0
+        _count_fused(tally, on_edge)
         history = self._history
         if tick > history.newest_fused_tick:
             history.newest_fused_tick = tick

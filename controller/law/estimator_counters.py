@@ -34,8 +34,11 @@ class MeasurementCounters:
     """Per measurement kind: how many calls ended how, and the last NIS computed.
 
     ``last_nis`` is NaN before the first gate test; ``last_nis_dof`` is its degrees of freedom
-    (rows fused). ``consecutive_gated`` is reset by the next fused measurement of the kind: the
-    node can treat a long run of rejections (a real jump the filter will not follow) as a fault.
+    (rows fused). ``consecutive_gated`` counts the measurements beyond the gate in a row, and
+    is reset by the next one within it: the node can treat a long run of rejections (a real
+    jump the filter will not follow) as a fault. ``softened``: measurements beyond the gate
+    fused on its edge (``EstimatorParams.soft_gate_after``), counted neither as accepted nor
+    as gated.
     The estimator counts in its own instance per kind; a snapshot holds :meth:`copy` of it, so
     what a snapshot says never changes, and changing it changes nothing in the filter.
     """
@@ -46,6 +49,7 @@ class MeasurementCounters:
     too_old: int = 0
     not_ready: int = 0
     consecutive_gated: int = 0
+    softened: int = 0
     last_nis: float = math.nan
     last_nis_dof: int = 0
 

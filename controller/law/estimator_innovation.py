@@ -33,16 +33,25 @@ def nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
     return (c * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / det if det > 0.0 else math.inf
 
 
+#: :meth:`InnovationGate.admit`'s answer for a measurement within the gate (S as it is)
+WITHIN_GATE = 1.0
+#: its answer for a measurement refused
+REFUSED = 0.0
+
+
 class InnovationGate:
     """The chi-square gate at ``gate_probability`` on the NIS of 1- and 2-row updates, counted
-    in the measurement's :class:`MeasurementCounters`."""
+    in the measurement's :class:`MeasurementCounters`; beyond it, after ``soft_after``
+    measurements in a row (0: never), a measurement is admitted on the gate's edge (see
+    :class:`controller.law.estimator_params.EstimatorParams`)."""
 
-    def __init__(self, gate_probability: float) -> None:
+    def __init__(self, gate_probability: float, soft_after: int = 0) -> None:
         self._threshold = {m: float(chi2.ppf(gate_probability, m)) for m in (1, 2)}
+        self._soft_after = soft_after
 
-    def passes_innovation(self, tally: MeasurementCounters, innovation: np.ndarray,
-                          S: np.ndarray) -> bool:
-        """:meth:`passes` for the NIS of ``innovation`` with covariance ``S``."""
+    def admit_innovation(self, tally: MeasurementCounters, innovation: np.ndarray,
+                         S: np.ndarray, soft: bool = False) -> float:
+        """:meth:`admit` for the NIS of ``innovation`` with covariance ``S``."""
         if len(innovation) == 1:
             nis = float(innovation[0] ** 2 / S[0, 0])
         elif len(innovation) == 2:
@@ -50,16 +59,27 @@ class InnovationGate:
                         float(innovation[1]))
         else:
             nis = float(innovation @ np.linalg.solve(S, innovation))
-        return self.passes(tally, nis, len(innovation))
+        return self.admit(tally, nis, len(innovation), soft)
 
-    def passes(self, tally: MeasurementCounters, nis: float, dof: int) -> bool:
-        """``nis`` finite and within the gate for ``dof`` rows; recorded, and counted if not."""
+    def admit(self, tally: MeasurementCounters, nis: float, dof: int, soft: bool = False
+              ) -> float:
+        """The factor the update's S is to be scaled by for a measurement of NIS ``nis`` over
+        ``dof`` rows: :data:`WITHIN_GATE` (1) within the gate; beyond it :data:`REFUSED` (0,
+        counted as gated), or, for a ``soft`` kind once ``soft_after`` in a row were beyond
+        it, NIS / threshold (> 1): the measurement put on the gate's edge, its NIS with the
+        scaled S exactly the threshold. Its step then shrinks as its innovation grows (for one
+        row, P threshold / innovation): a moderate run, the model's error, is followed, an
+        absurd one barely moves the estimate. The NIS is recorded."""
         tally.last_nis, tally.last_nis_dof = nis, dof
-        if math.isfinite(nis) and nis <= self._threshold[dof]:
-            return True
-        tally.gated += 1
+        threshold = self._threshold[dof]
+        if math.isfinite(nis) and nis <= threshold:
+            return WITHIN_GATE
         tally.consecutive_gated += 1
-        return False
+        if (soft and 0 < self._soft_after < tally.consecutive_gated
+                and math.isfinite(nis)):
+            return nis / threshold
+        tally.gated += 1
+        return REFUSED
 
 
 class SmallInverse:

@@ -76,7 +76,19 @@ class EstimatorParams:
 
     Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
     the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
-    measurement in a thousand is refused).
+    measurement in a thousand is refused). ``soft_gate_after`` (the inertial sensors: the yaw
+    rate and the lateral acceleration, not the pose): after that many of one kind beyond the
+    gate in a row, the next ones beyond it are fused on the gate's edge: their innovation
+    covariance S scaled by NIS / threshold, so that each moves the estimate by P threshold /
+    innovation (one row), a step that shrinks as the innovation grows, and the covariance
+    shrinks less than for a measurement within. A run of innovations that large is the
+    model's error, not an outlier: near the tyres' limit the linear yaw model misses the yaw
+    acceleration, and a hard gate would lock the gyro out until the model agrees again (a
+    second and more at the friction limit, the disturbance estimate frozen meanwhile). A
+    spike of up to ``soft_gate_after`` samples is still refused, and an absurd run (the yaw
+    rate against a kinked path's curvature) barely moves the estimate (a redescending
+    influence: the innovation clipped at the gate, Huber's choice, follows such a run and
+    was measured worse on a 1 m step of the path); 0 keeps the hard gate.
 
     Initialisation from the first pose with both rows: e_y and e_psi from it (with the
     measurement variances), de_y = de_psi = 0 with ``initial_lateral_speed_std_mps`` and
@@ -114,6 +126,7 @@ class EstimatorParams:
     process_noise_bound: tuple[float, float, float, float] = TABLE1_HALFWIDTH
     process_noise_step_s: float = 0.02
     gate_probability: float = 0.999
+    soft_gate_after: int = 0
     disturbance_state: bool = False
     disturbance_random_walk_mps2_per_sqrt_s: float = 0.3
     disturbance_initial_std_mps2: float = 1.0
@@ -149,7 +162,8 @@ class EstimatorParams:
                         or not all(_is_positive(v) and math.isfinite(v * v) for v in value)):
                     raise ValueError(f"EstimatorParams.process_noise_bound must be a tuple of "
                                      f"{ERROR_STATE_DIM} finite positive numbers, got {value!r}")
-            elif f.name in ("model_cache_entries", "reinitialise_after_gated_poses"):
+            elif f.name in ("model_cache_entries", "reinitialise_after_gated_poses",
+                            "soft_gate_after"):
                 least = 1 if f.name == "model_cache_entries" else 0
                 if isinstance(value, bool) or not isinstance(value, int) or value < least:
                     raise ValueError(f"EstimatorParams.{f.name} must be an int >= {least}, "

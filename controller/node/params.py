@@ -113,9 +113,12 @@ class ControllerParams:
 #: the accelerometer feels: its LatAccel is fused, see TUBESTEER_NODE) and the bank's gravity
 #: (which it does not), both entering the prediction and its a_y constraint. The tyres' random
 #: walk is faster than the bank's: their mismatch changes with the lateral acceleration, as
-#: fast as the car corners, the bank with the road.
+#: fast as the car corners, the bank with the road. The gyro and the accelerometer are fused
+#: on the gate's edge after 3 in a row beyond it (30 ms): at the friction limit the linear
+#: yaw model is wrong for a second and more, and a hard gate locks the gyro out for as long.
 TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
-                                      disturbance_random_walk_mps2_per_sqrt_s=0.5)
+                                      disturbance_random_walk_mps2_per_sqrt_s=0.5,
+                                      soft_gate_after=3)
 #: The tubesteer profile's node: the accelerometer fused, for the tyres' disturbance.
 TUBESTEER_NODE = NodeConfig(fuse_lateral_acceleration=True)
 
