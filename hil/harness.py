@@ -65,6 +65,8 @@ INTERNALS_SCHEMA = object_schema(
         "command_rad": number_field("SteerAngleCmd sent, after the limiter", "rad"),
         "requested_rad": nullable(number_field("request before the limiter", "rad")),
         "measured_rad": nullable(number_field("measured road-wheel angle", "rad")),
+        "dead_time_s": nullable(number_field("actuator dead time compensated (the online "
+                                             "estimate)", "s")),
         "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
         "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
         "speed_mps": nullable(number_field("measured speed", "m/s")),

@@ -14,6 +14,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class ActuatorModel:
@@ -53,6 +55,18 @@ class CommandHistory:
         # keep the newest command at or before t - span: it is the one still in force then
         while len(items) > 1 and items[1][0] <= t_s - self.span_s:
             items.popleft()
+
+    @property
+    def oldest_s(self) -> float:
+        """The send time [s] of the oldest command kept (NaN with none)."""
+        return self._items[0][0] if self._items else math.nan
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The send times [s] and the commands [rad], oldest first, as two arrays."""
+        if not self._items:
+            return np.zeros(0), np.zeros(0)
+        times, values = zip(*self._items, strict=True)
+        return np.array(times), np.array(values)
 
     def applied_segments(self, t0_s: float, t1_s: float, delay_s: float,
                          fallback_rad: float) -> list[tuple[float, float]]:

@@ -32,6 +32,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from controller.law.actuator_model import ActuatorModel
+from controller.law.dead_time_estimate import DeadTimeEstimateConfig
 from controller.law.lookahead_model import STATE_DIM, LookaheadModel, lookahead_model
 from controller.law.model import G_MPS2, SteadyState, VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, SpeedGrid, TubeKind
@@ -86,7 +87,7 @@ class LookaheadConfig:
     with; the residual box W ``w_halfwidth``; the a_y bound [m/s^2], the angle [rad] and rate
     [rad/s] limits at the road wheel; the QP solver ("daqp" or "osqp") and its time limit per
     solve [s] (0: none); the speed grid of the offline design; the tyre forecast of the
-    disturbance along the horizon."""
+    disturbance along the horizon; the online estimate of the actuator's dead time."""
 
     horizon: int = 30
     sample_time_s: float = 0.02
@@ -104,6 +105,7 @@ class LookaheadConfig:
     time_limit_s: float = 0.01
     grid: SpeedGrid = field(default_factory=SpeedGrid)
     tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
+    dead_time: DeadTimeEstimateConfig = field(default_factory=DeadTimeEstimateConfig)
 
     def __post_init__(self) -> None:
         n = self.horizon

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.law.actuator_model import ActuatorModel, CommandHistory, lag_step
+from controller.law.dead_time_estimate import DeadTimeEstimate
 from controller.law.lookahead_model import STEER, DiscreteLookahead
 from controller.law.lookahead_mpc import LookaheadConfig, LookaheadDesign, LookaheadMpc
 from controller.law.model import VehicleParams
@@ -57,8 +58,15 @@ class LookaheadSteering:
         self.actuator = actuator
         self.config = config
         self.mpc = LookaheadMpc(vehicle, actuator, config)
-        # commands older than the dead time plus the oldest wheel measurement still matter
-        self.history = CommandHistory(actuator.dead_time_s + 0.2)
+        estimate = config.dead_time
+        self.dead_time = (DeadTimeEstimate(estimate, actuator.dead_time_s,
+                                           actuator.time_constant_s)
+                          if estimate.enabled else None)
+        # commands older than the dead time plus the oldest wheel measurement still matter,
+        # and the estimate's window behind its longest candidate
+        self.history = CommandHistory(max(actuator.dead_time_s + 0.2,
+                                          estimate.max_dead_time_s + 0.2,
+                                          estimate.span_s if estimate.enabled else 0.0))
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
@@ -85,6 +93,14 @@ class LookaheadSteering:
         """Forget the plan and the commands (the wheel no longer follows them)."""
         self.mpc.reset()
         self.history.clear()
+        if self.dead_time is not None:
+            self.dead_time.reset()
+
+    @property
+    def dead_time_s(self) -> float:
+        """The dead time [s] the compensation uses: the online estimate, or the belief."""
+        return self.actuator.dead_time_s if self.dead_time is None \
+            else self.dead_time.dead_time_s
 
     def sent(self, t_s: float, command_rad: float) -> None:
         """A command the actuator follows was sent at ``t_s``."""
@@ -104,12 +120,18 @@ class LookaheadSteering:
         return SteeringDecision(result.delta_feedback_rad, result.delta_feedback_rad, math.nan,
                                 disturbance, result, result.nominal_inputs.tolist()[1:])
 
+    def observe(self, steer_rad: float, steer_time_s: float) -> None:
+        """Take in the wheel angle [rad] measured at ``steer_time_s`` once the cycle's command
+        has gone out: the dead-time estimate learns from it (off the latency path)."""
+        if self.dead_time is not None:
+            self.dead_time.update(steer_time_s, steer_rad, self.history)
+
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""
         angle = measured_rad
         if now_s <= measured_at_s:
             return angle
-        tau, theta = self.actuator.time_constant_s, self.actuator.dead_time_s
+        tau, theta = self.actuator.time_constant_s, self.dead_time_s
         for duration, command in self.history.applied_segments(measured_at_s, now_s, theta,
                                                                measured_rad):
             angle = lag_step(angle, command, duration, tau)
@@ -123,7 +145,7 @@ class LookaheadSteering:
         """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
         ``now_s``, ``s_m`` the car's arc length on ``path`` then, ``disturbance_mps2`` the
         filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it."""
-        theta = self.actuator.dead_time_s
+        theta = self.dead_time_s
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
         z = np.empty(5)

@@ -29,6 +29,8 @@ class PaperSteering:
     """
 
     uses_covariance = False
+    #: the paper's law has no actuator model
+    dead_time_s = math.nan
 
     def __init__(self, vehicle: VehicleParams, mpc: TubeMpc, preview: PreviewParams,
                  blend: SteeringBlend, *, offset_free: bool, preview_in_qp: bool) -> None:
@@ -62,6 +64,9 @@ class PaperSteering:
 
     def sent(self, t_s: float, command_rad: float) -> None:
         """The paper's model has no actuator: nothing to keep."""
+
+    def observe(self, steer_rad: float, steer_time_s: float) -> None:
+        """Nothing to learn: the paper's law has no actuator model."""
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """No actuator model: the measured angle stands for the wheel's now."""

@@ -80,6 +80,8 @@ class SteeringLaw(Protocol):
 
     #: whether :meth:`decide` reads ``CycleInputs.covariance`` (copying it costs a cycle time)
     uses_covariance: bool
+    #: the actuator dead time [s] the law compensates now (NaN for a law without one)
+    dead_time_s: float
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
         """Build the offline design of these speeds (default: the whole grid) before the
@@ -111,6 +113,11 @@ class SteeringLaw(Protocol):
 
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         """The cycle's request."""
+        ...
+
+    def observe(self, steer_rad: float, steer_time_s: float) -> None:
+        """The wheel angle [rad] measured at ``steer_time_s``, given after the cycle's command
+        has gone out (what the law learns from it, off the latency path)."""
         ...
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:

@@ -39,6 +39,7 @@ has to be fused.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -65,6 +66,8 @@ from controller.node.pose_jump import pose_jumped
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+
+_log = logging.getLogger(__name__)
 
 ACTUATOR_STATE_FAULT = 5
 ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
@@ -168,6 +171,7 @@ class ControllerCore:
         self._info = controller_info(self.setup)
         self._info_every = max(1, round(1.0 / self.setup.node.sample_time_s))
         self._finished = 0
+        self._logged_dead_time_s = self.law.dead_time_s
         # the path builds its per-hint search windows on first use: here, not in the loop
         path.project(float(path.x_m[0]), float(path.y_m[0]), 0, self.setup.preview.window_m)
         self._handlers = {
@@ -303,6 +307,16 @@ class ControllerCore:
             self._pending = self._decision(now_s, command)
             return [frame]
 
+    def _dead_time(self) -> float:
+        """The law's dead time now [s], logged once it has moved by 10 ms or more since it was
+        last logged (the online estimate learning the EPS)."""
+        dead_time = self.law.dead_time_s
+        if abs(dead_time - self._logged_dead_time_s) >= 0.01 - 1e-9:
+            _log.info("actuator dead time now %.0f ms (the [actuator] belief: %.0f ms)",
+                      1e3 * dead_time, 1e3 * self.setup.actuator.dead_time_s)
+            self._logged_dead_time_s = dead_time
+        return dead_time
+
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
@@ -315,6 +329,8 @@ class ControllerCore:
             return []
         fields = self._record_fields(pending)
         try:
+            self.law.observe(self._steer_meas, self._steer_time_s)
+            fields["dead_time_s"] = self._dead_time()
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())

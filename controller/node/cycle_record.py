@@ -33,6 +33,9 @@ class CycleRecord:
     mpc: MpcResult | None
     #: the measured road-wheel angle the cycle had [rad] (NaN before the first)
     measured_rad: float = math.nan
+    #: the actuator dead time the law compensates [s] (the online estimate; NaN for a law
+    #: without one)
+    dead_time_s: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
@@ -47,6 +50,7 @@ class CycleRecord:
             "curvature_1pm": self.curvature_1pm, "estimate": self.estimate.tolist(),
             "covariance_diag": self.covariance_diag.tolist(),
             "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
+            "dead_time_s": self.dead_time_s,
             "solver_status": "not_run" if m is None else m.status.value,
             "fallback": int(m is not None and m.fallback),
             "iterations": 0 if m is None else m.iterations,

@@ -1,0 +1,118 @@
+"""The online estimate of the actuator's dead time (controller.law.dead_time_estimate): against
+a lag driven by delayed commands, simulated here exactly, and in closed loop on an EPS slower
+than the controller believes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.law.actuator_model import CommandHistory, lag_step
+from controller.law.dead_time_estimate import DeadTimeEstimate, DeadTimeEstimateConfig
+
+CONFIG = DeadTimeEstimateConfig()
+BELIEF_S, TAU_S = 0.05, 0.08
+
+
+def drive(true_dead_time_s: float, command, seconds: float = 4.0, noise_rad: float = 0.0,
+          seed: int = 0) -> tuple[DeadTimeEstimate, list[float]]:
+    """Commands ``command(t)`` sent every 20 ms into a first-order lag (TAU_S) behind
+    ``true_dead_time_s``, simulated on a 1 ms grid; the wheel measured every 20 ms, 10 ms after
+    each command (the EPS's status frame); the estimate after each measurement."""
+    rng = np.random.default_rng(seed)
+    est = DeadTimeEstimate(CONFIG, BELIEF_S, TAU_S)
+    history = CommandHistory(CONFIG.span_s + 0.2)
+    sent: list[tuple[float, float]] = []
+    angle, t, estimates = 0.0, 0.0, []
+    for k in range(round(seconds / 0.02)):
+        t_cmd = 0.02 * k
+        u = command(t_cmd)
+        history.add(t_cmd, u)
+        sent.append((t_cmd, u))
+        t_meas = t_cmd + 0.01
+        while t < t_meas - 1e-12:
+            acting = [v for s, v in sent if s + true_dead_time_s <= t + 1e-12]
+            angle = lag_step(angle, acting[-1] if acting else 0.0, 0.001, TAU_S)
+            t += 0.001
+        estimates.append(est.update(t_meas, angle + noise_rad * rng.standard_normal(),
+                                    history))
+    return est, estimates
+
+
+def sweep(t: float) -> float:
+    """A steering sweep of 2 deg at 0.5-1.5 Hz, as a lane change asks."""
+    return math.radians(2.0) * math.sin(2.0 * math.pi * (0.5 + 0.25 * t) * t)
+
+
+@pytest.mark.parametrize("true_s", [0.02, 0.05, 0.08, 0.11, 0.16])
+def test_the_estimate_finds_the_dead_time_of_a_delayed_lag(true_s: float) -> None:
+    est, estimates = drive(true_s, sweep)
+    assert estimates[-1] == pytest.approx(true_s, abs=0.0051)
+    assert est.evidence_s >= CONFIG.min_evidence_s
+
+
+def test_the_estimate_holds_through_the_sensor_s_noise() -> None:
+    """The emulated EPS's angle noise (0.0005 rad) and quantum do not move it off by more
+    than a grid step."""
+    _, estimates = drive(0.11, sweep, noise_rad=0.0005)
+    assert estimates[-1] == pytest.approx(0.11, abs=0.0051)
+
+
+def test_without_excitation_the_belief_stands() -> None:
+    """A wheel held still tells nothing about the delay: the belief is kept."""
+    est, estimates = drive(0.12, lambda t: 0.01)
+    assert set(estimates) == {BELIEF_S}
+    assert est.evidence_s == 0.0
+
+
+def test_the_belief_stands_until_enough_evidence() -> None:
+    _, estimates = drive(0.12, sweep, seconds=0.4)
+    assert set(estimates) == {BELIEF_S}
+
+
+def test_commands_that_do_not_reach_back_far_enough_are_not_used() -> None:
+    """Right after the actuator starts following (the history begins), the window's commands
+    are unknown: nothing is learned from it."""
+    est = DeadTimeEstimate(CONFIG, BELIEF_S, TAU_S)
+    history = CommandHistory(CONFIG.span_s + 0.2)
+    for k in range(10):
+        history.add(0.02 * k, sweep(0.02 * k))
+        est.update(0.02 * k + 0.01, sweep(0.02 * k), history)
+    assert est.evidence_s == 0.0
+
+
+def test_bad_measurements_and_a_clock_that_steps_back_change_nothing() -> None:
+    est, _ = drive(0.11, sweep)
+    before = est.dead_time_s
+    history = CommandHistory(1.0)
+    assert est.update(math.nan, 0.0, history) == before
+    assert est.update(1.0, math.inf, history) == before
+    assert est.update(0.5, 0.0, history) == before   # stepped back: the window restarts
+    assert est.dead_time_s == before
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("enabled", 1), ("max_dead_time_s", 0.0), ("max_dead_time_s", 2.0), ("step_s", math.nan),
+    ("window_s", -0.1), ("step_s", 0.5), ("forget_s", True), ("min_evidence_s", math.inf),
+])
+def test_bad_settings_name_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        DeadTimeEstimateConfig(**{field: value})
+
+
+def test_in_closed_loop_an_eps_slower_than_believed_is_learnt() -> None:
+    """The 80 km/h lane change on an EPS of 80 ms dead time and 120 ms lag while the
+    controller believes 50 and 80 ms: with the belief alone the tubesteer profile ran 0.23 m
+    wide; the estimate (about 110 ms: most of the slower lag shows as delay) keeps it within
+    0.07 m."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
+        "actuator.dead_time_s": 0.08, "actuator.time_constant_s": 0.12, "duration_s": 6.0})
+    m = run_metrics(run_lockstep(scenario, RunSpec(profile="tubesteer")))
+    assert m["max_abs_e_y_m"] <= 0.07
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
