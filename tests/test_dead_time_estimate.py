@@ -60,6 +60,13 @@ def test_the_estimate_holds_through_the_sensor_s_noise() -> None:
     assert estimates[-1] == pytest.approx(0.11, abs=0.0051)
 
 
+def test_a_right_belief_is_not_moved_by_the_noise() -> None:
+    """With the belief right, two neighbouring candidates explain the noisy wheel about as
+    well: the estimate stays on the belief rather than flipping between them."""
+    _, estimates = drive(BELIEF_S, sweep, seconds=8.0, noise_rad=0.0005)
+    assert set(estimates) == {BELIEF_S}
+
+
 def test_without_excitation_the_belief_stands() -> None:
     """A wheel held still tells nothing about the delay: the belief is kept."""
     est, estimates = drive(0.12, lambda t: 0.01)
@@ -96,6 +103,7 @@ def test_bad_measurements_and_a_clock_that_steps_back_change_nothing() -> None:
 @pytest.mark.parametrize(("field", "value"), [
     ("enabled", 1), ("max_dead_time_s", 0.0), ("max_dead_time_s", 2.0), ("step_s", math.nan),
     ("window_s", -0.1), ("step_s", 0.5), ("forget_s", True), ("min_evidence_s", math.inf),
+    ("switch_margin", 1.0), ("switch_margin", 0.0),
 ])
 def test_bad_settings_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):

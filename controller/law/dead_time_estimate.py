@@ -19,8 +19,9 @@ fill is added to the end to first order. The squared one-window errors are summe
 candidate with exponential forgetting (time constant ``forget_s`` of informative windows);
 a window counts only while the commands moved by at least ``min_excitation_rad`` in it and the
 actuator followed every one of them (the node keeps the commands only while it does). The
-estimate is the candidate of least sum once ``min_evidence_s`` of informative windows are in,
-the belief before. Units: s, rad; times on the node's clock.
+estimate is the candidate of least sum once ``min_evidence_s`` of informative windows are in
+(the belief before), moved to another only when that one's sum is lower by the fraction
+``switch_margin``. Units: s, rad; times on the node's clock.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class DeadTimeEstimateConfig:
     forget_s: float = 10.0
     min_excitation_rad: float = 0.005
     min_evidence_s: float = 0.5
+    switch_margin: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -57,6 +59,9 @@ class DeadTimeEstimateConfig:
                     or not math.isfinite(value) or value <= 0.0):
                 raise ValueError(f"DeadTimeEstimateConfig.{f.name} must be a finite number "
                                  f"> 0, got {value!r}")
+        if self.switch_margin >= 1.0:
+            raise ValueError("DeadTimeEstimateConfig.switch_margin must be < 1, got "
+                             f"{self.switch_margin!r}")
         if self.max_dead_time_s > 1.0 or self.step_s > self.max_dead_time_s:
             raise ValueError("DeadTimeEstimateConfig: step_s <= max_dead_time_s <= 1 s must "
                              f"hold, got {self.step_s!r}, {self.max_dead_time_s!r}")
@@ -93,6 +98,7 @@ class DeadTimeEstimate:
         self.candidates_s = config.step_s * np.arange(
             round(config.max_dead_time_s / config.step_s) + 1)
         self._belief_index = self._nearest(belief_s)
+        self._in_use = self._belief_index
         self._grids: dict[int, _Window] = {}
         self._measurements: deque[tuple[float, float]] = deque()
         self._cost = np.zeros(len(self.candidates_s))
@@ -145,7 +151,13 @@ class DeadTimeEstimate:
         self._last_informative_s = t_s
         self.evidence_s += dt
         if self.evidence_s >= cfg.min_evidence_s:
-            self.dead_time_s = float(self.candidates_s[int(np.argmin(self._cost))])
+            best = int(np.argmin(self._cost))
+            # a new candidate only once it explains clearly better than the one in use: the
+            # sums of two neighbours differ by little more than the noise, and a dead time
+            # that flips between them moves the command for nothing
+            if self._cost[best] < (1.0 - cfg.switch_margin) * self._cost[self._in_use]:
+                self._in_use = best
+                self.dead_time_s = float(self.candidates_s[best])
         return self.dead_time_s
 
     def _grid(self, steps: int) -> _Window:
