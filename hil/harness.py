@@ -348,8 +348,12 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     try:
         with contextlib.ExitStack() as stack:
             try:
-                plant_bus, ctrl_bus, rec_bus, intruder_bus = (
-                    stack.enter_context(open_bus(bus_spec)) for _ in range(4))
+                plant_bus, ctrl_bus, rec_bus = (
+                    stack.enter_context(open_bus(bus_spec)) for _ in range(3))
+                # a third sender's own bus only when there is one: every bus a frame is sent
+                # on hands a copy of it to each of the others
+                intruder_bus = (stack.enter_context(open_bus(bus_spec))
+                                if injector is not None else plant_bus)
             except (ValueError, OSError, ImportError, can.CanError) as exc:
                 raise LockstepBusError(f"cannot open the bus: {exc}") from exc
             t = 0.0

@@ -87,7 +87,7 @@ from plant_emulator.sensors import (
     steering_status_values,
     vehicle_dynamics_values,
 )
-from plant_emulator.vehicle import VehicleState, outputs, step_rk4
+from plant_emulator.vehicle import VehicleDynamics, VehicleState
 
 COMMAND_MESSAGE = "SteeringCommand"
 # Float tolerance of the limit checks, far below one quantum of the angle signal (2e-5 rad).
@@ -206,6 +206,7 @@ class PlantNode:
         self._speed = config.speed_hold
         #: the speed hold as it acts now: with the driver's brake when the pedal is pressed
         self._hold = self._speed
+        self._vehicle_dynamics: VehicleDynamics | None = None
         #: the driver's hand torque on the steering wheel now [N m, left positive]
         self._torque_nm = 0.0
         driver = config.driver
@@ -252,6 +253,12 @@ class PlantNode:
             self._cycle_ticks[name] = _ticks(period, self._dt, f"{name} cycle time")
             self._latency_ticks[name] = round(lat / self._dt)
         self._truth_ticks = _ticks(config.truth_period_s, self._dt, "truth_period_s")
+        # what is due at each tick of the schedule's period (the frames in identifier order,
+        # and whether a truth sample is), worked out once rather than a test a frame a tick
+        period = math.lcm(self._truth_ticks, *self._cycle_ticks.values())
+        self._schedule = [(tuple(name for name, every in self._cycle_ticks.items()
+                                 if tick % every == 0), tick % self._truth_ticks == 0)
+                          for tick in range(period)]
         self._pending: list[tuple[int, int, can.Message]] = []
         self._seq = 0
         self._truth: list[GroundTruth] = []
@@ -306,7 +313,7 @@ class PlantNode:
         act_p = self._cfg.actuator
         delta = road_wheel_angle_rad(self._act, act_p, t)
         v = self._vehicle
-        out = outputs(v, delta, self._cfg.vehicle, self._cfg.road, self._hold)
+        out = self._dynamics().outputs(v, delta)
 
         def use(force: float, limit: float) -> float:
             return abs(force) / limit if limit > 0.0 else 1.0
@@ -367,8 +374,9 @@ class PlantNode:
         if driver.events:
             self._torque_nm = driver.steer_torque_nm(t)
             decel = driver.brake_decel_mps2(t)
-            self._hold = self._speed if decel == 0.0 else \
-                replace(self._speed, brake_decel_mps2=decel)
+            if decel != self._hold.brake_decel_mps2:
+                self._hold = self._speed if decel == 0.0 else \
+                    replace(self._speed, brake_decel_mps2=decel)
         if act_p.fault_active(ActuatorFaultMode.STUCK, t):
             self._mode, self._fault = ActuatorMode.FAULT, ActuatorFaultCode.STUCK
             return
@@ -407,12 +415,16 @@ class PlantNode:
             target += act_p.steer_compliance_radpnm * self._torque_nm
         # The wheel angle is held over the step (zero-order hold at the plant rate).
         delta = road_wheel_angle_rad(self._act, act_p, t)
-        self._vehicle = step_rk4(self._vehicle, delta, self._cfg.vehicle, self._cfg.road,
-                                 self._hold, self._dt)
+        self._vehicle = self._dynamics().step_rk4(self._vehicle, delta, self._dt)
         self._act = actuator_step(self._act, target, act_p, t, self._dt)
 
-    def _due(self, name: str) -> bool:
-        return self._tick % self._cycle_ticks[name] == 0
+    def _dynamics(self) -> VehicleDynamics:
+        """The car's equations under the speed hold in force (built again when it changes)."""
+        dynamics = self._vehicle_dynamics
+        if dynamics is None or dynamics.speed is not self._hold:
+            dynamics = VehicleDynamics(self._cfg.vehicle, self._cfg.road, self._hold)
+            self._vehicle_dynamics = dynamics
+        return dynamics
 
     def _emit(self, name: str, values: dict[str, float]) -> None:
         emit_tick = self._tick + self._latency_ticks[name]
@@ -422,8 +434,7 @@ class PlantNode:
 
     def _sample(self) -> None:
         db, sens, rng = self._db, self._cfg.sensors, self._rng
-        due = [name for name in self._cycle_ticks if self._due(name)]
-        truth_due = self._tick % self._truth_ticks == 0
+        due, truth_due = self._schedule[self._tick % len(self._schedule)]
         if not due and not truth_due:
             return
         truth = self.ground_truth()

@@ -192,56 +192,130 @@ class VehicleOutputs:
 _Vec = tuple[float, float, float, float, float, float, float]
 
 
-def _evaluate(s: _Vec, steer_rad: float, car: VehicleParams, road: RoadParams,
-              speed: SpeedHoldParams) -> tuple[_Vec, tuple[float, ...]]:
-    """Derivative of the state tuple, and the intermediate quantities of VehicleOutputs."""
-    _, _, psi, vx, vy, r, e_int = s
-    m, iz = car.mass_kg, car.yaw_inertia_kgm2
-    lf, lr, L = car.cg_to_front_m, car.cg_to_rear_m, car.wheelbase_m
-    mu = road.friction
-    sin_phi, cos_phi = math.sin(road.bank_angle_rad), math.cos(road.bank_angle_rad)
-    weight_n = m * G_MPS2 * cos_phi
+class VehicleDynamics:
+    """The equations of motion of one car on one road under one speed hold (the module
+    docstring), with what they need of the parameters worked out once: the plant evaluates
+    them four times a step, a thousand steps a second. Every expression is the one of the
+    equations, in the same order of operations, so the numbers do not depend on it."""
 
-    # Speed hold: critically damped PI; clamped like a traction control, with anti-windup.
-    w = speed.bandwidth_radps
-    err = speed.setpoint_mps - vx
-    fx_cmd = m * (2.0 * w * err + w * w * e_int)
-    fx_cap = DRIVE_FORCE_FRICTION_FRACTION * mu * weight_n * lf / L
-    if speed.brake_decel_mps2 > 0.0:
-        # fading out towards standstill: the brake stops the car and does not reverse it
-        fade = min(max(vx / BRAKE_FADE_SPEED_MPS, 0.0), 1.0)
-        fx, de_int = fade * max(-m * speed.brake_decel_mps2, -fx_cap), 0.0
-    else:
-        fx = min(max(fx_cmd, -fx_cap), fx_cap)
-        saturated_same_way = (fx_cmd > fx_cap and err > 0.0) or (fx_cmd < -fx_cap and err < 0.0)
-        de_int = 0.0 if saturated_same_way else err
+    __slots__ = (
+        "_L",
+        "_brake_n",
+        "_cf",
+        "_cr",
+        "_fx_cap",
+        "_g_sin_phi",
+        "_h",
+        "_iz",
+        "_lf",
+        "_lr",
+        "_m",
+        "_mu",
+        "_setpoint",
+        "_two_w",
+        "_w2",
+        "_weight_lf",
+        "_weight_lr",
+        "car",
+        "road",
+        "speed",
+    )
 
-    # Normal loads; the pitch moment of the drive force at the contact patch moves load rearwards.
-    fz_f = max((weight_n * lr - car.cg_height_m * fx) / L, 0.0)
-    fz_r = max((weight_n * lf + car.cg_height_m * fx) / L, 0.0)
-    limit_f = mu * fz_f
-    limit_r = math.sqrt(max((mu * fz_r) ** 2 - fx * fx, 0.0))
+    def __init__(self, car: VehicleParams, road: RoadParams, speed: SpeedHoldParams) -> None:
+        self.car, self.road, self.speed = car, road, speed
+        m, lf, lr, L = car.mass_kg, car.cg_to_front_m, car.cg_to_rear_m, car.wheelbase_m
+        mu = road.friction
+        sin_phi, cos_phi = math.sin(road.bank_angle_rad), math.cos(road.bank_angle_rad)
+        weight_n = m * G_MPS2 * cos_phi
+        self._m, self._iz, self._lf, self._lr, self._L = m, car.yaw_inertia_kgm2, lf, lr, L
+        self._h, self._mu = car.cg_height_m, mu
+        self._cf, self._cr = car.front_axle_stiffness_npr, car.rear_axle_stiffness_npr
+        self._weight_lr, self._weight_lf = weight_n * lr, weight_n * lf
+        self._fx_cap = DRIVE_FORCE_FRICTION_FRACTION * mu * weight_n * lf / L
+        # the brake's force before the fade (used only with the foot on the pedal)
+        self._brake_n = max(-m * speed.brake_decel_mps2, -self._fx_cap)
+        self._g_sin_phi = -G_MPS2 * sin_phi
+        w = speed.bandwidth_radps
+        self._two_w, self._w2, self._setpoint = 2.0 * w, w * w, speed.setpoint_mps
 
-    vx_slip = max(vx, MIN_SLIP_SPEED_MPS)
-    alpha_f = steer_rad - math.atan2(vy + lf * r, vx_slip)
-    alpha_r = -math.atan2(vy - lr * r, vx_slip)
-    fy_f = fiala_lateral_force_n(alpha_f, car.front_axle_stiffness_npr, limit_f)
-    fy_r = fiala_lateral_force_n(alpha_r, car.rear_axle_stiffness_npr, limit_r)
+    def derivative(self, state: VehicleState, steer_rad: float) -> VehicleState:
+        """d(state)/dt at road-wheel angle ``steer_rad`` [rad], as a VehicleState of rates."""
+        return VehicleState(*self._evaluate(_as_tuple(state), steer_rad, False)[0])
 
-    sin_psi, cos_psi = math.sin(psi), math.cos(psi)
-    g_x = -G_MPS2 * sin_phi * sin_psi
-    g_y = -G_MPS2 * sin_phi * cos_psi
-    sin_d, cos_d = math.sin(steer_rad), math.cos(steer_rad)
-    spec_x = (fx - fy_f * sin_d) / m
-    spec_y = (fy_f * cos_d + fy_r) / m
+    def outputs(self, state: VehicleState, steer_rad: float) -> VehicleOutputs:
+        """Tyre forces, loads and accelerations at ``state`` with road-wheel angle
+        ``steer_rad``."""
+        return VehicleOutputs(*self._evaluate(_as_tuple(state), steer_rad, True)[1])
 
-    dvx = vy * r + spec_x + g_x
-    dvy = -vx * r + spec_y + g_y
-    dr = (lf * fy_f * cos_d - lr * fy_r) / iz
-    deriv = (vx * cos_psi - vy * sin_psi, vx * sin_psi + vy * cos_psi, r, dvx, dvy, dr, de_int)
-    extra = (fx, fz_f, fz_r, alpha_f, alpha_r, fy_f, fy_r, limit_f, limit_r,
-             spec_y + g_y, spec_y, spec_x + g_x + vy * r)
-    return deriv, extra
+    def step_rk4(self, state: VehicleState, steer_rad: float, dt_s: float) -> VehicleState:
+        """Advance ``state`` by ``dt_s`` [s] with the road-wheel angle held at ``steer_rad``."""
+        x, y, psi, vx, vy, r, e = _as_tuple(state)
+        evaluate = self._evaluate
+        k1 = evaluate((x, y, psi, vx, vy, r, e), steer_rad, False)[0]
+        h2 = 0.5 * dt_s
+        k2 = evaluate((x + h2 * k1[0], y + h2 * k1[1], psi + h2 * k1[2], vx + h2 * k1[3],
+                       vy + h2 * k1[4], r + h2 * k1[5], e + h2 * k1[6]), steer_rad, False)[0]
+        k3 = evaluate((x + h2 * k2[0], y + h2 * k2[1], psi + h2 * k2[2], vx + h2 * k2[3],
+                       vy + h2 * k2[4], r + h2 * k2[5], e + h2 * k2[6]), steer_rad, False)[0]
+        k4 = evaluate((x + dt_s * k3[0], y + dt_s * k3[1], psi + dt_s * k3[2],
+                       vx + dt_s * k3[3], vy + dt_s * k3[4], r + dt_s * k3[5],
+                       e + dt_s * k3[6]), steer_rad, False)[0]
+        h6 = dt_s / 6.0
+        return VehicleState(*(a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                              for a, b1, b2, b3, b4 in zip((x, y, psi, vx, vy, r, e), k1, k2,
+                                                           k3, k4, strict=True)))
+
+    def _evaluate(self, s: _Vec, steer_rad: float, with_outputs: bool
+                  ) -> tuple[_Vec, tuple[float, ...]]:
+        """Derivative of the state tuple, and (``with_outputs``) the intermediate quantities
+        of VehicleOutputs."""
+        _, _, psi, vx, vy, r, e_int = s
+        m, lf, lr, L, h, mu = self._m, self._lf, self._lr, self._L, self._h, self._mu
+
+        # Speed hold: critically damped PI; clamped like a traction control, with anti-windup.
+        err = self._setpoint - vx
+        fx_cmd = m * (self._two_w * err + self._w2 * e_int)
+        fx_cap = self._fx_cap
+        if self.speed.brake_decel_mps2 > 0.0:
+            # fading out towards standstill: the brake stops the car and does not reverse it
+            fade = min(max(vx / BRAKE_FADE_SPEED_MPS, 0.0), 1.0)
+            fx, de_int = fade * self._brake_n, 0.0
+        else:
+            fx = min(max(fx_cmd, -fx_cap), fx_cap)
+            saturated_same_way = (fx_cmd > fx_cap and err > 0.0) or (fx_cmd < -fx_cap
+                                                                    and err < 0.0)
+            de_int = 0.0 if saturated_same_way else err
+
+        # Normal loads; the pitch moment of the drive force at the contact patch moves load
+        # rearwards.
+        fz_f = max((self._weight_lr - h * fx) / L, 0.0)
+        fz_r = max((self._weight_lf + h * fx) / L, 0.0)
+        limit_f = mu * fz_f
+        limit_r = math.sqrt(max((mu * fz_r) ** 2 - fx * fx, 0.0))
+
+        vx_slip = max(vx, MIN_SLIP_SPEED_MPS)
+        alpha_f = steer_rad - math.atan2(vy + lf * r, vx_slip)
+        alpha_r = -math.atan2(vy - lr * r, vx_slip)
+        fy_f = fiala_lateral_force_n(alpha_f, self._cf, limit_f)
+        fy_r = fiala_lateral_force_n(alpha_r, self._cr, limit_r)
+
+        sin_psi, cos_psi = math.sin(psi), math.cos(psi)
+        g_x = self._g_sin_phi * sin_psi
+        g_y = self._g_sin_phi * cos_psi
+        sin_d, cos_d = math.sin(steer_rad), math.cos(steer_rad)
+        spec_x = (fx - fy_f * sin_d) / m
+        spec_y = (fy_f * cos_d + fy_r) / m
+
+        dvx = vy * r + spec_x + g_x
+        dvy = -vx * r + spec_y + g_y
+        dr = (lf * fy_f * cos_d - lr * fy_r) / self._iz
+        deriv = (vx * cos_psi - vy * sin_psi, vx * sin_psi + vy * cos_psi, r, dvx, dvy, dr,
+                 de_int)
+        if not with_outputs:
+            return deriv, ()
+        extra = (fx, fz_f, fz_r, alpha_f, alpha_r, fy_f, fy_r, limit_f, limit_r,
+                 spec_y + g_y, spec_y, spec_x + g_x + vy * r)
+        return deriv, extra
 
 
 def _as_tuple(state: VehicleState) -> _Vec:
@@ -252,27 +326,17 @@ def _as_tuple(state: VehicleState) -> _Vec:
 def derivative(state: VehicleState, steer_rad: float, car: VehicleParams, road: RoadParams,
                speed: SpeedHoldParams) -> VehicleState:
     """d(state)/dt at road-wheel angle ``steer_rad`` [rad], as a VehicleState of rates."""
-    return VehicleState(*_evaluate(_as_tuple(state), steer_rad, car, road, speed)[0])
+    return VehicleDynamics(car, road, speed).derivative(state, steer_rad)
 
 
 def outputs(state: VehicleState, steer_rad: float, car: VehicleParams, road: RoadParams,
             speed: SpeedHoldParams) -> VehicleOutputs:
     """Tyre forces, loads and accelerations at ``state`` with road-wheel angle ``steer_rad``."""
-    return VehicleOutputs(*_evaluate(_as_tuple(state), steer_rad, car, road, speed)[1])
+    return VehicleDynamics(car, road, speed).outputs(state, steer_rad)
 
 
 def step_rk4(state: VehicleState, steer_rad: float, car: VehicleParams, road: RoadParams,
              speed: SpeedHoldParams, dt_s: float) -> VehicleState:
-    """Advance ``state`` by ``dt_s`` [s] with the road-wheel angle held at ``steer_rad`` [rad]."""
-    s0 = _as_tuple(state)
-    k1 = _evaluate(s0, steer_rad, car, road, speed)[0]
-    h2 = 0.5 * dt_s
-    s1 = tuple(a + h2 * b for a, b in zip(s0, k1, strict=True))
-    k2 = _evaluate(s1, steer_rad, car, road, speed)[0]  # type: ignore[arg-type]
-    s2 = tuple(a + h2 * b for a, b in zip(s0, k2, strict=True))
-    k3 = _evaluate(s2, steer_rad, car, road, speed)[0]  # type: ignore[arg-type]
-    s3 = tuple(a + dt_s * b for a, b in zip(s0, k3, strict=True))
-    k4 = _evaluate(s3, steer_rad, car, road, speed)[0]  # type: ignore[arg-type]
-    h6 = dt_s / 6.0
-    return VehicleState(*(a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                          for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4, strict=True)))
+    """Advance ``state`` by ``dt_s`` [s] with the road-wheel angle held at ``steer_rad`` [rad]
+    (a loop over many steps keeps one :class:`VehicleDynamics` instead)."""
+    return VehicleDynamics(car, road, speed).step_rk4(state, steer_rad, dt_s)

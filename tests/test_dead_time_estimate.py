@@ -17,27 +17,31 @@ BELIEF_S, TAU_S = 0.05, 0.08
 
 
 def drive(true_dead_time_s: float, command, seconds: float = 4.0, noise_rad: float = 0.0,
-          seed: int = 0) -> tuple[DeadTimeEstimate, list[float]]:
+          seed: int = 0, measured_after_s: float = 0.01, following=lambda t: True,
+          est: DeadTimeEstimate | None = None, start_s: float = 0.0
+          ) -> tuple[DeadTimeEstimate, list[float]]:
     """Commands ``command(t)`` sent every 20 ms into a first-order lag (TAU_S) behind
-    ``true_dead_time_s``, simulated on a 1 ms grid; the wheel measured every 20 ms, 10 ms after
-    each command (the EPS's status frame); the estimate after each measurement."""
+    ``true_dead_time_s``, simulated on a 1 ms grid; the wheel measured every 20 ms,
+    ``measured_after_s`` after each command (the EPS's status frame); the estimate after each
+    measurement. The history keeps what the node's does (the estimate's span and two periods)."""
     rng = np.random.default_rng(seed)
-    est = DeadTimeEstimate(CONFIG, BELIEF_S, TAU_S)
-    history = CommandHistory(CONFIG.span_s + 0.2)
+    est = est or DeadTimeEstimate(CONFIG, BELIEF_S, TAU_S)
+    history = CommandHistory(CONFIG.span_s + 0.04)
     sent: list[tuple[float, float]] = []
     angle, t, estimates = 0.0, 0.0, []
+    t = start_s
     for k in range(round(seconds / 0.02)):
-        t_cmd = 0.02 * k
-        u = command(t_cmd)
+        t_cmd = start_s + 0.02 * k
+        u = command(t_cmd - start_s)
         history.add(t_cmd, u)
         sent.append((t_cmd, u))
-        t_meas = t_cmd + 0.01
+        t_meas = t_cmd + measured_after_s
         while t < t_meas - 1e-12:
             acting = [v for s, v in sent if s + true_dead_time_s <= t + 1e-12]
             angle = lag_step(angle, acting[-1] if acting else 0.0, 0.001, TAU_S)
             t += 0.001
         estimates.append(est.update(t_meas, angle + noise_rad * rng.standard_normal(),
-                                    history))
+                                    history, following(t_meas - start_s)))
     return est, estimates
 
 
@@ -51,6 +55,14 @@ def test_the_estimate_finds_the_dead_time_of_a_delayed_lag(true_s: float) -> Non
     est, estimates = drive(true_s, sweep)
     assert estimates[-1] == pytest.approx(true_s, abs=0.0051)
     assert est.evidence_s >= CONFIG.min_evidence_s
+
+
+@pytest.mark.parametrize("measured_after_s", [0.003, 0.007, 0.0135, 0.019])
+def test_the_estimate_holds_whenever_the_wheel_is_measured(measured_after_s: float) -> None:
+    """The status frame comes at any phase of the command cycle: the window then ends within
+    a sub-step, whose remainder is the lag's exact response to the command in force."""
+    _, estimates = drive(0.11, sweep, measured_after_s=measured_after_s)
+    assert estimates[-1] == pytest.approx(0.11, abs=0.0051)
 
 
 def test_the_estimate_holds_through_the_sensor_s_noise() -> None:
@@ -80,30 +92,54 @@ def test_the_belief_stands_until_enough_evidence() -> None:
 
 
 def test_commands_that_do_not_reach_back_far_enough_are_not_used() -> None:
-    """Right after the actuator starts following (the history begins), the window's commands
-    are unknown: nothing is learned from it."""
-    est = DeadTimeEstimate(CONFIG, BELIEF_S, TAU_S)
-    history = CommandHistory(CONFIG.span_s + 0.2)
-    for k in range(10):
-        history.add(0.02 * k, sweep(0.02 * k))
-        est.update(0.02 * k + 0.01, sweep(0.02 * k), history)
+    """Right after the commands begin, a full window's commands a whole candidate before it
+    are not all known: nothing is learned until they are (0.2 s window + 0.25 s)."""
+    est, _ = drive(0.11, sweep, seconds=0.44)
     assert est.evidence_s == 0.0
+    est, _ = drive(0.11, sweep, seconds=0.6)
+    assert est.evidence_s > 0.0
 
 
-def test_bad_measurements_and_a_clock_that_steps_back_change_nothing() -> None:
+def test_nothing_is_learnt_while_the_actuator_does_not_follow() -> None:
+    """While the driver holds the wheel (or the EPS is not active) the wheel does not follow
+    the commands: those windows, and the ones reaching back into that time, are not used."""
+    est, estimates = drive(0.11, sweep, following=lambda t: t < 0.1 or t > 10.0)
+    assert set(estimates) == {BELIEF_S} and est.evidence_s == 0.0
+    est, estimates = drive(0.11, sweep, seconds=6.0, following=lambda t: t > 2.0)
+    assert estimates[round(2.4 / 0.02)] == BELIEF_S   # 2.0 + the window + 0.25 s not yet
+    assert estimates[-1] == pytest.approx(0.11, abs=0.0051)
+
+
+@pytest.mark.parametrize("back_s", [3.0, 1.0e4])
+def test_a_clock_that_steps_back_restarts_the_window_and_keeps_the_estimate(back_s) -> None:
+    """The node's clock stepped back (its time line restarts): the estimate keeps what it
+    learnt, and learns on in the new time line (no negative time, no overflow)."""
     est, _ = drive(0.11, sweep)
-    before = est.dead_time_s
+    assert est.dead_time_s == pytest.approx(0.11, abs=0.0051)
+    evidence = est.evidence_s
+    est, estimates = drive(0.11, sweep, est=est, start_s=4.0 - back_s)
+    assert estimates[-1] == pytest.approx(0.11, abs=0.0051)
+    assert est.evidence_s > evidence
+
+
+def test_bad_measurements_change_nothing() -> None:
+    est, _ = drive(0.11, sweep)
+    before, evidence = est.dead_time_s, est.evidence_s
     history = CommandHistory(1.0)
     assert est.update(math.nan, 0.0, history) == before
-    assert est.update(1.0, math.inf, history) == before
-    assert est.update(0.5, 0.0, history) == before   # stepped back: the window restarts
-    assert est.dead_time_s == before
+    assert est.update(10.0, math.inf, history) == before
+    assert (est.dead_time_s, est.evidence_s) == (before, evidence)
+
+
+def test_a_belief_beyond_the_candidates_is_refused() -> None:
+    with pytest.raises(ValueError, match="believed dead time"):
+        DeadTimeEstimate(CONFIG, CONFIG.max_dead_time_s + 0.01, TAU_S)
 
 
 @pytest.mark.parametrize(("field", "value"), [
     ("enabled", 1), ("max_dead_time_s", 0.0), ("max_dead_time_s", 2.0), ("step_s", math.nan),
     ("window_s", -0.1), ("step_s", 0.5), ("forget_s", True), ("min_evidence_s", math.inf),
-    ("switch_margin", 1.0), ("switch_margin", 0.0),
+    ("switch_margin", 1.0), ("switch_margin", -0.1),
 ])
 def test_bad_settings_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):

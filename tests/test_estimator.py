@@ -299,13 +299,13 @@ CONFIDENT = EstimatorParams(process_noise_bound=(1e-4, 1e-4, 1e-4, 1e-4))
 
 
 def test_a_run_beyond_the_gate_is_fused_on_its_edge_after_soft_gate_after():
-    """A yaw rate that runs away from the model at 1 rad/s^2 (the tyres at their limit) in a
-    filter sure of its model: the hard gate locks it out, the soft one refuses the first three
-    and then fuses the rest on the gate's edge (the closed loop at the friction limit is
+    """A yaw rate that runs away from the model (the tyres at their limit) in a filter sure of
+    its model, 5 to 10 sigmas off: the hard gate locks it out, the soft one refuses the first
+    three and then fuses the rest on the gate's edge (the closed loop at the friction limit is
     test_lookahead's)."""
     hard, soft = started(CONFIDENT), started(replace(CONFIDENT, soft_gate_after=3))
     for est in (hard, soft):
-        verdicts = _yaw_rate_run(est, 0.05, 30, ramp_radps2=1.0)
+        verdicts = _yaw_rate_run(est, 0.015, 30, ramp_radps2=0.05)
         assert verdicts[:3] == [Verdict.GATED] * 3
     assert hard.snapshot().yaw_rate.gated == 30
     snap = soft.snapshot()
@@ -355,20 +355,61 @@ def test_a_short_spike_is_still_refused_with_the_soft_gate(spike):
 def test_a_late_run_beyond_the_gate_is_fused_on_its_edge_too():
     """The replay path (each measurement 5 ms old) softens as the current one does."""
     est = started(replace(CONFIDENT, soft_gate_after=3))
-    verdicts = _yaw_rate_run(est, 0.05, 10, late_s=0.005, ramp_radps2=1.0)
+    verdicts = _yaw_rate_run(est, 0.015, 10, late_s=0.005, ramp_radps2=0.05)
     assert verdicts[:3] == [Verdict.GATED] * 3 and verdicts[3:] == [Verdict.ACCEPTED] * 7
     assert est.snapshot().yaw_rate.softened == 7
 
 
-def test_the_pose_is_never_softened():
+@pytest.mark.parametrize("heading", [0.01, None])
+def test_the_pose_is_never_softened(heading):
     """A localisation that jumped is refused (and restarts the filter after its run), never
-    dragged in on the gate's edge."""
+    dragged in on the gate's edge (the pose's row alone as much as both)."""
     est = started(SOFT)
     for _ in range(5):
         t = est.time_s + 0.02
         est.predict_to(t, SPEED_MPS, 0.0, 0.0)
-        assert est.update_pose(t, 2.1, 0.01) is Verdict.GATED
-    assert est.snapshot().pose.softened == 0 and est.snapshot().pose.gated == 5
+        assert est.update_pose(t, 2.1, heading) is Verdict.GATED
+    snap = est.snapshot()
+    assert snap.pose.softened == 0 and snap.pose.gated == 5
+
+
+def test_the_accelerometer_is_never_softened():
+    """A stuck accelerometer has no plausibility check that would end its run: whatever it
+    reads beyond the gate is refused, never fused on the gate's edge (the tubesteer filter,
+    which fuses it)."""
+    params = replace(EstimatorParams(disturbance_state=True, bank_state=True),
+                     soft_gate_after=3)
+    est = started(params)
+    verdicts = []
+    for k in range(1, 51):
+        t = est.time_s + 0.01
+        est.predict_to(t, SPEED_MPS, 0.0, 0.0)
+        verdicts.append(est.update_lateral_acceleration(t, 8.0, SPEED_MPS, 0.0, 0.0))
+        if k % 2 == 0:
+            est.update_pose(t, 0.1, 0.01)
+    snap = est.snapshot()
+    assert Verdict.GATED in verdicts
+    assert snap.lateral_acceleration.softened == 0
+
+
+def test_beyond_ten_sigmas_the_soft_gate_refuses():
+    """A yaw rate 100 thresholds beyond the gate is an outlier or a gyro gone wrong, never the
+    model's error: refused in a soft run too."""
+    est = started(replace(CONFIDENT, soft_gate_after=3))
+    verdicts = _yaw_rate_run(est, 1.0, 10)
+    assert verdicts == [Verdict.GATED] * 10
+    assert est.snapshot().yaw_rate.softened == 0
+
+
+def test_a_new_estimate_starts_no_run_beyond_the_gate():
+    """After the filter restarts, the spike protection holds again from the first sample."""
+    est = started(replace(CONFIDENT, soft_gate_after=3))
+    _yaw_rate_run(est, 0.015, 10, ramp_radps2=0.05)
+    assert est.snapshot().yaw_rate.consecutive_gated == 10
+    est.reset()
+    est.predict_to(est_time := 10.0, SPEED_MPS, 0.0, 0.0)
+    est.update_pose(est_time, 0.1, 0.01)
+    assert est.snapshot().yaw_rate.consecutive_gated == 0
 
 
 def test_heading_error_off_by_two_pi_is_the_same_angle():

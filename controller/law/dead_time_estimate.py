@@ -14,11 +14,12 @@ grid (0 to ``max_dead_time_s`` in ``step_s``), the wheel is simulated over the w
 driven by the commands sent theta_j before, in sub-steps of the same ``step_s``: the lag's exact
 discrete response is one weighted sum per candidate, and as the candidates are whole sub-steps
 apart, every candidate reads the same sequence of commands, shifted (one look-up of the
-commands for all, a sliding window for each). The last part of a sub-step the window does not
-fill is added to the end to first order. The squared one-window errors are summed per
+commands for all, a correlation for each). The part of the window after the whole sub-steps
+is the lag's exact response to the command then. The squared one-window errors are summed per
 candidate with exponential forgetting (time constant ``forget_s`` of informative windows);
-a window counts only while the commands moved by at least ``min_excitation_rad`` in it and the
-actuator followed every one of them (the node keeps the commands only while it does). The
+a window counts only if the commands moved by at least ``min_excitation_rad`` in it and the
+actuator followed all of them (the node says when it follows: steering engaged, the EPS
+active, no driver's hand torque; the window must start after that began). The
 estimate is the candidate of least sum once ``min_evidence_s`` of informative windows are in
 (the belief before), moved to another only when that one's sum is lower by the fraction
 ``switch_margin``. Units: s, rad; times on the node's clock.
@@ -55,10 +56,11 @@ class DeadTimeEstimateConfig:
                              f"got {self.enabled!r}")
         for f in fields(self)[1:]:
             value = getattr(self, f.name)
+            least_ok = f.name == "switch_margin" and value == 0.0  # no hysteresis
             if (isinstance(value, bool) or not isinstance(value, int | float)
-                    or not math.isfinite(value) or value <= 0.0):
+                    or not math.isfinite(value) or (value <= 0.0 and not least_ok)):
                 raise ValueError(f"DeadTimeEstimateConfig.{f.name} must be a finite number "
-                                 f"> 0, got {value!r}")
+                                 f"> 0 (switch_margin >= 0), got {value!r}")
         if self.switch_margin >= 1.0:
             raise ValueError("DeadTimeEstimateConfig.switch_margin must be < 1, got "
                              f"{self.switch_margin!r}")
@@ -78,8 +80,9 @@ class DeadTimeEstimateConfig:
 @dataclass(frozen=True)
 class _Window:
     """One window length's constants: the sub-steps' command times from its start
-    [s] (for the candidates' shared sequence), the lag's decay over it, its weights of the
-    commands (reversed for np.convolve) and, per candidate, the index of its last command."""
+    [s] (for the candidates' shared sequence, one more for the remainder), the lag's decay over
+    the whole sub-steps, their weights of the commands (reversed for np.convolve) and, per
+    candidate, the index of its command over the remainder."""
 
     offsets_s: np.ndarray
     decay: float
@@ -92,6 +95,9 @@ class DeadTimeEstimate:
 
     def __init__(self, config: DeadTimeEstimateConfig, belief_s: float,
                  time_constant_s: float) -> None:
+        if not 0.0 <= belief_s <= config.max_dead_time_s:
+            raise ValueError(f"the believed dead time {belief_s!r} s must be within the "
+                             f"estimate's candidates, 0 to {config.max_dead_time_s!r} s")
         self.config = config
         self.belief_s = belief_s
         self.time_constant_s = time_constant_s
@@ -104,49 +110,63 @@ class DeadTimeEstimate:
         self._cost = np.zeros(len(self.candidates_s))
         self.evidence_s = 0.0
         self._last_informative_s = math.nan
+        self._following_since_s = math.nan
         self.dead_time_s = belief_s
 
     def reset(self) -> None:
-        """Forget the measurements of the window (the actuator stopped following); the sums
-        stay: the car and its EPS are the same."""
+        """Forget the window (the actuator stopped following, or the clock stepped back);
+        the sums stay: the car and its EPS are the same."""
         self._measurements.clear()
+        self._last_informative_s = math.nan
+        self._following_since_s = math.nan
 
-    def update(self, t_s: float, angle_rad: float, history: CommandHistory) -> float:
-        """Take in the wheel angle [rad] measured at ``t_s``, with the commands sent (and
-        followed) in ``history``; returns the estimate [s]."""
+    def update(self, t_s: float, angle_rad: float, history: CommandHistory,
+               following: bool = True) -> float:
+        """Take in the wheel angle [rad] measured at ``t_s``, with the commands sent in
+        ``history``; ``following``: whether the actuator follows the commands now (steering
+        engaged, the EPS active, no driver on the wheel). A window counts only if the actuator
+        has followed since before its oldest command. Returns the estimate [s]."""
         cfg = self.config
         meas = self._measurements
+        if not following:
+            self.reset()
+            return self.dead_time_s
         if not (math.isfinite(t_s) and math.isfinite(angle_rad)):
             return self.dead_time_s
         if meas and t_s <= meas[-1][0]:
             if t_s < meas[-1][0]:
-                meas.clear()  # the clock stepped back
-            else:
-                return self.dead_time_s
+                self.reset()  # the clock stepped back
+            return self.dead_time_s
+        if math.isnan(self._following_since_s):
+            self._following_since_s = t_s
         meas.append((t_s, angle_rad))
         while len(meas) > 1 and meas[1][0] <= t_s - cfg.window_s:
             meas.popleft()
         t0, angle0 = meas[0]
         oldest = history.oldest_s
+        reach = t0 - cfg.max_dead_time_s
         if (t_s - t0 < cfg.window_s - cfg.step_s / 2 or not math.isfinite(oldest)
-                or oldest > t0 - cfg.max_dead_time_s):
+                or oldest > reach or self._following_since_s > reach):
             return self.dead_time_s
         count = len(self.candidates_s)
         steps = max(1, int((t_s - t0) / cfg.step_s))
         grid = self._grid(steps)
         # the command in force at the middle of sub-step i for candidate j is the one at
-        # t0 + (i - j + 1/2) h: one sequence, from j = count - 1 back to i = steps - 1
+        # t0 + (i - j + 1/2) h: one sequence, from j = count - 1 back to i = steps (the
+        # remainder of the window after the whole sub-steps)
         times, values = history.arrays()
         sequence = values[np.searchsorted(times, t0 + grid.offsets_s, side="right") - 1]
         belief = sequence[count - 1 - self._belief_index:][:steps]
         if belief.max() - belief.min() < cfg.min_excitation_rad:
             return self.dead_time_s
         # the m-th sum of the correlation is the candidate count - 1 - m's
-        predicted = (grid.decay * angle0 + np.convolve(sequence, grid.kernel, "valid"))[::-1]
-        predicted += ((t_s - t0 - steps * cfg.step_s) / self.time_constant_s
-                      * (sequence[grid.last] - predicted))
+        predicted = (grid.decay * angle0
+                     + np.convolve(sequence[:-1], grid.kernel, "valid"))[::-1]
+        last = sequence[grid.last]
+        remainder = math.exp(-(t_s - t0 - steps * cfg.step_s) / self.time_constant_s)
+        predicted = last + (predicted - last) * remainder
         dt = t_s - self._last_informative_s
-        dt = min(dt, cfg.window_s) if math.isfinite(dt) else 0.0
+        dt = min(max(dt, 0.0), cfg.window_s) if math.isfinite(dt) else 0.0
         self._cost = math.exp(-dt / cfg.forget_s) * self._cost + (predicted - angle_rad) ** 2
         self._last_informative_s = t_s
         self.evidence_s += dt
@@ -166,9 +186,9 @@ class DeadTimeEstimate:
         if grid is None:
             count, h = len(self.candidates_s), self.config.step_s
             a = math.exp(-h / self.time_constant_s)
-            grid = _Window(h * (np.arange(-(count - 1), steps) + 0.5), a**steps,
+            grid = _Window(h * (np.arange(-(count - 1), steps + 1) + 0.5), a**steps,
                            (1.0 - a) * a ** np.arange(steps),
-                           count - 1 + steps - 1 - np.arange(count))
+                           count - 1 + steps - np.arange(count))
             self._grids[steps] = grid
         return grid
 

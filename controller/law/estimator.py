@@ -314,7 +314,7 @@ class ErrorStateEstimator:
         offset = np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
         R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
         return self._fuse(tally, t_s, np.array([lateral_acceleration_mps2]), H, R, offset,
-                          [False], soft=True)
+                          [False])
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """(state, covariance) as fresh copies, NaN while not initialised: the part of
@@ -405,6 +405,9 @@ class ErrorStateEstimator:
             variances.append(p.bank_initial_std_mps2**2)
         self._kf.x = x[:, None]
         self._kf.P = np.diag(variances)
+        # a new estimate starts no run beyond the gate (a soft run's first samples are refused)
+        for tally in self._tallies.values():
+            tally.consecutive_gated = 0
         self._origin_s = float(t_s)
         self._ticks = 0
         self._history.clear()
@@ -483,7 +486,7 @@ class ErrorStateEstimator:
             v1 = wrap_angle(z[1] - h1) if j == _HEADING_ROW else z[1] - h1
             nis = nis_2(P.item(i, i) + variances[0], P.item(i, j), P.item(j, j) + variances[1],
                         v0, v1)
-        scale = self._gate.admit(tally, nis, dof, soft and dof == 1)
+        scale = self._gate.admit(tally, nis, dof, soft)
         if scale == REFUSED:
             return Verdict.GATED
         if scale != WITHIN_GATE:

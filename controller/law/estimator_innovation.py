@@ -37,6 +37,11 @@ def nis_2(a: float, b: float, c: float, v0: float, v1: float) -> float:
 WITHIN_GATE = 1.0
 #: its answer for a measurement refused
 REFUSED = 0.0
+#: beyond this many times the threshold a measurement is refused even in a soft run: an
+#: innovation of more than 10 of its sigmas is an outlier or a sensor gone wrong, never the
+#: model's error the soft gate is for (at the friction limit the yaw rate's NIS stays within
+#: about 6 thresholds)
+SOFT_MAX_RATIO = 100.0
 
 
 class InnovationGate:
@@ -65,18 +70,18 @@ class InnovationGate:
               ) -> float:
         """The factor the update's S is to be scaled by for a measurement of NIS ``nis`` over
         ``dof`` rows: :data:`WITHIN_GATE` (1) within the gate; beyond it :data:`REFUSED` (0,
-        counted as gated), or, for a ``soft`` kind once ``soft_after`` in a row were beyond
-        it, NIS / threshold (> 1): the measurement put on the gate's edge, its NIS with the
-        scaled S exactly the threshold. Its step then shrinks as its innovation grows (for one
-        row, P threshold / innovation): a moderate run, the model's error, is followed, an
-        absurd one barely moves the estimate. The NIS is recorded."""
+        counted as gated), or, for a ``soft`` kind of one row once ``soft_after`` in a row were
+        beyond it and while the NIS is at most :data:`SOFT_MAX_RATIO` thresholds,
+        NIS / threshold (> 1): the measurement put on the gate's edge, its NIS with the scaled
+        S exactly the threshold. Its step then shrinks as its innovation grows (P threshold /
+        innovation): a moderate run, the model's error, is followed. The NIS is recorded."""
         tally.last_nis, tally.last_nis_dof = nis, dof
         threshold = self._threshold[dof]
         if math.isfinite(nis) and nis <= threshold:
             return WITHIN_GATE
         tally.consecutive_gated += 1
-        if (soft and 0 < self._soft_after < tally.consecutive_gated
-                and math.isfinite(nis)):
+        if (soft and dof == 1 and 0 < self._soft_after < tally.consecutive_gated
+                and nis <= SOFT_MAX_RATIO * threshold):
             return nis / threshold
         tally.gated += 1
         return REFUSED

@@ -76,19 +76,21 @@ class EstimatorParams:
 
     Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
     the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
-    measurement in a thousand is refused). ``soft_gate_after`` (the inertial sensors: the yaw
-    rate and the lateral acceleration, not the pose): after that many of one kind beyond the
-    gate in a row, the next ones beyond it are fused on the gate's edge: their innovation
-    covariance S scaled by NIS / threshold, so that each moves the estimate by P threshold /
-    innovation (one row), a step that shrinks as the innovation grows, and the covariance
-    shrinks less than for a measurement within. A run of innovations that large is the
-    model's error, not an outlier: near the tyres' limit the linear yaw model misses the yaw
-    acceleration, and a hard gate would lock the gyro out until the model agrees again (a
-    second and more at the friction limit, the disturbance estimate frozen meanwhile). A
-    spike of up to ``soft_gate_after`` samples is still refused, and an absurd run (the yaw
-    rate against a kinked path's curvature) barely moves the estimate (a redescending
-    influence: the innovation clipped at the gate, Huber's choice, follows such a run and
-    was measured worse on a 1 m step of the path); 0 keeps the hard gate.
+    measurement in a thousand is refused). ``soft_gate_after`` (the yaw rate only: the pose
+    may jump for good, and a stuck accelerometer has no plausibility check that would end its
+    run): after that many beyond the gate in a row, the next ones beyond it, up to 100 times
+    the threshold (10 sigmas), are fused on the gate's edge: their innovation covariance S
+    scaled by NIS / threshold, so that each moves the estimate by P threshold / innovation, a
+    step that shrinks as the innovation grows, and the covariance shrinks less than for a
+    measurement within. A run of innovations that large is the model's error, not an
+    outlier: near the tyres' limit the linear yaw model misses the yaw acceleration, and a hard
+    gate would lock the gyro out until the model agrees again (a second and more at the
+    friction limit, the disturbance estimate frozen meanwhile). A spike of up to
+    ``soft_gate_after`` samples is still refused, and so is anything beyond 10 sigmas (the yaw
+    rate against a kinked path's curvature, a gyro gone wrong). The run's steps add up: a gyro
+    stuck a few sigmas off is followed, as any other model error would be, until the node's
+    yaw-rate plausibility check (the gyro's integral against the pose's heading) ends it. 0
+    keeps the hard gate.
 
     Initialisation from the first pose with both rows: e_y and e_psi from it (with the
     measurement variances), de_y = de_psi = 0 with ``initial_lateral_speed_std_mps`` and

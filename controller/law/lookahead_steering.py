@@ -64,9 +64,12 @@ class LookaheadSteering:
                           if estimate.enabled else None)
         # commands older than the dead time plus the oldest wheel measurement still matter,
         # and the estimate's window behind its longest candidate
+        # (and a command period and a measurement's more: the window's oldest command is the
+        # one in force before the span, and the measurements come between the commands)
         self.history = CommandHistory(max(actuator.dead_time_s + 0.2,
                                           estimate.max_dead_time_s + 0.2,
-                                          estimate.span_s if estimate.enabled else 0.0))
+                                          estimate.span_s if estimate.enabled else 0.0)
+                                      + 2.0 * config.sample_time_s)
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
@@ -120,11 +123,12 @@ class LookaheadSteering:
         return SteeringDecision(result.delta_feedback_rad, result.delta_feedback_rad, math.nan,
                                 disturbance, result, result.nominal_inputs.tolist()[1:])
 
-    def observe(self, steer_rad: float, steer_time_s: float) -> None:
+    def observe(self, steer_rad: float, steer_time_s: float, following: bool) -> None:
         """Take in the wheel angle [rad] measured at ``steer_time_s`` once the cycle's command
-        has gone out: the dead-time estimate learns from it (off the latency path)."""
+        has gone out, and whether the actuator follows the commands: the dead-time estimate
+        learns from it (off the latency path)."""
         if self.dead_time is not None:
-            self.dead_time.update(steer_time_s, steer_rad, self.history)
+            self.dead_time.update(steer_time_s, steer_rad, self.history, following)
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""

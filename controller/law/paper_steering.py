@@ -65,7 +65,7 @@ class PaperSteering:
     def sent(self, t_s: float, command_rad: float) -> None:
         """The paper's model has no actuator: nothing to keep."""
 
-    def observe(self, steer_rad: float, steer_time_s: float) -> None:
+    def observe(self, steer_rad: float, steer_time_s: float, following: bool) -> None:
         """Nothing to learn: the paper's law has no actuator model."""
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:

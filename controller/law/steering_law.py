@@ -115,9 +115,10 @@ class SteeringLaw(Protocol):
         """The cycle's request."""
         ...
 
-    def observe(self, steer_rad: float, steer_time_s: float) -> None:
-        """The wheel angle [rad] measured at ``steer_time_s``, given after the cycle's command
-        has gone out (what the law learns from it, off the latency path)."""
+    def observe(self, steer_rad: float, steer_time_s: float, following: bool) -> None:
+        """The wheel angle [rad] measured at ``steer_time_s`` and whether the actuator follows
+        the commands now, given after the cycle's command has gone out (what the law learns
+        from it, off the latency path)."""
         ...
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:

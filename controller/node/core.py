@@ -72,6 +72,7 @@ _log = logging.getLogger(__name__)
 ACTUATOR_STATE_FAULT = 5
 ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
 ACTUATOR_STATE_READY = 1
+ACTUATOR_STATE_ACTIVE = 2
 #: SteeringStatus.ActuatorFault: the EPS gave the wheel to the driver's hands
 ACTUATOR_FAULT_DRIVER_OVERRIDE = 5
 POSE_STATUS_INVALID = 0
@@ -307,6 +308,12 @@ class ControllerCore:
             self._pending = self._decision(now_s, command)
             return [frame]
 
+    def _following(self) -> bool:
+        """Whether the actuator follows the commands: steering, the EPS active and no hand
+        torque on the wheel (below the override threshold)."""
+        return (self.mode.mode.steering and self._actuator_state == ACTUATOR_STATE_ACTIVE
+                and abs(self._driver_torque_nm) < self.setup.node.driver_torque_threshold_nm)
+
     def _dead_time(self) -> float:
         """The law's dead time now [s], logged once it has moved by 10 ms or more since it was
         last logged (the online estimate learning the EPS)."""
@@ -329,7 +336,10 @@ class ControllerCore:
             return []
         fields = self._record_fields(pending)
         try:
-            self.law.observe(self._steer_meas, self._steer_time_s)
+            self.law.observe(self._steer_meas, self._steer_time_s, self._following())
+        except Exception:  # what the law learns is not worth a fault: it keeps what it had
+            self.counts["learning_errors"] += 1
+        try:
             fields["dead_time_s"] = self._dead_time()
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),

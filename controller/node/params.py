@@ -102,6 +102,12 @@ class ControllerParams:
         if max(periods.values()) - min(periods.values()) > 1e-12:
             raise ValueError("the control period must be the same everywhere, got "
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
+        estimate = self.lookahead.dead_time
+        if estimate.enabled and self.actuator.dead_time_s > estimate.max_dead_time_s:
+            raise ValueError(f"actuator.dead_time_s ({self.actuator.dead_time_s!r} s) is beyond "
+                             f"lookahead.dead_time.max_dead_time_s "
+                             f"({estimate.max_dead_time_s!r} s), the longest the estimate "
+                             f"considers")
         # the paper MPC's own check has no upper bound: N = 100000 asked for 5.7 GB before
         # the bus was opened; both profiles' horizons share the tubesteer MPC's bound
         if self.mpc.horizon > MAX_HORIZON:
@@ -113,9 +119,9 @@ class ControllerParams:
 #: the accelerometer feels: its LatAccel is fused, see TUBESTEER_NODE) and the bank's gravity
 #: (which it does not), both entering the prediction and its a_y constraint. The tyres' random
 #: walk is faster than the bank's: their mismatch changes with the lateral acceleration, as
-#: fast as the car corners, the bank with the road. The gyro and the accelerometer are fused
-#: on the gate's edge after 3 in a row beyond it (30 ms): at the friction limit the linear
-#: yaw model is wrong for a second and more, and a hard gate locks the gyro out for as long.
+#: fast as the car corners, the bank with the road. The gyro is fused on the gate's edge after
+#: 3 in a row beyond it (30 ms): at the friction limit the linear yaw model is wrong for a
+#: second and more, and a hard gate locks the gyro out for as long.
 TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
                                       disturbance_random_walk_mps2_per_sqrt_s=0.5,
                                       soft_gate_after=3)
