@@ -48,7 +48,7 @@ class DeadTimeEstimateConfig:
     forget_s: float = 10.0
     min_excitation_rad: float = 0.005
     min_evidence_s: float = 0.5
-    switch_margin: float = 0.1
+    switch_margin: float = 0.2
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
