@@ -64,6 +64,7 @@ from hil.campaign_spec import (
     SpecError,
     case_setup,
     load_spec,
+    packaged_campaigns,
     plan,
     scenario_values,
 )
@@ -343,7 +344,8 @@ def _require_dask() -> str | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", metavar="SPEC.toml", help="the campaign (hil/campaign.py says "
                         "what it holds; docs/campaigns.md shows examples), or the name of a "
-                        "packaged one (hil/campaigns: robustness_paper)")
+                        "packaged one (hil/campaigns: "
+                        f"{', '.join(packaged_campaigns())})")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output directory; a rerun into it skips the runs finished there")
     parser.add_argument("--workers", type=int, default=None, metavar="N",

@@ -34,6 +34,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from controller.law.actuator_model import CommandHistory
+from controller.law.field_checks import check_flags, check_positive
 
 
 @dataclass(frozen=True)
@@ -51,16 +52,9 @@ class DeadTimeEstimateConfig:
     switch_margin: float = 0.2
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"DeadTimeEstimateConfig.enabled must be a bool, "
-                             f"got {self.enabled!r}")
-        for f in fields(self)[1:]:
-            value = getattr(self, f.name)
-            least_ok = f.name == "switch_margin" and value == 0.0  # no hysteresis
-            if (isinstance(value, bool) or not isinstance(value, int | float)
-                    or not math.isfinite(value) or (value <= 0.0 and not least_ok)):
-                raise ValueError(f"DeadTimeEstimateConfig.{f.name} must be a finite number "
-                                 f"> 0 (switch_margin >= 0), got {value!r}")
+        check_flags(self, ["enabled"])
+        # switch_margin 0: no hysteresis
+        check_positive(self, [f.name for f in fields(self)[1:]], may_be_zero=["switch_margin"])
         if self.switch_margin >= 1.0:
             raise ValueError("DeadTimeEstimateConfig.switch_margin must be < 1, got "
                              f"{self.switch_margin!r}")

@@ -51,7 +51,9 @@ from controller.law.estimator_innovation import (
     WITHIN_GATE,
     InnovationGate,
     SmallInverse,
+    count_fused,
     nis_2,
+    on_edge,
     wrap_angle,
     wrap_rows,
 )
@@ -74,21 +76,6 @@ _HALF = np.array(0.5)
 # hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
 # on the latency path
 _ACCEPTED = Verdict.ACCEPTED
-
-
-def _on_edge(R: np.ndarray, S: np.ndarray, scale: float) -> np.ndarray:
-    """The measurement noise that puts a measurement on the gate's edge: R + (scale - 1) S,
-    so that the update's S is ``scale`` times the one gated (R itself within the gate)."""
-    return R if scale == WITHIN_GATE else R + (scale - 1.0) * S
-
-
-def _count_fused(tally: MeasurementCounters, on_edge: bool) -> None:
-    """Count a fused measurement: on the gate's edge (the run beyond it goes on) or within."""
-    if on_edge:
-        tally.softened += 1
-    else:
-        tally.accepted += 1
-        tally.consecutive_gated = 0
 
 
 def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
@@ -490,8 +477,7 @@ class ErrorStateEstimator:
         if scale == REFUSED:
             return Verdict.GATED
         if scale != WITHIN_GATE:
-            # on the gate's edge (_on_edge): R + (scale - 1) S, S = P[i, i] + R
-            variances = (variances[0] + (scale - 1.0) * (P.item(i, i) + variances[0]),)
+            variances = (on_edge(variances[0], P.item(i, i) + variances[0], scale),)
         # filterpy forms y = z - H x itself: H x + innovation keeps a wrapped heading wrapped
         z_column = row_set.z
         z_column[0, 0] = h0 + v0
@@ -530,9 +516,8 @@ class ErrorStateEstimator:
         scale = self._gate.admit_innovation(tally, innovation, S, soft)
         if scale == REFUSED:
             return Verdict.GATED
-        self._update((hx + innovation)[:, None], _on_edge(R, S, scale), H)
-        # no copies: see _fuse_rows
-        return self._fused(tally, self._ticks, x, P, scale != WITHIN_GATE)
+        self._update((hx + innovation)[:, None], on_edge(R, S, scale), H)
+        return self._fused(tally, self._ticks, x, P, scale != WITHIN_GATE)  # no copies (_fuse_rows)
 
     def _fuse_late(self, tally: MeasurementCounters, tick: int, z: np.ndarray, H: np.ndarray,
                    R: np.ndarray, offset: np.ndarray, wrap: list[bool], soft: bool = False
@@ -551,7 +536,7 @@ class ErrorStateEstimator:
         if scale == REFUSED:
             self._restore(saved, saved_history)
             return Verdict.GATED
-        self._update((H @ x[:, 0] + innovation)[:, None], _on_edge(R, S, scale), H)
+        self._update((H @ x[:, 0] + innovation)[:, None], on_edge(R, S, scale), H)
         self._step(cut.inputs, cut.end - tick)
         for segment in later:
             self._step(segment.inputs, segment.steps)
@@ -560,7 +545,7 @@ class ErrorStateEstimator:
             self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
-        _count_fused(tally, scale != WITHIN_GATE)
+        count_fused(tally, scale != WITHIN_GATE)
         self._history.newest_fused_tick = tick
         self._history.prune(self._ticks)
         return Verdict.ACCEPTED
@@ -588,8 +573,8 @@ class ErrorStateEstimator:
         self._history.restore(saved_history)
 
     def _fused(self, tally: MeasurementCounters, tick: int, x_before: np.ndarray,
-               P_before: np.ndarray, on_edge: bool = False) -> Verdict:
-        """Count an update at ``tick`` (``on_edge``: one beyond the gate, fused on its edge),
+               P_before: np.ndarray, softened: bool = False) -> Verdict:
+        """Count an update at ``tick`` (``softened``: one beyond the gate, fused on its edge),
         or undo it (restore x_before, P_before) if not finite."""
         # _finite_or_restore written out, and no max() or pruning of nothing: the pose's update
         # ends here on the latency path, where a Python call costs as much as the work around it
@@ -599,7 +584,7 @@ class ErrorStateEstimator:
             self._numerical_faults += 1
             tally.invalid += 1
             return Verdict.INVALID
-        _count_fused(tally, on_edge)
+        count_fused(tally, softened)
         history = self._history
         if tick > history.newest_fused_tick:
             history.newest_fused_tick = tick

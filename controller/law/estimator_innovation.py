@@ -87,6 +87,22 @@ class InnovationGate:
         return REFUSED
 
 
+def on_edge(R: np.ndarray | float, S: np.ndarray | float, scale: float) -> np.ndarray | float:
+    """The measurement noise that puts a measurement on the gate's edge: R + (scale - 1) S,
+    the update's S then ``scale`` times the one gated (:meth:`InnovationGate.admit`; R itself
+    within the gate). Arrays or, for one row, floats."""
+    return R if scale == WITHIN_GATE else R + (scale - 1.0) * S
+
+
+def count_fused(tally: MeasurementCounters, on_the_edge: bool) -> None:
+    """Count a fused measurement: on the gate's edge (the run beyond it goes on) or within."""
+    if on_the_edge:
+        tally.softened += 1
+    else:
+        tally.accepted += 1
+        tally.consecutive_gated = 0
+
+
 class SmallInverse:
     """filterpy's hook for inverting S (:meth:`inverse`), with the array the 2x2 inverse is
     written into."""

@@ -59,17 +59,16 @@ class LookaheadSteering:
         self.config = config
         self.mpc = LookaheadMpc(vehicle, actuator, config)
         estimate = config.dead_time
-        self.dead_time = (DeadTimeEstimate(estimate, actuator.dead_time_s,
-                                           actuator.time_constant_s)
-                          if estimate.enabled else None)
-        # commands older than the dead time plus the oldest wheel measurement still matter,
-        # and the estimate's window behind its longest candidate
-        # (and a command period and a measurement's more: the window's oldest command is the
-        # one in force before the span, and the measurements come between the commands)
-        self.history = CommandHistory(max(actuator.dead_time_s + 0.2,
-                                          estimate.max_dead_time_s + 0.2,
-                                          estimate.span_s if estimate.enabled else 0.0)
-                                      + 2.0 * config.sample_time_s)
+        self.dead_time_estimate = (DeadTimeEstimate(estimate, actuator.dead_time_s,
+                                                    actuator.time_constant_s)
+                                   if estimate.enabled else None)
+        # commands older than the longest dead time plus the oldest wheel measurement still
+        # matter, and the estimate's window behind its longest candidate; and a command period
+        # and a measurement's more: the oldest command kept is the one in force before the
+        # span, and the measurements come between the commands
+        span = (max(estimate.max_dead_time_s + 0.2, estimate.span_s) if estimate.enabled
+                else actuator.dead_time_s + 0.2)
+        self.history = CommandHistory(span + 2.0 * config.sample_time_s)
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
@@ -96,14 +95,14 @@ class LookaheadSteering:
         """Forget the plan and the commands (the wheel no longer follows them)."""
         self.mpc.reset()
         self.history.clear()
-        if self.dead_time is not None:
-            self.dead_time.reset()
+        if self.dead_time_estimate is not None:
+            self.dead_time_estimate.reset()
 
     @property
     def dead_time_s(self) -> float:
         """The dead time [s] the compensation uses: the online estimate, or the belief."""
-        return self.actuator.dead_time_s if self.dead_time is None \
-            else self.dead_time.dead_time_s
+        estimate = self.dead_time_estimate
+        return self.actuator.dead_time_s if estimate is None else estimate.dead_time_s
 
     def sent(self, t_s: float, command_rad: float) -> None:
         """A command the actuator follows was sent at ``t_s``."""
@@ -127,8 +126,8 @@ class LookaheadSteering:
         """Take in the wheel angle [rad] measured at ``steer_time_s`` once the cycle's command
         has gone out, and whether the actuator follows the commands: the dead-time estimate
         learns from it (off the latency path)."""
-        if self.dead_time is not None:
-            self.dead_time.update(steer_time_s, steer_rad, self.history, following)
+        if self.dead_time_estimate is not None:
+            self.dead_time_estimate.update(steer_time_s, steer_rad, self.history, following)
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""

@@ -38,6 +38,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from controller.law.field_checks import check_flags, check_positive
 from controller.law.model import G_MPS2
 
 # the filter's tyre disturbance scatters by about 0.1 m/s^2, and a cycle's reading is far from
@@ -67,14 +68,8 @@ class TyreSaturationConfig:
     min_lateral_acceleration_mps2: float = 1.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"TyreSaturationConfig.enabled must be a bool, got {self.enabled!r}")
-        for f in fields(self)[1:]:
-            value = getattr(self, f.name)
-            if (isinstance(value, bool) or not isinstance(value, int | float)
-                    or not math.isfinite(value) or value <= 0.0):
-                raise ValueError(f"TyreSaturationConfig.{f.name} must be a finite number > 0, "
-                                 f"got {value!r}")
+        check_flags(self, ["enabled"])
+        check_positive(self, [f.name for f in fields(self)[1:]])
         if not self.friction_min <= self.friction_prior <= self.friction_max:
             raise ValueError("TyreSaturationConfig: friction_min <= friction_prior <= "
                              f"friction_max must hold, got {self.friction_min!r}, "

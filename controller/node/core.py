@@ -39,7 +39,6 @@ has to be fused.
 
 from __future__ import annotations
 
-import logging
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -56,6 +55,7 @@ from controller.law.paper_steering import PaperSteering
 from controller.law.path import Projection, ReferencePath
 from controller.law.preview import preview_hints
 from controller.law.steering_law import CycleInputs, SteeringLaw
+from controller.node.actuator import DeadTimeLog, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
 from controller.node.driver_override import OverrideState, next_override
 from controller.node.identity import controller_info
@@ -67,14 +67,6 @@ from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 
-_log = logging.getLogger(__name__)
-
-ACTUATOR_STATE_FAULT = 5
-ACTUATOR_STATES_READY = (1, 2)  # Ready, Active
-ACTUATOR_STATE_READY = 1
-ACTUATOR_STATE_ACTIVE = 2
-#: SteeringStatus.ActuatorFault: the EPS gave the wheel to the driver's hands
-ACTUATOR_FAULT_DRIVER_OVERRIDE = 5
 POSE_STATUS_INVALID = 0
 
 
@@ -144,8 +136,7 @@ class ControllerCore:
         self._yaw_rate = math.nan
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
-        self._actuator_state = 0
-        self._actuator_fault_code = 0
+        self._eps = EpsStatus()
         self._engage = False
         self._brake = False
         self._driver_torque_nm = 0.0
@@ -172,7 +163,7 @@ class ControllerCore:
         self._info = controller_info(self.setup)
         self._info_every = max(1, round(1.0 / self.setup.node.sample_time_s))
         self._finished = 0
-        self._logged_dead_time_s = self.law.dead_time_s
+        self._dead_time_log = DeadTimeLog(self.law.dead_time_s, self.setup.actuator.dead_time_s)
         # the path builds its per-hint search windows on first use: here, not in the loop
         path.project(float(path.x_m[0]), float(path.y_m[0]), 0, self.setup.preview.window_m)
         self._handlers = {
@@ -225,8 +216,7 @@ class ControllerCore:
         self.monitor.accepted(d, now_s)
         self._steer_meas = d.values["SteerAngleMeas"]
         self._steer_time_s = now_s
-        self._actuator_state = int(d.values["ActuatorState"])
-        self._actuator_fault_code = int(d.values["ActuatorFault"])
+        self._eps = EpsStatus(int(d.values["ActuatorState"]), int(d.values["ActuatorFault"]))
 
     def _on_driver(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
@@ -308,22 +298,6 @@ class ControllerCore:
             self._pending = self._decision(now_s, command)
             return [frame]
 
-    def _following(self) -> bool:
-        """Whether the actuator follows the commands: steering, the EPS active and no hand
-        torque on the wheel (below the override threshold)."""
-        return (self.mode.mode.steering and self._actuator_state == ACTUATOR_STATE_ACTIVE
-                and abs(self._driver_torque_nm) < self.setup.node.driver_torque_threshold_nm)
-
-    def _dead_time(self) -> float:
-        """The law's dead time now [s], logged once it has moved by 10 ms or more since it was
-        last logged (the online estimate learning the EPS)."""
-        dead_time = self.law.dead_time_s
-        if abs(dead_time - self._logged_dead_time_s) >= 0.01 - 1e-9:
-            _log.info("actuator dead time now %.0f ms (the [actuator] belief: %.0f ms)",
-                      1e3 * dead_time, 1e3 * self.setup.actuator.dead_time_s)
-            self._logged_dead_time_s = dead_time
-        return dead_time
-
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
@@ -336,11 +310,13 @@ class ControllerCore:
             return []
         fields = self._record_fields(pending)
         try:
-            self.law.observe(self._steer_meas, self._steer_time_s, self._following())
+            self.law.observe(self._steer_meas, self._steer_time_s,
+                             follows(self.mode.mode.steering, self._eps, self._driver_torque_nm,
+                                     self.setup.node.driver_torque_threshold_nm))
         except Exception:  # what the law learns is not worth a fault: it keeps what it had
             self.counts["learning_errors"] += 1
         try:
-            fields["dead_time_s"] = self._dead_time()
+            fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())
@@ -423,10 +399,10 @@ class ControllerCore:
         if self._last_sent_s is None and math.isfinite(self._steer_meas):
             self.last_sent_rad = self._steer_meas
         problem = self._problem(now_s)
-        actuator_fault = self._actuator_state == ACTUATOR_STATE_FAULT
+        actuator_fault = self._eps.faulted
         ready = False
         steering = self.mode.mode.steering
-        if math.isfinite(self._steer_meas) and self._actuator_state in ACTUATOR_STATES_READY:
+        if math.isfinite(self._steer_meas) and self._eps.ready:
             # whether engaging would step the wheel matters only to a mode that may engage
             # (next_mode reads it in OFF and STANDBY alone): a steering cycle skips the gate
             if not steering:
@@ -440,8 +416,7 @@ class ControllerCore:
             problem = FaultReason.ACTUATOR_FAULT
         # the EPS's own override while it followed this controller: the driver has the wheel
         # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)
-        eps_override = (steering and self._actuator_fault_code == ACTUATOR_FAULT_DRIVER_OVERRIDE
-                        and self._actuator_state == ACTUATOR_STATE_READY)
+        eps_override = steering and self._eps.gave_way_to_driver
         self.override = next_override(self.override, now_s, self._engage, self._brake,
                                       self._driver_torque_nm, cfg.driver_torque_threshold_nm,
                                       cfg.driver_torque_time_s, eps_override)
