@@ -15,6 +15,7 @@ from controller.law.lookahead_mpc import (
     LookaheadMpc,
     LookaheadWeights,
     free_stages,
+    shift_indices,
 )
 from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.model import VehicleParams
@@ -94,6 +95,41 @@ def test_daqp_and_osqp_solve_the_same_qp() -> None:
         assert not result.fallback
         plans[solver] = result.nominal_inputs
     assert np.max(np.abs(plans["daqp"] - plans["osqp"])) < 2e-3
+
+
+def test_a_solution_is_carried_one_stage_on() -> None:
+    v, y = shift_indices(4, 2)
+    # inputs u0..u3 then the slack; duals: 4 input bounds, the slack's, 4 rate rows, 2 + 2 a_y
+    assert v.tolist() == [1, 2, 3, 3, 4]
+    assert y.tolist() == [1, 2, 3, 3, 4, 6, 7, 8, 8, 10, 10, 12, 12]
+
+
+def _osqp_closed_loop(carry_on: bool) -> tuple[list[float], int]:
+    """The tubesteer QP alone in closed loop on its own model through a curve's entry: the
+    commands and OSQP's iterations, started one stage on from each last solution or not."""
+    vehicle, actuator = VehicleParams(), ActuatorModel()
+    mpc = LookaheadMpc(vehicle, actuator, LookaheadConfig(solver="osqp"))
+    speed = 22.0
+    step = lookahead_model(vehicle, speed, actuator.time_constant_s).discrete(T)
+    z, u, commands, iterations = np.zeros(5), 0.0, [], 0
+    for k in range(120):
+        kappa = 0.008 * np.clip((k + np.arange(mpc.config.horizon + 1) - 30) / 40, 0.0, 1.0)
+        if not carry_on:
+            mpc._solution = None  # each solve warm-started from the last solve as it was
+        result = mpc.solve(z, speed * kappa, 0.0, u, speed)
+        assert not result.fallback
+        u = result.delta_feedback_rad
+        commands.append(u)
+        iterations += result.iterations
+        z = step.Ad @ z + step.Bu * u + step.Br * speed * kappa[0]
+    return commands, iterations
+
+
+def test_osqp_started_one_stage_on_needs_fewer_iterations_for_the_same_commands() -> None:
+    on, on_iterations = _osqp_closed_loop(carry_on=True)
+    off, off_iterations = _osqp_closed_loop(carry_on=False)
+    assert np.max(np.abs(np.subtract(on, off))) < 2e-3  # eps 1e-3: the same plan, to OSQP
+    assert on_iterations < 0.8 * off_iterations
 
 
 def test_the_plan_respects_the_angle_and_the_rate() -> None:

@@ -44,7 +44,14 @@ from controller.law.mpc_result import (
     SolveStatus,
     WorkedOutOnce,
 )
-from controller.law.qp_backend import QP_INF, SOLVED, QpBackend, make_backend
+from controller.law.qp_backend import (
+    QP_INF,
+    SOLVED,
+    QpBackend,
+    QpSolution,
+    QpStart,
+    make_backend,
+)
 from controller.law.tyre_saturation import TyreSaturationConfig
 
 TUBES = PROFILE_TUBES["tubesteer"]
@@ -294,6 +301,10 @@ class LookaheadMpc:
         self._backends: dict[float, QpBackend] = {}
         self._zq = NormalDist().inv_cdf(self.config.quantile)
         self._plan: np.ndarray | None = None
+        # the last solution with duals, for an iterative solver's start one stage on
+        self._solution: QpSolution | None = None
+        free = free_stages(actuator, self.config.sample_time_s)
+        self._shift = shift_indices(self.config.horizon, max(self.config.horizon - free, 0))
 
     def design_at(self, speed_mps: float) -> LookaheadDesign:
         v = self.config.grid.nearest(speed_mps)
@@ -329,6 +340,7 @@ class LookaheadMpc:
 
     def reset(self) -> None:
         self._plan = None
+        self._solution = None
 
     def lateral_acceleration_margin(self, d: LookaheadDesign,
                                     error_covariance: np.ndarray | None = None) -> np.ndarray:
@@ -380,7 +392,13 @@ class LookaheadMpc:
         no_bound = d.no_bound
         lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
         upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
-        sol = self._backend(d).solve(f, lower, upper)
+        backend = self._backend(d)
+        last, self._solution = self._solution, None
+        start = None
+        if backend.takes_start and last is not None:
+            shift_v, shift_y = self._shift
+            start = QpStart(last.v[shift_v], last.y[shift_y])
+        sol = backend.solve(f, lower, upper, start)
         r0, d0 = float(yaw_rates_radps[0]), float(dist[0])
         steady = SteadyState(
             heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]),
@@ -388,6 +406,8 @@ class LookaheadMpc:
         if sol.status in SOLVED and np.isfinite(sol.v).all():
             plan = sol.v[:N].copy()
             self._plan = plan
+            if sol.y is not None:
+                self._solution = sol
             slack = max(float(sol.v[N]), 0.0)
             activity = WorkedOutOnce(functools.partial(
                 _activity, d.ay_u, plan, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
@@ -417,6 +437,21 @@ class LookaheadMpc:
                          time.perf_counter() - t0, np.full((N + 1, STATE_DIM), math.nan), plan,
                          TubeMargin(0.0, 0.0, 0.0, 0.0), d.speed_mps, self.config.tube, True,
                          detail)
+
+
+def shift_indices(horizon: int, ay_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices that carry a solution one stage on, as the MPC moves: of v (the inputs, then the
+    slack) and of the rows' duals y (the inputs' bounds, the slack's, the rate rows, then each
+    side's a_y rows, ``ay_rows`` of them). Each block ordered by stage drops its first entry and
+    repeats its last; the slack and its bound's dual stay."""
+    N, m = horizon, ay_rows
+
+    def on(first: int, size: int) -> np.ndarray:
+        return first + np.minimum(np.arange(1, size + 1), size - 1)
+
+    v = np.concatenate((on(0, N), [N]))
+    y = np.concatenate((on(0, N), [N], on(N + 1, N), on(2 * N + 1, m), on(2 * N + 1 + m, m)))
+    return v, y
 
 
 def _states(d: LookaheadDesign, plan: np.ndarray, z0: np.ndarray,

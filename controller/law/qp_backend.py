@@ -38,27 +38,42 @@ SOLVED = (SolveStatus.SOLVED, SolveStatus.SOLVED_INACCURATE)
 QP_INF = 1e30
 
 
+class QpStart(NamedTuple):
+    """Where an iterative solver starts: v and the duals y of the rows, in the order of the
+    bounds (the simple bounds on v, then the rows of A)."""
+
+    v: np.ndarray
+    y: np.ndarray
+
+
 class QpSolution(NamedTuple):
-    """The solver's v (NaN where it has none), its status, iterations and solve time [s]."""
+    """The solver's v (NaN where it has none), its status, iterations and solve time [s], and
+    the rows' duals y where the back end gives them (for the next cycle's :class:`QpStart`)."""
 
     v: np.ndarray
     status: SolveStatus
     iterations: int
     solve_time_s: float
+    y: np.ndarray | None = None
 
 
 class QpBackend(Protocol):
     """A solver of the QP above with H and A fixed."""
 
     name: str
+    #: whether :meth:`solve` uses a ``start`` (an active-set solver keeps its own warm start)
+    takes_start: bool
 
-    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution: ...
+    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+              start: QpStart | None = None) -> QpSolution: ...
 
 
 class DaqpBackend:
-    """DAQP (Arnstrom, Bemporad, Axehill 2022): dense dual active set, exact, warm-started."""
+    """DAQP (Arnstrom, Bemporad, Axehill 2022): dense dual active set, exact, warm-started
+    from the last solve's active set (a ``start`` is not used)."""
 
     name = "daqp"
+    takes_start = False
 
     def __init__(self, H: np.ndarray, A: np.ndarray, *, time_limit_s: float = 0.0,
                  iteration_limit: int = 1000) -> None:
@@ -70,7 +85,8 @@ class DaqpBackend:
         self._settings = {"iter_limit": iteration_limit, "time_limit": time_limit_s}
         self._set_up = False
 
-    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
+    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+              start: QpStart | None = None) -> QpSolution:
         if not self._set_up:
             sense = np.zeros(lower.size, dtype=np.int32)
             self._model.setup(self._H, f, self._A, upper, lower, sense)
@@ -87,12 +103,15 @@ class DaqpBackend:
 class OsqpBackend:
     """OSQP (Stellato et al. 2020): ADMM on the same condensed QP, warm-started.
 
-    Settings: eps 1e-3 with termination checked on the scaled problem, over-relaxation 1.8, no
-    duality-gap check and no polishing: the command is a steering angle quantised at 2e-5 rad,
-    and an ADMM iterate within 1e-3 of a normalised optimum is close enough for it.
+    Settings: eps 1e-3 with termination checked on the scaled problem every 5 iterations
+    (OSQP's default is every 25, and from a good start this QP needs about 10),
+    over-relaxation 1.8, no duality-gap check and no polishing: the command is a steering angle
+    quantised at 2e-5 rad, and an ADMM iterate within 1e-3 of a normalised optimum is close
+    enough for it. Warm-started from ``start`` if given, else from the last solve.
     """
 
     name = "osqp"
+    takes_start = True
 
     def __init__(self, H: np.ndarray, A: np.ndarray, *, eps: float = 1e-3,
                  max_iter: int = 4000, time_limit_s: float = 0.0) -> None:
@@ -103,21 +122,27 @@ class OsqpBackend:
         self._solver = osqp.OSQP()
         self._settings = {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "alpha": 1.8,
                           "scaled_termination": True, "check_dualgap": False,
+                          "check_termination": 5,
                           "polishing": False, "warm_starting": True, "verbose": False,
                           "time_limit": time_limit_s}
         self._set_up = False
 
-    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
+    def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+              start: QpStart | None = None) -> QpSolution:
         if not self._set_up:
             self._solver.setup(self._P, f, self._A_full, lower, upper, **self._settings)
             self._set_up = True
         else:
             self._solver.update(q=f, l=lower, u=upper)
+        if start is not None:
+            self._solver.warm_start(x=start.v, y=start.y)
         res = self._solver.solve(raise_error=False)
-        v = (np.full(self._n, np.nan) if res.x is None
-             else np.asarray(res.x, dtype=float))
+        if res.x is None:
+            v, y = np.full(self._n, np.nan), None
+        else:
+            v, y = np.asarray(res.x, dtype=float), np.asarray(res.y, dtype=float)
         return QpSolution(v, OSQP_STATUS.get(res.info.status_val, SolveStatus.SOLVER_ERROR),
-                          int(res.info.iter), float(res.info.solve_time))
+                          int(res.info.iter), float(res.info.solve_time), y)
 
 
 def make_backend(solver: str, H: np.ndarray, A: np.ndarray, time_limit_s: float) -> QpBackend:
