@@ -15,6 +15,7 @@ from controller.law.lookahead_mpc import (
     LookaheadMpc,
     LookaheadWeights,
     free_stages,
+    input_blocks,
     shift_indices,
 )
 from controller.law.lookahead_steering import LookaheadSteering
@@ -94,14 +95,23 @@ def test_daqp_and_osqp_solve_the_same_qp() -> None:
         result = mpc.solve(np.array([0.3, 0.0, 0.02, 0.0, 0.01]), r, -0.5, 0.02, 22.0)
         assert not result.fallback
         plans[solver] = result.nominal_inputs
-    assert np.max(np.abs(plans["daqp"] - plans["osqp"])) < 2e-3
+    # the command to the quantum; the plan's far stages to OSQP's accuracy (eps 1e-3 of the
+    # scaled problem: a few mrad there, where the cost is flat)
+    assert abs(plans["daqp"][0] - plans["osqp"][0]) < 1e-4
+    assert np.max(np.abs(plans["daqp"] - plans["osqp"])) < 1e-2
 
 
 def test_a_solution_is_carried_one_stage_on() -> None:
-    v, y = shift_indices(4, 2)
+    v, y = shift_indices(np.eye(4), 2)
     # inputs u0..u3 then the slack; duals: 4 input bounds, the slack's, 4 rate rows, 2 + 2 a_y
     assert v.tolist() == [1, 2, 3, 3, 4]
     assert y.tolist() == [1, 2, 3, 3, 4, 6, 7, 8, 8, 10, 10, 12, 12]
+    # 7 stages, 3 inputs of their own then blocks of 2: v3 holds stages 3-4, v4 stages 5-6
+    blocks = input_blocks(LookaheadConfig(horizon=7, single_input_stages=3,
+                                          input_block_stages=2))
+    assert blocks.argmax(axis=1).tolist() == [0, 1, 2, 3, 3, 4, 4]
+    v, _ = shift_indices(blocks, 3)
+    assert v.tolist() == [1, 2, 3, 3, 4, 5]
 
 
 def _osqp_closed_loop(carry_on: bool) -> tuple[list[float], int]:
@@ -141,6 +151,23 @@ def test_the_plan_respects_the_angle_and_the_rate() -> None:
     step = cfg.steering_rate_max_radps * cfg.sample_time_s
     assert np.max(np.abs(np.diff(plan))) <= step + 1e-7
     assert np.max(np.abs(plan)) <= cfg.steering_angle_max_rad + 1e-9
+
+
+def test_blocked_inputs_hold_within_a_block_and_keep_the_rate_between() -> None:
+    config = LookaheadConfig(horizon=40, single_input_stages=20, input_block_stages=2)
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), config)
+    r = 15.0 * np.full(config.horizon + 1, 0.05)  # beyond the rate limit: every step at it
+    result = mpc.solve(np.array([-2.0, 0.0, -0.2, 0.0, 0.0]), r, 0.0, 0.0, 15.0)
+    plan = result.nominal_inputs
+    assert plan.size == 40
+    assert np.all(plan[20::2] == plan[21::2])  # stages 20-21, 22-23, ... share an input
+    step = config.steering_rate_max_radps * config.sample_time_s
+    assert np.max(np.abs(np.diff(np.concatenate([[0.0], plan])))) <= step + 1e-7
+    design = mpc.design_at(15.0)
+    assert design.blocks.shape == (40, 30)
+    # a_y bounded at each single input's stage after the free ones, then at each block's end
+    free = free_stages(ActuatorModel(), T)
+    assert design.ay_stages.tolist() == list(range(free + 1, 21)) + list(range(22, 41, 2))
 
 
 def test_a_non_finite_state_falls_back_to_holding_the_last_command() -> None:

@@ -4,10 +4,15 @@ Prediction model :mod:`lookahead_model` (the wheel's lag a state, the command th
 from the estimate predicted over the actuator's dead time with the commands already sent, and
 driven along the horizon by the curvature of the road the car will reach at each stage.
 
+The inputs: one per stage for the first ``single_input_stages`` stages, then each held for
+``input_block_stages`` stages (move blocking: a horizon long enough to plan the steering the
+rate limit spreads out, at low speed, for as many QP variables as a shorter one).
+
 Stage cost (deviations from the steady cornering state of each stage's curvature and the
 disturbance):  (z - z_ss)' Q (z - z_ss) + R (u - u_ss)^2 + R_rate (u - u_prev)^2, terminal weight
 P of the discrete Riccati equation of (Q, R). Constraints: |u| <= max angle and
-|u_k - u_(k-1)| <= max rate x T (hard, u_(-1) the last command sent), |a_y| <= a_max - margin_k
+|u_k - u_(k-1)| <= max rate x T (hard, u_(-1) the last command sent: between blocks, where
+the input changes), |a_y| <= a_max - margin_k
 (soft, one slack with an exact l1 and a quadratic penalty).
 
 Tubes (``tube``): margin_k for the error e = z - z_nominal under the ancillary law u = K e:
@@ -90,13 +95,17 @@ MAX_HORIZON = 100
 @dataclass(frozen=True)
 class LookaheadConfig:
     """The tubesteer MPC (see the module docstring): horizon N [stages] of ``sample_time_s``
-    [s], weights, the tube and, for the probabilistic one, the ``quantile`` each a_y row holds
-    with; the residual box W ``w_halfwidth``; the a_y bound [m/s^2], the angle [rad] and rate
-    [rad/s] limits at the road wheel; the QP solver ("daqp" or "osqp") and its time limit per
-    solve [s] (0: none); the speed grid of the offline design; the tyre forecast of the
-    disturbance along the horizon; the online estimate of the actuator's dead time."""
+    [s], an input for each of the first ``single_input_stages`` (at most N) and then one for
+    each ``input_block_stages`` stages, weights, the tube and, for the probabilistic one, the
+    ``quantile`` each a_y row holds with; the residual box W ``w_halfwidth``; the a_y bound
+    [m/s^2], the angle [rad] and rate [rad/s] limits at the road wheel; the QP solver ("daqp" or
+    "osqp") and its time limit per solve [s] (0: none); the speed grid of the offline design;
+    the tyre forecast of the disturbance along the horizon; the online estimate of the
+    actuator's dead time."""
 
-    horizon: int = 30
+    horizon: int = 60
+    single_input_stages: int = 30
+    input_block_stages: int = 2
     sample_time_s: float = 0.02
     weights: LookaheadWeights = field(default_factory=LookaheadWeights)
     tube: TubeKind = TubeKind.PROBABILISTIC
@@ -119,6 +128,12 @@ class LookaheadConfig:
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_HORIZON:
             raise ValueError(f"LookaheadConfig.horizon must be an integer in [1, {MAX_HORIZON}], "
                              f"got {n!r}")
+        for name in ("single_input_stages", "input_block_stages"):
+            value = getattr(self, name)
+            if (isinstance(value, bool) or not isinstance(value, int)
+                    or not 1 <= value <= MAX_HORIZON):
+                raise ValueError(f"LookaheadConfig.{name} must be an integer in "
+                                 f"[1, {MAX_HORIZON}], got {value!r}")
         if self.tube not in TUBES:
             raise ValueError(f"LookaheadConfig.tube must be one of "
                              f"{', '.join(t.value for t in TUBES)}, got {self.tube!r}")
@@ -147,6 +162,30 @@ def _non_negative(value: object) -> bool:
             and math.isfinite(value) and value >= 0.0)
 
 
+def input_blocks(config: LookaheadConfig) -> np.ndarray:
+    """M (N x n_v): the stages' inputs u = M v from the QP's input variables v (move
+    blocking: each row a unit vector, each column a run of consecutive stages). Stages
+    beyond ``single_input_stages`` (all of them if that is the horizon or more) are blocked."""
+    N, block = config.horizon, config.input_block_stages
+    single = min(config.single_input_stages, N)
+    owner = [k if k < single else single + (k - single) // block for k in range(N)]
+    M = np.zeros((N, owner[-1] + 1))
+    M[np.arange(N), owner] = 1.0
+    return M
+
+
+def constrained_stages(blocks: np.ndarray, free: int) -> np.ndarray:
+    """The stages 1..N whose a_y the QP bounds: after the ``free`` first, each stage whose
+    input is a variable of its own, and the last stage of each block of ``blocks`` (M of
+    :func:`input_blocks`)."""
+    owner = blocks.argmax(axis=1)  # the variable of each stage 0..N-1
+    N = owner.size
+    last_of_block = np.append(owner[1:] != owner[:-1], True)
+    single = blocks.sum(axis=0)[owner] == 1
+    stages = np.arange(1, N + 1)
+    return stages[(stages > free) & (single | last_of_block)]
+
+
 def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
     """How many stages' a_y the QP leaves unconstrained: those up to the one at which the first
     command has moved the wheel halfway through the lag, ceil(tau ln 2 / T) (3 for the default
@@ -159,15 +198,17 @@ class LookaheadDesign:
     """The offline part at one grid speed [m/s]: the condensed QP in the parameters
     p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev] and the tube's margins.
 
-    The QP's variables are the inputs u_0..u_(N-1) and one a_y slack. Everything of it that
-    moves with p is one product, ``parametric @ p``, whose rows are, in order: the linear cost
-    f (N + 1), the rate rows' offset u_prev (N), the a_y of the constrained stages (those after
-    ``free_stages``) at u = 0 (m), and the states of stages 1..N at u = 0 (5 N); with the
-    inputs, a_y = ay_u u + that, and Z = Su u + that. ``lower_head``, ``upper_head``: the
-    bounds of u (the angle, less the rigorous margin) and of the slack; ``H`` and
-    ``A_rows``, the QP's Hessian and constraint rows (the solver's workspace is
-    :class:`LookaheadMpc`'s, set up from them). Steady cornering
-    (z_ss, u_ss) per unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins
+    The QP's variables are the input variables v_0..v_(n_v - 1) (the stages' inputs u = M v,
+    ``blocks`` M) and one a_y slack. Everything of it that moves with p is one product,
+    ``parametric @ p``, whose rows are, in order: the linear cost f (n_v + 1), the rate rows'
+    offset u_prev (n_v), and the a_y of the constrained stages ``ay_stages`` at v = 0 (m); with
+    the inputs, a_y = ay_u v + that. The states of stages 1..N are Z = Su v + Zp p (for a
+    plan's record; the cycle does not need them). The constrained stages are those after
+    ``free_stages``, every one among the single inputs' and the last of each block after.
+    ``lower_head``, ``upper_head``: the bounds of v (the angle, less the rigorous margin) and
+    of the slack; ``H`` and ``A_rows``, the QP's Hessian and constraint rows (the solver's
+    workspace is :class:`LookaheadMpc`'s, set up from them). Steady cornering (z_ss, u_ss) per
+    unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins
     per stage 1..N: a_y [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves
     (probabilistic) and the rows c' A_K^k that carry the filter's covariance into it.
     """
@@ -190,11 +231,14 @@ class LookaheadDesign:
     H: np.ndarray
     A_rows: np.ndarray
     slack_linear_weight: float
+    blocks: np.ndarray
+    ay_stages: np.ndarray
+    Zp: np.ndarray
 
     @functools.cached_property
     def no_bound(self) -> np.ndarray:
         """The a_y rows' open side: QP_INF for each constrained stage."""
-        return np.full(self.Su.shape[1] - self.free_stages, QP_INF)
+        return np.full(self.ay_u.shape[0], QP_INF)
 
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
@@ -234,30 +278,38 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         Uss[k, i_r + k] = u_r
         Uss[k, i_d + k] = u_d
     Qbar = sla.block_diag(*([Q] * (N - 1) + [P]))
-    D = np.eye(N) - np.eye(N, k=-1)
-    Dp = np.zeros((N, npar))
+    # the QP's input variables v (u = M v); the rate rows between them: v_j - v_(j-1), v_(-1)
+    # the last command
+    M = input_blocks(config)
+    nv = M.shape[1]
+    D = np.eye(nv) - np.eye(nv, k=-1)
+    Dp = np.zeros((nv, npar))
     Dp[0, i_up] = 1.0
     E = Zp - Zss
-    Hu = Su.T @ Qbar @ Su + R * np.eye(N) + w.input_rate_weight * D.T @ D
-    Fu = Su.T @ Qbar @ E - R * Uss - w.input_rate_weight * D.T @ Dp
-    H = np.zeros((N + 1, N + 1))
-    H[:N, :N] = 2.0 * Hu
-    H[N, N] = 2.0 * w.slack_quadratic_weight
+    Hu = (M.T @ (Su.T @ Qbar @ Su + R * np.eye(N)) @ M
+          + w.input_rate_weight * D.T @ D)
+    Fu = M.T @ (Su.T @ Qbar @ E - R * Uss) - w.input_rate_weight * D.T @ Dp
+    Su = Su @ M
+    H = np.zeros((nv + 1, nv + 1))
+    H[:nv, :nv] = 2.0 * Hu
+    H[nv, nv] = 2.0 * w.slack_quadratic_weight
     H = (H + H.T) / 2.0
-    F = np.zeros((N + 1, npar))
-    F[:N] = 2.0 * Fu
-    # a_y at the constrained stages: those the free ones leave (stages free + 1..N)
+    F = np.zeros((nv + 1, npar))
+    F[:nv] = 2.0 * Fu
+    # a_y at the constrained stages: those the free ones leave (stages free + 1..N), each of
+    # the single inputs' and the last of each block (a_y moves little within one)
     free = free_stages(actuator, T)
+    ay_stages = constrained_stages(M, free)
     Cbar = np.kron(np.eye(N), model.Ca[None, :])
-    ay_u = (Cbar @ Su)[free:]
+    ay_u = (Cbar @ Su)[ay_stages - 1]
     ay_p = Cbar @ Zp
     for k in range(N):
         ay_p[k, i_r + k + 1] += model.ca_r
         ay_p[k, i_d + k + 1] += 1.0
-    ay_p = ay_p[free:]
-    m = N - free
+    ay_p = ay_p[ay_stages - 1]
+    m = ay_stages.size
     A_rows = np.vstack([
-        np.hstack([D, np.zeros((N, 1))]),
+        np.hstack([D, np.zeros((nv, 1))]),
         np.hstack([ay_u, -np.ones((m, 1))]),
         np.hstack([ay_u, np.ones((m, 1))]),
     ])
@@ -283,11 +335,13 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
             margin_ay[k], margin_angle[k] = support_ay, support_u
         elif config.tube is TubeKind.PROBABILISTIC:
             variance_ay[k] = var_w  # the filter's share is added per cycle
-    angle = np.maximum(config.steering_angle_max_rad - margin_angle, 0.0)
-    return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p, Zp]), Su, ay_u,
+    # an input variable's angle bound is the tightest of its stages'
+    stage_angle = np.maximum(config.steering_angle_max_rad - margin_angle, 0.0)
+    angle = np.array([stage_angle[M[:, j] > 0].min() for j in range(nv)])
+    return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p]), Su, ay_u,
                            np.append(-angle, 0.0), np.append(angle, QP_INF), (z_r, u_r),
                            (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
-                           H, A_rows, w.slack_linear_weight)
+                           H, A_rows, w.slack_linear_weight, M, ay_stages, Zp)
 
 
 class LookaheadMpc:
@@ -303,8 +357,9 @@ class LookaheadMpc:
         self._plan: np.ndarray | None = None
         # the last solution with duals, for an iterative solver's start one stage on
         self._solution: QpSolution | None = None
+        blocks = input_blocks(self.config)
         free = free_stages(actuator, self.config.sample_time_s)
-        self._shift = shift_indices(self.config.horizon, max(self.config.horizon - free, 0))
+        self._shift = shift_indices(blocks, constrained_stages(blocks, free).size)
 
     def design_at(self, speed_mps: float) -> LookaheadDesign:
         v = self.config.grid.nearest(speed_mps)
@@ -377,18 +432,17 @@ class LookaheadMpc:
                                   "non-finite state, curvature, disturbance or last command",
                                   last_command_rad)
         out = d.parametric @ p
-        free = d.free_stages
-        m = N - free
-        f, rate_c = out[:N + 1], out[N + 1:2 * N + 1]
+        nv = d.blocks.shape[1]
+        f, rate_c, ay_c = out[:nv + 1], out[nv + 1:2 * nv + 1], out[2 * nv + 1:]
         # the slack's exact (l1) penalty: a constant of the linear cost, not a parameter's
-        f[N] += d.slack_linear_weight
-        ay_c, z_free = out[2 * N + 1:2 * N + 1 + m], out[2 * N + 1 + m:]
+        f[nv] += d.slack_linear_weight
         dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
         margin = self.lateral_acceleration_margin(d, error_covariance)
         # the road's own demand is never cut (the car would leave the road to keep it): the
         # bound limits what the feedback adds to it
-        a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[free:],
-                           speed_mps * np.abs(yaw_rates_radps[free + 1:]))
+        stages = d.ay_stages
+        a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[stages - 1],
+                           speed_mps * np.abs(yaw_rates_radps[stages]))
         no_bound = d.no_bound
         lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
         upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
@@ -404,17 +458,18 @@ class LookaheadMpc:
             heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]),
             steering_rad=r0 * d.steady_per_r[1] + d0 * d.steady_per_d[1])
         if sol.status in SOLVED and np.isfinite(sol.v).all():
-            plan = sol.v[:N].copy()
+            v = sol.v[:nv]
+            plan = d.blocks @ v
             self._plan = plan
             if sol.y is not None:
                 self._solution = sol
-            slack = max(float(sol.v[N]), 0.0)
+            slack = max(float(sol.v[nv]), 0.0)
             activity = WorkedOutOnce(functools.partial(
-                _activity, d.ay_u, plan, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
-                d.upper_head[:N], last_command_rad, dmax, slack))
+                _activity, d.ay_u, v, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
+                d.upper_head[:nv], plan, last_command_rad, dmax, slack))
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
-                             _states(d, plan, z0, z_free), plan,
+                             None, plan,
                              TubeMargin(0.0, 0.0, float(margin[0]), float(d.margin_angle[0])),
                              d.speed_mps, cfg.tube, True, "", activity)
         status = SolveStatus.NON_FINITE_SOLUTION if sol.status in SOLVED else sol.status
@@ -434,39 +489,37 @@ class LookaheadMpc:
         self._plan = plan
         steady = steady or SteadyState(math.nan, math.nan)
         return MpcResult(float(plan[0]), steady, status, True, iterations, solve_time_s,
-                         time.perf_counter() - t0, np.full((N + 1, STATE_DIM), math.nan), plan,
+                         time.perf_counter() - t0, None, plan,
                          TubeMargin(0.0, 0.0, 0.0, 0.0), d.speed_mps, self.config.tube, True,
                          detail)
 
 
-def shift_indices(horizon: int, ay_rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices that carry a solution one stage on, as the MPC moves: of v (the inputs, then the
-    slack) and of the rows' duals y (the inputs' bounds, the slack's, the rate rows, then each
-    side's a_y rows, ``ay_rows`` of them). Each block ordered by stage drops its first entry and
-    repeats its last; the slack and its bound's dual stay."""
-    N, m = horizon, ay_rows
-
-    def on(first: int, size: int) -> np.ndarray:
-        return first + np.minimum(np.arange(1, size + 1), size - 1)
-
-    v = np.concatenate((on(0, N), [N]))
-    y = np.concatenate((on(0, N), [N], on(N + 1, N), on(2 * N + 1, m), on(2 * N + 1 + m, m)))
+def shift_indices(blocks: np.ndarray, ay_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices that carry a solution one stage on, as the MPC moves: of v (the input
+    variables, then the slack) and of the rows' duals y (the input variables' bounds, the
+    slack's, the rate rows, then each side's a_y rows, ``ay_rows`` of them). ``blocks``: M of
+    :func:`input_blocks`. Each input variable, its bound and its rate row take those of the
+    variable that holds the stage after its first (the last stage's for the last); the a_y rows
+    each take the next stage's, the last repeated; the slack and its bound's dual stay."""
+    N, nv = blocks.shape
+    owner = blocks.argmax(axis=1)          # the variable of each stage
+    first = blocks.argmax(axis=0)          # the first stage of each variable
+    on_v = owner[np.minimum(first + 1, N - 1)]
+    on_ay = np.minimum(np.arange(1, ay_rows + 1), ay_rows - 1)
+    v = np.concatenate((on_v, [nv]))
+    y = np.concatenate((on_v, [nv], nv + 1 + on_v, 2 * nv + 1 + on_ay,
+                        2 * nv + 1 + ay_rows + on_ay))
     return v, y
 
 
-def _states(d: LookaheadDesign, plan: np.ndarray, z0: np.ndarray,
-            z_free: np.ndarray) -> np.ndarray:
-    """The nominal plan's states z_0..z_N (N + 1, 5)."""
-    return np.concatenate((z0, d.Su @ plan + z_free)).reshape(-1, STATE_DIM)
-
-
-def _activity(ay_u: np.ndarray, plan: np.ndarray, ay_c: np.ndarray, a_lim: np.ndarray,
-              a_tol: float, angle: np.ndarray, last_command_rad: float, step_rad: float,
-              slack: float) -> tuple[ActiveConstraints, SlackUsed]:
-    """Which constraints bind in a solved plan, worked out after the command has gone out."""
-    ay = ay_u @ plan + ay_c
+def _activity(ay_u: np.ndarray, v: np.ndarray, ay_c: np.ndarray, a_lim: np.ndarray,
+              a_tol: float, angle: np.ndarray, plan: np.ndarray, last_command_rad: float,
+              step_rad: float, slack: float) -> tuple[ActiveConstraints, SlackUsed]:
+    """Which constraints bind in a solved plan (input variables ``v``, the stages' inputs
+    ``plan``), worked out after the command has gone out."""
+    ay = ay_u @ v + ay_c
     active_ay = bool(np.any(np.abs(ay) >= a_lim - a_tol))
-    at_angle = bool(np.any(np.abs(plan) >= angle - 1e-6))
+    at_angle = bool(np.any(np.abs(v) >= angle - 1e-6))
     steps = np.diff(np.concatenate([[last_command_rad], plan]))
     at_rate = bool(np.any(np.abs(steps) >= step_rad - 1e-7))
     return (ActiveConstraints(False, False, active_ay, at_angle, at_rate, at_rate, False),

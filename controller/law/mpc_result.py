@@ -95,11 +95,13 @@ class MpcResult(NamedTuple):
 
     delta_feedback_rad is eq. 25, raw: the node passes it through controller/law/limiter.py.
     fallback says that it comes from the shifted previous plan (status says why). nominal_states
-    (N+1, 4) and nominal_inputs (N,) are the nominal plan (dx_i, dd_i). solve_time_s is the
-    solver's own solve time, wall_time_s the update + solve wall time [s]; both 0 when no QP
-    was solved. curvature_within_design: |kappa| <= kappa_f, where X_f is inside the tightened
-    sets. detail: a reason for SOLVER_ERROR and NON_FINITE_INPUT. activity_of: what binds in the
-    plan and the slack it uses, worked out when first asked (after the command has gone out);
+    (N+1, 4) and nominal_inputs (N,) are the nominal plan (dx_i, dd_i); the tubesteer MPC's
+    plan is its inputs alone (nominal_states None: its design's Su and Zp give the states).
+    solve_time_s is the solver's own solve time, wall_time_s the update + solve wall time [s];
+    both 0 when no QP was solved. curvature_within_design: |kappa| <= kappa_f, where X_f is
+    inside the tightened sets. detail: a reason for SOLVER_ERROR and NON_FINITE_INPUT.
+    activity_of: what binds in the plan and the slack it uses, worked out when first asked
+    (after the command has gone out);
     the MPCs pass a :class:`WorkedOutOnce`.
     """
 
@@ -110,7 +112,7 @@ class MpcResult(NamedTuple):
     iterations: int
     solve_time_s: float
     wall_time_s: float
-    nominal_states: np.ndarray
+    nominal_states: np.ndarray | None
     nominal_inputs: np.ndarray
     tube_margin: TubeMargin
     grid_speed_mps: float
