@@ -77,15 +77,18 @@ def car_frames(tx: Sender, t_s: float, speed_mps: float, driver: bool) -> list[c
     if driver:
         frames.append(tx.pack("DriverRequest", {"EngageRequest": 1, "BrakePressed": 0,
                                                 "DriverSteerTorque": 0.0}))
-    frames.append(tx.pack("PosePosition", {"PoseX": speed_mps * t_s % 1000.0, "PoseY": 0.0}))
+    frames.append(tx.pack("PosePosition", {"PoseX": speed_mps * t_s, "PoseY": 0.0}))
     frames.append(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
                                           "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))
     return frames
 
 
-def bench_path() -> ReferencePath:
-    """The bench's straight path: 2 km along x, points every 0.5 m."""
-    x = np.linspace(-10.0, 2000.0, 4021)
+def bench_path(length_m: float = 2000.0) -> ReferencePath:
+    """The bench's straight path along x from -10 m, ``length_m`` [m] long and then the road
+    the plan looks ahead on, points every 0.5 m: the car drives it once, never jumping back
+    (a pose that jumps is a fault the node reacts to)."""
+    end = length_m + 100.0
+    x = np.linspace(-10.0, end, round((end + 10.0) / 0.5) + 1)
     return ReferencePath.from_points(x, np.zeros_like(x))
 
 
@@ -150,7 +153,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "
           profile: str = "tubesteer") -> dict:
     """One run of the loop; with ``watch_host``, beside it the watchers of
     :mod:`tools.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
-    path = bench_path()
+    path = bench_path(speed_mps * cycles * period_s)
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
     base = profile_defaults(profile)
     params = replace(base, limits=replace(base.limits, sample_time_s=period_s),
