@@ -20,6 +20,7 @@ from controller.law.lookahead_mpc import (
 )
 from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.model import VehicleParams
+from controller.law.mpc_config import TubeKind
 from controller.law.path import ReferencePath
 from controller.law.tyre_saturation import TyreSaturationConfig
 from plant_emulator.actuator import ActuatorParams, actuator_step, initial_actuator_state
@@ -110,8 +111,10 @@ def test_a_solution_is_carried_one_stage_on() -> None:
     blocks = input_blocks(LookaheadConfig(horizon=7, single_input_stages=3,
                                           input_block_stages=2))
     assert blocks.argmax(axis=1).tolist() == [0, 1, 2, 3, 3, 4, 4]
-    v, _ = shift_indices(blocks, 3)
+    v, y = shift_indices(blocks, 3)
     assert v.tolist() == [1, 2, 3, 3, 4, 5]
+    # 5 variable bounds, the slack's, 5 rate rows (one per variable), 3 + 3 a_y rows
+    assert y.tolist() == [1, 2, 3, 3, 4, 5, 7, 8, 9, 9, 10, 12, 13, 13, 15, 16, 16]
 
 
 def _osqp_closed_loop(carry_on: bool) -> tuple[list[float], int]:
@@ -168,6 +171,20 @@ def test_blocked_inputs_hold_within_a_block_and_keep_the_rate_between() -> None:
     # a_y bounded at each single input's stage after the free ones, then at each block's end
     free = free_stages(ActuatorModel(), T)
     assert design.ay_stages.tolist() == list(range(free + 1, 21)) + list(range(22, 41, 2))
+
+
+def test_a_blocked_input_takes_the_tightest_angle_bound_of_its_stages() -> None:
+    """The rigorous tube's angle margin grows along the horizon: a variable held over two
+    stages is bounded by the later, tighter one."""
+    config = LookaheadConfig(horizon=20, single_input_stages=10, input_block_stages=2,
+                             tube=TubeKind.RIGOROUS)
+    design = LookaheadMpc(VehicleParams(), ActuatorModel(), config).design_at(20.0)
+    stage_bound = config.steering_angle_max_rad - design.margin_angle
+    assert np.all(np.diff(stage_bound) <= 0.0) and stage_bound[-1] < stage_bound[0]
+    expected = [stage_bound[:10].tolist() + stage_bound[11::2].tolist()]
+    np.testing.assert_allclose(design.upper_head[:15], expected[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(design.lower_head[:15], -np.array(expected[0]), rtol=0,
+                               atol=1e-15)
 
 
 def test_a_non_finite_state_falls_back_to_holding_the_last_command() -> None:

@@ -58,6 +58,9 @@ from tools import host_stalls
 #: (about 0.1 s here)
 START_LEAD_S = 1.0
 
+#: the bench car's speed [m/s], and the farthest it may drive [m]: PoseX covers +-80 km
+SPEED_MPS = 20.0
+MAX_DISTANCE_M = 79_000.0
 #: the bus time of one 8-byte standard frame at 500 kbit/s (about 125 bits with stuffing): two
 #: frames on a real bus never arrive closer than this
 FRAME_TIME_S = 250e-6
@@ -148,7 +151,7 @@ class _PickupDelays:
         self._on_frame(msg, now_s)
 
 
-def bench(cycles: int, period_s: float, speed_mps: float = 20.0, solver: str = "daqp",
+def bench(cycles: int, period_s: float, speed_mps: float = SPEED_MPS, solver: str = "daqp",
           frame_time_s: float = FRAME_TIME_S, watch_host: bool = True,
           profile: str = "tubesteer") -> dict:
     """One run of the loop; with ``watch_host``, beside it the watchers of
@@ -265,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
             args.period_s or [0.005])):
         parser.error("--frame-time-s must be >= 0 and well within the period")
+    if args.cycles * max(args.period_s or [0.02]) * SPEED_MPS > MAX_DISTANCE_M:
+        parser.error(f"--cycles {args.cycles}: the car would drive beyond the pose's range "
+                     f"({MAX_DISTANCE_M / 1000:g} km at {SPEED_MPS:g} m/s)")
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
                           f"Python {platform.python_version()}",
                "cpu_latency_us": args.cpu_latency_us, "cpu_latency_held": False, "runs": []}

@@ -420,6 +420,7 @@ class LookaheadMpc:
         cfg = self.config
         d = self.design_at(speed_mps)
         N = cfg.horizon
+        yaw_rates_radps = np.asarray(yaw_rates_radps, dtype=float)
         # p = [z0, r_0..r_N, d_0..d_N, u_prev], filled in place (a scalar d fills its block)
         p = np.empty(STATE_DIM + 2 * N + 3)
         p[:STATE_DIM] = z0
@@ -482,6 +483,7 @@ class LookaheadMpc:
         """The last plan shifted by one sample (its last input held), or, with no plan, the
         last command held (0 if that is not finite either)."""
         N = self.config.horizon
+        self._solution = None  # the next solve is more than one stage on from it
         if self._plan is not None and self._plan.size > 1:
             plan = np.append(self._plan[1:], self._plan[-1])
         else:
