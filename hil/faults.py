@@ -27,6 +27,9 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
     forge       a third sender sends its own SteeringCommand every 20 ms, enabled, stepping
                 towards ``value`` degrees at the rate limit, with a valid CRC and its own
                 alive counter (what E2E alone cannot tell from the controller's)
+
+and, inside the controller rather than on the bus (:mod:`hil.controller_faults`): ``solver``
+(every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN).
 """
 
 from __future__ import annotations
@@ -44,7 +47,9 @@ from dbc.codec import Rejected, Sender, VehicleDatabase
 
 MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "freeze", "replay",
                  "stuck", "bias")
-KINDS = (*MESSAGE_KINDS, "silence", "babble", "forge")
+#: the kinds that act inside the controller (hil.controller_faults), not on its frames
+CONTROLLER_KINDS = ("solver", "non_finite")
+KINDS = (*MESSAGE_KINDS, "silence", "babble", "forge", *CONTROLLER_KINDS)
 SENDERS = ("Plant", "Controller")
 #: the rate limit a forging sender keeps to, so that the EPS's own check alone cannot stop it
 FORGE_RATE_RADPS = math.radians(15.0)

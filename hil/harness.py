@@ -36,6 +36,7 @@ from controller.node.identity import design_key
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
+from hil.controller_faults import ControllerFaults
 from hil.faults import FaultInjector
 from hil.json_schema import (
     nullable,
@@ -326,6 +327,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     plant = PlantNode(scenario.plant, db)
     injector = FaultInjector(scenario.faults, db) if scenario.faults else None
     ctrl = ControllerCore(scenario.path, setup, db)
+    inside = ControllerFaults(scenario.faults, ctrl) if scenario.faults else None
     if designs is None:
         ctrl.prepare([scenario.speed_mps])
     else:
@@ -379,6 +381,8 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                     ctrl.on_frame(msg, msg.timestamp)
                 for msg in _exchange(foreign, plant_bus):
                     plant.on_frame(msg, msg.timestamp)
+                if inside is not None:
+                    inside.before_cycle(t)
                 out = ctrl.cycle(t)
                 if injector is not None:
                     out = injector.controller_frames(out, t)

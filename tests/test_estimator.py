@@ -976,6 +976,21 @@ def test_a_non_finite_update_is_undone_exactly(kind, monkeypatch):
     assert est.update_pose(t, 0.1, 0.01) is Verdict.ACCEPTED  # and the filter goes on
 
 
+def test_a_state_that_turned_non_finite_starts_again_from_the_next_pose():
+    """Nothing finite to restore (the state itself went NaN, as a bit flip would): the step is
+    refused, counted, and the filter is no longer initialised, so the next full pose starts it
+    again instead of every later step restoring the same NaN."""
+    est = started()
+    t = est.time_s + 0.02
+    est._kf.x[:] = np.nan
+    before = est.snapshot().numerical_faults
+    assert est.predict_to(t, SPEED_MPS, 0.0, 0.0) is Verdict.INVALID
+    assert not est.initialised
+    assert est.snapshot().numerical_faults == before + 1
+    assert est.update_pose(t, 0.1, 0.01) is Verdict.ACCEPTED
+    assert est.initialised and np.isfinite(est.state()).all()
+
+
 def test_a_prediction_that_overflows_is_undone_exactly():
     est = started()
     t = est.time_s + 0.02

@@ -233,3 +233,26 @@ def test_a_pose_latency_step_at_motorway_speed_is_not_a_jump() -> None:
                                                                   pose_jump_latency_s=0.0))
     modes, jumps = modes_after(strict)
     assert jumps > 0 and "FAULT" in modes
+
+
+def test_controller_faults_leave_the_frames_alone_and_the_solver_kind_needs_the_tubesteer_mpc(
+) -> None:
+    from controller.node.core import ControllerCore
+    from controller.node.params import profile_defaults
+    from hil.controller_faults import ControllerFaults
+    from hil.scenario import load_scenario
+
+    faults = parse_faults([{"kind": "solver", "at_s": 0.0, "duration_s": 1.0},
+                           {"kind": "non_finite", "at_s": 0.5, "duration_s": 0.02}], DB)
+    frames = dynamics(3)
+    assert [f.data for f in through(FaultInjector(faults, DB), frames)] == [f.data
+                                                                            for f in frames]
+    path = load_scenario("paper_60kph_mu04_nominal").path
+    with pytest.raises(FaultError, match="tubesteer"):
+        ControllerFaults(faults, ControllerCore(path, profile_defaults("paper")))
+    core = ControllerCore(path, profile_defaults("tubesteer"))
+    inside = ControllerFaults(faults, core)
+    inside.before_cycle(0.0)
+    assert "_backend" in vars(core.law.mpc)  # every solve fails now
+    inside.before_cycle(1.0)
+    assert "_backend" not in vars(core.law.mpc) and inside.touched == [1, 1]

@@ -583,6 +583,8 @@ class ErrorStateEstimator:
             kf.x, kf.P = x_before, P_before
             self._numerical_faults += 1
             tally.invalid += 1
+            if not finite_sum(x_before, P_before):
+                self._initialised = False  # as in _finite_or_restore
             return Verdict.INVALID
         count_fused(tally, softened)
         history = self._history
@@ -597,4 +599,8 @@ class ErrorStateEstimator:
             return True
         self._kf.x, self._kf.P = x, P
         self._numerical_faults += 1
+        if not finite_sum(x, P):
+            # nothing finite to go back to (a fault inside the filter): the next full pose
+            # starts it again
+            self._initialised = False
         return False
