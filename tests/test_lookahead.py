@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 from controller.law.actuator_model import ActuatorModel, CommandHistory
+from controller.law.lookahead_config import LookaheadConfig, LookaheadWeights
 from controller.law.lookahead_model import lookahead_model
 from controller.law.lookahead_mpc import (
-    LookaheadConfig,
     LookaheadMpc,
-    LookaheadWeights,
     free_stages,
     input_blocks,
     shift_indices,

@@ -27,8 +27,9 @@ import numpy as np
 
 from controller.law.actuator_model import ActuatorModel, CommandHistory, lag_step
 from controller.law.dead_time_estimate import DeadTimeEstimate
+from controller.law.lookahead_config import LookaheadConfig
 from controller.law.lookahead_model import STEER, DiscreteLookahead
-from controller.law.lookahead_mpc import LookaheadConfig, LookaheadDesign, LookaheadMpc
+from controller.law.lookahead_mpc import LookaheadDesign, LookaheadMpc
 from controller.law.model import VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath

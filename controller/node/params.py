@@ -31,7 +31,7 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     [limits]                  # controller.law.limiter.SteeringLimits
     [node]                    # controller.node.modes.NodeConfig (timing, supervision)
     [actuator]                # controller.law.actuator_model.ActuatorModel (tubesteer)
-    [lookahead]               # controller.law.lookahead_mpc.LookaheadConfig (tubesteer)
+    [lookahead]               # controller.law.lookahead_config.LookaheadConfig (tubesteer)
 
 ``[mpc] profile`` ("tubesteer", the default, or "paper") chooses the MPC and the defaults the
 other keys are laid over (:func:`profile_defaults`).
@@ -60,7 +60,7 @@ from controller.law.disturbance import (
 )
 from controller.law.estimator_params import EstimatorParams
 from controller.law.limiter import SteeringLimits
-from controller.law.lookahead_mpc import MAX_HORIZON, LookaheadConfig
+from controller.law.lookahead_config import MAX_HORIZON, LookaheadConfig
 from controller.law.model import VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, MpcConfig, TubeKind
 from controller.law.preview import PreviewParams, SteeringBlend
