@@ -21,25 +21,23 @@ import numpy as np
 
 from controller.law.lookahead_mpc import LookaheadMpc
 from controller.law.mpc_result import SolveStatus
-from controller.law.qp_backend import QpBackend, QpSolution, QpStart
+from controller.law.qp_backend import QpSolution, QpStart
 from controller.node.core import ControllerCore
 from hil.faults import CONTROLLER_KINDS, Fault, FaultError
 
 
 class _FailingSolver:
-    """A back end whose every solve fails as at its iteration budget."""
+    """A back end whose every solve fails as one with an iteration budget of 1 would."""
 
     name = "failing"
     takes_start = False
 
-    def __init__(self, inner: QpBackend, budget: int = 1) -> None:
-        self._inner = inner
-        self._budget = budget
-
     def solve(self, f: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               start: QpStart | None = None) -> QpSolution:
-        return QpSolution(np.full(f.size, math.nan), SolveStatus.MAX_ITERATIONS,
-                          self._budget, 0.0)
+        return QpSolution(np.full(f.size, math.nan), SolveStatus.MAX_ITERATIONS, 1, 0.0)
+
+
+_FAILING = _FailingSolver()
 
 
 class ControllerFaults:
@@ -73,8 +71,8 @@ class ControllerFaults:
 
     def _fail_solver(self, failing: bool) -> None:
         mpc = self._mpc
+        # the instance's _backend shadows the class's method while the fault lasts
         if failing and "_backend" not in vars(mpc):
-            real = mpc._backend
-            mpc._backend = lambda design: _FailingSolver(real(design))  # type: ignore[method-assign]
+            mpc._backend = lambda design: _FAILING  # type: ignore[method-assign]
         elif not failing and "_backend" in vars(mpc):
             del mpc._backend
