@@ -66,7 +66,8 @@ FAULTS_DESCRIPTION = (
     "Run the fault catalogue (hil/fault_catalogue.toml, or --catalogue FILE): each case injects "
     "faults into a lockstep run of the base scenario (lost, late, duplicated, reordered, "
     "corrupted, frozen or replayed frames, stuck or biased sensor values, a silent node, a "
-    "babbling or forging sender, an EPS fault) and is judged against the reaction it states: "
+    "babbling or forging sender, an EPS fault; inside the controller a QP solver that fails and "
+    "a filter state gone NaN) and is judged against the reaction it states: "
     "detection time, modes and EPS states, worst e_y, commands beyond 25 deg / 15 deg/s (must "
     "be none), frames the recorder lost (none). Writes DIR/faults.md and DIR/faults.json; exits "
     "1 if a case fails.")

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from dbc.codec import Decoded, Receiver, Rejected, RejectReason, Sender, load_database
@@ -235,8 +236,9 @@ def test_a_pose_latency_step_at_motorway_speed_is_not_a_jump() -> None:
     assert jumps > 0 and "FAULT" in modes
 
 
-def test_controller_faults_leave_the_frames_alone_and_the_solver_kind_needs_the_tubesteer_mpc(
-) -> None:
+@pytest.mark.parametrize("profile", ["tubesteer", "paper"])
+def test_controller_faults_leave_the_frames_alone_and_fail_either_profile_s_solver(
+        profile: str) -> None:
     from controller.node.core import ControllerCore
     from controller.node.params import profile_defaults
     from hil.controller_faults import ControllerFaults
@@ -248,11 +250,14 @@ def test_controller_faults_leave_the_frames_alone_and_the_solver_kind_needs_the_
     assert [f.data for f in through(FaultInjector(faults, DB), frames)] == [f.data
                                                                             for f in frames]
     path = load_scenario("paper_60kph_mu04_nominal").path
-    with pytest.raises(FaultError, match="tubesteer"):
-        ControllerFaults(faults, ControllerCore(path, profile_defaults("paper")))
-    core = ControllerCore(path, profile_defaults("tubesteer"))
+    core = ControllerCore(path, profile_defaults(profile))
+    mpc = core.law.mpc
     inside = ControllerFaults(faults, core)
     inside.before_cycle(0.0)
-    assert "_backend" in vars(core.law.mpc)  # every solve fails now
+    if profile == "tubesteer":
+        result = mpc.solve(np.zeros(5), np.zeros(mpc.config.horizon + 1), 0.0, 0.0, 15.0)
+    else:
+        result = mpc.solve(np.zeros(4), 15.0, 0.0, 0.0)
+    assert result.fallback and result.status.value == "max_iterations"
     inside.before_cycle(1.0)
-    assert "_backend" not in vars(core.law.mpc) and inside.touched == [1, 1]
+    assert not vars(mpc).keys() & {"_backend", "_problem"} and inside.touched == [1, 1]

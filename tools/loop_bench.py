@@ -58,9 +58,8 @@ from tools import host_stalls
 #: (about 0.1 s here)
 START_LEAD_S = 1.0
 
-#: the bench car's speed [m/s], and the farthest it may drive [m]: PoseX covers +-80 km
+#: the bench car's speed [m/s]
 SPEED_MPS = 20.0
-MAX_DISTANCE_M = 79_000.0
 #: the bus time of one 8-byte standard frame at 500 kbit/s (about 125 bits with stuffing): two
 #: frames on a real bus never arrive closer than this
 FRAME_TIME_S = 250e-6
@@ -268,9 +267,12 @@ def main(argv: list[str] | None = None) -> int:
     if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
             args.period_s or [0.005])):
         parser.error("--frame-time-s must be >= 0 and well within the period")
-    if args.cycles * max(args.period_s or [0.02]) * SPEED_MPS > MAX_DISTANCE_M:
-        parser.error(f"--cycles {args.cycles}: the car would drive beyond the pose's range "
-                     f"({MAX_DISTANCE_M / 1000:g} km at {SPEED_MPS:g} m/s)")
+    # the car drives its straight path once, and PoseX has the DBC's range
+    farthest_m = next(s.maximum for s in load_database().spec("PosePosition").payload_signals
+                      if s.name == "PoseX")
+    if args.cycles * max(args.period_s or [0.02]) * SPEED_MPS > farthest_m:
+        parser.error(f"--cycles {args.cycles}: the car would drive beyond PoseX's range "
+                     f"({farthest_m / 1000:g} km at {SPEED_MPS:g} m/s)")
     results = {"machine": f"{platform.node()} {platform.machine()} {platform.processor()} "
                           f"Python {platform.python_version()}",
                "cpu_latency_us": args.cpu_latency_us, "cpu_latency_held": False, "runs": []}

@@ -580,11 +580,8 @@ class ErrorStateEstimator:
         # ends here on the latency path, where a Python call costs as much as the work around it
         kf = self._kf
         if not finite_sum(kf.x, kf.P):
-            kf.x, kf.P = x_before, P_before
-            self._numerical_faults += 1
+            self._undo(x_before, P_before)
             tally.invalid += 1
-            if not finite_sum(x_before, P_before):
-                self._initialised = False  # as in _finite_or_restore
             return Verdict.INVALID
         count_fused(tally, softened)
         history = self._history
@@ -597,10 +594,13 @@ class ErrorStateEstimator:
     def _finite_or_restore(self, x: np.ndarray, P: np.ndarray) -> bool:
         if finite_sum(self._kf.x, self._kf.P):
             return True
+        self._undo(x, P)
+        return False
+
+    def _undo(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Back to (x, P) after a step that left the filter non-finite, counted; with nothing
+        finite to go back to (a fault inside the filter) the next full pose starts it again."""
         self._kf.x, self._kf.P = x, P
         self._numerical_faults += 1
         if not finite_sum(x, P):
-            # nothing finite to go back to (a fault inside the filter): the next full pose
-            # starts it again
             self._initialised = False
-        return False

@@ -137,6 +137,11 @@ class LookaheadDesign:
         """The a_y rows' open side: QP_INF for each constrained stage."""
         return np.full(self.ay_u.shape[0], QP_INF)
 
+    @functools.cached_property
+    def shift(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`shift_indices` of this QP: a solution carried one stage on."""
+        return shift_indices(self.blocks, self.ay_stages.size)
+
 
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
            speed_mps: float) -> LookaheadDesign:
@@ -254,9 +259,6 @@ class LookaheadMpc:
         self._plan: np.ndarray | None = None
         # the last solution with duals, for an iterative solver's start one stage on
         self._solution: QpSolution | None = None
-        blocks = input_blocks(self.config)
-        free = free_stages(actuator, self.config.sample_time_s)
-        self._shift = shift_indices(blocks, constrained_stages(blocks, free).size)
 
     def design_at(self, speed_mps: float) -> LookaheadDesign:
         v = self.config.grid.nearest(speed_mps)
@@ -348,7 +350,7 @@ class LookaheadMpc:
         last, self._solution = self._solution, None
         start = None
         if backend.takes_start and last is not None:
-            shift_v, shift_y = self._shift
+            shift_v, shift_y = d.shift
             start = QpStart(last.v[shift_v], last.y[shift_y])
         sol = backend.solve(f, lower, upper, start)
         r0, d0 = float(yaw_rates_radps[0]), float(dist[0])
