@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controller.__main__ import main as controller_main
-from controller.law.design_cache import DesignCacheError, load_designs, save_designs
+from controller.law.design_cache import FORMAT, DesignCacheError, load_designs, save_designs
 from controller.node.identity import design_key
 from controller.node.params import profile_defaults
 from controller.node.prepare import build
@@ -59,7 +59,7 @@ def test_a_design_of_another_configuration_or_a_bad_file_is_refused(tmp_path) ->
 
 def test_a_file_naming_a_class_outside_the_control_law_is_refused(tmp_path) -> None:
     path = tmp_path / "evil.npz"
-    meta = {"format": 1, "key": "k", "designs": {"10.0": {
+    meta = {"format": FORMAT, "key": "k", "designs": {"10.0": {
         "__dataclass__": "subprocess:Popen", "fields": {"args": ["true"]}}}}
     np.savez(path, meta=np.array(json.dumps(meta)))
     with pytest.raises(DesignCacheError, match="cannot be rebuilt"):

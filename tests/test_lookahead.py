@@ -181,8 +181,8 @@ def test_a_blocked_input_takes_the_tightest_angle_bound_of_its_stages() -> None:
     stage_bound = config.steering_angle_max_rad - design.margin_angle
     assert np.all(np.diff(stage_bound) <= 0.0) and stage_bound[-1] < stage_bound[0]
     expected = [stage_bound[:10].tolist() + stage_bound[11::2].tolist()]
-    np.testing.assert_allclose(design.upper_head[:15], expected[0], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(design.lower_head[:15], -np.array(expected[0]), rtol=0,
+    np.testing.assert_allclose(design.upper_fixed[:15], expected[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(design.lower_fixed[:15], -np.array(expected[0]), rtol=0,
                                atol=1e-15)
 
 
@@ -252,3 +252,36 @@ def test_slack_is_zero_where_the_hard_qp_is_feasible() -> None:
         slack[rho] = used.lateral_acceleration_mps2
     assert slack[10.0] == 0.0
     assert slack[1e-6] > 0.0
+
+
+@pytest.mark.parametrize("tube", [TubeKind.PROBABILISTIC, TubeKind.RIGOROUS])
+def test_the_plan_keeps_the_tightened_a_y_bound_at_every_constrained_stage(
+        tube: TubeKind) -> None:
+    """The car outside a curve that asks for 0.25 g, with the filter's covariance: the plan's
+    a_y (from the model's states, not the QP's rows) stays within 0.4 g less the tube's
+    margin as the tube reports it, or the road's own demand where that is more, plus the slack
+    if the QP needs one, at each constrained stage, and reaches it at one."""
+    vehicle, actuator = VehicleParams(), ActuatorModel()
+    cfg = LookaheadConfig(tube=tube, tyre=TyreSaturationConfig(enabled=False))
+    mpc = LookaheadMpc(vehicle, actuator, cfg)
+    speed = 22.0
+    design = mpc.design_at(speed)
+    r = speed * np.full(cfg.horizon + 1, 0.0051)
+    z_ss, _ = design.steady_per_r
+    z0 = z_ss * r[0] + np.array([-0.5, 0.0, 0.0, 0.0, 0.0])
+    cov = np.zeros((5, 5))
+    cov[:4, :4] = np.diag([4e-4, 1e-3, 1e-5, 1e-4])
+    result = mpc.solve(z0, r, 0.0, float(z0[4]), speed, cov)
+    assert not result.fallback
+    margin = mpc.lateral_acceleration_margin(design, cov)
+    stages = design.ay_stages
+    assert result.tube_margin.lateral_acceleration_mps2 == pytest.approx(margin[stages[0] - 1])
+    p = np.concatenate((z0, r, np.zeros(cfg.horizon + 1), [float(z0[4]), 1.0]))
+    v = result.nominal_inputs[design.blocks.argmax(axis=0)]
+    states = (design.Su @ v + design.Zp @ p).reshape(cfg.horizon, 5)
+    model = design.model
+    ay = states @ model.Ca + model.ca_r * r[1:]
+    bound = (np.maximum(cfg.lateral_acceleration_max_mps2 - margin, speed * np.abs(r[1:]))
+             + result.slack.lateral_acceleration_mps2)
+    assert np.all(np.abs(ay[stages - 1]) <= bound[stages - 1] + 1e-6)
+    assert np.max(np.abs(ay[stages - 1]) - bound[stages - 1]) > -1e-3

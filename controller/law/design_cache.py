@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 #: the file layout's version: a file of another one is refused
-FORMAT = 1
+FORMAT = 2
 _ALLOWED_PREFIX = "controller.law."
 
 

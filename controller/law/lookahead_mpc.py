@@ -93,21 +93,28 @@ def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
 @dataclass(frozen=True, eq=False)
 class LookaheadDesign:
     """The offline part at one grid speed [m/s]: the condensed QP in the parameters
-    p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev] and the tube's margins.
+    p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev, 1] and the tube's margins.
 
     The QP's variables are the input variables v_0..v_(n_v - 1) (the stages' inputs u = M v,
-    ``blocks`` M) and one a_y slack. Everything of it that moves with p is one product,
-    ``parametric @ p``, whose rows are, in order: the linear cost f (n_v + 1), the rate rows'
-    offset u_prev (n_v), and the a_y of the constrained stages ``ay_stages`` at v = 0 (m); with
-    the inputs, a_y = ay_u v + that. The states of stages 1..N are Z = Su v + Zp p (for a
-    plan's record; the cycle does not need them). The constrained stages are those after
-    ``free_stages``, every one among the single inputs' and the last of each block after.
-    ``lower_head``, ``upper_head``: the bounds of v (the angle, less the rigorous margin) and
-    of the slack; ``H`` and ``A_rows``, the QP's Hessian and constraint rows (the solver's
+    ``blocks`` M) and one a_y slack; its rows are the rate rows between successive variables
+    (the first from u_prev), then each constrained stage's a_y with the slack taken off, then
+    with it added. What moves with p is one product, ``parametric @ p``: the linear cost f
+    (n_v + 1, the slack's exact penalty its constant) and the a_y of the constrained stages
+    ``ay_stages`` at v = 0 (m); with the inputs, a_y = ay_u v + that. Everything else of the
+    bounds is fixed (``lower_fixed``, ``upper_fixed``: the angle less the rigorous margin, the
+    slack's, the rate step) but for the first rate row's, which is centred on u_prev, and the
+    a_y rows', which are the cycle's a_y bound less that a_y. The states of stages 1..N are
+    Z = Su v + Zp p (for a plan's record; the cycle does not need them). The constrained stages
+    are those after ``free_stages``, every one among the single inputs' and the last of each
+    block after. ``H`` and ``A_rows``, the QP's Hessian and constraint rows (the solver's
     workspace is :class:`LookaheadMpc`'s, set up from them). Steady cornering (z_ss, u_ss) per
-    unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``. Margins
-    per stage 1..N: a_y [m/s^2] and angle [rad] (rigorous), the a_y variance W leaves
-    (probabilistic) and the rows c' A_K^k that carry the filter's covariance into it.
+    unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``.
+
+    The tube: per stage 1..N the a_y [m/s^2] and angle [rad] margins of the rigorous tube, the
+    a_y variance W leaves (probabilistic) and the rows c' A_K^k that carry the filter's
+    covariance into it (for a report of the tube); per constrained stage the square of the a_y
+    margin a cycle takes, ``margin_sq_fixed + margin_sq_of_covariance @ vec(Sigma_0)`` (Sigma_0
+    the filter's 5 x 5 covariance of z_0: zero rows without a probabilistic tube).
     """
 
     speed_mps: float
@@ -116,26 +123,27 @@ class LookaheadDesign:
     parametric: np.ndarray
     Su: np.ndarray
     ay_u: np.ndarray
-    lower_head: np.ndarray
-    upper_head: np.ndarray
+    lower_fixed: np.ndarray
+    upper_fixed: np.ndarray
     steady_per_r: tuple[np.ndarray, float]
     steady_per_d: tuple[np.ndarray, float]
     margin_ay: np.ndarray
     margin_angle: np.ndarray
     variance_ay: np.ndarray
     covariance_rows: np.ndarray
+    margin_sq_fixed: np.ndarray
+    margin_sq_of_covariance: np.ndarray
     free_stages: int
     H: np.ndarray
     A_rows: np.ndarray
-    slack_linear_weight: float
     blocks: np.ndarray
     ay_stages: np.ndarray
     Zp: np.ndarray
 
     @functools.cached_property
-    def no_bound(self) -> np.ndarray:
-        """The a_y rows' open side: QP_INF for each constrained stage."""
-        return np.full(self.ay_u.shape[0], QP_INF)
+    def stage_variable(self) -> np.ndarray:
+        """The input variable of each stage 0..N-1 (the plan is v[stage_variable])."""
+        return self.blocks.argmax(axis=1)
 
     @functools.cached_property
     def shift(self) -> tuple[np.ndarray, np.ndarray]:
@@ -155,9 +163,9 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     P = sla.solve_discrete_are(Ad, Bu[:, None], Q, np.array([[R]]))
     K = -np.linalg.solve(np.array([[R + Bu @ P @ Bu]]), (Bu @ P @ Ad)[None, :])[0]
     AK = Ad + np.outer(Bu, K)
-    # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev]
-    npar = n + 2 * N + 3
-    i_r, i_d, i_up = n, n + N + 1, n + 2 * N + 2
+    # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev, 1]
+    npar = n + 2 * N + 4
+    i_r, i_d, i_up, i_one = n, n + N + 1, n + 2 * N + 2, n + 2 * N + 3
     Su = np.zeros((N * n, N))
     Zp = np.zeros((N * n, npar))
     powers = [np.eye(n)]
@@ -198,6 +206,7 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     H = (H + H.T) / 2.0
     F = np.zeros((nv + 1, npar))
     F[:nv] = 2.0 * Fu
+    F[nv, i_one] = w.slack_linear_weight  # the slack's exact (l1) penalty
     # a_y at the constrained stages: those the free ones leave (stages free + 1..N), each of
     # the single inputs' and the last of each block (a_y moves little within one)
     free = free_stages(actuator, T)
@@ -215,7 +224,7 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         np.hstack([ay_u, -np.ones((m, 1))]),
         np.hstack([ay_u, np.ones((m, 1))]),
     ])
-    # tube margins
+    # the tube's margins
     wbox = np.asarray(config.w_halfwidth, dtype=float)
     gain_rows = np.zeros((N, n))   # c' A_K^k, k = 1..N
     margin_ay = np.zeros(N)
@@ -240,10 +249,26 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     # an input variable's angle bound is the tightest of its stages'
     stage_angle = np.maximum(config.steering_angle_max_rad - margin_angle, 0.0)
     angle = np.array([stage_angle[M[:, j] > 0].min() for j in range(nv)])
-    return LookaheadDesign(speed_mps, model, K, np.vstack([F, Dp, ay_p]), Su, ay_u,
-                           np.append(-angle, 0.0), np.append(angle, QP_INF), (z_r, u_r),
-                           (z_d, u_d), margin_ay, margin_angle, variance_ay, gain_rows, free,
-                           H, A_rows, w.slack_linear_weight, M, ay_stages, Zp)
+    # the bounds in the order of the rows: the variables', the rate rows', each side's a_y
+    # (the cycle fills in the first rate row's and the a_y rows' bound sides)
+    step = config.steering_rate_max_radps * T
+    lower = np.concatenate((-angle, [0.0], np.full(nv, -step), np.full(m, -QP_INF),
+                            np.zeros(m)))
+    upper = np.concatenate((angle, [QP_INF], np.full(nv, step), np.zeros(m),
+                            np.full(m, QP_INF)))
+    # the square of the a_y margin each constrained stage takes
+    rows = gain_rows[ay_stages - 1]
+    if config.tube is TubeKind.PROBABILISTIC:
+        zq_sq = NormalDist().inv_cdf(config.quantile) ** 2
+        margin_sq = zq_sq * variance_ay[ay_stages - 1]
+        margin_sq_cov = zq_sq * (rows[:, :, None] * rows[:, None, :]).reshape(m, n * n)
+    else:
+        margin_sq = margin_ay[ay_stages - 1] ** 2
+        margin_sq_cov = np.zeros((m, n * n))
+    return LookaheadDesign(speed_mps, model, K, np.vstack([F, ay_p]), Su, ay_u, lower, upper,
+                           (z_r, u_r), (z_d, u_d), margin_ay, margin_angle, variance_ay,
+                           gain_rows, margin_sq, margin_sq_cov, free, H, A_rows, M, ay_stages,
+                           Zp)
 
 
 class LookaheadMpc:
@@ -314,38 +339,41 @@ class LookaheadMpc:
               error_covariance: np.ndarray | None = None) -> MpcResult:
         """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
         [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
-        every stage)."""
+        every stage). The result's tube margin is the a_y margin [m/s^2] of the first
+        constrained stage and the angle margin [rad] of stage 1."""
         t0 = time.perf_counter()
         cfg = self.config
         d = self.design_at(speed_mps)
         N = cfg.horizon
         yaw_rates_radps = np.asarray(yaw_rates_radps, dtype=float)
-        # p = [z0, r_0..r_N, d_0..d_N, u_prev], filled in place (a scalar d fills its block)
-        p = np.empty(STATE_DIM + 2 * N + 3)
+        # p = [z0, r_0..r_N, d_0..d_N, u_prev, 1], filled in place (a scalar d fills its block)
+        p = np.empty(STATE_DIM + 2 * N + 4)
         p[:STATE_DIM] = z0
         p[STATE_DIM:STATE_DIM + N + 1] = yaw_rates_radps
         dist = p[STATE_DIM + N + 1:STATE_DIM + 2 * N + 2]
         dist[:] = disturbances_mps2
-        p[-1] = last_command_rad
+        p[-2:] = last_command_rad, 1.0
         if not np.isfinite(p).all():
             return self._fallback(d, SolveStatus.NON_FINITE_INPUT, 0, 0.0, t0,
                                   "non-finite state, curvature, disturbance or last command",
                                   last_command_rad)
         out = d.parametric @ p
         nv = d.blocks.shape[1]
-        f, rate_c, ay_c = out[:nv + 1], out[nv + 1:2 * nv + 1], out[2 * nv + 1:]
-        # the slack's exact (l1) penalty: a constant of the linear cost, not a parameter's
-        f[nv] += d.slack_linear_weight
-        dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
-        margin = self.lateral_acceleration_margin(d, error_covariance)
+        f, ay_c = out[:nv + 1], out[nv + 1:]
+        margin_sq = d.margin_sq_fixed
+        if error_covariance is not None and cfg.tube is TubeKind.PROBABILISTIC:
+            margin_sq = margin_sq + d.margin_sq_of_covariance @ np.ravel(error_covariance)
+        margin = np.sqrt(np.maximum(margin_sq, 0.0))
         # the road's own demand is never cut (the car would leave the road to keep it): the
         # bound limits what the feedback adds to it
-        stages = d.ay_stages
-        a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin[stages - 1],
-                           speed_mps * np.abs(yaw_rates_radps[stages]))
-        no_bound = d.no_bound
-        lower = np.concatenate((d.lower_head, rate_c - dmax, -no_bound, -a_lim - ay_c))
-        upper = np.concatenate((d.upper_head, rate_c + dmax, a_lim - ay_c, no_bound))
+        a_lim = np.maximum(cfg.lateral_acceleration_max_mps2 - margin,
+                           speed_mps * np.abs(yaw_rates_radps[d.ay_stages]))
+        lower, upper = d.lower_fixed.copy(), d.upper_fixed.copy()
+        rate0, m = nv + 1, ay_c.size
+        lower[rate0] += last_command_rad
+        upper[rate0] += last_command_rad
+        upper[2 * nv + 1:2 * nv + 1 + m] = a_lim - ay_c
+        lower[2 * nv + 1 + m:] = -(a_lim + ay_c)
         backend = self._backend(d)
         last, self._solution = self._solution, None
         start = None
@@ -359,14 +387,15 @@ class LookaheadMpc:
             steering_rad=r0 * d.steady_per_r[1] + d0 * d.steady_per_d[1])
         if sol.status in SOLVED and np.isfinite(sol.v).all():
             v = sol.v[:nv]
-            plan = d.blocks @ v
+            plan = v[d.stage_variable]
             self._plan = plan
             if sol.y is not None:
                 self._solution = sol
             slack = max(float(sol.v[nv]), 0.0)
+            dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
             activity = WorkedOutOnce(functools.partial(
                 _activity, d.ay_u, v, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
-                d.upper_head[:nv], plan, last_command_rad, dmax, slack))
+                d.upper_fixed[:nv], plan, last_command_rad, dmax, slack))
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
                              None, plan,
