@@ -3,10 +3,10 @@
 Subcommands are registered in :data:`SUBCOMMANDS` as name -> (help, description, add_arguments,
 run); run returns the exit code; ``--help`` shows :data:`DESCRIPTION` and each subcommand's
 description, not this docstring. ``run`` is the controller node on a CAN bus
-(controller.node.run), ``tube`` prints the offline design at one speed, ``identify-actuator``
-and ``identify-w`` are controller.identify's. (The solver benchmark is a tool of its own:
-``python -m tools.qp_bench``.) Exit code 2 means bad input (a parameter file refused, a W too large
-for the constraints), with the reason on stderr.
+(controller.node.run), ``tube`` prints the offline design at one speed, ``identify-actuator``,
+``identify-vehicle`` and ``identify-w`` are controller.identify's. (The solver benchmark is a
+tool of its own: ``python -m tools.qp_bench``.) Exit code 2 means bad input (a parameter file
+refused, a W too large for the constraints), with the reason on stderr.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 
 from controller.identify import actuator as identify_actuator
 from controller.identify import residuals as identify_w
+from controller.identify import vehicle as identify_vehicle
 from controller.law.disturbance import DisturbanceBox
 from controller.law.lookahead_mpc import LookaheadMpc
 from controller.law.mpc_config import PROFILES, TubeKind
@@ -36,8 +37,8 @@ from controller.node.params import ControllerParams, ParamsError
 #: what ``python -m controller --help`` says
 DESCRIPTION = (
     "The lateral controller: run it on a CAN bus, inspect its offline tube design, or identify "
-    "its actuator and disturbance models from recordings. Bad input (a parameter file refused, "
-    "a W too large for the constraints) exits with status 2 and the reason on stderr.")
+    "its actuator, car and disturbance models from recordings. Bad input (a parameter file "
+    "refused, a W too large for the constraints) exits with status 2 and the reason on stderr.")
 
 TUBE_DESCRIPTION = (
     "Print the offline design of the controller's MPC at one speed: the feedback gain, the "
@@ -206,6 +207,9 @@ SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None]
     "identify-actuator": ("fit the steering actuator's dead time and lag to bus frames",
                           identify_actuator.DESCRIPTION, identify_actuator.add_arguments,
                           identify_actuator.main),
+    "identify-vehicle": ("fit the car's cornering stiffnesses and yaw inertia to bus frames",
+                         identify_vehicle.DESCRIPTION, identify_vehicle.add_arguments,
+                         identify_vehicle.main),
     "identify-w": ("the residual box W of the tubesteer model from recordings",
                    identify_w.DESCRIPTION, identify_w.add_arguments, identify_w.main),
 }

@@ -1,4 +1,5 @@
-"""controller.identify: the actuator's dead time and lag, and the residual box W, from data."""
+"""controller.identify: the actuator's dead time and lag, the car, and the residual box W, from
+data."""
 
 from __future__ import annotations
 
@@ -13,14 +14,22 @@ import tomli_w
 
 from controller.__main__ import main as controller_main
 from controller.identify.actuator import fit_actuator, following_segments
-from controller.identify.recording import SteeringFrames, read_bus, read_mcap
+from controller.identify.recording import (
+    DrivingFrames,
+    RecordingError,
+    SteeringFrames,
+    read_bus,
+    read_mcap,
+)
 from controller.identify.residuals import (
     ResidualSamples,
     box_from_residuals,
     one_step_residuals,
     w_toml,
 )
+from controller.identify.vehicle import fit_vehicle, stretches
 from controller.law.actuator_model import ActuatorModel
+from controller.law.model import VehicleParams
 from controller.node.params import load_params, parse_params, profile_defaults
 
 REPO = Path(__file__).resolve().parents[1]
@@ -212,3 +221,110 @@ def test_the_rigorous_tube_exists_at_every_scheduled_speed_with_the_shipped_w():
     shipped = setup.lookahead.w_halfwidth
     default = profile_defaults("tubesteer").lookahead.w_halfwidth
     assert default[:4] == pytest.approx(shipped[:4], rel=2e-3)
+
+
+def _drive(car: VehicleParams, speed_mps: float, seed: int | None) -> DrivingFrames:
+    """12 s of a two-tone sine steer at a constant speed on linear tyres, simulated with
+    scipy's adaptive integrator and measured every 10 ms (with the emulator's default sensor
+    noise unless ``seed`` is None)."""
+    from scipy.integrate import solve_ivp
+
+    m, iz, lf, lr = car.mass_kg, car.yaw_inertia_kgm2, car.cg_to_front_m, car.cg_to_rear_m
+    cf, cr = 2 * car.cornering_stiffness_front_npr, 2 * car.cornering_stiffness_rear_npr
+
+    def steer(t):
+        return 0.02 * np.sin(2 * np.pi * 0.5 * t) + 0.01 * np.sin(2 * np.pi * 1.3 * t)
+
+    def forces(t, vy, r):
+        return cf * (steer(t) - (vy + lf * r) / speed_mps), cr * (lr * r - vy) / speed_mps
+
+    def rates(t, x):
+        fyf, fyr = forces(t, *x)
+        return [(fyf + fyr) / m - speed_mps * x[1], (lf * fyf - lr * fyr) / iz]
+
+    t = np.arange(0.0, 12.0, 0.01)
+    vy, r = solve_ivp(rates, (0.0, 12.0), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-12,
+                      max_step=0.001).y
+    fyf, fyr = forces(t, vy, r)
+    ay, delta = (fyf + fyr) / m, steer(t)
+    if seed is not None:
+        rng = np.random.default_rng(seed)
+        r = r + rng.normal(0.0, 0.001, t.size)
+        ay = ay + rng.normal(0.0, 0.05, t.size)
+        delta = delta + rng.normal(0.0, 0.0005, t.size)
+    steering = SteeringFrames("drive", t, delta, np.ones(t.size, bool), t, delta,
+                              np.ones(t.size, bool))
+    return DrivingFrames("drive", t, np.full(t.size, speed_mps), r, ay, steering)
+
+
+def test_vehicle_fit_recovers_the_car_of_a_simulated_drive():
+    """A car unlike the belief (softer front tyres, stiffer rear, more yaw inertia) from a
+    drive at 15 and 25 m/s: exact without noise, within 3 % with the sensors' noise."""
+    true = VehicleParams(yaw_inertia_kgm2=1900.0, cornering_stiffness_front_npr=45000.0,
+                         cornering_stiffness_rear_npr=125000.0)
+    names = ("cornering_stiffness_front_npr", "cornering_stiffness_rear_npr",
+             "yaw_inertia_kgm2")
+    for seed, tolerance in ((None, 0.002), (5, 0.03)):
+        fit = fit_vehicle([_drive(true, 15.0, seed), _drive(true, 25.0, seed)], VehicleParams())
+        for name in names:
+            assert getattr(fit.vehicle, name) == pytest.approx(getattr(true, name),
+                                                               rel=tolerance), (seed, name)
+        assert fit.friction > 5.0  # linear tyres: no friction in sight
+        assert fit.stretches == 2 and fit.samples == 2400
+    held = fit_vehicle([_drive(true, 15.0, None)], VehicleParams(yaw_inertia_kgm2=1900.0),
+                       fit_inertia=False)
+    assert held.vehicle.yaw_inertia_kgm2 == 1900.0 and set(held.relative_errors) == set(names[:2])
+
+
+def test_vehicle_fit_refuses_a_drive_that_does_not_turn():
+    drive = _drive(VehicleParams(), 20.0, 3)
+    rng = np.random.default_rng(4)
+    n = drive.dynamics_t_s.size
+    steering = replace(drive.steering, status_rad=rng.normal(0.0, 0.0005, n))
+    straight = replace(drive, yaw_rate_radps=rng.normal(0.0, 0.001, n),
+                       lat_accel_mps2=rng.normal(0.0, 0.05, n), steering=steering)
+    with pytest.raises(RecordingError, match="do not determine"):
+        fit_vehicle([straight], VehicleParams())
+
+
+def test_stretches_end_at_a_gap_and_beyond_the_lateral_acceleration_bound():
+    drive = _drive(VehicleParams(), 20.0, None)
+    keep = (drive.dynamics_t_s < 4.0) | (drive.dynamics_t_s >= 4.1)  # 100 ms of frames lost
+    ay = drive.lat_accel_mps2.copy()
+    ay[(drive.dynamics_t_s >= 8.0) & (drive.dynamics_t_s < 8.05)] = 5.0  # above the bound
+    gappy = DrivingFrames("gappy", drive.dynamics_t_s[keep], drive.speed_mps[keep],
+                          drive.yaw_rate_radps[keep], ay[keep], drive.steering)
+    found = stretches(gappy, 5.0, 3.0)
+    assert [(round(s.t_s[0], 2), round(s.t_s[-1], 2)) for s in found] == [
+        (0.0, 3.99), (4.1, 7.99), (8.05, 11.99)]
+    assert stretches(gappy, 25.0, 3.0) == []  # too slow everywhere
+    with pytest.raises(RecordingError, match="no stretch"):
+        fit_vehicle([gappy], VehicleParams(), min_speed_mps=25.0)
+
+
+def test_identify_vehicle_on_the_emulator(emulator_recording, tmp_path):
+    """The 60 km/h lane change on mu 0.4 (up to 65 % of the friction used), from a belief far
+    off: the plant's tyres (60 / 110 kN/rad, Fiala's brush) and yaw inertia within 5 %, the
+    mass held."""
+    config = tmp_path / "belief.toml"
+    config.write_text("[vehicle]\ncornering_stiffness_front_npr = 80000.0\n"
+                      "cornering_stiffness_rear_npr = 90000.0\nyaw_inertia_kgm2 = 2000.0\n")
+    out = tmp_path / "car.toml"
+    assert controller_main(["identify-vehicle", str(emulator_recording), "--out", str(out),
+                            "--config", str(config)]) == 0
+    text = out.read_text()
+    assert "identify-vehicle" in text.splitlines()[1]
+    car = parse_params(text).vehicle
+    assert car.cornering_stiffness_front_npr == pytest.approx(60000.0, rel=0.05)
+    assert car.cornering_stiffness_rear_npr == pytest.approx(110000.0, rel=0.05)
+    assert car.yaw_inertia_kgm2 == pytest.approx(1523.0, rel=0.05)
+    assert car.mass_kg == 1412.0
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--min-speed", "0"), ("--max-lat-accel", "nan")])
+def test_identify_vehicle_refuses_a_bad_flag(emulator_recording, tmp_path, capsys, flag, value):
+    out = tmp_path / "car.toml"
+    assert controller_main(["identify-vehicle", str(emulator_recording), "--out", str(out),
+                            flag, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0] and not out.exists()

@@ -1,10 +1,11 @@
 """What identification reads from a recording: the steering frames, the truth, the internals.
 
-Two readers:
+Three readers:
 
 * :func:`read_bus`: any log python-can reads (``.mcap`` through the harness's reader plug-in,
   ``.asc``, ``.blf``, ``.log``, ``.csv``, ...), decoded with the DBC. Only bus frames: this is
   what a real car's log holds.
+* :func:`read_driving`: the same logs' VehicleDynamics frames beside the steering frames.
 * :func:`read_mcap`: one pass over a harness recording (``python -m hil run``) with the harness's
   reader (:func:`hil.mcap_reader.read_recording`, imported when called: controller does not
   depend on hil): the bus frames of ``/can/frames`` (decoded here with the DBC, not taken from
@@ -17,7 +18,7 @@ Times are in seconds (the frames' bus time stamps, the topics' log times).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -36,6 +37,7 @@ TRUTH_TOPIC = "/plant/truth"
 INTERNALS_TOPIC = "/controller/internals"
 COMMAND_MESSAGE = "SteeringCommand"
 STATUS_MESSAGE = "SteeringStatus"
+DYNAMICS_MESSAGE = "VehicleDynamics"
 #: SteeringStatus.ActuatorState value while the EPS follows the commands
 ACTUATOR_ACTIVE = 2
 
@@ -103,23 +105,72 @@ class _SteeringBuilder:
                               s[:, 2] > 0.5)
 
 
-def read_bus(path: str | Path, db: VehicleDatabase | None = None) -> SteeringFrames:
-    """The steering frames of any log python-can reads (the file's suffix picks the reader)."""
-    builder = _SteeringBuilder(db or load_database())
+def _read_log(path: str | Path, add: Callable[[can.Message], None]) -> None:
+    """Every frame of any log python-can reads (the file's suffix picks the reader) to ``add``."""
     try:
         reader = can.LogReader(str(path))
     except (ValueError, OSError) as exc:
         raise RecordingError(f"{path}: cannot read: {exc}") from None
     try:
         for msg in reader:
-            builder.add(msg)
+            add(msg)
     except (McapError, ValueError, OSError) as exc:
         raise RecordingError(f"{path}: {exc}") from None
     finally:
         stop = getattr(reader, "stop", None)
         if stop is not None:
             stop()
+
+
+def read_bus(path: str | Path, db: VehicleDatabase | None = None) -> SteeringFrames:
+    """The steering frames of any log python-can reads."""
+    builder = _SteeringBuilder(db or load_database())
+    _read_log(path, builder.add)
     return builder.build(str(path))
+
+
+@dataclass(frozen=True)
+class DrivingFrames:
+    """The car's motion as one log's frames give it, in time order.
+
+    dynamics_t_s, speed_mps, yaw_rate_radps, lat_accel_mps2: every VehicleDynamics frame
+    (VehicleSpeed, YawRate, LatAccel: the accelerometer's lateral specific force); steering:
+    the log's :class:`SteeringFrames` (the measured road-wheel angle among them).
+    """
+
+    source: str
+    dynamics_t_s: np.ndarray
+    speed_mps: np.ndarray
+    yaw_rate_radps: np.ndarray
+    lat_accel_mps2: np.ndarray
+    steering: SteeringFrames
+
+
+def read_driving(path: str | Path, db: VehicleDatabase | None = None) -> DrivingFrames:
+    """The VehicleDynamics and steering frames of any log python-can reads."""
+    db = db or load_database()
+    steering = _SteeringBuilder(db)
+    rows: list[tuple[float, float, float, float]] = []
+
+    def add(msg: can.Message) -> None:
+        steering.add(msg)
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        spec = db.spec_by_id(msg.arbitration_id)
+        if spec is None or spec.name != DYNAMICS_MESSAGE:
+            return
+        decoded = db.decode(msg)
+        if isinstance(decoded, Rejected):
+            return
+        _, values, _ = decoded
+        rows.append((float(msg.timestamp), values["VehicleSpeed"], values["YawRate"],
+                     values["LatAccel"]))
+
+    _read_log(path, add)
+    if not rows:
+        raise RecordingError(f"{path}: needs {DYNAMICS_MESSAGE} frames, found none")
+    d = np.array(sorted(rows), dtype=float)
+    return DrivingFrames(str(path), d[:, 0], d[:, 1], d[:, 2], d[:, 3], steering.build(str(path)))
 
 
 @dataclass(frozen=True)
