@@ -334,6 +334,28 @@ def test_short_pose_dropout_recovers_without_fault(bench):
     assert modes_in_order(bench.cycles) == [Mode.ACTIVE, Mode.DEGRADED, Mode.ACTIVE]
 
 
+def test_an_estimate_gone_nan_degrades_with_its_own_reason_and_recovers(bench):
+    """A numerical fault inside the filter (its state NaN, as a bit flip would leave it): the
+    cycle says so (EstimateInvalid, not a lost pose or an off-path car), holds the plan as
+    DEGRADED, and the filter starts again from the next pose."""
+    bench.run(0.5)
+    cycle = bench.core.cycle
+
+    def flipped(now_s: float):
+        # between the frames' fusion and the cycle's checks, as hil's non_finite fault does
+        bench.core.estimator._kf.x[:] = math.nan
+        bench.core.cycle = cycle
+        return cycle(now_s)
+
+    bench.core.cycle = flipped
+    after = bench.run(0.4)
+    degraded = [c for c in after if c.mode is Mode.DEGRADED]
+    assert degraded and {c.record.reason for c in degraded} == {FaultReason.ESTIMATE_INVALID}
+    assert degraded[0] is after[0] and all(c.enabled for c in degraded)
+    assert after[-1].mode is Mode.ACTIVE
+    assert modes_in_order(bench.cycles) == [Mode.ACTIVE, Mode.DEGRADED, Mode.ACTIVE]
+
+
 def test_fault_released_while_the_pose_is_still_lost_goes_off(bench):
     bench.run(0.3)
     bench.run(0.5, Faults(skip=POSE))

@@ -318,6 +318,11 @@ class ErrorStateEstimator:
         return self._kf.x[:, 0].copy()
 
     @property
+    def finite(self) -> bool:
+        """Initialised, with every entry of the state and its covariance finite."""
+        return self._initialised and finite_sum(self._kf.x, self._kf.P)
+
+    @property
     def lateral_error_m(self) -> float:
         """e_y of the estimate [m]; NaN while not initialised."""
         return float(self._kf.x[0, 0]) if self._initialised else math.nan

@@ -544,6 +544,8 @@ class ControllerCore:
             return FaultReason.YAW_RATE_IMPLAUSIBLE
         if not self.estimator.initialised or self._projection is None:
             return FaultReason.POSE_STALE
+        if not self.estimator.finite:
+            return FaultReason.ESTIMATE_INVALID
         if self._fallbacks_in_row >= cfg.solver_failures_to_fault and not cfg.shadow:
             # (a shadow node steers nothing: its fallbacks are recorded, and it keeps watching)
             return FaultReason.SOLVER_FAILURE

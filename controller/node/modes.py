@@ -86,6 +86,8 @@ class FaultReason(enum.IntEnum):
     DRIVER_BRAKE = 15
     #: the gyro disagrees with the pose's heading (controller.node.yaw_rate_check)
     YAW_RATE_IMPLAUSIBLE = 16
+    #: the filter's estimate is not a number (a numerical fault): it starts again from a pose
+    ESTIMATE_INVALID = 17
 
 
 class ModeInputs(NamedTuple):
