@@ -265,8 +265,12 @@ def _range_checks(message: cantools.database.Message) -> _RangeChecks:
 
 
 def load_database(path: str | Path | None = None) -> VehicleDatabase:
-    """Load ``vehicle.dbc`` (or another DBC following the same E2E layout) in strict mode."""
-    db = cantools.database.load_file(str(path or default_dbc_path()), strict=True)
+    """Load ``vehicle.dbc`` (or another DBC following the same E2E layout) in strict mode; a
+    file cantools cannot read is a ValueError naming it."""
+    try:
+        db = cantools.database.load_file(str(path or default_dbc_path()), strict=True)
+    except cantools.errors.Error as exc:
+        raise ValueError(f"{path}: not a CAN database cantools reads ({exc})") from None
     if not isinstance(db, cantools.database.Database):
         raise ValueError(f"{path} is not a CAN database")
     return VehicleDatabase(db)

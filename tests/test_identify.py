@@ -223,10 +223,12 @@ def test_the_rigorous_tube_exists_at_every_scheduled_speed_with_the_shipped_w():
     assert default[:4] == pytest.approx(shipped[:4], rel=2e-3)
 
 
-def _drive(car: VehicleParams, speed_mps: float, seed: int | None) -> DrivingFrames:
-    """12 s of a two-tone sine steer at a constant speed on linear tyres, simulated with
-    scipy's adaptive integrator and measured every 10 ms (with the emulator's default sensor
-    noise unless ``seed`` is None)."""
+def _drive(car: VehicleParams, speed_mps: float, seed: int | None, bank_mps2: float = 0.0,
+           steer_noise_rad: float = 0.0005, period_s: float = 0.01) -> DrivingFrames:
+    """12 s of a two-tone sine steer at a constant speed on linear tyres, on a bank whose
+    gravity in the road plane is ``bank_mps2``, simulated with scipy's adaptive integrator;
+    the angle measured every 10 ms, the dynamics every ``period_s``, with the emulator's
+    default sensor noise (the angle's ``steer_noise_rad``) unless ``seed`` is None."""
     from scipy.integrate import solve_ivp
 
     m, iz, lf, lr = car.mass_kg, car.yaw_inertia_kgm2, car.cg_to_front_m, car.cg_to_rear_m
@@ -240,7 +242,7 @@ def _drive(car: VehicleParams, speed_mps: float, seed: int | None) -> DrivingFra
 
     def rates(t, x):
         fyf, fyr = forces(t, *x)
-        return [(fyf + fyr) / m - speed_mps * x[1], (lf * fyf - lr * fyr) / iz]
+        return [(fyf + fyr) / m - speed_mps * x[1] + bank_mps2, (lf * fyf - lr * fyr) / iz]
 
     t = np.arange(0.0, 12.0, 0.01)
     vy, r = solve_ivp(rates, (0.0, 12.0), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-12,
@@ -251,10 +253,13 @@ def _drive(car: VehicleParams, speed_mps: float, seed: int | None) -> DrivingFra
         rng = np.random.default_rng(seed)
         r = r + rng.normal(0.0, 0.001, t.size)
         ay = ay + rng.normal(0.0, 0.05, t.size)
-        delta = delta + rng.normal(0.0, 0.0005, t.size)
-    steering = SteeringFrames("drive", t, delta, np.ones(t.size, bool), t, delta,
+        delta = delta + rng.normal(0.0, steer_noise_rad, t.size)
+    # a drive steered by hand: no SteeringCommand frames
+    steering = SteeringFrames("drive", np.empty(0), np.empty(0), np.empty(0, bool), t, delta,
                               np.ones(t.size, bool))
-    return DrivingFrames("drive", t, np.full(t.size, speed_mps), r, ay, steering)
+    k = round(period_s / 0.01)
+    return DrivingFrames("drive", t[::k], np.full(t[::k].size, speed_mps), r[::k], ay[::k],
+                         steering)
 
 
 def test_vehicle_fit_recovers_the_car_of_a_simulated_drive():
@@ -264,16 +269,56 @@ def test_vehicle_fit_recovers_the_car_of_a_simulated_drive():
                          cornering_stiffness_rear_npr=125000.0)
     names = ("cornering_stiffness_front_npr", "cornering_stiffness_rear_npr",
              "yaw_inertia_kgm2")
-    for seed, tolerance in ((None, 0.002), (5, 0.03)):
-        fit = fit_vehicle([_drive(true, 15.0, seed), _drive(true, 25.0, seed)], VehicleParams())
+    for seeds, tolerance in (((None, None), 0.002), ((5, 6), 0.03)):
+        fit = fit_vehicle([_drive(true, 15.0, seeds[0]), _drive(true, 25.0, seeds[1])],
+                          VehicleParams())
         for name in names:
             assert getattr(fit.vehicle, name) == pytest.approx(getattr(true, name),
-                                                               rel=tolerance), (seed, name)
+                                                               rel=tolerance), (seeds, name)
         assert fit.friction > 5.0  # linear tyres: no friction in sight
         assert fit.stretches == 2 and fit.samples == 2400
     held = fit_vehicle([_drive(true, 15.0, None)], VehicleParams(yaw_inertia_kgm2=1900.0),
                        fit_inertia=False)
     assert held.vehicle.yaw_inertia_kgm2 == 1900.0 and set(held.relative_errors) == set(names[:2])
+
+
+@pytest.mark.parametrize(("bank_mps2", "period_s"), [(0.98, 0.01), (0.0, 0.05)],
+                         ids=["bank-0.1", "dynamics-at-20-Hz"])
+def test_vehicle_fit_holds_on_a_bank_and_with_slow_dynamics_frames(bank_mps2, period_s):
+    """A bank's gravity (which the accelerometer does not feel) and VehicleDynamics frames at
+    20 Hz beside SteeringStatus at 100 Hz leave the fit as exact as on a flat road at 100 Hz."""
+    true = VehicleParams(cornering_stiffness_front_npr=45000.0)
+    drives = [_drive(true, v, None, bank_mps2, period_s=period_s) for v in (15.0, 25.0)]
+    fit = fit_vehicle(drives, VehicleParams())
+    for name in ("cornering_stiffness_front_npr", "cornering_stiffness_rear_npr",
+                 "yaw_inertia_kgm2"):
+        assert getattr(fit.vehicle, name) == pytest.approx(getattr(true, name), rel=0.005)
+
+
+def test_vehicle_fit_smooths_the_measured_angle():
+    """The angle drives the model: its sensor's noise (here 2 mrad) biases a fit of the raw
+    angle low; smoothed, the stiffnesses stay within 2 %."""
+    true = VehicleParams()
+    drives = [_drive(true, v, seed, steer_noise_rad=0.002) for v, seed in ((15.0, 7), (25.0, 8))]
+    fit = fit_vehicle(drives, VehicleParams(cornering_stiffness_front_npr=45000.0))
+    for name in ("cornering_stiffness_front_npr", "cornering_stiffness_rear_npr"):
+        assert getattr(fit.vehicle, name) == pytest.approx(getattr(true, name), rel=0.02)
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    ({"yaw": -1.0}, "do not determine"), ({"lat": -1.0}, "does not describe"),
+    ({"steer": 15.0}, "does not describe")], ids=["yaw-sign", "lat-sign", "steering-wheel"])
+def test_vehicle_fit_refuses_signals_the_model_does_not_take(change, match):
+    """A flipped sign, or the steering wheel's angle for the road wheel's, is refused rather
+    than read as a car."""
+    drive = _drive(VehicleParams(), 20.0, 3)
+    steering = replace(drive.steering,
+                       status_rad=drive.steering.status_rad * change.get("steer", 1.0))
+    wrong = replace(drive, yaw_rate_radps=drive.yaw_rate_radps * change.get("yaw", 1.0),
+                    lat_accel_mps2=drive.lat_accel_mps2 * change.get("lat", 1.0),
+                    steering=steering)
+    with pytest.raises(RecordingError, match=match):
+        fit_vehicle([wrong], VehicleParams())
 
 
 def test_vehicle_fit_refuses_a_drive_that_does_not_turn():
@@ -328,3 +373,33 @@ def test_identify_vehicle_refuses_a_bad_flag(emulator_recording, tmp_path, capsy
                             flag, value]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag in err[0] and not out.exists()
+
+
+def test_identify_vehicle_reads_a_drive_steered_by_hand(emulator_recording, tmp_path):
+    """A car's log without SteeringCommand frames (nobody but the driver steered), as .asc."""
+    import can
+
+    log = tmp_path / "by_hand.asc"
+    with can.LogReader(str(emulator_recording)) as reader, can.ASCWriter(str(log)) as writer:
+        for msg in reader:
+            if msg.arbitration_id != 0x80:  # SteeringCommand
+                writer.on_message_received(msg)
+    out = tmp_path / "car.toml"
+    assert controller_main(["identify-vehicle", str(log), "--out", str(out)]) == 0
+    car = parse_params(out.read_text()).vehicle
+    assert car.cornering_stiffness_front_npr == pytest.approx(60000.0, rel=0.05)
+
+
+@pytest.mark.parametrize("case", ["out-dir", "dbc"])
+def test_identify_commands_refuse_a_bad_out_or_dbc(emulator_recording, tmp_path, capsys, case):
+    bad_dbc = tmp_path / "bad.dbc"
+    bad_dbc.write_text("not a dbc\n")
+    for command in ("identify-vehicle", "identify-actuator"):
+        args = [command, str(emulator_recording), "--out", str(tmp_path / "car.toml")]
+        if case == "out-dir":
+            args[3] = str(tmp_path / "missing" / "car.toml")
+        else:
+            args += ["--dbc", str(bad_dbc)]
+        assert controller_main(args) == 2, command
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("--out" in err[0] if case == "out-dir" else "bad.dbc" in err[0])

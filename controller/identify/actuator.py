@@ -40,6 +40,7 @@ from scipy.signal import lfilter
 from controller.identify.recording import (
     RecordingError,
     SteeringFrames,
+    check_out,
     last_at_or_before,
     read_bus,
 )
@@ -272,14 +273,18 @@ def command_line(args: argparse.Namespace) -> str:
 def main(args: argparse.Namespace) -> int:
     try:
         check_dead_time_grid(args.max_dead_time, args.dead_time_step)
+        check_out(args.out)
         db = load_database(args.dbc) if args.dbc else load_database()
         frames = [read_bus(p, db) for p in args.recordings]
         fit = fit_actuator(frames, args.max_dead_time, args.dead_time_step, args.fit_offset)
     except (RecordingError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    text = actuator_toml(fit, command_line(args))
-    Path(args.out).write_text(text, encoding="utf-8")
+    try:
+        Path(args.out).write_text(actuator_toml(fit, command_line(args)), encoding="utf-8")
+    except OSError as exc:
+        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"dead time {fit.dead_time_s * 1e3:.1f} ms, lag {fit.time_constant_s * 1e3:.1f} ms, "
           f"fit RMS {fit.rms_rad:.2e} rad over {fit.samples} samples in {fit.segments} "
           f"stretch(es) -> {args.out}")

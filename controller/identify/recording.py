@@ -64,6 +64,14 @@ class SteeringFrames:
     status_active: np.ndarray
 
 
+def check_out(path: str) -> None:
+    """ValueError naming ``--out`` unless the file's directory exists (checked before the work,
+    not after it)."""
+    parent = Path(path).parent
+    if not parent.is_dir():
+        raise ValueError(f"--out {path}: no directory {parent}")
+
+
 def last_at_or_before(times_s: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
     """The index of the last of the sorted ``times_s`` at or before each ``t_s`` (0 for a time
     before the first): the command (or status) in force at ``t_s``."""
@@ -93,13 +101,16 @@ class _SteeringBuilder:
             state = values.get("ActuatorState", ACTUATOR_ACTIVE)
             self.status.append((t, values["SteerAngleMeas"], round(state) == ACTUATOR_ACTIVE))
 
-    def build(self, source: str) -> SteeringFrames:
+    def build(self, source: str, need_commands: bool = True) -> SteeringFrames:
+        """The frames; without SteeringStatus frames (or, ``need_commands``, SteeringCommand
+        frames) a RecordingError."""
         cmd = sorted(self.cmd)
         status = sorted(self.status)
-        if not cmd or not status:
+        if (need_commands and not cmd) or not status:
             raise RecordingError(f"{source}: needs SteeringCommand and SteeringStatus frames, "
-                                 f"found {len(cmd)} and {len(status)}")
-        c = np.array(cmd, dtype=float)
+                                 f"found {len(cmd)} and {len(status)}" if need_commands else
+                                 f"{source}: needs SteeringStatus frames, found none")
+        c = np.array(cmd, dtype=float).reshape(-1, 3)
         s = np.array(status, dtype=float)
         return SteeringFrames(source, c[:, 0], c[:, 1], c[:, 2] > 0.5, s[:, 0], s[:, 1],
                               s[:, 2] > 0.5)
@@ -146,9 +157,23 @@ class DrivingFrames:
     steering: SteeringFrames
 
 
+#: the signals :func:`read_driving` reads, by message
+DRIVING_SIGNALS = {DYNAMICS_MESSAGE: ("VehicleSpeed", "YawRate", "LatAccel"),
+                   STATUS_MESSAGE: ("SteerAngleMeas",)}
+
+
 def read_driving(path: str | Path, db: VehicleDatabase | None = None) -> DrivingFrames:
-    """The VehicleDynamics and steering frames of any log python-can reads."""
+    """The VehicleDynamics and steering frames of any log python-can reads (SteeringCommand
+    frames too if it has them: a drive steered by hand has none)."""
     db = db or load_database()
+    for message, signals in DRIVING_SIGNALS.items():
+        try:
+            names = {s.name for s in db.cantools.get_message_by_name(message).signals}
+        except KeyError:
+            names = set()
+        missing = [s for s in signals if s not in names]
+        if missing:
+            raise RecordingError(f"the DBC has no {message} with " + ", ".join(missing))
     steering = _SteeringBuilder(db)
     rows: list[tuple[float, float, float, float]] = []
 
@@ -170,7 +195,8 @@ def read_driving(path: str | Path, db: VehicleDatabase | None = None) -> Driving
     if not rows:
         raise RecordingError(f"{path}: needs {DYNAMICS_MESSAGE} frames, found none")
     d = np.array(sorted(rows), dtype=float)
-    return DrivingFrames(str(path), d[:, 0], d[:, 1], d[:, 2], d[:, 3], steering.build(str(path)))
+    return DrivingFrames(str(path), d[:, 0], d[:, 1], d[:, 2], d[:, 3],
+                         steering.build(str(path), need_commands=False))
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ import numpy as np
 from controller.identify.recording import (
     HarnessRecording,
     RecordingError,
+    check_out,
     last_at_or_before,
     read_mcap,
 )
@@ -321,6 +322,7 @@ def identify(recordings: list[str], params: ControllerParams, quantile: float, s
 def main(args: argparse.Namespace) -> int:
     try:
         check_quantile(args.quantile)
+        check_out(args.out)
         params = load_params(args.config) if args.config else profile_defaults("tubesteer")
         box, samples = identify(args.recordings, params, args.quantile, args.source,
                                 args.disturbance, args.scenario, args.dbc)
@@ -330,8 +332,12 @@ def main(args: argparse.Namespace) -> int:
     command = command_line(args.recordings, args.out, args.quantile, args.source,
                            config=args.config, scenario=args.scenario, dbc=args.dbc,
                            disturbance=args.disturbance)
-    Path(args.out).write_text(w_toml(box, args.quantile, samples, command, params, args.source),
-                              encoding="utf-8")
+    try:
+        Path(args.out).write_text(w_toml(box, args.quantile, samples, command, params,
+                                         args.source), encoding="utf-8")
+    except OSError as exc:
+        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     n = sum(s.residuals.shape[0] for s in samples)
     print(f"W ({args.quantile} quantile of |w|, {n} samples from {len(samples)} recording(s)): "
           + ", ".join(f"{s} {x:.3g} {u}" for s, x, u in zip(STATES, box, UNITS, strict=True))

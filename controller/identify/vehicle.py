@@ -35,16 +35,21 @@ a drive reads the stiffness that much low.
 
 Samples: stretches of at least :data:`MIN_STRETCH_S` in which the speed is at least
 ``--min-speed`` and |LatAccel| at most ``--max-lat-accel`` (3 m/s^2 by default: below the range
-in which a real tyre leaves the brush model's curve), no frame missing.
+in which a real tyre leaves the brush model's curve), no gap of more than 2.5 frame periods;
+VehicleDynamics at :data:`MIN_FRAME_RATE_HZ` or faster.
 
-Fit: output error. Each stretch is simulated from its first sample (RK4 over each frame
-spacing), its initial vy and r and its g_y parameters of its own; the nonlinear least squares
+Fit: output error. Each stretch is simulated from its first sample (RK4 in steps short enough
+for the car's damping, :func:`substeps_for`, the angle from its own frames at every node), its
+initial vy and r and its g_y parameters of its own; the nonlinear least squares
 (:func:`scipy.optimize.least_squares`, the Jacobian's sparsity given) runs over the logarithms of
-the car's parameters, 1 / mu (0: linear tyres) and those. Each output's residual is divided by
-its RMS at a first fit, then fitted again (the two outputs weighed by their own residual, not by
-their units). A parameter's standard error comes from the Jacobian at the optimum (white
-residuals assumed: a lower bound where the model misses); a fit that leaves one worse than
-:data:`MAX_RELATIVE_ERROR` is refused, with what to drive.
+the car's parameters (within 10 times the belief), 1 / mu (0: linear tyres) and those. Each
+output's residual is divided by its RMS at a first fit, then fitted again (the two outputs
+weighed by their own residual, not by their units). A parameter's standard error comes from the
+Jacobian at the optimum (white residuals assumed: a lower bound where the model misses). Refused,
+with what to check: a parameter known to worse than :data:`MAX_RELATIVE_ERROR` (what to drive), one
+more than :data:`MAX_BELIEF_FACTOR` from the belief, or a fit that explains less than
+:data:`MIN_EXPLAINED` of an output's variance (a sign flipped, a steering-wheel angle for the
+road wheel's).
 
 Output: the ``[vehicle]`` table of a controller parameter file (the held values as given), with
 the command, the fit's RMS per output, the standard errors and the friction in a comment header.
@@ -66,7 +71,13 @@ import tomli_w
 from scipy.optimize import least_squares
 from scipy.signal import butter, sosfiltfilt
 
-from controller.identify.recording import DrivingFrames, RecordingError, read_driving
+from controller.identify.recording import (
+    DYNAMICS_MESSAGE,
+    DrivingFrames,
+    RecordingError,
+    check_out,
+    read_driving,
+)
 from controller.law.model import G_MPS2, VehicleParams
 from controller.node.params import ParamsError, load_params, profile_defaults
 from dbc.codec import load_database
@@ -77,21 +88,32 @@ MIN_STRETCH_S = 2.0
 STEER_FILTER_HZ = 5.0
 #: a fitted parameter's largest relative standard error
 MAX_RELATIVE_ERROR = 0.2
+#: the largest RK4 step times the car's faster damping rate (:func:`substeps_for`)
+MAX_RATE_STEP = 0.5
+#: the slowest VehicleDynamics frames the fit takes [Hz]: the yaw dynamics are 1-3 Hz
+MIN_FRAME_RATE_HZ = 20.0
+#: how far from the belief a fitted parameter may land (a factor), and how much of each
+#: output's variance the fit must explain: beyond either, the signals are not what the model
+#: takes (a steering-wheel angle for the road wheel's, a sign flipped)
+MAX_BELIEF_FACTOR = 4.0
+MIN_EXPLAINED = 0.8
 #: the parameters of each stretch of its own: initial vy, initial r, g_y
 _PER_STRETCH = 3
 
 
 @dataclass(frozen=True)
 class Stretch:
-    """Samples of one stretch: times [s], speed [m/s], road-wheel angle [rad], and the
-    measured yaw rate [rad/s] and lateral specific force [m/s^2]."""
+    """Samples of one stretch: the VehicleDynamics frames' times [s], speed [m/s], measured
+    yaw rate [rad/s] and lateral specific force [m/s^2], and the road-wheel angle [rad] of the
+    SteeringStatus frames that cover them, smoothed, at their own times ``steer_t_s`` [s]."""
 
     source: str
     t_s: np.ndarray
     speed_mps: np.ndarray
-    steer_rad: np.ndarray
     yaw_rate_radps: np.ndarray
     lat_accel_mps2: np.ndarray
+    steer_t_s: np.ndarray
+    steer_rad: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -122,6 +144,10 @@ def stretches(frames: DrivingFrames, min_speed_mps: float, max_lat_accel_mps2: f
         return []
     period = float(np.median(np.diff(t)))
     s_period = float(np.median(np.diff(st)))
+    if not period <= 1.0 / MIN_FRAME_RATE_HZ + 1e-9:
+        raise RecordingError(f"{frames.source}: {DYNAMICS_MESSAGE} every {period * 1e3:.0f} ms: "
+                             f"the fit needs {MIN_FRAME_RATE_HZ:g} Hz or more (the car's yaw "
+                             "dynamics are 1-3 Hz)")
     nearest = np.minimum(np.searchsorted(st, t), st.size - 1)
     gap = np.minimum(np.abs(st[nearest] - t), np.abs(st[np.maximum(nearest - 1, 0)] - t))
     ok = ((frames.speed_mps >= min_speed_mps) & (np.abs(frames.lat_accel_mps2)
@@ -136,21 +162,35 @@ def stretches(frames: DrivingFrames, min_speed_mps: float, max_lat_accel_mps2: f
             continue
         if start is not None and t[i - 1] - t[start] >= min_duration_s:
             sel = slice(start, i)
-            steer = np.interp(t[sel], st, frames.steering.status_rad)
-            smooth = butter(4, STEER_FILTER_HZ, fs=1.0 / period, output="sos")
+            # the angle's frames from one before the stretch to one after it
+            first = max(int(np.searchsorted(st, t[start], side="right")) - 1, 0)
+            last = min(int(np.searchsorted(st, t[i - 1], side="left")) + 1, st.size)
             out.append(Stretch(frames.source, t[sel], frames.speed_mps[sel],
-                               sosfiltfilt(smooth, steer), frames.yaw_rate_radps[sel],
-                               frames.lat_accel_mps2[sel]))
+                               frames.yaw_rate_radps[sel], frames.lat_accel_mps2[sel],
+                               st[first:last], _smooth(st[first:last],
+                                                       frames.steering.status_rad[first:last],
+                                                       s_period)))
         start = i if i < t.size and ok[i] else None
     return out
 
 
+def _smooth(t_s: np.ndarray, angle_rad: np.ndarray, period_s: float) -> np.ndarray:
+    """``angle_rad`` through the zero-phase low-pass of :data:`STEER_FILTER_HZ` (at most 0.4
+    of its frames' rate), forwards and backwards; too few frames for its padding: as is."""
+    sos = butter(4, min(STEER_FILTER_HZ, 0.4 / period_s), fs=1.0 / period_s, output="sos")
+    if angle_rad.size <= 3 * (2 * len(sos) + 1):
+        return angle_rad.copy()
+    return sosfiltfilt(sos, angle_rad)
+
+
 def simulate(stretch: Stretch, car: VehicleParams, inverse_friction: float,
-             initial: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+             initial: tuple[float, float, float], substeps: int = 1
+             ) -> tuple[np.ndarray, np.ndarray]:
     """The model's yaw rate [rad/s] and lateral specific force [m/s^2] on the stretch's
     samples, from ``initial`` = (vy [m/s], r [rad/s], g_y [m/s^2]), the tyres brush tyres of
-    the car's stiffness whose friction is 1 / ``inverse_friction`` (0: linear tyres). RK4 over
-    each frame spacing, the angle and the speed linear between the samples."""
+    the car's stiffness whose friction is 1 / ``inverse_friction`` (0: linear tyres). RK4 in
+    ``substeps`` equal steps over each frame spacing (:func:`substeps_for`), the angle linear
+    between its own frames, the speed between the dynamics frames."""
     m, iz = car.mass_kg, car.yaw_inertia_kgm2
     lf, lr = car.cg_to_front_m, car.cg_to_rear_m
     cf, cr = 2.0 * car.cornering_stiffness_front_npr, 2.0 * car.cornering_stiffness_rear_npr
@@ -167,27 +207,44 @@ def simulate(stretch: Stretch, car: VehicleParams, inverse_friction: float,
         fyf, fyr = forces(vy, r, delta, vx)
         return (fyf + fyr) / m - vx * r + g_y, (lf * fyf - lr * fyr) / iz
 
-    t = stretch.t_s.tolist()
-    delta = stretch.steer_rad.tolist()
-    speed = stretch.speed_mps.tolist()
-    yaw = np.empty(len(t))
-    lat = np.empty(len(t))
+    t = stretch.t_s
+    n, half = t.size, 2 * substeps
+    # RK4's nodes: each frame spacing cut into 2 x substeps halves; the angle at each from its
+    # own frames, the speed linear between the dynamics frames
+    nodes = np.append((t[:-1, None] + np.diff(t)[:, None] * (np.arange(half) / half)).ravel(),
+                      t[-1])
+    delta = np.interp(nodes, stretch.steer_t_s, stretch.steer_rad).tolist()
+    speed = np.interp(nodes, t, stretch.speed_mps).tolist()
+    yaw = np.empty(n)
+    lat = np.empty(n)
     fyf, fyr = forces(vy, r, delta[0], speed[0])
     yaw[0], lat[0] = r, (fyf + fyr) / m
-    for k in range(len(t) - 1):
-        h = t[k + 1] - t[k]
-        d0, d1 = delta[k], delta[k + 1]
-        v0, v1 = speed[k], speed[k + 1]
-        dm, vm = 0.5 * (d0 + d1), 0.5 * (v0 + v1)
-        a1, b1 = rates(vy, r, d0, v0)
-        a2, b2 = rates(vy + 0.5 * h * a1, r + 0.5 * h * b1, dm, vm)
-        a3, b3 = rates(vy + 0.5 * h * a2, r + 0.5 * h * b2, dm, vm)
-        a4, b4 = rates(vy + h * a3, r + h * b3, d1, v1)
-        vy += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        r += h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        fyf, fyr = forces(vy, r, d1, v1)
+    for k in range(n - 1):
+        h = (t[k + 1] - t[k]) / substeps
+        for j in range(k * half, (k + 1) * half, 2):
+            a1, b1 = rates(vy, r, delta[j], speed[j])
+            a2, b2 = rates(vy + 0.5 * h * a1, r + 0.5 * h * b1, delta[j + 1], speed[j + 1])
+            a3, b3 = rates(vy + 0.5 * h * a2, r + 0.5 * h * b2, delta[j + 1], speed[j + 1])
+            a4, b4 = rates(vy + h * a3, r + h * b3, delta[j + 2], speed[j + 2])
+            vy += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            r += h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        j = (k + 1) * half
+        fyf, fyr = forces(vy, r, delta[j], speed[j])
         yaw[k + 1], lat[k + 1] = r, (fyf + fyr) / m
     return yaw, lat
+
+
+def substeps_for(stretch: Stretch, car: VehicleParams) -> int:
+    """RK4 steps per frame spacing for :func:`simulate`: enough that the step times the
+    faster of the car's two damping rates at its slowest speed, (2 Cf + 2 Cr) / (m vx) and
+    (2 Cf lf^2 + 2 Cr lr^2) / (Iz vx), is at most :data:`MAX_RATE_STEP` (RK4 is stable to 2.8,
+    and the fit may take the stiffnesses well above the belief it starts from)."""
+    cf, cr = 2.0 * car.cornering_stiffness_front_npr, 2.0 * car.cornering_stiffness_rear_npr
+    vx = float(np.min(stretch.speed_mps))
+    rate = max((cf + cr) / (car.mass_kg * vx),
+               (cf * car.cg_to_front_m**2 + cr * car.cg_to_rear_m**2)
+               / (car.yaw_inertia_kgm2 * vx))
+    return max(1, math.ceil(float(np.max(np.diff(stretch.t_s))) * rate / MAX_RATE_STEP))
 
 
 def _brush(linear_n: float, saturation_per_n: float) -> float:
@@ -214,8 +271,17 @@ class _Problem:
         self.n_global = len(self.names) + 1
         self.measured = [np.stack([s.yaw_rate_radps, s.lat_accel_mps2], axis=1)
                          for s in stretches]
+        # fixed for the fit (a count that moved with the parameters would make the residual
+        # jump between two finite-difference points)
+        self.substeps = [substeps_for(s, belief) for s in stretches]
         self.scale = np.array([max(float(np.sqrt(np.mean(np.concatenate(
             [y[:, j] for y in self.measured]) ** 2))), 1e-9) for j in range(2)])
+
+    def reweigh(self, residuals: np.ndarray) -> None:
+        """Divide each output by its RMS residual at ``residuals`` (a first fit's) from now on,
+        at least a thousandth of the signal (a fit to noise-free data)."""
+        rms = np.sqrt(np.mean(residuals.reshape(-1, 2) ** 2, axis=0))
+        self.scale = self.scale * np.maximum(rms, 1e-3)
 
     def vehicle(self, x: np.ndarray) -> VehicleParams:
         return replace(self.belief, **{n: float(math.exp(v)) for n, v in zip(
@@ -229,10 +295,15 @@ class _Problem:
         return np.array(x)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """1 / mu within [0, 1 / 0.1]; everything else free."""
+        """The car's parameters within 10 times the belief either way (a fit that goes there
+        is refused: :data:`MAX_BELIEF_FACTOR`), 1 / mu within [0, 1 / 0.1]; the stretches'
+        own free."""
         lower = np.full(self.n_global + _PER_STRETCH * len(self.stretches), -np.inf)
         upper = np.full(lower.size, np.inf)
-        lower[self.n_global - 1], upper[self.n_global - 1] = 0.0, 10.0
+        k = len(self.names)
+        start = self.start()[:k]
+        lower[:k], upper[:k] = start - math.log(10.0), start + math.log(10.0)
+        lower[k], upper[k] = 0.0, 10.0
         return lower, upper
 
     def sparsity(self) -> sp.csr_matrix:
@@ -255,7 +326,8 @@ class _Problem:
         for i, (stretch, y) in enumerate(zip(self.stretches, self.measured, strict=True)):
             col = self.n_global + _PER_STRETCH * i
             initial = (float(x[col]), float(x[col + 1]), float(x[col + 2]))
-            yaw, lat = simulate(stretch, car, float(x[self.n_global - 1]), initial)
+            yaw, lat = simulate(stretch, car, float(x[self.n_global - 1]), initial,
+                                self.substeps[i])
             out.append(((np.stack([yaw, lat], axis=1) - y) / self.scale).ravel())
         return np.concatenate(out)
 
@@ -275,27 +347,33 @@ def fit_vehicle(frames: list[DrivingFrames], belief: VehicleParams, *, fit_inert
     options = {"jac_sparsity": problem.sparsity(), "bounds": problem.bounds(),
                "x_scale": "jac", "diff_step": 1e-5}
     result = least_squares(problem.residuals, problem.start(), **options)
-    # weigh each output by its own residual (at least a thousandth of the signal: a fit to
-    # noise-free data), then fit again from there
-    res = result.fun.reshape(-1, 2)
-    problem.scale = problem.scale * np.maximum(np.sqrt(np.mean(res**2, axis=0)), 1e-3)
+    problem.reweigh(result.fun)
     result = least_squares(problem.residuals, result.x, **options)
     samples = int(sum(s.t_s.size for s in found))
     dof = max(2 * samples - result.x.size, 1)
     s2 = float(result.fun @ result.fun) / dof
     jac = result.jac.toarray() if sp.issparse(result.jac) else np.asarray(result.jac)
-    # least_squares zeroes the columns of the parameters at an active bound (1 / mu = 0: linear
-    # tyres): those are held, not estimated
-    free = np.flatnonzero(np.any(jac != 0.0, axis=0))
     k = len(problem.names)
     variance = np.full(jac.shape[1], math.inf)
     with contextlib.suppress(np.linalg.LinAlgError):  # singular: every error stays infinite
-        variance[free] = np.diag(np.linalg.inv(jac[:, free].T @ jac[:, free])) * s2
-    errors = dict(zip(problem.names, np.sqrt(np.maximum(variance[:k], 0.0)).tolist(),
-                      strict=True))
+        variance = np.diag(np.linalg.inv(jac.T @ jac)) * s2
+    # a negative diagonal is an inverse lost to rounding: nothing is known of that parameter
+    errors = dict(zip(problem.names, np.sqrt(np.where(variance[:k] >= 0.0, variance[:k],
+                                                      math.inf)).tolist(), strict=True))
     vehicle = problem.vehicle(result.x)
     unscaled = result.fun.reshape(-1, 2) * problem.scale
     rms = np.sqrt(np.mean(unscaled**2, axis=0))
+    _check_fit(problem, vehicle, errors, rms, max_lat_accel_mps2)
+    inverse_friction = float(result.x[k])
+    return VehicleFit(vehicle, errors, float(rms[0]), float(rms[1]), samples, len(found),
+                      1.0 / inverse_friction if inverse_friction > 1e-6 else math.inf)
+
+
+def _check_fit(problem: _Problem, vehicle: VehicleParams, errors: dict[str, float],
+               rms: np.ndarray, max_lat_accel_mps2: float) -> None:
+    """RecordingError unless every fitted parameter is known to :data:`MAX_RELATIVE_ERROR`,
+    lands within :data:`MAX_BELIEF_FACTOR` of the belief, and the fit explains
+    :data:`MIN_EXPLAINED` of each output's variance."""
     poor = [n for n, e in errors.items() if not e <= MAX_RELATIVE_ERROR]
     if poor:
         raise RecordingError(
@@ -305,14 +383,27 @@ def fit_vehicle(frames: list[DrivingFrames], belief: VehicleParams, *, fit_inert
             f"|LatAccel| <= {max_lat_accel_mps2:g} m/s^2" + (
                 "; or hold the yaw inertia (--hold-inertia)"
                 if "yaw_inertia_kgm2" in poor else ""))
-    inverse_friction = float(result.x[problem.n_global - 1])
-    return VehicleFit(vehicle, errors, float(rms[0]), float(rms[1]), samples, len(found),
-                      1.0 / inverse_friction if inverse_friction > 1e-6 else math.inf)
+    far = [f"{n} {getattr(vehicle, n):.4g} (belief {getattr(problem.belief, n):.4g})"
+           for n in problem.names
+           if not 1.0 / MAX_BELIEF_FACTOR <= getattr(vehicle, n) / getattr(problem.belief, n)
+           <= MAX_BELIEF_FACTOR]
+    measured = np.concatenate(problem.measured)
+    spread = np.std(measured, axis=0)
+    explained = 1.0 - (rms / np.maximum(spread, 1e-12)) ** 2
+    unexplained = [f"{name} ({e:.0%} of its variance)" for name, e in
+                   zip(("YawRate", "LatAccel"), explained, strict=True) if not e >= MIN_EXPLAINED]
+    if far or unexplained:
+        raise RecordingError(
+            "the fit does not describe these frames: " + "; ".join(
+                ([f"{', '.join(far)} more than {MAX_BELIEF_FACTOR:g} times off"] if far else [])
+                + ([f"it explains only {', '.join(unexplained)}"] if unexplained else []))
+            + ": check the signals' scale and sign (SteerAngleMeas is the road wheel's angle, "
+            "positive to the left, as are YawRate and LatAccel) and the --config's mass")
 
 
 def check_limits(min_speed_mps: float, max_lat_accel_mps2: float) -> None:
-    """ValueError naming the flag unless 3 <= min speed <= 100 m/s (below 3 m/s the tyres'
-    damping outruns RK4 at 10 ms frames) and 0 < max a_y <= 30 m/s^2."""
+    """ValueError naming the flag unless 3 <= min speed <= 100 m/s (below it the linear
+    single-track model means little) and 0 < max a_y <= 30 m/s^2."""
     if not (math.isfinite(min_speed_mps) and 3.0 <= min_speed_mps <= 100.0):
         raise ValueError(f"--min-speed {min_speed_mps}: want a speed in [3, 100] m/s")
     if not (math.isfinite(max_lat_accel_mps2) and 0.0 < max_lat_accel_mps2 <= 30.0):
@@ -347,11 +438,11 @@ def vehicle_toml(fit: VehicleFit, command: str) -> str:
 #: what ``python -m controller identify-vehicle --help`` says the command does
 DESCRIPTION = (
     "Fit the car's cornering stiffness per tyre of each axle, and its yaw inertia, to bus "
-    "frames: the yaw rate and lateral acceleration of VehicleDynamics against the linear "
-    "single-track model driven by the measured road-wheel angle (SteeringStatus) at the "
-    "measured speed, within the tyres' linear range. The mass and the axle distances are "
-    "held (--config). Reads any log python-can reads and writes the [vehicle] table of a "
-    "controller parameter file.")
+    "frames: the yaw rate and lateral acceleration of VehicleDynamics against the "
+    "single-track model with brush tyres, driven by the measured road-wheel angle "
+    "(SteeringStatus) at the measured speed, below --max-lat-accel. The mass and the axle "
+    "distances are held (--config). Reads any log python-can reads, a drive steered by hand "
+    "included, and writes the [vehicle] table of a controller parameter file.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -391,6 +482,7 @@ def command_line(args: argparse.Namespace) -> str:
 def main(args: argparse.Namespace) -> int:
     try:
         check_limits(args.min_speed, args.max_lat_accel)
+        check_out(args.out)
         params = load_params(args.config) if args.config else profile_defaults("tubesteer")
         db = load_database(args.dbc) if args.dbc else load_database()
         frames = [read_driving(p, db) for p in args.recordings]
@@ -399,7 +491,11 @@ def main(args: argparse.Namespace) -> int:
     except (RecordingError, ParamsError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    Path(args.out).write_text(vehicle_toml(fit, command_line(args)), encoding="utf-8")
+    try:
+        Path(args.out).write_text(vehicle_toml(fit, command_line(args)), encoding="utf-8")
+    except OSError as exc:
+        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     v = fit.vehicle
     print(f"cornering stiffness per tyre {v.cornering_stiffness_front_npr:.0f} / "
           f"{v.cornering_stiffness_rear_npr:.0f} N/rad (front / rear), yaw inertia "
