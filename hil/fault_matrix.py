@@ -6,7 +6,8 @@ scenario values. What is measured, from the run: the detection time (the first c
 after the fault's start whose mode is not ACTIVE, less the start), the modes and EPS states
 seen from the start on, the first reason, the worst |e_y| the controller is judged on from the
 start to a second after the last fault ends, the limit violations (the controller's commands
-beyond 25 deg or a 15 deg/s step, and the commands the EPS took beyond 25 deg), and the frames
+beyond 25 deg or a 15 deg/s step, and the commands the EPS took beyond 25 deg or, while it
+followed them, faster than 15 deg/s), and the frames
 the recorder missed of those put on the bus. A case passes when every
 expectation it states holds, no command breaks a limit and the recorder missed nothing.
 """
@@ -215,20 +216,33 @@ def judge(case: FaultCase, data: RunData) -> dict[str, Any]:
 
 def _limit_violations(data: RunData) -> int:
     """The controller's commands beyond 25 deg or stepping more than 15 deg/s from the one
-    before (as sent, cycle by cycle), and the EPS's accepted commands beyond 25 deg. (A
-    forging sender's frames are on the bus too: which of them the EPS takes is its acceptance
-    check's business, and its accepted command is what is checked.)"""
+    before (as sent, cycle by cycle), and the EPS's accepted commands beyond 25 deg or, while
+    it follows them, moving faster than 15 deg/s from the one it accepted before. (A forging
+    sender's frames are on the bus too: which of them the EPS takes is its acceptance check's
+    business, and its accepted command is what is checked.)"""
     limits = data.setup.limits if data.setup is not None else SteeringLimits()
     tol = 1e-9
     angles = np.array([c.command.angle_rad for c in data.cycles])
     bad = int(np.sum(np.abs(angles) > limits.max_angle_rad + tol))
     if angles.size > 1:
         bad += int(np.sum(np.abs(np.diff(angles)) > limits.max_step_rad + tol))
+    t = np.array([s.time_s for s in data.truth])
     accepted = np.array([s.command_angle_rad for s in data.truth])
     beyond = np.abs(accepted) > limits.max_angle_rad + tol
     # each accepted command beyond once, not once per truth sample it lasts
-    return bad + int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[:1].sum() if beyond.size
-                                                          else 0))
+    bad += int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[:1].sum() if beyond.size else 0))
+    # the accepted command's moves while the EPS follows, each against the time since the one
+    # before it (one quantum of the wire's resolution allowed for the rounding of both; the
+    # first after an engagement takes the wheel where it is, the EPS's own engage check)
+    following = np.array([s.actuator_state == ActuatorMode.ACTIVE for s in data.truth])
+    moved = np.flatnonzero(np.diff(accepted) != 0.0) + 1
+    if moved.size > 1:
+        a, b = moved[:-1], moved[1:]
+        span = np.cumsum(~following)  # unchanged from a to b: the EPS followed all along
+        steps = np.abs(accepted[b] - accepted[a])
+        allowed = limits.max_rate_radps * (t[b] - t[a]) + limits.quantum_rad + tol
+        bad += int(np.sum((steps > allowed) & following[a] & (span[b] == span[a])))
+    return bad
 
 
 def run_matrix(catalogue: Catalogue, spec: RunSpec | None = None,

@@ -261,3 +261,35 @@ def test_controller_faults_leave_the_frames_alone_and_fail_either_profile_s_solv
     assert result.fallback and result.status.value == "max_iterations"
     inside.before_cycle(1.0)
     assert not vars(mpc).keys() & {"_backend", "_problem"} and inside.touched == [1, 1]
+
+
+def test_the_matrix_counts_an_accepted_command_that_moves_faster_than_the_rate_limit() -> None:
+    """The EPS's accepted command, while it follows, is judged by the time between its moves:
+    15 deg/s exactly passes (to the wire's quantum), a full 20 ms step 10 ms after the last does
+    not; the first move after an engagement takes the wheel where it is."""
+    import dataclasses
+    import math
+
+    from controller.law.limiter import SteeringLimits
+    from hil.fault_matrix import _limit_violations
+    from hil.harness import RunData, RunSpec
+    from hil.scenario import load_scenario
+    from plant_emulator.node import ActuatorMode, GroundTruth
+
+    names = [f.name for f in dataclasses.fields(GroundTruth)]
+    zero = GroundTruth(**{n: (False if n == "engaged" else 0) for n in names})
+    step = SteeringLimits().max_rate_radps * 0.02  # 0.3 deg
+
+    def violations(moves: list[tuple[float, float]], state=ActuatorMode.ACTIVE) -> int:
+        truth = [dataclasses.replace(zero, time_s=t, command_angle_rad=a, actuator_state=state)
+                 for t, a in moves]
+        return _limit_violations(RunData(load_scenario("paper_60kph_mu04_nominal"), RunSpec(),
+                                         truth=truth))
+
+    at_limit = [(0.0, 0.0), (0.02, 0.1), (0.04, 0.1 + step), (0.05, 0.1 + step)]
+    assert violations(at_limit) == 0  # 0 -> 0.1 rad: the engagement's first move
+    assert violations([*at_limit, (0.06, 0.1 + 2 * step)]) == 0  # a step 20 ms after the last
+    assert violations([*at_limit[:3], (0.05, 0.1 + 2 * step)]) == 1  # 10 ms after the last
+    assert violations([*at_limit[:2], (0.04, 0.1 + step + 2e-5 + 1e-6)]) == 1
+    assert violations([*at_limit[:3], (0.05, 0.1 + 2 * step)], ActuatorMode.READY) == 0
+    assert violations([(0.0, math.radians(25.0) + 1e-6)]) == 1
