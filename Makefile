@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: run test bench lint clean constraints
+.PHONY: run test bench mutate lint clean constraints
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,11 @@ bench: $(STAMP)
 	$(PY) -m tools.loop_bench --cpu-latency-us 0 --json bench/loop_cpu_latency.json
 	# instructions per latency window, the host-independent measure (needs valgrind)
 	-$(PY) -m tools.window_count
+
+# mutation testing of the safety code: the limiter, the codec's and E2E checks, the EPS's
+# acceptance (about 3 minutes; docs/mutation.md)
+mutate: $(STAMP)
+	$(PY) -m tools.mutate
 
 # the versions the tests passed with, for an install that repeats them (pip install -c)
 constraints: $(STAMP)

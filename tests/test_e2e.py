@@ -145,3 +145,43 @@ def test_pack_refuses_out_of_range_or_non_finite_values():
         tx.pack("SteeringCommand", {"SteerEnable": 1})
     # a refused pack does not consume a counter value
     assert tx.next_counter("SteeringCommand") == 0
+
+
+def _dynamics_with_raw(field: slice, raw: int) -> can.Message:
+    spec = DB.spec("VehicleDynamics")
+    data = bytearray(DB.encode("VehicleDynamics",
+                               {"VehicleSpeed": 10.0, "YawRate": 0.0, "LatAccel": 0.0}, 0))
+    data[field] = raw.to_bytes(2, "little", signed=True)
+    data[0] = e2e_p01_crc(spec.data_id, bytes(data[1:]))
+    return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=data)
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_a_value_at_the_range_limit_decodes_and_one_quantum_past_is_rejected(sign: int):
+    """YawRate's range +-3 rad/s falls on a quantum (0.0001): 30000 raw is the limit itself,
+    30001 one quantum past it (the codec's slack is half a quantum, not one)."""
+    at = Receiver(DB).check(_dynamics_with_raw(slice(4, 6), sign * 30_000))
+    assert isinstance(at, Decoded) and at.values["YawRate"] == pytest.approx(sign * 3.0)
+    past = Receiver(DB).check(_dynamics_with_raw(slice(4, 6), sign * 30_001))
+    assert isinstance(past, Rejected) and past.reason is RejectReason.OUT_OF_RANGE
+
+
+def test_a_frame_whose_dlc_disagrees_with_its_data_is_rejected():
+    msg = _steer(Sender(DB))
+    for dlc in (7, 6):  # the data are 8 bytes, the DLC says fewer
+        bad = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
+                          data=msg.data, dlc=dlc, check=False)
+        got = Receiver(DB).check(bad)
+        assert isinstance(got, Rejected) and got.reason is RejectReason.WRONG_LENGTH, dlc
+
+
+def test_the_data_id_and_the_counter_are_checked_at_their_bounds():
+    assert 0 <= e2e_p01_crc(0, bytes(7)) <= 255 and 0 <= e2e_p01_crc(0xFFFF, bytes(7)) <= 255
+    for bad in (-1, 0x10000):
+        with pytest.raises(ValueError, match="data ID"):
+            e2e_p01_crc(bad, bytes(7))
+    values = {"SteerEnable": 1, "SteerAngleCmd": 0.0}
+    assert len(DB.encode("SteeringCommand", values, 15)) == 8
+    for bad in (-1, 16):
+        with pytest.raises(ValueError, match="counter"):
+            DB.encode("SteeringCommand", values, bad)

@@ -220,3 +220,39 @@ def test_the_encoded_frames_themselves_obey_the_limits(sequence):
         assert abs(decoded) <= MAX_ANGLE
         assert abs(decoded - previous_decoded) <= MAX_STEP
         previous_sent, previous_decoded = out.angle_rad, decoded
+
+
+def test_the_largest_whole_number_of_quanta_within_a_limit_survives_float_rounding():
+    """Just below k quanta, x / q rounds up to k in floating point (k = 3, 6, 12, ... for
+    2e-5): the step allowed is then k - 1 quanta, never one that passes the limit; exactly at
+    k quanta it is k."""
+    from controller.law.limiter import _floor_quanta
+
+    q = 2e-5
+    for k in range(1, 2000):
+        exact = k * q
+        below = math.nextafter(exact, 0.0)
+        assert _floor_quanta(exact, q) == k
+        n = _floor_quanta(below, q)
+        assert n * q <= below < (n + 1) * q, k
+
+
+def test_limits_allowing_one_quantum_a_sample_are_kept_and_none_refused():
+    one = SteeringLimits(max_rate_radps=2e-5 / 0.02)  # exactly one quantum per sample
+    assert one.max_step_quanta == 1
+    out = limit(1.0, 0.0, one)
+    assert out.angle_quanta == 1 and out.rate_clipped
+    with pytest.raises(ValueError, match="never move"):
+        SteeringLimits(max_rate_radps=math.nextafter(2e-5 / 0.02, 0.0))
+    for field in ("max_angle_rad", "max_rate_radps", "sample_time_s", "quantum_rad"):
+        with pytest.raises(ValueError, match=field):
+            SteeringLimits(**{field: 0.0})
+
+
+def test_a_finer_wire_keeps_the_same_limits():
+    """A quantum of 1e-7 rad (a finer SteerAngleCmd than this DBC's): the limits hold in its
+    quanta, 25 deg and 15 deg/s exactly as with 2e-5."""
+    fine = SteeringLimits(quantum_rad=1e-7)
+    assert fine.max_angle_quanta * 1e-7 <= math.radians(25.0) < (fine.max_angle_quanta + 1) * 1e-7
+    out = limit(1.0, 0.0, fine)
+    assert out.rate_clipped and 0.0 < out.angle_rad <= math.radians(15.0) * 0.02

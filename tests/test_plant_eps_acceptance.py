@@ -208,3 +208,43 @@ def test_after_a_timeout_the_wheel_is_the_reference_not_the_old_command(sign):
         assert eps.send(sign * 3000) == "accepted"
     assert eps.send(sign * (3000 + 1000), at_s=eps.node.time_s + 0.5) == "STEP_LIMIT"
     assert eps.send(sign * (3000 + STEP_Q), at_s=eps.node.time_s + 0.5) == "accepted"
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_limits_that_fall_on_a_quantum_accept_a_command_exactly_at_them(sign):
+    """An angle limit of exactly 872 quanta and a rate of exactly 250 quanta a cycle: the
+    command exactly at each is accepted (the float tolerance is on the accepting side), one
+    quantum past it refused; so is the step from the wheel after a release (two cycles' worth)."""
+    rate = 250 * Q / T
+    actuator = ActuatorParams(command_angle_limit_rad=872 * Q, command_rate_limit_radps=rate)
+    eps = Eps(actuator)
+    for angle in (0, 250, 500, 750):
+        assert eps.send(sign * angle) == "accepted"
+        eps.wait(T)
+    assert eps.send(sign * 873) == "ANGLE_LIMIT"
+    assert eps.send(sign * 872) == "accepted"
+    eps = Eps(actuator)
+    assert eps.send(0) == "accepted"
+    eps.wait(T)
+    assert eps.send(sign * 251) == "STEP_LIMIT"
+    assert eps.send(sign * 250) == "accepted"
+    assert eps.send(0, enable=False) == "released"
+    eps.wait(1.0)  # the wheel settles where it was left
+    start = round(eps.wheel_rad / Q)
+    assert eps.send(start + sign * 501) == "STEP_LIMIT"
+    assert eps.send(start + sign * 500) == "accepted"
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_driver_s_torque_at_the_eps_threshold_takes_the_wheel_in_either_direction(sign):
+    from plant_emulator.driver import DriverEvent
+
+    threshold = ActuatorParams().driver_override_torque_nm
+    for torque, verdict in ((threshold, "DRIVER_OVERRIDE"), (threshold - 0.01, "accepted")):
+        eps = Eps()
+        events = (DriverEvent(at_s=0.15, duration_s=1.0, steer_torque_nm=sign * torque),)
+        eps.node = PlantNode(PlantConfig(
+            sensors=SensorParams(steer_angle_noise_rad=0.0, steer_rate_noise_radps=0.0),
+            driver=DriverParams(engage_at_s=0.0, events=events)))
+        eps.wait(0.2)
+        assert eps.send(0) == verdict, torque

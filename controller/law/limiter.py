@@ -170,10 +170,13 @@ def limit(requested_rad: object, last_sent_rad: object,
 
 
 def _floor_quanta(limit_value: float, quantum: float) -> int:
-    """Largest integer k with k * quantum <= limit_value in floating point."""
+    """Largest integer k with k * quantum <= limit_value in floating point (the quotient
+    rounds either way: 27 * 2e-5 / 2e-5 is 26.999..., and just below 3 * 2e-5 it is 3.0)."""
     k = math.floor(limit_value / quantum)
     while k > 0 and k * quantum > limit_value:
         k -= 1
+    while (k + 1) * quantum <= limit_value:
+        k += 1
     return k
 
 
