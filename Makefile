@@ -36,7 +36,7 @@ bench: $(STAMP)
 	-$(PY) -m tools.window_count
 
 # mutation testing of the safety code: the limiter, the codec's and E2E checks, the EPS's
-# acceptance (about 3 minutes; docs/mutation.md)
+# acceptance (about 5 minutes on 2 cores; docs/mutation.md)
 mutate: $(STAMP)
 	$(PY) -m tools.mutate
 

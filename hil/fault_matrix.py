@@ -215,33 +215,67 @@ def judge(case: FaultCase, data: RunData) -> dict[str, Any]:
 
 
 def _limit_violations(data: RunData) -> int:
-    """The controller's commands beyond 25 deg or stepping more than 15 deg/s from the one
-    before (as sent, cycle by cycle), and the EPS's accepted commands beyond 25 deg or, while
-    it follows them, moving faster than 15 deg/s from the one it accepted before. (A forging
-    sender's frames are on the bus too: which of them the EPS takes is its acceptance check's
-    business, and its accepted command is what is checked.)"""
+    """The controller's commands beyond the setup's limits (25 deg and 15 deg/s unless tighter)
+    in angle or in the step from the one before (as sent, cycle by cycle), and the EPS's
+    accepted commands beyond the angle or, while it follows them, moving faster than the rate
+    (:func:`_accepted_too_fast`). (A forging sender's frames are on the bus too: which of them
+    the EPS takes is its acceptance check's business, and its accepted command is what is
+    checked.)"""
     limits = data.setup.limits if data.setup is not None else SteeringLimits()
     tol = 1e-9
     angles = np.array([c.command.angle_rad for c in data.cycles])
     bad = int(np.sum(np.abs(angles) > limits.max_angle_rad + tol))
     if angles.size > 1:
         bad += int(np.sum(np.abs(np.diff(angles)) > limits.max_step_rad + tol))
-    t = np.array([s.time_s for s in data.truth])
     accepted = np.array([s.command_angle_rad for s in data.truth])
     beyond = np.abs(accepted) > limits.max_angle_rad + tol
     # each accepted command beyond once, not once per truth sample it lasts
     bad += int(np.sum(beyond[1:] & ~beyond[:-1]) + (beyond[:1].sum() if beyond.size else 0))
-    # the accepted command's moves while the EPS follows, each against the time since the one
-    # before it (one quantum of the wire's resolution allowed for the rounding of both; the
-    # first after an engagement takes the wheel where it is, the EPS's own engage check)
-    following = np.array([s.actuator_state == ActuatorMode.ACTIVE for s in data.truth])
-    moved = np.flatnonzero(np.diff(accepted) != 0.0) + 1
-    if moved.size > 1:
-        a, b = moved[:-1], moved[1:]
-        span = np.cumsum(~following)  # unchanged from a to b: the EPS followed all along
-        steps = np.abs(accepted[b] - accepted[a])
-        allowed = limits.max_rate_radps * (t[b] - t[a]) + limits.quantum_rad + tol
-        bad += int(np.sum((steps > allowed) & following[a] & (span[b] == span[a])))
+    return bad + _accepted_too_fast(data, limits)
+
+
+def _accepted_too_fast(data: RunData, limits: SteeringLimits) -> int:
+    """The moves of the EPS's accepted command, while it follows, that are faster than the
+    rate limit. The truth is sampled (every ``dt``), so a move's time is known to a sample:
+    each move is judged against the time since the one before it, and the distance the command
+    has moved since the EPS began to follow against the time since then, each with a sample
+    more and one quantum of the wire for the rounding. A sustained excess (full steps 10 ms
+    apart) shows in the second, a jump in the first. The move with which the EPS begins to
+    follow takes the wheel where it is (the EPS's own engage check), at most two cycles' step
+    from it."""
+    truth = data.truth
+    if len(truth) < 2:
+        return 0
+    t = np.array([s.time_s for s in truth])
+    accepted = np.array([s.command_angle_rad for s in truth])
+    wheel = np.array([s.steer_angle_loop_rad for s in truth])
+    following = np.array([s.actuator_state == ActuatorMode.ACTIVE for s in truth])
+    dt = float(np.median(np.diff(t)))
+    rate, slack = limits.max_rate_radps, limits.quantum_rad + 1e-9
+    bad = 0
+    start = previous = None  # the sample the EPS began to follow at, and the last move's
+    travelled = 0.0
+    for k in range(1, len(truth)):
+        if not following[k]:
+            start = previous = None
+            continue
+        if not following[k - 1]:
+            start = previous = None
+        if accepted[k] == accepted[k - 1]:
+            if following[k] and start is None:
+                start, travelled = k, 0.0
+            continue
+        step = abs(accepted[k] - accepted[k - 1])
+        if start is None:  # the engagement: from the wheel
+            bad += int(abs(accepted[k] - wheel[k - 1]) > rate * 2.0 * limits.sample_time_s
+                       + slack)
+            start, previous, travelled = k, k, 0.0
+            continue
+        travelled += step
+        since = t[previous if previous is not None else start]
+        bad += int(step > rate * (t[k] - since + dt) + slack
+                   or travelled > rate * (t[k] - t[start] + dt) + slack)
+        previous = k
     return bad
 
 

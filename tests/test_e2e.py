@@ -185,3 +185,9 @@ def test_the_data_id_and_the_counter_are_checked_at_their_bounds():
     for bad in (-1, 16):
         with pytest.raises(ValueError, match="counter"):
             DB.encode("SteeringCommand", values, bad)
+
+
+def test_pack_refuses_an_infinite_value_on_a_value_table_signal():
+    for bad in (float("inf"), float("-inf"), float("nan")):
+        with pytest.raises(ValueError, match="SteerEnable"):
+            DB.encode("SteeringCommand", {"SteerEnable": bad, "SteerAngleCmd": 0.0}, 0)

@@ -264,9 +264,10 @@ def test_controller_faults_leave_the_frames_alone_and_fail_either_profile_s_solv
 
 
 def test_the_matrix_counts_an_accepted_command_that_moves_faster_than_the_rate_limit() -> None:
-    """The EPS's accepted command, while it follows, is judged by the time between its moves:
-    15 deg/s exactly passes (to the wire's quantum), a full 20 ms step 10 ms after the last does
-    not; the first move after an engagement takes the wheel where it is."""
+    """The EPS's accepted command, sampled every 10 ms as the truth is: a ramp of full steps
+    every 20 ms passes, two legal steps that the sampling shows 10 ms apart pass, full steps
+    every 10 ms and a jump are counted, and so is an engagement far from the wheel; nothing
+    is judged while the EPS does not follow."""
     import dataclasses
     import math
 
@@ -278,18 +279,30 @@ def test_the_matrix_counts_an_accepted_command_that_moves_faster_than_the_rate_l
 
     names = [f.name for f in dataclasses.fields(GroundTruth)]
     zero = GroundTruth(**{n: (False if n == "engaged" else 0) for n in names})
-    step = SteeringLimits().max_rate_radps * 0.02  # 0.3 deg
+    step = SteeringLimits().max_rate_radps * 0.02  # 0.3 deg, a full step
 
-    def violations(moves: list[tuple[float, float]], state=ActuatorMode.ACTIVE) -> int:
-        truth = [dataclasses.replace(zero, time_s=t, command_angle_rad=a, actuator_state=state)
-                 for t, a in moves]
+    def violations(commands: list[float], engage_at: int = 2, wheel: float = 0.1,
+                   state: ActuatorMode = ActuatorMode.ACTIVE) -> int:
+        """Truth every 10 ms: READY until sample ``engage_at``, then ``state`` with the
+        accepted command of each sample (the wheel at ``wheel``)."""
+        truth = [dataclasses.replace(
+            zero, time_s=0.01 * i, command_angle_rad=a, steer_angle_loop_rad=wheel,
+            actuator_state=state if i >= engage_at else ActuatorMode.READY)
+            for i, a in enumerate(commands)]
         return _limit_violations(RunData(load_scenario("paper_60kph_mu04_nominal"), RunSpec(),
                                          truth=truth))
 
-    at_limit = [(0.0, 0.0), (0.02, 0.1), (0.04, 0.1 + step), (0.05, 0.1 + step)]
-    assert violations(at_limit) == 0  # 0 -> 0.1 rad: the engagement's first move
-    assert violations([*at_limit, (0.06, 0.1 + 2 * step)]) == 0  # a step 20 ms after the last
-    assert violations([*at_limit[:3], (0.05, 0.1 + 2 * step)]) == 1  # 10 ms after the last
-    assert violations([*at_limit[:2], (0.04, 0.1 + step + 2e-5 + 1e-6)]) == 1
-    assert violations([*at_limit[:3], (0.05, 0.1 + 2 * step)], ActuatorMode.READY) == 0
-    assert violations([(0.0, math.radians(25.0) + 1e-6)]) == 1
+    def hold(angle: float, n: int) -> list[float]:
+        return [angle] * n
+
+    ramp = [0.0, 0.0] + [a for k in range(10) for a in hold(0.1 + k * step, 2)]
+    assert violations(ramp) == 0  # engaged at the wheel's 0.1 rad, then 15 deg/s
+    seen_close = [0.0, 0.0, 0.1, 0.1, 0.1 + step, 0.1 + 2 * step, 0.1 + 2 * step]
+    assert violations(seen_close) == 0  # accepted 19.8 ms apart, sampled 10 ms apart
+    fast = [0.0, 0.0] + [0.1 + k * step for k in range(20)]  # a full step every 10 ms
+    assert violations(fast) >= 1
+    jump = [0.0, 0.0, 0.1, 0.1, 0.1 + 3 * step, 0.1 + 3 * step]
+    assert violations(jump) == 1
+    assert violations([0.0, 0.0, 0.1, 0.1], wheel=0.1 + 1.0) == 1  # engaged 1 rad off
+    assert violations(fast, state=ActuatorMode.READY) == 0
+    assert violations(hold(math.radians(25.0) + 1e-6, 3)) == 1

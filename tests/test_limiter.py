@@ -247,6 +247,12 @@ def test_limits_allowing_one_quantum_a_sample_are_kept_and_none_refused():
     for field in ("max_angle_rad", "max_rate_radps", "sample_time_s", "quantum_rad"):
         with pytest.raises(ValueError, match=field):
             SteeringLimits(**{field: 0.0})
+    # bounded: 1e20 s of sample time once had the quanta counted one by one past 2^53
+    assert SteeringLimits(sample_time_s=1.0, quantum_rad=1e-9).max_step_quanta > 0
+    for bad in ({"sample_time_s": 1.0 + 1e-9}, {"sample_time_s": 1e20},
+                {"quantum_rad": math.nextafter(1e-9, 0.0)}):
+        with pytest.raises(ValueError, match="at most 1 s"):
+            SteeringLimits(**bad)
 
 
 def test_a_finer_wire_keeps_the_same_limits():
@@ -256,3 +262,12 @@ def test_a_finer_wire_keeps_the_same_limits():
     assert fine.max_angle_quanta * 1e-7 <= math.radians(25.0) < (fine.max_angle_quanta + 1) * 1e-7
     out = limit(1.0, 0.0, fine)
     assert out.rate_clipped and 0.0 < out.angle_rad <= math.radians(15.0) * 0.02
+
+
+def test_below_a_microsecond_a_fine_wire_still_moves_by_the_rate():
+    """0.8 us after the last command, a 1e-7 rad wire allows the rate's 2 quanta: the step
+    allowed follows the time however short it is."""
+    fine = SteeringLimits(quantum_rad=1e-7)
+    out = limit(1.0, 0.0, fine, elapsed_s=0.8e-6)
+    assert out.angle_quanta == 2
+    assert limit(1.0, 0.0, fine, elapsed_s=0.0).angle_quanta == 0

@@ -285,3 +285,23 @@ def test_the_plan_keeps_the_tightened_a_y_bound_at_every_constrained_stage(
              + result.slack.lateral_acceleration_mps2)
     assert np.all(np.abs(ay[stages - 1]) <= bound[stages - 1] + 1e-6)
     assert np.max(np.abs(ay[stages - 1]) - bound[stages - 1]) > -1e-3
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_a_non_finite_covariance_falls_back_and_leaves_the_solver_whole(solver: str) -> None:
+    """A NaN or infinite filter covariance is a bad input like a NaN state: the shifted plan,
+    and the next solve with a good covariance solves (NaN bounds once poisoned OSQP's
+    workspace for good)."""
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig(solver=solver))
+    r = np.zeros(mpc.config.horizon + 1)
+    z0 = np.array([0.1, 0.0, 0.0, 0.0, 0.0])
+    good = np.diag([1e-4, 1e-3, 1e-5, 1e-4, 0.0])
+    assert not mpc.solve(z0, r, 0.0, 0.0, 20.0, good).fallback
+    for bad in (math.nan, math.inf):
+        cov = good.copy()
+        cov[0, 0] = bad
+        result = mpc.solve(z0, r, 0.0, 0.0, 20.0, cov)
+        assert result.fallback and result.status.value == "non_finite_input"
+        assert math.isfinite(result.delta_feedback_rad)
+    again = mpc.solve(z0, r, 0.0, 0.0, 20.0, good)
+    assert not again.fallback and again.status.value == "solved"

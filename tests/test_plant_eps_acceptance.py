@@ -248,3 +248,16 @@ def test_the_driver_s_torque_at_the_eps_threshold_takes_the_wheel_in_either_dire
             driver=DriverParams(engage_at_s=0.0, events=events)))
         eps.wait(0.2)
         assert eps.send(0) == verdict, torque
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_at_exactly_the_command_timeout_the_last_command_is_still_the_reference(sign):
+    """Four frames lost: the next comes exactly one command timeout (0.1 s) after the last
+    accepted one, and may step as far as the rate allows over that time (5 steps); after the
+    timeout the wheel is the reference (two cycles' step)."""
+    eps = _active_at(0)
+    eps.wait(0.1)
+    assert eps.send(sign * 5 * STEP_Q) == "accepted"
+    eps = _active_at(0)
+    eps.wait(0.1 + 0.001)
+    assert eps.send(sign * 5 * STEP_Q) == "STEP_LIMIT"

@@ -164,8 +164,10 @@ def _run(mutant: Mutant, work: Path, tests: tuple[str, ...], timeout_s: float) -
     try:
         done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
                                *tests], cwd=work, capture_output=True, timeout=timeout_s,
+                              # no bytecode cache: a mutant of the same size written in the
+                              # same second as the last would be read from its stale .pyc
                               env={"PYTHONPATH": str(work), "OPENBLAS_NUM_THREADS": "1",
-                                   "PATH": "/usr/bin:/bin"})
+                                   "PYTHONDONTWRITEBYTECODE": "1", "PATH": "/usr/bin:/bin"})
         return done.returncode != 0
     except subprocess.TimeoutExpired:
         return True
@@ -196,17 +198,18 @@ def run(workers: int, timeout_s: float, only: str | None = None) -> list[dict]:
         mutants += [Mutant(file, line, lines[line - 1].strip(), what, i)
                     for i, (line, what) in enumerate(mutation_points(source, names))]
     with tempfile.TemporaryDirectory(prefix="mutate-") as tmp:
-        works = []
+        works: list[Path] = []
         changed = _uncommitted()
-        for w in range(workers):
-            work = Path(tmp) / f"w{w}"
-            subprocess.run(["git", "worktree", "add", "-f", "--detach", str(work), "HEAD"],
-                           cwd=REPO, check=True, capture_output=True)
-            for name in changed:  # the checkout as it is, not as committed
-                (work / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(REPO / name, work / name)
-            works.append(work)
         try:
+            for w in range(workers):
+                work = Path(tmp) / f"w{w}"
+                works.append(work)
+                subprocess.run(["git", "worktree", "add", "-f", "--detach", str(work), "HEAD"],
+                               cwd=REPO, check=True, capture_output=True)
+                for name in changed:  # the checkout as it is, not as committed
+                    (work / name).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(REPO / name, work / name)
+
             def job(k: int) -> dict:
                 m = mutants[k]
                 killed = _run(m, works[k % workers], TARGETS[m.file][1], timeout_s)
@@ -224,6 +227,7 @@ def run(workers: int, timeout_s: float, only: str | None = None) -> list[dict]:
             for work in works:
                 subprocess.run(["git", "worktree", "remove", "--force", str(work)], cwd=REPO,
                                capture_output=True)
+            subprocess.run(["git", "worktree", "prune"], cwd=REPO, capture_output=True)
     return rows
 
 

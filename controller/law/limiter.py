@@ -80,6 +80,11 @@ class SteeringLimits:
                 f"SteeringLimits: {math.degrees(self.max_angle_rad):g} deg and "
                 f"{math.degrees(self.max_rate_radps):g} deg/s exceed the safety requirement "
                 f"of 25 deg and 15 deg/s; limits may only be made tighter")
+        # bounded, so that the counts of quanta stay whole numbers a float holds exactly
+        if self.sample_time_s > 1.0 or self.quantum_rad < 1e-9:
+            raise ValueError(f"SteeringLimits: sample_time_s must be at most 1 s and quantum_rad "
+                             f"at least 1e-9 rad, got {self.sample_time_s!r} s and "
+                             f"{self.quantum_rad!r} rad")
         if self.max_step_quanta < 1:
             raise ValueError(
                 f"SteeringLimits: max_rate_radps * sample_time_s = "

@@ -353,10 +353,11 @@ class LookaheadMpc:
         dist = p[STATE_DIM + N + 1:STATE_DIM + 2 * N + 2]
         dist[:] = disturbances_mps2
         p[-2:] = last_command_rad, 1.0
-        if not np.isfinite(p).all():
+        if not (np.isfinite(p).all() and (error_covariance is None
+                                          or np.isfinite(error_covariance).all())):
             return self._fallback(d, SolveStatus.NON_FINITE_INPUT, 0, 0.0, t0,
-                                  "non-finite state, curvature, disturbance or last command",
-                                  last_command_rad)
+                                  "non-finite state, curvature, disturbance, last command or "
+                                  "covariance", last_command_rad)
         out = d.parametric @ p
         nv = d.blocks.shape[1]
         f, ay_c = out[:nv + 1], out[nv + 1:]
