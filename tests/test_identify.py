@@ -225,7 +225,7 @@ def test_the_rigorous_tube_exists_at_every_scheduled_speed_with_the_shipped_w():
 
 def _drive(car: VehicleParams, speed_mps: float, seed: int | None, bank_mps2: float = 0.0,
            steer_noise_rad: float = 0.0005, period_s: float = 0.01) -> DrivingFrames:
-    """12 s of a two-tone sine steer at a constant speed on linear tyres, on a bank whose
+    """8 s of a two-tone sine steer at a constant speed on linear tyres, on a bank whose
     gravity in the road plane is ``bank_mps2``, simulated with scipy's adaptive integrator;
     the angle measured every 10 ms, the dynamics every ``period_s``, with the emulator's
     default sensor noise (the angle's ``steer_noise_rad``) unless ``seed`` is None."""
@@ -244,8 +244,8 @@ def _drive(car: VehicleParams, speed_mps: float, seed: int | None, bank_mps2: fl
         fyf, fyr = forces(t, *x)
         return [(fyf + fyr) / m - speed_mps * x[1] + bank_mps2, (lf * fyf - lr * fyr) / iz]
 
-    t = np.arange(0.0, 12.0, 0.01)
-    vy, r = solve_ivp(rates, (0.0, 12.0), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-12,
+    t = np.arange(0.0, 8.0, 0.01)
+    vy, r = solve_ivp(rates, (0.0, 8.0), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-12,
                       max_step=0.001).y
     fyf, fyr = forces(t, vy, r)
     ay, delta = (fyf + fyr) / m, steer(t)
@@ -276,7 +276,7 @@ def test_vehicle_fit_recovers_the_car_of_a_simulated_drive():
             assert getattr(fit.vehicle, name) == pytest.approx(getattr(true, name),
                                                                rel=tolerance), (seeds, name)
         assert fit.friction > 5.0  # linear tyres: no friction in sight
-        assert fit.stretches == 2 and fit.samples == 2400
+        assert fit.stretches == 2 and fit.samples == 1600
     held = fit_vehicle([_drive(true, 15.0, None)], VehicleParams(yaw_inertia_kgm2=1900.0),
                        fit_inertia=False)
     assert held.vehicle.yaw_inertia_kgm2 == 1900.0 and set(held.relative_errors) == set(names[:2])
@@ -334,14 +334,14 @@ def test_vehicle_fit_refuses_a_drive_that_does_not_turn():
 
 def test_stretches_end_at_a_gap_and_beyond_the_lateral_acceleration_bound():
     drive = _drive(VehicleParams(), 20.0, None)
-    keep = (drive.dynamics_t_s < 4.0) | (drive.dynamics_t_s >= 4.1)  # 100 ms of frames lost
+    keep = (drive.dynamics_t_s < 2.5) | (drive.dynamics_t_s >= 2.6)  # 100 ms of frames lost
     ay = drive.lat_accel_mps2.copy()
-    ay[(drive.dynamics_t_s >= 8.0) & (drive.dynamics_t_s < 8.05)] = 5.0  # above the bound
+    ay[(drive.dynamics_t_s >= 5.0) & (drive.dynamics_t_s < 5.05)] = 5.0  # above the bound
     gappy = DrivingFrames("gappy", drive.dynamics_t_s[keep], drive.speed_mps[keep],
                           drive.yaw_rate_radps[keep], ay[keep], drive.steering)
     found = stretches(gappy, 5.0, 3.0)
     assert [(round(s.t_s[0], 2), round(s.t_s[-1], 2)) for s in found] == [
-        (0.0, 3.99), (4.1, 7.99), (8.05, 11.99)]
+        (0.0, 2.49), (2.6, 4.99), (5.05, 7.99)]
     assert stretches(gappy, 25.0, 3.0) == []  # too slow everywhere
     with pytest.raises(RecordingError, match="no stretch"):
         fit_vehicle([gappy], VehicleParams(), min_speed_mps=25.0)

@@ -47,9 +47,9 @@ output's residual is divided by its RMS at a first fit, then fitted again (the t
 weighed by their own residual, not by their units). A parameter's standard error comes from the
 Jacobian at the optimum (white residuals assumed: a lower bound where the model misses). Refused,
 with what to check: a parameter known to worse than :data:`MAX_RELATIVE_ERROR` (what to drive), one
-more than :data:`MAX_BELIEF_FACTOR` from the belief, or a fit that explains less than
-:data:`MIN_EXPLAINED` of an output's variance (a sign flipped, a steering-wheel angle for the
-road wheel's).
+more than :data:`MAX_BELIEF_FACTOR` from the belief, a fit that explains less than
+:data:`MIN_EXPLAINED` of an output's variance or does not settle in :data:`MAX_STEPS` (a sign
+flipped, a steering-wheel angle for the road wheel's).
 
 Output: the ``[vehicle]`` table of a controller parameter file (the held values as given), with
 the command, the fit's RMS per output, the standard errors and the friction in a comment header.
@@ -97,6 +97,8 @@ MIN_FRAME_RATE_HZ = 20.0
 #: takes (a steering-wheel angle for the road wheel's, a sign flipped)
 MAX_BELIEF_FACTOR = 4.0
 MIN_EXPLAINED = 0.8
+#: the most steps of each least-squares pass (a drive the model describes takes about ten)
+MAX_STEPS = 40
 #: the parameters of each stretch of its own: initial vy, initial r, g_y
 _PER_STRETCH = 3
 
@@ -345,10 +347,15 @@ def fit_vehicle(frames: list[DrivingFrames], belief: VehicleParams, *, fit_inert
             "SteeringStatus frames without a gap)")
     problem = _Problem(found, belief, fit_inertia)
     options = {"jac_sparsity": problem.sparsity(), "bounds": problem.bounds(),
-               "x_scale": "jac", "diff_step": 1e-5}
+               "x_scale": "jac", "diff_step": 1e-5, "max_nfev": MAX_STEPS}
     result = least_squares(problem.residuals, problem.start(), **options)
     problem.reweigh(result.fun)
     result = least_squares(problem.residuals, result.x, **options)
+    if result.status == 0:  # out of steps: frames the model does not describe
+        raise RecordingError(
+            f"the fit did not settle in {MAX_STEPS} steps: check the signals' scale and sign "
+            "(SteerAngleMeas is the road wheel's angle, positive to the left, as are YawRate "
+            "and LatAccel) and the --config's mass")
     samples = int(sum(s.t_s.size for s in found))
     dof = max(2 * samples - result.x.size, 1)
     s2 = float(result.fun @ result.fun) / dof
