@@ -71,7 +71,9 @@ class FakeController(threading.Thread):
 
     def _answer(self, t: float):
         target = math.radians(2.0) * math.sin(2 * math.pi * 0.5 * t) - 0.05 * self.yaw_rate
-        step = max(-0.9 * STEP_RAD, min(0.9 * STEP_RAD, target - self.angle))
+        # half the EPS's step: its acceptance is by the plant time between frames, which a
+        # stall of this host can shorten by milliseconds in a real-time run
+        step = max(-0.5 * STEP_RAD, min(0.5 * STEP_RAD, target - self.angle))
         self.angle = round((self.angle + step) / 2e-5) * 2e-5 if self.engaged else 0.0
         msg = self.tx.pack("SteeringCommand", {"SteerEnable": int(self.engaged),
                                                "SteerAngleCmd": self.angle})
