@@ -31,7 +31,6 @@ import math
 import shlex
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -43,6 +42,7 @@ from controller.identify.recording import (
     check_out,
     last_at_or_before,
     read_bus,
+    write_out,
 )
 from dbc.codec import load_database
 
@@ -280,10 +280,7 @@ def main(args: argparse.Namespace) -> int:
     except (RecordingError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        Path(args.out).write_text(actuator_toml(fit, command_line(args)), encoding="utf-8")
-    except OSError as exc:
-        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+    if not write_out(args.out, actuator_toml(fit, command_line(args))):
         return 2
     print(f"dead time {fit.dead_time_s * 1e3:.1f} ms, lag {fit.time_constant_s * 1e3:.1f} ms, "
           f"fit RMS {fit.rms_rad:.2e} rad over {fit.samples} samples in {fit.segments} "

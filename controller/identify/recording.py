@@ -18,6 +18,7 @@ Times are in seconds (the frames' bus time stamps, the topics' log times).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +71,17 @@ def check_out(path: str) -> None:
     parent = Path(path).parent
     if not parent.is_dir():
         raise ValueError(f"--out {path}: no directory {parent}")
+
+
+def write_out(path: str, text: str) -> bool:
+    """Write ``text`` to the ``--out`` file; False (and one line on stderr naming it) if the
+    system refuses."""
+    try:
+        Path(path).write_text(text, encoding="utf-8")
+    except OSError as exc:
+        print(f"error: --out {path}: {exc.strerror or exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def last_at_or_before(times_s: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:

@@ -43,7 +43,6 @@ import sys
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -53,6 +52,7 @@ from controller.identify.recording import (
     check_out,
     last_at_or_before,
     read_mcap,
+    write_out,
 )
 from controller.law.lookahead_model import DiscreteLookahead, lookahead_model
 from controller.law.path import ReferencePath
@@ -332,11 +332,8 @@ def main(args: argparse.Namespace) -> int:
     command = command_line(args.recordings, args.out, args.quantile, args.source,
                            config=args.config, scenario=args.scenario, dbc=args.dbc,
                            disturbance=args.disturbance)
-    try:
-        Path(args.out).write_text(w_toml(box, args.quantile, samples, command, params,
-                                         args.source), encoding="utf-8")
-    except OSError as exc:
-        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+    if not write_out(args.out, w_toml(box, args.quantile, samples, command, params,
+                                      args.source)):
         return 2
     n = sum(s.residuals.shape[0] for s in samples)
     print(f"W ({args.quantile} quantile of |w|, {n} samples from {len(samples)} recording(s)): "

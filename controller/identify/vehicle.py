@@ -63,7 +63,6 @@ import math
 import shlex
 import sys
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -77,6 +76,7 @@ from controller.identify.recording import (
     RecordingError,
     check_out,
     read_driving,
+    write_out,
 )
 from controller.law.model import G_MPS2, VehicleParams
 from controller.node.params import ParamsError, load_params, profile_defaults
@@ -498,10 +498,7 @@ def main(args: argparse.Namespace) -> int:
     except (RecordingError, ParamsError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        Path(args.out).write_text(vehicle_toml(fit, command_line(args)), encoding="utf-8")
-    except OSError as exc:
-        print(f"error: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+    if not write_out(args.out, vehicle_toml(fit, command_line(args))):
         return 2
     v = fit.vehicle
     print(f"cornering stiffness per tyre {v.cornering_stiffness_front_npr:.0f} / "

@@ -30,10 +30,8 @@ covariance.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,16 +55,15 @@ from controller.law.estimator_innovation import (
     wrap_angle,
     wrap_rows,
 )
-from controller.law.estimator_model import HeldInputs
+from controller.law.estimator_model import HeldInputs, lateral_acceleration_row, quiet
 from controller.law.estimator_params import (
-    ERROR_STATE_DIM,
     EstimatorParams,
     all_finite,
     finite_sum,
     pose_arguments_ok,
 )
 from controller.law.estimator_transitions import TransitionCache
-from controller.law.model import VehicleParams, error_model
+from controller.law.model import VehicleParams
 
 _HEADING_ROW = 2  # e_psi's index in the state: the one angle, whose innovation is wrapped
 # 0.5 as a 0-d array: numpy multiplies by it without converting a Python float each time
@@ -76,22 +73,6 @@ _HALF = np.array(0.5)
 # hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
 # on the latency path
 _ACCEPTED = Verdict.ACCEPTED
-
-
-def _quiet(method: Callable[..., Verdict]) -> Callable[..., Verdict]:
-    """Run an estimator call with numpy's overflow warnings off.
-
-    Absurd but finite inputs (1e300 rad of steering) can overflow; the result is checked for
-    finiteness and undone, so the warning would only be noise in the node's log.
-    """
-    # a with-block per call, not np.errstate as a decorator (half the instructions): numpy
-    # 1.26, which pyproject.toml admits, shares one errstate object between the calls of a
-    # decorated method, wrong as soon as two threads drive estimators
-    @functools.wraps(method)
-    def quiet(*args: object, **kwargs: object) -> Verdict:
-        with np.errstate(all="ignore"):
-            return method(*args, **kwargs)
-    return quiet
 
 
 @dataclass
@@ -179,7 +160,7 @@ class ErrorStateEstimator:
         self._initialised = False
         self._resets += 1
 
-    @_quiet
+    @quiet
     def predict_to(self, t_s: float, speed_mps: float, curvature_1pm: float,
                    steering_rad: float) -> Verdict:
         """Predict to ``t_s`` [s] with these inputs applied since the filter time, and hold them.
@@ -204,7 +185,7 @@ class ErrorStateEstimator:
         self._input_tally[verdict.value] += 1
         return verdict
 
-    @_quiet
+    @quiet
     def update_pose(self, t_s: float, e_y_m: float | None = None, e_psi_rad: float | None = None,
                     *, e_y_std_m: float | None = None,
                     e_psi_std_rad: float | None = None) -> Verdict:
@@ -255,7 +236,7 @@ class ErrorStateEstimator:
             return Verdict.REINITIALISED
         return verdict
 
-    @_quiet
+    @quiet
     def update_yaw_rate(self, t_s: float, yaw_rate_radps: float, speed_mps: float,
                         curvature_1pm: float) -> Verdict:
         """Fuse a yaw rate r [rad/s] measured at ``t_s``: de_psi = r - Vx kappa."""
@@ -270,7 +251,7 @@ class ErrorStateEstimator:
         return self._fuse_rows(tally, t_s, (yaw_rate_radps - speed_mps * curvature_1pm,), (3,),
                                (self.params.yaw_rate_std_radps**2,), soft=True)
 
-    @_quiet
+    @quiet
     def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
                                     speed_mps: float, curvature_1pm: float,
                                     steering_rad: float) -> Verdict:
@@ -292,13 +273,8 @@ class ErrorStateEstimator:
         if not self._initialised:
             tally.not_ready += 1
             return Verdict.NOT_READY
-        model = error_model(self.vehicle, max(speed_mps, self.params.min_model_speed_mps))
-        vx = model.speed_mps
-        H = np.zeros((1, self._n))
-        H[0, :ERROR_STATE_DIM] = model.A[1]
-        if self.params.accelerometer_feels_disturbance:
-            H[0, ERROR_STATE_DIM] = 1.0
-        offset = np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
+        H, offset = lateral_acceleration_row(self.vehicle, self.params, self._n, speed_mps,
+                                             curvature_1pm, steering_rad)
         R = np.array([[self.params.lateral_acceleration_std_mps2**2]])
         return self._fuse(tally, t_s, np.array([lateral_acceleration_mps2]), H, R, offset,
                           [False])

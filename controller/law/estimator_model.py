@@ -1,11 +1,15 @@
-"""The transition model of the error-state Kalman filter: F, B, Q over a step, and the
-steady state with the filter's constant disturbance d [m/s^2] (see
-:class:`controller.law.estimator_params.EstimatorParams` for the noise model).
+"""The model of the error-state Kalman filter: F, B, Q over a step, the steady state with the
+filter's constant disturbance d [m/s^2] (see
+:class:`controller.law.estimator_params.EstimatorParams` for the noise model), the
+accelerometer's measurement row, and the numpy guard its calls run under.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -107,3 +111,37 @@ def error_state_transition(vehicle: VehicleParams, params: EstimatorParams, spee
     return Transition(speed_mps=model.speed_mps, dt_s=dt_s, F=discrete.Ad,
                       B=np.hstack([discrete.Bd, discrete.Ed]),
                       Q=process_noise_covariance(params, dt_s))
+
+
+def lateral_acceleration_row(vehicle: VehicleParams, params: EstimatorParams, n: int,
+                             speed_mps: float, curvature_1pm: float, steering_rad: float
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """(H (1 x n), offset (1,)) of the accelerometer's lateral acceleration [m/s^2]:
+    a_y = A[1] x + B1[1] delta + (B2[1] + Vx) Vx kappa, plus d when
+    ``params.accelerometer_feels_disturbance`` (never the bank's b)."""
+    model = error_model(vehicle, max(speed_mps, params.min_model_speed_mps))
+    vx = model.speed_mps
+    H = np.zeros((1, n))
+    H[0, :ERROR_STATE_DIM] = model.A[1]
+    if params.accelerometer_feels_disturbance:
+        H[0, ERROR_STATE_DIM] = 1.0
+    return H, np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
+
+
+_R = TypeVar("_R")
+
+
+def quiet(method: Callable[..., _R]) -> Callable[..., _R]:
+    """Run an estimator call with numpy's overflow warnings off.
+
+    Absurd but finite inputs (1e300 rad of steering) can overflow; the result is checked for
+    finiteness and undone, so the warning would only be noise in the node's log.
+    """
+    # a with-block per call, not np.errstate as a decorator (half the instructions): numpy
+    # 1.26, which pyproject.toml admits, shares one errstate object between the calls of a
+    # decorated method, wrong as soon as two threads drive estimators
+    @functools.wraps(method)
+    def guarded(*args: object, **kwargs: object) -> _R:
+        with np.errstate(all="ignore"):
+            return method(*args, **kwargs)
+    return guarded
