@@ -449,7 +449,9 @@ DESCRIPTION = (
     "single-track model with brush tyres, driven by the measured road-wheel angle "
     "(SteeringStatus) at the measured speed, below --max-lat-accel. The mass and the axle "
     "distances are held (--config). Reads any log python-can reads, a drive steered by hand "
-    "included, and writes the [vehicle] table of a controller parameter file.")
+    "included, and writes the [vehicle] table of a controller parameter file. Drive lane "
+    "changes or a sine steer, at two speeds or more; a drive that cannot tell the parameters "
+    "apart is refused, saying what to drive.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
