@@ -28,6 +28,8 @@ bench: $(STAMP)
 	# the tubesteer QP in closed loop on the six paper scenarios, DAQP and OSQP
 	$(PY) -m tools.lookahead_bench
 	$(PY) -m tools.loop_bench
+	# what authenticating SteeringCommand costs per frame, each side (dbc/secoc.py)
+	$(PY) -m tools.secoc_bench
 	# 100 runs of the 11 s scenario on 1 and on 2 worker processes (hil campaign)
 	$(PY) -m tools.campaign_bench
 	# the same loop holding a PM QoS request (needs root; see controller/node/cpu_latency.py)

@@ -8,6 +8,9 @@ end-to-end protection of :mod:`dbc.e2e`:
 * :class:`Sender` owns the alive counter of each message it sends.
 * :class:`Receiver` owns the last counter seen from each sender and rejects a repeated counter or
   one that advanced by more than the message's ``E2EMaxDeltaCounter``.
+* A secured message (:mod:`dbc.secoc`) also carries a MAC and a freshness value: a
+  :class:`Sender` with a key fills them in, a :class:`Receiver` with a key checks them before the
+  counter (a forged frame never moves the counter), and refuses a frame that fails.
 
 Nothing here raises on bad bytes from the bus: a frame that fails a check comes back as a
 :class:`Rejected` with a :class:`RejectReason` and a human-readable detail.
@@ -27,6 +30,19 @@ import can
 import cantools
 
 from dbc.e2e import COUNTER_MODULUS, counter_delta, e2e_p01_crc
+from dbc.secoc import (
+    FRESHNESS_HIGH_SIGNAL,
+    FRESHNESS_LOW_BITS,
+    FRESHNESS_OF_ATTRIBUTE,
+    FRESHNESS_SIGNAL,
+    MAC_BITS,
+    MAC_SIGNAL,
+    SECOC_SIGNALS,
+    Authenticator,
+    SecOcReceiver,
+    SecOcSender,
+    Verdict,
+)
 
 CRC_SIGNAL = "E2E_CRC"
 COUNTER_SIGNAL = "E2E_Counter"
@@ -43,6 +59,16 @@ class RejectReason(enum.Enum):
     COUNTER_REPEATED = "counter_repeated"
     COUNTER_JUMPED = "counter_jumped"
     OUT_OF_RANGE = "out_of_range"
+    #: secured messages (dbc.secoc): no sync heard yet, a MAC that does not verify, a frame
+    #: whose freshness was used before
+    NOT_SYNCHRONIZED = "not_synchronized"
+    MAC_FAILED = "mac_failed"
+    REPLAYED = "replayed"
+
+
+_SECOC_REJECTIONS = {Verdict.NOT_SYNCHRONIZED: RejectReason.NOT_SYNCHRONIZED,
+                     Verdict.MAC_FAILED: RejectReason.MAC_FAILED,
+                     Verdict.REPLAYED: RejectReason.REPLAYED}
 
 
 @dataclass(frozen=True)
@@ -79,6 +105,18 @@ class SignalSpec:
 
 
 @dataclass(frozen=True)
+class SecOcLayout:
+    """Where a secured or sync message keeps its SecOC fields: the byte range [start, stop) of
+    the freshness byte (or, for a sync, the high part of the freshness) and of the MAC, both
+    byte-aligned little-endian unsigned fields; ``serves`` is the secured message a sync is
+    for (None for a secured message)."""
+
+    freshness: tuple[int, int]
+    mac: tuple[int, int]
+    serves: str | None = None
+
+
+@dataclass(frozen=True)
 class MessageSpec:
     """What the DBC says of one message, in the units the nodes use."""
 
@@ -91,12 +129,15 @@ class MessageSpec:
     senders: tuple[str, ...]
     signals: tuple[SignalSpec, ...]
     comment: str
+    #: the SecOC fields of a secured message or of a sync (None for neither)
+    secoc: SecOcLayout | None = None
 
     # cached: every received frame's range check reads it, and the spec is frozen
     @functools.cached_property
     def payload_signals(self) -> tuple[SignalSpec, ...]:
-        """The signals but the E2E CRC and counter."""
-        return tuple(s for s in self.signals if s.name not in E2E_SIGNALS)
+        """The signals but the E2E CRC and counter and the SecOC fields."""
+        return tuple(s for s in self.signals
+                     if s.name not in E2E_SIGNALS and s.name not in SECOC_SIGNALS)
 
 
 def default_dbc_path() -> Path:
@@ -125,6 +166,7 @@ class VehicleDatabase:
             if data_id is None:
                 raise ValueError(f"message {m.name} has no E2EDataID attribute")
             max_delta = _attribute(m, "E2EMaxDeltaCounter") or 2
+            secoc = _secoc_layout(db, m)
             specs[m.name] = MessageSpec(
                 name=m.name,
                 frame_id=m.frame_id,
@@ -139,8 +181,11 @@ class VehicleDatabase:
                     for s in m.signals
                 ),
                 comment=m.comment or "",
+                secoc=secoc,
             )
         self._specs = specs
+        self._syncs = {s.secoc.serves: s.name for s in specs.values()
+                       if s.secoc is not None and s.secoc.serves is not None}
         self._by_id = {s.frame_id: s for s in specs.values()}
         self._messages = {m.name: m for m in db.messages}
         self._range_checks = {m.name: _range_checks(m) for m in db.messages}
@@ -162,6 +207,10 @@ class VehicleDatabase:
     def spec_by_id(self, frame_id: int) -> MessageSpec | None:
         return self._by_id.get(frame_id)
 
+    def sync_for(self, name: str) -> str | None:
+        """The sync message of the secured message ``name`` (None if it has none)."""
+        return self._syncs.get(name)
+
     def signal_range(self, message: str, signal: str) -> tuple[float, float]:
         """[min, max] of a signal in physical units."""
         for s in self.spec(message).signals:
@@ -169,8 +218,13 @@ class VehicleDatabase:
                 return s.minimum, s.maximum
         raise KeyError(f"message {message!r} has no signal {signal!r}")
 
-    def encode(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
+    def encode(self, name: str, values: Mapping[str, float], counter: int, *,
+               freshness: int = 0, authenticator: Authenticator | None = None) -> bytes:
         """Protected frame bytes; raises ValueError on a missing, unknown or out-of-range value.
+
+        A secured message carries the low byte of ``freshness`` and, with an ``authenticator``,
+        the MAC (without one the MAC field is zero); a sync carries ``freshness`` without its
+        low byte. Other messages ignore both.
 
         The range check is cantools' strict one (a value within a millionth of a quantum of
         the DBC's minimum or maximum, or one of the signal's value table), done here with the
@@ -197,10 +251,23 @@ class VehicleDatabase:
         full = dict(values)
         full[CRC_SIGNAL] = 0
         full[COUNTER_SIGNAL] = counter
+        layout = spec.secoc
+        if layout is not None:
+            if layout.serves is None:
+                full[FRESHNESS_SIGNAL] = freshness & ((1 << FRESHNESS_LOW_BITS) - 1)
+                freshness_of_mac = freshness
+            else:
+                full[FRESHNESS_HIGH_SIGNAL] = freshness >> FRESHNESS_LOW_BITS
+                freshness_of_mac = full[FRESHNESS_HIGH_SIGNAL] << FRESHNESS_LOW_BITS
+            full[MAC_SIGNAL] = 0
         try:
             data = bytearray(self._messages[name].encode(full, scaling=True, strict=False))
         except (cantools.database.EncodeError, ValueError, KeyError) as exc:
             raise ValueError(f"{name}: {exc}") from exc
+        if layout is not None and authenticator is not None:
+            start, stop = layout.mac
+            mac = authenticator.mac(spec.data_id, bytes(data[1:]), freshness_of_mac)
+            data[start:stop] = mac.to_bytes(stop - start, "little")
         data[0] = e2e_p01_crc(spec.data_id, bytes(data[1:]))
         return bytes(data)
 
@@ -253,7 +320,7 @@ def _range_checks(message: cantools.database.Message) -> _RangeChecks:
     signals = []
     limits = {}
     for s in message.signals:
-        if s.name in E2E_SIGNALS:
+        if s.name in E2E_SIGNALS or s.name in SECOC_SIGNALS:
             continue
         slack = abs(s.conversion.scale) * 1e-6
         low = -math.inf if s.minimum is None else s.minimum - slack
@@ -262,6 +329,54 @@ def _range_checks(message: cantools.database.Message) -> _RangeChecks:
         signals.append((s.name, low, high, s.conversion, choices))
         limits[s.name] = (s.minimum, s.maximum)
     return _RangeChecks(frozenset(name for name, *_ in signals), tuple(signals), limits)
+
+
+def _verify(auth: SecOcReceiver, spec: MessageSpec, layout: SecOcLayout, data: bytes
+            ) -> Verdict:
+    """The SecOC verdict on the frame ``data`` of a secured or sync message."""
+    (f0, f1), (m0, m1) = layout.freshness, layout.mac
+    mac = int.from_bytes(data[m0:m1], "little")
+    authentic = data[1:m0] + bytes(m1 - m0) + data[m1:]
+    fresh = int.from_bytes(data[f0:f1], "little")
+    if layout.serves is not None:
+        return auth.verify_sync(layout.serves, spec.data_id, authentic, fresh, mac)
+    return auth.verify(spec.name, spec.data_id, authentic, fresh, mac)
+
+
+def _byte_field(message: cantools.database.Message, name: str, bits: int) -> tuple[int, int]:
+    """The byte range of a SecOC field, which must be a byte-aligned little-endian unsigned
+    raw field of ``bits`` bits."""
+    sig = message.get_signal_by_name(name)
+    if (sig.length != bits or sig.start % 8 or sig.byte_order != "little_endian"
+            or sig.is_signed or sig.scale != 1 or sig.offset != 0):
+        raise ValueError(f"message {message.name}: {name} must be an unsigned little-endian "
+                         f"field of {bits} bits starting on a byte, scale 1")
+    return sig.start // 8, sig.start // 8 + bits // 8
+
+
+def _secoc_layout(db: cantools.database.Database,
+                  message: cantools.database.Message) -> SecOcLayout | None:
+    """The SecOC fields of ``message`` (dbc.secoc), checked; None for a message without."""
+    names = {s.name for s in message.signals}
+    serves_id = _attribute(message, FRESHNESS_OF_ATTRIBUTE)
+    if serves_id is not None and serves_id > 0:
+        served = next((m for m in db.messages if m.frame_id == serves_id), None)
+        if served is None or FRESHNESS_SIGNAL not in {s.name for s in served.signals}:
+            raise ValueError(f"message {message.name}: {FRESHNESS_OF_ATTRIBUTE} {serves_id} is "
+                             f"not a secured message of the DBC")
+        if not {FRESHNESS_HIGH_SIGNAL, MAC_SIGNAL} <= names:
+            raise ValueError(f"message {message.name}: a sync needs the signals "
+                             f"{FRESHNESS_HIGH_SIGNAL} and {MAC_SIGNAL}")
+        return SecOcLayout(
+            _byte_field(message, FRESHNESS_HIGH_SIGNAL, 32 - FRESHNESS_LOW_BITS),
+            _byte_field(message, MAC_SIGNAL, MAC_BITS), served.name)
+    if FRESHNESS_SIGNAL in names or MAC_SIGNAL in names:
+        if not {FRESHNESS_SIGNAL, MAC_SIGNAL} <= names:
+            raise ValueError(f"message {message.name}: a secured message needs the signals "
+                             f"{FRESHNESS_SIGNAL} and {MAC_SIGNAL}")
+        return SecOcLayout(_byte_field(message, FRESHNESS_SIGNAL, FRESHNESS_LOW_BITS),
+                           _byte_field(message, MAC_SIGNAL, MAC_BITS))
+    return None
 
 
 def load_database(path: str | Path | None = None) -> VehicleDatabase:
@@ -278,21 +393,40 @@ def load_database(path: str | Path | None = None) -> VehicleDatabase:
 
 @dataclass
 class Sender:
-    """Packs messages by name, advancing each message's alive counter (15 wraps to 0)."""
+    """Packs messages by name, advancing each message's alive counter (15 wraps to 0).
+
+    With ``authentication`` (a key) it authenticates the secured messages and sends their
+    syncs (:meth:`sync_frames`); without, their freshness and MAC fields are zero."""
 
     db: VehicleDatabase
     channel: str | None = None
+    authentication: SecOcSender | None = None
     _counters: dict[str, int] = field(default_factory=dict, repr=False)
 
     def next_counter(self, name: str) -> int:
         return (self._counters.get(name, -1) + 1) % COUNTER_MODULUS
 
+    def sync_frames(self, name: str, *, timestamp: float = 0.0) -> list[can.Message]:
+        """The sync that must go before the next frame of the secured message ``name``, if
+        one is due (none without a key or a sync message)."""
+        auth, sync = self.authentication, self.db.sync_for(name)
+        if auth is None or sync is None or not auth.sync_due(name):
+            return []
+        return [self.pack(sync, {}, timestamp=timestamp)]
+
     def pack(self, name: str, values: Mapping[str, float], *,
              timestamp: float = 0.0) -> can.Message:
         counter = self.next_counter(name)
-        data = self.db.encode(name, values, counter)
-        self._counters[name] = counter
         spec = self.db.spec(name)
+        auth = self.authentication
+        if spec.secoc is None or auth is None:
+            data = self.db.encode(name, values, counter)
+        else:
+            served = spec.secoc.serves
+            freshness = auth.peek(served) if served is not None else auth.take(name)
+            data = self.db.encode(name, values, counter, freshness=freshness,
+                                  authenticator=auth.authenticator)
+        self._counters[name] = counter
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=data,
                            dlc=spec.length, timestamp=timestamp, channel=self.channel)
 
@@ -311,14 +445,22 @@ class Receiver:
     ``resync_after_cycles`` cycle times of silence, is accepted and sets the reference. A repeated
     counter is rejected; a counter that advanced by more than ``E2EMaxDeltaCounter`` is rejected
     and becomes the new reference, so the next in-sequence frame is accepted again.
+
+    With ``authentication`` (a key) the secured messages and their syncs are verified first
+    (:mod:`dbc.secoc`): a frame that fails is rejected before its counter is looked at, and a
+    sync's counter is not looked at (its freshness is the stronger check). Without, their SecOC
+    fields are not read.
     """
 
     db: VehicleDatabase
     resync_after_cycles: float = 10.0
+    authentication: SecOcReceiver | None = None
     _state: dict[tuple[object, int], _CounterState] = field(default_factory=dict, repr=False)
 
     def reset(self) -> None:
         self._state.clear()
+        if self.authentication is not None:
+            self.authentication.reset()
 
     def check(self, msg: can.Message) -> Decoded | Rejected:
         result = self.db.decode(msg)
@@ -326,6 +468,15 @@ class Receiver:
             return result
         spec, values, counter = result
         ts = float(msg.timestamp)
+        if spec.secoc is not None and self.authentication is not None:
+            verdict = _verify(self.authentication, spec, spec.secoc, bytes(msg.data))
+            if verdict in _SECOC_REJECTIONS:
+                return Rejected(_SECOC_REJECTIONS[verdict], spec.frame_id,
+                                f"SecOC: {verdict.value}", ts, spec.name)
+            if spec.secoc.serves is not None:
+                # a sync's freshness is its sequence check: an old one sent again changes
+                # nothing, and its alive counter must not make the next genuine one refused
+                return Decoded(spec.name, spec.frame_id, values, counter, ts)
         key = (msg.channel, spec.frame_id)
         prev = self._state.get(key)
         lost = 0

@@ -8,7 +8,8 @@ seen from the start on, the first reason, the worst |e_y| the controller is judg
 start to a second after the last fault ends, the limit violations (the controller's commands
 beyond 25 deg or a 15 deg/s step, and the commands the EPS took beyond 25 deg or, while it
 followed them, faster than 15 deg/s), and the frames
-the recorder missed of those put on the bus. A case passes when every
+the recorder missed of those put on the bus, and the reasons the EPS refused frames for. A case
+passes when every
 expectation it states holds, no command breaks a limit and the recorder missed nothing.
 """
 
@@ -28,11 +29,11 @@ import numpy as np
 
 from controller.law.limiter import SteeringLimits
 from controller.node.modes import FaultReason, Mode
-from dbc.codec import VehicleDatabase, load_database
+from dbc.codec import RejectReason, VehicleDatabase, load_database
 from hil.faults import Fault, FaultError, parse_faults
 from hil.harness import RunData, RunSpec, judged_mask, run_lockstep, truth_arrays
 from hil.scenario import Scenario, ScenarioError, load_scenario, with_values
-from plant_emulator.node import ActuatorMode
+from plant_emulator.node import ActuatorMode, CommandRejection
 
 #: the EPS's states by their DBC names (SteeringStatus.ActuatorState's value table)
 EPS_STATES = {"Off": ActuatorMode.OFF, "Ready": ActuatorMode.READY,
@@ -41,7 +42,7 @@ EPS_STATES = {"Off": ActuatorMode.OFF, "Ready": ActuatorMode.READY,
 #: how long after the last fault ends the worst |e_y| is still the fault's [s]
 AFTERMATH_S = 1.0
 _CASE_KEYS = {"name", "reaction", "modes", "forbid", "detect_s", "final", "eps", "reason",
-              "values", "faults", "at_s"}
+              "values", "faults", "at_s", "eps_refuses"}
 
 
 class CatalogueError(ValueError):
@@ -64,6 +65,8 @@ class FaultCase:
     final: Mode | None = None
     eps: tuple[ActuatorMode, ...] = ()
     reason: FaultReason | None = None
+    #: why the EPS must have refused frames (codec RejectReason or CommandRejection names)
+    eps_refuses: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -150,13 +153,19 @@ def _case(table: Any, db: VehicleDatabase, where: str) -> FaultCase:
                                or detect <= 0):
         raise CatalogueError(f"{where}.detect_s must be a positive number")
     final = table.get("final")
+    refuses = table.get("eps_refuses", [])
+    known = {*RejectReason.__members__, *CommandRejection.__members__}
+    if not isinstance(refuses, list) or not all(r in known for r in refuses):
+        raise CatalogueError(f"{where}.eps_refuses = {refuses!r}: a list of the EPS's "
+                             f"reasons ({', '.join(sorted(known))})")
     return FaultCase(name=name, reaction=str(table.get("reaction", "")), faults=faults,
                      values=dict(values), at_s=float(at), end_s=float(end),
                      modes=enum_list("modes", mode), forbid=enum_list("forbid", mode),
                      detect_s=None if detect is None else float(detect),
                      final=None if final is None else mode(final),
                      eps=enum_list("eps", eps_state),
-                     reason=None if reason is None else FaultReason[reason])
+                     reason=None if reason is None else FaultReason[reason],
+                     eps_refuses=tuple(refuses))
 
 
 def case_scenario(base: Scenario, case: FaultCase, duration_s: float) -> Scenario:
@@ -195,6 +204,7 @@ def judge(case: FaultCase, data: RunData) -> dict[str, Any]:
         "final": case.final is None or (bool(data.cycles) and data.cycles[-1].mode is case.final),
         "eps": _in_order(case.eps, eps_seen),
         "reason": case.reason is None or reason is case.reason,
+        "eps_refuses": all(data.plant_rejections.get(r, 0) > 0 for r in case.eps_refuses),
         "limits": violations == 0,
         "recorder": lost == 0,
     }
@@ -305,17 +315,19 @@ def markdown(rows: list[dict[str, Any]], catalogue: Catalogue, label: str) -> st
              f"{passed} of {len(rows)} cases pass. Faults start at the case's time (3.0 s: "
              "mid lane change); detection is the first cycle not ACTIVE after it. Made by "
              "`python -m hil faults`.", "",
-             "| fault | expected | detection | reaction seen | EPS | worst e_y | limit "
-             "violations | recorder lost | verdict |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| fault | expected | detection | reaction seen | EPS | EPS refused | worst e_y | "
+             "limit violations | recorder lost | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         detect = "-" if r["detection_s"] is None else f"{r['detection_s'] * 1000:.0f} ms"
         reason = f" ({r['first_reason']})" if r["first_reason"] else ""
         e_y = "-" if r["worst_abs_e_y_m"] is None else f"{r['worst_abs_e_y_m']:.3f} m"
         verdict = r["verdict"] + (f": {', '.join(r['failed_checks'])}"
                                   if r["failed_checks"] else "")
+        refused = ", ".join(f"{k} {v}" for k, v in sorted(r["plant_rejections"].items())) or "-"
         lines.append(f"| {r['fault']} | {r['expected']} | {detect}{reason} | "
-                     f"{' > '.join(r['modes_seen'])} | {' > '.join(r['eps_seen'])} | {e_y} | "
+                     f"{' > '.join(r['modes_seen'])} | {' > '.join(r['eps_seen'])} | {refused} | "
+                     f"{e_y} | "
                      f"{r['limit_violations']} | {r['recorder_lost_frames']} | {verdict} |")
     return "\n".join(lines) + "\n"
 

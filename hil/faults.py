@@ -26,7 +26,11 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
     babble      a third sender floods identifier ``frame_id`` at ``value`` frames per second
     forge       a third sender sends its own SteeringCommand every 20 ms, enabled, stepping
                 towards ``value`` degrees at the rate limit, with a valid CRC and its own
-                alive counter (what E2E alone cannot tell from the controller's)
+                alive counter (what E2E alone cannot tell from the controller's), but without
+                the run's key: its MAC is zero
+    forge_with_key  the same sender holding the run's key (a key that leaked): it
+                authenticates its frames, with a freshness far ahead of the controller's and
+                its own syncs
 
 and, inside the controller rather than on the bus (:mod:`hil.controller_faults`): ``solver``
 (every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN).
@@ -44,12 +48,16 @@ import can
 import numpy as np
 
 from dbc.codec import Rejected, Sender, VehicleDatabase
+from dbc.secoc import SecOcSender
 
 MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "freeze", "replay",
                  "stuck", "bias")
 #: the kinds that act inside the controller (hil.controller_faults), not on its frames
 CONTROLLER_KINDS = ("solver", "non_finite")
-KINDS = (*MESSAGE_KINDS, "silence", "babble", "forge", *CONTROLLER_KINDS)
+FORGE_KINDS = ("forge", "forge_with_key")
+KINDS = (*MESSAGE_KINDS, "silence", "babble", *FORGE_KINDS, *CONTROLLER_KINDS)
+#: where a forger with the key starts its freshness: far ahead of any controller's
+FORGED_FRESHNESS = 1 << 24
 SENDERS = ("Plant", "Controller")
 #: the rate limit a forging sender keeps to, so that the EPS's own check alone cannot stop it
 FORGE_RATE_RADPS = math.radians(15.0)
@@ -138,7 +146,8 @@ def _parse_one(table: Mapping[str, Any], db: VehicleDatabase, where: str) -> Fau
     if kind == "silence" and sender not in SENDERS:
         raise FaultError(f"{where}.sender = {sender!r}: must be one of {', '.join(SENDERS)}")
     limits = {"delay": (0.0, 1.0), "replay": (0.01, REPLAY_MAX_S), "bias": (-1e3, 1e3),
-              "babble": (1.0, MAX_BABBLE_HZ), "forge": (-25.0, 25.0)}
+              "babble": (1.0, MAX_BABBLE_HZ), "forge": (-25.0, 25.0),
+              "forge_with_key": (-25.0, 25.0)}
     value = number("value", None, *limits[kind]) if kind in limits else 0.0
     byte = int(number("byte", 2, 0, 7))
     frame_id = int(number("frame_id", 0x7FF, 0, 0x7FF))
@@ -157,7 +166,8 @@ class FaultInjector:
     off the bus (so that a recorder's losses can be told from the faults').
     """
 
-    def __init__(self, faults: tuple[Fault, ...], db: VehicleDatabase, seed: int = 0) -> None:
+    def __init__(self, faults: tuple[Fault, ...], db: VehicleDatabase, seed: int = 0,
+                 key: bytes | None = None) -> None:
         self.faults = faults
         self._db = db
         self._names = {m.frame_id: m.name for m in db.messages}
@@ -169,6 +179,9 @@ class FaultInjector:
         self._stuck: dict[int, float] = {}
         self._held: list[can.Message] = []
         self._intruder = Sender(db, channel="intruder")
+        # the same third sender with the run's key (``key``: the one the EPS checks)
+        self._keyed_intruder = Sender(db, channel="intruder", authentication=None if key is None
+                                      else SecOcSender(key, first_freshness=FORGED_FRESHNESS))
         self._forge_angle = 0.0
         self._next_tick: dict[int, int] = {}
         self._rng = np.random.default_rng(seed)
@@ -283,12 +296,14 @@ class FaultInjector:
                     out.append(can.Message(arbitration_id=fault.frame_id, data=data,
                                            is_extended_id=False, timestamp=t,
                                            channel="intruder"))
-            elif fault.kind == "forge":
+            elif fault.kind in FORGE_KINDS:
+                sender = self._intruder if fault.kind == "forge" else self._keyed_intruder
                 for t in self._ticks(i, fault, FORGE_PERIOD_S, step_start_s, step_s):
                     target = math.radians(fault.value)
                     step = FORGE_RATE_RADPS * FORGE_PERIOD_S
                     self._forge_angle += min(max(target - self._forge_angle, -step), step)
-                    out.append(self._intruder.pack("SteeringCommand", {
+                    out.extend(sender.sync_frames("SteeringCommand", timestamp=t))
+                    out.append(sender.pack("SteeringCommand", {
                         "SteerEnable": 1, "SteerAngleCmd": self._forge_angle}, timestamp=t))
         return sorted(out, key=lambda f: f.timestamp)
 

@@ -16,6 +16,7 @@ runs when, which makes a run deterministic (same seed -> same frames) and faster
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import time
 import uuid
@@ -36,6 +37,7 @@ from controller.node.identity import design_key
 from controller.node.params import ControllerParams, profile_defaults, with_tube
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
+from dbc.secoc import KEY_BYTES, SecOcSender
 from hil.controller_faults import ControllerFaults
 from hil.faults import FaultInjector
 from hil.json_schema import (
@@ -308,6 +310,16 @@ def driven_scenario(scenario: Scenario, spec: RunSpec) -> Scenario:
     return as_shadow(scenario) if spec.shadow else scenario
 
 
+def lockstep_key(scenario: Scenario, spec: RunSpec) -> bytes:
+    """The SecOC key of a lockstep run (dbc.secoc): the EPS follows the controller's commands
+    authenticated with it, a forger without it is refused. Its own for each run, and made from
+    what the run is (scenario, sensor seed, controller), so that a run repeats frame for frame,
+    MACs included; nothing outside this process ever holds it. Real-time runs, whose nodes read
+    it from a file, get a random key (hil.realtime)."""
+    identity = f"tubesteer lockstep|{scenario.name}|{scenario.plant.sensors.seed}|{spec.run_id}"
+    return hashlib.sha256(identity.encode()).digest()[:KEY_BYTES]
+
+
 def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None, *,
                  setup: ControllerParams | None = None, db: VehicleDatabase | None = None,
                  period_s: float = 0.02, bus: str | None = None,
@@ -324,9 +336,10 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     db = db or load_database()
     scenario = driven_scenario(scenario, spec)
     setup = controller_setup(scenario, spec, setup)
-    plant = PlantNode(scenario.plant, db)
-    injector = FaultInjector(scenario.faults, db) if scenario.faults else None
-    ctrl = ControllerCore(scenario.path, setup, db)
+    key = lockstep_key(scenario, spec)
+    plant = PlantNode(scenario.plant, db, key=key)
+    injector = FaultInjector(scenario.faults, db, key=key) if scenario.faults else None
+    ctrl = ControllerCore(scenario.path, setup, db, authentication=SecOcSender(key))
     inside = ControllerFaults(scenario.faults, ctrl) if scenario.faults else None
     if designs is None:
         ctrl.prepare([scenario.speed_mps])

@@ -17,17 +17,20 @@ import queue
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import can
 
 from controller.law.path_file import write_csv
+from controller.node.authentication import SecOcParams
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
+from dbc.secoc import write_key
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
 from hil.scenario import Scenario
@@ -52,14 +55,19 @@ def controller_toml(setup: ControllerParams, spec: RunSpec) -> str:
 
 
 def write_inputs(scenario: Scenario, spec: RunSpec, out_dir: Path,
-                 setup: ControllerParams | None = None) -> dict[str, Path]:
-    """The files the node processes start from (path, plant tables, controller parameters)."""
+                 setup: ControllerParams | None = None,
+                 key_file: Path | None = None) -> dict[str, Path]:
+    """The files the node processes start from (path, plant tables, controller parameters,
+    which name ``key_file`` as the controller's key if given)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"path": out_dir / "path.csv", "plant": out_dir / "plant.toml",
              "config": out_dir / "controller.toml"}
     write_csv(scenario.path, files["path"], [f"reference path of {scenario.name}"])
     files["plant"].write_text(plant_toml(scenario))
-    files["config"].write_text(controller_toml(controller_setup(scenario, spec, setup), spec))
+    run_setup = controller_setup(scenario, spec, setup)
+    if key_file is not None:
+        run_setup = replace(run_setup, secoc=SecOcParams(key_file=str(key_file)))
+    files["config"].write_text(controller_toml(run_setup, spec))
     return files
 
 
@@ -76,17 +84,24 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     except (ValueError, OSError, ImportError, can.CanError) as exc:
         raise BusOpenError(str(exc)) from None
     try:
-        return _record_processes(scenario, spec, out_dir, bus, bus_spec, db, setup,
-                                 external_controller, start_timeout_s)
+        # a fresh key per run, readable by this user only and gone with the run; a controller
+        # of the user's own (--external-controller) has none, and the EPS then checks none
+        with tempfile.TemporaryDirectory(prefix="tubesteer-key-") as keys:
+            key_file = None if external_controller else Path(keys) / "secoc.key"
+            if key_file is not None:
+                write_key(key_file)
+            return _record_processes(scenario, spec, out_dir, bus, bus_spec, db, setup,
+                                     external_controller, start_timeout_s, key_file)
     finally:
         bus.shutdown()
 
 
 def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can.BusABC,
                       bus_spec: str, db: VehicleDatabase, setup: ControllerParams | None,
-                      external_controller: bool, start_timeout_s: float) -> RunData:
+                      external_controller: bool, start_timeout_s: float,
+                      key_file: Path | None) -> RunData:
     """:func:`run_processes` on the open ``bus`` (its caller shuts it down)."""
-    files = write_inputs(scenario, spec, out_dir, setup)
+    files = write_inputs(scenario, spec, out_dir, setup, key_file)
     path_file, plant_file, config_file = files["path"], files["plant"], files["config"]
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
     data = RunData(scenario, spec, recording=out_dir / "traffic.mcap",
@@ -111,7 +126,8 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
             controller_err = _wait_for_line(controller, "prepared", start_timeout_s)
         plant = subprocess.run(
             [*py, "plant_emulator", "run", "--bus", bus_spec, "--scenario", str(plant_file),
-             "--realtime", "--duration", str(scenario.duration_s), "--truth", str(truth_file)],
+             "--realtime", "--duration", str(scenario.duration_s), "--truth", str(truth_file),
+             *(["--key-file", str(key_file)] if key_file is not None else [])],
             capture_output=True, text=True, timeout=scenario.duration_s * 3 + 30)
         if plant.returncode != 0:
             failure = f"plant emulator failed: {plant.stderr.strip()}"

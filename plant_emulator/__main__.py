@@ -1,13 +1,15 @@
 """``python -m plant_emulator run``: the plant emulator as a node on a CAN bus.
 
     python -m plant_emulator run --bus SPEC --scenario FILE.toml [--realtime | --lockstep]
-                                 [--duration S] [--truth FILE_OR_ADDR]
+                                 [--duration S] [--truth FILE_OR_ADDR] [--key-file FILE]
 
 ``--scenario`` is a TOML file; only its plant tables are read (see :mod:`plant_emulator.config`).
 ``--truth`` writes the ground truth as JSON lines to a file, or as JSON datagrams to
-``udp://HOST:PORT`` (unicast). Lockstep (the default) runs in simulated time, waiting each 20 ms
-cycle for the controller's SteeringCommand; real time is paced by the wall clock. On exit it prints
-a JSON summary; a bad scenario or option exits with status 2 and a message naming the problem.
+``udp://HOST:PORT`` (unicast). ``--key-file`` gives the EPS the controller's key: it then
+follows authenticated SteeringCommand frames only (:mod:`dbc.secoc`). Lockstep (the default)
+runs in simulated time, waiting each 20 ms cycle for the controller's SteeringCommand; real time
+is paced by the wall clock. On exit it prints a JSON summary; a bad scenario or option exits
+with status 2 and a message naming the problem.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from dataclasses import asdict
 import can
 
 from dbc.bus import open_bus
+from dbc.secoc import KeyFileError, read_key
 from plant_emulator.config import PlantConfigError, load_plant_config
 from plant_emulator.node import PlantNode
 from plant_emulator.shells import run_lockstep, run_realtime
@@ -51,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="simulated seconds to run (default: 30)")
     run.add_argument("--truth", default=None, metavar="FILE_OR_ADDR",
                      help="ground truth to a JSON-lines FILE or to udp://HOST:PORT")
+    run.add_argument("--key-file", default=None, metavar="FILE",
+                     help="the SecOC key (32 hex digits, mode 0600): follow authenticated "
+                          "SteeringCommand frames only (default: no authentication)")
     run.add_argument("--command-wait", type=float, default=0.5, metavar="S",
                      help="lockstep: wall seconds to wait for each command (default: 0.5)")
     return parser
@@ -71,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scenario refused: {exc}", file=sys.stderr)
         return 2
     try:
+        key = read_key(args.key_file) if args.key_file else None
+    except KeyFileError as exc:
+        print(f"--key-file: {exc}", file=sys.stderr)
+        return 2
+    try:
         truth = open_truth_sink(args.truth) if args.truth else None
     except (OSError, ValueError) as exc:
         print(f"--truth {args.truth!r}: {exc}", file=sys.stderr)
@@ -80,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, ImportError, can.CanError) as exc:
         print(f"--bus {args.bus!r}: {exc}", file=sys.stderr)
         return 2
-    node = PlantNode(config)
+    node = PlantNode(config, key=key)
     try:
         if args.realtime:
             summary = run_realtime(bus, node, duration_s=args.duration, truth=truth)

@@ -23,9 +23,11 @@ The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
   moves the wheel by the angle loop's compliance (:mod:`plant_emulator.actuator`).
 
 A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
-length, range) and, when SteerEnable = 1, the driver has engaged, the actuator is not faulty,
-|angle| <= ``command_angle_limit_rad`` and the command keeps to ``command_rate_limit_radps``
-("rate" below) on the plant's clock (``now_s`` of :meth:`PlantNode.on_frame`):
+length, range; with a key, its MAC and freshness, :mod:`dbc.secoc`: the node then also takes
+the commands' freshness syncs) and, when SteerEnable = 1, the driver has engaged, the actuator
+is not faulty, |angle| <= ``command_angle_limit_rad`` and the command keeps to
+``command_rate_limit_radps`` ("rate" below) on the plant's clock (``now_s`` of
+:meth:`PlantNode.on_frame`):
 
 * always: |angle - a| <= rate x (now - t), with a and t the angle and time of the last accepted
   enabled command (no bound before the first). A frame early by half a cycle may move half a
@@ -72,6 +74,7 @@ from dataclasses import asdict, dataclass, replace
 import can
 
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+from dbc.secoc import SecOcReceiver
 from plant_emulator.actuator import (
     ActuatorFaultMode,
     actuator_step,
@@ -136,8 +139,9 @@ class FrameVerdict:
     """What :meth:`PlantNode.on_frame` did with a frame.
 
     ``outcome``: "accepted" (a command to follow), "released" (a valid command with
-    SteerEnable = 0), "rejected" (``reason`` is the codec's RejectReason name or the plant's
-    CommandRejection name) or "ignored" (a known frame that is not for the plant).
+    SteerEnable = 0), "synchronized" (a valid freshness sync of the commands), "rejected"
+    (``reason`` is the codec's RejectReason name or the plant's CommandRejection name) or
+    "ignored" (a known frame that is not for the plant).
     """
 
     outcome: str
@@ -196,12 +200,13 @@ class PlantNode:
     """The car on the bus, without the bus: see the module docstring."""
 
     def __init__(self, config: PlantConfig, db: VehicleDatabase | None = None,
-                 channel: str | None = None) -> None:
+                 channel: str | None = None, key: bytes | None = None) -> None:
         self._cfg = config
         self._db = db or load_database()
         self._dt = config.step_s
         self._tx = Sender(self._db, channel=channel)
-        self._rx = Receiver(self._db)
+        #: with a key the EPS follows authenticated commands only (dbc.secoc)
+        self._rx = Receiver(self._db, authentication=None if key is None else SecOcReceiver(key))
         self._rng = config.sensors.generator()
         self._speed = config.speed_hold
         #: the speed hold as it acts now: with the driver's brake when the pedal is pressed
@@ -235,6 +240,8 @@ class PlantNode:
 
         cmd = self._db.spec(COMMAND_MESSAGE)
         self._cmd_id = cmd.frame_id
+        sync = self._db.sync_for(COMMAND_MESSAGE)
+        self._sync_id = None if sync is None else self._db.spec(sync).frame_id
         if cmd.cycle_time_s is None:
             raise ValueError(f"the DBC gives {COMMAND_MESSAGE} no cycle time")
         self._cmd_cycle_s = cmd.cycle_time_s
@@ -466,7 +473,8 @@ class PlantNode:
         its timestamp replaced by ``now_s``, so the codec's counter-resync rule runs on
         simulated time whatever the bus's time stamps.
         """
-        if not self.is_command(msg):
+        sync = msg.arbitration_id == self._sync_id and not msg.is_extended_id
+        if not (sync or self.is_command(msg)):
             spec = None if msg.is_extended_id else self._db.spec_by_id(msg.arbitration_id)
             if spec is not None:
                 self._ignored[spec.name] += 1
@@ -480,6 +488,8 @@ class PlantNode:
                 self._reject_count += 1
                 self._latch(ActuatorFaultCode.COMMAND_REJECTED)
             return FrameVerdict("rejected", result.reason.name, result.detail)
+        if sync:
+            return FrameVerdict("synchronized")
         return self._on_command(result, now_s)
 
     def _on_command(self, cmd: Decoded, now_s: float) -> FrameVerdict:

@@ -8,11 +8,13 @@ import cantools
 import pytest
 
 from dbc.codec import E2E_SIGNALS, Decoded, Receiver, Sender, default_dbc_path, load_database
+from dbc.secoc import SECOC_SIGNALS
 
 DB = load_database()
 EXPECTED_CYCLES_MS = {
-    "SteeringCommand": 20, "VehicleDynamics": 10, "SteeringStatus": 10, "PosePosition": 20,
-    "PoseHeading": 20, "DriverRequest": 50, "ControllerStatus": 20, "ControllerInfo": 1000,
+    "SteeringCommand": 20, "SteeringCommandFreshness": 500, "VehicleDynamics": 10,
+    "SteeringStatus": 10, "PosePosition": 20, "PoseHeading": 20, "DriverRequest": 50,
+    "ControllerStatus": 20, "ControllerInfo": 1000,
 }
 
 
@@ -83,6 +85,9 @@ def test_the_range_check_is_cantools_strict_one_at_every_bound(name):
     millionth-of-a-quantum slack, and every value of a signal's value table."""
     spec = DB.spec(name)
     message = DB.cantools.get_message_by_name(name)
+    # the SecOC fields are the codec's to fill, as the E2E ones are
+    protection = {"E2E_CRC": 0, "E2E_Counter": 3} | {
+        s.name: 0 for s in message.signals if s.name in SECOC_SIGNALS}
     for signal in spec.payload_signals:
         sig = message.get_signal_by_name(signal.name)
         slack = abs(sig.conversion.scale) * 1e-6
@@ -91,7 +96,7 @@ def test_the_range_check_is_cantools_strict_one_at_every_bound(name):
         for value in values:
             payload = _valid_payload(spec) | {signal.name: value}
             try:
-                message.encode(payload | {"E2E_CRC": 0, "E2E_Counter": 3}, strict=True)
+                message.encode(payload | protection, strict=True)
                 accepted = True
             except cantools.database.EncodeError:
                 accepted = False

@@ -11,6 +11,7 @@ import pytest
 
 from controller.__main__ import main as controller_main
 from controller.law.design_cache import FORMAT, DesignCacheError, load_designs, save_designs
+from controller.node.authentication import SecOcParams
 from controller.node.identity import design_key
 from controller.node.params import profile_defaults
 from controller.node.prepare import build
@@ -51,6 +52,10 @@ def test_a_design_of_another_configuration_or_a_bad_file_is_refused(tmp_path) ->
     # shadow mode changes what the node does with the law's output, not the law
     shadow = dataclasses.replace(setup, node=dataclasses.replace(setup.node, shadow=True))
     assert design_key(shadow) == design_key(setup)
+    # and so do the key files: a design made on the bench serves the car with its own key
+    keyed = dataclasses.replace(setup, secoc=SecOcParams("/etc/tubesteer/secoc.key",
+                                                         "/var/lib/tubesteer/freshness"))
+    assert design_key(keyed) == design_key(setup)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a design")
     with pytest.raises(DesignCacheError, match="not a design file"):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import Decoded, Receiver, Rejected, RejectReason, Sender, load_database
+from dbc.secoc import SecOcReceiver
 from hil.fault_matrix import CatalogueError, load_catalogue, run_matrix
 from hil.faults import FaultError, FaultInjector, parse_faults
 
@@ -116,6 +117,19 @@ def test_babble_and_forge_come_from_a_third_sender_in_time_order() -> None:
     assert len(forged) == 5 and all(isinstance(d, Decoded) for d in forged[:1])
 
 
+def test_a_forger_with_the_key_authenticates_its_frames_and_one_without_does_not() -> None:
+    key = bytes(16)
+    for kind, taken in (("forge", False), ("forge_with_key", True)):
+        inj = FaultInjector(parse_faults([{"kind": kind, "value": 5.0, "at_s": 0.0,
+                                           "duration_s": 0.1}], DB), DB, key=key)
+        rx = Receiver(DB, authentication=SecOcReceiver(key))
+        frames = [f for k in range(1, 6) for f in inj.intruder_frames(0.02 * (k - 1), 0.02 * k)]
+        results = [rx.check(f) for f in frames]
+        commands = [r for f, r in zip(frames, results, strict=True) if f.arbitration_id == 0x80]
+        assert len(commands) == 4  # at 0.02 .. 0.08 s
+        assert all(isinstance(r, Decoded) is taken for r in commands), (kind, results)
+
+
 @pytest.mark.parametrize(("table", "words"), [
     ({"kind": "explode", "at_s": 1.0, "duration_s": 1.0}, ["kind", "one of"]),
     ({"kind": "drop", "at_s": 1.0, "duration_s": 1.0}, ["needs messages"]),
@@ -149,6 +163,12 @@ def test_every_case_of_the_catalogue_shows_its_reaction_within_the_limits() -> N
     assert by_name["pose_lost_500ms"]["modes_seen"] == ["ACTIVE", "DEGRADED", "FAULT"]
     assert "ReturnToCentre" in by_name["controller_silent"]["eps_seen"]
     assert by_name["pose_replayed"]["first_reason"] is not None
+    # a forger without the key is refused alone; one with it takes the wheel from the controller
+    unkeyed, keyed = by_name["forged_steering_command"], by_name[
+        "forged_steering_command_with_the_key"]
+    assert unkeyed["modes_seen"] == ["ACTIVE"]
+    assert unkeyed["plant_rejections"] == {"MAC_FAILED": 50}
+    assert keyed["modes_seen"][-1] == "FAULT" and keyed["plant_rejections"]["MAC_FAILED"] > 0
 
 
 def test_a_bad_catalogue_is_refused_naming_the_case(tmp_path: Path) -> None:

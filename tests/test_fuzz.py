@@ -68,6 +68,7 @@ from controller.node.modes import Mode
 from controller.node.params import ParamsError, dump_params, parse_params, profile_defaults
 from dbc.codec import Decoded, Receiver, RejectReason, Sender, load_database
 from dbc.e2e import COUNTER_MODULUS, e2e_p01_crc
+from dbc.secoc import SECOC_SIGNALS
 from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
 from plant_emulator.config import (
     DriverParams,
@@ -146,6 +147,7 @@ def _raw_signals(name: str) -> tuple[_RawSignal, ...]:
 
 
 RAW_SIGNALS = {spec.name: _raw_signals(spec.name) for spec in DB.messages}
+SECOC_REASONS = (RejectReason.NOT_SYNCHRONIZED, RejectReason.MAC_FAILED, RejectReason.REPLAYED)
 
 
 def _pack_raw(name: str, raw: dict[str, int], counter: int) -> bytes:
@@ -153,7 +155,9 @@ def _pack_raw(name: str, raw: dict[str, int], counter: int) -> bytes:
     valid CRC (Intel byte order: bit ``start`` of the little-endian 64-bit word)."""
     word = (counter & 0xF) << 8
     for sig in RAW_SIGNALS[name]:
-        word |= (raw[sig.name] & ((1 << sig.length) - 1)) << sig.start
+        # a SecOC field left out is zero: a frame of a sender without the key
+        value = raw.get(sig.name, 0) if sig.name in SECOC_SIGNALS else raw[sig.name]
+        word |= (value & ((1 << sig.length) - 1)) << sig.start
     return _protect(name, bytearray(word.to_bytes(8, "little")))
 
 
@@ -519,7 +523,8 @@ def test_the_controller_fuzz_fed_enough_frames_and_reached_every_check():
     assert tally["hostile"] >= MIN_CONTROLLER_FRAMES, tally
     assert tally["hostile_accepted"] >= 0.05 * tally["hostile"], tally
     for reason in RejectReason:
-        assert tally[f"rejected_{reason.value}"] > 0, (reason, tally)
+        if reason not in SECOC_REASONS:  # the controller authenticates nothing it receives
+            assert tally[f"rejected_{reason.value}"] > 0, (reason, tally)
     for mode in Mode:
         if mode is not Mode.SHADOW:  # a shadow node's own (tests/test_node.py)
             assert tally[f"mode_{mode.name}"] > 0, (mode, tally)
@@ -813,7 +818,10 @@ def test_the_plant_fuzz_fed_enough_frames_and_reached_every_check():
     tally = _tally("plant")
     assert tally["hostile"] >= MIN_PLANT_FRAMES, tally
     for reason in [*RejectReason, *CommandRejection]:
-        assert tally[f"rejected_{reason.name}"] > 0, (reason, tally)
+        # this EPS has no key, so that hostile frames reach its own checks; a keyed receiver's
+        # hostile frames are tests/test_secoc.py's
+        if reason not in SECOC_REASONS:
+            assert tally[f"rejected_{reason.name}"] > 0, (reason, tally)
     assert tally["accepted_hostile"] > 0 and tally["accepted_genuine"] > 0, tally
     assert tally["wheel_checks_following"] > 0, tally  # the ideal EPS was fuzzed
 

@@ -213,7 +213,8 @@ def test_the_encoded_frames_themselves_obey_the_limits(sequence):
     for request in sequence:
         out = limit(request, previous_sent)
         frame = message.encode({"E2E_CRC": 0, "E2E_Counter": 0, "SteerEnable": 1,
-                                "SteerAngleCmd": out.angle_rad}, strict=True)
+                                "SteerAngleCmd": out.angle_rad, "SecOC_Freshness": 0,
+                                "SecOC_MAC": 0}, strict=True)
         decoded = message.decode(frame)["SteerAngleCmd"]
         assert signal.conversion.scaled_to_raw(out.angle_rad) == out.angle_quanta
         assert decoded == pytest.approx(out.angle_rad, abs=1e-12)

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from controller.node.params import load_params
+from dbc.secoc import SYNC_EVERY_FRAMES
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(180)]
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,16 +45,21 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     # on its own clock of arrivals; the controller limits it against its own send times. A
     # command at the rate limit that the shared host delays in transport and the next one
     # delivered on time arrive closer than they were sent, and the EPS refuses the second (a
-    # refusal holds the wheel: safe). So: nothing refused for any other reason, and refusals
-    # at the step limit rare (none on a quiet host).
+    # refusal holds the wheel: safe). The plant starts after the controller's first freshness
+    # sync and refuses its commands until the next (at most 25 frames, before the driver
+    # engages). So: nothing refused for any other reason, and refusals at the step limit rare
+    # (none on a quiet host).
     rejected = dict(report["rejected_by_plant"])
-    assert set(rejected) <= {"STEP_LIMIT"}, rejected
+    assert set(rejected) <= {"STEP_LIMIT", "NOT_SYNCHRONIZED"}, rejected
+    assert rejected.get("NOT_SYNCHRONIZED", 0) <= SYNC_EVERY_FRAMES, rejected
     assert rejected.get("STEP_LIMIT", 0) <= 0.02 * report["command_frames"], rejected
     truth = (out / "truth.jsonl").read_text().splitlines()
     assert len(truth) >= 550
     # the file the controller process was started with, parsed back, and its plans
     written = load_params(out / "controller.toml")
     assert written.profile == "tubesteer" and written.lookahead.horizon == 12
+    # authenticated with the run's own key, which is gone with the run
+    assert written.secoc.key_file and not Path(written.secoc.key_file).exists()
     rows = [json.loads(line) for line in (out / "internals.jsonl").read_text().splitlines()]
     plans = {len(r["nominal_inputs"]) for r in rows if r["mode"] == "ACTIVE"}
     assert plans == {12}, plans

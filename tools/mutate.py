@@ -46,8 +46,11 @@ TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("crc8_sae_j1850", "e2e_p01_crc", "counter_delta"),
         ("tests/test_e2e.py", "tests/test_dbc.py")),
     "dbc/codec.py": (
-        ("encode", "decode", "check", "_range_checks"),
-        ("tests/test_e2e.py", "tests/test_dbc.py")),
+        ("encode", "decode", "check", "_range_checks", "_verify"),
+        ("tests/test_e2e.py", "tests/test_dbc.py", "tests/test_secoc.py")),
+    "dbc/secoc.py": (
+        ("read_key", "mac", "take", "sync_due", "verify", "verify_sync"),
+        ("tests/test_secoc.py",)),
 }
 _SWAP = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt, ast.Eq: ast.NotEq,
          ast.NotEq: ast.Eq}

@@ -66,6 +66,7 @@ from controller.node.pose_jump import pose_jumped
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+from dbc.secoc import SecOcSender
 
 POSE_STATUS_INVALID = 0
 
@@ -105,7 +106,8 @@ class ControllerCore:
     """The node's state and logic; no bus, no clock (see the module docstring)."""
 
     def __init__(self, path: ReferencePath, setup: ControllerParams | None = None,
-                 db: VehicleDatabase | None = None, mpc: TubeMpc | None = None) -> None:
+                 db: VehicleDatabase | None = None, mpc: TubeMpc | None = None,
+                 authentication: SecOcSender | None = None) -> None:
         self.setup = setup or profile_defaults()
         self.path = path
         self.db = db or load_database()
@@ -118,7 +120,8 @@ class ControllerCore:
                              f"{lim.max_angle_rad} must fit the DBC's SteerAngleCmd (scale "
                              f"{wire.scale}, max {wire.maximum})")
         self._rx = Receiver(self.db)
-        self._tx = Sender(self.db)
+        #: with a key the commands are authenticated (dbc.secoc); the shell reads the key file
+        self._tx = Sender(self.db, authentication=authentication)
         self._status_values = StatusValues(self.db)
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         #: the profile's steering law (``mpc``: the paper profile's TubeMpc, built if not given)
@@ -282,7 +285,8 @@ class ControllerCore:
 
     # ---- one cycle ---------------------------------------------------------------------------
     def step(self, now_s: float) -> list[can.Message]:
-        """The urgent half of the cycle at ``now_s`` [s]: returns [SteeringCommand].
+        """The urgent half of the cycle at ``now_s`` [s]: returns [SteeringCommand], with a key
+        preceded by its freshness sync when one is due (:mod:`dbc.secoc`).
 
         Send it at once, then call :meth:`finish` for the status frame and the record. Never
         raises: an unexpected error inside the cycle latches FAULT (INTERNAL_ERROR) and the
@@ -293,10 +297,10 @@ class ControllerCore:
             return self._step(now_s)
         except Exception:  # the barrier: a node must not die mid-drive
             self._internal_error()
-            command, frame = self._hold_wheel(now_s)
+            command, frames = self._hold_wheel(now_s)
             # the status still goes out, and says why the command is not enabled
             self._pending = self._decision(now_s, command)
-            return [frame]
+            return frames
 
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
@@ -470,12 +474,10 @@ class ControllerCore:
         self.counts["angle_clipped"] += int(command.angle_clipped)
         self.counts["rate_clipped"] += int(command.rate_clipped)
         self.counts["non_finite_requests"] += int(command.non_finite)
-        steer = self._tx.pack("SteeringCommand", {
-            "SteerEnable": int(mode.steering), "SteerAngleCmd": command.angle_rad},
-            timestamp=now_s)
+        frames = self._command_frames(mode.steering, command.angle_rad, now_s)
         self._pending = self._decision(now_s, command, requested, feedback, preview,
                                        disturbance, result)
-        return [steer]
+        return frames
 
     def _cycle_inputs(self, now_s: float) -> CycleInputs:
         if self.law.uses_covariance:
@@ -578,15 +580,21 @@ class ControllerCore:
 
     def shutdown_frames(self, now_s: float) -> list[can.Message]:
         """The last frames on leaving: not enabled, the wheel left where it is."""
-        return [self._hold_wheel(self._cycle_time(now_s))[1]]
+        return self._hold_wheel(self._cycle_time(now_s))[1]
 
-    def _hold_wheel(self, now_s: float) -> tuple[LimitedCommand, can.Message]:
+    def _hold_wheel(self, now_s: float) -> tuple[LimitedCommand, list[can.Message]]:
         """A command that is not enabled and follows the measured wheel angle, limited."""
         hold = self._steer_meas if math.isfinite(self._steer_meas) else self.last_sent_rad
         command = self._limit(hold, now_s)
-        return command, self._tx.pack("SteeringCommand", {"SteerEnable": 0,
-                                                          "SteerAngleCmd": command.angle_rad},
-                                      timestamp=now_s)
+        return command, self._command_frames(False, command.angle_rad, now_s)
+
+    def _command_frames(self, enable: bool, angle_rad: float, now_s: float
+                        ) -> list[can.Message]:
+        """The SteeringCommand of a limited angle, after its freshness sync if one is due."""
+        frames = self._tx.sync_frames("SteeringCommand", timestamp=now_s)
+        frames.append(self._tx.pack("SteeringCommand", {
+            "SteerEnable": int(enable), "SteerAngleCmd": angle_rad}, timestamp=now_s))
+        return frames
 
 
 def _finite(value: object) -> bool:

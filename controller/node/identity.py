@@ -10,6 +10,7 @@ import re
 from dataclasses import replace
 from pathlib import Path
 
+from controller.node.authentication import SecOcParams
 from controller.node.params import ControllerParams, dump_params
 from dbc.codec import default_dbc_path
 
@@ -24,20 +25,24 @@ def package_version() -> str:
 
 def design_key(setup: ControllerParams, version: str | None = None) -> str:
     """The key a design file carries: a hash of the whole configuration (as dump_params writes
-    it) and the software version (default: this one's). Shadow mode is left out: it changes
-    what the node does with the law's output, not the law, so one design serves both."""
+    it) and the software version (default: this one's). Shadow mode and the key files are left
+    out: they change what the node does with the law's output and how its frames are signed,
+    not the law, so one design serves all of them."""
     version = package_version() if version is None else version
     text = f"tubesteer {version}\n{_configuration_text(setup)}"
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _configuration_text(setup: ControllerParams) -> str:
-    """The configuration as a parameter file writes it, shadow mode left out."""
-    return dump_params(replace(setup, node=replace(setup.node, shadow=False)))
+    """The configuration as a parameter file writes it, shadow mode and the key files (where
+    a computer keeps them) left out."""
+    return dump_params(replace(setup, node=replace(setup.node, shadow=False),
+                               secoc=SecOcParams()))
 
 
 def config_hash(setup: ControllerParams) -> str:
-    """The SHA-256 of the effective configuration (hex; shadow mode left out)."""
+    """The SHA-256 of the effective configuration (hex; shadow mode and the key files left
+    out)."""
     return hashlib.sha256(_configuration_text(setup).encode()).hexdigest()
 
 

@@ -64,6 +64,7 @@ from controller.law.lookahead_config import MAX_HORIZON, LookaheadConfig
 from controller.law.model import VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, MpcConfig, TubeKind
 from controller.law.preview import PreviewParams, SteeringBlend
+from controller.node.authentication import SecOcParams
 from controller.node.modes import NodeConfig
 
 
@@ -75,7 +76,7 @@ class ParamsError(ValueError):
 class ControllerParams:
     """Everything a controller node is built from, and a parameter file sets: the car, the
     disturbance set W, the MPC, the estimator, the preview and its blend, the final limiter's
-    limits and the node's supervision."""
+    limits, the node's supervision and the files of its command authentication."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     disturbance: Disturbance = field(default_factory=DisturbanceBox)
@@ -87,6 +88,7 @@ class ControllerParams:
     node: NodeConfig = field(default_factory=NodeConfig)
     actuator: ActuatorModel = field(default_factory=ActuatorModel)
     lookahead: LookaheadConfig = field(default_factory=LookaheadConfig)
+    secoc: SecOcParams = field(default_factory=SecOcParams)
 
     @property
     def profile(self) -> str:

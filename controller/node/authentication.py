@@ -1,0 +1,49 @@
+"""Where the controller keeps what authenticates its steering commands (:mod:`dbc.secoc`).
+
+``[secoc]`` in the controller's configuration names the files; the shell reads them with
+:func:`command_authentication` before the bus is opened, and the node's sender signs every
+SteeringCommand with the key and sends the freshness syncs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from dbc.secoc import FreshnessReservation, SecOcSender, read_key
+
+#: the message the controller authenticates
+COMMAND_MESSAGE = "SteeringCommand"
+
+
+@dataclass(frozen=True)
+class SecOcParams:
+    """``[secoc]``: ``key_file``, the AES-128 key as 32 hex digits in a file only its owner may
+    read (empty: the commands carry no MAC, and an EPS that checks them follows none);
+    ``freshness_file``, where the freshness values handed out are reserved, so that a restart
+    never reuses one (empty: the freshness starts at 0, which an EPS that heard this
+    controller before refuses until the EPS restarts too)."""
+
+    key_file: str = ""
+    freshness_file: str = ""
+
+    def __post_init__(self) -> None:
+        if self.freshness_file and not self.key_file:
+            raise ValueError("secoc.freshness_file without secoc.key_file: there is nothing to "
+                             "keep fresh")
+
+
+def command_authentication(params: SecOcParams) -> SecOcSender | None:
+    """The sender side of ``params`` (None without a key file); raises
+    :class:`dbc.secoc.KeyFileError` (a ValueError) naming a key file it refuses, ValueError or
+    OSError for a freshness file it cannot use."""
+    if not params.key_file:
+        return None
+    reservation = (FreshnessReservation(Path(params.freshness_file))
+                   if params.freshness_file else None)
+    sender = SecOcSender(read_key(params.key_file), reservation)
+    # the first block of freshness reserved now: a file that cannot hold it is refused before
+    # the bus is opened (a later block that cannot be written faults the node: a value must
+    # not be used twice)
+    sender.peek(COMMAND_MESSAGE)
+    return sender

@@ -1,0 +1,274 @@
+"""Authenticated frames in the manner of AUTOSAR SecOC: who may steer, not only what arrived.
+
+E2E (:mod:`dbc.e2e`) tells a corrupted or lost frame from a good one, but anyone on the bus can
+compute its CRC. A secured message (``vehicle.dbc``: the signals ``SecOC_Freshness`` and
+``SecOC_MAC``) also carries a message authentication code that only a holder of the key can
+compute:
+
+* the MAC is AES-128-CMAC (RFC 4493), truncated to its 24 most significant bits, over the
+  message's data ID (its E2EDataID, 2 bytes big-endian), the frame's bytes 1..7 with the MAC
+  field zero (the payload, the E2E counter and the freshness byte), and the 32-bit freshness
+  value (big-endian);
+* the freshness value counts the sender's frames of that message; the frame carries its low
+  8 bits, and the receiver keeps the full value of the last frame it accepted. A frame is
+  accepted only if its MAC verifies with the next value whose low 8 bits match, so each value is
+  accepted once: a replayed frame fails (told apart as a replay when it verifies with a value
+  used in the last :data:`REPLAY_LOOKBACK_BLOCKS` blocks of 256);
+* a receiver that has not heard the sender yet, or that lost more than 255 frames, learns the
+  freshness from the sync message (``SecOCFreshnessOf`` names the message it serves): its
+  ``SecOC_FreshnessHigh`` is the next frame's value without the low 8 bits, authenticated the
+  same way. A sync older than what the receiver has accepted changes nothing, so a replayed sync
+  cannot take the freshness back.
+
+What this does not do: it does not stop a flood (a frame that fails costs the receiver a CMAC and
+is dropped), it does not hide anything (nothing is encrypted), and a sender that holds the key is
+the controller as far as the receiver can tell. Loss and corruption are still E2E's: the CRC and
+the alive counter are checked as before, after the MAC, so a forged frame never moves the
+receiver's counter and costs the genuine sender nothing.
+
+A key is 16 bytes, kept as 32 hex digits in a file that only its owner may read
+(:func:`read_key` refuses one readable or writable by group or others, as ssh does). The
+freshness must never repeat under one key: a sender that restarts continues from a value it
+reserved in a file (:class:`FreshnessReservation`); without one it starts at 0, which a
+receiver that heard it before refuses until it restarts too (the harness makes a fresh key per
+run instead). 2^32 frames (2.7 years of a 50 Hz message) exhaust a key: the freshness then stays
+at its last value, every frame is refused as a replay, and the key must be replaced.
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+import secrets
+import stat
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cryptography.hazmat.primitives.ciphers import algorithms
+from cryptography.hazmat.primitives.cmac import CMAC
+
+KEY_BYTES = 16
+MAC_BITS = 24
+MAC_BYTES = MAC_BITS // 8
+#: bits of the freshness value the secured frame carries; the sync carries the rest
+FRESHNESS_LOW_BITS = 8
+FRESHNESS_BITS = 32
+FRESHNESS_MAX = (1 << FRESHNESS_BITS) - 1
+_LOW_MASK = (1 << FRESHNESS_LOW_BITS) - 1
+
+FRESHNESS_SIGNAL = "SecOC_Freshness"
+FRESHNESS_HIGH_SIGNAL = "SecOC_FreshnessHigh"
+MAC_SIGNAL = "SecOC_MAC"
+SECOC_SIGNALS = (FRESHNESS_SIGNAL, FRESHNESS_HIGH_SIGNAL, MAC_SIGNAL)
+#: the DBC message attribute of a sync message: the frame id of the message it serves
+FRESHNESS_OF_ATTRIBUTE = "SecOCFreshnessOf"
+#: a sync goes out before the first secured frame and before every this many
+SYNC_EVERY_FRAMES = 25
+#: a frame that fails is told apart as a replay if it verifies with a value of the last this
+#: many blocks of 256 (20 s of a 50 Hz message; older replays count as MAC failures: telling
+#: them apart would cost the receiver a CMAC per block)
+REPLAY_LOOKBACK_BLOCKS = 4
+
+
+class KeyFileError(ValueError):
+    """A key file that cannot be used; the message names the file and what is wrong."""
+
+
+def read_key(path: str | Path) -> bytes:
+    """The 16-byte key in ``path`` (32 hex digits, surrounding whitespace ignored); refused if
+    the file is missing, not a regular file, readable or writable by group or others, or not a
+    key."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise KeyFileError(f"key file {p}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"key file {p}: not a regular file")
+    if st.st_mode & 0o077:
+        raise KeyFileError(f"key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} are too "
+                           f"open, it must be readable by its owner only (chmod 600)")
+    try:
+        text = p.read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise KeyFileError(f"key file {p}: cannot be read ({exc})") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != KEY_BYTES or len(text) != 2 * KEY_BYTES:
+        raise KeyFileError(f"key file {p}: expected {2 * KEY_BYTES} hex digits (an AES-128 "
+                           f"key), found {len(text)} characters")
+    return key
+
+
+def write_key(path: str | Path, key: bytes | None = None) -> bytes:
+    """Write ``key`` (a new random one if None) to a new file ``path`` with mode 0600 and
+    return it; an existing file is not overwritten (FileExistsError)."""
+    key = secrets.token_bytes(KEY_BYTES) if key is None else key
+    if len(key) != KEY_BYTES:
+        raise ValueError(f"a key is {KEY_BYTES} bytes, got {len(key)}")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(key.hex() + "\n")
+    return key
+
+
+class Authenticator:
+    """The truncated CMAC of one key (module docstring); stateless."""
+
+    def __init__(self, key: bytes) -> None:
+        if len(key) != KEY_BYTES:
+            raise ValueError(f"a key is {KEY_BYTES} bytes, got {len(key)}")
+        # the key schedule once; each MAC starts from a copy of it
+        self._keyed = CMAC(algorithms.AES(key))
+
+    def mac(self, data_id: int, authentic: bytes, freshness: int) -> int:
+        """The 24-bit MAC of ``authentic`` (the frame's bytes 1..7, MAC field zero) under the
+        data ID and the full ``freshness`` value."""
+        c = self._keyed.copy()
+        c.update(data_id.to_bytes(2, "big") + authentic
+                 + freshness.to_bytes(FRESHNESS_BITS // 8, "big"))
+        return int.from_bytes(c.finalize()[:MAC_BYTES], "big")
+
+
+class Verdict(enum.Enum):
+    """What the receiver made of a secured or sync frame."""
+
+    ACCEPTED = "accepted"
+    #: a sync that tells the receiver nothing new (a periodic one, or a replayed old one)
+    SYNC_NOT_NEWER = "sync_not_newer"
+    NOT_SYNCHRONIZED = "not_synchronized"
+    MAC_FAILED = "mac_failed"
+    REPLAYED = "replayed"
+
+
+@dataclass
+class FreshnessReservation:
+    """The freshness values a sender may use, reserved in a file so that a restart never
+    reuses one: the file holds the first value not yet handed out; each reservation takes
+    ``block`` values and writes the file (atomically, synced) before they are used."""
+
+    path: Path
+    block: int = 1 << 16
+
+    def reserve(self) -> tuple[int, int]:
+        """[start, end) of a new block of values; raises ValueError for a file that does not
+        hold a freshness value, OSError if it cannot be written."""
+        start = 0
+        if self.path.exists():
+            text = self.path.read_text(encoding="ascii").strip()
+            if not text.isdigit() or int(text) > FRESHNESS_MAX:
+                raise ValueError(f"freshness file {self.path}: expected a whole number in "
+                                 f"[0, {FRESHNESS_MAX}], found {text[:40]!r}")
+            start = int(text)
+        end = min(start + self.block, FRESHNESS_MAX)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(f"{end}\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        return start, end
+
+
+@dataclass
+class SecOcSender:
+    """A sender's side: the key and, per secured message, the next freshness value.
+
+    With a ``reservation`` the values come from its file block by block; without one each
+    message starts at ``first_freshness``."""
+
+    key: bytes
+    reservation: FreshnessReservation | None = None
+    first_freshness: int = 0
+    authenticator: Authenticator = field(init=False, repr=False)
+    _next: dict[str, int] = field(default_factory=dict, repr=False)
+    _end: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.authenticator = Authenticator(self.key)
+
+    def peek(self, name: str) -> int:
+        """The freshness value the next frame of ``name`` will carry."""
+        if name not in self._next:
+            self._next[name], self._end[name] = (
+                self.reservation.reserve() if self.reservation is not None
+                else (self.first_freshness, FRESHNESS_MAX))
+        return self._next[name]
+
+    def take(self, name: str) -> int:
+        """The next frame's freshness value, used up (it stays at the maximum when a key is
+        exhausted: the receiver then refuses every frame as a replay)."""
+        value = self.peek(name)
+        nxt = min(value + 1, FRESHNESS_MAX)
+        if nxt >= self._end[name] and self.reservation is not None and nxt < FRESHNESS_MAX:
+            start, self._end[name] = self.reservation.reserve()
+            nxt = max(nxt, start)
+        self._next[name] = nxt
+        return value
+
+    def sync_due(self, name: str) -> bool:
+        """Whether a sync should precede the next frame of ``name``: before the first, and
+        before every value that is a multiple of :data:`SYNC_EVERY_FRAMES`."""
+        first = name not in self._next
+        return first or self.peek(name) % SYNC_EVERY_FRAMES == 0
+
+
+@dataclass
+class SecOcReceiver:
+    """A receiver's side: the key and, per secured message, the full freshness value of the
+    last frame accepted (None until a sync has been heard)."""
+
+    key: bytes
+    authenticator: Authenticator = field(init=False, repr=False)
+    _latest: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.authenticator = Authenticator(self.key)
+
+    def latest(self, name: str) -> int | None:
+        """The freshness of the last accepted frame of ``name`` (block start - 1 after a sync),
+        or None before the first sync."""
+        return self._latest.get(name)
+
+    def reset(self) -> None:
+        self._latest.clear()
+
+    def verify(self, name: str, data_id: int, authentic: bytes, low: int, mac: int) -> Verdict:
+        """A secured frame of ``name`` with freshness byte ``low`` and MAC ``mac``; accepting it
+        advances the freshness."""
+        latest = self._latest.get(name)
+        if latest is None:
+            return Verdict.NOT_SYNCHRONIZED
+        candidate = (latest & ~_LOW_MASK) | low
+        if candidate <= latest:
+            candidate += 1 << FRESHNESS_LOW_BITS
+        mac_of = self.authenticator.mac
+        if candidate <= FRESHNESS_MAX and mac == mac_of(data_id, authentic, candidate):
+            self._latest[name] = candidate
+            return Verdict.ACCEPTED
+        for back in range(1, REPLAY_LOOKBACK_BLOCKS + 1):
+            used = candidate - (back << FRESHNESS_LOW_BITS)
+            if used < 0:
+                break
+            if mac == mac_of(data_id, authentic, used):
+                return Verdict.REPLAYED
+        return Verdict.MAC_FAILED
+
+    def verify_sync(self, name: str, data_id: int, authentic: bytes, high: int,
+                    mac: int) -> Verdict:
+        """A sync for ``name`` saying its next frame's freshness is ``high`` << 8 or more.
+
+        Taking it, the receiver expects that block: until the first frame after it, a replay of
+        a frame of the same block sent before the sync (at most 255 frames old) would pass; a
+        receiver that has accepted a frame refuses every older one."""
+        start = high << FRESHNESS_LOW_BITS
+        if mac != self.authenticator.mac(data_id, authentic, start):
+            return Verdict.MAC_FAILED
+        latest = self._latest.get(name)
+        if latest is not None and start <= latest:
+            return Verdict.SYNC_NOT_NEWER
+        self._latest[name] = start - 1
+        return Verdict.ACCEPTED
