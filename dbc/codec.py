@@ -69,6 +69,8 @@ class RejectReason(enum.Enum):
 _SECOC_REJECTIONS = {Verdict.NOT_SYNCHRONIZED: RejectReason.NOT_SYNCHRONIZED,
                      Verdict.MAC_FAILED: RejectReason.MAC_FAILED,
                      Verdict.REPLAYED: RejectReason.REPLAYED}
+#: the reasons a frame fails authentication
+SECOC_REJECTIONS = frozenset(_SECOC_REJECTIONS.values())
 
 
 @dataclass(frozen=True)
@@ -410,7 +412,7 @@ class Sender:
         """The sync that must go before the next frame of the secured message ``name``, if
         one is due (none without a key or a sync message)."""
         auth, sync = self.authentication, self.db.sync_for(name)
-        if auth is None or sync is None or not auth.sync_due(name):
+        if auth is None or sync is None or not auth.take_sync(name):
             return []
         return [self.pack(sync, {}, timestamp=timestamp)]
 

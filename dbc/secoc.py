@@ -38,6 +38,7 @@ at its last value, every frame is refused as a replay, and the key must be repla
 from __future__ import annotations
 
 import enum
+import fcntl
 import os
 import secrets
 import stat
@@ -74,10 +75,14 @@ class KeyFileError(ValueError):
     """A key file that cannot be used; the message names the file and what is wrong."""
 
 
+class FreshnessError(ValueError):
+    """A sender could not reserve the freshness values it needs (see :class:`SecOcSender`)."""
+
+
 def read_key(path: str | Path) -> bytes:
     """The 16-byte key in ``path`` (32 hex digits, surrounding whitespace ignored); refused if
-    the file is missing, not a regular file, readable or writable by group or others, or not a
-    key."""
+    the file is missing, not a regular file, owned by another user than this one or root,
+    readable or writable by group or others, or not a key."""
     p = Path(path)
     try:
         st = p.stat()
@@ -85,6 +90,9 @@ def read_key(path: str | Path) -> bytes:
         raise KeyFileError(f"key file {p}: {exc.strerror or exc}") from None
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"key file {p}: not a regular file")
+    if st.st_uid not in (os.getuid(), 0):
+        raise KeyFileError(f"key file {p}: owned by uid {st.st_uid}, neither this user "
+                           f"({os.getuid()}) nor root")
     if st.st_mode & 0o077:
         raise KeyFileError(f"key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} are too "
                            f"open, it must be readable by its owner only (chmod 600)")
@@ -154,23 +162,39 @@ class FreshnessReservation:
 
     def reserve(self) -> tuple[int, int]:
         """[start, end) of a new block of values; raises ValueError for a file that does not
-        hold a freshness value, OSError if it cannot be written."""
-        start = 0
-        if self.path.exists():
-            text = self.path.read_text(encoding="ascii").strip()
-            if not text.isdigit() or int(text) > FRESHNESS_MAX:
-                raise ValueError(f"freshness file {self.path}: expected a whole number in "
-                                 f"[0, {FRESHNESS_MAX}], found {text[:40]!r}")
-            start = int(text)
-        end = min(start + self.block, FRESHNESS_MAX)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w", encoding="ascii") as f:
-            f.write(f"{end}\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        hold a freshness value or whose key is used up, OSError if it cannot be written. Two
+        processes reserving at once take one block each (the file is locked meanwhile)."""
+        with open(self.path.with_name(self.path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            start = self._stored()
+            if start >= FRESHNESS_MAX:
+                raise ValueError(f"freshness file {self.path}: every freshness value of this "
+                                 f"key has been used; replace the key (and this file)")
+            end = min(start + self.block, FRESHNESS_MAX)
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w", encoding="ascii") as f:
+                f.write(f"{end}\n")
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+            # the rename itself survives a power cut only once the directory is synced
+            directory = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(directory)
+            finally:
+                os.close(directory)
         return start, end
+
+    def _stored(self) -> int:
+        """The first value not handed out yet (0 without a file)."""
+        if not self.path.exists():
+            return 0
+        text = self.path.read_bytes().decode("ascii", errors="replace").strip()
+        if not text.isdigit() or int(text) > FRESHNESS_MAX:
+            raise ValueError(f"freshness file {self.path}: expected a whole number in "
+                             f"[0, {FRESHNESS_MAX}], found {text[:40]!r}")
+        return int(text)
 
 
 @dataclass
@@ -178,42 +202,61 @@ class SecOcSender:
     """A sender's side: the key and, per secured message, the next freshness value.
 
     With a ``reservation`` the values come from its file block by block; without one each
-    message starts at ``first_freshness``."""
+    message starts at ``first_freshness``. A block that cannot be reserved raises
+    :class:`FreshnessError` once and leaves the sender failed (``failure`` says why): from
+    then on every frame carries the last value, which a receiver refuses, and nothing raises,
+    so the node around it can fault and still send its last frames."""
 
     key: bytes
     reservation: FreshnessReservation | None = None
     first_freshness: int = 0
     authenticator: Authenticator = field(init=False, repr=False)
+    failure: str | None = field(default=None, init=False)
     _next: dict[str, int] = field(default_factory=dict, repr=False)
     _end: dict[str, int] = field(default_factory=dict, repr=False)
+    _synced: set[str] = field(default_factory=set, repr=False)
 
     def __post_init__(self) -> None:
         self.authenticator = Authenticator(self.key)
 
     def peek(self, name: str) -> int:
         """The freshness value the next frame of ``name`` will carry."""
+        if self.failure is not None:
+            return FRESHNESS_MAX
         if name not in self._next:
             self._next[name], self._end[name] = (
-                self.reservation.reserve() if self.reservation is not None
+                self._reserve(self.reservation) if self.reservation is not None
                 else (self.first_freshness, FRESHNESS_MAX))
         return self._next[name]
 
+    def _reserve(self, reservation: FreshnessReservation) -> tuple[int, int]:
+        try:
+            return reservation.reserve()
+        except (OSError, ValueError) as exc:
+            self.failure = f"cannot reserve freshness: {exc}"
+            raise FreshnessError(self.failure) from exc
+
     def take(self, name: str) -> int:
         """The next frame's freshness value, used up (it stays at the maximum when a key is
-        exhausted: the receiver then refuses every frame as a replay)."""
+        exhausted, or the sender failed: the receiver then refuses every frame)."""
+        if self.failure is not None:
+            return FRESHNESS_MAX
         value = self.peek(name)
         nxt = min(value + 1, FRESHNESS_MAX)
-        if nxt >= self._end[name] and self.reservation is not None and nxt < FRESHNESS_MAX:
-            start, self._end[name] = self.reservation.reserve()
+        reservation = self.reservation
+        if nxt >= self._end[name] and reservation is not None and nxt < FRESHNESS_MAX:
+            start, self._end[name] = self._reserve(reservation)
             nxt = max(nxt, start)
         self._next[name] = nxt
         return value
 
-    def sync_due(self, name: str) -> bool:
-        """Whether a sync should precede the next frame of ``name``: before the first, and
-        before every value that is a multiple of :data:`SYNC_EVERY_FRAMES`."""
-        first = name not in self._next
-        return first or self.peek(name) % SYNC_EVERY_FRAMES == 0
+    def take_sync(self, name: str) -> bool:
+        """Whether a sync should go before the next frame of ``name`` (before the first one
+        this sender sends, wherever its freshness starts, and before every value that is a
+        multiple of :data:`SYNC_EVERY_FRAMES`); asked once per frame."""
+        due = name not in self._synced or self.peek(name) % SYNC_EVERY_FRAMES == 0
+        self._synced.add(name)
+        return due and self.failure is None
 
 
 @dataclass

@@ -46,9 +46,10 @@ the wire carries whole quanta (2e-5 rad), so at 15 deg/s a step of 261 quanta pe
 (0.29908 deg) is accepted and one of 262 refused, as the controller's limiter sends them.
 Everything else is rejected and counted by reason (:meth:`PlantNode.rejections`); rejected
 commands also count in SteeringStatus.CmdRejectCount and set ActuatorFault to CommandRejected
-(or NotEngaged). A rejected command changes neither the reference nor its time. ActuatorFault
-keeps the latest reason until the driver engages anew. A valid frame with SteerEnable = 0 is not
-a rejection: it releases the wheel (Ready).
+(or NotEngaged), but for those that fail authentication, which are not the controller's. A
+rejected command changes neither the reference nor its time. ActuatorFault keeps the latest
+reason until the driver engages anew. A valid frame with SteerEnable = 0 is not a rejection:
+it releases the wheel (Ready).
 
 Ground truth never goes on the vehicle bus. In the same process it is :meth:`PlantNode.ground_truth`
 and :meth:`PlantNode.pop_truth_samples`; across processes the shells write it to a side channel
@@ -73,7 +74,15 @@ from dataclasses import asdict, dataclass, replace
 
 import can
 
-from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
+from dbc.codec import (
+    SECOC_REJECTIONS,
+    Decoded,
+    Receiver,
+    Rejected,
+    Sender,
+    VehicleDatabase,
+    load_database,
+)
 from dbc.secoc import SecOcReceiver
 from plant_emulator.actuator import (
     ActuatorFaultMode,
@@ -473,7 +482,9 @@ class PlantNode:
         its timestamp replaced by ``now_s``, so the codec's counter-resync rule runs on
         simulated time whatever the bus's time stamps.
         """
-        sync = msg.arbitration_id == self._sync_id and not msg.is_extended_id
+        # the commands' freshness sync is for an EPS with a key only
+        sync = (msg.arbitration_id == self._sync_id and not msg.is_extended_id
+                and self._rx.authentication is not None)
         if not (sync or self.is_command(msg)):
             spec = None if msg.is_extended_id else self._db.spec_by_id(msg.arbitration_id)
             if spec is not None:
@@ -484,7 +495,10 @@ class PlantNode:
         result = self._rx.check(stamped)
         if isinstance(result, Rejected):
             self._rejections[result.reason.name] += 1
-            if self.is_command(msg):
+            # a frame that fails authentication is not the controller's command: counted here,
+            # but neither in CmdRejectCount nor in ActuatorFault, which tell the controller about
+            # its own (a forger must not overwrite a latched DriverOverride)
+            if self.is_command(msg) and result.reason not in SECOC_REJECTIONS:
                 self._reject_count += 1
                 self._latch(ActuatorFaultCode.COMMAND_REJECTED)
             return FrameVerdict("rejected", result.reason.name, result.detail)

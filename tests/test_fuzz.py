@@ -66,7 +66,14 @@ from controller.law.path_file import format_csv, load_csv
 from controller.node.core import ControllerCore
 from controller.node.modes import Mode
 from controller.node.params import ParamsError, dump_params, parse_params, profile_defaults
-from dbc.codec import Decoded, Receiver, RejectReason, Sender, load_database
+from dbc.codec import (
+    SECOC_REJECTIONS,
+    Decoded,
+    Receiver,
+    RejectReason,
+    Sender,
+    load_database,
+)
 from dbc.e2e import COUNTER_MODULUS, e2e_p01_crc
 from dbc.secoc import SECOC_SIGNALS
 from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
@@ -147,7 +154,6 @@ def _raw_signals(name: str) -> tuple[_RawSignal, ...]:
 
 
 RAW_SIGNALS = {spec.name: _raw_signals(spec.name) for spec in DB.messages}
-SECOC_REASONS = (RejectReason.NOT_SYNCHRONIZED, RejectReason.MAC_FAILED, RejectReason.REPLAYED)
 
 
 def _pack_raw(name: str, raw: dict[str, int], counter: int) -> bytes:
@@ -523,7 +529,7 @@ def test_the_controller_fuzz_fed_enough_frames_and_reached_every_check():
     assert tally["hostile"] >= MIN_CONTROLLER_FRAMES, tally
     assert tally["hostile_accepted"] >= 0.05 * tally["hostile"], tally
     for reason in RejectReason:
-        if reason not in SECOC_REASONS:  # the controller authenticates nothing it receives
+        if reason not in SECOC_REJECTIONS:  # the controller authenticates nothing it receives
             assert tally[f"rejected_{reason.value}"] > 0, (reason, tally)
     for mode in Mode:
         if mode is not Mode.SHADOW:  # a shadow node's own (tests/test_node.py)
@@ -820,7 +826,7 @@ def test_the_plant_fuzz_fed_enough_frames_and_reached_every_check():
     for reason in [*RejectReason, *CommandRejection]:
         # this EPS has no key, so that hostile frames reach its own checks; a keyed receiver's
         # hostile frames are tests/test_secoc.py's
-        if reason not in SECOC_REASONS:
+        if reason not in SECOC_REJECTIONS:
             assert tally[f"rejected_{reason.name}"] > 0, (reason, tally)
     assert tally["accepted_hostile"] > 0 and tally["accepted_genuine"] > 0, tally
     assert tally["wheel_checks_following"] > 0, tally  # the ideal EPS was fuzzed

@@ -255,7 +255,16 @@ def test_the_eps_with_a_key_follows_the_authenticated_commands_alone() -> None:
         verdicts.append(plant.on_frame(forged, t).outcome)
     assert verdicts[:2] == ["synchronized", "accepted"]
     assert verdicts.count("accepted") == 5 and verdicts.count("rejected") == 5
-    assert plant.rejections() == {"MAC_FAILED": 5} and plant.reject_count == 5
+    # counted, but not as the controller's refused commands (CmdRejectCount, ActuatorFault)
+    assert plant.rejections() == {"MAC_FAILED": 5} and plant.reject_count == 0
+    assert plant.fault.name == "NONE"
+
+
+def test_an_eps_without_a_key_ignores_the_syncs() -> None:
+    plant = PlantNode(PlantConfig(), DB)
+    sync = _command(Sender(DB, authentication=SecOcSender(KEY)), 0.0)[0]
+    assert sync.arbitration_id == 0x81
+    assert plant.on_frame(sync, 0.0).outcome == "ignored"
 
 
 def test_the_controller_signs_its_commands_with_the_key_of_its_config(tmp_path: Path) -> None:
@@ -428,3 +437,72 @@ def test_a_dbc_whose_secoc_fields_the_codec_cannot_use_is_refused(tmp_path: Path
         load_database(bad)
     for word in words:
         assert word in str(err.value)
+
+
+def test_a_restarted_sender_sends_a_sync_before_its_first_command(tmp_path: Path) -> None:
+    """Wherever its reserved freshness starts (65536 after one block: not a multiple of 25)."""
+    store = FreshnessReservation(tmp_path / "freshness")
+    for start in (0, 1 << 16):
+        sender = SecOcSender(KEY, store)
+        assert sender.peek("SteeringCommand") == start  # reserved at start, as the node does
+        frames = _command(Sender(DB, authentication=sender), 0.0)
+        assert [f.arbitration_id for f in frames] == [0x81, 0x80]
+
+
+def test_a_block_that_cannot_be_reserved_faults_the_node_and_nothing_raises(
+        tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    state.mkdir()
+    write_key(tmp_path / "k", KEY)
+    setup = parse_params(f'[secoc]\nkey_file = "{tmp_path / "k"}"\n'
+                         f'freshness_file = "{state / "freshness"}"\n')
+    auth = SecOcSender(KEY, FreshnessReservation(state / "freshness", block=4))
+    x = np.linspace(0.0, 200.0, 401)
+    core = ControllerCore(ReferencePath.from_points(x, np.zeros_like(x)), setup,
+                          authentication=auth)
+    for k in range(3):
+        core.step(0.02 * k)
+    for f in state.iterdir():
+        f.unlink()
+    state.rmdir()  # the state directory gone: the next block cannot be written
+    frames, modes = [], []
+    for k in range(3, 8):
+        frames += core.step(0.02 * k)
+        modes.append((core.mode.mode.name, core.mode.reason.name))
+    assert auth.failure is not None and "freshness" in auth.failure
+    assert ("FAULT", "INTERNAL_ERROR") in modes and core.counts["internal_errors"] == 1
+    assert core.shutdown_frames(0.2)  # and the last frames still go out
+    assert all(f.data[4] == 0xFF for f in frames[-3:])  # the last value: refused
+
+
+def test_the_reservation_syncs_the_file_and_its_directory(tmp_path: Path,
+                                                          monkeypatch) -> None:
+    synced = []
+    real = os.fsync
+
+    def record(fd: int) -> None:
+        synced.append(stat.S_ISDIR(os.fstat(fd).st_mode))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", record)
+    FreshnessReservation(tmp_path / "freshness").reserve()
+    assert synced == [False, True]
+
+
+def test_a_used_up_or_unreadable_freshness_file_is_refused(tmp_path: Path) -> None:
+    f = tmp_path / "freshness"
+    f.write_text(f"{FRESHNESS_MAX}\n")
+    with pytest.raises(ValueError, match="replace the key"):
+        FreshnessReservation(f).reserve()
+    f.write_bytes(b"\xff\xfe12")
+    with pytest.raises(ValueError, match="freshness file"):
+        FreshnessReservation(f).reserve()
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="giving a file to another user needs root")
+def test_a_key_file_of_another_user_is_refused(tmp_path: Path) -> None:
+    f = tmp_path / "k"
+    write_key(f)
+    os.chown(f, 12345, 12345)
+    with pytest.raises(KeyFileError, match="owned by uid 12345"):
+        read_key(f)

@@ -49,7 +49,7 @@ TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("encode", "decode", "check", "_range_checks", "_verify"),
         ("tests/test_e2e.py", "tests/test_dbc.py", "tests/test_secoc.py")),
     "dbc/secoc.py": (
-        ("read_key", "mac", "take", "sync_due", "verify", "verify_sync"),
+        ("read_key", "mac", "take", "take_sync", "verify", "verify_sync", "reserve"),
         ("tests/test_secoc.py",)),
 }
 _SWAP = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt, ast.Eq: ast.NotEq,
