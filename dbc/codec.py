@@ -213,6 +213,14 @@ class VehicleDatabase:
         """The sync message of the secured message ``name`` (None if it has none)."""
         return self._syncs.get(name)
 
+    def sync_every(self, name: str) -> int:
+        """Every how many frames of the secured message ``name`` its sync goes out: the sync's
+        cycle time over the message's (1 where either has none)."""
+        sync = self._syncs.get(name)
+        own = self._specs[name].cycle_time_s
+        cycle = None if sync is None else self._specs[sync].cycle_time_s
+        return max(1, round(cycle / own)) if cycle and own else 1
+
     def signal_range(self, message: str, signal: str) -> tuple[float, float]:
         """[min, max] of a signal in physical units."""
         for s in self.spec(message).signals:
@@ -412,7 +420,7 @@ class Sender:
         """The sync that must go before the next frame of the secured message ``name``, if
         one is due (none without a key or a sync message)."""
         auth, sync = self.authentication, self.db.sync_for(name)
-        if auth is None or sync is None or not auth.take_sync(name):
+        if auth is None or sync is None or not auth.take_sync(name, self.db.sync_every(name)):
             return []
         return [self.pack(sync, {}, timestamp=timestamp)]
 

@@ -63,8 +63,6 @@ MAC_SIGNAL = "SecOC_MAC"
 SECOC_SIGNALS = (FRESHNESS_SIGNAL, FRESHNESS_HIGH_SIGNAL, MAC_SIGNAL)
 #: the DBC message attribute of a sync message: the frame id of the message it serves
 FRESHNESS_OF_ATTRIBUTE = "SecOCFreshnessOf"
-#: a sync goes out before the first secured frame and before every this many
-SYNC_EVERY_FRAMES = 25
 #: a frame that fails is told apart as a replay if it verifies with a value of the last this
 #: many blocks of 256 (20 s of a 50 Hz message; older replays count as MAC failures: telling
 #: them apart would cost the receiver a CMAC per block)
@@ -250,11 +248,11 @@ class SecOcSender:
         self._next[name] = nxt
         return value
 
-    def take_sync(self, name: str) -> bool:
+    def take_sync(self, name: str, every_frames: int) -> bool:
         """Whether a sync should go before the next frame of ``name`` (before the first one
         this sender sends, wherever its freshness starts, and before every value that is a
-        multiple of :data:`SYNC_EVERY_FRAMES`); asked once per frame."""
-        due = name not in self._synced or self.peek(name) % SYNC_EVERY_FRAMES == 0
+        multiple of ``every_frames``); asked once per frame."""
+        due = name not in self._synced or self.peek(name) % every_frames == 0
         self._synced.add(name)
         return due and self.failure is None
 

@@ -42,7 +42,7 @@ EPS_STATES = {"Off": ActuatorMode.OFF, "Ready": ActuatorMode.READY,
 #: how long after the last fault ends the worst |e_y| is still the fault's [s]
 AFTERMATH_S = 1.0
 _CASE_KEYS = {"name", "reaction", "modes", "forbid", "detect_s", "final", "eps", "reason",
-              "values", "faults", "at_s", "eps_refuses"}
+              "values", "faults", "at_s", "eps_refuses", "controller_refuses"}
 
 
 class CatalogueError(ValueError):
@@ -67,6 +67,8 @@ class FaultCase:
     reason: FaultReason | None = None
     #: why the EPS must have refused frames (codec RejectReason or CommandRejection names)
     eps_refuses: tuple[str, ...] = ()
+    #: why the controller must have refused frames (codec RejectReason names)
+    controller_refuses: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -153,11 +155,16 @@ def _case(table: Any, db: VehicleDatabase, where: str) -> FaultCase:
                                or detect <= 0):
         raise CatalogueError(f"{where}.detect_s must be a positive number")
     final = table.get("final")
-    refuses = table.get("eps_refuses", [])
-    known = {*RejectReason.__members__, *CommandRejection.__members__}
-    if not isinstance(refuses, list) or not all(r in known for r in refuses):
-        raise CatalogueError(f"{where}.eps_refuses = {refuses!r}: a list of the EPS's "
-                             f"reasons ({', '.join(sorted(known))})")
+    def reasons(key: str, known: set[str]) -> tuple[str, ...]:
+        given = table.get(key, [])
+        if not isinstance(given, list) or not all(r in known for r in given):
+            raise CatalogueError(f"{where}.{key} = {given!r}: a list of reasons "
+                                 f"({', '.join(sorted(known))})")
+        return tuple(given)
+
+    eps_refuses = reasons("eps_refuses", {*RejectReason.__members__,
+                                          *CommandRejection.__members__})
+    controller_refuses = reasons("controller_refuses", set(RejectReason.__members__))
     return FaultCase(name=name, reaction=str(table.get("reaction", "")), faults=faults,
                      values=dict(values), at_s=float(at), end_s=float(end),
                      modes=enum_list("modes", mode), forbid=enum_list("forbid", mode),
@@ -165,7 +172,7 @@ def _case(table: Any, db: VehicleDatabase, where: str) -> FaultCase:
                      final=None if final is None else mode(final),
                      eps=enum_list("eps", eps_state),
                      reason=None if reason is None else FaultReason[reason],
-                     eps_refuses=tuple(refuses))
+                     eps_refuses=eps_refuses, controller_refuses=controller_refuses)
 
 
 def case_scenario(base: Scenario, case: FaultCase, duration_s: float) -> Scenario:
@@ -205,6 +212,8 @@ def judge(case: FaultCase, data: RunData) -> dict[str, Any]:
         "eps": _in_order(case.eps, eps_seen),
         "reason": case.reason is None or reason is case.reason,
         "eps_refuses": all(data.plant_rejections.get(r, 0) > 0 for r in case.eps_refuses),
+        "controller_refuses": all(data.controller_rejections.get(RejectReason[r].value, 0) > 0
+                                  for r in case.controller_refuses),
         "limits": violations == 0,
         "recorder": lost == 0,
     }
@@ -219,6 +228,7 @@ def judge(case: FaultCase, data: RunData) -> dict[str, Any]:
         "limit_violations": violations,
         "recorder_lost_frames": lost,
         "plant_rejections": data.plant_rejections,
+        "controller_rejections": data.controller_rejections,
         "failed_checks": [k for k, ok in checks.items() if not ok],
         "verdict": "pass" if all(checks.values()) else "FAIL",
     }
@@ -315,8 +325,8 @@ def markdown(rows: list[dict[str, Any]], catalogue: Catalogue, label: str) -> st
              f"{passed} of {len(rows)} cases pass. Faults start at the case's time (3.0 s: "
              "mid lane change); detection is the first cycle not ACTIVE after it. Made by "
              "`python -m hil faults`.", "",
-             "| fault | expected | detection | reaction seen | EPS | EPS refused | worst e_y | "
-             "limit violations | recorder lost | verdict |",
+             "| fault | expected | detection | reaction seen | EPS | refused (EPS; controller) | "
+             "worst e_y | limit violations | recorder lost | verdict |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         detect = "-" if r["detection_s"] is None else f"{r['detection_s'] * 1000:.0f} ms"
@@ -324,7 +334,10 @@ def markdown(rows: list[dict[str, Any]], catalogue: Catalogue, label: str) -> st
         e_y = "-" if r["worst_abs_e_y_m"] is None else f"{r['worst_abs_e_y_m']:.3f} m"
         verdict = r["verdict"] + (f": {', '.join(r['failed_checks'])}"
                                   if r["failed_checks"] else "")
-        refused = ", ".join(f"{k} {v}" for k, v in sorted(r["plant_rejections"].items())) or "-"
+        # the controller counts by the reason's value (lower case), the EPS by its name
+        refused = "; ".join(", ".join(f"{k.upper()} {v}" for k, v in sorted(counts.items()))
+                            or "-" for counts in (r["plant_rejections"],
+                                                  r["controller_rejections"]))
         lines.append(f"| {r['fault']} | {r['expected']} | {detect}{reason} | "
                      f"{' > '.join(r['modes_seen'])} | {' > '.join(r['eps_seen'])} | {refused} | "
                      f"{e_y} | "

@@ -27,10 +27,12 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
     forge       a third sender sends its own SteeringCommand every 20 ms, enabled, stepping
                 towards ``value`` degrees at the rate limit, with a valid CRC and its own
                 alive counter (what E2E alone cannot tell from the controller's), but without
-                the run's key: its MAC is zero
+                the run's key: its MAC is zero; with ``messages = ["DriverRequest"]`` it sends
+                the driver's request every 50 ms instead, the engage request released and
+                ``value`` N m of hand torque (a forged takeover)
     forge_with_key  the same sender holding the run's key (a key that leaked): it
-                authenticates its frames, with a freshness far ahead of the controller's and
-                its own syncs
+                authenticates its frames, with a freshness far ahead of the sender's it
+                imitates and its own syncs
 
 and, inside the controller rather than on the bus (:mod:`hil.controller_faults`): ``solver``
 (every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN).
@@ -58,6 +60,8 @@ FORGE_KINDS = ("forge", "forge_with_key")
 KINDS = (*MESSAGE_KINDS, "silence", "babble", *FORGE_KINDS, *CONTROLLER_KINDS)
 #: where a forger with the key starts its freshness: far ahead of any controller's
 FORGED_FRESHNESS = 1 << 24
+#: the messages a forger sends (the first without ``messages``)
+FORGED = ("SteeringCommand", "DriverRequest")
 SENDERS = ("Plant", "Controller")
 #: the rate limit a forging sender keeps to, so that the EPS's own check alone cannot stop it
 FORGE_RATE_RADPS = math.radians(15.0)
@@ -134,6 +138,8 @@ def _parse_one(table: Mapping[str, Any], db: VehicleDatabase, where: str) -> Fau
                              f"({', '.join(sorted(known))})")
     if kind in MESSAGE_KINDS and not messages:
         raise FaultError(f"{where}: kind {kind!r} needs messages = [...]")
+    if kind in FORGE_KINDS and messages not in ([], *([m] for m in FORGED)):
+        raise FaultError(f"{where}.messages: kind {kind!r} forges one of {', '.join(FORGED)}")
     signal = table.get("signal", "")
     if kind in ("stuck", "bias"):
         if len(messages) != 1:
@@ -298,14 +304,20 @@ class FaultInjector:
                                            channel="intruder"))
             elif fault.kind in FORGE_KINDS:
                 sender = self._intruder if fault.kind == "forge" else self._keyed_intruder
-                for t in self._ticks(i, fault, FORGE_PERIOD_S, step_start_s, step_s):
-                    target = math.radians(fault.value)
-                    step = FORGE_RATE_RADPS * FORGE_PERIOD_S
-                    self._forge_angle += min(max(target - self._forge_angle, -step), step)
-                    out.extend(sender.sync_frames("SteeringCommand", timestamp=t))
-                    out.append(sender.pack("SteeringCommand", {
-                        "SteerEnable": 1, "SteerAngleCmd": self._forge_angle}, timestamp=t))
+                name = fault.messages[0] if fault.messages else FORGED[0]
+                period = self._db.spec(name).cycle_time_s or FORGE_PERIOD_S
+                for t in self._ticks(i, fault, period, step_start_s, step_s):
+                    out.extend(sender.sync_frames(name, timestamp=t))
+                    out.append(sender.pack(name, self._forged(name, fault.value), timestamp=t))
         return sorted(out, key=lambda f: f.timestamp)
+
+    def _forged(self, name: str, value: float) -> dict[str, float]:
+        """What a forger puts in its next frame of ``name`` (module docstring)."""
+        if name == "DriverRequest":
+            return {"EngageRequest": 0, "BrakePressed": 0, "DriverSteerTorque": value}
+        step = FORGE_RATE_RADPS * FORGE_PERIOD_S
+        self._forge_angle += min(max(math.radians(value) - self._forge_angle, -step), step)
+        return {"SteerEnable": 1, "SteerAngleCmd": self._forge_angle}
 
     def _ticks(self, i: int, fault: Fault, period_s: float, step_start_s: float,
                step_s: float) -> list[float]:

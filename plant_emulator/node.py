@@ -24,10 +24,10 @@ The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
 
 A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
 length, range; with a key, its MAC and freshness, :mod:`dbc.secoc`: the node then also takes
-the commands' freshness syncs) and, when SteerEnable = 1, the driver has engaged, the actuator
-is not faulty, |angle| <= ``command_angle_limit_rad`` and the command keeps to
-``command_rate_limit_radps`` ("rate" below) on the plant's clock (``now_s`` of
-:meth:`PlantNode.on_frame`):
+the commands' freshness syncs, and authenticates its DriverRequest frames) and, when
+SteerEnable = 1, the driver has engaged, the actuator is not faulty, |angle| <=
+``command_angle_limit_rad`` and the command keeps to ``command_rate_limit_radps`` ("rate"
+below) on the plant's clock (``now_s`` of :meth:`PlantNode.on_frame`):
 
 * always: |angle - a| <= rate x (now - t), with a and t the angle and time of the last accepted
   enabled command (no bound before the first). A frame early by half a cycle may move half a
@@ -83,7 +83,7 @@ from dbc.codec import (
     VehicleDatabase,
     load_database,
 )
-from dbc.secoc import SecOcReceiver
+from dbc.secoc import SecOcReceiver, SecOcSender
 from plant_emulator.actuator import (
     ActuatorFaultMode,
     actuator_step,
@@ -213,8 +213,10 @@ class PlantNode:
         self._cfg = config
         self._db = db or load_database()
         self._dt = config.step_s
-        self._tx = Sender(self._db, channel=channel)
-        #: with a key the EPS follows authenticated commands only (dbc.secoc)
+        #: with a key the EPS follows authenticated commands only and the driver's requests are
+        #: authenticated (dbc.secoc)
+        self._tx = Sender(self._db, channel=channel,
+                          authentication=None if key is None else SecOcSender(key))
         self._rx = Receiver(self._db, authentication=None if key is None else SecOcReceiver(key))
         self._rng = config.sensors.generator()
         self._speed = config.speed_hold
@@ -444,9 +446,12 @@ class PlantNode:
 
     def _emit(self, name: str, values: dict[str, float]) -> None:
         emit_tick = self._tick + self._latency_ticks[name]
-        msg = self._tx.pack(name, values, timestamp=emit_tick * self._dt)
-        heapq.heappush(self._pending, (emit_tick, self._seq, msg))
-        self._seq += 1
+        t = emit_tick * self._dt
+        # an authenticated message's sync, when one is due, goes just before it
+        for msg in [*self._tx.sync_frames(name, timestamp=t),
+                    self._tx.pack(name, values, timestamp=t)]:
+            heapq.heappush(self._pending, (emit_tick, self._seq, msg))
+            self._seq += 1
 
     def _sample(self) -> None:
         db, sens, rng = self._db, self._cfg.sensors, self._rng

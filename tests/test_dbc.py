@@ -14,7 +14,7 @@ DB = load_database()
 EXPECTED_CYCLES_MS = {
     "SteeringCommand": 20, "SteeringCommandFreshness": 500, "VehicleDynamics": 10,
     "SteeringStatus": 10, "PosePosition": 20, "PoseHeading": 20, "DriverRequest": 50,
-    "ControllerStatus": 20, "ControllerInfo": 1000,
+    "DriverRequestFreshness": 500, "ControllerStatus": 20, "ControllerInfo": 1000,
 }
 
 

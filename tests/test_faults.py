@@ -138,6 +138,8 @@ def test_a_forger_with_the_key_authenticates_its_frames_and_one_without_does_not
       "duration_s": 1.0}, ["signal", "YawRate"]),
     ({"kind": "silence", "sender": "Moon", "at_s": 1.0, "duration_s": 1.0}, ["sender"]),
     ({"kind": "babble", "value": 1e6, "at_s": 1.0, "duration_s": 1.0}, ["value"]),
+    ({"kind": "forge", "messages": ["PoseHeading"], "value": 1.0, "at_s": 1.0,
+      "duration_s": 1.0}, ["messages", "SteeringCommand, DriverRequest"]),
     ({"kind": "drop", "messages": ["PoseHeading"], "at_s": -1.0, "duration_s": 1.0}, ["at_s"]),
     ({"kind": "drop", "messages": ["PoseHeading"], "at_s": 1.0, "duration_s": 1.0,
       "colour": "red"}, ["unknown keys", "colour"]),
@@ -169,6 +171,9 @@ def test_every_case_of_the_catalogue_shows_its_reaction_within_the_limits() -> N
     assert unkeyed["modes_seen"] == ["ACTIVE"]
     assert unkeyed["plant_rejections"] == {"MAC_FAILED": 50}
     assert keyed["modes_seen"][-1] == "FAULT" and keyed["plant_rejections"]["MAC_FAILED"] > 0
+    driver = by_name["forged_driver_request"]
+    assert driver["modes_seen"] == ["ACTIVE"] and driver["controller_rejections"] == {
+        "mac_failed": 20}
 
 
 def test_a_bad_catalogue_is_refused_naming_the_case(tmp_path: Path) -> None:

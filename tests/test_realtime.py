@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from controller.node.params import load_params
-from dbc.secoc import SYNC_EVERY_FRAMES
+from dbc.codec import load_database
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(180)]
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +51,7 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     # (none on a quiet host).
     rejected = dict(report["rejected_by_plant"])
     assert set(rejected) <= {"STEP_LIMIT", "NOT_SYNCHRONIZED"}, rejected
-    assert rejected.get("NOT_SYNCHRONIZED", 0) <= SYNC_EVERY_FRAMES, rejected
+    assert rejected.get("NOT_SYNCHRONIZED", 0) <= load_database().sync_every("SteeringCommand")
     assert rejected.get("STEP_LIMIT", 0) <= 0.02 * report["command_frames"], rejected
     truth = (out / "truth.jsonl").read_text().splitlines()
     assert len(truth) >= 550

@@ -27,7 +27,6 @@ from dbc.e2e import e2e_p01_crc
 from dbc.secoc import (
     FRESHNESS_MAX,
     REPLAY_LOOKBACK_BLOCKS,
-    SYNC_EVERY_FRAMES,
     Authenticator,
     FreshnessReservation,
     KeyFileError,
@@ -90,7 +89,9 @@ def test_a_sync_goes_before_the_first_frame_and_every_25() -> None:
     tx, _ = _pair()
     syncs = [i for i in range(100)
              if len(_command(tx, 0.02 * i)) == 2]
-    assert SYNC_EVERY_FRAMES == 25 and syncs == [0, 25, 50, 75]
+    assert DB.sync_every("SteeringCommand") == 25 and syncs == [0, 25, 50, 75]
+    # every 0.5 s whatever the message's own cycle: DriverRequest's is 50 ms
+    assert DB.sync_every("DriverRequest") == 10 and DB.sync_every("PoseHeading") == 1
 
 
 def test_a_forged_or_altered_frame_is_refused_and_costs_the_sender_nothing() -> None:
@@ -421,7 +422,8 @@ def test_a_sync_takes_the_receiver_to_its_block_and_not_before() -> None:
     (" SG_ SecOC_MAC : 40|24@1+ (1,0) [0|16777215] \"\" Plant\n\nBO_ 129",
      " SG_ SecOC_MAC : 40|24@1- (1,0) [-8388608|8388607] \"\" Plant\n\nBO_ 129",
      ["SteeringCommand", "SecOC_MAC", "unsigned"]),
-    (" SG_ SecOC_Freshness : 32|8@1+ (1,0) [0|255]", " SG_ SecOC_Freshness : 32|7@1+ (1,0) [0|127]",
+    (" SG_ SecOC_Freshness : 32|8@1+ (1,0) [0|255] \"\" Plant",
+     " SG_ SecOC_Freshness : 32|7@1+ (1,0) [0|127] \"\" Plant",
      ["SecOC_Freshness", "8 bits"]),
     ('BA_ "SecOCFreshnessOf" BO_ 129 128;', 'BA_ "SecOCFreshnessOf" BO_ 129 256;',
      ["SteeringCommandFreshness", "256", "not a secured message"]),
@@ -506,3 +508,34 @@ def test_a_key_file_of_another_user_is_refused(tmp_path: Path) -> None:
     os.chown(f, 12345, 12345)
     with pytest.raises(KeyFileError, match="owned by uid 12345"):
         read_key(f)
+
+
+def test_the_driver_s_requests_are_authenticated_by_the_eps_and_checked_by_the_controller(
+        ) -> None:
+    """The emulated car signs DriverRequest with the key and sends its sync first; a controller
+    with the key takes those and refuses an unsigned one (a forged takeover or release)."""
+    plant = PlantNode(PlantConfig(driver=DriverParams(engage_at_s=0.0)), DB, key=KEY)
+    frames = plant.advance(0.2)
+    names = [DB.spec_by_id(f.arbitration_id).name for f in frames]  # type: ignore[union-attr]
+    first = names.index("DriverRequest")
+    assert names[first - 1] == "DriverRequestFreshness"
+    x = np.linspace(0.0, 200.0, 401)
+    core = ControllerCore(ReferencePath.from_points(x, np.zeros_like(x)),
+                          authentication=SecOcSender(KEY))
+    for f in frames:
+        core.on_frame(f, f.timestamp)
+    assert core.monitor.last_accepted_s.get("DriverRequest") is not None
+    assert core.monitor.rejected == {}
+    forged = Sender(DB, channel="intruder").pack(
+        "DriverRequest", {"EngageRequest": 0, "BrakePressed": 1, "DriverSteerTorque": 5.0},
+        timestamp=0.21)
+    core.on_frame(forged, 0.21)
+    assert core.monitor.rejected == {"mac_failed": 1}
+    # and an EPS without the key sends them unsigned: a controller with one takes none
+    unsigned = PlantNode(PlantConfig(driver=DriverParams(engage_at_s=0.0)), DB).advance(0.2)
+    other = ControllerCore(ReferencePath.from_points(x, np.zeros_like(x)),
+                           authentication=SecOcSender(KEY))
+    for f in unsigned:
+        other.on_frame(f, f.timestamp)
+    assert other.monitor.last_accepted_s.get("DriverRequest") is None
+    assert other.monitor.rejected["not_synchronized"] > 0

@@ -66,7 +66,7 @@ from controller.node.pose_jump import pose_jumped
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
-from dbc.secoc import SecOcSender
+from dbc.secoc import SecOcReceiver, SecOcSender
 
 POSE_STATUS_INVALID = 0
 
@@ -119,7 +119,9 @@ class ControllerCore:
             raise ValueError(f"limits.quantum_rad {lim.quantum_rad} and max_angle_rad "
                              f"{lim.max_angle_rad} must fit the DBC's SteerAngleCmd (scale "
                              f"{wire.scale}, max {wire.maximum})")
-        self._rx = Receiver(self.db)
+        # with a key the driver's requests are taken authenticated only (dbc.secoc)
+        self._rx = Receiver(self.db, authentication=None if authentication is None
+                            else SecOcReceiver(authentication.key))
         #: with a key the commands are authenticated (dbc.secoc); the shell reads the key file
         self._tx = Sender(self.db, authentication=authentication)
         self._status_values = StatusValues(self.db)
