@@ -246,7 +246,9 @@ class Hostile:
 
 # ---- the controller ------------------------------------------------------------------------
 
-SETUP = profile_defaults()
+# the hostile frames' driver engages from the first frame (the start latch: tests/test_node.py)
+SETUP = replace(profile_defaults(), node=replace(profile_defaults().node,
+                                                engage_needs_release=False))
 SPEED_MPS = 15.0
 S0_M = 20.0
 _X = np.arange(0.0, 600.5, 0.5)

@@ -22,7 +22,7 @@ import math
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import groupby, pairwise
 
 import can
@@ -54,7 +54,9 @@ from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
 
 DB = load_database()
-SETUP = ControllerParams()
+# The scripted car holds the engage request from its first frame; the latch that makes a node
+# started that way wait for a new press has its own tests (test_a_node_started_with_...).
+SETUP = ControllerParams(node=NodeConfig(engage_needs_release=False))
 SPEED_MPS = 15.0
 MAX_ANGLE_RAD = math.radians(25.0)
 MAX_STEP_RAD = math.radians(15.0) * 0.02
@@ -499,6 +501,26 @@ def _assert_needs_a_new_edge(bench: Bench, reason: FaultReason) -> None:
     assert modes_in_order(bench.cycles) == [Mode.ACTIVE, Mode.STANDBY, Mode.ACTIVE]
 
 
+@pytest.mark.parametrize("held_at_start", [True, False])
+def test_a_node_started_with_the_engage_request_on_waits_for_a_new_press(mpc,
+                                                                        held_at_start):
+    """A node (re)started while the driver holds the switch does not take the wheel by itself:
+    STANDBY with EngageHeld, never enabled, until the request drops and comes back. One that
+    first hears the request off engages on the press."""
+    mpc.reset()
+    bench = Bench(mpc)
+    bench.core = ControllerCore(PATH, replace(SETUP, node=replace(
+        SETUP.node, engage_needs_release=True)), DB, mpc)
+    if held_at_start:
+        held = bench.run(0.6)
+        assert not any(c.enabled for c in held)
+        assert (held[-1].mode, held[-1].record.reason) == (Mode.STANDBY, FaultReason.ENGAGE_HELD)
+    bench.run(0.1, engage=False)
+    again = bench.run(0.3)
+    assert again[-1].mode is Mode.ACTIVE and again[-1].enabled
+    assert modes_in_order(bench.cycles)[-1] is Mode.ACTIVE
+
+
 def test_the_driver_s_torque_held_releases_without_a_step_and_needs_a_new_edge(bench):
     """The hands turn the wheel (measured 2 deg away from the plan) with 2 N m: the node lets go
     once the torque has been seen for the hold time, the command then follows the measured angle
@@ -916,7 +938,7 @@ def test_node_on_a_virtual_bus_engages_faults_and_releases(mpc):
     (frames in, a step per cycle, frames out), and a test thread that a busy machine delays by
     30 ms must not read as a lost input. The thresholds are the deterministic tests' business.
     """
-    setup = ControllerParams(node=NodeConfig(stale_after_cycles=10.0))
+    setup = ControllerParams(node=NodeConfig(stale_after_cycles=10.0, engage_needs_release=False))
     spec = f"virtual:test-node-{uuid.uuid4().hex}"
     mpc.reset()
     core = ControllerCore(PATH, setup, DB, mpc)

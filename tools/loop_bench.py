@@ -77,8 +77,9 @@ def car_frames(tx: Sender, t_s: float, speed_mps: float, driver: bool) -> list[c
             "ActuatorState": 2, "SteerAngleMeas": 0.0, "SteerRateMeas": 0.0,
             "ActuatorFault": 0, "CmdRejectCount": 0}))
     if driver:
-        frames.append(tx.pack("DriverRequest", {"EngageRequest": 1, "BrakePressed": 0,
-                                                "DriverSteerTorque": 0.0}))
+        # the switch pressed 0.1 s in: a node engages only on a press it sees
+        frames.append(tx.pack("DriverRequest", {"EngageRequest": int(t_s >= 0.1),
+                                                "BrakePressed": 0, "DriverSteerTorque": 0.0}))
     frames.append(tx.pack("PosePosition", {"PoseX": speed_mps * t_s, "PoseY": 0.0}))
     frames.append(tx.pack("PoseHeading", {"PoseStatus": 2, "PoseHeading": 0.0,
                                           "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002}))

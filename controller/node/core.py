@@ -143,9 +143,14 @@ class ControllerCore:
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
         self._engage = False
+        #: whether a DriverRequest has been taken yet (until then the request counts as held)
+        self._driver_heard = False
         self._brake = False
         self._driver_torque_nm = 0.0
-        self.override = OverrideState()
+        # the release latch, as after a takeover: engaging needs the request seen off first
+        self.override = OverrideState(released_by=FaultReason.ENGAGE_HELD
+                                      if self.setup.node.engage_needs_release
+                                      else FaultReason.NONE)
         self._pose_status = POSE_STATUS_INVALID
         self._position: _Pose | None = None
         self._pose_xy_psi: tuple[float, float, float] | None = None
@@ -226,6 +231,7 @@ class ControllerCore:
     def _on_driver(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
         self._engage = bool(d.values["EngageRequest"])
+        self._driver_heard = True
         self._brake = bool(d.values["BrakePressed"])
         self._driver_torque_nm = d.values["DriverSteerTorque"]
 
@@ -423,7 +429,9 @@ class ControllerCore:
         # the EPS's own override while it followed this controller: the driver has the wheel
         # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)
         eps_override = steering and self._eps.gave_way_to_driver
-        self.override = next_override(self.override, now_s, self._engage, self._brake,
+        # before the driver's first request the switch may be held: the start latch stays
+        held = self._engage or not self._driver_heard
+        self.override = next_override(self.override, now_s, held, self._brake,
                                       self._driver_torque_nm, cfg.driver_torque_threshold_nm,
                                       cfg.driver_torque_time_s, eps_override)
         before = self.mode.mode

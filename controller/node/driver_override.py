@@ -24,7 +24,8 @@ from controller.node.modes import FaultReason
 
 class OverrideState(NamedTuple):
     """Since when the torque is above the threshold [s] (None: it is not), and what released
-    the steering (NONE, DRIVER_TORQUE or DRIVER_BRAKE), latched until the engage request drops."""
+    the steering (NONE, DRIVER_TORQUE, DRIVER_BRAKE, or ENGAGE_HELD: the request was on when
+    the node started), latched until the engage request drops."""
 
     torque_since_s: float | None = None
     released_by: FaultReason = FaultReason.NONE

@@ -18,7 +18,8 @@ Transitions (evaluated once per control cycle):
     any -> STANDBY/OFF        the driver took over (brake, or hand torque held): STANDBY with
                               reason DRIVER_BRAKE or DRIVER_TORQUE (OFF if an input is invalid),
                               until the engage request drops; first of all, FAULT included
-    OFF/STANDBY -> ACTIVE     inputs valid, engage requested, the actuator Ready or Active and
+    OFF/STANDBY -> ACTIVE     inputs valid, engage requested (and seen off since the node
+                              started: ENGAGE_HELD until then), the actuator Ready or Active and
                               the (not enabled) command already at the measured wheel angle,
                               unclamped (a wheel beyond the angle limit cannot be engaged)
     OFF -> STANDBY            inputs valid, no engage request
@@ -88,6 +89,9 @@ class FaultReason(enum.IntEnum):
     YAW_RATE_IMPLAUSIBLE = 16
     #: the filter's estimate is not a number (a numerical fault): it starts again from a pose
     ESTIMATE_INVALID = 17
+    #: the engage request was on when the node started (a restart while the driver held the
+    #: switch): STANDBY until the driver lets go of it and presses it again
+    ENGAGE_HELD = 18
 
 
 class ModeInputs(NamedTuple):
@@ -188,6 +192,9 @@ class NodeConfig:
     centimetres.
     shadow: run the law in SHADOW, never steering (:class:`Mode`): to compare the controller
     with the driver before it is allowed to steer.
+    engage_needs_release: a node engages only once it has seen the engage request off since it
+    started, so that a node restarted (a crash, the service's watchdog) while the driver holds
+    the switch does not take the wheel by itself: STANDBY with ENGAGE_HELD until a new press.
     driver_torque_threshold_nm, driver_torque_time_s: the driver takes over when the hand
     torque on the steering wheel stays at or above the threshold [N m] for the time [s]
     (:mod:`controller.node.driver_override`); 1.5 N m is a firm hand, above the torque of hands
@@ -212,6 +219,7 @@ class NodeConfig:
     yaw_rate_check_sigmas: float = 6.0
     yaw_rate_check_poses: int = 3
     shadow: bool = False
+    engage_needs_release: bool = True
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
