@@ -35,7 +35,9 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
                 imitates and its own syncs
 
 and, inside the controller rather than on the bus (:mod:`hil.controller_faults`): ``solver``
-(every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN).
+(every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN); and of a real-time
+run only (:mod:`hil.realtime`): ``restart``, the controller process killed (SIGKILL, as a
+crash) ``at_s`` after the plant's first frame and started again ``duration_s`` later.
 """
 
 from __future__ import annotations
@@ -57,7 +59,9 @@ MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "freeze", "
 #: the kinds that act inside the controller (hil.controller_faults), not on its frames
 CONTROLLER_KINDS = ("solver", "non_finite")
 FORGE_KINDS = ("forge", "forge_with_key")
-KINDS = (*MESSAGE_KINDS, "silence", "babble", *FORGE_KINDS, *CONTROLLER_KINDS)
+#: the kinds of a real-time run alone (hil.realtime): the controller is a process there
+REALTIME_KINDS = ("restart",)
+KINDS = (*MESSAGE_KINDS, "silence", "babble", *FORGE_KINDS, *CONTROLLER_KINDS, *REALTIME_KINDS)
 #: where a forger with the key starts its freshness: far ahead of any controller's
 FORGED_FRESHNESS = 1 << 24
 #: the messages a forger sends (the first without ``messages``)

@@ -39,7 +39,7 @@ from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from dbc.secoc import KEY_BYTES, SecOcSender
 from hil.controller_faults import ControllerFaults
-from hil.faults import FaultInjector
+from hil.faults import REALTIME_KINDS, FaultInjector
 from hil.json_schema import (
     nullable,
     number_array_field,
@@ -49,7 +49,7 @@ from hil.json_schema import (
 )
 from hil.mcap_format import seconds_to_ns
 from hil.recorder import Recorder
-from hil.scenario import Scenario, as_shadow
+from hil.scenario import Scenario, ScenarioError, as_shadow
 from hil.truth import on_path, project_poses
 from plant_emulator.node import ActuatorMode, GroundTruth, PlantNode
 
@@ -334,6 +334,10 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     through the kernel. Nothing else may send on that bus during the run. ``designs``: take
     the offline design from (and add it to) this memo rather than building it anew."""
     db = db or load_database()
+    realtime_only = sorted({f.kind for f in scenario.faults if f.kind in REALTIME_KINDS})
+    if realtime_only:
+        raise ScenarioError(f"{scenario.name}: the fault {', '.join(realtime_only)} needs a "
+                         f"real-time run (hil run --bus SPEC --realtime)")
     scenario = driven_scenario(scenario, spec)
     setup = controller_setup(scenario, spec, setup)
     key = lockstep_key(scenario, spec)

@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from dbc.secoc import write_key
+from hil.faults import Fault
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
 from hil.scenario import Scenario
@@ -66,7 +68,8 @@ def write_inputs(scenario: Scenario, spec: RunSpec, out_dir: Path,
     files["plant"].write_text(plant_toml(scenario))
     run_setup = controller_setup(scenario, spec, setup)
     if key_file is not None:
-        run_setup = replace(run_setup, secoc=SecOcParams(key_file=str(key_file)))
+        run_setup = replace(run_setup, secoc=SecOcParams(
+            key_file=str(key_file), freshness_file=str(key_file.with_name("freshness"))))
     files["config"].write_text(controller_toml(run_setup, spec))
     return files
 
@@ -84,8 +87,9 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     except (ValueError, OSError, ImportError, can.CanError) as exc:
         raise BusOpenError(str(exc)) from None
     try:
-        # a fresh key per run, readable by this user only and gone with the run; a controller
-        # of the user's own (--external-controller) has none, and the EPS then checks none
+        # a fresh key per run, readable by this user only and gone with the run, its freshness
+        # file beside it (so a restarted controller continues it); a controller of the user's
+        # own (--external-controller) has none, and the EPS then checks none
         with tempfile.TemporaryDirectory(prefix="tubesteer-key-") as keys:
             key_file = None if external_controller else Path(keys) / "secoc.key"
             if key_file is not None:
@@ -112,18 +116,30 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
     add_run_metadata(recorder, scenario)
     recorder.add_metadata("run", {"controller": "external" if external_controller
                                   else spec.label, "mode": "realtime", "bus": bus_spec})
-    notifier = can.Notifier(bus, [recorder])
+    plant_started = _FirstFrom(db, "Plant")
+    notifier = can.Notifier(bus, [recorder, plant_started])
     controller = None
     controller_err: list[str] = []
     failure: str | None = None
+    restart = next((f for f in scenario.faults if f.kind == "restart"), None)
+    restarter: _Restarter | None = None
+
+    def start_controller(internals: Path) -> tuple[subprocess.Popen, list[str]]:
+        proc = subprocess.Popen(
+            [*py, "controller", "run", "--bus", bus_spec, "--path", str(path_file),
+             "--config", str(config_file), "--speeds", f"{scenario.speed_mps:.2f}",
+             "--internals", str(internals)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        return proc, _wait_for_line(proc, "prepared", start_timeout_s)
+
     try:
         if not external_controller:
-            controller = subprocess.Popen(
-                [*py, "controller", "run", "--bus", bus_spec, "--path", str(path_file),
-                 "--config", str(config_file), "--speeds", f"{scenario.speed_mps:.2f}",
-                 "--internals", str(internals_file)],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            controller_err = _wait_for_line(controller, "prepared", start_timeout_s)
+            controller, controller_err = start_controller(internals_file)
+            if restart is not None:
+                restarted = out_dir / "internals.restarted.jsonl"
+                restarter = _Restarter(controller, restart, plant_started.seen,
+                                       lambda: start_controller(restarted))
+                restarter.start()
         plant = subprocess.run(
             [*py, "plant_emulator", "run", "--bus", bus_spec, "--scenario", str(plant_file),
              "--realtime", "--duration", str(scenario.duration_s), "--truth", str(truth_file),
@@ -136,6 +152,11 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
             data.plant_rejections = summary.get("rejections", {})
         time.sleep(0.1)  # the last frames in flight
     finally:
+        if restarter is not None:
+            restarter.join()
+            failure = restarter.failure or failure
+            if restarter.restarted is not None:
+                controller, controller_err = restarter.restarted
         if controller is not None:
             failure = _stop_controller(controller, data, controller_err) or failure
         notifier.stop()
@@ -148,9 +169,50 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
         data.truth.append(GroundTruth(**{k: row[k] for k in names}))
     data.frames_recorded = recorder.stats.frames_recorded
     data.frames_sent = data.frames_recorded
-    if internals_file.exists():
-        data.internals = [json.loads(line) for line in internals_file.read_text().splitlines()]
+    for part in (internals_file, out_dir / "internals.restarted.jsonl"):  # a restart's second
+        if part.exists():
+            data.internals += [json.loads(line) for line in part.read_text().splitlines()]
     return data
+
+
+class _FirstFrom(can.Listener):
+    """Sets ``seen`` when the first frame of a message ``sender`` sends arrives: the plant's
+    time zero, as the bus sees it."""
+
+    def __init__(self, db: VehicleDatabase, sender: str) -> None:
+        self._ids = {m.frame_id for m in db.messages if sender in m.senders}
+        self.seen = threading.Event()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id in self._ids:
+            self.seen.set()
+
+
+class _Restarter(threading.Thread):
+    """The ``restart`` fault of a real-time run: ``fault.at_s`` after the plant's first frame the
+    controller process is killed (SIGKILL: no last frame, as a crash), and ``fault.duration_s``
+    later started again with the same configuration (its key and freshness file included)."""
+
+    def __init__(self, controller: subprocess.Popen, fault: Fault, plant_started: threading.Event,
+                 start: Callable[[], tuple[subprocess.Popen, list[str]]]) -> None:
+        super().__init__(daemon=True)
+        self._controller, self._fault, self._started, self._start = (
+            controller, fault, plant_started, start)
+        self.restarted: tuple[subprocess.Popen, list[str]] | None = None
+        self.failure: str | None = None
+
+    def run(self) -> None:
+        if not self._started.wait(timeout=60.0):
+            self.failure = "restart fault: the plant sent nothing within 60 s"
+            return
+        time.sleep(self._fault.at_s)
+        self._controller.kill()
+        self._controller.wait()
+        time.sleep(self._fault.duration_s)
+        try:
+            self.restarted = self._start()
+        except RuntimeError as exc:
+            self.failure = f"restart fault: {exc}"
 
 
 def _stop_controller(controller: subprocess.Popen, data: RunData,

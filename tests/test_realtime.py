@@ -6,6 +6,7 @@ test creates (``netns`` fixture), with only ``lo`` in it.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -65,3 +66,51 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     assert plans == {12}, plans
     assert report["profile"] == "tubesteer" and report["controller"] == "robust"
     assert 0.0 <= report["hard_feasible_fraction"] <= 1.0
+
+
+def test_a_controller_killed_and_restarted_is_taken_back_and_does_not_engage_by_itself(
+        netns, tmp_path: Path):
+    """The restart fault: the controller process killed (SIGKILL, no last frame) 2 s after the
+    car's first frame and started again 0.3 s later. The EPS holds the wheel and returns it to
+    centre; the restarted node continues its freshness (the EPS takes its frames at once: none
+    refused as a replay) and, the driver still holding the switch, stays in
+    STANDBY (EngageHeld) without ever enabling a command."""
+    scenario = tmp_path / "restart.toml"
+    scenario.write_text((ROOT / "hil" / "scenarios" / "paper_60kph_mu04_nominal.toml").read_text()
+                        + '\n[[faults]]\nkind = "restart"\nat_s = 2.0\nduration_s = 0.3\n')
+    out = tmp_path / "rt"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+    proc = netns.popen([sys.executable, "-m", "hil", "run", "--scenario", str(scenario),
+                        "--bus", "udp_multicast", "--realtime", "--duration", "7",
+                        "--out", str(out)],
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    _, stderr = proc.communicate(timeout=170)
+    assert proc.returncode == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["steering_limits_respected"]
+    # only the first process's commands before the plant heard its sync (as in the test
+    # above); a restarted node that reused its freshness would be refused as replays
+    rejected = dict(report["rejected_by_plant"])
+    assert not set(rejected) & {"MAC_FAILED", "REPLAYED"}, rejected
+    assert rejected.get("NOT_SYNCHRONIZED", 0) <= load_database().sync_every("SteeringCommand")
+    truth = [json.loads(line) for line in (out / "truth.jsonl").read_text().splitlines()]
+    states = [state for state, _ in itertools.groupby(row["actuator_state"] for row in truth)]
+    active = states.index(2)  # Active, then HoldOnTimeout, ReturnToCentre, Ready (released)
+    assert states[active:active + 4] == [2, 3, 4, 1], states
+    after = [json.loads(line) for line in
+             (out / "internals.restarted.jsonl").read_text().splitlines()]
+    assert after and not any(r["enabled"] for r in after)
+    assert not any(r["mode"] in ("ACTIVE", "DEGRADED") for r in after)
+    assert {r["reason"] for r in after if r["mode"] == "STANDBY"} == {"ENGAGE_HELD"}
+    before = [json.loads(line) for line in (out / "internals.jsonl").read_text().splitlines()]
+    assert any(r["mode"] == "ACTIVE" for r in before)
+
+
+def test_a_restart_fault_is_refused_in_lockstep(tmp_path: Path):
+    from hil.__main__ import main
+
+    scenario = tmp_path / "restart.toml"
+    scenario.write_text((ROOT / "hil" / "scenarios" / "paper_60kph_mu04_nominal.toml").read_text()
+                        + '\n[[faults]]\nkind = "restart"\nat_s = 2.0\nduration_s = 0.3\n')
+    assert main(["run", "--scenario", str(scenario), "--out", str(tmp_path / "o"),
+                 "--duration", "1"]) == 2
