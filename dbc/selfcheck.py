@@ -8,6 +8,7 @@ compares the values to one resolution step.
 from __future__ import annotations
 
 import argparse
+import secrets
 import sys
 import uuid
 
@@ -15,6 +16,7 @@ import can
 
 from dbc.bus import BusSpec, open_bus
 from dbc.codec import Decoded, Receiver, Sender, VehicleDatabase, load_database
+from dbc.secoc import KEY_BYTES, SecOcReceiver, SecOcSender
 
 
 def _points(db: VehicleDatabase, name: str) -> list[dict[str, float]]:
@@ -27,19 +29,24 @@ def _points(db: VehicleDatabase, name: str) -> list[dict[str, float]]:
 
 def round_trip(db: VehicleDatabase, tx_bus: can.BusABC, rx_bus: can.BusABC,
                timeout_s: float = 2.0) -> list[str]:
-    """Send every message three times; return one line per message, raising on a mismatch."""
-    tx, rx = Sender(db), Receiver(db)
+    """Send every message three times, the secured ones authenticated with a throwaway key and
+    after their syncs; return one line per message, raising on a mismatch."""
+    key = secrets.token_bytes(KEY_BYTES)
+    tx = Sender(db, authentication=SecOcSender(key))
+    rx = Receiver(db, authentication=SecOcReceiver(key))
     lines = []
     for spec in db.messages:
         worst = 0.0
         for values in _points(db, spec.name):
-            tx_bus.send(tx.pack(spec.name, values))
-            msg = rx_bus.recv(timeout=timeout_s)
-            if msg is None:
-                raise RuntimeError(f"{spec.name}: nothing received within {timeout_s} s")
-            got = rx.check(msg)
-            if not isinstance(got, Decoded):
-                raise RuntimeError(f"{spec.name}: rejected: {got.reason.value} ({got.detail})")
+            for frame in [*tx.sync_frames(spec.name), tx.pack(spec.name, values)]:
+                tx_bus.send(frame)
+                msg = rx_bus.recv(timeout=timeout_s)
+                if msg is None:
+                    raise RuntimeError(f"{spec.name}: nothing received within {timeout_s} s")
+                got = rx.check(msg)
+                if not isinstance(got, Decoded):
+                    raise RuntimeError(f"{spec.name}: rejected: {got.reason.value} "
+                                       f"({got.detail})")
             for s in spec.payload_signals:
                 err = abs(got.values[s.name] - values[s.name])
                 if err > s.scale:
@@ -47,7 +54,7 @@ def round_trip(db: VehicleDatabase, tx_bus: can.BusABC, rx_bus: can.BusABC,
                                        f"got {got.values[s.name]}")
                 worst = max(worst, err / s.scale)
         cycle = f"{spec.cycle_time_s * 1000:.0f} ms" if spec.cycle_time_s else "event"
-        lines.append(f"  0x{spec.frame_id:03X} {spec.name:<18} {cycle:>6}  "
+        lines.append(f"  0x{spec.frame_id:03X} {spec.name:<24} {cycle:>6}  "
                      f"{len(spec.payload_signals)} signals  ok (worst error "
                      f"{worst:.2f} resolution steps)")
     return lines

@@ -337,7 +337,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     realtime_only = sorted({f.kind for f in scenario.faults if f.kind in REALTIME_KINDS})
     if realtime_only:
         raise ScenarioError(f"{scenario.name}: the fault {', '.join(realtime_only)} needs a "
-                         f"real-time run (hil run --bus SPEC --realtime)")
+                            f"real-time run (hil run --bus SPEC --realtime)")
     scenario = driven_scenario(scenario, spec)
     setup = controller_setup(scenario, spec, setup)
     key = lockstep_key(scenario, spec)
