@@ -237,8 +237,6 @@ class SecOcSender:
     def take(self, name: str) -> int:
         """The next frame's freshness value, used up (it stays at the maximum when a key is
         exhausted, or the sender failed: the receiver then refuses every frame)."""
-        if self.failure is not None:
-            return FRESHNESS_MAX
         value = self.peek(name)
         nxt = min(value + 1, FRESHNESS_MAX)
         reservation = self.reservation

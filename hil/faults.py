@@ -37,7 +37,8 @@ Kinds (``messages`` names DBC messages; ``signal`` one of their signals):
 and, inside the controller rather than on the bus (:mod:`hil.controller_faults`): ``solver``
 (every QP solve fails) and ``non_finite`` (the filter's estimate turns NaN); and of a real-time
 run only (:mod:`hil.realtime`): ``restart``, the controller process killed (SIGKILL, as a
-crash) ``at_s`` after the plant's first frame and started again ``duration_s`` later.
+crash) ``at_s`` after the plant's first frame on the bus and started again ``duration_s``
+later (the fault must end before the run does).
 """
 
 from __future__ import annotations

@@ -198,6 +198,8 @@ class RunData:
     frames_sent: int = 0
     frames_recorded: int = 0
     controller_rejections: dict[str, int] = field(default_factory=dict)
+    #: the run's SecOC key (dbc.secoc), to read its frames as its nodes did; None without one
+    key: bytes | None = field(default=None, repr=False)
     plant_rejections: dict[str, int] = field(default_factory=dict)
     controller_counts: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
@@ -349,7 +351,7 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
         ctrl.prepare([scenario.speed_mps])
     else:
         designs.prepare(ctrl, [scenario.speed_mps])
-    data = RunData(scenario, spec, setup=setup)
+    data = RunData(scenario, spec, setup=setup, key=key)
     bus_spec = bus or f"virtual:hil-{uuid.uuid4().hex},preserve_timestamps=true"
     recorder = None
     if out_dir is not None:

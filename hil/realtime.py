@@ -31,11 +31,11 @@ from controller.node.authentication import SecOcParams
 from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
-from dbc.secoc import write_key
+from dbc.secoc import read_key, write_key
 from hil.faults import Fault
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
-from hil.scenario import Scenario
+from hil.scenario import Scenario, ScenarioError
 from plant_emulator.config import dump_plant_config
 from plant_emulator.node import GroundTruth
 
@@ -82,6 +82,10 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     A bus that cannot be opened raises :class:`BusOpenError` before any file is written."""
     db = load_database()
     scenario = driven_scenario(scenario, spec)
+    for fault in scenario.faults:
+        if fault.kind == "restart" and fault.end_s >= scenario.duration_s:
+            raise ScenarioError(f"{scenario.name}: the restart fault ends at {fault.end_s:g} s, "
+                                f"not before the run does ({scenario.duration_s:g} s)")
     try:
         bus = open_bus(bus_spec)
     except (ValueError, OSError, ImportError, can.CanError) as exc:
@@ -109,7 +113,8 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
     path_file, plant_file, config_file = files["path"], files["plant"], files["config"]
     truth_file, internals_file = out_dir / "truth.jsonl", out_dir / "internals.jsonl"
     data = RunData(scenario, spec, recording=out_dir / "traffic.mcap",
-                   setup=controller_setup(scenario, spec, setup))
+                   setup=controller_setup(scenario, spec, setup),
+                   key=None if key_file is None else read_key(key_file))
     py = [sys.executable, "-m"]
     # the recorder listens before any node speaks, so that nothing sent goes unrecorded
     recorder = Recorder(data.recording, db)
@@ -121,8 +126,11 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
     controller = None
     controller_err: list[str] = []
     failure: str | None = None
-    restart = next((f for f in scenario.faults if f.kind == "restart"), None)
+    restart = None if external_controller else next(
+        (f for f in scenario.faults if f.kind == "restart"), None)
     restarter: _Restarter | None = None
+    restarted = out_dir / "internals.restarted.jsonl"
+    restarted.unlink(missing_ok=True)  # an earlier run's, in the same directory
 
     def start_controller(internals: Path) -> tuple[subprocess.Popen, list[str]]:
         proc = subprocess.Popen(
@@ -136,7 +144,6 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
         if not external_controller:
             controller, controller_err = start_controller(internals_file)
             if restart is not None:
-                restarted = out_dir / "internals.restarted.jsonl"
                 restarter = _Restarter(controller, restart, plant_started.seen,
                                        lambda: start_controller(restarted))
                 restarter.start()
@@ -153,10 +160,13 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
         time.sleep(0.1)  # the last frames in flight
     finally:
         if restarter is not None:
+            restarter.plant_done.set()  # a restart not due yet is not carried out
             restarter.join()
-            failure = restarter.failure or failure
+            failure = failure or restarter.failure
             if restarter.restarted is not None:
                 controller, controller_err = restarter.restarted
+            elif restarter.killed:
+                controller = None  # killed by the fault and not started again: no summary
         if controller is not None:
             failure = _stop_controller(controller, data, controller_err) or failure
         notifier.stop()
@@ -169,7 +179,8 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
         data.truth.append(GroundTruth(**{k: row[k] for k in names}))
     data.frames_recorded = recorder.stats.frames_recorded
     data.frames_sent = data.frames_recorded
-    for part in (internals_file, out_dir / "internals.restarted.jsonl"):  # a restart's second
+    parts = [internals_file, *([restarted] if restarted.exists() else [])]
+    for part in parts:  # the restarted process's after the first's
         if part.exists():
             data.internals += [json.loads(line) for line in part.read_text().splitlines()]
     return data
@@ -189,26 +200,36 @@ class _FirstFrom(can.Listener):
 
 
 class _Restarter(threading.Thread):
-    """The ``restart`` fault of a real-time run: ``fault.at_s`` after the plant's first frame the
-    controller process is killed (SIGKILL: no last frame, as a crash), and ``fault.duration_s``
-    later started again with the same configuration (its key and freshness file included)."""
+    """The ``restart`` fault of a real-time run: ``fault.at_s`` after the plant's first frame on
+    the bus the controller process is killed (SIGKILL: no last frame, as a crash), and
+    ``fault.duration_s`` later started again with the same configuration (its key and freshness
+    file included). Nothing is done once ``plant_done`` is set (the plant has ended). The run's
+    controller counts are then the restarted process's (the killed one leaves no summary)."""
 
-    def __init__(self, controller: subprocess.Popen, fault: Fault, plant_started: threading.Event,
+    def __init__(self, controller: subprocess.Popen, fault: Fault,
+                 plant_started: threading.Event,
                  start: Callable[[], tuple[subprocess.Popen, list[str]]]) -> None:
         super().__init__(daemon=True)
-        self._controller, self._fault, self._started, self._start = (
+        self._controller, self._fault, self._plant_started, self._start = (
             controller, fault, plant_started, start)
+        self.plant_done = threading.Event()
+        self.killed = False
         self.restarted: tuple[subprocess.Popen, list[str]] | None = None
         self.failure: str | None = None
 
     def run(self) -> None:
-        if not self._started.wait(timeout=60.0):
-            self.failure = "restart fault: the plant sent nothing within 60 s"
+        deadline = time.monotonic() + 60.0
+        while not self._plant_started.wait(timeout=0.05):
+            if self.plant_done.is_set() or time.monotonic() > deadline:
+                self.failure = "restart fault: the plant sent nothing"
+                return
+        if self.plant_done.wait(self._fault.at_s):
             return
-        time.sleep(self._fault.at_s)
         self._controller.kill()
         self._controller.wait()
-        time.sleep(self._fault.duration_s)
+        self.killed = True
+        if self.plant_done.wait(self._fault.duration_s):
+            return
         try:
             self.restarted = self._start()
         except RuntimeError as exc:
@@ -265,4 +286,5 @@ def _wait_for_line(proc: subprocess.Popen, marker: str, timeout_s: float) -> lis
                                f"{''.join(seen).strip()}")
         seen.append(line)
     proc.kill()
+    proc.wait()
     raise RuntimeError(f"controller node not ready after {timeout_s} s")

@@ -19,6 +19,7 @@ from controller.law.limiter import SteeringLimits
 from controller.law.model import G_MPS2
 from controller.node.modes import NodeConfig
 from dbc.codec import Decoded, Receiver, VehicleDatabase, load_database
+from dbc.secoc import SecOcReceiver
 from hil import cones, geometry
 from hil.harness import RunData, judged_mask, truth_arrays
 from hil.mcap_reader import iter_frames
@@ -37,15 +38,31 @@ def frame_bits(dlc: int) -> int:
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
+def _receiver(db: VehicleDatabase, key: bytes | None) -> Receiver:
+    """A receiver of the recorded frames as the run's nodes received them: with the run's key
+    (:attr:`hil.harness.RunData.key`) the frames that fail authentication (a forger's) are
+    not the controller's nor the driver's."""
+    return Receiver(db, authentication=None if key is None else SecOcReceiver(key))
+
+
+def _syncs(db: VehicleDatabase, names: tuple[str, ...]) -> set[int]:
+    """The frame ids of the freshness syncs of ``names``: a keyed receiver must take them too."""
+    return {db.spec(sync).frame_id for n in names if (sync := db.sync_for(n)) is not None}
+
+
 def command_limits(frames: list, db: VehicleDatabase,
-                   limits: SteeringLimits | None = None) -> dict[str, Any]:
+                   limits: SteeringLimits | None = None, key: bytes | None = None
+                   ) -> dict[str, Any]:
     """Max |angle| and max |rate| of the SteeringCommand frames as recorded [deg, deg/s], and
-    the share of enabled frames at ``limits``' rate limit (the run's; default SteeringLimits)."""
+    the share of enabled frames at ``limits``' rate limit (the run's; default SteeringLimits);
+    with the run's ``key``, of the authentic frames only."""
     limits = limits or SteeringLimits()
     spec = db.spec("SteeringCommand")
-    rx = Receiver(db)
+    rx, syncs = _receiver(db, key), _syncs(db, ("SteeringCommand",))
     angles, times, enabled = [], [], []
     for msg in frames:
+        if msg.arbitration_id in syncs:
+            rx.check(msg)
         if msg.arbitration_id != spec.frame_id:
             continue
         d = rx.check(msg)
@@ -85,21 +102,24 @@ def command_limits(frames: list, db: VehicleDatabase,
     }
 
 
-def driver_override_releases(frames: list, db: VehicleDatabase,
-                             torque_threshold_nm: float) -> list[dict[str, Any]]:
+def driver_override_releases(frames: list, db: VehicleDatabase, torque_threshold_nm: float,
+                             key: bytes | None = None) -> list[dict[str, Any]]:
     """Each takeover by the driver while the controller steered, and how long the controller
     took to let go, from the frames as recorded: the action's time is the first DriverRequest
     frame that shows it (BrakePressed rising, or |DriverSteerTorque| reaching
     ``torque_threshold_nm`` [N m]) while the last SteeringCommand was enabled; the release is the
     first SteeringCommand after it with SteerEnable clear. ``at_s`` counts from the first frame;
-    ``released_after_s`` [s] is None when the controller never let go."""
+    ``released_after_s`` [s] is None when the controller never let go. With the run's ``key``
+    only the authentic frames count (a forged takeover is not one)."""
     names = {db.spec(n).frame_id: n for n in ("DriverRequest", "SteeringCommand")}
-    rx = Receiver(db)
+    rx, syncs = _receiver(db, key), _syncs(db, ("DriverRequest", "SteeringCommand"))
     t0 = frames[0].timestamp if frames else 0.0
     enabled = braking = over = False
     waiting: list[dict[str, Any]] = []
     out: list[dict[str, Any]] = []
     for msg in frames:
+        if msg.arbitration_id in syncs:
+            rx.check(msg)
         name = names.get(msg.arbitration_id)
         if name is None:
             continue
@@ -177,7 +197,8 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
     e_psi = np.abs(truth["e_psi_rad"][judged])
     a_y = np.abs(truth["lat_accel_mps2"][judged])
     frames = list(iter_frames(data.recording)) if data.recording is not None else data.frames
-    limits = command_limits(frames, db, data.setup.limits if data.setup is not None else None)
+    limits = command_limits(frames, db, data.setup.limits if data.setup is not None else None,
+                            data.key)
     bits = sum(frame_bits(len(m.data)) for m in frames)
     # the span the frames cover (a real-time run has start-up and tear-down around it)
     duration = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else sc.duration_s
@@ -201,7 +222,7 @@ def run_metrics(data: RunData, db: VehicleDatabase | None = None) -> dict[str, A
         corridors = {"cone_strikes": int(strikes.count)}
     modes = Counter([c.mode.name for c in data.cycles] + [r["mode"] for r in data.internals])
     node = data.setup.node if data.setup is not None else NodeConfig()
-    overrides = driver_override_releases(frames, db, node.driver_torque_threshold_nm)
+    overrides = driver_override_releases(frames, db, node.driver_torque_threshold_nm, data.key)
     return {
         "scenario": sc.name,
         "profile": data.spec.profile,

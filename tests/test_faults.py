@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -115,6 +116,20 @@ def test_babble_and_forge_come_from_a_third_sender_in_time_order() -> None:
     assert sum(f.arbitration_id == 0x7FF for f in frames) == 100
     forged = [Receiver(DB).check(f) for f in frames if f.arbitration_id == 0x80]
     assert len(forged) == 5 and all(isinstance(d, Decoded) for d in forged[:1])
+
+
+def test_a_forged_takeover_is_not_reported_as_one() -> None:
+    """The report reads the recorded frames as the controller did, with the run's key: the
+    forger's DriverRequest frames (3 N m of hand torque) are not the driver's takeovers."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario
+
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=4.0, faults=(
+        parse_faults([{"kind": "forge", "messages": ["DriverRequest"], "value": 3.0,
+                       "at_s": 2.0, "duration_s": 1.0}], DB)))
+    m = run_metrics(run_lockstep(scenario, RunSpec("robust")))
+    assert m["driver_overrides"] == [] and m["steering_limits_respected"]
 
 
 def test_a_forger_with_the_key_authenticates_its_frames_and_one_without_does_not() -> None:

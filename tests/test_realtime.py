@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: Path):
     out = tmp_path / "rt"
+    # an earlier run's restarted controller's internals in the same directory are not this run's
+    out.mkdir()
+    (out / "internals.restarted.jsonl").write_text('{"mode": "ACTIVE"}\n' * 50)
     # a non-default horizon, set through the harness's --config, must reach the process
     config = tmp_path / "car.toml"
     config.write_text("[lookahead]\nhorizon = 12\n")
@@ -62,6 +66,8 @@ def test_realtime_run_as_separate_processes_over_udp_multicast(netns, tmp_path: 
     # authenticated with the run's own key, which is gone with the run
     assert written.secoc.key_file and not Path(written.secoc.key_file).exists()
     rows = [json.loads(line) for line in (out / "internals.jsonl").read_text().splitlines()]
+    assert sum(report["modes"].values()) == len(rows) and not (
+        out / "internals.restarted.jsonl").exists()
     plans = {len(r["nominal_inputs"]) for r in rows if r["mode"] == "ACTIVE"}
     assert plans == {12}, plans
     assert report["profile"] == "tubesteer" and report["controller"] == "robust"
@@ -114,3 +120,16 @@ def test_a_restart_fault_is_refused_in_lockstep(tmp_path: Path):
                         + '\n[[faults]]\nkind = "restart"\nat_s = 2.0\nduration_s = 0.3\n')
     assert main(["run", "--scenario", str(scenario), "--out", str(tmp_path / "o"),
                  "--duration", "1"]) == 2
+
+
+def test_a_restart_fault_that_does_not_end_before_the_run_is_refused(tmp_path: Path):
+    from hil.harness import RunSpec
+    from hil.realtime import run_processes
+    from hil.scenario import ScenarioError, load_scenario
+
+    scenario = tmp_path / "restart.toml"
+    scenario.write_text((ROOT / "hil" / "scenarios" / "paper_60kph_mu04_nominal.toml").read_text()
+                        + '\n[[faults]]\nkind = "restart"\nat_s = 5.0\nduration_s = 0.3\n')
+    short = replace(load_scenario(str(scenario)), duration_s=5.0)
+    with pytest.raises(ScenarioError, match=r"restart fault ends at 5\.3 s"):
+        run_processes(short, RunSpec("robust"), tmp_path / "o", "virtual")

@@ -502,12 +502,20 @@ def test_a_used_up_or_unreadable_freshness_file_is_refused(tmp_path: Path) -> No
 
 
 @pytest.mark.skipif(os.getuid() != 0, reason="giving a file to another user needs root")
-def test_a_key_file_of_another_user_is_refused(tmp_path: Path) -> None:
+@pytest.mark.parametrize("uid", [1, 12345])
+def test_a_key_file_of_another_user_is_refused(tmp_path: Path, uid: int) -> None:
     f = tmp_path / "k"
     write_key(f)
-    os.chown(f, 12345, 12345)
-    with pytest.raises(KeyFileError, match="owned by uid 12345"):
+    os.chown(f, uid, uid)
+    with pytest.raises(KeyFileError, match=f"owned by uid {uid}"):
         read_key(f)
+
+
+def test_the_last_block_of_a_key_ends_at_its_last_value(tmp_path: Path) -> None:
+    f = tmp_path / "freshness"
+    f.write_text(f"{FRESHNESS_MAX - 10}\n")
+    assert FreshnessReservation(f, block=64).reserve() == (FRESHNESS_MAX - 10, FRESHNESS_MAX)
+    assert int(f.read_text()) == FRESHNESS_MAX
 
 
 def test_the_driver_s_requests_are_authenticated_by_the_eps_and_checked_by_the_controller(
