@@ -37,8 +37,8 @@ bench: $(STAMP)
 	# instructions per latency window, the host-independent measure (needs valgrind)
 	-$(PY) -m tools.window_count
 
-# mutation testing of the safety code: the limiter, the codec's and E2E checks, the EPS's
-# acceptance (about 5 minutes on 2 cores; docs/mutation.md)
+# mutation testing of the safety code: the limiter, the codec's, E2E and SecOC checks, the
+# EPS's acceptance (about 10 minutes on 2 cores; docs/mutation.md)
 mutate: $(STAMP)
 	$(PY) -m tools.mutate
 
