@@ -31,18 +31,14 @@ import cantools
 
 from dbc.e2e import COUNTER_MODULUS, counter_delta, e2e_p01_crc
 from dbc.secoc import (
-    FRESHNESS_HIGH_SIGNAL,
-    FRESHNESS_LOW_BITS,
     FRESHNESS_OF_ATTRIBUTE,
-    FRESHNESS_SIGNAL,
-    MAC_BITS,
-    MAC_SIGNAL,
     SECOC_SIGNALS,
     Authenticator,
     SecOcReceiver,
     SecOcSender,
     Verdict,
 )
+from dbc.secoc_layout import SecOcLayout, secoc_layout
 
 CRC_SIGNAL = "E2E_CRC"
 COUNTER_SIGNAL = "E2E_Counter"
@@ -107,18 +103,6 @@ class SignalSpec:
 
 
 @dataclass(frozen=True)
-class SecOcLayout:
-    """Where a secured or sync message keeps its SecOC fields: the byte range [start, stop) of
-    the freshness byte (or, for a sync, the high part of the freshness) and of the MAC, both
-    byte-aligned little-endian unsigned fields; ``serves`` is the secured message a sync is
-    for (None for a secured message)."""
-
-    freshness: tuple[int, int]
-    mac: tuple[int, int]
-    serves: str | None = None
-
-
-@dataclass(frozen=True)
 class MessageSpec:
     """What the DBC says of one message, in the units the nodes use."""
 
@@ -168,7 +152,7 @@ class VehicleDatabase:
             if data_id is None:
                 raise ValueError(f"message {m.name} has no E2EDataID attribute")
             max_delta = _attribute(m, "E2EMaxDeltaCounter") or 2
-            secoc = _secoc_layout(db, m)
+            secoc = secoc_layout(db, m, _attribute(m, FRESHNESS_OF_ATTRIBUTE))
             specs[m.name] = MessageSpec(
                 name=m.name,
                 frame_id=m.frame_id,
@@ -263,21 +247,14 @@ class VehicleDatabase:
         full[COUNTER_SIGNAL] = counter
         layout = spec.secoc
         if layout is not None:
-            if layout.serves is None:
-                full[FRESHNESS_SIGNAL] = freshness & ((1 << FRESHNESS_LOW_BITS) - 1)
-                freshness_of_mac = freshness
-            else:
-                full[FRESHNESS_HIGH_SIGNAL] = freshness >> FRESHNESS_LOW_BITS
-                freshness_of_mac = full[FRESHNESS_HIGH_SIGNAL] << FRESHNESS_LOW_BITS
-            full[MAC_SIGNAL] = 0
+            secoc_fields, mac_freshness = layout.fields(freshness)
+            full.update(secoc_fields)
         try:
             data = bytearray(self._messages[name].encode(full, scaling=True, strict=False))
         except (cantools.database.EncodeError, ValueError, KeyError) as exc:
             raise ValueError(f"{name}: {exc}") from exc
         if layout is not None and authenticator is not None:
-            start, stop = layout.mac
-            mac = authenticator.mac(spec.data_id, bytes(data[1:]), freshness_of_mac)
-            data[start:stop] = mac.to_bytes(stop - start, "little")
+            layout.sign(data, authenticator, spec.data_id, mac_freshness)
         data[0] = e2e_p01_crc(spec.data_id, bytes(data[1:]))
         return bytes(data)
 
@@ -339,54 +316,6 @@ def _range_checks(message: cantools.database.Message) -> _RangeChecks:
         signals.append((s.name, low, high, s.conversion, choices))
         limits[s.name] = (s.minimum, s.maximum)
     return _RangeChecks(frozenset(name for name, *_ in signals), tuple(signals), limits)
-
-
-def _verify(auth: SecOcReceiver, spec: MessageSpec, layout: SecOcLayout, data: bytes
-            ) -> Verdict:
-    """The SecOC verdict on the frame ``data`` of a secured or sync message."""
-    (f0, f1), (m0, m1) = layout.freshness, layout.mac
-    mac = int.from_bytes(data[m0:m1], "little")
-    authentic = data[1:m0] + bytes(m1 - m0) + data[m1:]
-    fresh = int.from_bytes(data[f0:f1], "little")
-    if layout.serves is not None:
-        return auth.verify_sync(layout.serves, spec.data_id, authentic, fresh, mac)
-    return auth.verify(spec.name, spec.data_id, authentic, fresh, mac)
-
-
-def _byte_field(message: cantools.database.Message, name: str, bits: int) -> tuple[int, int]:
-    """The byte range of a SecOC field, which must be a byte-aligned little-endian unsigned
-    raw field of ``bits`` bits."""
-    sig = message.get_signal_by_name(name)
-    if (sig.length != bits or sig.start % 8 or sig.byte_order != "little_endian"
-            or sig.is_signed or sig.scale != 1 or sig.offset != 0):
-        raise ValueError(f"message {message.name}: {name} must be an unsigned little-endian "
-                         f"field of {bits} bits starting on a byte, scale 1")
-    return sig.start // 8, sig.start // 8 + bits // 8
-
-
-def _secoc_layout(db: cantools.database.Database,
-                  message: cantools.database.Message) -> SecOcLayout | None:
-    """The SecOC fields of ``message`` (dbc.secoc), checked; None for a message without."""
-    names = {s.name for s in message.signals}
-    serves_id = _attribute(message, FRESHNESS_OF_ATTRIBUTE)
-    if serves_id is not None and serves_id > 0:
-        served = next((m for m in db.messages if m.frame_id == serves_id), None)
-        if served is None or FRESHNESS_SIGNAL not in {s.name for s in served.signals}:
-            raise ValueError(f"message {message.name}: {FRESHNESS_OF_ATTRIBUTE} {serves_id} is "
-                             f"not a secured message of the DBC")
-        if not {FRESHNESS_HIGH_SIGNAL, MAC_SIGNAL} <= names:
-            raise ValueError(f"message {message.name}: a sync needs the signals "
-                             f"{FRESHNESS_HIGH_SIGNAL} and {MAC_SIGNAL}")
-        return SecOcLayout(
-            _byte_field(message, FRESHNESS_HIGH_SIGNAL, 32 - FRESHNESS_LOW_BITS),
-            _byte_field(message, MAC_SIGNAL, MAC_BITS), served.name)
-    if FRESHNESS_SIGNAL in names or MAC_SIGNAL in names:
-        if not {FRESHNESS_SIGNAL, MAC_SIGNAL} <= names:
-            raise ValueError(f"message {message.name}: a secured message needs the signals "
-                             f"{FRESHNESS_SIGNAL} and {MAC_SIGNAL}")
-        return SecOcLayout(_byte_field(message, FRESHNESS_SIGNAL, FRESHNESS_LOW_BITS),
-                           _byte_field(message, MAC_SIGNAL, MAC_BITS))
-    return None
 
 
 def load_database(path: str | Path | None = None) -> VehicleDatabase:
@@ -479,7 +408,8 @@ class Receiver:
         spec, values, counter = result
         ts = float(msg.timestamp)
         if spec.secoc is not None and self.authentication is not None:
-            verdict = _verify(self.authentication, spec, spec.secoc, bytes(msg.data))
+            verdict = spec.secoc.verify(self.authentication, spec.name, spec.data_id,
+                                        bytes(msg.data))
             if verdict in _SECOC_REJECTIONS:
                 return Rejected(_SECOC_REJECTIONS[verdict], spec.frame_id,
                                 f"SecOC: {verdict.value}", ts, spec.name)

@@ -427,6 +427,14 @@ def test_a_sync_takes_the_receiver_to_its_block_and_not_before() -> None:
      ["SecOC_Freshness", "8 bits"]),
     ('BA_ "SecOCFreshnessOf" BO_ 129 128;', 'BA_ "SecOCFreshnessOf" BO_ 129 256;',
      ["SteeringCommandFreshness", "256", "not a secured message"]),
+    # a secured message with one of its two fields, either one
+    (' SG_ SecOC_MAC : 40|24@1+ (1,0) [0|16777215] "" Plant\n\nBO_ 129', '\nBO_ 129',
+     ["SteeringCommand", "needs the signals SecOC_Freshness and SecOC_MAC"]),
+    (' SG_ SecOC_Freshness : 32|8@1+ (1,0) [0|255] "" Plant\n', '',
+     ["SteeringCommand", "needs the signals SecOC_Freshness and SecOC_MAC"]),
+    # a sync without the freshness it carries
+    (' SG_ SecOC_FreshnessHigh : 16|24@1+ (1,0) [0|16777215] "" Plant\n', '',
+     ["SteeringCommandFreshness", "a sync needs the signals"]),
 ])
 def test_a_dbc_whose_secoc_fields_the_codec_cannot_use_is_refused(tmp_path: Path, old: str,
                                                                   new: str,
@@ -547,3 +555,14 @@ def test_the_driver_s_requests_are_authenticated_by_the_eps_and_checked_by_the_c
         other.on_frame(f, f.timestamp)
     assert other.monitor.last_accepted_s.get("DriverRequest") is None
     assert other.monitor.rejected["not_synchronized"] > 0
+
+
+def test_a_freshness_attribute_of_0_says_a_message_is_no_sync(tmp_path: Path) -> None:
+    """0 is the attribute's default: written out for a message, it serves nothing."""
+    text = (ROOT / "dbc" / "vehicle.dbc").read_text()
+    dbc = tmp_path / "explicit.dbc"
+    dbc.write_text(text.replace('BA_ "E2EDataID" BO_ 256 4352;',
+                                'BA_ "E2EDataID" BO_ 256 4352;\nBA_ "SecOCFreshnessOf" BO_ 256 0;'))
+    db = load_database(dbc)
+    assert db.spec("VehicleDynamics").secoc is None
+    assert db.sync_for("SteeringCommand") == "SteeringCommandFreshness"

@@ -46,8 +46,11 @@ TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("crc8_sae_j1850", "e2e_p01_crc", "counter_delta"),
         ("tests/test_e2e.py", "tests/test_dbc.py")),
     "dbc/codec.py": (
-        ("encode", "decode", "check", "_range_checks", "_verify"),
+        ("encode", "decode", "check", "_range_checks"),
         ("tests/test_e2e.py", "tests/test_dbc.py", "tests/test_secoc.py")),
+    "dbc/secoc_layout.py": (
+        ("fields", "sign", "verify", "_byte_field", "secoc_layout"),
+        ("tests/test_secoc.py",)),
     "dbc/secoc.py": (
         ("read_key", "mac", "take", "take_sync", "verify", "verify_sync", "reserve"),
         ("tests/test_secoc.py",)),
