@@ -14,8 +14,11 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from controller.law.path import ReferencePath
+from controller.law.path_file import write_csv
 from controller.node.params import load_params
 from dbc.codec import load_database
 
@@ -81,9 +84,16 @@ def test_a_controller_killed_and_restarted_is_taken_back_and_does_not_engage_by_
     centre; the restarted node continues its freshness (the EPS takes its frames at once: none
     refused as a replay) and, the driver still holding the switch, stays in
     STANDBY (EngageHeld) without ever enabling a command."""
+    # a straight road: the car, left to the EPS's centred wheel, stays on it while the
+    # restarted node starts (on the lane change it ran off the path first on a slow host)
+    x = np.linspace(0.0, 400.0, 801)
+    write_csv(ReferencePath.from_points(x, np.zeros_like(x)), tmp_path / "straight.csv")
     scenario = tmp_path / "restart.toml"
-    scenario.write_text((ROOT / "hil" / "scenarios" / "paper_60kph_mu04_nominal.toml").read_text()
-                        + '\n[[faults]]\nkind = "restart"\nat_s = 2.0\nduration_s = 0.3\n')
+    scenario.write_text('name = "restart_on_a_straight"\ngroup = "check"\n'
+                        'description = "The controller killed and restarted on a straight."\n'
+                        'duration_s = 7.0\n[path]\nkind = "csv"\nfile = "straight.csv"\n'
+                        '[initial]\nspeed_kmh = 60.0\n[driver]\nengage_at_s = 0.2\n'
+                        '[[faults]]\nkind = "restart"\nat_s = 2.0\nduration_s = 0.3\n')
     out = tmp_path / "rt"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
     proc = netns.popen([sys.executable, "-m", "hil", "run", "--scenario", str(scenario),
