@@ -172,6 +172,10 @@ class VehicleDatabase:
         self._specs = specs
         self._syncs = {s.secoc.serves: s.name for s in specs.values()
                        if s.secoc is not None and s.secoc.serves is not None}
+        # every how many frames of a secured message its sync goes: the sync's cycle time over
+        # the message's (worked out once: a sender asks every frame)
+        self._sync_every = {name: _frames_per(specs[sync], specs[name])
+                            for name, sync in self._syncs.items()}
         self._by_id = {s.frame_id: s for s in specs.values()}
         self._messages = {m.name: m for m in db.messages}
         self._range_checks = {m.name: _range_checks(m) for m in db.messages}
@@ -199,11 +203,8 @@ class VehicleDatabase:
 
     def sync_every(self, name: str) -> int:
         """Every how many frames of the secured message ``name`` its sync goes out: the sync's
-        cycle time over the message's (1 where either has none)."""
-        sync = self._syncs.get(name)
-        own = self._specs[name].cycle_time_s
-        cycle = None if sync is None else self._specs[sync].cycle_time_s
-        return max(1, round(cycle / own)) if cycle and own else 1
+        cycle time over the message's (1 where either has none, or it has no sync)."""
+        return self._sync_every.get(name, 1)
 
     def signal_range(self, message: str, signal: str) -> tuple[float, float]:
         """[min, max] of a signal in physical units."""
@@ -316,6 +317,11 @@ def _range_checks(message: cantools.database.Message) -> _RangeChecks:
         signals.append((s.name, low, high, s.conversion, choices))
         limits[s.name] = (s.minimum, s.maximum)
     return _RangeChecks(frozenset(name for name, *_ in signals), tuple(signals), limits)
+
+
+def _frames_per(sync: MessageSpec, secured: MessageSpec) -> int:
+    cycle, own = sync.cycle_time_s, secured.cycle_time_s
+    return max(1, round(cycle / own)) if cycle and own else 1
 
 
 def load_database(path: str | Path | None = None) -> VehicleDatabase:

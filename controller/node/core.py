@@ -57,7 +57,7 @@ from controller.law.preview import preview_hints
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
-from controller.node.driver_override import OverrideState, next_override
+from controller.node.driver_override import DriverRequestState
 from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
@@ -142,15 +142,7 @@ class ControllerCore:
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
-        self._engage = False
-        #: whether a DriverRequest has been taken yet (until then the request counts as held)
-        self._driver_heard = False
-        self._brake = False
-        self._driver_torque_nm = 0.0
-        # the release latch, as after a takeover: engaging needs the request seen off first
-        self.override = OverrideState(released_by=FaultReason.ENGAGE_HELD
-                                      if self.setup.node.engage_needs_release
-                                      else FaultReason.NONE)
+        self.driver = DriverRequestState(self.setup.node.engage_needs_release)
         self._pose_status = POSE_STATUS_INVALID
         self._position: _Pose | None = None
         self._pose_xy_psi: tuple[float, float, float] | None = None
@@ -230,10 +222,8 @@ class ControllerCore:
 
     def _on_driver(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
-        self._engage = bool(d.values["EngageRequest"])
-        self._driver_heard = True
-        self._brake = bool(d.values["BrakePressed"])
-        self._driver_torque_nm = d.values["DriverSteerTorque"]
+        self.driver.take(bool(d.values["EngageRequest"]), bool(d.values["BrakePressed"]),
+                         d.values["DriverSteerTorque"])
 
     def _on_position(self, d: Decoded, now_s: float) -> None:
         x, y = d.values["PoseX"], d.values["PoseY"]
@@ -323,7 +313,7 @@ class ControllerCore:
         fields = self._record_fields(pending)
         try:
             self.law.observe(self._steer_meas, self._steer_time_s,
-                             follows(self.mode.mode.steering, self._eps, self._driver_torque_nm,
+                             follows(self.mode.mode.steering, self._eps, self.driver.torque_nm,
                                      self.setup.node.driver_torque_threshold_nm))
         except Exception:  # what the law learns is not worth a fault: it keeps what it had
             self.counts["learning_errors"] += 1
@@ -380,7 +370,7 @@ class ControllerCore:
         # each input is stale until it arrives again, rather than fresh until the clock is back
         self.monitor.forget()
         # the torque's hold time was taken on the old time line too
-        self.override = OverrideState(None, self.override.released_by)
+        self.driver.restart_time_line()
         # the filter's time, the pose half and the plan are all on the old time line
         self.estimator.reset()
         self._position = None
@@ -429,14 +419,11 @@ class ControllerCore:
         # the EPS's own override while it followed this controller: the driver has the wheel
         # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)
         eps_override = steering and self._eps.gave_way_to_driver
-        # before the driver's first request the switch may be held: the start latch stays
-        held = self._engage or not self._driver_heard
-        self.override = next_override(self.override, now_s, held, self._brake,
-                                      self._driver_torque_nm, cfg.driver_torque_threshold_nm,
-                                      cfg.driver_torque_time_s, eps_override)
+        released_by = self.driver.step(now_s, cfg.driver_torque_threshold_nm,
+                                       cfg.driver_torque_time_s, eps_override)
         before = self.mode.mode
-        self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self._engage, actuator_fault,
-                                                    ready, self.override.released_by,
+        self.mode = next_mode(self.mode, ModeInputs(now_s, problem, self.driver.engage,
+                                                    actuator_fault, ready, released_by,
                                                     cfg.shadow),
                               cfg.fault_time_s)
         mode = self.mode.mode

@@ -54,3 +54,37 @@ def next_override(state: OverrideState, now_s: float, engage_requested: bool,
     if eps_override or (since is not None and now_s - since >= torque_time_s - 1e-9):
         return OverrideState(since, FaultReason.DRIVER_TORQUE)
     return OverrideState(since)
+
+
+class DriverRequestState:
+    """The driver's request as the node last accepted it (DriverRequest: the engage switch, the
+    brake pedal, the hand torque [N m]) and the release latch over it. With
+    ``engage_needs_release`` the latch starts set (ENGAGE_HELD): a node started while the
+    switch is held engages only on a new press; until the first request the switch counts as
+    held."""
+
+    def __init__(self, engage_needs_release: bool) -> None:
+        self.engage = False
+        self.brake = False
+        self.torque_nm = 0.0
+        self._heard = False
+        self.override = OverrideState(released_by=FaultReason.ENGAGE_HELD
+                                      if engage_needs_release else FaultReason.NONE)
+
+    def take(self, engage: bool, brake: bool, torque_nm: float) -> None:
+        """An accepted DriverRequest's values."""
+        self.engage, self.brake, self.torque_nm = engage, brake, torque_nm
+        self._heard = True
+
+    def step(self, now_s: float, torque_threshold_nm: float, torque_time_s: float,
+             eps_override: bool) -> FaultReason:
+        """One cycle of the latch at ``now_s`` [s] (:func:`next_override`); what released the
+        steering (NONE if nothing did)."""
+        held = self.engage or not self._heard
+        self.override = next_override(self.override, now_s, held, self.brake, self.torque_nm,
+                                      torque_threshold_nm, torque_time_s, eps_override)
+        return self.override.released_by
+
+    def restart_time_line(self) -> None:
+        """Forget the torque's hold time (taken on a clock that stepped back); keep the latch."""
+        self.override = OverrideState(None, self.override.released_by)
