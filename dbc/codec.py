@@ -56,15 +56,17 @@ class RejectReason(enum.Enum):
     COUNTER_JUMPED = "counter_jumped"
     OUT_OF_RANGE = "out_of_range"
     #: secured messages (dbc.secoc): no sync heard yet, a MAC that does not verify, a frame
-    #: whose freshness was used before
+    #: whose freshness was used before, a receiver that cannot record what it accepts
     NOT_SYNCHRONIZED = "not_synchronized"
     MAC_FAILED = "mac_failed"
     REPLAYED = "replayed"
+    NOT_RECORDED = "not_recorded"
 
 
 _SECOC_REJECTIONS = {Verdict.NOT_SYNCHRONIZED: RejectReason.NOT_SYNCHRONIZED,
                      Verdict.MAC_FAILED: RejectReason.MAC_FAILED,
-                     Verdict.REPLAYED: RejectReason.REPLAYED}
+                     Verdict.REPLAYED: RejectReason.REPLAYED,
+                     Verdict.NOT_RECORDED: RejectReason.NOT_RECORDED}
 #: the reasons a frame fails authentication
 SECOC_REJECTIONS = frozenset(_SECOC_REJECTIONS.values())
 

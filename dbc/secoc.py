@@ -31,8 +31,11 @@ A key is 16 bytes, kept as 32 hex digits in a file that only its owner may read
 freshness must never repeat under one key: a sender that restarts continues from a value it
 reserved in a file (:class:`FreshnessReservation`); without one it starts at 0, which a
 receiver that heard it before refuses until it restarts too (the harness makes a fresh key per
-run instead). 2^32 frames (2.7 years of a 50 Hz message) exhaust a key: the freshness then stays
-at its last value, every frame is refused as a replay, and the key must be replaced.
+run instead). A receiver that restarts forgets what it took, and could then be synchronised by
+a replayed sync and fed the frames after it, unless it keeps a bound on what it took in a file
+(:class:`AcceptedFreshness`). 2^32 frames (2.7 years of a 50 Hz message) exhaust a key: the
+freshness then stays at its last value, every frame is refused as a replay, and the key must be
+replaced.
 """
 
 from __future__ import annotations
@@ -147,6 +150,26 @@ class Verdict(enum.Enum):
     NOT_SYNCHRONIZED = "not_synchronized"
     MAC_FAILED = "mac_failed"
     REPLAYED = "replayed"
+    #: the receiver cannot record what it accepts (:class:`AcceptedFreshness`): it takes nothing
+    NOT_RECORDED = "not_recorded"
+
+
+def _write_synced(path: Path, text: str) -> None:
+    """Replace ``path`` with ``text`` atomically (mode 0600), the file and the rename synced:
+    after a crash or a power cut it holds either the old text or the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    # the rename itself survives a power cut only once the directory is synced
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)
 
 
 @dataclass
@@ -169,19 +192,7 @@ class FreshnessReservation:
                 raise ValueError(f"freshness file {self.path}: every freshness value of this "
                                  f"key has been used; replace the key (and this file)")
             end = min(start + self.block, FRESHNESS_MAX)
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w", encoding="ascii") as f:
-                f.write(f"{end}\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-            # the rename itself survives a power cut only once the directory is synced
-            directory = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(directory)
-            finally:
-                os.close(directory)
+            _write_synced(self.path, f"{end}\n")
         return start, end
 
     def _stored(self) -> int:
@@ -255,29 +266,93 @@ class SecOcSender:
         return due and self.failure is None
 
 
+class AcceptedFreshness:
+    """A bound, kept in a file across a receiver's restarts, on the freshness it has accepted:
+    per secured message, a value above every one it took a frame of.
+
+    The receiver writes the bound (atomically, synced) ``ahead`` values beyond a frame's before
+    it takes the first frame at or past the bound it has, so once every ``ahead`` frames of a
+    message (every 0.32 s of a 50 Hz message at the default 16), never in between. Started
+    again with it, the receiver takes only frames from the bound on: none it took before can be
+    replayed to it, from this session or an earlier one, and a replayed sync changes nothing.
+    The sender it was hearing, which carries on, is taken again after at most ``ahead`` - 1
+    of its frames and without waiting for a sync (one that started again from its own reserved
+    freshness is taken at its first sync). The file holds one line per message,
+    ``NAME BOUND``; a missing file is an empty record."""
+
+    def __init__(self, path: str | Path, ahead: int = 16) -> None:
+        if not 1 <= ahead <= 1 << FRESHNESS_LOW_BITS:
+            raise ValueError(f"ahead must be in [1, {1 << FRESHNESS_LOW_BITS}] (a bound further "
+                             f"ahead than a block is not reached by the frame it follows), "
+                             f"got {ahead}")
+        self.path = Path(path)
+        self.ahead = ahead
+        self.bounds: dict[str, int] = self._read()
+
+    def _read(self) -> dict[str, int]:
+        """The bounds in the file; ValueError (naming the file and line) for one that does not
+        hold a record, OSError for one that cannot be read."""
+        if not self.path.exists():
+            return {}
+        text = self.path.read_bytes().decode("ascii", errors="replace")
+        bounds: dict[str, int] = {}
+        for number, line in enumerate(text.splitlines(), start=1):
+            name, _, value = line.strip().partition(" ")
+            if (not name.isidentifier() or not value.isdigit() or int(value) > FRESHNESS_MAX + 1
+                    or name in bounds):
+                raise ValueError(f"accepted-freshness file {self.path}, line {number}: expected "
+                                 f"a message name and a freshness value, each name once, found "
+                                 f"{line[:60]!r}")
+            bounds[name] = int(value)
+        return bounds
+
+    def admits(self, name: str, freshness: int) -> bool:
+        """Whether a frame of ``name`` with ``freshness`` is below the bound on record."""
+        return freshness < self.bounds.get(name, 0)
+
+    def advance(self, name: str, freshness: int) -> None:
+        """Move the bound of ``name`` to ``ahead`` values past ``freshness``, in the file first;
+        OSError if it cannot be written (the record then is as it was)."""
+        bounds = {**self.bounds, name: min(freshness + self.ahead, FRESHNESS_MAX + 1)}
+        _write_synced(self.path, "".join(f"{n} {v}\n" for n, v in sorted(bounds.items())))
+        self.bounds = bounds
+
+
 @dataclass
 class SecOcReceiver:
     """A receiver's side: the key and, per secured message, the full freshness value of the
-    last frame accepted (None until a sync has been heard)."""
+    last frame accepted (None until a sync has been heard).
+
+    With a ``record`` (:class:`AcceptedFreshness`) a restart does not take it back: it starts
+    where the record's bounds say, as if it had taken a frame just below each. A record that
+    cannot be written leaves the receiver failed (``failure`` says why): it refuses every frame
+    from then on (:attr:`Verdict.NOT_RECORDED`) and nothing raises."""
 
     key: bytes
+    record: AcceptedFreshness | None = None
     authenticator: Authenticator = field(init=False, repr=False)
+    failure: str | None = field(default=None, init=False)
     _latest: dict[str, int] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         self.authenticator = Authenticator(self.key)
+        self.reset()
 
     def latest(self, name: str) -> int | None:
-        """The freshness of the last accepted frame of ``name`` (block start - 1 after a sync),
-        or None before the first sync."""
+        """The freshness of the last accepted frame of ``name`` (block start - 1 after a sync,
+        the record's bound - 1 after a start with one), or None before the first sync."""
         return self._latest.get(name)
 
     def reset(self) -> None:
-        self._latest.clear()
+        """Forget every sender, back to what the record holds (nothing without one)."""
+        self._latest = ({} if self.record is None
+                        else {name: bound - 1 for name, bound in self.record.bounds.items()})
 
     def verify(self, name: str, data_id: int, authentic: bytes, low: int, mac: int) -> Verdict:
         """A secured frame of ``name`` with freshness byte ``low`` and MAC ``mac``; accepting it
         advances the freshness."""
+        if self.failure is not None:
+            return Verdict.NOT_RECORDED
         latest = self._latest.get(name)
         if latest is None:
             return Verdict.NOT_SYNCHRONIZED
@@ -286,6 +361,8 @@ class SecOcReceiver:
             candidate += 1 << FRESHNESS_LOW_BITS
         mac_of = self.authenticator.mac
         if candidate <= FRESHNESS_MAX and mac == mac_of(data_id, authentic, candidate):
+            if not self._recorded(name, candidate):
+                return Verdict.NOT_RECORDED
             self._latest[name] = candidate
             return Verdict.ACCEPTED
         for back in range(1, REPLAY_LOOKBACK_BLOCKS + 1):
@@ -311,3 +388,16 @@ class SecOcReceiver:
             return Verdict.SYNC_NOT_NEWER
         self._latest[name] = start - 1
         return Verdict.ACCEPTED
+
+    def _recorded(self, name: str, freshness: int) -> bool:
+        """Whether a frame of ``name`` with ``freshness`` may be taken: it is below the record's
+        bound (moved ahead now if it is not)."""
+        record = self.record
+        if record is None or record.admits(name, freshness):
+            return True
+        try:
+            record.advance(name, freshness)
+        except OSError as exc:
+            self.failure = f"cannot record the accepted freshness: {exc}"
+            return False
+        return True

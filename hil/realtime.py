@@ -69,7 +69,8 @@ def write_inputs(scenario: Scenario, spec: RunSpec, out_dir: Path,
     run_setup = controller_setup(scenario, spec, setup)
     if key_file is not None:
         run_setup = replace(run_setup, secoc=SecOcParams(
-            key_file=str(key_file), freshness_file=str(key_file.with_name("freshness"))))
+            key_file=str(key_file), freshness_file=str(key_file.with_name("freshness")),
+            accepted_file=str(key_file.with_name("accepted"))))
     files["config"].write_text(controller_toml(run_setup, spec))
     return files
 
@@ -91,8 +92,9 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     except (ValueError, OSError, ImportError, can.CanError) as exc:
         raise BusOpenError(str(exc)) from None
     try:
-        # a fresh key per run, readable by this user only and gone with the run, its freshness
-        # file beside it (so a restarted controller continues it); a controller of the user's
+        # a fresh key per run, readable by this user only and gone with the run, each node's
+        # freshness files beside it (so a restarted controller continues its freshness and
+        # refuses what it took before); a controller of the user's
         # own (--external-controller) has none, and the EPS then checks none
         with tempfile.TemporaryDirectory(prefix="tubesteer-key-") as keys:
             key_file = None if external_controller else Path(keys) / "secoc.key"
@@ -150,7 +152,10 @@ def _record_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus: can
         plant = subprocess.run(
             [*py, "plant_emulator", "run", "--bus", bus_spec, "--scenario", str(plant_file),
              "--realtime", "--duration", str(scenario.duration_s), "--truth", str(truth_file),
-             *(["--key-file", str(key_file)] if key_file is not None else [])],
+             *(["--key-file", str(key_file),
+                "--freshness-file", str(key_file.with_name("plant.freshness")),
+                "--accepted-file", str(key_file.with_name("plant.accepted"))]
+               if key_file is not None else [])],
             capture_output=True, text=True, timeout=scenario.duration_s * 3 + 30)
         if plant.returncode != 0:
             failure = f"plant emulator failed: {plant.stderr.strip()}"

@@ -1,12 +1,16 @@
 """``python -m plant_emulator run``: the plant emulator as a node on a CAN bus.
 
     python -m plant_emulator run --bus SPEC --scenario FILE.toml [--realtime | --lockstep]
-                                 [--duration S] [--truth FILE_OR_ADDR] [--key-file FILE]
+                                 [--duration S] [--truth FILE_OR_ADDR] [--key-file FILE
+                                 [--freshness-file FILE] [--accepted-file FILE]]
 
 ``--scenario`` is a TOML file; only its plant tables are read (see :mod:`plant_emulator.config`).
 ``--truth`` writes the ground truth as JSON lines to a file, or as JSON datagrams to
 ``udp://HOST:PORT`` (unicast). ``--key-file`` gives the EPS the controller's key: it then
-follows authenticated SteeringCommand frames only (:mod:`dbc.secoc`). Lockstep (the default)
+follows authenticated SteeringCommand frames only and signs the driver's requests
+(:mod:`dbc.secoc`); ``--freshness-file`` keeps the requests' freshness across restarts, and
+``--accepted-file`` the commands' freshness the EPS has taken, so that a replay of an earlier
+session is refused after a restart. Lockstep (the default)
 runs in simulated time, waiting each 20 ms cycle for the controller's SteeringCommand; real time
 is paced by the wall clock. On exit it prints a JSON summary; a bad scenario or option exits
 with status 2 and a message naming the problem.
@@ -18,11 +22,18 @@ import argparse
 import json
 import sys
 from dataclasses import asdict
+from pathlib import Path
 
 import can
 
 from dbc.bus import open_bus
-from dbc.secoc import KeyFileError, read_key
+from dbc.secoc import (
+    AcceptedFreshness,
+    FreshnessError,
+    FreshnessReservation,
+    KeyFileError,
+    read_key,
+)
 from plant_emulator.config import PlantConfigError, load_plant_config
 from plant_emulator.node import PlantNode
 from plant_emulator.shells import run_lockstep, run_realtime
@@ -57,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--key-file", default=None, metavar="FILE",
                      help="the SecOC key (32 hex digits, mode 0600): follow authenticated "
                           "SteeringCommand frames only (default: no authentication)")
+    run.add_argument("--freshness-file", default=None, metavar="FILE",
+                     help="with --key-file: where the freshness of the driver's requests is "
+                          "reserved, so that a restart never reuses a value (default: from 0)")
+    run.add_argument("--accepted-file", default=None, metavar="FILE",
+                     help="with --key-file: where the commands' freshness taken is recorded, so "
+                          "that after a restart a replay of an earlier session is refused")
     run.add_argument("--command-wait", type=float, default=0.5, metavar="S",
                      help="lockstep: wall seconds to wait for each command (default: 0.5)")
     return parser
@@ -81,6 +98,23 @@ def main(argv: list[str] | None = None) -> int:
     except KeyFileError as exc:
         print(f"--key-file: {exc}", file=sys.stderr)
         return 2
+    for name in ("freshness_file", "accepted_file"):
+        if getattr(args, name) and key is None:
+            print(f"--{name.replace('_', '-')} needs --key-file: there is nothing to keep "
+                  f"fresh", file=sys.stderr)
+            return 2
+    try:
+        accepted = AcceptedFreshness(args.accepted_file) if args.accepted_file else None
+    except (ValueError, OSError) as exc:
+        print(f"--accepted-file: {exc}", file=sys.stderr)
+        return 2
+    try:
+        freshness = (FreshnessReservation(Path(args.freshness_file)) if args.freshness_file
+                     else None)
+        node = PlantNode(config, key=key, freshness=freshness, accepted=accepted)
+    except FreshnessError as exc:  # the first block is reserved before the bus is opened
+        print(f"--freshness-file: {exc}", file=sys.stderr)
+        return 2
     try:
         truth = open_truth_sink(args.truth) if args.truth else None
     except (OSError, ValueError) as exc:
@@ -91,7 +125,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, ImportError, can.CanError) as exc:
         print(f"--bus {args.bus!r}: {exc}", file=sys.stderr)
         return 2
-    node = PlantNode(config, key=key)
     try:
         if args.realtime:
             summary = run_realtime(bus, node, duration_s=args.duration, truth=truth)

@@ -68,6 +68,7 @@ import copy
 import enum
 import heapq
 import json
+import logging
 import math
 from collections import Counter
 from dataclasses import asdict, dataclass, replace
@@ -83,7 +84,13 @@ from dbc.codec import (
     VehicleDatabase,
     load_database,
 )
-from dbc.secoc import SecOcReceiver, SecOcSender
+from dbc.secoc import (
+    AcceptedFreshness,
+    FreshnessError,
+    FreshnessReservation,
+    SecOcReceiver,
+    SecOcSender,
+)
 from plant_emulator.actuator import (
     ActuatorFaultMode,
     actuator_step,
@@ -104,6 +111,8 @@ from plant_emulator.vehicle import VehicleDynamics, VehicleState
 COMMAND_MESSAGE = "SteeringCommand"
 # Float tolerance of the limit checks, far below one quantum of the angle signal (2e-5 rad).
 _LIMIT_TOL_RAD = 1e-9
+
+log = logging.getLogger(__name__)
 
 
 class ActuatorMode(enum.IntEnum):
@@ -209,15 +218,22 @@ class PlantNode:
     """The car on the bus, without the bus: see the module docstring."""
 
     def __init__(self, config: PlantConfig, db: VehicleDatabase | None = None,
-                 channel: str | None = None, key: bytes | None = None) -> None:
+                 channel: str | None = None, key: bytes | None = None,
+                 freshness: FreshnessReservation | None = None,
+                 accepted: AcceptedFreshness | None = None) -> None:
         self._cfg = config
         self._db = db or load_database()
         self._dt = config.step_s
         #: with a key the EPS follows authenticated commands only and the driver's requests are
-        #: authenticated (dbc.secoc)
+        #: authenticated (dbc.secoc); ``freshness`` keeps the requests' freshness across restarts
+        #: and ``accepted`` the commands' taken
         self._tx = Sender(self._db, channel=channel,
-                          authentication=None if key is None else SecOcSender(key))
-        self._rx = Receiver(self._db, authentication=None if key is None else SecOcReceiver(key))
+                          authentication=None if key is None else SecOcSender(key, freshness))
+        self._rx = Receiver(self._db, authentication=None if key is None
+                            else SecOcReceiver(key, accepted))
+        if freshness is not None and self._tx.authentication is not None:
+            # the first block reserved now: a file that cannot hold it is refused at the start
+            self._tx.authentication.peek("DriverRequest")
         self._rng = config.sensors.generator()
         self._speed = config.speed_hold
         #: the speed hold as it acts now: with the driver's brake when the pedal is pressed
@@ -448,8 +464,15 @@ class PlantNode:
         emit_tick = self._tick + self._latency_ticks[name]
         t = emit_tick * self._dt
         # an authenticated message's sync, when one is due, goes just before it
-        for msg in [*self._tx.sync_frames(name, timestamp=t),
-                    self._tx.pack(name, values, timestamp=t)]:
+        try:
+            frames = [*self._tx.sync_frames(name, timestamp=t),
+                      self._tx.pack(name, values, timestamp=t)]
+        except FreshnessError as exc:
+            # the sender is failed from now on: its frames carry the last freshness value, which
+            # the controller refuses, so it sees the car's requests go stale and lets go
+            log.error("%s: %s", name, exc)
+            frames = [self._tx.pack(name, values, timestamp=t)]
+        for msg in frames:
             heapq.heappush(self._pending, (emit_tick, self._seq, msg))
             self._seq += 1
 

@@ -5,7 +5,9 @@ Per frame, median and p99 over ``--frames`` frames [us]: the controller packing 
 and without the key (the MAC and the sync it sends every 25 frames included), the EPS checking
 one with and without the key, and the EPS refusing a forged one (a frame without the key costs
 the receiver one CMAC for the frame and one per block of its replay look-back: the cost of a
-flood of forgeries).
+flood of forgeries), and the EPS checking with a record of what it took
+(:class:`dbc.secoc.AcceptedFreshness`, in a temporary directory: one synced write every 16
+frames, which the p99 and the frames that wrote show).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,7 +24,7 @@ import can
 import numpy as np
 
 from dbc.codec import Receiver, Sender, load_database
-from dbc.secoc import SecOcReceiver, SecOcSender
+from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender
 from tools.qp_bench import machine
 
 KEY = bytes(range(16))
@@ -64,6 +67,16 @@ def bench(frames: int) -> dict:
         rx = Receiver(db, authentication=None if key is None else SecOcReceiver(key))
         result[f"check_{label}"] = _times_us(lambda i, rx=rx, sent=sent: rx.check(sent[i]),
                                              len(sent))
+    sent = _commands(Sender(db, authentication=SecOcSender(KEY)), frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        record = AcceptedFreshness(Path(tmp) / "accepted")
+        rx = Receiver(db, authentication=SecOcReceiver(KEY, record))
+        result["check_with_record"] = _times_us(lambda i: rx.check(sent[i]), len(sent))
+        writes = _commands(Sender(db, authentication=SecOcSender(KEY)), frames)
+        rx = Receiver(db, authentication=SecOcReceiver(KEY, AcceptedFreshness(
+            Path(tmp) / "every", ahead=1)))  # every frame moves the bound: the write's cost
+        result["check_writing_the_record"] = _times_us(lambda i: rx.check(writes[i]),
+                                                        min(len(writes), 2000))
     genuine = _commands(Sender(db, authentication=SecOcSender(KEY)), 300)
     rx = Receiver(db, authentication=SecOcReceiver(KEY))
     for f in genuine:
@@ -91,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         a, b = result[f"{name}_without_key"], result[f"{name}_with_key"]
         print(f"{name}: {a['p50_us']:.1f} / {a['p99_us']:.1f} us without the key, "
               f"{b['p50_us']:.1f} / {b['p99_us']:.1f} us with it (p50 / p99)")
+    r, w = result["check_with_record"], result["check_writing_the_record"]
+    print(f"check with a record: {r['p50_us']:.1f} / {r['p99_us']:.1f} us; a frame that moves "
+          f"the bound: {w['p50_us']:.0f} / {w['p99_us']:.0f} us")
     f = result["check_forged_with_key"]
     print(f"a forged frame refused: {f['p50_us']:.1f} / {f['p99_us']:.1f} us")
     return 0

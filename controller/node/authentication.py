@@ -1,8 +1,11 @@
-"""Where the controller keeps what authenticates its steering commands (:mod:`dbc.secoc`).
+"""Where the controller keeps what authenticates its steering commands and the driver's
+requests (:mod:`dbc.secoc`).
 
 ``[secoc]`` in the controller's configuration names the files; the shell reads them with
-:func:`command_authentication` before the bus is opened, and the node's sender signs every
-SteeringCommand with the key and sends the freshness syncs.
+:func:`command_authentication` and :func:`request_record` before the bus is opened. The node's
+sender signs every SteeringCommand with the key and sends the freshness syncs; its receiver
+takes the car's DriverRequest frames only authenticated, and with the record it refuses after a
+restart what it accepted before.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from dbc.secoc import FreshnessReservation, SecOcSender, read_key
+from dbc.secoc import AcceptedFreshness, FreshnessReservation, SecOcSender, read_key
 
 #: the message the controller authenticates
 COMMAND_MESSAGE = "SteeringCommand"
@@ -22,15 +25,20 @@ class SecOcParams:
     read (empty: the commands carry no MAC, and an EPS that checks them follows none);
     ``freshness_file``, where the freshness values handed out are reserved, so that a restart
     never reuses one (empty: the freshness starts at 0, which an EPS that heard this
-    controller before refuses until the EPS restarts too)."""
+    controller before refuses until the EPS restarts too); ``accepted_file``, where the
+    freshness of the driver's requests taken so far is recorded, so that after a restart a
+    replay of what came before is refused (empty: a restarted controller can be synchronised
+    by a replayed sync of an earlier session)."""
 
     key_file: str = ""
     freshness_file: str = ""
+    accepted_file: str = ""
 
     def __post_init__(self) -> None:
-        if self.freshness_file and not self.key_file:
-            raise ValueError("secoc.freshness_file without secoc.key_file: there is nothing to "
-                             "keep fresh")
+        for name in ("freshness_file", "accepted_file"):
+            if getattr(self, name) and not self.key_file:
+                raise ValueError(f"secoc.{name} without secoc.key_file: there is nothing to "
+                                 f"keep fresh")
 
 
 def command_authentication(params: SecOcParams) -> SecOcSender | None:
@@ -47,3 +55,9 @@ def command_authentication(params: SecOcParams) -> SecOcSender | None:
     # not be used twice)
     sender.peek(COMMAND_MESSAGE)
     return sender
+
+
+def request_record(params: SecOcParams) -> AcceptedFreshness | None:
+    """The record of the driver's requests taken (None without an accepted file); raises
+    ValueError naming a file that holds no record, OSError for one that cannot be read."""
+    return AcceptedFreshness(params.accepted_file) if params.accepted_file else None

@@ -66,7 +66,7 @@ from controller.node.pose_jump import pose_jumped
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
-from dbc.secoc import SecOcReceiver, SecOcSender
+from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender
 
 POSE_STATUS_INVALID = 0
 
@@ -107,7 +107,8 @@ class ControllerCore:
 
     def __init__(self, path: ReferencePath, setup: ControllerParams | None = None,
                  db: VehicleDatabase | None = None, mpc: TubeMpc | None = None,
-                 authentication: SecOcSender | None = None) -> None:
+                 authentication: SecOcSender | None = None,
+                 accepted: AcceptedFreshness | None = None) -> None:
         self.setup = setup or profile_defaults()
         self.path = path
         self.db = db or load_database()
@@ -119,9 +120,10 @@ class ControllerCore:
             raise ValueError(f"limits.quantum_rad {lim.quantum_rad} and max_angle_rad "
                              f"{lim.max_angle_rad} must fit the DBC's SteerAngleCmd (scale "
                              f"{wire.scale}, max {wire.maximum})")
-        # with a key the driver's requests are taken authenticated only (dbc.secoc)
+        # with a key the driver's requests are taken authenticated only (dbc.secoc); with the
+        # record of what was taken, a restart does not open the node to a replay
         self._rx = Receiver(self.db, authentication=None if authentication is None
-                            else SecOcReceiver(authentication.key))
+                            else SecOcReceiver(authentication.key, accepted))
         #: with a key the commands are authenticated (dbc.secoc); the shell reads the key file
         self._tx = Sender(self.db, authentication=authentication)
         self._status_values = StatusValues(self.db)

@@ -34,7 +34,7 @@ import can
 from controller.law.design_cache import load_designs
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
 from controller.law.path_file import load_csv
-from controller.node.authentication import command_authentication
+from controller.node.authentication import command_authentication, request_record
 from controller.node.clock import run_loop
 from controller.node.core import ControllerCore
 from controller.node.cpu_latency import check_cpu_latency_us, hold_cpu_latency
@@ -236,7 +236,8 @@ def main(args: argparse.Namespace) -> int:
         speeds = None if path.speed_mps is None else sorted(set(float(v) for v in path.speed_mps))
         prepare = speed_points(args.speeds, speeds)
         # the key before anything is built or opened: a refused key file is one line, exit 2
-        core = ControllerCore(path, setup, authentication=command_authentication(setup.secoc))
+        core = ControllerCore(path, setup, authentication=command_authentication(setup.secoc),
+                              accepted=request_record(setup.secoc))
         t0 = time.perf_counter()
         if args.design:
             built = core.law.add_designs(load_designs(args.design, design_key(setup)))
