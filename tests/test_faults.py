@@ -191,6 +191,22 @@ def test_every_case_of_the_catalogue_shows_its_reaction_within_the_limits() -> N
         "mac_failed": 20}
 
 
+def test_the_gyro_s_faults_show_their_reaction_with_the_paper_profile_too() -> None:
+    """The stuck gyro is found by the model-free check whatever the tracking: the case holds it
+    until the lane change has turned the car away from the stuck rate, which the paper
+    profile's slower tracking takes half a second longer to do; the small bias stays the
+    filter's with either."""
+    from hil.harness import RunSpec
+
+    catalogue = load_catalogue()
+    gyro = replace(catalogue, cases=tuple(c for c in catalogue.cases
+                                          if c.name in ("yaw_rate_stuck", "yaw_rate_bias")))
+    rows = {r["fault"]: r for r in run_matrix(gyro, RunSpec("robust", profile="paper"))}
+    assert {name: r["verdict"] for name, r in rows.items()} == {
+        "yaw_rate_stuck": "pass", "yaw_rate_bias": "pass"}, rows
+    assert rows["yaw_rate_stuck"]["first_reason"] == "YAW_RATE_IMPLAUSIBLE"
+
+
 def test_a_bad_catalogue_is_refused_naming_the_case(tmp_path: Path) -> None:
     bad = tmp_path / "c.toml"
     bad.write_text('base = "paper_60kph_mu04_nominal"\nduration_s = 5.0\n'
