@@ -357,7 +357,10 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         data.recording = out_dir / "traffic.mcap"
-        recorder = Recorder(data.recording, db)
+        # the lockstep clock starts at 0 s; the recording carries the moment the run started
+        # (to the millisecond), so that it and a log converted from it have a real date
+        recorder = Recorder(data.recording, db,
+                            time_origin_ns=time.time_ns() // 1_000_000 * 1_000_000)
         recorder.add_topic(TRUTH_TOPIC, "PlantTruth", TRUTH_SCHEMA)
         recorder.add_topic(INTERNALS_TOPIC, "ControllerInternals", INTERNALS_SCHEMA)
         add_run_metadata(recorder, scenario)

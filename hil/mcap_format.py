@@ -24,6 +24,14 @@ any topic made with :meth:`hil.recorder.Recorder.add_topic`
 
 Metadata records (:meth:`hil.recorder.Recorder.add_metadata`) carry the scenario, the parameters
 and the project version; on close the recorder adds one named ``recorder`` with its own counts.
+
+Time stamps. A real-time run records the bus's own time stamps (the wall clock). A lockstep run
+runs on a clock of its own that starts at 0 s; its recorder writes every log time as that
+clock's time plus the wall-clock moment the run started, and says so in a metadata record named
+``clock`` (``origin_ns``, written before any message), so that the recording, and an ASC or BLF
+file converted from it, carry the day it was made. :mod:`hil.mcap_reader` reads the run's own
+clock back by default (log time less the origin) and the log times as written with
+``clock="recorded"`` (the python-can reader, :mod:`hil.mcap_io`, does).
 The writer is :mod:`hil.recorder`, the reader :mod:`hil.mcap_reader`; :mod:`hil.mcap_recover`
 makes a recording cut short (the recorder killed) a complete file again.
 """
@@ -44,6 +52,8 @@ FRAMES_TOPIC = "/can/frames"
 DECODED_TOPIC_PREFIX = "/can/decoded/"
 RESERVED_TOPIC_PREFIX = "/can/"
 RECORDER_METADATA = "recorder"
+#: the metadata record of a recording whose log times are a run clock's plus ``origin_ns``
+CLOCK_METADATA = "clock"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 FRAME_SCHEMA_NAME = "tubesteer.CanFrame"

@@ -96,7 +96,8 @@ class MCAPReader(MessageReader):
             self._file = file
 
     def __iter__(self) -> Iterator[can.Message]:
-        yield from iter_frames(self._file, strict=self._strict)
+        # the times as written: a lockstep run's then carry the day it ran (hil.mcap_format)
+        yield from iter_frames(self._file, strict=self._strict, clock="recorded")
 
     def stop(self) -> None:
         self._file.close()

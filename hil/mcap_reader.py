@@ -8,6 +8,11 @@ cut it, returning every complete chunk. A file cut short is never read back as i
 ``strict``, the iterators raise :class:`TruncatedRecordingError` instead), and
 :func:`inspect_recording` says so in ``complete`` and ``problem``. ``python -m hil recover IN
 OUT`` (:mod:`hil.mcap_recover`) turns such a file into a complete one.
+
+Times: with ``clock="run"`` (the default) a lockstep run's log times are read on the run's own
+clock, less the origin its ``clock`` metadata names (:mod:`hil.mcap_format`); ``"recorded"``
+reads them as written. A recording without that record (a real-time run's) reads the same
+either way.
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from hil.mcap_format import FRAMES_TOPIC, MESSAGE_ENCODING, frame_from_json
+from hil.mcap_format import CLOCK_METADATA, FRAMES_TOPIC, MESSAGE_ENCODING, frame_from_json
 
 _log = logging.getLogger(__name__)
+
+CLOCKS = ("run", "recorded")
 
 #: the records a :class:`RecordScan` yields: what a recording holds besides its indexes
 ScannedRecord = Header | Schema | Channel | Message | Metadata | Attachment
@@ -168,13 +175,26 @@ def _position(stream: IO[bytes]) -> str:
         return "?"
 
 
+def _origin_ns(record: Metadata) -> int:
+    """The run clock's origin a ``clock`` metadata record names [ns]."""
+    text = record.metadata.get("origin_ns", "")
+    if not text.isdigit():
+        raise ValueError(f"corrupt recording: its {CLOCK_METADATA} metadata has origin_ns = "
+                         f"{text[:40]!r}, not a whole number of ns")
+    return int(text)
+
+
 def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
-               strict: bool, info: dict[str, Any] | None = None, warn: bool = True
-               ) -> Iterator[TopicMessage]:
-    """The JSON messages; a file cut short raises with ``strict``, else is logged if ``warn``."""
+               strict: bool, info: dict[str, Any] | None = None, warn: bool = True,
+               clock: str = "run") -> Iterator[TopicMessage]:
+    """The JSON messages; a file cut short raises with ``strict``, else is logged if ``warn``;
+    times on ``clock`` (module docstring)."""
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
     wanted = None if topics is None else set(topics)
     scan = RecordScan(source)
     read = 0
+    origin = 0
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
     for record in scan.records():
@@ -185,6 +205,8 @@ def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
         elif isinstance(record, Metadata):
             if info is not None:
                 info["metadata"][record.name] = dict(record.metadata)
+            if record.name == CLOCK_METADATA and clock == "run":
+                origin = _origin_ns(record)
         elif isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None:
@@ -204,7 +226,7 @@ def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
                 if schema is not None and channel.topic not in info["schemas"]:
                     info["schemas"][channel.topic] = json.loads(schema.data)
             read += 1
-            yield TopicMessage(channel.topic, record.log_time, data)
+            yield TopicMessage(channel.topic, max(record.log_time - origin, 0), data)
     if info is not None:
         info["complete"], info["problem"] = scan.complete, scan.problem
     if scan.complete:
@@ -219,49 +241,51 @@ def _iter_json(source: str | Path | IO[bytes], topics: Iterable[str] | None,
 
 
 def iter_messages(source: str | Path | IO[bytes], topics: Iterable[str] | None = None, *,
-                  strict: bool = False) -> Iterator[TopicMessage]:
-    """The JSON messages of a recording in file order, optionally only ``topics``.
+                  strict: bool = False, clock: str = "run") -> Iterator[TopicMessage]:
+    """The JSON messages of a recording in file order, optionally only ``topics``, their log
+    times on ``clock`` (module docstring).
 
     A file cut short (the recorder killed) yields every complete chunk and stops, logging a
     warning; with ``strict`` it raises :class:`TruncatedRecordingError` there instead. Channels
     not JSON-encoded are skipped. Raises ValueError for a file that is not MCAP.
     """
-    return _iter_json(source, topics, strict)
+    return _iter_json(source, topics, strict, clock=clock)
 
 
-def iter_frames(source: str | Path | IO[bytes], *, strict: bool = False
+def iter_frames(source: str | Path | IO[bytes], *, strict: bool = False, clock: str = "run"
                 ) -> Iterator[can.Message]:
-    """The frames of ``/can/frames`` as :class:`can.Message` (time stamp in s), in file order.
+    """The frames of ``/can/frames`` as :class:`can.Message` (time stamp in s on ``clock``), in
+    file order.
 
     Same truncation behaviour as :func:`iter_messages`.
     """
-    for m in _iter_json(source, (FRAMES_TOPIC,), strict):
+    for m in _iter_json(source, (FRAMES_TOPIC,), strict, clock=clock):
         yield frame_from_json(m.data, m.log_time_ns)
 
 
-def inspect_recording(source: str | Path | IO[bytes]) -> RecordingInfo:
+def inspect_recording(source: str | Path | IO[bytes], *, clock: str = "run") -> RecordingInfo:
     """Read a whole recording once: whether it is complete, counts, metadata, schemas.
 
     A file cut short is not logged: ``complete`` and ``problem`` say so."""
-    return _read(source, None, keep=False)[1]
+    return _read(source, None, keep=False, clock=clock)[1]
 
 
-def read_recording(source: str | Path | IO[bytes], topics: Iterable[str] | None = None
-                   ) -> tuple[list[TopicMessage], RecordingInfo]:
+def read_recording(source: str | Path | IO[bytes], topics: Iterable[str] | None = None, *,
+                   clock: str = "run") -> tuple[list[TopicMessage], RecordingInfo]:
     """One pass over a recording: the messages of ``topics`` (all if None) in file order, and
     what :func:`inspect_recording` finds (its counts are of those topics). A file cut short
     reads up to the cut (``complete`` False, ``problem`` says where) and logs a warning."""
-    return _read(source, topics, keep=True)
+    return _read(source, topics, keep=True, clock=clock)
 
 
-def _read(source: str | Path | IO[bytes], topics: Iterable[str] | None, keep: bool
-          ) -> tuple[list[TopicMessage], RecordingInfo]:
+def _read(source: str | Path | IO[bytes], topics: Iterable[str] | None, keep: bool,
+          clock: str = "run") -> tuple[list[TopicMessage], RecordingInfo]:
     info: dict[str, Any] = {"metadata": {}, "schemas": {}}
     counts: dict[str, int] = {}
     kept: list[TopicMessage] = []
     start: int | None = None
     end: int | None = None
-    for m in _iter_json(source, topics, False, info, warn=keep):
+    for m in _iter_json(source, topics, False, info, warn=keep, clock=clock):
         counts[m.topic] = counts.get(m.topic, 0) + 1
         start = m.log_time_ns if start is None else min(start, m.log_time_ns)
         end = m.log_time_ns if end is None else max(end, m.log_time_ns)

@@ -50,6 +50,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from dbc.codec import COUNTER_SIGNAL, Rejected, VehicleDatabase
 from hil.json_schema import check_schema, conform
 from hil.mcap_format import (
+    CLOCK_METADATA,
     FRAME_SCHEMA,
     FRAME_SCHEMA_NAME,
     FRAMES_TOPIC,
@@ -203,12 +204,20 @@ class Recorder(can.Listener):
 
     ``output`` is a path (the file is created) or a binary stream (flushed on close, left open).
     ``db`` decodes frames; ``None`` records frames only. ``clock`` (s, monotonic) times
-    ``flush_interval_s``.
+    ``flush_interval_s``. ``time_origin_ns``: for frames and messages stamped by a run clock of
+    their own (from 0 s), the wall-clock time [ns since the epoch] that clock started at: every
+    log time is written as the stamp plus it, and the ``clock`` metadata record says so
+    (:mod:`hil.mcap_format`); 0 writes the stamps as they are.
     """
 
     def __init__(self, output: str | Path | IO[bytes], db: VehicleDatabase | None = None, *,
                  config: RecorderConfig | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, time_origin_ns: int = 0) -> None:
+        if isinstance(time_origin_ns, bool) or not isinstance(time_origin_ns, numbers.Integral) \
+                or not 0 <= time_origin_ns <= MAX_LOG_TIME_NS // 2:
+            raise ValueError(f"time_origin_ns = {time_origin_ns!r} must be an integer in "
+                             f"[0, 2**63) ns")
+        self._origin_ns = int(time_origin_ns)
         self._config = config or RecorderConfig()
         self._db = db
         self._clock = clock
@@ -241,6 +250,11 @@ class Recorder(can.Listener):
         self._warned_lost = False
         self._topics[FRAMES_TOPIC] = _Topic(self._register(
             FRAMES_TOPIC, FRAME_SCHEMA_NAME, json.dumps(FRAME_SCHEMA).encode()), None)
+        if self._origin_ns:
+            # before any message, so that a reader streaming the file knows it in time
+            self._metadata_names.add(CLOCK_METADATA)
+            self._writer.add_metadata(CLOCK_METADATA, {"origin_ns": str(self._origin_ns)})
+            self._stream.flush()
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -358,7 +372,7 @@ class Recorder(can.Listener):
         """
         if not isinstance(name, str) or not name:
             raise ValueError(f"metadata name {name!r} must be a non-empty string")
-        if name == RECORDER_METADATA:
+        if name in (RECORDER_METADATA, CLOCK_METADATA):
             raise ValueError(f"metadata name {name!r} is the recorder's own")
         if not isinstance(data, Mapping):
             raise ValueError(f"metadata {name}: expected a mapping of strings, got {data!r}")
@@ -397,6 +411,7 @@ class Recorder(can.Listener):
         return channel_id
 
     def _add(self, topic: _Topic, log_ns: int, payload: bytes) -> None:
+        log_ns = min(log_ns + self._origin_ns, MAX_LOG_TIME_NS)
         self._writer.add_message(topic.channel_id, log_time=log_ns, data=payload,
                                  publish_time=log_ns,
                                  sequence=topic.count % _SEQUENCE_MODULUS)

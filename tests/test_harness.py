@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,11 +16,14 @@ import pytest
 
 from dbc.codec import Decoded, Receiver, load_database
 from hil.harness import RunSpec, run_lockstep, truth_arrays
+from hil.mcap_reader import iter_frames, iter_messages
 from hil.report import run_metrics
 from hil.scenario import PAPER_MATRIX, ScenarioError, available, load_scenario, scenario_from_dict
 
 pytestmark = [pytest.mark.bus, pytest.mark.timeout(120)]
 DB = load_database()
+
+ENV = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
 
 @pytest.mark.parametrize("name", PAPER_MATRIX)
@@ -60,10 +67,37 @@ def test_lockstep_runs_repeat_frame_for_frame(tmp_path: Path):
 
     def frames(run):
         return [(m.timestamp, m.arbitration_id, bytes(m.data))
-                for m in can.LogReader(str(run.recording)) if m.arbitration_id != status]
+                for m in iter_frames(run.recording) if m.arbitration_id != status]
 
     fa, fb = frames(a), frames(b)
     assert fa == fb and len(fa) > 100
+
+
+def test_a_lockstep_recording_carries_the_day_it_was_made(tmp_path: Path):
+    """The lockstep clock starts at 0 s; the recording's log times are that clock plus the
+    run's wall-clock start, so that python-can (and a log converted from it) reads real times,
+    while the harness's readers read the run's own clock back."""
+    scenario = replace(load_scenario("paper_60kph_mu04_nominal"), duration_s=0.5)
+    before = time.time()
+    run = run_lockstep(scenario, RunSpec("robust"), tmp_path)
+    after = time.time()
+    recorded = list(can.LogReader(str(run.recording)))
+    on_run_clock = list(iter_frames(run.recording))
+    assert len(recorded) == len(on_run_clock) > 50
+    assert on_run_clock[0].timestamp == 0.0
+    assert before - 0.001 <= recorded[0].timestamp <= after
+    origin = recorded[0].timestamp - on_run_clock[0].timestamp
+    assert all(abs(r.timestamp - origin - m.timestamp) < 1e-6
+               for r, m in zip(recorded, on_run_clock, strict=True))
+    # the truth and the internals on the same clock as the frames
+    truth = [m for m in iter_messages(run.recording, ("/plant/truth",))]
+    assert truth[0].log_time_ns * 1e-9 == pytest.approx(truth[0].data["time_s"], abs=1e-9)
+    asc = tmp_path / "traffic.asc"
+    subprocess.run([sys.executable, "-m", "can.logconvert", str(run.recording), str(asc)],
+                   check=True, capture_output=True, timeout=60, env=ENV)
+    block = next(line for line in asc.read_text().splitlines()
+                 if line.startswith("Begin Triggerblock"))
+    assert time.strftime("%b %d", time.localtime(before)) in block
 
 
 def test_every_packaged_scenario_loads_and_reports_its_reference_demand():

@@ -178,6 +178,33 @@ def _grid_values(spec, fraction: float) -> dict[str, float]:
     return {s.name: on_grid(s) for s in spec.payload_signals}
 
 
+def test_a_run_clock_is_written_from_its_origin_and_read_back_on_either_clock(tmp_path: Path):
+    from hil.mcap_reader import inspect_recording, iter_frames, iter_messages
+
+    origin = 1_798_000_000_000_000_000  # 2026-12-23 in ns since the epoch
+    path = tmp_path / "run.mcap"
+    with Recorder(path, DB, time_origin_ns=origin) as rec:
+        rec.add_topic("/x", "X", {"type": "object", "properties": {"v": {"type": "number"}}})
+        with pytest.raises(ValueError, match="recorder's own"):
+            rec.add_metadata("clock", {"origin_ns": "0"})
+        rec.on_message_received(can.Message(timestamp=0.02, arbitration_id=0x7FF,
+                                            is_extended_id=False, data=b"\x01"))
+        rec.write("/x", 40_000_000, {"v": 1.0})
+    assert inspect_recording(path).metadata["clock"] == {"origin_ns": str(origin)}
+    assert [m.timestamp for m in iter_frames(path)] == [0.02]
+    assert [m.timestamp for m in iter_frames(path, clock="recorded")] == [origin * 1e-9 + 0.02]
+    assert [m.log_time_ns for m in iter_messages(path, ("/x",))] == [40_000_000]
+    assert [m.log_time_ns for m in iter_messages(path, ("/x",), clock="recorded")] == [
+        origin + 40_000_000]
+    with can.LogReader(path) as reader:  # python-can reads the times as written
+        assert [m.timestamp for m in reader] == [origin * 1e-9 + 0.02]
+    with pytest.raises(ValueError, match="clock must be one of"):
+        list(iter_frames(path, clock="wall"))
+    for bad in (-1, 1.5, True, 2**63):
+        with pytest.raises(ValueError, match="time_origin_ns"):
+            Recorder(tmp_path / "bad.mcap", DB, time_origin_ns=bad)
+
+
 def test_decoded_topics_carry_the_values_sent_and_bad_frames_stay_raw(tmp_path: Path):
     tx = Sender(DB, channel="car")
     sent: dict[str, list[tuple[int, dict[str, float], int]]] = {}
