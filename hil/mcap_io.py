@@ -25,7 +25,7 @@ import can
 from can.io.generic import MessageReader, MessageWriter
 
 from dbc.codec import load_database
-from hil.mcap_reader import iter_frames
+from hil.mcap_reader import CLOCKS, iter_frames
 from hil.recorder import Recorder, RecorderConfig
 
 _WRITER_OPTIONS = ("append", "dbc", "decode", "chunk_size_bytes", "flush_interval_s",
@@ -79,25 +79,29 @@ class MCAPReader(MessageReader):
 
     Iterating yields every frame in file order; a file cut short (the recorder killed) yields
     every complete chunk and ends, logging a warning. ``strict=True`` raises
-    :class:`hil.mcap_reader.TruncatedRecordingError` at the end of such a file instead.
+    :class:`hil.mcap_reader.TruncatedRecordingError` at the end of such a file instead. The time
+    stamps are the log times as written (``clock="recorded"``: a lockstep run's carry the day
+    it ran, :mod:`hil.mcap_format`); ``clock="run"`` reads a lockstep run's own clock.
     """
 
     def __init__(self, file: str | Path | IO[bytes], **kwargs: Any) -> None:
-        unknown = sorted(set(kwargs) - {"strict"})
+        unknown = sorted(set(kwargs) - {"strict", "clock"})
         if unknown:
-            raise TypeError(f"MCAPReader: unknown options {unknown} (known: strict)")
+            raise TypeError(f"MCAPReader: unknown options {unknown} (known: strict, clock)")
         strict = kwargs.get("strict", False)
         if not isinstance(strict, bool):
             raise ValueError(f"MCAPReader: strict = {strict!r} must be true or false")
-        self._strict = strict
+        clock = kwargs.get("clock", "recorded")
+        if clock not in CLOCKS:
+            raise ValueError(f"MCAPReader: clock = {clock!r} must be one of {', '.join(CLOCKS)}")
+        self._strict, self._clock = strict, clock
         if isinstance(file, str | Path):
             self._file: IO[bytes] = Path(file).open("rb")  # noqa: SIM115 (closed in stop)
         else:
             self._file = file
 
     def __iter__(self) -> Iterator[can.Message]:
-        # the times as written: a lockstep run's then carry the day it ran (hil.mcap_format)
-        yield from iter_frames(self._file, strict=self._strict, clock="recorded")
+        yield from iter_frames(self._file, strict=self._strict, clock=self._clock)
 
     def stop(self) -> None:
         self._file.close()

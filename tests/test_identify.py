@@ -115,6 +115,25 @@ def test_identify_actuator_on_the_emulator(emulator_recording, tmp_path):
     assert read_bus(emulator_recording).command_t_s.size > 250
 
 
+def test_the_actuator_fit_does_not_depend_on_when_a_log_was_made(emulator_recording):
+    """A harness recording is read on its run's clock (as the harness reads it), and a log in
+    Unix time (a car's) fits as one from 0 s does: its stamps are quantised to a quarter of a
+    microsecond there, far below what decides which command is in force."""
+    frames = read_bus(emulator_recording)
+    assert 0.0 <= frames.command_t_s[0] < 1.0  # the run's clock, not the day it ran
+    from_zero = fit_actuator([frames])
+    # as a log stores them (integer ns) and a reader gives them back (ns / 1e9)
+    command_ns = np.round(frames.command_t_s * 1e9).astype(np.int64)
+    status_ns = np.round(frames.status_t_s * 1e9).astype(np.int64)
+    for origin_ns in (1_798_065_377_196_000_000, 1_798_065_377_197_000_000,
+                      1_798_065_377_203_000_000):
+        unix = replace(frames, command_t_s=(command_ns + origin_ns) / 1e9,
+                       status_t_s=(status_ns + origin_ns) / 1e9)
+        fit = fit_actuator([unix])
+        assert fit.dead_time_s == from_zero.dead_time_s
+        assert fit.time_constant_s == pytest.approx(from_zero.time_constant_s, rel=1e-4)
+
+
 def test_box_recovered_from_synthetic_residuals():
     rng = np.random.default_rng(7)
     box = np.array([0.003, 0.02, 0.001, 0.015, 0.0004])

@@ -122,7 +122,9 @@ def _inputs(seg: Segment, theta_s: float) -> tuple[np.ndarray, np.ndarray, float
     t_start = seg.t0_s + theta_s
     n = max(math.floor((seg.t1_s - t_start) / SIM_STEP_S) + 2, 2)
     tg = t_start + SIM_STEP_S * np.arange(n)
-    u = seg.command_rad[last_at_or_before(seg.command_t_s, tg - theta_s + 1e-9)]
+    # a command is in force from its time stamp on, to a microsecond: a log in Unix time has
+    # its stamps quantised to a quarter of one (float64 at 1.8e9 s)
+    u = seg.command_rad[last_at_or_before(seg.command_t_s, tg - theta_s + 1e-6)]
     d0 = float(np.interp(t_start, seg.status_t_s, seg.status_rad))
     return tg, u, d0
 

@@ -129,9 +129,16 @@ class _SteeringBuilder:
 
 
 def _read_log(path: str | Path, add: Callable[[can.Message], None]) -> None:
-    """Every frame of any log python-can reads (the file's suffix picks the reader) to ``add``."""
+    """Every frame of any log python-can reads (the file's suffix picks the reader) to ``add``;
+    a harness recording (.mcap) on its run's own clock (:mod:`hil.mcap_format`), as the
+    harness's readers read it, rather than python-can's wall-clock times."""
     try:
-        reader = can.LogReader(str(path))
+        if Path(path).suffix.lower() == ".mcap":
+            from hil.mcap_io import MCAPReader  # hil depends on controller: import late
+
+            reader = MCAPReader(path, clock="run")
+        else:
+            reader = can.LogReader(str(path))
     except (ValueError, OSError) as exc:
         raise RecordingError(f"{path}: cannot read: {exc}") from None
     try:
