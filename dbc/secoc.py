@@ -30,18 +30,20 @@ A key is 16 bytes, kept as 32 hex digits in a file that only its owner may read
 (:func:`read_key` refuses one readable or writable by group or others, as ssh does). The
 freshness must never repeat under one key: a sender that restarts continues from a value it
 reserved in a file (:class:`FreshnessReservation`); without one it starts at 0, which a
-receiver that heard it before refuses until it restarts too (the harness makes a fresh key per
-run instead). A receiver that restarts forgets what it took, and could then be synchronised by
-a replayed sync and fed the frames after it, unless it keeps a bound on what it took in a file
-(:class:`AcceptedFreshness`). 2^32 frames (2.7 years of a 50 Hz message) exhaust a key: the
-freshness then stays at its last value, every frame is refused as a replay, and the key must be
-replaced.
+receiver that heard it before refuses until that receiver restarts without a record of what
+it took (the harness makes a fresh key per run instead). A receiver that restarts forgets what
+it took, and could then be synchronised by a replayed sync and fed the frames after it, unless
+it keeps a bound on what it took in a file (:class:`AcceptedFreshness`). 2^32 frames (2.7
+years of a 50 Hz message) exhaust a key: the freshness then stays at its last value, every
+frame is refused as a replay, and the key must be replaced.
 """
 
 from __future__ import annotations
 
 import enum
 import fcntl
+import hashlib
+import logging
 import os
 import secrets
 import stat
@@ -50,6 +52,8 @@ from pathlib import Path
 
 from cryptography.hazmat.primitives.ciphers import algorithms
 from cryptography.hazmat.primitives.cmac import CMAC
+
+_log = logging.getLogger(__name__)
 
 KEY_BYTES = 16
 MAC_BITS = 24
@@ -266,18 +270,30 @@ class SecOcSender:
         return due and self.failure is None
 
 
+def key_id(key: bytes) -> str:
+    """A name for ``key`` that a file may hold without giving the key away: the first 64 bits of
+    SHA-256 over a label and the key, as hex."""
+    return hashlib.sha256(b"tubesteer SecOC key id\x00" + key).hexdigest()[:16]
+
+
 class AcceptedFreshness:
     """A bound, kept in a file across a receiver's restarts, on the freshness it has accepted:
-    per secured message, a value above every one it took a frame of.
+    per secured message, a value above every one it took a frame of, under the key the file
+    names.
 
     The receiver writes the bound (atomically, synced) ``ahead`` values beyond a frame's before
     it takes the first frame at or past the bound it has, so once every ``ahead`` frames of a
     message (every 0.32 s of a 50 Hz message at the default 16), never in between. Started
-    again with it, the receiver takes only frames from the bound on: none it took before can be
-    replayed to it, from this session or an earlier one, and a replayed sync changes nothing.
-    The sender it was hearing, which carries on, is taken again after at most ``ahead`` - 1
-    of its frames and without waiting for a sync (one that started again from its own reserved
-    freshness is taken at its first sync). The file holds one line per message,
+    again with it, the receiver takes only frames from the bound on, so no frame it took before
+    is taken again, from this session or an earlier one. (Frames it never took, sent while it
+    was down, are as new to it as to a receiver that joins late: taken until the genuine
+    sender's next frame or sync overtakes them.) The sender it was hearing, which carries on,
+    is taken again after at most ``ahead`` - 1 of its frames, without a sync if it got less
+    than a block past the bound meanwhile; one that started again from its own reserved
+    freshness is taken at its next sync. A record of another key is dropped when a receiver
+    with a new key opens it: the old key's frames fail the new one's MAC anyway.
+
+    The file holds ``key KEY_ID`` (:func:`key_id`), then one line per message,
     ``NAME BOUND``; a missing file is an empty record."""
 
     def __init__(self, path: str | Path, ahead: int = 16) -> None:
@@ -287,24 +303,41 @@ class AcceptedFreshness:
                              f"got {ahead}")
         self.path = Path(path)
         self.ahead = ahead
-        self.bounds: dict[str, int] = self._read()
+        self.key_id: str | None = None
+        self.bounds: dict[str, int] = {}
+        self._read()
 
-    def _read(self) -> dict[str, int]:
-        """The bounds in the file; ValueError (naming the file and line) for one that does not
-        hold a record, OSError for one that cannot be read."""
+    def _read(self) -> None:
+        """The key and bounds in the file; ValueError (naming the file and line) for one that
+        does not hold a record, OSError for one that cannot be read."""
         if not self.path.exists():
-            return {}
+            return
         text = self.path.read_bytes().decode("ascii", errors="replace")
-        bounds: dict[str, int] = {}
         for number, line in enumerate(text.splitlines(), start=1):
             name, _, value = line.strip().partition(" ")
-            if (not name.isidentifier() or not value.isdigit() or int(value) > FRESHNESS_MAX + 1
-                    or name in bounds):
+            if number == 1 and name == "key" and len(value) == 16 and all(
+                    c in "0123456789abcdef" for c in value):
+                self.key_id = value
+                continue
+            if (number == 1 or name == "key" or not name.isidentifier() or not value.isdigit()
+                    or int(value) > FRESHNESS_MAX + 1 or name in self.bounds):
                 raise ValueError(f"accepted-freshness file {self.path}, line {number}: expected "
-                                 f"a message name and a freshness value, each name once, found "
-                                 f"{line[:60]!r}")
-            bounds[name] = int(value)
-        return bounds
+                                 f"'key' and a key id on the first line, then a message name "
+                                 f"and a freshness value, each name once, found {line[:60]!r}")
+            self.bounds[name] = int(value)
+
+    def open_for(self, key: str) -> None:
+        """Take the record for the key whose :func:`key_id` is ``key`` and write it now, so that
+        a file that cannot be written is refused at the start (OSError), not at the first frame;
+        a record of another key is dropped."""
+        if self.key_id != key:
+            self.bounds = {}
+        try:
+            self._write(key, self.bounds)
+        except OSError as exc:
+            raise OSError(f"accepted-freshness file {self.path}: cannot be written "
+                          f"({exc.strerror or exc})") from None
+        self.key_id = key
 
     def admits(self, name: str, freshness: int) -> bool:
         """Whether a frame of ``name`` with ``freshness`` is below the bound on record."""
@@ -313,9 +346,15 @@ class AcceptedFreshness:
     def advance(self, name: str, freshness: int) -> None:
         """Move the bound of ``name`` to ``ahead`` values past ``freshness``, in the file first;
         OSError if it cannot be written (the record then is as it was)."""
+        if self.key_id is None:
+            raise ValueError("AcceptedFreshness.advance before open_for: the record names no key")
         bounds = {**self.bounds, name: min(freshness + self.ahead, FRESHNESS_MAX + 1)}
-        _write_synced(self.path, "".join(f"{n} {v}\n" for n, v in sorted(bounds.items())))
+        self._write(self.key_id, bounds)
         self.bounds = bounds
+
+    def _write(self, key: str, bounds: dict[str, int]) -> None:
+        _write_synced(self.path, f"key {key}\n"
+                      + "".join(f"{n} {v}\n" for n, v in sorted(bounds.items())))
 
 
 @dataclass
@@ -336,6 +375,8 @@ class SecOcReceiver:
 
     def __post_init__(self) -> None:
         self.authenticator = Authenticator(self.key)
+        if self.record is not None:
+            self.record.open_for(key_id(self.key))  # OSError: the file cannot be written
         self.reset()
 
     def latest(self, name: str) -> int | None:
@@ -399,5 +440,6 @@ class SecOcReceiver:
             record.advance(name, freshness)
         except OSError as exc:
             self.failure = f"cannot record the accepted freshness: {exc}"
+            _log.error("%s; every secured frame is refused from now on", self.failure)
             return False
         return True

@@ -103,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"--{name.replace('_', '-')} needs --key-file: there is nothing to keep "
                   f"fresh", file=sys.stderr)
             return 2
+    if args.accepted_file and args.freshness_file and (
+            Path(args.accepted_file).resolve() == Path(args.freshness_file).resolve()):
+        print("--accepted-file must not be the --freshness-file: each keeps its own count",
+              file=sys.stderr)
+        return 2
     try:
         accepted = AcceptedFreshness(args.accepted_file) if args.accepted_file else None
     except (ValueError, OSError) as exc:
@@ -114,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         node = PlantNode(config, key=key, freshness=freshness, accepted=accepted)
     except FreshnessError as exc:  # the first block is reserved before the bus is opened
         print(f"--freshness-file: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the record is written once before the bus is opened
+        print(f"--accepted-file: {exc}", file=sys.stderr)
         return 2
     try:
         truth = open_truth_sink(args.truth) if args.truth else None

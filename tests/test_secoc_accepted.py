@@ -5,6 +5,7 @@ record it cannot write or read is refused without losing a frame limit."""
 from __future__ import annotations
 
 import copy
+import logging
 import os
 import re
 import subprocess
@@ -22,7 +23,7 @@ from controller.law.path_file import write_csv
 from controller.node.core import ControllerCore
 from controller.node.params import parse_params
 from dbc.codec import Receiver, Rejected, RejectReason, Sender, load_database
-from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender, write_key
+from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender, key_id, write_key
 from plant_emulator.config import DriverParams, PlantConfig
 from plant_emulator.node import PlantNode
 
@@ -104,12 +105,15 @@ def test_the_bound_is_written_before_the_frame_past_it_and_once_every_ahead_fram
         if latest is not None and latest >= 0:
             # on disk, every value taken is below the bound
             assert AcceptedFreshness(tmp_path / "a").bounds["SteeringCommand"] > latest
-    assert len(writes) == 7  # values 0, 16, ..., 96 each moved the bound: ceil(100 / 16)
-    assert writes[-1] == "SteeringCommand 112\n"
+    # once when the receiver opens it (its key), then values 0, 16, ..., 96 each moved the
+    # bound: ceil(100 / 16)
+    assert len(writes) == 8
+    assert writes[0] == f"key {key_id(KEY)}\n"
+    assert writes[-1] == f"key {key_id(KEY)}\nSteeringCommand 112\n"
 
 
 def test_a_record_that_cannot_be_written_refuses_every_frame_and_nothing_raises(
-        tmp_path: Path) -> None:
+        tmp_path: Path, caplog) -> None:
     state = tmp_path / "state"
     state.mkdir()
     secoc = SecOcReceiver(KEY, AcceptedFreshness(state / "a", ahead=16))
@@ -119,17 +123,41 @@ def test_a_record_that_cannot_be_written_refuses_every_frame_and_nothing_raises(
     for f in state.iterdir():
         f.unlink()
     state.rmdir()  # the bound at 16 cannot be moved on any more
-    reasons = _reasons(rx, _commands(tx, 10, 20))
+    with caplog.at_level(logging.ERROR, logger="dbc.secoc"):
+        reasons = _reasons(rx, _commands(tx, 10, 20))
     assert reasons[:6] == [None] * 6  # 10..15 are below the bound on record
     assert reasons[6:] == [RejectReason.NOT_RECORDED] * 14
     assert secoc.failure is not None and "record" in secoc.failure
+    assert len([r for r in caplog.records if "refused from now on" in r.message]) == 1
 
 
-@pytest.mark.parametrize("text", ["SteeringCommand\n", "SteeringCommand -3\n",
+def test_a_record_that_cannot_be_written_is_refused_when_the_receiver_starts(
+        tmp_path: Path) -> None:
+    with pytest.raises(OSError):
+        SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "no such directory" / "accepted"))
+
+
+def test_a_record_of_another_key_is_dropped_and_the_new_key_s_sender_taken(
+        tmp_path: Path) -> None:
+    old = Receiver(DB, authentication=SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a")))
+    assert _reasons(old, _commands(Sender(DB, authentication=SecOcSender(KEY)), 0, 300)) == [
+        None] * 300
+    new_key = bytes(range(16, 32))  # the key replaced; its sender starts again at 0
+    fresh = Receiver(DB, authentication=SecOcReceiver(new_key,
+                                                      AcceptedFreshness(tmp_path / "a")))
+    reasons = _reasons(fresh, _commands(Sender(DB, authentication=SecOcSender(new_key)), 0, 30))
+    assert reasons == [None] * 30
+    assert AcceptedFreshness(tmp_path / "a").key_id == key_id(new_key)
+
+
+@pytest.mark.parametrize("body", ["SteeringCommand\n", "SteeringCommand -3\n",
                                   "SteeringCommand 12 13\n", "SteeringCommand 99999999999\n",
-                                  "SteeringCommand 5\nSteeringCommand 6\n", "\x00\x01\n"])
+                                  "SteeringCommand 5\nSteeringCommand 6\n", "\x00\x01\n",
+                                  "key 0123\n", None])
 def test_a_record_file_that_holds_no_record_is_refused_naming_file_and_line(
-        tmp_path: Path, text: str) -> None:
+        tmp_path: Path, body: str | None) -> None:
+    # a body after a good key line, or (None) a record without its key line
+    text = "SteeringCommand 16\n" if body is None else f"key {key_id(KEY)}\n{body}"
     (tmp_path / "a").write_text(text)
     with pytest.raises(ValueError, match=re.escape(f"{tmp_path / 'a'}, line ")):
         AcceptedFreshness(tmp_path / "a")
@@ -183,27 +211,38 @@ def test_the_eps_restarted_with_its_record_follows_no_replayed_command(tmp_path:
     assert {v.reason for v in verdicts if v.outcome == "rejected"} <= {"REPLAYED", "MAC_FAILED"}
 
 
-def test_an_accepted_file_needs_a_key_file() -> None:
+def test_an_accepted_file_needs_a_key_file_and_a_file_of_its_own() -> None:
     with pytest.raises(ValueError, match=r"accepted_file without secoc\.key_file"):
         parse_params('[secoc]\naccepted_file = "/tmp/x"\n')
+    with pytest.raises(ValueError, match=r"must not be secoc\.freshness_file"):
+        parse_params('[secoc]\nkey_file = "/k"\nfreshness_file = "/tmp/x"\n'
+                     'accepted_file = "/tmp/x"\n')
 
 
-def test_controller_run_refuses_an_accepted_file_that_holds_no_record(tmp_path: Path) -> None:
+@pytest.mark.parametrize("case", ["holds_no_record", "cannot_be_written"])
+def test_controller_run_refuses_an_accepted_file_it_cannot_use(tmp_path: Path,
+                                                               case: str) -> None:
     write_key(tmp_path / "k", KEY)
-    (tmp_path / "accepted").write_text("DriverRequest twelve\n")
+    accepted = tmp_path / "accepted"
+    if case == "holds_no_record":
+        accepted.write_text(f"key {key_id(KEY)}\nDriverRequest twelve\n")
+    else:
+        accepted = tmp_path / "no such directory" / "accepted"
     cfg = tmp_path / "car.toml"
     cfg.write_text(f'[secoc]\nkey_file = "{tmp_path / "k"}"\n'
-                   f'accepted_file = "{tmp_path / "accepted"}"\n')
+                   f'accepted_file = "{accepted}"\n')
     write_csv(ReferencePath.from_points(X, np.zeros_like(X)), tmp_path / "path.csv")
     r = subprocess.run([sys.executable, "-m", "controller", "run", "--path",
                         str(tmp_path / "path.csv"), "--config", str(cfg), "--speeds", "20",
                         "--duration", "0.2", "--bus", f"virtual:{uuid.uuid4().hex}"], env=ENV,
                        capture_output=True, text=True, timeout=100)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
-    assert str(tmp_path / "accepted") in r.stderr and "line 1" in r.stderr
+    assert str(accepted) in r.stderr and "Traceback" not in r.stderr
+    assert ("line 2" if case == "holds_no_record" else "cannot be written") in r.stderr
 
 
-@pytest.mark.parametrize("case", ["no_key", "bad_record", "bad_freshness"])
+@pytest.mark.parametrize("case", ["no_key", "bad_record", "bad_freshness", "unwritable",
+                                  "same_file"])
 def test_plant_emulator_run_refuses_a_freshness_or_accepted_file_it_cannot_use(
         tmp_path: Path, case: str, capsys) -> None:
     from plant_emulator.__main__ import main
@@ -216,7 +255,11 @@ def test_plant_emulator_run_refuses_a_freshness_or_accepted_file_it_cannot_use(
             "bad_record": ["--key-file", str(tmp_path / "k"), "--accepted-file",
                            str(tmp_path / "bad")],
             "bad_freshness": ["--key-file", str(tmp_path / "k"), "--freshness-file",
-                              str(tmp_path / "bad")]}[case]
+                              str(tmp_path / "bad")],
+            "unwritable": ["--key-file", str(tmp_path / "k"), "--accepted-file",
+                           str(tmp_path / "no such directory" / "a")],
+            "same_file": ["--key-file", str(tmp_path / "k"), "--accepted-file",
+                          str(tmp_path / "f"), "--freshness-file", str(tmp_path / "f")]}[case]
     assert main(["run", "--scenario", str(scenario), "--duration", "0.1", *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(("--accepted-file", "--freshness-file")), err

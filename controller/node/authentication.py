@@ -25,10 +25,11 @@ class SecOcParams:
     read (empty: the commands carry no MAC, and an EPS that checks them follows none);
     ``freshness_file``, where the freshness values handed out are reserved, so that a restart
     never reuses one (empty: the freshness starts at 0, which an EPS that heard this
-    controller before refuses until the EPS restarts too); ``accepted_file``, where the
-    freshness of the driver's requests taken so far is recorded, so that after a restart a
-    replay of what came before is refused (empty: a restarted controller can be synchronised
-    by a replayed sync of an earlier session)."""
+    controller before refuses until the EPS restarts without a record of what it took);
+    ``accepted_file``, where a bound on the freshness of the driver's requests taken is
+    recorded, so that after a restart none of them is taken again (empty: a restarted
+    controller can be synchronised by a replayed sync of an earlier session); written once at
+    the start, so a path that cannot be written is refused before the bus is opened."""
 
     key_file: str = ""
     freshness_file: str = ""
@@ -39,6 +40,9 @@ class SecOcParams:
             if getattr(self, name) and not self.key_file:
                 raise ValueError(f"secoc.{name} without secoc.key_file: there is nothing to "
                                  f"keep fresh")
+        if self.accepted_file and self.accepted_file == self.freshness_file:
+            raise ValueError("secoc.accepted_file must not be secoc.freshness_file: each keeps "
+                             "its own count")
 
 
 def command_authentication(params: SecOcParams) -> SecOcSender | None:
