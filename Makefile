@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: run test bench mutate lint clean constraints
+.PHONY: run test test-vcan bench mutate lint clean constraints
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest
+
+# the SocketCAN tests (-m socketcan) in a QEMU VM whose kernel has vcan0; needs root, and
+# installs QEMU, a Debian kernel, can-utils and virtme-ng when they are missing
+test-vcan: $(STAMP)
+	$(PY) -m tools.vcan_vm
 
 bench: $(STAMP)
 	$(PY) -m tools.qp_bench

@@ -1,13 +1,17 @@
-"""Shared fixtures: a private network namespace for tests that cross processes."""
+"""Shared fixtures: a private network namespace for tests that cross processes, and the
+kernel's vcan0 for the SocketCAN tests (``-m socketcan``; ``make test-vcan`` runs them in a
+virtual machine whose kernel has it)."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -45,3 +49,27 @@ def netns():
         yield NetNs(name)
     finally:
         subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
+def vcan_missing(channel: str = "vcan0") -> str | None:
+    """Why this kernel cannot give a SocketCAN test ``channel``, or None if it can."""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError) as exc:
+        return f"this kernel has no SocketCAN ({exc})"
+    if not Path(f"/sys/class/net/{channel}").exists():
+        return (f"no {channel} interface (modprobe vcan; ip link add dev {channel} type vcan; "
+                f"ip link set up {channel})")
+    return None
+
+
+@pytest.fixture
+def vcan0() -> str:
+    """The channel ``vcan0``; skips where the kernel lacks it, or fails the test with
+    TUBESTEER_REQUIRE_VCAN=1 (``make test-vcan``: a skip there would hide a test not run)."""
+    reason = vcan_missing("vcan0")
+    if reason is not None:
+        if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
+            pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
+        pytest.skip(reason)
+    return "vcan0"

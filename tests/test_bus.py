@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import textwrap
 import uuid
 from pathlib import Path
@@ -121,22 +120,7 @@ def test_udp_multicast_across_two_processes_in_a_private_namespace(netns):
     assert got[-1][1] == pytest.approx((n - 1) * 1e-3, abs=2e-5)
 
 
-def _socketcan_unavailable(channel: str) -> str | None:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except (AttributeError, OSError) as exc:
-        return f"this kernel has no SocketCAN ({exc})"
-    if not Path(f"/sys/class/net/{channel}").exists():
-        return (f"no {channel} interface (modprobe vcan; ip link add dev {channel} type vcan; "
-                f"ip link set up {channel})")
-    return None
-
-
-def test_socketcan_vcan0_round_trips_frames():
-    reason = _socketcan_unavailable("vcan0")
-    if reason is not None:
-        if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
-            pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
-        pytest.skip(reason)
-    with open_bus("socketcan:vcan0") as a, open_bus("socketcan:vcan0") as b:
+@pytest.mark.socketcan
+def test_socketcan_vcan0_round_trips_frames(vcan0: str):
+    with open_bus(f"socketcan:{vcan0}") as a, open_bus(f"socketcan:{vcan0}") as b:
         _exchange(a, b)

@@ -4,8 +4,11 @@ stamped with the lockstep time, so the same seed gives the same run on any bus."
 from __future__ import annotations
 
 import os
-import socket
+import shutil
+import signal
+import subprocess
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -55,23 +58,45 @@ def test_another_sender_on_the_bus_is_refused() -> None:
         t.join(5.0)
 
 
-def _vcan0_missing() -> str | None:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except (AttributeError, OSError) as exc:
-        return f"this kernel has no SocketCAN ({exc})"
-    if not Path("/sys/class/net/vcan0").exists():
-        return "no vcan0 interface (modprobe vcan; ip link add dev vcan0 type vcan; up)"
-    return None
+@pytest.mark.socketcan
+def test_socketcan_vcan0_gives_the_same_run_as_the_virtual_bus(vcan0: str) -> None:
+    assert _fingerprint(_short_run(f"socketcan:{vcan0}")) == _fingerprint(_short_run(None))
 
 
-def test_socketcan_vcan0_gives_the_same_run_as_the_virtual_bus() -> None:
-    reason = _vcan0_missing()
-    if reason is not None:
+@pytest.mark.socketcan
+def test_a_lockstep_run_through_vcan0_is_what_candump_saw(vcan0: str, tmp_path: Path) -> None:
+    """Every frame of a lockstep HIL run through the kernel, as can-utils' candump logged it
+    from the interface: the same frames in the same order as the recording holds."""
+    from hil.mcap_reader import iter_frames
+
+    if shutil.which("candump") is None:
+        reason = "candump (can-utils) is missing"
         if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
             pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
         pytest.skip(reason)
-    assert _fingerprint(_short_run("socketcan:vcan0")) == _fingerprint(_short_run(None))
+    log = tmp_path / "candump.log"
+    with log.open("w") as out:
+        dump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE)
+        try:
+            time.sleep(0.5)  # candump's socket bound before the first frame
+            scenario = replace(load_scenario("check_step_1m_60kph"), duration_s=1.0)
+            run_lockstep(scenario, SPEC, tmp_path / "run", setup=profile_defaults("tubesteer"),
+                         bus=f"socketcan:{vcan0}")
+            time.sleep(0.5)  # the last frames into candump's log
+        finally:
+            dump.send_signal(signal.SIGINT)
+            dump.wait(timeout=30)
+    dumped = []
+    for line in log.read_text().splitlines():
+        # (1703350000.123456) vcan0 123#DEADBEEF
+        _, channel, frame = line.split()
+        assert channel == vcan0
+        can_id, _, data = frame.partition("#")
+        dumped.append((int(can_id, 16), bytes.fromhex(data)))
+    recorded = [(m.arbitration_id, bytes(m.data)) for m in iter_frames(tmp_path / "run" /
+                                                                       "traffic.mcap")]
+    assert len(recorded) > 200
+    assert dumped == recorded
 
 
 def test_hil_run_takes_a_bus_for_its_lockstep_and_names_one_it_cannot_open(tmp_path,
