@@ -33,7 +33,7 @@ from dbc.codec import RejectReason, VehicleDatabase, load_database
 from hil.faults import Fault, FaultError, parse_faults
 from hil.harness import RunData, RunSpec, judged_mask, run_lockstep, truth_arrays
 from hil.scenario import Scenario, ScenarioError, load_scenario, with_values
-from plant_emulator.node import ActuatorMode, CommandRejection
+from plant_emulator.eps_states import ActuatorMode, CommandRejection
 
 #: the EPS's states by their DBC names (SteeringStatus.ActuatorState's value table)
 EPS_STATES = {"Off": ActuatorMode.OFF, "Ready": ActuatorMode.READY,

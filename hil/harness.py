@@ -51,7 +51,9 @@ from hil.mcap_format import seconds_to_ns
 from hil.recorder import Recorder
 from hil.scenario import Scenario, ScenarioError, as_shadow
 from hil.truth import on_path, project_poses
-from plant_emulator.node import ActuatorMode, GroundTruth, PlantNode
+from plant_emulator.eps_states import ActuatorMode
+from plant_emulator.ground_truth import GroundTruth
+from plant_emulator.node import PlantNode
 
 CONTROLLERS = ("robust", "conventional")
 DISTURBANCE_READINGS = ("per_sample", "continuous")

@@ -37,7 +37,7 @@ from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, dr
 from hil.recorder import Recorder
 from hil.scenario import Scenario, ScenarioError
 from plant_emulator.config import dump_plant_config
-from plant_emulator.node import GroundTruth
+from plant_emulator.ground_truth import GroundTruth
 
 
 class BusOpenError(RuntimeError):

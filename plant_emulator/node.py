@@ -5,22 +5,7 @@ returns the frames the car emitted meanwhile, each stamped with its simulated em
 ``on_frame(msg, now_s)`` hands it a received frame. Time is simulated time in seconds from the
 start of the run, kept internally as whole integration steps so that it never drifts.
 
-The EPS command interface (values of the DBC's ActuatorState and ActuatorFault):
-
-* Off: the driver has not engaged (DriverRequest.EngageRequest = 0); the driver holds the wheel
-  straight (the wheel goes to zero at the actuator's rate limit), or steers along the route
-  where the driver has one (:mod:`plant_emulator.driver`), in Ready too.
-* Ready: engaged, but the controller does not request steering (SteerEnable = 0, or nothing yet).
-* Active: following the commanded angle.
-* HoldOnTimeout: active, and no valid command for more than ``command_timeout_s`` (0.1 s, five
-  command cycles, by default): the wheel holds its angle for ``hold_time_s`` (0.2 s) ...
-* ReturnToCentre: ... and then returns towards zero at the actuator's rate limit.
-  A new valid command resumes Active from either state.
-* Fault: the actuator is stuck (an injected fault).
-* The driver's hands: from ``driver_override_torque_nm`` of hand torque on, the EPS gives the
-  wheel to the driver (Active, HoldOnTimeout and ReturnToCentre drop to Ready, ActuatorFault
-  DriverOverride) and refuses enabled commands while the torque lasts. Below it, the torque
-  moves the wheel by the angle loop's compliance (:mod:`plant_emulator.actuator`).
+The EPS's states and why it refuses a command are :mod:`plant_emulator.eps_states`.
 
 A SteeringCommand is accepted only if the codec accepts it (CRC, an advancing alive counter,
 length, range; with a key, its MAC and freshness, :mod:`dbc.secoc`: the node then also takes
@@ -51,11 +36,9 @@ rejected command changes neither the reference nor its time. ActuatorFault keeps
 reason until the driver engages anew. A valid frame with SteerEnable = 0 is not a rejection:
 it releases the wheel (Ready).
 
-Ground truth never goes on the vehicle bus. In the same process it is :meth:`PlantNode.ground_truth`
-and :meth:`PlantNode.pop_truth_samples`; across processes the shells write it to a side channel
-(:func:`plant_emulator.truth_sink.open_truth_sink`): a JSON-lines file, or JSON datagrams to a
-unicast UDP address, one JSON object per sample with the fields of :class:`GroundTruth`, every
-``truth_period_s`` (10 ms).
+The ground truth (:class:`plant_emulator.ground_truth.GroundTruth`) never goes on the vehicle
+bus: :meth:`PlantNode.ground_truth` and :meth:`PlantNode.pop_truth_samples` in the same
+process, a side channel across processes (:mod:`plant_emulator.truth_sink`).
 
 Shells (plant_emulator.shells): ``run_lockstep`` (simulated time, deterministic) and
 ``run_realtime`` (paced by the wall clock). Both stop on SIGINT/SIGTERM (when run in the main
@@ -65,13 +48,11 @@ thread), on a ``stop`` event, or after ``duration_s`` of simulated time.
 from __future__ import annotations
 
 import copy
-import enum
 import heapq
-import json
 import logging
 import math
 from collections import Counter
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import can
 
@@ -99,6 +80,13 @@ from plant_emulator.actuator import (
 )
 from plant_emulator.config import PlantConfig
 from plant_emulator.driver import RouteFollower
+from plant_emulator.eps_states import (
+    FOLLOWING,
+    ActuatorFaultCode,
+    ActuatorMode,
+    CommandRejection,
+)
+from plant_emulator.ground_truth import GroundTruth
 from plant_emulator.sensors import (
     TrueMotion,
     driver_request_values,
@@ -115,43 +103,6 @@ _LIMIT_TOL_RAD = 1e-9
 log = logging.getLogger(__name__)
 
 
-class ActuatorMode(enum.IntEnum):
-    """SteeringStatus.ActuatorState (the DBC's value table)."""
-
-    OFF = 0
-    READY = 1
-    ACTIVE = 2
-    HOLD_ON_TIMEOUT = 3
-    RETURN_TO_CENTRE = 4
-    FAULT = 5
-
-
-#: the modes in which the EPS follows (or holds, or centres after) the controller's command
-_FOLLOWING = frozenset((ActuatorMode.ACTIVE, ActuatorMode.HOLD_ON_TIMEOUT,
-                        ActuatorMode.RETURN_TO_CENTRE))
-
-
-class ActuatorFaultCode(enum.IntEnum):
-    """SteeringStatus.ActuatorFault (the DBC's value table)."""
-
-    NONE = 0
-    COMMAND_TIMEOUT = 1
-    COMMAND_REJECTED = 2
-    STUCK = 3
-    NOT_ENGAGED = 4
-    DRIVER_OVERRIDE = 5
-
-
-class CommandRejection(enum.Enum):
-    """Why the plant refused a SteeringCommand that the codec accepted."""
-
-    NOT_ENGAGED = "not_engaged"
-    ACTUATOR_FAULT = "actuator_fault"
-    ANGLE_LIMIT = "angle_limit"
-    STEP_LIMIT = "step_limit"
-    DRIVER_OVERRIDE = "driver_override"
-
-
 @dataclass(frozen=True)
 class FrameVerdict:
     """What :meth:`PlantNode.on_frame` did with a frame.
@@ -165,46 +116,6 @@ class FrameVerdict:
     outcome: str
     reason: str | None = None
     detail: str = ""
-
-
-@dataclass(frozen=True)
-class GroundTruth:
-    """The true state of the car at ``time_s`` [s], for the harness; never on the vehicle bus.
-
-    Pose in the road-plane frame (``yaw_rad`` unwrapped, counter-clockwise from X), body-frame
-    velocities, ``lat_accel_mps2`` the kinematic lateral acceleration dvy/dt + vx r (the paper's
-    a_y), ``lat_specific_force_mps2`` what the accelerometer reads (equal on a flat road),
-    ``steer_angle_rad`` the true road-wheel angle, ``steer_angle_loop_rad`` the EPS's own angle
-    (they differ under an offset fault), ``command_angle_rad`` the last accepted command, slip
-    angles and lateral forces per axle, ``friction_use_*`` = |Fy| / (mu Fz) per axle.
-    """
-
-    time_s: float
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    yaw_rate_radps: float
-    lat_accel_mps2: float
-    lat_specific_force_mps2: float
-    long_accel_mps2: float
-    steer_angle_rad: float
-    steer_angle_loop_rad: float
-    steer_rate_radps: float
-    command_angle_rad: float
-    actuator_state: int
-    actuator_fault: int
-    engaged: bool
-    slip_front_rad: float
-    slip_rear_rad: float
-    lateral_force_front_n: float
-    lateral_force_rear_n: float
-    friction_use_front: float
-    friction_use_rear: float
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), separators=(",", ":"))
 
 
 def _ticks(seconds: float, step_s: float, what: str) -> int:
@@ -419,7 +330,7 @@ class PlantNode:
             return
         if self._mode is ActuatorMode.OFF:
             self._mode = ActuatorMode.READY
-        if self._driver_overrides() and self._mode in _FOLLOWING:
+        if self._driver_overrides() and self._mode in FOLLOWING:
             self._mode = ActuatorMode.READY
             self._latch(ActuatorFaultCode.DRIVER_OVERRIDE)
         if self._mode is ActuatorMode.ACTIVE and \
@@ -538,7 +449,7 @@ class PlantNode:
         act_p = self._cfg.actuator
         angle = cmd.values["SteerAngleCmd"]
         if cmd.values["SteerEnable"] < 0.5:
-            if self._mode in _FOLLOWING:
+            if self._mode in FOLLOWING:
                 self._mode = ActuatorMode.READY
             return FrameVerdict("released")
         if self._mode is ActuatorMode.FAULT:

@@ -1,6 +1,7 @@
 """The side channel of the plant's ground truth: a JSON-lines file or UDP datagrams.
 
-One JSON object per :class:`plant_emulator.node.GroundTruth` sample; never on the vehicle bus.
+One JSON object per :class:`plant_emulator.ground_truth.GroundTruth` sample; never on the
+vehicle bus.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import socket
 from pathlib import Path
 from typing import IO, Protocol
 
-from plant_emulator.node import GroundTruth
+from plant_emulator.ground_truth import GroundTruth
 
 
 class TruthSink(Protocol):

@@ -331,7 +331,8 @@ def test_the_matrix_counts_an_accepted_command_that_moves_faster_than_the_rate_l
     from hil.fault_matrix import _limit_violations
     from hil.harness import RunData, RunSpec
     from hil.scenario import load_scenario
-    from plant_emulator.node import ActuatorMode, GroundTruth
+    from plant_emulator.eps_states import ActuatorMode
+    from plant_emulator.ground_truth import GroundTruth
 
     names = [f.name for f in dataclasses.fields(GroundTruth)]
     zero = GroundTruth(**{n: (False if n == "engaged" else 0) for n in names})

@@ -85,7 +85,8 @@ from plant_emulator.config import (
     plant_config_from_dict,
 )
 from plant_emulator.driver import DriverEvent
-from plant_emulator.node import ActuatorMode, CommandRejection, PlantNode
+from plant_emulator.eps_states import ActuatorMode, CommandRejection
+from plant_emulator.node import PlantNode
 
 DB = load_database()
 SPECS = {spec.name: spec for spec in DB.messages}

@@ -22,7 +22,8 @@ import pytest
 from dbc.bus import open_bus
 from dbc.codec import Decoded, Receiver, Sender, load_database
 from plant_emulator.config import PlantConfig
-from plant_emulator.node import ActuatorMode, PlantNode
+from plant_emulator.eps_states import ActuatorMode
+from plant_emulator.node import PlantNode
 from plant_emulator.sensors import SensorParams
 from plant_emulator.shells import run_lockstep, run_realtime
 from plant_emulator.truth_sink import JsonLinesTruthSink, open_truth_sink

@@ -13,7 +13,8 @@ from dbc.codec import Decoded, Receiver, Sender, load_database
 from plant_emulator.actuator import ActuatorParams
 from plant_emulator.config import DriverParams, PlantConfig
 from plant_emulator.driver import DriverEvent
-from plant_emulator.node import ActuatorFaultCode, ActuatorMode, PlantNode
+from plant_emulator.eps_states import ActuatorFaultCode, ActuatorMode
+from plant_emulator.node import PlantNode
 from plant_emulator.sensors import SensorParams
 
 DB = load_database()

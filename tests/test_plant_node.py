@@ -14,7 +14,8 @@ from dbc.codec import Decoded, Receiver, Sender, load_database
 from dbc.e2e import e2e_p01_crc
 from plant_emulator.actuator import ActuatorFaultMode, ActuatorParams
 from plant_emulator.config import DriverParams, PlantConfig
-from plant_emulator.node import ActuatorFaultCode, ActuatorMode, PlantNode
+from plant_emulator.eps_states import ActuatorFaultCode, ActuatorMode
+from plant_emulator.node import PlantNode
 from plant_emulator.sensors import SensorParams
 
 DB = load_database()

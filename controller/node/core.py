@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 
 import can
 import numpy as np
@@ -52,8 +51,7 @@ from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
 from controller.law.paper_steering import PaperSteering
-from controller.law.path import Projection, ReferencePath
-from controller.law.preview import preview_hints
+from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
@@ -62,25 +60,12 @@ from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
 from controller.node.params import ControllerParams, profile_defaults
+from controller.node.pose_input import POSE_STATUS_INVALID, PoseInput
 from controller.node.pose_jump import pose_jumped
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender
-
-POSE_STATUS_INVALID = 0
-
-
-@dataclass
-class _Pose:
-    counter: int
-    x_m: float
-    y_m: float
-    t_s: float
-    projection: Projection
-    #: where the search for each preview point's R_i starts (preview_hints)
-    preview_hints: tuple[int, ...]
-
 
 #: what :meth:`ControllerCore._decision` keeps of a cycle for :meth:`ControllerCore.finish`
 _Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
@@ -145,14 +130,7 @@ class ControllerCore:
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
         self.driver = DriverRequestState(self.setup.node.engage_needs_release)
-        self._pose_status = POSE_STATUS_INVALID
-        self._position: _Pose | None = None
-        self._pose_xy_psi: tuple[float, float, float] | None = None
-        self._pose_time_s: float | None = None
-        self._pose_new = False
-        self._hint: int | None = None
-        self._projection = None
-        self._preview_hints: tuple[int, ...] | None = None
+        self.pose = PoseInput(path, self.setup.preview)
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
@@ -231,41 +209,29 @@ class ControllerCore:
         x, y = d.values["PoseX"], d.values["PoseY"]
         node = self.setup.node
         if self.mode.mode.steering and pose_jumped(
-                x, y, now_s, self._pose_xy_psi, self._pose_time_s, self._speed_mps,
+                x, y, now_s, self.pose.xy_psi, self.pose.time_s, self._speed_mps,
                 node.max_pose_jump_m, node.pose_jump_latency_s):
             # refused, as a frame the codec refuses: the pose goes stale, DEGRADED, FAULT
             self.counts["pose_jumps"] += 1
-            self._position = None
+            self.pose.drop_position()
             return
         self.monitor.accepted(d, now_s)
-        # projected now, not when the heading completes the pose: off the latency path; in the
-        # preview's window, since the preview takes this projection as its centre of gravity's,
-        # and the preview points' starting segments, which depend on it alone, found now too
-        proj = self.path.project(x, y, self._hint, self.setup.preview.window_m)
-        self._position = _Pose(d.counter, x, y, now_s, proj,
-                               preview_hints(self.path, proj, self.setup.preview))
+        # projected now, not when the heading completes the pose: off the latency path
+        proj = self.pose.position(d.counter, x, y, now_s)
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where this pose lies), so that the heading only has to be fused
         self._predict(now_s, proj.curvature_1pm)
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
-        pos = self._position
-        if pos is None or pos.counter != d.counter:
+        psi = d.values["PoseHeading"]
+        pos = self.pose.heading(d.counter, psi, int(d.values["PoseStatus"]))
+        if pos is None:
             # the two halves of a pose carry one counter; an orphan heading is not a pose
             self.counts["pose_unpaired"] += 1
             return
         self.monitor.accepted(d, now_s)
-        self._position = None
-        self._pose_status = int(d.values["PoseStatus"])
-        psi = d.values["PoseHeading"]
         proj = pos.projection
-        self._hint = proj.index
-        self._projection = proj
-        self._preview_hints = pos.preview_hints
-        self._pose_xy_psi = (pos.x_m, pos.y_m, psi)
-        self._pose_time_s = pos.t_s
-        self._pose_new = True
-        if self._pose_status == POSE_STATUS_INVALID:
+        if self.pose.status == POSE_STATUS_INVALID:
             return
         self._check_pose = (pos.t_s, psi, d.values["PoseStdDevHeading"])
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
@@ -281,7 +247,7 @@ class ControllerCore:
 
     def ready(self) -> bool:
         """True once the frames that complete a cycle's inputs (a new pose) have arrived."""
-        return self._pose_new
+        return self.pose.new
 
     # ---- one cycle ---------------------------------------------------------------------------
     def step(self, now_s: float) -> list[can.Message]:
@@ -375,11 +341,9 @@ class ControllerCore:
         self.driver.restart_time_line()
         # the filter's time, the pose half and the plan are all on the old time line
         self.estimator.reset()
-        self._position = None
-        self._pose_time_s = None
+        self.pose.forget_times()
         self.yaw_check.reset()
         self._check_pose = None
-        self._pose_new = False
         self.law.reset()
         self._plan_hold = []
         self._fallbacks_in_row = 0
@@ -398,7 +362,7 @@ class ControllerCore:
 
     def _step(self, now_s: float) -> list[can.Message]:
         cfg = self.setup.node
-        self._pose_new = False
+        self.pose.new = False
         self._pending = None
         if self._last_sent_s is None and math.isfinite(self._steer_meas):
             self.last_sent_rad = self._steer_meas
@@ -484,8 +448,8 @@ class ControllerCore:
         else:
             state, covariance = self.estimator.state(), None
         return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_dim,
-                           self._speed_mps, self.path, self._projection, self._pose_xy_psi,
-                           self._preview_hints, self._steer_meas, self._steer_time_s,
+                           self._speed_mps, self.path, self.pose.projection, self.pose.xy_psi,
+                           self.pose.preview_hints, self._steer_meas, self._steer_time_s,
                            self.last_sent_rad)
 
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
@@ -539,18 +503,18 @@ class ControllerCore:
         stale = self.monitor.stale(now_s)
         if stale is not FaultReason.NONE:
             return stale
-        if self._pose_status == POSE_STATUS_INVALID:
+        if self.pose.status == POSE_STATUS_INVALID:
             return FaultReason.POSE_INVALID
         if self.yaw_check.implausible:
             return FaultReason.YAW_RATE_IMPLAUSIBLE
-        if not self.estimator.initialised or self._projection is None:
+        if not self.estimator.initialised or self.pose.projection is None:
             return FaultReason.POSE_STALE
         if not self.estimator.finite:
             return FaultReason.ESTIMATE_INVALID
         if self._fallbacks_in_row >= cfg.solver_failures_to_fault and not cfg.shadow:
             # (a shadow node steers nothing: its fallbacks are recorded, and it keeps watching)
             return FaultReason.SOLVER_FAILURE
-        proj = self._projection
+        proj = self.pose.projection
         if proj.s_m >= self.path.length_m - cfg.path_end_margin_m or proj.off_end:
             return FaultReason.PATH_END
         if not abs(self.estimator.lateral_error_m) <= cfg.max_lateral_error_m:
@@ -562,7 +526,7 @@ class ControllerCore:
         return FaultReason.NONE
 
     def _curvature(self) -> float:
-        return self._projection.curvature_1pm if self._projection is not None else 0.0
+        return self.pose.curvature_1pm
 
     def _predict(self, now_s: float, curvature_1pm: float | None = None) -> None:
         if math.isfinite(self._steer_meas):

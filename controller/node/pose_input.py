@@ -1,0 +1,89 @@
+"""The car's pose as the node assembles it from its two frames: PosePosition, then PoseHeading
+with the same alive counter.
+
+The position is projected onto the reference path when it arrives (off the latency path: in
+the preview's window, since the preview takes this projection as its centre of gravity's, and
+the preview points' starting segments, which depend on it alone, are found then too); the
+pose is complete when its heading comes. Times are the node's clock [s], positions in the
+path's frame [m], the heading [rad].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from controller.law.path import Projection, ReferencePath
+from controller.law.preview import PreviewParams, preview_hints
+
+#: PoseHeading.PoseStatus of a pose the localisation does not vouch for
+POSE_STATUS_INVALID = 0
+
+
+@dataclass(frozen=True)
+class PosePosition:
+    """A pose's first half: its counter, position, time and projection, and where the search
+    for each preview point's R_i starts (:func:`controller.law.preview.preview_hints`)."""
+
+    counter: int
+    x_m: float
+    y_m: float
+    t_s: float
+    projection: Projection
+    preview_hints: tuple[int, ...]
+
+
+class PoseInput:
+    """The latest complete pose (``xy_psi`` at ``time_s``, its ``projection``, ``preview_hints``
+    and ``status``), the half waiting for its heading, and whether a pose completed since the
+    cycle last took one (``new``)."""
+
+    def __init__(self, path: ReferencePath, preview: PreviewParams) -> None:
+        self.path = path
+        self._preview = preview
+        self.status = POSE_STATUS_INVALID
+        self.xy_psi: tuple[float, float, float] | None = None
+        self.time_s: float | None = None
+        self.projection: Projection | None = None
+        self.preview_hints: tuple[int, ...] | None = None
+        self.new = False
+        self._hint: int | None = None
+        self._position: PosePosition | None = None
+
+    @property
+    def curvature_1pm(self) -> float:
+        """The path's curvature at the last complete pose [1/m] (0 before the first)."""
+        return self.projection.curvature_1pm if self.projection is not None else 0.0
+
+    def position(self, counter: int, x_m: float, y_m: float, t_s: float) -> Projection:
+        """Take a pose's first half; returns its projection onto the path."""
+        proj = self.path.project(x_m, y_m, self._hint, self._preview.window_m)
+        self._position = PosePosition(counter, x_m, y_m, t_s, proj,
+                                      preview_hints(self.path, proj, self._preview))
+        return proj
+
+    def drop_position(self) -> None:
+        """Forget the half waiting for its heading (it was refused)."""
+        self._position = None
+
+    def heading(self, counter: int, heading_rad: float, status: int) -> PosePosition | None:
+        """Complete the pose with its heading; the half it completes, or None for a heading
+        without its half (another counter, or none waiting), which is not a pose."""
+        pos = self._position
+        if pos is None or pos.counter != counter:
+            return None
+        self._position = None
+        self.status = status
+        self._hint = pos.projection.index
+        self.projection = pos.projection
+        self.preview_hints = pos.preview_hints
+        self.xy_psi = (pos.x_m, pos.y_m, heading_rad)
+        self.time_s = pos.t_s
+        self.new = True
+        return pos
+
+    def forget_times(self) -> None:
+        """Forget what was taken on a clock that stepped back: the half waiting and the last
+        pose's time (its place on the path stays)."""
+        self._position = None
+        self.time_s = None
+        self.new = False
