@@ -32,7 +32,7 @@ from controller.node.params import ControllerParams, dump_params
 from dbc.bus import open_bus
 from dbc.codec import VehicleDatabase, load_database
 from dbc.secoc import read_key, write_key
-from hil.faults import Fault
+from hil.faults import REALTIME_KINDS, Fault
 from hil.harness import RunData, RunSpec, add_run_metadata, controller_setup, driven_scenario
 from hil.recorder import Recorder
 from hil.scenario import Scenario, ScenarioError
@@ -83,7 +83,17 @@ def run_processes(scenario: Scenario, spec: RunSpec, out_dir: Path, bus_spec: st
     A bus that cannot be opened raises :class:`BusOpenError` before any file is written."""
     db = load_database()
     scenario = driven_scenario(scenario, spec)
+    # the processes' bus has no injector between them: a fault this harness does not apply
+    # is refused, never silently left out
+    lockstep_only = sorted({f.kind for f in scenario.faults if f.kind not in REALTIME_KINDS})
+    if lockstep_only:
+        raise ScenarioError(f"{scenario.name}: the fault {', '.join(lockstep_only)} needs a "
+                            f"lockstep run (hil run without --realtime); a real-time run "
+                            f"applies only {', '.join(REALTIME_KINDS)}")
     for fault in scenario.faults:
+        if fault.kind == "restart" and external_controller:
+            raise ScenarioError(f"{scenario.name}: the restart fault kills and starts again the "
+                                f"harness's own controller, and --external-controller has none")
         if fault.kind == "restart" and fault.end_s >= scenario.duration_s:
             raise ScenarioError(f"{scenario.name}: the restart fault ends at {fault.end_s:g} s, "
                                 f"not before the run does ({scenario.duration_s:g} s)")

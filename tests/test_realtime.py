@@ -143,3 +143,27 @@ def test_a_restart_fault_that_does_not_end_before_the_run_is_refused(tmp_path: P
     short = replace(load_scenario(str(scenario)), duration_s=5.0)
     with pytest.raises(ScenarioError, match=r"restart fault ends at 5\.3 s"):
         run_processes(short, RunSpec("robust"), tmp_path / "o", "virtual")
+
+
+@pytest.mark.parametrize("fault, external, words", [
+    ('kind = "drop"\nmessages = ["PosePosition"]\nat_s = 2.0\nduration_s = 0.3',
+     False, "drop needs a lockstep run"),
+    ('kind = "solver"\nat_s = 2.0\nduration_s = 0.3', False, "solver needs a lockstep run"),
+    ('kind = "restart"\nat_s = 2.0\nduration_s = 0.3', True, "--external-controller has none"),
+])
+def test_a_fault_a_real_time_run_does_not_apply_is_refused_not_left_out(
+        tmp_path: Path, capsys, fault: str, external: bool, words: str):
+    """The processes' bus has no injector between them: a scenario's bus or controller fault
+    would silently not happen in real time; refused with one line, before any process starts."""
+    from hil.__main__ import main
+
+    scenario = tmp_path / "faulty.toml"
+    scenario.write_text((ROOT / "hil" / "scenarios" / "paper_60kph_mu04_nominal.toml").read_text()
+                        + f"\n[[faults]]\n{fault}\n")
+    args = ["run", "--scenario", str(scenario), "--out", str(tmp_path / "o"), "--realtime",
+            "--bus", "virtual", "--duration", "5"]
+    assert main([*args, *(["--external-controller"] if external else [])]) == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "o" / "traffic.mcap").exists()
+
