@@ -374,8 +374,11 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     try:
         with contextlib.ExitStack() as stack:
             try:
-                plant_bus, ctrl_bus, rec_bus = (
-                    stack.enter_context(open_bus(bus_spec)) for _ in range(3))
+                plant_bus, ctrl_bus = (stack.enter_context(open_bus(bus_spec)) for _ in range(2))
+                # the recorder's own bus only when there is a recorder: without one, the frames
+                # kept are the ones the nodes took off the bus (the same frames, once each)
+                rec_bus = (stack.enter_context(open_bus(bus_spec)) if recorder is not None
+                           else None)
                 # a third sender's own bus only when there is one: every bus a frame is sent
                 # on hands a copy of it to each of the others
                 intruder_bus = (stack.enter_context(open_bus(bus_spec))
@@ -400,8 +403,9 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 for f in frames:
                     (intruder_bus if id(f) in intruder else plant_bus).send(f)
                 data.frames_sent += len(frames)
-                seen = _exchange(frames, rec_bus)
-                for msg in _exchange(frames, ctrl_bus):
+                heard = _exchange(frames, ctrl_bus)
+                seen = heard if rec_bus is None else _exchange(frames, rec_bus)
+                for msg in heard:
                     ctrl.on_frame(msg, msg.timestamp)
                 for msg in _exchange(foreign, plant_bus):
                     plant.on_frame(msg, msg.timestamp)
@@ -413,8 +417,9 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
                 for f in out:
                     ctrl_bus.send(f)
                 data.frames_sent += len(out)
-                seen += _exchange(out, rec_bus)
-                for msg in _exchange(out, plant_bus):
+                taken = _exchange(out, plant_bus)
+                seen = seen + (taken if rec_bus is None else _exchange(out, rec_bus))
+                for msg in taken:
                     plant.on_frame(msg, msg.timestamp)
                 data.frames_recorded += len(seen)
                 truth = plant.pop_truth_samples()
