@@ -278,8 +278,7 @@ def key_id(key: bytes) -> str:
 
 class AcceptedFreshness:
     """A bound, kept in a file across a receiver's restarts, on the freshness it has accepted:
-    per secured message, a value above every one it took a frame of, under the key the file
-    names.
+    per key and secured message, a value above every one it took a frame of.
 
     The receiver writes the bound (atomically, synced) ``ahead`` values beyond a frame's before
     it takes the first frame at or past the bound it has, so once every ``ahead`` frames of a
@@ -290,11 +289,13 @@ class AcceptedFreshness:
     sender's next frame or sync overtakes them.) The sender it was hearing, which carries on,
     is taken again after at most ``ahead`` - 1 of its frames, without a sync if it got less
     than a block past the bound meanwhile; one that started again from its own reserved
-    freshness is taken at its next sync. A record of another key is dropped when a receiver
-    with a new key opens it: the old key's frames fail the new one's MAC anyway.
+    freshness is taken at its next sync.
 
-    The file holds ``key KEY_ID`` (:func:`key_id`), then one line per message,
-    ``NAME BOUND``; a missing file is an empty record."""
+    Each key's bounds are its own (a new key's sender starts at 0 and is taken; a start with a
+    wrong key takes nothing of the right key's record away), and a write keeps every other
+    line of the file, under a lock beside it: receivers may share one file. The file holds one
+    line per key and message, ``KEY_ID NAME BOUND`` (:func:`key_id`); a missing file is an
+    empty record."""
 
     def __init__(self, path: str | Path, ahead: int = 16) -> None:
         if not 1 <= ahead <= 1 << FRESHNESS_LOW_BITS:
@@ -304,36 +305,39 @@ class AcceptedFreshness:
         self.path = Path(path)
         self.ahead = ahead
         self.key_id: str | None = None
+        #: the bounds of the key opened (:meth:`open_for`), by message
         self.bounds: dict[str, int] = {}
-        self._read()
+        self._read()  # a file that does not hold a record is refused now
 
-    def _read(self) -> None:
-        """The key and bounds in the file; ValueError (naming the file and line) for one that
-        does not hold a record, OSError for one that cannot be read."""
+    def _read(self) -> dict[tuple[str, str], int]:
+        """Every bound in the file, by (key id, message); ValueError (naming the file and the
+        line) for one that does not hold a record, OSError for one that cannot be read."""
         if not self.path.exists():
-            return
+            return {}
         text = self.path.read_bytes().decode("ascii", errors="replace")
+        found: dict[tuple[str, str], int] = {}
         for number, line in enumerate(text.splitlines(), start=1):
-            name, _, value = line.strip().partition(" ")
-            if number == 1 and name == "key" and len(value) == 16 and all(
-                    c in "0123456789abcdef" for c in value):
-                self.key_id = value
-                continue
-            if (number == 1 or name == "key" or not name.isidentifier() or not value.isdigit()
-                    or int(value) > FRESHNESS_MAX + 1 or name in self.bounds):
+            fields = line.split()
+            if (len(fields) != 3 or len(fields[0]) != 16
+                    or not all(c in "0123456789abcdef" for c in fields[0])
+                    or not fields[1].isidentifier() or not fields[2].isdigit()
+                    or int(fields[2]) > FRESHNESS_MAX + 1 or (fields[0], fields[1]) in found):
                 raise ValueError(f"accepted-freshness file {self.path}, line {number}: expected "
-                                 f"'key' and a key id on the first line, then a message name "
-                                 f"and a freshness value, each name once, found {line[:60]!r}")
-            self.bounds[name] = int(value)
+                                 f"a key id, a message name and a freshness value, each key and "
+                                 f"name once, found {line[:60]!r}")
+            found[(fields[0], fields[1])] = int(fields[2])
+        return found
+
+    def held(self, key: str) -> dict[str, int]:
+        """The bounds the file holds now for the key whose :func:`key_id` is ``key``."""
+        return {n: v for (k, n), v in self._read().items() if k == key}
 
     def open_for(self, key: str) -> None:
-        """Take the record for the key whose :func:`key_id` is ``key`` and write it now, so that
-        a file that cannot be written is refused at the start (OSError), not at the first frame;
-        a record of another key is dropped."""
-        if self.key_id != key:
-            self.bounds = {}
+        """Take the bounds of the key whose :func:`key_id` is ``key``, and write the record now
+        (as it is), so that a file that cannot be written is refused at the start (OSError),
+        not at the first frame."""
         try:
-            self._write(key, self.bounds)
+            self.bounds = self._update(key, {})
         except OSError as exc:
             raise OSError(f"accepted-freshness file {self.path}: cannot be written "
                           f"({exc.strerror or exc})") from None
@@ -348,13 +352,20 @@ class AcceptedFreshness:
         OSError if it cannot be written (the record then is as it was)."""
         if self.key_id is None:
             raise ValueError("AcceptedFreshness.advance before open_for: the record names no key")
-        bounds = {**self.bounds, name: min(freshness + self.ahead, FRESHNESS_MAX + 1)}
-        self._write(self.key_id, bounds)
-        self.bounds = bounds
+        bound = min(freshness + self.ahead, FRESHNESS_MAX + 1)
+        self.bounds = self._update(self.key_id, {name: bound})
 
-    def _write(self, key: str, bounds: dict[str, int]) -> None:
-        _write_synced(self.path, f"key {key}\n"
-                      + "".join(f"{n} {v}\n" for n, v in sorted(bounds.items())))
+    def _update(self, key: str, bounds: dict[str, int]) -> dict[str, int]:
+        """Raise ``key``'s ``bounds`` in the file (a bound never goes down), keeping every
+        other line; ``key``'s bounds as the file then holds them."""
+        with open(self.path.with_name(self.path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            record = self._read()
+            for name, bound in bounds.items():
+                record[(key, name)] = max(record.get((key, name), 0), bound)
+            _write_synced(self.path, "".join(f"{k} {n} {v}\n"
+                                             for (k, n), v in sorted(record.items())))
+        return {n: v for (k, n), v in record.items() if k == key}
 
 
 @dataclass

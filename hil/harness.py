@@ -333,7 +333,8 @@ def run_lockstep(scenario: Scenario, spec: RunSpec, out_dir: Path | None = None,
     Plant, controller and recorder run in this process, one 20 ms step after another, each
     with a bus of its own on ``bus`` (a spec for :func:`dbc.bus.open_bus`; default: a virtual
     bus of this run alone): every frame goes through the bus and is received by the other
-    node and by the recorder before the step goes on, stamped with the lockstep time. The
+    node and, when recording, by the recorder before the step goes on, stamped with the
+    lockstep time (without a recording, ``data.frames`` keeps the frames the nodes took). The
     same seed gives the same frames and metrics on any bus; ``socketcan:vcan0`` takes them
     through the kernel. Nothing else may send on that bus during the run. ``designs``: take
     the offline design from (and add it to) this memo rather than building it anew."""

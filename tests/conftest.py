@@ -73,3 +73,24 @@ def vcan0() -> str:
             pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
         pytest.skip(reason)
     return "vcan0"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """TUBESTEER_TIMEOUT_SCALE (make test-vcan sets it: Python runs 10-30x slower under
+    emulation) multiplies every test's own timeout marker, which pytest-timeout takes over the
+    command line's."""
+    text = os.environ.get("TUBESTEER_TIMEOUT_SCALE", "")
+    if not text:
+        return
+    try:
+        scale = float(text)
+    except ValueError:
+        raise pytest.UsageError(f"TUBESTEER_TIMEOUT_SCALE={text!r}: want a number") from None
+    if not scale >= 1.0:
+        raise pytest.UsageError(f"TUBESTEER_TIMEOUT_SCALE={text!r}: want a number >= 1")
+    for item in items:
+        marker = item.get_closest_marker("timeout")
+        seconds = None if marker is None else (marker.args[0] if marker.args
+                                               else marker.kwargs.get("timeout"))
+        if isinstance(seconds, int | float):
+            item.add_marker(pytest.mark.timeout(seconds * scale), append=False)

@@ -73,6 +73,32 @@ def test_lockstep_runs_repeat_frame_for_frame(tmp_path: Path):
     assert fa == fb and len(fa) > 100
 
 
+def test_the_frames_kept_without_a_recording_are_the_ones_a_recorder_hears(tmp_path: Path):
+    """Without a recorder the run keeps the frames the nodes took off the bus: the same frames,
+    in the same order and with the same stamps, as a recorder's bus hears, a third sender's and
+    a duplicated one's included (ControllerStatus and ControllerInfo carry the solver's wall
+    time and differ)."""
+    from hil.faults import parse_faults
+
+    base = replace(load_scenario("check_step_1m_60kph"), duration_s=1.5)
+    faults = parse_faults([
+        {"kind": "duplicate", "messages": ["PoseHeading"], "at_s": 0.5, "duration_s": 0.2},
+        {"kind": "forge", "value": 10.0, "at_s": 0.8, "duration_s": 0.2},
+        {"kind": "babble", "frame_id": 2047, "value": 500.0, "at_s": 1.0, "duration_s": 0.1}],
+        DB, "t")
+    scenario = replace(base, faults=faults)
+    kept = run_lockstep(scenario, RunSpec("robust"))
+    recorded = run_lockstep(scenario, RunSpec("robust"), tmp_path)
+    wall = {DB.spec("ControllerStatus").frame_id, DB.spec("ControllerInfo").frame_id}
+
+    def frames(messages):
+        return [(round(m.timestamp, 9), m.arbitration_id,
+                 b"" if m.arbitration_id in wall else bytes(m.data)) for m in messages]
+
+    assert frames(kept.frames) == frames(iter_frames(recorded.recording))
+    assert len(kept.frames) > 500
+
+
 def test_a_lockstep_recording_carries_the_day_it_was_made(tmp_path: Path):
     """The lockstep clock starts at 0 s; the recording's log times are that clock plus the
     run's wall-clock start, so that python-can (and a log converted from it) reads real times,

@@ -23,7 +23,14 @@ from controller.law.path_file import write_csv
 from controller.node.core import ControllerCore
 from controller.node.params import parse_params
 from dbc.codec import Receiver, Rejected, RejectReason, Sender, load_database
-from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender, key_id, write_key
+from dbc.secoc import (
+    FRESHNESS_MAX,
+    AcceptedFreshness,
+    SecOcReceiver,
+    SecOcSender,
+    key_id,
+    write_key,
+)
 from plant_emulator.config import DriverParams, PlantConfig
 from plant_emulator.node import PlantNode
 
@@ -104,12 +111,12 @@ def test_the_bound_is_written_before_the_frame_past_it_and_once_every_ahead_fram
         latest = secoc.latest("SteeringCommand")
         if latest is not None and latest >= 0:
             # on disk, every value taken is below the bound
-            assert AcceptedFreshness(tmp_path / "a").bounds["SteeringCommand"] > latest
+            assert record.held(key_id(KEY))["SteeringCommand"] > latest
     # once when the receiver opens it (its key), then values 0, 16, ..., 96 each moved the
     # bound: ceil(100 / 16)
     assert len(writes) == 8
-    assert writes[0] == f"key {key_id(KEY)}\n"
-    assert writes[-1] == f"key {key_id(KEY)}\nSteeringCommand 112\n"
+    assert writes[0] == ""  # nothing to hold yet
+    assert writes[-1] == f"{key_id(KEY)} SteeringCommand 112\n"
 
 
 def test_a_record_that_cannot_be_written_refuses_every_frame_and_nothing_raises(
@@ -137,27 +144,72 @@ def test_a_record_that_cannot_be_written_is_refused_when_the_receiver_starts(
         SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "no such directory" / "accepted"))
 
 
-def test_a_record_of_another_key_is_dropped_and_the_new_key_s_sender_taken(
-        tmp_path: Path) -> None:
-    old = Receiver(DB, authentication=SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a")))
-    assert _reasons(old, _commands(Sender(DB, authentication=SecOcSender(KEY)), 0, 300)) == [
-        None] * 300
-    new_key = bytes(range(16, 32))  # the key replaced; its sender starts again at 0
-    fresh = Receiver(DB, authentication=SecOcReceiver(new_key,
-                                                      AcceptedFreshness(tmp_path / "a")))
-    reasons = _reasons(fresh, _commands(Sender(DB, authentication=SecOcSender(new_key)), 0, 30))
+def test_each_key_keeps_its_own_bounds(tmp_path: Path) -> None:
+    """A new key's sender (starting at 0) is taken; a start with a wrong key takes nothing of
+    the right key's record away, so a replay after the key is back is still refused."""
+    tx = Sender(DB, authentication=SecOcSender(KEY))
+    session = _commands(tx, 0, 300)
+    first = Receiver(DB, authentication=SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a")))
+    assert _reasons(first, session) == [None] * 300
+    other = bytes(range(16, 32))
+    with_other = Receiver(DB, authentication=SecOcReceiver(other,
+                                                           AcceptedFreshness(tmp_path / "a")))
+    reasons = _reasons(with_other, _commands(Sender(DB, authentication=SecOcSender(other)), 0,
+                                             30))
     assert reasons == [None] * 30
-    assert AcceptedFreshness(tmp_path / "a").key_id == key_id(new_key)
+    back = Receiver(DB, authentication=SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a")))
+    assert None not in _reasons(back, _late(session, 20.0))
+    lines = sorted((tmp_path / "a").read_text().splitlines())
+    assert [line.split()[0] for line in lines] == sorted([key_id(KEY), key_id(other)])
+
+
+def test_receivers_sharing_a_file_keep_each_other_s_bounds(tmp_path: Path) -> None:
+    eps = SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a"))
+    controller = SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a"))
+    Receiver(DB, authentication=eps)
+    rx_eps = Receiver(DB, authentication=eps)
+    _reasons(rx_eps, _commands(Sender(DB, authentication=SecOcSender(KEY)), 0, 40))
+    controller.record.advance("DriverRequest", 5)  # type: ignore[union-attr]
+    assert AcceptedFreshness(tmp_path / "a").held(key_id(KEY)) == {"SteeringCommand": 48,
+                                                                   "DriverRequest": 21}
+
+
+def test_a_restarted_receiver_takes_the_frame_at_its_bound_and_none_below(
+        tmp_path: Path) -> None:
+    tx = Sender(DB, authentication=SecOcSender(KEY))
+    frames = _commands(tx, 0, 40)  # values 0..39: the bound on record is 48
+    before = Receiver(DB, authentication=SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a")))
+    assert _reasons(before, frames) == [None] * 40
+    _commands(tx, 40, 7)  # 40..46 sent while the receiver is down, and lost
+    restarted = Receiver(DB, authentication=SecOcReceiver(KEY,
+                                                          AcceptedFreshness(tmp_path / "a")))
+    assert _reasons(restarted, _commands(tx, 47, 2)) == [RejectReason.REPLAYED, None]
+
+
+def test_the_bound_of_a_used_up_key_is_its_last_value_and_one(tmp_path: Path) -> None:
+    record = AcceptedFreshness(tmp_path / "a")
+    record.open_for(key_id(KEY))
+    record.advance("SteeringCommand", FRESHNESS_MAX - 3)
+    assert record.bounds["SteeringCommand"] == FRESHNESS_MAX + 1
+    assert AcceptedFreshness(tmp_path / "a") is not None  # reads back: MAX + 1 is a bound
+    (tmp_path / "b").write_text(f"{key_id(KEY)} SteeringCommand {FRESHNESS_MAX + 2}\n")
+    with pytest.raises(ValueError, match="line 1"):
+        AcceptedFreshness(tmp_path / "b")
+    with pytest.raises(ValueError, match="before open_for"):
+        AcceptedFreshness(tmp_path / "c").advance("SteeringCommand", 1)
 
 
 @pytest.mark.parametrize("body", ["SteeringCommand\n", "SteeringCommand -3\n",
                                   "SteeringCommand 12 13\n", "SteeringCommand 99999999999\n",
-                                  "SteeringCommand 5\nSteeringCommand 6\n", "\x00\x01\n",
-                                  "key 0123\n", None])
+                                  "SteeringCommand 5\nKEY SteeringCommand 6\n", "\x00\x01\n",
+                                  "1-bad SteeringCommand 5\n", None])
 def test_a_record_file_that_holds_no_record_is_refused_naming_file_and_line(
         tmp_path: Path, body: str | None) -> None:
-    # a body after a good key line, or (None) a record without its key line
-    text = "SteeringCommand 16\n" if body is None else f"key {key_id(KEY)}\n{body}"
+    # after a good line, a line with the key id (KEY: the same key and name again), or (None)
+    # a line without its key id
+    good = f"{key_id(KEY)} DriverRequest 16\n"
+    text = "SteeringCommand 16\n" if body is None else good + body.replace(
+        "KEY", key_id(KEY)).replace("SteeringCommand 5\n", f"{key_id(KEY)} SteeringCommand 5\n")
     (tmp_path / "a").write_text(text)
     with pytest.raises(ValueError, match=re.escape(f"{tmp_path / 'a'}, line ")):
         AcceptedFreshness(tmp_path / "a")
@@ -225,7 +277,8 @@ def test_controller_run_refuses_an_accepted_file_it_cannot_use(tmp_path: Path,
     write_key(tmp_path / "k", KEY)
     accepted = tmp_path / "accepted"
     if case == "holds_no_record":
-        accepted.write_text(f"key {key_id(KEY)}\nDriverRequest twelve\n")
+        accepted.write_text(f"{key_id(KEY)} SteeringCommand 16\n"
+                            f"{key_id(KEY)} DriverRequest twelve\n")
     else:
         accepted = tmp_path / "no such directory" / "accepted"
     cfg = tmp_path / "car.toml"

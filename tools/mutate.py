@@ -52,8 +52,9 @@ TARGETS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("fields", "sign", "verify", "_byte_field", "secoc_layout"),
         ("tests/test_secoc.py",)),
     "dbc/secoc.py": (
-        ("read_key", "mac", "take", "take_sync", "verify", "verify_sync", "reserve"),
-        ("tests/test_secoc.py",)),
+        ("read_key", "mac", "take", "take_sync", "verify", "verify_sync", "reserve", "reset",
+         "_recorded", "_read", "open_for", "admits", "advance"),
+        ("tests/test_secoc.py", "tests/test_secoc_accepted.py")),
 }
 _SWAP = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt, ast.Eq: ast.NotEq,
          ast.NotEq: ast.Eq}

@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -34,14 +36,21 @@ APT_PACKAGES = {"qemu-system-x86_64": "qemu-system-x86", "busybox": "busybox-sta
 KERNEL_PACKAGE = "linux-image-amd64"
 
 
-def _version_key(path: Path) -> tuple:
-    """Sort key of /boot/vmlinuz-6.1.0-50-amd64 by its version numbers."""
-    return tuple(int(n) for n in re.findall(r"\d+", path.name))
+_KERNEL = re.compile(r"vmlinuz-(\d+(?:\.\d+)*)-(\d+)-amd64")
+
+
+def _version_key(path: Path) -> tuple[int, ...]:
+    """Sort key of /boot/vmlinuz-6.1.0-50-amd64: its version and ABI numbers."""
+    m = _KERNEL.fullmatch(path.name)
+    assert m is not None
+    return (*(int(n) for n in m.group(1).split(".")), int(m.group(2)))
 
 
 def newest_kernel(boot: Path = Path("/boot")) -> Path | None:
-    """The newest /boot/vmlinuz-* (a Debian kernel: it builds vcan as a module)."""
-    kernels = sorted(boot.glob("vmlinuz-*"), key=_version_key)
+    """The newest /boot/vmlinuz-VERSION-ABI-amd64: Debian's generic kernel, which builds vcan
+    as a module (not a -cloud- or -rt- flavour)."""
+    kernels = sorted((p for p in boot.glob("vmlinuz-*") if _KERNEL.fullmatch(p.name)),
+                     key=_version_key)
     return kernels[-1] if kernels else None
 
 
@@ -57,6 +66,8 @@ def _install(missing: list[str], python: Path) -> None:
     if missing:
         print(f"installing {' '.join(missing)} (apt-get)", file=sys.stderr)
         env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        subprocess.run(["apt-get", "update", "-q"], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
         subprocess.run(["apt-get", "install", "-y", "-q", *missing], check=True, env=env,
                        stdout=subprocess.DEVNULL)
     if not (python.parent / "vng").exists():
@@ -65,23 +76,41 @@ def _install(missing: list[str], python: Path) -> None:
                        check=True)
 
 
+class CollectionError(RuntimeError):
+    """The tests marked socketcan could not be collected here."""
+
+
 def socketcan_tests(python: Path) -> list[str]:
     """The ids of the tests marked ``socketcan``, collected here (natively: collecting every
-    test module under emulation would take minutes), so that the VM imports only their files."""
+    test module under emulation would take minutes), so that the VM imports only their files.
+    Raises :class:`CollectionError` if the collection fails (a module that does not import
+    would otherwise hide its tests)."""
     found = subprocess.run([str(python), "-m", "pytest", "-m", "socketcan", "--collect-only",
                             "-q", "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True,
                            text=True, timeout=300)
-    return [line for line in found.stdout.splitlines() if "::" in line and " " not in line]
+    if found.returncode != 0:
+        tail = "\n".join((found.stdout + found.stderr).strip().splitlines()[-5:])
+        raise CollectionError(f"pytest --collect-only -m socketcan exited {found.returncode}: "
+                              f"{tail}")
+    # the ids, one a line, up to the blank line before pytest's summary
+    ids = []
+    for line in found.stdout.splitlines():
+        if not line.strip():
+            break
+        ids.append(line)
+    return ids
 
 
 def guest_command(rw: Path, python: Path, timeout_s: float, tests: list[str]) -> str:
-    """What runs inside the VM: vcan0 up, then ``tests``, their results to ``rw``."""
-    pytest = (f"PYTHONDONTWRITEBYTECODE=1 OPENBLAS_NUM_THREADS=1 TUBESTEER_REQUIRE_VCAN=1 "
-              f"{python} -m pytest -p no:cacheprovider -q "
-              f"--basetemp={rw / 'pytest'} --junitxml={rw / 'junit.xml'} "
-              f"-o timeout={int(timeout_s)} {' '.join(tests)}")
+    """What runs inside the VM (a shell command line): vcan0 up, then ``tests``, their results
+    to ``rw``; every timeout of the tests scaled for emulation (conftest.py)."""
+    scale = max(1.0, timeout_s / 30.0)
+    pytest = ["env", "PYTHONDONTWRITEBYTECODE=1", "OPENBLAS_NUM_THREADS=1",
+              "TUBESTEER_REQUIRE_VCAN=1", f"TUBESTEER_TIMEOUT_SCALE={scale:g}", str(python),
+              "-m", "pytest", "-p", "no:cacheprovider", "-q", f"--basetemp={rw / 'pytest'}",
+              f"--junitxml={rw / 'junit.xml'}", "-o", f"timeout={int(timeout_s)}", *tests]
     return ("modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 && "
-            f"{pytest}")
+            + shlex.join(pytest))
 
 
 def results(junit: Path) -> list[tuple[str, str, float, str]]:
@@ -130,7 +159,11 @@ def main(argv: list[str] | None = None) -> int:
     if kernel is None or not kernel.exists():
         print(f"error: --kernel {kernel}: no such kernel", file=sys.stderr)
         return 2
-    tests = socketcan_tests(python)
+    try:
+        tests = socketcan_tests(python)
+    except (CollectionError, subprocess.TimeoutExpired) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if not tests:
         print("error: no test is marked socketcan", file=sys.stderr)
         return 2
@@ -142,25 +175,31 @@ def main(argv: list[str] | None = None) -> int:
                "--rwdir", str(rw), "--exec", guest_command(rw, python, args.timeout_s, tests)]
         t0 = time.monotonic()
         print(f"booting {kernel.name} under QEMU (emulated) with vcan0", file=sys.stderr)
+        # a session of its own: virtme forks QEMU, and a timeout must take both down
+        vm_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True, start_new_session=True)
         try:
-            vm = subprocess.run(cmd, env=env, capture_output=True, text=True,
-                                timeout=args.timeout_s * 4 + 120)
+            output, _ = vm_proc.communicate(timeout=args.timeout_s * (len(tests) + 1) + 120)
         except subprocess.TimeoutExpired:
-            print("error: the VM did not finish in time", file=sys.stderr)
+            os.killpg(vm_proc.pid, signal.SIGKILL)
+            vm_proc.wait()
+            print("error: the VM did not finish in time (stopped)", file=sys.stderr)
             return 2
         junit = rw / "junit.xml"
         if not junit.exists():
-            tail = "\n".join((vm.stdout + vm.stderr).strip().splitlines()[-20:])
-            print(f"error: the VM ran no tests (exit {vm.returncode}):\n{tail}",
+            tail = "\n".join(output.strip().splitlines()[-20:])
+            print(f"error: the VM ran no tests (exit {vm_proc.returncode}):\n{tail}",
                   file=sys.stderr)
             return 2
         rows = results(junit)
     for name, outcome, seconds, message in rows:
         print(f"{outcome.upper():8s} {name} ({seconds:.1f} s){': ' + message if message else ''}")
     bad = [r for r in rows if r[1] != "passed"]
-    print(f"{len(rows) - len(bad)} of {len(rows)} SocketCAN tests passed in the VM "
+    if len(rows) != len(tests):
+        print(f"FAILED   {len(tests)} tests were asked for and {len(rows)} reported")
+    print(f"{len(rows) - len(bad)} of {len(tests)} SocketCAN tests passed in the VM "
           f"({time.monotonic() - t0:.0f} s with the boot)")
-    return 1 if bad or not rows else 0
+    return 1 if bad or len(rows) != len(tests) else 0
 
 
 if __name__ == "__main__":
