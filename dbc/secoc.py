@@ -449,7 +449,7 @@ class SecOcReceiver:
             return True
         try:
             record.advance(name, freshness)
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # ValueError: the file no longer holds a record
             self.failure = f"cannot record the accepted freshness: {exc}"
             _log.error("%s; every secured frame is refused from now on", self.failure)
             return False

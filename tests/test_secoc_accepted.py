@@ -138,6 +138,18 @@ def test_a_record_that_cannot_be_written_refuses_every_frame_and_nothing_raises(
     assert len([r for r in caplog.records if "refused from now on" in r.message]) == 1
 
 
+def test_a_record_spoilt_while_the_node_runs_refuses_every_frame_and_nothing_raises(
+        tmp_path: Path) -> None:
+    secoc = SecOcReceiver(KEY, AcceptedFreshness(tmp_path / "a", ahead=16))
+    rx = Receiver(DB, authentication=secoc)
+    tx = Sender(DB, authentication=SecOcSender(KEY))
+    assert _reasons(rx, _commands(tx, 0, 10)) == [None] * 10
+    (tmp_path / "a").write_text("not a record\n")  # another hand wrote it
+    reasons = _reasons(rx, _commands(tx, 10, 10))
+    assert reasons[:6] == [None] * 6 and reasons[6:] == [RejectReason.NOT_RECORDED] * 4
+    assert secoc.failure is not None and "line 1" in secoc.failure
+
+
 def test_a_record_that_cannot_be_written_is_refused_when_the_receiver_starts(
         tmp_path: Path) -> None:
     with pytest.raises(OSError):
