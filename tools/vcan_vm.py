@@ -156,8 +156,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: cannot install what the VM needs: {exc}", file=sys.stderr)
         return 2
     kernel = args.kernel or newest_kernel()
-    if kernel is None or not kernel.exists():
-        print(f"error: --kernel {kernel}: no such kernel", file=sys.stderr)
+    if kernel is None:
+        print(f"error: no Debian kernel in /boot (apt-get install {KERNEL_PACKAGE})",
+              file=sys.stderr)
+        return 2
+    if not kernel.exists():
+        print(f"error: --kernel {kernel}: no such file", file=sys.stderr)
         return 2
     try:
         tests = socketcan_tests(python)
@@ -191,7 +195,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: the VM ran no tests (exit {vm_proc.returncode}):\n{tail}",
                   file=sys.stderr)
             return 2
-        rows = results(junit)
+        try:
+            rows = results(junit)
+        except ET.ParseError as exc:
+            print(f"error: the VM's test report is not JUnit XML: {exc}", file=sys.stderr)
+            return 2
     for name, outcome, seconds, message in rows:
         print(f"{outcome.upper():8s} {name} ({seconds:.1f} s){': ' + message if message else ''}")
     bad = [r for r in rows if r[1] != "passed"]
