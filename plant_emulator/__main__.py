@@ -9,8 +9,8 @@
 ``udp://HOST:PORT`` (unicast). ``--key-file`` gives the EPS the controller's key: it then
 follows authenticated SteeringCommand frames only and signs the driver's requests
 (:mod:`dbc.secoc`); ``--freshness-file`` keeps the requests' freshness across restarts, and
-``--accepted-file`` the commands' freshness the EPS has taken, so that a replay of an earlier
-session is refused after a restart. Lockstep (the default)
+``--accepted-file`` the commands' freshness the EPS has taken, so that after a restart no
+command taken before is taken again. Lockstep (the default)
 runs in simulated time, waiting each 20 ms cycle for the controller's SteeringCommand; real time
 is paced by the wall clock. On exit it prints a JSON summary; a bad scenario or option exits
 with status 2 and a message naming the problem.
@@ -73,7 +73,7 @@ def _parser() -> argparse.ArgumentParser:
                           "reserved, so that a restart never reuses a value (default: from 0)")
     run.add_argument("--accepted-file", default=None, metavar="FILE",
                      help="with --key-file: where the commands' freshness taken is recorded, so "
-                          "that after a restart a replay of an earlier session is refused")
+                          "that after a restart no command taken before is taken again")
     run.add_argument("--command-wait", type=float, default=0.5, metavar="S",
                      help="lockstep: wall seconds to wait for each command (default: 0.5)")
     return parser

@@ -63,16 +63,32 @@ def vcan_missing(channel: str = "vcan0") -> str | None:
     return None
 
 
+def _socketcan_unavailable(reason: str) -> None:
+    """Skip a SocketCAN test for ``reason`` (the kernel or a tool lacks what it needs), or fail
+    it with TUBESTEER_REQUIRE_VCAN=1 (``make test-vcan``: a skip there would hide a test not
+    run). The guide asks for this skip: SocketCAN is the real target, and CI's kernel has none."""
+    if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
+        pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
+    pytest.skip(reason)
+
+
 @pytest.fixture
 def vcan0() -> str:
-    """The channel ``vcan0``; skips where the kernel lacks it, or fails the test with
-    TUBESTEER_REQUIRE_VCAN=1 (``make test-vcan``: a skip there would hide a test not run)."""
+    """The channel ``vcan0`` (see :func:`_socketcan_unavailable` where there is none)."""
     reason = vcan_missing("vcan0")
     if reason is not None:
-        if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
-            pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
-        pytest.skip(reason)
+        _socketcan_unavailable(reason)
     return "vcan0"
+
+
+@pytest.fixture
+def candump() -> str:
+    """can-utils' candump (see :func:`_socketcan_unavailable` where it is missing)."""
+    path = shutil.which("candump")
+    if path is None:
+        _socketcan_unavailable("candump (can-utils) is missing")
+    assert path is not None
+    return path
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -4,7 +4,6 @@ stamped with the lockstep time, so the same seed gives the same run on any bus."
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import threading
@@ -64,19 +63,15 @@ def test_socketcan_vcan0_gives_the_same_run_as_the_virtual_bus(vcan0: str) -> No
 
 
 @pytest.mark.socketcan
-def test_a_lockstep_run_through_vcan0_is_what_candump_saw(vcan0: str, tmp_path: Path) -> None:
+def test_a_lockstep_run_through_vcan0_is_what_candump_saw(vcan0: str, candump: str,
+                                                           tmp_path: Path) -> None:
     """Every frame of a lockstep HIL run through the kernel, as can-utils' candump logged it
     from the interface: the same frames in the same order as the recording holds."""
     from hil.mcap_reader import iter_frames
 
-    if shutil.which("candump") is None:
-        reason = "candump (can-utils) is missing"
-        if os.environ.get("TUBESTEER_REQUIRE_VCAN") == "1":
-            pytest.fail(f"TUBESTEER_REQUIRE_VCAN=1 but {reason}")
-        pytest.skip(reason)
     log = tmp_path / "candump.log"
     with log.open("w") as out:
-        dump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE)
+        dump = subprocess.Popen([candump, "-L", vcan0], stdout=out, stderr=subprocess.PIPE)
         try:
             time.sleep(0.5)  # candump's socket bound before the first frame
             scenario = replace(load_scenario("check_step_1m_60kph"), duration_s=1.0)

@@ -34,6 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 APT_PACKAGES = {"qemu-system-x86_64": "qemu-system-x86", "busybox": "busybox-static",
                 "candump": "can-utils"}
 KERNEL_PACKAGE = "linux-image-amd64"
+#: the longest timeout marker of a test module (tests/test_bus.py), native seconds
+LONGEST_MARKER_TIMEOUT_S = 30.0
 
 
 _KERNEL = re.compile(r"vmlinuz-(\d+(?:\.\d+)*)-(\d+)-amd64")
@@ -104,7 +106,9 @@ def socketcan_tests(python: Path) -> list[str]:
 def guest_command(rw: Path, python: Path, timeout_s: float, tests: list[str]) -> str:
     """What runs inside the VM (a shell command line): vcan0 up, then ``tests``, their results
     to ``rw``; every timeout of the tests scaled for emulation (conftest.py)."""
-    scale = max(1.0, timeout_s / 30.0)
+    # a test's own timeout marker wins over -o timeout; the longest the suite sets is 30 s
+    # (test_bus.py), sized for a native run: scaled so that it too becomes timeout_s
+    scale = max(1.0, timeout_s / LONGEST_MARKER_TIMEOUT_S)
     pytest = ["env", "PYTHONDONTWRITEBYTECODE=1", "OPENBLAS_NUM_THREADS=1",
               "TUBESTEER_REQUIRE_VCAN=1", f"TUBESTEER_TIMEOUT_SCALE={scale:g}", str(python),
               "-m", "pytest", "-p", "no:cacheprovider", "-q", f"--basetemp={rw / 'pytest'}",
