@@ -72,6 +72,9 @@ INTERNALS_SCHEMA = object_schema(
         "measured_rad": nullable(number_field("measured road-wheel angle", "rad")),
         "dead_time_s": nullable(number_field("actuator dead time compensated (the online "
                                              "estimate)", "s")),
+        "understeer_gradient_rad_per_mps2": nullable(number_field(
+            "the car's understeer gradient the model is scaled to (the online estimate)",
+            "rad/(m/s^2)")),
         "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
         "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
         "speed_mps": nullable(number_field("measured speed", "m/s")),

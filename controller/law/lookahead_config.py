@@ -1,6 +1,6 @@
 """The tubesteer MPC's configuration: its horizon and inputs, weights, tube, limits, solver,
-speed grid, tyre forecast and dead-time estimate (``[lookahead]`` of a controller config;
-:mod:`controller.law.lookahead_mpc` is the MPC it configures)."""
+speed grid, tyre forecast, dead-time and understeer estimates (``[lookahead]`` of a controller
+config; :mod:`controller.law.lookahead_mpc` is the MPC it configures)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from controller.law.dead_time_estimate import DeadTimeEstimateConfig
 from controller.law.model import G_MPS2
 from controller.law.mpc_config import PROFILE_TUBES, SpeedGrid, TubeKind
 from controller.law.tyre_saturation import TyreSaturationConfig
+from controller.law.understeer_estimate import UndersteerConfig
 
 TUBES = PROFILE_TUBES["tubesteer"]
 
@@ -54,7 +55,8 @@ class LookaheadConfig:
     [m/s^2], the angle [rad] and rate [rad/s] limits at the road wheel; the QP solver ("daqp" or
     "osqp") and its time limit per solve [s] (0: none); the speed grid of the offline design;
     the tyre forecast of the disturbance along the horizon; the online estimate of the
-    actuator's dead time."""
+    actuator's dead time; the online estimate of the car's understeer gradient, which scales
+    the model's wheel angle to the car's."""
 
     horizon: int = 60
     single_input_stages: int = 30
@@ -75,6 +77,7 @@ class LookaheadConfig:
     grid: SpeedGrid = field(default_factory=SpeedGrid)
     tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
     dead_time: DeadTimeEstimateConfig = field(default_factory=DeadTimeEstimateConfig)
+    understeer: UndersteerConfig = field(default_factory=UndersteerConfig)
 
     def __post_init__(self) -> None:
         n = self.horizon

@@ -166,28 +166,39 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev, 1]
     npar = n + 2 * N + 4
     i_r, i_d, i_up, i_one = n, n + N + 1, n + 2 * N + 2, n + 2 * N + 3
-    Su = np.zeros((N * n, N))
-    Zp = np.zeros((N * n, npar))
-    powers = [np.eye(n)]
-    for _ in range(N):
-        powers.append(Ad @ powers[-1])
+    powers = np.empty((N + 1, n, n))
+    powers[0] = np.eye(n)
     for k in range(N):
-        rows = slice(k * n, (k + 1) * n)
-        Zp[rows, :n] = powers[k + 1]
-        for j in range(k + 1):
-            Su[rows, j] = powers[k - j] @ Bu
-            Zp[rows, i_r + j] = powers[k - j] @ Br
-            Zp[rows, i_d + j] = powers[k - j] @ Bd
+        powers[k + 1] = Ad @ powers[k]
+    # the state at stage k + 1 (rows k n .. k n + n - 1) takes the input of stage j <= k
+    # through A^(k - j) B: one block lower-triangular Toeplitz matrix per input
+    stage, source = np.tril_indices(N)
+
+    def toeplitz(column: np.ndarray) -> np.ndarray:
+        blocks = np.zeros((N, N, n))
+        blocks[stage, source] = (powers[:N] @ column)[stage - source]
+        return blocks.transpose(0, 2, 1).reshape(N * n, N)
+
+    Su = toeplitz(Bu)
+    Zp = np.zeros((N * n, npar))
+    Zp[:, :n] = powers[1:].reshape(N * n, n)
+    Zp[:, i_r:i_r + N] = toeplitz(Br)
+    Zp[:, i_d:i_d + N] = toeplitz(Bd)
     z_r, u_r = model.steady_state(1.0, 0.0)
     z_d, u_d = model.steady_state(0.0, 1.0)
     Zss = np.zeros((N * n, npar))
     Uss = np.zeros((N, npar))
-    for k in range(N):
-        Zss[k * n:(k + 1) * n, i_r + k + 1] = z_r
-        Zss[k * n:(k + 1) * n, i_d + k + 1] = z_d
-        Uss[k, i_r + k] = u_r
-        Uss[k, i_d + k] = u_d
-    Qbar = sla.block_diag(*([Q] * (N - 1) + [P]))
+    stages = np.arange(N)
+    Zss.reshape(N, n, npar)[stages, :, i_r + stages + 1] = z_r
+    Zss.reshape(N, n, npar)[stages, :, i_d + stages + 1] = z_d
+    Uss[stages, i_r + stages] = u_r
+    Uss[stages, i_d + stages] = u_d
+    # Qbar = diag(Q, ..., Q, P), applied block by block
+    weights = np.stack([Q] * (N - 1) + [P])
+
+    def qbar_times(x: np.ndarray) -> np.ndarray:
+        return (weights @ x.reshape(N, n, -1)).reshape(N * n, -1)
+
     # the QP's input variables v (u = M v); the rate rows between them: v_j - v_(j-1), v_(-1)
     # the last command
     M = input_blocks(config)
@@ -196,9 +207,9 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     Dp = np.zeros((nv, npar))
     Dp[0, i_up] = 1.0
     E = Zp - Zss
-    Hu = (M.T @ (Su.T @ Qbar @ Su + R * np.eye(N)) @ M
+    Hu = (M.T @ (Su.T @ qbar_times(Su) + R * np.eye(N)) @ M
           + w.input_rate_weight * D.T @ D)
-    Fu = M.T @ (Su.T @ Qbar @ E - R * Uss) - w.input_rate_weight * D.T @ Dp
+    Fu = M.T @ (Su.T @ qbar_times(E) - R * Uss) - w.input_rate_weight * D.T @ Dp
     Su = Su @ M
     H = np.zeros((nv + 1, nv + 1))
     H[:nv, :nv] = 2.0 * Hu
@@ -336,11 +347,14 @@ class LookaheadMpc:
 
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
               disturbances_mps2: np.ndarray | float, last_command_rad: float, speed_mps: float,
-              error_covariance: np.ndarray | None = None) -> MpcResult:
+              error_covariance: np.ndarray | None = None,
+              steering_gain: float = 1.0) -> MpcResult:
         """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
         [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
         every stage). The result's tube margin is the a_y margin [m/s^2] of the first
-        constrained stage and the angle margin [rad] of stage 1."""
+        constrained stage and the angle margin [rad] of stage 1. ``steering_gain``: the car's
+        wheel angle per model angle (the angle and rate bounds, the car's, are divided by
+        it)."""
         t0 = time.perf_counter()
         cfg = self.config
         d = self.design_at(speed_mps)
@@ -371,6 +385,11 @@ class LookaheadMpc:
                            speed_mps * np.abs(yaw_rates_radps[d.ay_stages]))
         lower, upper = d.lower_fixed.copy(), d.upper_fixed.copy()
         rate0, m = nv + 1, ay_c.size
+        if steering_gain != 1.0:
+            lower[:nv] /= steering_gain
+            upper[:nv] /= steering_gain
+            lower[rate0:rate0 + nv] /= steering_gain
+            upper[rate0:rate0 + nv] /= steering_gain
         lower[rate0] += last_command_rad
         upper[rate0] += last_command_rad
         upper[2 * nv + 1:2 * nv + 1 + m] = a_lim - ay_c
@@ -393,10 +412,10 @@ class LookaheadMpc:
             if sol.y is not None:
                 self._solution = sol
             slack = max(float(sol.v[nv]), 0.0)
-            dmax = cfg.steering_rate_max_radps * cfg.sample_time_s
+            dmax = cfg.steering_rate_max_radps * cfg.sample_time_s / steering_gain
             activity = WorkedOutOnce(functools.partial(
                 _activity, d.ay_u, v, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
-                d.upper_fixed[:nv], plan, last_command_rad, dmax, slack))
+                upper[:nv], plan, last_command_rad, dmax, slack))
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
                              None, plan,

@@ -15,7 +15,11 @@ Timing (the frame of every time here is the node's clock [s]):
   s + Vx (dead_time + k T), entering as the known yaw-rate input r_k = Vx kappa_k;
 * the lateral-acceleration disturbance at each stage is the filter's, plus the change of the
   tyres' shortfall from where the car is to the road's demand there
-  (:mod:`controller.law.tyre_saturation`), fitted to what the car has shown.
+  (:mod:`controller.law.tyre_saturation`), fitted to what the car has shown;
+* the model's wheel angle is the car's over the steering gain c of the car's understeer
+  gradient, estimated online (:mod:`controller.law.understeer_estimate`): the wheel angles and
+  commands the law is given are divided by c, its request and plan multiplied by c, and the
+  QP's angle and rate bounds are the car's over c, so that the car's own command keeps them.
 """
 
 from __future__ import annotations
@@ -30,12 +34,16 @@ from controller.law.dead_time_estimate import DeadTimeEstimate
 from controller.law.lookahead_config import LookaheadConfig
 from controller.law.lookahead_model import STEER, DiscreteLookahead
 from controller.law.lookahead_mpc import LookaheadDesign, LookaheadMpc
-from controller.law.model import VehicleParams
+from controller.law.model import G_MPS2, VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringDecision
 from controller.law.tyre_saturation import TyreFit, forecast_mps2
+from controller.law.understeer_estimate import UndersteerEstimate
 
+# the understeer gradient's change [rad/(m/s^2)] after which the tyre fit starts over: a
+# tenth of Table 1's car's (the steady yaw gain at 80 km/h moves by about 5 %)
+_REFIT_GRADIENT = 0.0005
 # durations of the dead-time segments are cached at this resolution [s]
 _SEGMENT_QUANTUM_S = 1e-4
 
@@ -73,6 +81,8 @@ class LookaheadSteering:
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
+        self.understeer = UndersteerEstimate(config.understeer, vehicle)
+        self._gradient_at_fit = self.understeer.gradient_rad_per_mps2
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
         self.mpc.prepare(speeds_mps)
@@ -93,7 +103,8 @@ class LookaheadSteering:
         return grid.min_mps - grid.step_mps / 2 <= speed_mps <= grid.max_mps + grid.step_mps / 2
 
     def reset(self) -> None:
-        """Forget the plan and the commands (the wheel no longer follows them)."""
+        """Forget the plan and the commands (the wheel no longer follows them); what the law
+        has learnt of the car (its dead time aside: the actuator is told anew) stays."""
         self.mpc.reset()
         self.history.clear()
         if self.dead_time_estimate is not None:
@@ -104,6 +115,13 @@ class LookaheadSteering:
         """The dead time [s] the compensation uses: the online estimate, or the belief."""
         estimate = self.dead_time_estimate
         return self.actuator.dead_time_s if estimate is None else estimate.dead_time_s
+
+    @property
+    def understeer_gradient_rad_per_mps2(self) -> float:
+        """The car's understeer gradient the model's wheel angle is scaled to [rad/(m/s^2)]:
+        the online estimate, or the model's own with the estimate disabled."""
+        u = self.understeer
+        return u.gradient_rad_per_mps2 if u.config.enabled else u.model_gradient
 
     def sent(self, t_s: float, command_rad: float) -> None:
         """A command the actuator follows was sent at ``t_s``."""
@@ -130,6 +148,18 @@ class LookaheadSteering:
         if self.dead_time_estimate is not None:
             self.dead_time_estimate.update(steer_time_s, steer_rad, self.history, following)
 
+    def observe_motion(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
+                       lateral_acceleration_mps2: float, wheel_rad: float) -> None:
+        """The car's motion at ``now_s`` (VehicleDynamics) and the wheel angle then [rad]: the
+        understeer estimate learns from it, in every mode (a driver's steering tells it as
+        much as the law's)."""
+        self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
+                               wheel_rad, self.tyres.friction * G_MPS2)
+
+    def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
+        """The car's wheel angle [rad] as the prediction model's (the filter's input)."""
+        return wheel_rad / self.understeer.gain(speed_mps)
+
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""
         angle = measured_rad
@@ -148,13 +178,15 @@ class LookaheadSteering:
              bank_mps2: float = 0.0) -> LookaheadCycle:
         """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
         ``now_s``, ``s_m`` the car's arc length on ``path`` then, ``disturbance_mps2`` the
-        filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it."""
+        filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it.
+        Wheel angles and commands in and out are the car's; the state and plan the model's."""
         theta = self.dead_time_s
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
+        gain = self.understeer.gain(speed_mps)
         z = np.empty(5)
         z[:4] = error_state
-        z[STEER] = delta_now
+        z[STEER] = delta_now / gain
         design = self.mpc.design_at(speed_mps)
         v = speed_mps
         segments = [(duration, command) for duration, command
@@ -172,14 +204,18 @@ class LookaheadSteering:
         for (duration, command), r, dk in zip(segments, yaw_rates.tolist(), dists.tolist(),
                                               strict=False):
             step = self._segment(design.speed_mps, design.model, duration)
-            z = step.Ad @ z + step.Bu * command + step.Br * r + step.Bd * dk
+            z = step.Ad @ z + step.Bu * (command / gain) + step.Br * r + step.Bd * dk
         r = yaw_rates[len(segments):]
         disturbance_mps2 = dists[len(segments):]
         cov = None
         if error_covariance is not None:
             cov = np.zeros((5, 5))
             cov[:4, :4] = error_covariance[:4, :4]
-        result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad, speed_mps, cov)
+        result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad / gain, speed_mps, cov,
+                                gain)
+        if gain != 1.0:
+            result = result._replace(delta_feedback_rad=result.delta_feedback_rad * gain,
+                                     nominal_inputs=result.nominal_inputs * gain)
         return LookaheadCycle(result, z, delta_now)
 
     def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,
@@ -191,6 +227,12 @@ class LookaheadSteering:
             return np.full(yaw_rates.shape, disturbance_mps2)
         tyre_d = disturbance_mps2 - bank_mps2
         model = design.model
+        gradient = self.understeer.gradient_rad_per_mps2
+        if abs(gradient - self._gradient_at_fit) > _REFIT_GRADIENT:
+            # the fit read the car against the model's old gain: what it took up of that
+            # error is the gain's now, and would be counted twice
+            self.tyres.reset()
+            self._gradient_at_fit = gradient
         # the linear tyres' lateral acceleration now (the yaw-rate input of the car's own
         # position is the first look-up's, the nearest the law has)
         linear = float(model.Ca @ z_now + model.ca_r * yaw_rates[0])

@@ -31,6 +31,7 @@ class PaperSteering:
     uses_covariance = False
     #: the paper's law has no actuator model
     dead_time_s = math.nan
+    understeer_gradient_rad_per_mps2 = math.nan
 
     def __init__(self, vehicle: VehicleParams, mpc: TubeMpc, preview: PreviewParams,
                  blend: SteeringBlend, *, offset_free: bool, preview_in_qp: bool) -> None:
@@ -71,6 +72,14 @@ class PaperSteering:
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """No actuator model: the measured angle stands for the wheel's now."""
         return measured_rad
+
+    def observe_motion(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
+                       lateral_acceleration_mps2: float, wheel_rad: float) -> None:
+        """Nothing to learn: the paper's model is its configured car."""
+
+    def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
+        """The paper's model takes the car's wheel angle as it is."""
+        return wheel_rad
 
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         x = inputs.state[:4]

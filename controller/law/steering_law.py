@@ -82,6 +82,9 @@ class SteeringLaw(Protocol):
     uses_covariance: bool
     #: the actuator dead time [s] the law compensates now (NaN for a law without one)
     dead_time_s: float
+    #: the car's understeer gradient [rad/(m/s^2)] the law's model is scaled to now (NaN for a
+    #: law whose model is its configured car)
+    understeer_gradient_rad_per_mps2: float
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
         """Build the offline design of these speeds (default: the whole grid) before the
@@ -124,4 +127,16 @@ class SteeringLaw(Protocol):
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The road-wheel angle [rad] at ``now_s`` as the law's actuator model has it, from
         one measured at ``measured_at_s`` (the measurement itself for a law without one)."""
+        ...
+
+    def observe_motion(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
+                       lateral_acceleration_mps2: float, wheel_rad: float) -> None:
+        """The car's motion at ``now_s``: speed [m/s], yaw rate [rad/s], the accelerometer's
+        lateral acceleration [m/s^2] and the road-wheel angle then [rad], in every mode (what
+        the law learns of the car from it)."""
+        ...
+
+    def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
+        """The car's road-wheel angle [rad] as the law's prediction model takes it (the
+        filter's input): the same for a law whose model is the car's."""
         ...

@@ -187,12 +187,19 @@ class ControllerCore:
         kappa = self._curvature()
         if self._speed_mps > 0.0:
             self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
-            if self.setup.node.fuse_lateral_acceleration and math.isfinite(self._steer_meas):
+            if math.isfinite(self._steer_meas):
                 # the wheel when the car had this acceleration, not when it was last measured:
                 # at 15 deg/s a 20 ms old angle is 0.3 deg, about 0.4 m/s^2 of tyre force
                 wheel = self.law.wheel_angle_at(now_s, self._steer_meas, self._steer_time_s)
-                self.estimator.update_lateral_acceleration(
-                    now_s, d.values["LatAccel"], self._speed_mps, kappa, wheel)
+                try:
+                    self.law.observe_motion(now_s, self._speed_mps, self._yaw_rate,
+                                            d.values["LatAccel"], wheel)
+                except Exception:  # what the law learns is not worth a fault (as observe)
+                    self.counts["learning_errors"] += 1
+                if self.setup.node.fuse_lateral_acceleration:
+                    self.estimator.update_lateral_acceleration(
+                        now_s, d.values["LatAccel"], self._speed_mps, kappa,
+                        self.law.model_wheel_angle(self._speed_mps, wheel))
 
     def _on_steering(self, d: Decoded, now_s: float) -> None:
         self.monitor.accepted(d, now_s)
@@ -287,6 +294,8 @@ class ControllerCore:
             self.counts["learning_errors"] += 1
         try:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
+            fields["understeer_gradient_rad_per_mps2"] = \
+                self.law.understeer_gradient_rad_per_mps2
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())
@@ -535,7 +544,7 @@ class ControllerCore:
             steer = self.last_sent_rad
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
         kappa = self._curvature() if curvature_1pm is None else curvature_1pm
-        self.estimator.predict_to(now_s, speed, kappa, steer)
+        self.estimator.predict_to(now_s, speed, kappa, self.law.model_wheel_angle(speed, steer))
 
     # ---- frames out --------------------------------------------------------------------------
     def _status_frame(self, rec: CycleRecord, now_s: float) -> can.Message:

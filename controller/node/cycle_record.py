@@ -36,6 +36,9 @@ class CycleRecord:
     #: the actuator dead time the law compensates [s] (the online estimate; NaN for a law
     #: without one)
     dead_time_s: float = math.nan
+    #: the car's understeer gradient the law's model is scaled to [rad/(m/s^2)] (the online
+    #: estimate; NaN for a law without one)
+    understeer_gradient_rad_per_mps2: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
@@ -51,6 +54,7 @@ class CycleRecord:
             "covariance_diag": self.covariance_diag.tolist(),
             "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
             "dead_time_s": self.dead_time_s,
+            "understeer_gradient_rad_per_mps2": self.understeer_gradient_rad_per_mps2,
             "solver_status": "not_run" if m is None else m.status.value,
             "fallback": int(m is not None and m.fallback),
             "iterations": 0 if m is None else m.iterations,

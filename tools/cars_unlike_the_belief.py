@@ -1,0 +1,125 @@
+"""The tubesteer controller on cars unlike its belief, with and without the online understeer
+estimate (``python -m tools.cars_unlike_the_belief``). Not a test.
+
+Each car of :data:`CARS` drives the 3.5 m double lane change of ``paper_80kph_mu06_nominal``
+on mu 0.9 at 60, 80 and 100 km/h, its transitions 0.75 m long per km/h (45, 60 and 75 m: the
+path asks 2.8 m/s^2 at every speed, within the 0.4 g the controller keeps; lockstep, sensor
+seed 1), the robust tubesteer controller believing Table 1's car: once as configured (its
+model's car following the understeer gradient it estimates) and once with
+``[lookahead.understeer] enabled = false``. Prints a markdown table of max abs e_y and the
+share of command frames at the rate limit, and writes the rows as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+from controller.node.params import load_params, profile_defaults
+from hil.harness import RunSpec, run_lockstep
+from hil.report import run_metrics
+from hil.scenario import load_scenario, with_values
+
+#: the plants' cars: label -> the scenario's [vehicle] keys (Table 1's car elsewhere).
+#: CommonRoad's vehicles 1 and 2 (commonroad-vehicle-models) with their normalised cornering
+#: stiffness of 20.89 per rad at the static axle loads, per tyre: both are neutral (K = 0).
+CARS: dict[str, dict[str, float]] = {
+    "Table 1's (K 0.0046)": {},
+    "CommonRoad BMW 320i (K 0)": {
+        "mass_kg": 1093.3, "yaw_inertia_kgm2": 1791.6, "cg_to_front_m": 1.156,
+        "cg_to_rear_m": 1.422, "cg_height_m": 0.574,
+        "cornering_stiffness_front_npr": 61800.0, "cornering_stiffness_rear_npr": 50200.0},
+    "CommonRoad Ford Escort (K 0)": {
+        "mass_kg": 1225.9, "yaw_inertia_kgm2": 1538.9, "cg_to_front_m": 0.883,
+        "cg_to_rear_m": 1.508, "cg_height_m": 0.557,
+        "cornering_stiffness_front_npr": 79200.0, "cornering_stiffness_rear_npr": 46400.0},
+    "SUV 2100 kg, 3900 kg m^2, 75 / 85 kN/rad (K 0.0017)": {
+        "mass_kg": 2100.0, "yaw_inertia_kgm2": 3900.0, "cg_to_front_m": 1.35,
+        "cg_to_rear_m": 1.55, "cg_height_m": 0.7,
+        "cornering_stiffness_front_npr": 75000.0, "cornering_stiffness_rear_npr": 85000.0},
+    "1900 kg, 2800 kg m^2 (K 0.0062)": {"mass_kg": 1900.0, "yaw_inertia_kgm2": 2800.0},
+    "yaw inertia 3500 kg m^2 (K 0.0046)": {"yaw_inertia_kgm2": 3500.0},
+    "front tyres 42 kN/rad (K 0.0086)": {"cornering_stiffness_front_npr": 42000.0},
+}
+SPEEDS_KMH = (60.0, 80.0, 100.0)
+TRANSITION_M_PER_KMH = 0.75
+JUDGED = ("paper_80kph_mu06_nominal", {"road.friction": 0.9, "road.bank_tan": 0.0})
+ESTIMATE = {"with the estimate": True, "without": False}
+
+
+def _run(car: str, speed_kmh: float, estimate: bool, config: str | None) -> dict:
+    name, values = JUDGED
+    transition = TRANSITION_M_PER_KMH * speed_kmh
+    length = 40.0 + 2 * transition + 30.0 + 70.0  # the lead-in, hold and lead-out of the base
+    scenario = with_values(load_scenario(name), {
+        **values, "initial.speed_kmh": speed_kmh, "path.transition_m": transition,
+        "duration_s": round(length / (speed_kmh / 3.6), 1),
+        **{f"vehicle.{k}": v for k, v in CARS[car].items()}})
+    base = profile_defaults("tubesteer") if config is None else load_params(config,
+                                                                            profile="tubesteer")
+    lookahead = replace(base.lookahead,
+                        understeer=replace(base.lookahead.understeer, enabled=estimate))
+    m = run_metrics(run_lockstep(scenario, RunSpec(), setup=replace(base, lookahead=lookahead)))
+    return {"car": car, "speed_kmh": speed_kmh, "estimate": estimate,
+            "max_abs_e_y_m": m["max_abs_e_y_m"],
+            "rate_limited_fraction": m["rate_limited_fraction"]}
+
+
+def study(workers: int, config: str | None = None) -> list[dict]:
+    """Every car, speed and estimate setting of the module docstring, on ``workers``
+    processes; ``config`` a controller config laid over the tubesteer defaults."""
+    jobs = [(car, v, on, config) for car in CARS for v in SPEEDS_KMH
+            for on in ESTIMATE.values()]
+    with ProcessPoolExecutor(workers) as pool:
+        rows = list(pool.map(_run, *zip(*jobs, strict=True)))
+    print(f"{len(rows)} runs", file=sys.stderr)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = " | ".join(f"{v:.0f} km/h" for v in SPEEDS_KMH)
+    lines = [f"| the plant's car | max abs e_y [m] (frames at the rate limit), with the "
+             f"estimate / without: {head} |", "|---|" + "---|" * len(SPEEDS_KMH)]
+    at = {(r["car"], r["speed_kmh"], r["estimate"]): r for r in rows}
+
+    def cell(car: str, v: float) -> str:
+        on, off = at[car, v, True], at[car, v, False]
+        return (f"{on['max_abs_e_y_m']:.3f} ({on['rate_limited_fraction']:.0%}) / "
+                f"{off['max_abs_e_y_m']:.3f} ({off['rate_limited_fraction']:.0%})")
+
+    for car in CARS:
+        lines.append(f"| {car} | " + " | ".join(cell(car, v) for v in SPEEDS_KMH) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.cars_unlike_the_belief",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--output", default="out/cars_unlike_the_belief.json",
+                        metavar="FILE.json", help="where to write the rows (default: %(default)s)")
+    parser.add_argument("--config", metavar="FILE.toml",
+                        help="a controller config laid over the tubesteer defaults")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="processes (default: one per core)")
+    args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error("argument --workers: must be at least 1")
+    if args.config is not None:
+        try:
+            load_params(args.config, profile="tubesteer")
+        except ValueError as exc:
+            parser.error(f"argument --config: {exc}")
+    rows = study(args.workers, args.config)
+    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.output).write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
