@@ -130,20 +130,39 @@ def test_a_bad_config_is_refused_naming_the_field(values: dict, field: str) -> N
 
 
 def test_the_qp_keeps_the_cars_angle_and_rate_under_a_gain() -> None:
-    """With c = 0.5 the model's angle may be twice the car's: the plan, times c, still keeps
-    25 deg and 15 deg/s; with c = 2 it keeps them at half the model's."""
+    """The QP's variables are model angles: with c = 0.5 they may be twice the car's, with
+    c = 2 half; its angle bounds are 25 deg / c and its rate rows 15 deg/s T / c around the
+    last command (in model units), so that the plan times c keeps both as the car's."""
     mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig())
     cfg = mpc.config
     step = cfg.steering_rate_max_radps * cfg.sample_time_s
+    limit = cfg.steering_angle_max_rad
     r = 15.0 * np.full(cfg.horizon + 1, 0.05)  # a demand far beyond the limits
+    design = mpc.design_at(15.0)
+    nv = design.blocks.shape[1]
+    backend = mpc._backend(design)
+    seen = {}
+    real_solve = backend.solve
+
+    def spy(f, lower, upper, start):
+        seen["lower"], seen["upper"] = lower.copy(), upper.copy()
+        return real_solve(f, lower, upper, start)
+
+    backend.solve = spy
     for gain in (0.5, 2.0):
         mpc.reset()
-        result = mpc.solve(np.array([-2.0, 0.0, -0.2, 0.0, 0.0]), r, 0.0, 0.0, 15.0, None,
+        last = math.radians(10.0) / gain  # the car's 10 deg, as a model angle
+        result = mpc.solve(np.array([-2.0, 0.0, -0.2, 0.0, last]), r, 0.0, last, 15.0, None,
                            gain)
-        car = gain * np.concatenate([[0.0], result.nominal_inputs])
+        np.testing.assert_allclose(seen["upper"][:nv], limit / gain, rtol=1e-12)
+        np.testing.assert_allclose(seen["lower"][:nv], -limit / gain, rtol=1e-12)
+        rate = slice(nv + 1, 2 * nv + 1)
+        assert seen["upper"][rate][0] == pytest.approx(last + step / gain)
+        assert seen["lower"][rate][0] == pytest.approx(last - step / gain)
+        np.testing.assert_allclose(seen["upper"][rate][1:], step / gain, rtol=1e-12)
+        car = gain * np.concatenate([[last], result.nominal_inputs])
         assert np.max(np.abs(np.diff(car))) <= step + 1e-7
-        assert np.max(np.abs(np.diff(car))) >= step - 1e-6  # at the limit: the bound binds
-        assert np.max(np.abs(car)) <= cfg.steering_angle_max_rad + 1e-9
+        assert np.max(np.abs(car)) <= limit + 1e-9
 
 
 def test_a_neutral_car_at_80_kmh_is_tracked() -> None:
@@ -188,3 +207,23 @@ def test_the_tyre_fit_starts_over_once_the_gradient_has_moved() -> None:
     _drive(law.understeer, NEUTRAL, 22.2, 20.0, math.radians(1.0))  # K from 0.0046 to 0
     cycle(0.02)  # one cycle on: the fit's forgetting alone would keep it where it was
     assert law.tyres.stiffness_scale == 1.0
+
+
+def test_no_gain_without_a_steady_model_and_no_nan_from_absurd_readings() -> None:
+    """A model beyond its own critical speed has no steady gain to compare with: gain 1. A
+    reading beyond every DBC range (finite, absurd) leaves a finite estimate."""
+    oversteering = VehicleParams(cornering_stiffness_front_npr=110000.0,
+                                 cornering_stiffness_rear_npr=30000.0)
+    assert oversteering.understeer_gradient_rad_per_mps2 < 0.0
+    critical = math.sqrt(-oversteering.wheelbase_m
+                         / oversteering.understeer_gradient_rad_per_mps2)
+    estimate = UndersteerEstimate(UndersteerConfig(), oversteering)
+    assert math.isnan(steering_gain(oversteering.wheelbase_m,
+                                    oversteering.understeer_gradient_rad_per_mps2, 0.0,
+                                    critical))
+    assert estimate.gain(critical) == 1.0
+    estimate = UndersteerEstimate(UndersteerConfig(), MODEL)
+    for i in range(5):
+        estimate.update(0.01 * i, 20.0, 1e200, 2.0, 1e200, 9.0)
+    assert math.isfinite(estimate.gradient_rad_per_mps2)
+    assert math.isfinite(estimate.gain(1e200))

@@ -386,8 +386,12 @@ class LookaheadMpc:
         lower, upper = d.lower_fixed.copy(), d.upper_fixed.copy()
         rate0, m = nv + 1, ay_c.size
         if steering_gain != 1.0:
-            lower[:nv] /= steering_gain
-            upper[:nv] /= steering_gain
+            # the car's angle limit in model units, less the tube's angle margin (a model
+            # angle already): each variable's bound is the design's, the limit scaled
+            limit = cfg.steering_angle_max_rad
+            bound = np.maximum(limit / steering_gain - (limit - d.upper_fixed[:nv]), 0.0)
+            upper[:nv] = bound
+            lower[:nv] = -bound
             lower[rate0:rate0 + nv] /= steering_gain
             upper[rate0:rate0 + nv] /= steering_gain
         lower[rate0] += last_command_rad

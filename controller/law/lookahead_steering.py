@@ -24,6 +24,7 @@ Timing (the frame of every time here is the node's clock [s]):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -214,8 +215,12 @@ class LookaheadSteering:
         result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad / gain, speed_mps, cov,
                                 gain)
         if gain != 1.0:
-            result = result._replace(delta_feedback_rad=result.delta_feedback_rad * gain,
-                                     nominal_inputs=result.nominal_inputs * gain)
+            margin = result.tube_margin
+            result = result._replace(
+                delta_feedback_rad=result.delta_feedback_rad * gain,
+                nominal_inputs=result.nominal_inputs * gain,
+                tube_margin=dataclasses.replace(margin,
+                                                steering_rad=margin.steering_rad * gain))
         return LookaheadCycle(result, z, delta_now)
 
     def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,

@@ -92,9 +92,13 @@ def yaw_term_s2(vehicle: VehicleParams) -> float:
 def steering_gain(wheelbase_m: float, model_gradient: float, car_gradient: float,
                   speed_mps: float) -> float:
     """c(Vx) = (L + K_car Vx^2) / (L + K_model Vx^2): the car's wheel angle over the model's
-    for the same steady yaw rate (may be <= 0 for a car beyond its critical speed)."""
+    for the same steady yaw rate (<= 0 for a car beyond its critical speed); NaN for a model
+    beyond its own (no steady state to compare with)."""
     v2 = speed_mps * speed_mps
-    return (wheelbase_m + car_gradient * v2) / (wheelbase_m + model_gradient * v2)
+    model = wheelbase_m + model_gradient * v2
+    if not model > 0.0:
+        return math.nan
+    return (wheelbase_m + car_gradient * v2) / model
 
 
 class UndersteerEstimate:
@@ -128,11 +132,13 @@ class UndersteerEstimate:
 
     def gain(self, speed_mps: float) -> float:
         """c(Vx): the car's wheel angle per model angle at ``speed_mps`` [m/s] (1 when
-        disabled), within the config's bounds."""
+        disabled, or where it has no finite value), within the config's bounds."""
         if not self.config.enabled or not math.isfinite(speed_mps):
             return 1.0
         c = steering_gain(self.wheelbase_m, self.model_gradient, self.gradient_rad_per_mps2,
                           speed_mps)
+        if not math.isfinite(c):
+            return 1.0
         return min(max(c, self.config.gain_min), self.config.gain_max)
 
     def update(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
@@ -175,4 +181,8 @@ class UndersteerEstimate:
             weight = 1.0 / cfg.reading_std_rad ** 2
             self._info += weight * np.outer(phi, phi)
             self._vector += weight * phi * f[0, 0]
-        self._theta = np.linalg.solve(self._info, self._vector)
+        theta = np.linalg.solve(self._info, self._vector)
+        if np.isfinite(theta).all():
+            self._theta = theta
+        else:  # readings finite but absurd (beyond the DBC's ranges): start over
+            self.reset()
