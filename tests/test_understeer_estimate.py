@@ -61,14 +61,14 @@ def test_the_fit_recovers_the_cars_gradient_and_yaw_term(car: VehicleParams) -> 
     _drive(estimate, car, 22.2, 20.0, math.radians(1.0))
     assert estimate.gradient_rad_per_mps2 == pytest.approx(
         car.understeer_gradient_rad_per_mps2, abs=4e-4)
-    assert estimate._theta[1] == pytest.approx(yaw_term_s2(car), rel=0.2)
+    assert estimate.yaw_term_s2 == pytest.approx(yaw_term_s2(car), rel=0.2)
 
 
 def test_a_sensor_offset_is_fitted_apart_from_the_gradient() -> None:
     estimate = UndersteerEstimate(UndersteerConfig(), MODEL)
     _drive(estimate, NEUTRAL, 22.2, 20.0, math.radians(1.0), offset_rad=math.radians(0.5))
     assert estimate.gradient_rad_per_mps2 == pytest.approx(0.0, abs=3e-4)
-    assert estimate._theta[2] == pytest.approx(math.radians(0.5), abs=math.radians(0.05))
+    assert estimate.offset_rad == pytest.approx(math.radians(0.5), abs=math.radians(0.05))
 
 
 def test_the_gain_makes_the_neutral_car_answer_as_the_model() -> None:

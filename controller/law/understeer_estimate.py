@@ -112,13 +112,17 @@ class UndersteerEstimate:
         self._prior = np.array([self.model_gradient, j0, 0.0])
         self._prior_info = np.diag([1.0 / config.gradient_prior_std_rad_per_mps2 ** 2,
                                     1.0 / j0 ** 2, 1.0 / _OFFSET_PRIOR_STD_RAD ** 2])
+        self._prior_vector = self._prior_info @ self._prior
         self.reset()
 
     def reset(self) -> None:
         """Back to the prior (a car whose tyres or load have changed is a new car)."""
         self._info = self._prior_info.copy()
-        self._vector = self._prior_info @ self._prior
+        self._vector = self._prior_vector.copy()
         self._theta = self._prior.copy()
+        # the readings since the last solve (solved when asked: the law asks once a cycle,
+        # the readings come twice as often)
+        self._solved = True
         # the filter's state per signal: slip difference y, linear acceleration a, yaw rate
         # r; value and derivative each
         self._filtered = np.zeros((3, 2))
@@ -128,7 +132,27 @@ class UndersteerEstimate:
     @property
     def gradient_rad_per_mps2(self) -> float:
         """The car's K as fitted [rad/(m/s^2)] (the model's before any reading)."""
-        return float(self._theta[0])
+        return float(self._fitted()[0])
+
+    @property
+    def yaw_term_s2(self) -> float:
+        """The car's J as fitted [s^2] (the model's before any reading)."""
+        return float(self._fitted()[1])
+
+    @property
+    def offset_rad(self) -> float:
+        """The wheel angle sensor's offset b as fitted [rad] (0 before any reading)."""
+        return float(self._fitted()[2])
+
+    def _fitted(self) -> np.ndarray:
+        if not self._solved:
+            self._solved = True
+            theta = np.linalg.solve(self._info, self._vector)
+            if np.isfinite(theta).all():
+                self._theta = theta
+            else:  # readings finite but absurd (beyond the DBC's ranges): start over
+                self.reset()
+        return self._theta
 
     def gain(self, speed_mps: float) -> float:
         """c(Vx): the car's wheel angle per model angle at ``speed_mps`` [m/s] (1 when
@@ -175,14 +199,10 @@ class UndersteerEstimate:
         f[:, 0] += dt * f[:, 1]
         keep = math.exp(-dt / cfg.time_constant_s)
         self._info = keep * self._info + (1.0 - keep) * self._prior_info
-        self._vector = keep * self._vector + (1.0 - keep) * (self._prior_info @ self._prior)
+        self._vector = keep * self._vector + (1.0 - keep) * self._prior_vector
         if use <= cfg.max_friction_use:
             phi = np.array([f[1, 0], f[2, 1], 1.0])
             weight = 1.0 / cfg.reading_std_rad ** 2
             self._info += weight * np.outer(phi, phi)
             self._vector += weight * phi * f[0, 0]
-        theta = np.linalg.solve(self._info, self._vector)
-        if np.isfinite(theta).all():
-            self._theta = theta
-        else:  # readings finite but absurd (beyond the DBC's ranges): start over
-            self.reset()
+        self._solved = False
