@@ -227,3 +227,23 @@ def test_no_gain_without_a_steady_model_and_no_nan_from_absurd_readings() -> Non
         estimate.update(0.01 * i, 20.0, 1e200, 2.0, 1e200, 9.0)
     assert math.isfinite(estimate.gradient_rad_per_mps2)
     assert math.isfinite(estimate.gain(1e200))
+
+
+def test_the_gradient_is_learnt_in_the_shadow_of_a_driver() -> None:
+    """A node that never steers (shadow mode, the emulated driver on the lane change) learns
+    the neutral Ford Escort's gradient from the driver's steering all the same, so it engages
+    with the car's gain."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
+        "road.friction": 0.9, "road.bank_tan": 0.0, "vehicle.mass_kg": 1225.9,
+        "vehicle.yaw_inertia_kgm2": 1538.9, "vehicle.cg_to_front_m": 0.883,
+        "vehicle.cg_to_rear_m": 1.508, "vehicle.cg_height_m": 0.557,
+        "vehicle.cornering_stiffness_front_npr": 79200.0,
+        "vehicle.cornering_stiffness_rear_npr": 46400.0})
+    data = run_lockstep(scenario, RunSpec(profile="tubesteer", shadow=True))
+    assert not any(c.enabled for c in data.cycles)
+    learnt = [c.understeer_gradient_rad_per_mps2 for c in data.cycles]
+    assert learnt[0] == pytest.approx(MODEL.understeer_gradient_rad_per_mps2)
+    assert abs(learnt[-1]) < 0.001  # the Escort's K is 0; the model's 0.0046
