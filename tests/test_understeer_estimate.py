@@ -165,21 +165,26 @@ def test_the_qp_keeps_the_cars_angle_and_rate_under_a_gain() -> None:
         assert np.max(np.abs(car)) <= limit + 1e-9
 
 
+def _escort_lane_change():
+    """The paper's 80 km/h lane change on mu 0.9, driven by the neutral Ford Escort of
+    tools.cars_unlike_the_belief (the controller believing Table 1's car)."""
+    from hil.scenario import load_scenario, with_values
+    from tools.cars_unlike_the_belief import CARS
+
+    car = CARS["CommonRoad Ford Escort (K 0)"]
+    return with_values(load_scenario("paper_80kph_mu06_nominal"), {
+        "road.friction": 0.9, "road.bank_tan": 0.0,
+        **{f"vehicle.{key}": value for key, value in car.items()}})
+
+
 def test_a_neutral_car_at_80_kmh_is_tracked() -> None:
     """A neutral car (K = 0, the model's 0.0046) on the 80 km/h lane change on mu 0.9: with the
     model's gain the loop oscillated and left the path by 3.5 m; with the gain estimated,
     within 0.6 m (lockstep, deterministic)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
-    from hil.scenario import load_scenario, with_values
 
-    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
-        "road.friction": 0.9, "road.bank_tan": 0.0, "vehicle.mass_kg": 1225.9,
-        "vehicle.yaw_inertia_kgm2": 1538.9, "vehicle.cg_to_front_m": 0.883,
-        "vehicle.cg_to_rear_m": 1.508, "vehicle.cg_height_m": 0.557,
-        "vehicle.cornering_stiffness_front_npr": 79200.0,
-        "vehicle.cornering_stiffness_rear_npr": 46400.0})
-    m = run_metrics(run_lockstep(scenario, RunSpec(profile="tubesteer")))
+    m = run_metrics(run_lockstep(_escort_lane_change(), RunSpec(profile="tubesteer")))
     assert m["max_abs_e_y_m"] <= 0.6
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
 
@@ -234,15 +239,8 @@ def test_the_gradient_is_learnt_in_the_shadow_of_a_driver() -> None:
     the neutral Ford Escort's gradient from the driver's steering all the same, so it engages
     with the car's gain."""
     from hil.harness import RunSpec, run_lockstep
-    from hil.scenario import load_scenario, with_values
 
-    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
-        "road.friction": 0.9, "road.bank_tan": 0.0, "vehicle.mass_kg": 1225.9,
-        "vehicle.yaw_inertia_kgm2": 1538.9, "vehicle.cg_to_front_m": 0.883,
-        "vehicle.cg_to_rear_m": 1.508, "vehicle.cg_height_m": 0.557,
-        "vehicle.cornering_stiffness_front_npr": 79200.0,
-        "vehicle.cornering_stiffness_rear_npr": 46400.0})
-    data = run_lockstep(scenario, RunSpec(profile="tubesteer", shadow=True))
+    data = run_lockstep(_escort_lane_change(), RunSpec(profile="tubesteer", shadow=True))
     assert not any(c.enabled for c in data.cycles)
     learnt = [c.understeer_gradient_rad_per_mps2 for c in data.cycles]
     assert learnt[0] == pytest.approx(MODEL.understeer_gradient_rad_per_mps2)
