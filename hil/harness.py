@@ -73,8 +73,11 @@ INTERNALS_SCHEMA = object_schema(
         "dead_time_s": nullable(number_field("actuator dead time compensated (the online "
                                              "estimate)", "s")),
         "understeer_gradient_rad_per_mps2": nullable(number_field(
-            "the car's understeer gradient the model is scaled to (the online estimate)",
-            "rad/(m/s^2)")),
+            "the car's understeer gradient, the online estimate (the model's wheel angle is "
+            "scaled to it)", "rad/(m/s^2)")),
+        "model_understeer_gradient_rad_per_mps2": nullable(number_field(
+            "the understeer gradient of the car the law's model is of (moved towards the "
+            "estimate)", "rad/(m/s^2)")),
         "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
         "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
         "speed_mps": nullable(number_field("measured speed", "m/s")),

@@ -1035,6 +1035,51 @@ def test_bank_and_tyre_disturbances_are_told_apart_by_the_accelerometer() -> Non
     assert snap.bank_mps2 == pytest.approx(-0.98, abs=0.15)
 
 
+def test_a_new_model_car_starts_the_tyre_disturbance_over_and_keeps_the_bank() -> None:
+    """The law's model moves to the car it has learnt: the filter models that car from then
+    on, its tyre disturbance (the old model's miss) starts at zero, the bank's state stays,
+    and a measurement from before the change is no longer fused late."""
+    from controller.law.model import with_understeer_gradient
+
+    params = EstimatorParams(disturbance_state=True, bank_state=True)
+    vehicle = VehicleParams()
+    speed, kappa, steer, dt = 20.0, 0.002, 0.01, 0.01
+    est = ErrorStateEstimator(vehicle, params)
+    est.update_pose(0.0, 0.0, 0.0)
+    for i in range(1, 101):  # a run that leaves both disturbances away from zero
+        t = i * dt
+        est.predict_to(t, speed, kappa, steer)
+        est.update_pose(t, 0.002 * i, 0.0)
+        est.update_lateral_acceleration(t, 1.5, speed, kappa, steer)
+    before = est.snapshot()
+    assert abs(before.disturbance_mps2) > 0.1 and abs(before.bank_mps2) > 0.01
+    neutral = with_understeer_gradient(vehicle, 0.0)
+    est.set_vehicle(neutral, 0.8 * steer)
+    after = est.snapshot()
+    assert est.vehicle == neutral
+    assert after.disturbance_mps2 == 0.0
+    assert after.bank_mps2 == before.bank_mps2
+    np.testing.assert_array_equal(after.state[:4], before.state[:4])
+    t = est.time_s
+    # a pose between the last one fused and now would be fused late, by replay, but for the
+    # change: the replay would mix the two cars
+    est.predict_to(t + 3 * dt, speed, kappa, 0.8 * steer)
+    twin = ErrorStateEstimator(vehicle, params)
+    twin.update_pose(0.0, 0.0, 0.0)
+    assert twin.predict_to(0.03, speed, kappa, steer) is Verdict.ACCEPTED
+    assert twin.update_pose(0.02, 0.0, 0.0) is Verdict.ACCEPTED  # late, replayed: fused
+    est.set_vehicle(neutral, 0.8 * steer)
+    assert est.update_pose(t + dt, 0.2, 0.0) is Verdict.TOO_OLD
+    t = est.time_s
+    # the prediction from here on is the neutral car's, with the wheel angle held as given
+    x0 = est.state()
+    est.predict_to(t + dt, speed, kappa, 0.8 * steer)
+    expected = error_state_transition(neutral, params, speed, dt)
+    np.testing.assert_allclose(
+        est.state(), expected.F @ x0 + expected.B @ np.array([0.8 * steer, speed * kappa]),
+        rtol=1e-9, atol=1e-12)
+
+
 def test_bank_state_needs_the_disturbance_state() -> None:
     with pytest.raises(ValueError, match="bank_state"):
         EstimatorParams(bank_state=True)

@@ -10,7 +10,7 @@ import pytest
 from controller.law.actuator_model import ActuatorModel
 from controller.law.lookahead_config import LookaheadConfig
 from controller.law.lookahead_mpc import LookaheadMpc
-from controller.law.model import G_MPS2, VehicleParams
+from controller.law.model import G_MPS2, VehicleParams, with_understeer_gradient
 from controller.law.understeer_estimate import (
     UndersteerConfig,
     UndersteerEstimate,
@@ -179,14 +179,43 @@ def _escort_lane_change():
 
 def test_a_neutral_car_at_80_kmh_is_tracked() -> None:
     """A neutral car (K = 0, the model's 0.0046) on the 80 km/h lane change on mu 0.9: with the
-    model's gain the loop oscillated and left the path by 3.5 m; with the gain estimated,
-    within 0.6 m (lockstep, deterministic)."""
+    model's gain the loop oscillated and left the path by 3.5 m; with the gain estimated and
+    the model's car following it, within 0.15 m (0.07 m measured; lockstep, deterministic)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
 
     m = run_metrics(run_lockstep(_escort_lane_change(), RunSpec(profile="tubesteer")))
-    assert m["max_abs_e_y_m"] <= 0.6
+    assert m["max_abs_e_y_m"] <= 0.15
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+
+
+def test_a_neutral_car_at_100_kmh_is_tracked() -> None:
+    """The neutral BMW 320i at 100 km/h on the lane change of tools.cars_unlike_the_belief:
+    the steady gain alone left its yaw dynamics the model's and the loop left the path by
+    5 m; with the model's car following the estimate, within 0.15 m (0.06 m measured)."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario, with_values
+    from tools.cars_unlike_the_belief import CARS, JUDGED, TRANSITION_M_PER_KMH
+
+    name, values = JUDGED
+    transition = TRANSITION_M_PER_KMH * 100.0
+    scenario = with_values(load_scenario(name), {
+        **values, "initial.speed_kmh": 100.0, "path.transition_m": transition,
+        "duration_s": round((40.0 + 2 * transition + 100.0) / (100.0 / 3.6), 1),
+        **{f"vehicle.{k}": v for k, v in CARS["CommonRoad BMW 320i (K 0)"].items()}})
+    data = run_lockstep(scenario, RunSpec(profile="tubesteer"))
+    m = run_metrics(data)
+    assert m["max_abs_e_y_m"] <= 0.15
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+    # the record says which car the model was of: the configured one first, then (the
+    # estimate near the BMW's 0) one within a step and its hysteresis of the estimate
+    first, last = data.cycles[0], data.cycles[-1]
+    assert first.model_understeer_gradient_rad_per_mps2 == pytest.approx(
+        MODEL.understeer_gradient_rad_per_mps2)
+    assert abs(last.model_understeer_gradient_rad_per_mps2
+               - last.understeer_gradient_rad_per_mps2) <= 0.75 * 0.0005 + 1e-12
+    assert abs(last.understeer_gradient_rad_per_mps2) < 5e-4
 
 
 def test_the_tyre_fit_starts_over_once_the_gradient_has_moved() -> None:
@@ -245,3 +274,197 @@ def test_the_gradient_is_learnt_in_the_shadow_of_a_driver() -> None:
     learnt = [c.understeer_gradient_rad_per_mps2 for c in data.cycles]
     assert learnt[0] == pytest.approx(MODEL.understeer_gradient_rad_per_mps2)
     assert abs(learnt[-1]) < 0.001  # the Escort's K is 0; the model's 0.0046
+    # and the model's car has moved to it: the controller engages with the car's dynamics
+    assert abs(data.cycles[-1].model_understeer_gradient_rad_per_mps2) < 0.001
+
+
+@pytest.mark.parametrize("gradient", [-0.01, -0.002, 0.0, 0.002,
+                                      MODEL.understeer_gradient_rad_per_mps2, 0.0086, 0.03])
+def test_a_model_car_is_made_to_any_gradient_by_softening_one_axle(gradient: float) -> None:
+    """The rear tyres are softened for less understeer than the configured car's, the front
+    ones for more; mass, inertia and geometry stay, and no stiffness grows."""
+    car = with_understeer_gradient(MODEL, gradient)
+    assert car.understeer_gradient_rad_per_mps2 == pytest.approx(gradient, abs=1e-12)
+    assert (car.mass_kg, car.yaw_inertia_kgm2, car.cg_to_front_m, car.cg_to_rear_m) == (
+        MODEL.mass_kg, MODEL.yaw_inertia_kgm2, MODEL.cg_to_front_m, MODEL.cg_to_rear_m)
+    front, rear = car.cornering_stiffness_front_npr, car.cornering_stiffness_rear_npr
+    if gradient < MODEL.understeer_gradient_rad_per_mps2:
+        assert front == MODEL.cornering_stiffness_front_npr
+        assert 0.0 < rear < MODEL.cornering_stiffness_rear_npr
+    elif gradient > MODEL.understeer_gradient_rad_per_mps2:
+        assert rear == MODEL.cornering_stiffness_rear_npr
+        assert 0.0 < front < MODEL.cornering_stiffness_front_npr
+    else:
+        assert car == MODEL
+    with pytest.raises(ValueError, match="gradient"):
+        with_understeer_gradient(MODEL, math.nan)
+
+
+def _learnt(law, car: VehicleParams, speed_mps: float = 22.2) -> None:
+    """``law``'s two fits (the gain's and the quicker one its model's car follows) driven by
+    ``car`` as in :func:`_drive`, then one reading through the law (which moves its model's
+    car)."""
+    for estimate in (law.understeer, law.model_understeer):
+        _drive(estimate, car, speed_mps, 20.0, math.radians(1.0))
+    law.observe_motion(20.0, speed_mps, 0.0, 0.0, 0.0)
+    law.observe(0.0, 20.0, False)  # after the cycle's command: the car moves here
+
+
+def test_the_model_car_follows_the_estimate_towards_less_understeer() -> None:
+    """Learnt on the neutral car, the law's model is a car of the estimate's K within the
+    switch's hysteresis (its rear tyres softened), the gain from it to the car then close to
+    1, and the last plan goes along as the car's wheel angles; a heavier, more understeering
+    car keeps the configured model (the gain alone answers it); with a step of 0 the model
+    never moves."""
+    from controller.law.lookahead_steering import LookaheadSteering
+
+    law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
+    assert law.model_vehicle == MODEL
+    law.mpc.adopt_plan(np.full(law.config.horizon, 0.01))
+    _learnt(law, NEUTRAL)
+    step = law.config.understeer.model_step_rad_per_mps2
+    learnt = law.model_understeer.gradient_rad_per_mps2
+    assert abs(learnt) < 4e-4
+    model = law.model_vehicle
+    assert abs(model.understeer_gradient_rad_per_mps2 - learnt) <= 0.75 * step + 1e-12
+    assert model.cornering_stiffness_rear_npr < MODEL.cornering_stiffness_rear_npr
+    assert law.model_wheel_angle(22.2, 0.01) == pytest.approx(0.01, rel=0.05)
+    carried = law.mpc.plan
+    assert carried is not None
+    # the plan's angles as the car's are kept: the old model's times its gain (the steady
+    # fit's, 0.53 once learnt), the new model's times its own (the quick fit's, about 1)
+    new_gain = law.model_understeer.gain(22.2, model.understeer_gradient_rad_per_mps2)
+    assert law.understeer_gradient_rad_per_mps2 == learnt  # the gain's fit now
+    np.testing.assert_allclose(carried * new_gain, 0.01 * law.understeer.gain(22.2),
+                               rtol=1e-9)
+
+    heavy = VehicleParams(mass_kg=1900.0, yaw_inertia_kgm2=2800.0)
+    law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
+    _learnt(law, heavy)
+    assert law.understeer.gradient_rad_per_mps2 > MODEL.understeer_gradient_rad_per_mps2 + 1e-3
+    assert law.model_vehicle == MODEL
+    # a lighter load understeers less in proportion: within the config's
+    # model_beyond_rad_per_mps2 of the model's K the model stays; softer rear tyres beyond it
+    # move the model
+    beyond = LookaheadConfig().understeer.model_beyond_rad_per_mps2
+    k_model = MODEL.understeer_gradient_rad_per_mps2
+    light = VehicleParams(mass_kg=MODEL.mass_kg * (1.0 - 0.5 * beyond / k_model))
+    softer = with_understeer_gradient(MODEL, k_model - 1.5 * beyond)
+    for car, moves in ((light, False), (softer, True)):
+        law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
+        _learnt(law, car)
+        assert law.model_understeer.gradient_rad_per_mps2 == pytest.approx(
+            car.understeer_gradient_rad_per_mps2, abs=4e-4)
+        assert (law.model_vehicle != MODEL) is moves
+
+    fixed = LookaheadConfig(understeer=UndersteerConfig(model_step_rad_per_mps2=0.0))
+    law = LookaheadSteering(MODEL, ActuatorModel(), fixed)
+    _learnt(law, NEUTRAL)
+    assert law.model_vehicle == MODEL
+    assert law.understeer.gain(22.2) == pytest.approx(0.53, abs=0.03)
+
+
+@pytest.mark.parametrize("name", ["model_step_rad_per_mps2", "model_beyond_rad_per_mps2"])
+def test_the_model_cars_steps_take_zero_and_refuse_less(name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        UndersteerConfig(**{name: -0.001})
+    assert getattr(UndersteerConfig(**{name: 0.0}), name) == 0.0
+
+
+def test_a_model_step_too_small_to_be_a_car_is_refused() -> None:
+    """Each step is a car with its own designs: a step of 1e-9 would build one every frame."""
+    with pytest.raises(ValueError, match="model_step_rad_per_mps2"):
+        UndersteerConfig(model_step_rad_per_mps2=1e-9)
+    assert UndersteerConfig(model_step_rad_per_mps2=1e-4).model_step_rad_per_mps2 == 1e-4
+
+
+def test_readings_the_filter_carries_from_beyond_the_friction_use_are_not_taken() -> None:
+    """A reading beyond max_friction_use at either axle (the yaw acceleration's share of the
+    axle forces included) is not taken, nor those of the next filter period (1 /
+    filter_bandwidth_hz: the filtered signals still carry it); then readings are taken
+    again."""
+    cfg = UndersteerConfig()
+    friction = 1.0 * G_MPS2
+    bandwidth = cfg.model_filter_bandwidth_hz  # the quick fit's (the steady one holds 2 s)
+    hold = 1.0 / bandwidth
+
+    def moved(estimate: UndersteerEstimate) -> bool:
+        return estimate.gradient_rad_per_mps2 != MODEL.understeer_gradient_rad_per_mps2
+
+    # saturated at 0.9 of the friction for 1 s, then a moderate reading every 10 ms
+    estimate = UndersteerEstimate(cfg, MODEL, bandwidth, saturation_hold=True)
+    t = 0.0
+    for _ in range(100):
+        t += 0.01
+        estimate.update(t, 20.0, 0.4, 0.9 * friction, 0.1, friction)
+    end_of_saturation = t
+    while t < end_of_saturation + hold - 0.02:
+        t += 0.01
+        estimate.update(t, 20.0, 0.1, 1.0, 0.02, friction)
+        assert not moved(estimate)
+    for _ in range(10):
+        t += 0.01
+        estimate.update(t, 20.0, 0.1, 1.0, 0.02, friction)
+    assert moved(estimate)
+
+    # a moderate acceleration (0.3 of the friction) in a yaw acceleration of 8 rad/s^2: once the
+    # filter has the yaw acceleration (0.3 s), the front axle's share is beyond 0.6 of its
+    # friction and a new slip difference moves nothing (but the forgetting); without the yaw
+    # acceleration it is taken
+    def change(yaw_acceleration: float) -> float:
+        estimate = UndersteerEstimate(cfg, MODEL, bandwidth, saturation_hold=True)
+        for i in range(60):
+            r = yaw_acceleration * 0.01 * i
+            slip = 0.05 if i < 30 else 0.09
+            estimate.update(0.01 * i, 20.0, r, 0.3 * friction, slip + 2.578 * r / 20.0,
+                            friction)
+            if i == 30:
+                before = estimate.gradient_rad_per_mps2
+        return abs(estimate.gradient_rad_per_mps2 - before)
+
+    assert change(8.0) < 1e-5
+    assert change(0.0) > 1e-4
+
+
+def test_the_model_cars_move_back_keep_a_few_and_stay_steady_over_the_grid() -> None:
+    """ModelCars: back to the configured car once the fit is within model_beyond of it again;
+    the least recently used of the other cars dropped beyond KEPT; a fit beyond any steady
+    state (K = -0.05: critical speed 7 m/s) gives a model still steady at the grid's top
+    speed; a car whose design fails stays out, the current one kept."""
+    from controller.law.model_cars import KEPT, ModelCars
+
+    config = LookaheadConfig()
+    cars = ModelCars(MODEL, ActuatorModel(), config)
+    k0 = cars.configured_gradient
+    step = config.understeer.model_step_rad_per_mps2
+    assert cars.target(k0 - 0.001) is None  # within model_beyond: the gain's
+    target = cars.target(0.0)
+    assert target == pytest.approx(0.0, abs=step / 2)
+    cars.switch(target, 22.2)
+    assert cars.vehicle_now.understeer_gradient_rad_per_mps2 == pytest.approx(target)
+    assert cars.target(target + 0.7 * step) is None  # inside the hysteresis
+    assert cars.target(k0 - 0.0005) == k0  # back within model_beyond
+    for i in range(1, KEPT + 2):  # a fit creeping back up, still beyond model_beyond
+        cars.switch(cars.target(i * step), 22.2)
+    assert len(cars.kept) == KEPT and cars.kept[0] == k0
+    assert target not in cars.kept  # the least recently used went first
+    lowest = cars.target(-0.05)
+    top = config.grid.max_mps
+    assert MODEL.wheelbase_m + lowest * top * top >= MODEL.wheelbase_m / 2 - 1e-9
+
+    current = cars.gradient
+
+    def failing(speed_mps: float) -> None:
+        raise np.linalg.LinAlgError("no design")
+
+    import controller.law.model_cars as model_cars
+    real = model_cars.LookaheadMpc.design_at
+    try:
+        model_cars.LookaheadMpc.design_at = lambda self, v: failing(v)
+        bad = current - 2 * step
+        with pytest.raises(np.linalg.LinAlgError):
+            cars.switch(bad, 22.2)
+    finally:
+        model_cars.LookaheadMpc.design_at = real
+    assert cars.gradient == current
+    assert cars.target(bad) is None  # not offered again

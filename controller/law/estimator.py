@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -57,6 +57,7 @@ from controller.law.estimator_innovation import (
 )
 from controller.law.estimator_model import HeldInputs, lateral_acceleration_row, quiet
 from controller.law.estimator_params import (
+    ERROR_STATE_DIM,
     EstimatorParams,
     all_finite,
     finite_sum,
@@ -331,6 +332,22 @@ class ErrorStateEstimator:
             numerical_faults=self._numerical_faults,
             model_evaluations=self._transitions.model_evaluations,
         )
+
+    def set_vehicle(self, vehicle: VehicleParams, steering_rad: float) -> None:
+        """Model ``vehicle`` from now on, the held road-wheel angle ``steering_rad`` [rad]
+        the new model's (a non-finite one leaves the held angle). The tyre disturbance (if the
+        filter has one) starts over at zero, its covariance kept: what it held was what the
+        old model missed, and the new car is the law's best belief (docs/method.md says what
+        carrying it over or shifting it did). The bank's state stays: the road has not
+        changed. Measurements from before the change are no longer fused late (TOO_OLD)."""
+        if self._initialised and self.params.disturbance_state:
+            self._kf.x[ERROR_STATE_DIM, 0] = 0.0
+        inputs = self._inputs
+        if inputs is not None and math.isfinite(steering_rad):
+            self._inputs = replace(inputs, steering_rad=float(steering_rad))
+        self.vehicle = vehicle
+        self._transitions.use(vehicle)
+        self._history.clear()
 
     # ---- internals ---------------------------------------------------------------------------
 

@@ -48,6 +48,12 @@ class TransitionCache:
         self.model_evaluations = 0
         """Matrix exponentials evaluated (one per speed quantum visited, while cached)."""
 
+    def use(self, vehicle: VehicleParams) -> None:
+        """Model ``vehicle`` from now on (what was cached for the old car is dropped)."""
+        self.vehicle = vehicle
+        self._powers.clear()
+        self._composed.clear()
+
     def get(self, speed_mps: float, steps: int) -> Transition:
         """F, B, Q over ``steps`` clock quanta at ``speed_mps`` rounded to its quantum.
 

@@ -332,6 +332,17 @@ class LookaheadMpc:
         self._plan = None
         self._solution = None
 
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The last plan's command per stage [rad, the model's], None before the first."""
+        return None if self._plan is None else self._plan.copy()
+
+    def adopt_plan(self, plan: np.ndarray | None) -> None:
+        """Take ``plan`` (another MPC's, in this one's units) as the last plan: what a
+        solver failure holds; the next solve starts cold."""
+        self._plan = None if plan is None else np.array(plan, dtype=float)
+        self._solution = None
+
     def lateral_acceleration_margin(self, d: LookaheadDesign,
                                     error_covariance: np.ndarray | None = None) -> np.ndarray:
         """What the tube takes off |a_y| at stages 1..N [m/s^2]: the rigorous support, or the

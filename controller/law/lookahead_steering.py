@@ -19,7 +19,12 @@ Timing (the frame of every time here is the node's clock [s]):
 * the model's wheel angle is the car's over the steering gain c of the car's understeer
   gradient, estimated online (:mod:`controller.law.understeer_estimate`): the wheel angles and
   commands the law is given are divided by c, its request and plan multiplied by c, and the
-  QP's angle and rate bounds are the car's over c, so that the car's own command keeps them.
+  QP's angle and rate bounds are the car's over c, so that the car's own command keeps them;
+  for a car that understeers much less than the configured one, the model's car itself follows
+  a quicker fit of the gradient (:mod:`controller.law.model_cars`: its rear tyres softened to
+  the K learnt, its MPC and the filter's model with it), so that the yaw dynamics are the
+  car's as well as the steady gain: c is then the gain from the model's car to the car. The
+  change is made after the cycle's command has gone out (:meth:`LookaheadSteering.observe`).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from controller.law.lookahead_config import LookaheadConfig
 from controller.law.lookahead_model import STEER, DiscreteLookahead
 from controller.law.lookahead_mpc import LookaheadDesign, LookaheadMpc
 from controller.law.model import G_MPS2, VehicleParams
+from controller.law.model_cars import ModelCars
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringDecision
@@ -67,7 +73,9 @@ class LookaheadSteering:
                  config: LookaheadConfig) -> None:
         self.actuator = actuator
         self.config = config
-        self.mpc = LookaheadMpc(vehicle, actuator, config)
+        self.cars = ModelCars(vehicle, actuator, config)
+        # the speed of the last motion taken in [m/s] (a new model car's design is built there)
+        self._motion_speed_mps = math.nan
         estimate = config.dead_time
         self.dead_time_estimate = (DeadTimeEstimate(estimate, actuator.dead_time_s,
                                                     actuator.time_constant_s)
@@ -83,21 +91,38 @@ class LookaheadSteering:
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
         self.understeer = UndersteerEstimate(config.understeer, vehicle)
+        # the quicker fit the model's car follows (and, once it has moved, the gain)
+        self.model_understeer = UndersteerEstimate(
+            config.understeer, vehicle, config.understeer.model_filter_bandwidth_hz,
+            saturation_hold=True)
         self._gradient_at_fit = self.understeer.gradient_rad_per_mps2
 
+    @property
+    def mpc(self) -> LookaheadMpc:
+        """The MPC of the model's car now."""
+        return self.cars.mpc
+
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
-        self.mpc.prepare(speeds_mps)
-        return self.mpc.design_count
+        self.cars.configured.prepare(speeds_mps)
+        return self.cars.configured.design_count
 
     @property
     def designs(self) -> dict:
-        """The offline design built so far, per grid speed (for a design file)."""
-        return self.mpc.designs
+        """The configured car's offline design built so far, per grid speed (for a design
+        file: the model cars the estimate moves to are built when met)."""
+        return self.cars.configured.designs
 
     def add_designs(self, designs: dict) -> int:
-        """Take a design built before; returns how many speed points the law has then."""
-        self.mpc.add_designs(designs)
-        return len(self.mpc.designs)
+        """Take a design of the configured car built before; returns how many speed points
+        the law has then."""
+        self.cars.configured.add_designs(designs)
+        return len(self.cars.configured.designs)
+
+    @property
+    def model_vehicle(self) -> VehicleParams:
+        """The car the model (the MPC's, and the filter's) is of now: the configured one, or
+        the one the understeer estimate has moved it to."""
+        return self.cars.vehicle_now
 
     def covers(self, speed_mps: float) -> bool:
         grid = self.config.grid
@@ -120,9 +145,22 @@ class LookaheadSteering:
     @property
     def understeer_gradient_rad_per_mps2(self) -> float:
         """The car's understeer gradient the model's wheel angle is scaled to [rad/(m/s^2)]:
-        the online estimate, or the model's own with the estimate disabled."""
-        u = self.understeer
+        the online estimate the gain is taken from (:attr:`_gain_estimate`), or the
+        configured car's with the estimate disabled."""
+        u = self._gain_estimate
         return u.gradient_rad_per_mps2 if u.config.enabled else u.model_gradient
+
+    @property
+    def _gain_estimate(self) -> UndersteerEstimate:
+        """The fit the gain is taken from: the steady one while the model is the configured
+        car, the quick one the model's car follows once it has moved."""
+        if self.cars.gradient == self.cars.configured_gradient:
+            return self.understeer
+        return self.model_understeer
+
+    def _gain(self, speed_mps: float) -> float:
+        """c: the car's wheel angle per angle of the model's car at ``speed_mps``."""
+        return self._gain_estimate.gain(speed_mps, self.cars.gradient)
 
     def sent(self, t_s: float, command_rad: float) -> None:
         """A command the actuator follows was sent at ``t_s``."""
@@ -145,21 +183,46 @@ class LookaheadSteering:
     def observe(self, steer_rad: float, steer_time_s: float, following: bool) -> None:
         """Take in the wheel angle [rad] measured at ``steer_time_s`` once the cycle's command
         has gone out, and whether the actuator follows the commands: the dead-time estimate
-        learns from it (off the latency path)."""
+        learns from it; then the model's car moves if the quick fit asks for another (off the
+        latency path: a new car's design is built first, about 5 ms; if that raises, the car
+        stays and the error propagates). The caller moves its filter to
+        :attr:`model_vehicle` after."""
         if self.dead_time_estimate is not None:
             self.dead_time_estimate.update(steer_time_s, steer_rad, self.history, following)
+        if self.config.understeer.model_step_rad_per_mps2 > 0.0:
+            target = self.cars.target(self.model_understeer.gradient_rad_per_mps2)
+            if target is not None and math.isfinite(self._motion_speed_mps):
+                self._move_car(target, self._motion_speed_mps)
 
     def observe_motion(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
                        lateral_acceleration_mps2: float, wheel_rad: float) -> None:
         """The car's motion at ``now_s`` (VehicleDynamics) and the wheel angle then [rad]: the
-        understeer estimate learns from it, in every mode (a driver's steering tells it as
-        much as the law's)."""
+        understeer estimates learn from it, in every mode (a driver's steering tells them as
+        much as the law's); the quick one's choice of the model's car is made in
+        :meth:`observe`."""
+        friction = self.tyres.friction * G_MPS2
         self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
-                               wheel_rad, self.tyres.friction * G_MPS2)
+                               wheel_rad, friction)
+        if self.config.understeer.model_step_rad_per_mps2 > 0.0:
+            self.model_understeer.update(now_s, speed_mps, yaw_rate_radps,
+                                         lateral_acceleration_mps2, wheel_rad, friction)
+            self._motion_speed_mps = speed_mps
+
+    def _move_car(self, target: float, speed_mps: float) -> None:
+        """Make the model car of understeer gradient ``target`` the current one; the last plan
+        goes along as the car's wheel angles, and the tyre fit starts over (it read the car
+        against the old model)."""
+        old_gain = self._gain(speed_mps)
+        plan = self.mpc.plan
+        self.cars.switch(target, speed_mps)
+        self._segments.clear()
+        self.tyres.reset()
+        self._gradient_at_fit = self.understeer_gradient_rad_per_mps2
+        self.mpc.adopt_plan(None if plan is None else plan * (old_gain / self._gain(speed_mps)))
 
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
         """The car's wheel angle [rad] as the prediction model's (the filter's input)."""
-        return wheel_rad / self.understeer.gain(speed_mps)
+        return wheel_rad / self._gain(speed_mps)
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""
@@ -184,7 +247,7 @@ class LookaheadSteering:
         theta = self.dead_time_s
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
-        gain = self.understeer.gain(speed_mps)
+        gain = self._gain(speed_mps)
         z = np.empty(5)
         z[:4] = error_state
         z[STEER] = delta_now / gain
@@ -232,7 +295,7 @@ class LookaheadSteering:
             return np.full(yaw_rates.shape, disturbance_mps2)
         tyre_d = disturbance_mps2 - bank_mps2
         model = design.model
-        gradient = self.understeer.gradient_rad_per_mps2
+        gradient = self.understeer_gradient_rad_per_mps2
         if abs(gradient - self._gradient_at_fit) > _REFIT_GRADIENT:
             # the fit read the car against the model's old gain: what it took up of that
             # error is the gain's now, and would be counted twice

@@ -10,7 +10,7 @@ Decision (EQUATIONS.md section 1): Cf and Cr are per tyre; an axle has 2 Cf and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -51,6 +51,27 @@ class VehicleParams:
         cf, cr = self.cornering_stiffness_front_npr, self.cornering_stiffness_rear_npr
         L = self.wheelbase_m
         return lr * m / (2 * cf * L) - lf * m / (2 * cr * L)
+
+
+def with_understeer_gradient(vehicle: VehicleParams, gradient_rad_per_mps2: float
+                             ) -> VehicleParams:
+    """``vehicle`` with one axle's tyres softened so that its understeer gradient is
+    ``gradient_rad_per_mps2`` [rad/(m/s^2)]: the rear axle's for a car that understeers less
+    than ``vehicle``, the front axle's for one that understeers more; mass, inertia and
+    geometry unchanged. Softening (never stiffening) keeps every stiffness positive for any
+    finite gradient."""
+    if not math.isfinite(gradient_rad_per_mps2):
+        raise ValueError(f"gradient_rad_per_mps2 must be finite, got {gradient_rad_per_mps2!r}")
+    m, lf, lr, L = vehicle.mass_kg, vehicle.cg_to_front_m, vehicle.cg_to_rear_m, \
+        vehicle.wheelbase_m
+    cf, cr = vehicle.cornering_stiffness_front_npr, vehicle.cornering_stiffness_rear_npr
+    # K = m / (2 L) (lr / Cf - lf / Cr), per tyre (Rajamani eq. 3.15)
+    shift = 2.0 * L * gradient_rad_per_mps2 / m
+    if gradient_rad_per_mps2 < vehicle.understeer_gradient_rad_per_mps2:
+        return replace(vehicle, cornering_stiffness_rear_npr=lf / (lr / cf - shift))
+    if gradient_rad_per_mps2 > vehicle.understeer_gradient_rad_per_mps2:
+        return replace(vehicle, cornering_stiffness_front_npr=lr / (lf / cr + shift))
+    return vehicle
 
 
 @dataclass(frozen=True)

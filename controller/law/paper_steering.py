@@ -81,6 +81,11 @@ class PaperSteering:
         """The paper's model takes the car's wheel angle as it is."""
         return wheel_rad
 
+    @property
+    def model_vehicle(self) -> VehicleParams:
+        """The configured car: the paper's model learns nothing."""
+        return self.vehicle
+
     def decide(self, inputs: CycleInputs) -> SteeringDecision:
         x = inputs.state[:4]
         shift_delta = 0.0

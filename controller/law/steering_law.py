@@ -15,6 +15,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from controller.law.model import VehicleParams
 from controller.law.mpc_result import MpcResult
 from controller.law.path import Projection, ReferencePath
 
@@ -121,7 +122,8 @@ class SteeringLaw(Protocol):
     def observe(self, steer_rad: float, steer_time_s: float, following: bool) -> None:
         """The wheel angle [rad] measured at ``steer_time_s`` and whether the actuator follows
         the commands now, given after the cycle's command has gone out (what the law learns
-        from it, off the latency path)."""
+        from it, off the latency path; :attr:`model_vehicle` may change in it, and the caller
+        then moves its filter's model with it)."""
         ...
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
@@ -133,10 +135,17 @@ class SteeringLaw(Protocol):
                        lateral_acceleration_mps2: float, wheel_rad: float) -> None:
         """The car's motion at ``now_s``: speed [m/s], yaw rate [rad/s], the accelerometer's
         lateral acceleration [m/s^2] and the road-wheel angle then [rad], in every mode (what
-        the law learns of the car from it)."""
+        the law learns of the car from it; a change of the model's car it leads to is made
+        in :meth:`observe`)."""
         ...
 
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
         """The car's road-wheel angle [rad] as the law's prediction model takes it (the
         filter's input): the same for a law whose model is the car's."""
+        ...
+
+    @property
+    def model_vehicle(self) -> VehicleParams:
+        """The car the law's prediction model is of now, which the filter's model follows
+        (the configured car, or one the law has learnt)."""
         ...

@@ -23,10 +23,14 @@ promises: the regressor is the linear tyres' acceleration that the brush tyre at
 forecast's friction turns into a (:func:`controller.law.tyre_saturation.linear_equivalent_mps2`),
 and a reading beyond ``max_friction_use`` is not taken.
 
-The gain: the model is kept (its offline design too) and its wheel angle is taken as the car's
-divided by c(Vx) = (L + K_car Vx^2) / (L + K_model Vx^2): the car then answers the model's
-angle, in steady state, as the model does (an effective steering ratio, as openpilot's paramsd
-learns one). Frames: a [m/s^2] is the accelerometer's (the tyres' force over the mass, left
+The gain: the model's wheel angle is taken as the car's divided by
+c(Vx) = (L + K_car Vx^2) / (L + K_model Vx^2): the car then answers the model's angle, in
+steady state, as the model does (an effective steering ratio, as openpilot's paramsd learns
+one). The law runs two fits: a steady one for the gain, and a quicker one (a higher filter
+corner, ``model_filter_bandwidth_hz``; each axle's friction use judged with the yaw
+acceleration's share, and a period of the corner held back after a saturated reading) that its
+model's car follows (:mod:`controller.law.model_cars`) and that gives the gain once that car
+has moved. Frames: a [m/s^2] is the accelerometer's (the tyres' force over the mass, left
 positive), r [rad/s] the gyro's, delta [rad] the road wheel's.
 """
 
@@ -43,6 +47,10 @@ from controller.law.tyre_saturation import linear_equivalent_mps2
 
 # the filter's damping ratio (Butterworth)
 _DAMPING = 1.0 / math.sqrt(2.0)
+# the filter's longest integration step, as w h [rad]
+_MAX_FILTER_STEP = 0.1
+# the smallest step of the model's car [rad/(m/s^2)] (besides 0: none)
+_MIN_MODEL_STEP = 1e-4
 # the offset b's prior standard deviation [rad]: the DBC's sensor offsets are within 1 deg
 _OFFSET_PRIOR_STD_RAD = math.radians(1.0)
 
@@ -59,7 +67,14 @@ class UndersteerConfig:
     lie from the model's before the readings say so (one standard deviation; the yaw term's
     prior is the model's J with a relative standard deviation of 1). Readings are taken above
     ``min_speed_mps`` [m/s] and up to ``max_friction_use`` of the friction. The gain is kept
-    within [``gain_min``, ``gain_max``]."""
+    within [``gain_min``, ``gain_max``].
+
+    The law's model car (:mod:`controller.law.model_cars`) follows a second, quicker fit, of
+    filter corner ``model_filter_bandwidth_hz`` [Hz], in steps of ``model_step_rad_per_mps2``
+    (0, or at least 0.0001: 0 keeps the configured car and leaves it all to the gain), only
+    where that fit lies more than ``model_beyond_rad_per_mps2`` below the configured car's K;
+    the gain takes up what lies between the step and the fit.
+    """
 
     enabled: bool = True
     filter_bandwidth_hz: float = 0.5
@@ -70,13 +85,21 @@ class UndersteerConfig:
     max_friction_use: float = 0.6
     gain_min: float = 0.25
     gain_max: float = 4.0
+    model_step_rad_per_mps2: float = 0.0005
+    model_beyond_rad_per_mps2: float = 0.002
+    model_filter_bandwidth_hz: float = 2.0
 
     def __post_init__(self) -> None:
         check_flags(self, ["enabled"])
-        check_positive(self, [f.name for f in fields(self)[1:]])
+        check_positive(self, [f.name for f in fields(self)[1:]],
+                       may_be_zero=["model_step_rad_per_mps2", "model_beyond_rad_per_mps2"])
         if not self.max_friction_use < 1.0:
             raise ValueError("UndersteerConfig.max_friction_use must be < 1, got "
                              f"{self.max_friction_use!r}")
+        if 0.0 < self.model_step_rad_per_mps2 < _MIN_MODEL_STEP:
+            # each step a car with its own designs: a tiny one would build cars every frame
+            raise ValueError(f"UndersteerConfig.model_step_rad_per_mps2 must be 0 or at least "
+                             f"{_MIN_MODEL_STEP}, got {self.model_step_rad_per_mps2!r}")
         if not self.gain_min <= 1.0 <= self.gain_max:
             raise ValueError("UndersteerConfig: gain_min <= 1 <= gain_max must hold, got "
                              f"{self.gain_min!r}, {self.gain_max!r}")
@@ -104,10 +127,24 @@ def steering_gain(wheelbase_m: float, model_gradient: float, car_gradient: float
 class UndersteerEstimate:
     """The recursive fit of K, J and b (see the module docstring), one per node."""
 
-    def __init__(self, config: UndersteerConfig, vehicle: VehicleParams) -> None:
+    def __init__(self, config: UndersteerConfig, vehicle: VehicleParams,
+                 bandwidth_hz: float | None = None, saturation_hold: bool = False) -> None:
         self.config = config
+        #: the state-variable filter's corner [Hz]: the config's ``filter_bandwidth_hz`` unless
+        #: given (the law's second, quicker fit: ``model_filter_bandwidth_hz``)
+        self.bandwidth_hz = config.filter_bandwidth_hz if bandwidth_hz is None else bandwidth_hz
+        #: whether a reading's friction use is judged per axle, and a period of the filter's
+        #: corner held back after one beyond ``max_friction_use`` (the quick fit's gate: its
+        #: short filter gives a saturated moment more weight); else on a alone, that reading only
+        self.saturation_hold = saturation_hold
+        if not (math.isfinite(self.bandwidth_hz) and self.bandwidth_hz > 0.0):
+            raise ValueError(f"bandwidth_hz must be a finite number > 0, got {bandwidth_hz!r}")
         self.wheelbase_m = vehicle.wheelbase_m
         self.model_gradient = vehicle.understeer_gradient_rad_per_mps2
+        # the yaw acceleration's share of each axle's lateral force, as an acceleration per
+        # rad/s^2 [m]: Ff = m (a + r' Iz / (m lr)) lr / L, Fr = m (a - r' Iz / (m lf)) lf / L
+        m, iz = vehicle.mass_kg, vehicle.yaw_inertia_kgm2
+        self._yaw_share_m = (iz / (m * vehicle.cg_to_rear_m), iz / (m * vehicle.cg_to_front_m))
         j0 = yaw_term_s2(vehicle)
         self._prior = np.array([self.model_gradient, j0, 0.0])
         self._prior_info = np.diag([1.0 / config.gradient_prior_std_rad_per_mps2 ** 2,
@@ -128,6 +165,9 @@ class UndersteerEstimate:
         self._filtered = np.zeros((3, 2))
         self._started = False
         self._last_s = math.nan
+        # when readings are taken again after one beyond max_friction_use [s] (the filter
+        # still holds it)
+        self._held_until_s = -math.inf
 
     @property
     def gradient_rad_per_mps2(self) -> float:
@@ -154,13 +194,14 @@ class UndersteerEstimate:
                 self.reset()
         return self._theta
 
-    def gain(self, speed_mps: float) -> float:
-        """c(Vx): the car's wheel angle per model angle at ``speed_mps`` [m/s] (1 when
-        disabled, or where it has no finite value), within the config's bounds."""
+    def gain(self, speed_mps: float, model_gradient: float | None = None) -> float:
+        """c(Vx): the car's wheel angle per model angle at ``speed_mps`` [m/s] for a model
+        of understeer gradient ``model_gradient`` (default: the configured car's) [rad/(m/s^2)]
+        (1 when disabled, or where it has no finite value), within the config's bounds."""
         if not self.config.enabled or not math.isfinite(speed_mps):
             return 1.0
-        c = steering_gain(self.wheelbase_m, self.model_gradient, self.gradient_rad_per_mps2,
-                          speed_mps)
+        model = self.model_gradient if model_gradient is None else model_gradient
+        c = steering_gain(self.wheelbase_m, model, self.gradient_rad_per_mps2, speed_mps)
         if not math.isfinite(c):
             return 1.0
         return min(max(c, self.config.gain_min), self.config.gain_max)
@@ -179,28 +220,44 @@ class UndersteerEstimate:
             self._started = False
             return
         a = float(lateral_acceleration_mps2)
-        use = abs(a) / friction_mps2
+        dt = now_s - self._last_s
+        self._last_s = now_s
         linear = float(linear_equivalent_mps2(np.array(a), friction_mps2))
         signals = np.array([wheel_rad - self.wheelbase_m * yaw_rate_radps / speed_mps,
                             linear, yaw_rate_radps])
-        dt = now_s - self._last_s
-        self._last_s = now_s
         if not self._started or not 0.0 < dt <= 0.1:
-            # start the filter at rest on the reading: no transient from zero
+            # start the filter at rest on the reading: no transient from zero (and nothing
+            # saturated in it to hold back, whatever the clock did)
             self._filtered[:, 0] = signals
             self._filtered[:, 1] = 0.0
             self._started = True
+            self._held_until_s = -math.inf
             return
-        w = 2.0 * math.pi * cfg.filter_bandwidth_hz
+        w = 2.0 * math.pi * self.bandwidth_hz
         f = self._filtered
-        # semi-implicit Euler of x'' = w^2 (u - x) - 2 zeta w x' (stable for w dt << 1: at
-        # 0.5 Hz and 100 Hz, w dt = 0.03)
-        f[:, 1] += dt * (w * w * (signals - f[:, 0]) - 2.0 * _DAMPING * w * f[:, 1])
-        f[:, 0] += dt * f[:, 1]
+        # semi-implicit Euler of x'' = w^2 (u - x) - 2 zeta w x', in steps of w h <= 0.1 (close
+        # to the continuous filter: at 2 Hz and 100 Hz, two steps a reading)
+        steps = max(1, math.ceil(w * dt / _MAX_FILTER_STEP))
+        h = dt / steps
+        for _ in range(steps):
+            f[:, 1] += h * (w * w * (signals - f[:, 0]) - 2.0 * _DAMPING * w * f[:, 1])
+            f[:, 0] += h * f[:, 1]
         keep = math.exp(-dt / cfg.time_constant_s)
         self._info = keep * self._info + (1.0 - keep) * self._prior_info
         self._vector = keep * self._vector + (1.0 - keep) * self._prior_vector
-        if use <= cfg.max_friction_use:
+        if self.saturation_hold:
+            # each axle's share of the friction, the yaw acceleration's load included (in a
+            # quick change of direction near the limit one axle saturates while a alone looks
+            # moderate), and then a period of the filter's corner held back (its signals still
+            # carry the saturated reading)
+            front, rear = self._yaw_share_m
+            use = max(abs(a + front * f[2, 1]), abs(a - rear * f[2, 1])) / friction_mps2
+            if use > cfg.max_friction_use:
+                self._held_until_s = now_s + 1.0 / self.bandwidth_hz
+            take = now_s >= self._held_until_s
+        else:
+            take = abs(a) / friction_mps2 <= cfg.max_friction_use
+        if take:
             phi = np.array([f[1, 0], f[2, 1], 1.0])
             weight = 1.0 / cfg.reading_std_rad ** 2
             self._info += weight * np.outer(phi, phi)

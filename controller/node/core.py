@@ -155,8 +155,9 @@ class ControllerCore:
         }
 
     def prepare(self, speeds_mps: list[float] | None = None) -> int:
-        """Build the MPC's speed points before the loop starts (no set computation in it);
-        returns how many are built."""
+        """Build the MPC's speed points before the loop starts; returns how many are built
+        (a model car the tubesteer law moves to later has its own built after a cycle's
+        command, when first met)."""
         return self.law.prepare(speeds_mps)
 
     # ---- frames in ---------------------------------------------------------------------------
@@ -275,6 +276,18 @@ class ControllerCore:
             self._pending = self._decision(now_s, command)
             return frames
 
+    def _follow_model_vehicle(self, now_s: float) -> None:
+        """The filter's model moved to the law's, once the law has moved its model to the car
+        it has learnt (the held wheel angle as the new model's, where one was measured)."""
+        vehicle = self.law.model_vehicle
+        if vehicle == self.estimator.vehicle:
+            return
+        wheel = math.nan
+        if math.isfinite(self._steer_meas):
+            wheel = self.law.model_wheel_angle(self._speed_mps, self.law.wheel_angle_at(
+                now_s, self._steer_meas, self._steer_time_s))
+        self.estimator.set_vehicle(vehicle, wheel)
+
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
@@ -293,9 +306,15 @@ class ControllerCore:
         except Exception:  # what the law learns is not worth a fault: it keeps what it had
             self.counts["learning_errors"] += 1
         try:
+            self._follow_model_vehicle(now_s)
+        except Exception:  # as the law's learning (the filter keeps its model)
+            self.counts["learning_errors"] += 1
+        try:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
             fields["understeer_gradient_rad_per_mps2"] = \
                 self.law.understeer_gradient_rad_per_mps2
+            fields["model_understeer_gradient_rad_per_mps2"] = \
+                self.law.model_vehicle.understeer_gradient_rad_per_mps2
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())

@@ -39,6 +39,9 @@ class CycleRecord:
     #: the car's understeer gradient the law's model is scaled to [rad/(m/s^2)] (the online
     #: estimate; NaN for a law without one)
     understeer_gradient_rad_per_mps2: float = math.nan
+    #: the understeer gradient of the car the law's model is of [rad/(m/s^2)]: the configured
+    #: car's, or the one the law has moved its model to (NaN before the first cycle)
+    model_understeer_gradient_rad_per_mps2: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
@@ -55,6 +58,8 @@ class CycleRecord:
             "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
             "dead_time_s": self.dead_time_s,
             "understeer_gradient_rad_per_mps2": self.understeer_gradient_rad_per_mps2,
+            "model_understeer_gradient_rad_per_mps2":
+                self.model_understeer_gradient_rad_per_mps2,
             "solver_status": "not_run" if m is None else m.status.value,
             "fallback": int(m is not None and m.fallback),
             "iterations": 0 if m is None else m.iterations,
