@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -55,7 +55,13 @@ from controller.law.estimator_innovation import (
     wrap_angle,
     wrap_rows,
 )
-from controller.law.estimator_model import HeldInputs, lateral_acceleration_row, quiet
+from controller.law.estimator_model import (
+    HeldInputs,
+    RowSet,
+    lateral_acceleration_row,
+    quiet,
+    unit_rows,
+)
 from controller.law.estimator_params import (
     ERROR_STATE_DIM,
     EstimatorParams,
@@ -74,22 +80,6 @@ _HALF = np.array(0.5)
 # hook (on Python 3.11 about ten times a plain attribute's cost), and the pose's update returns it
 # on the latency path
 _ACCEPTED = Verdict.ACCEPTED
-
-
-@dataclass
-class _RowSet:
-    """What the updates of one set of measured state entries reuse (see
-    :meth:`ErrorStateEstimator._fuse_rows`), made once instead of per update."""
-
-    H: np.ndarray
-    """The unit rows (read-only, shared by every update)."""
-    z: np.ndarray
-    """The measurement column handed to filterpy, filled in place: filterpy reads it and keeps
-    a deep copy of it (``KalmanFilter.z``), never the array itself."""
-    variances: tuple[float, ...] = ()
-    R: np.ndarray | None = None
-    """diag(variances) of the latest update (read-only): a pose's std fields seldom change, and
-    np.diag costs about a tenth of the update."""
 
 
 class ErrorStateEstimator:
@@ -126,7 +116,7 @@ class ErrorStateEstimator:
         self._kf.inv = SmallInverse().inverse
         # what the updates of a pose with both rows, e_y only or e_psi only, and of the yaw rate
         # reuse, by the state entries they measure
-        self._row_sets = {rows: _RowSet(self._rows(*rows), np.zeros((len(rows), 1)))
+        self._row_sets = {rows: RowSet(unit_rows(n, rows), np.zeros((len(rows), 1)))
                           for rows in ((0, 2), (0,), (2,), (3,))}
         self._gate = InnovationGate(self.params.gate_probability, self.params.soft_gate_after)
         self._transitions = TransitionCache(self.vehicle, self.params)
@@ -366,16 +356,6 @@ class ErrorStateEstimator:
         if -bound <= quanta <= bound:
             return round(quanta)
         return round(min(max(quanta, -bound), bound))
-
-    def _rows(self, *indices: int) -> np.ndarray:
-        H = np.array([self._unit_row(i) for i in indices])
-        H.setflags(write=False)
-        return H
-
-    def _unit_row(self, index: int) -> np.ndarray:
-        row = np.zeros(self._n)
-        row[index] = 1.0
-        return row
 
     def _initialise(self, t_s: float, e_y_m: float, e_psi_rad: float, std_ey: float,
                     std_epsi: float) -> None:

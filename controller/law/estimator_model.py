@@ -1,7 +1,8 @@
 """The model of the error-state Kalman filter: F, B, Q over a step, the steady state with the
 filter's constant disturbance d [m/s^2] (see
 :class:`controller.law.estimator_params.EstimatorParams` for the noise model), the
-accelerometer's measurement row, and the numpy guard its calls run under.
+accelerometer's measurement row and the unit rows of the measured state entries, and the numpy
+guard its calls run under.
 """
 
 from __future__ import annotations
@@ -126,6 +127,32 @@ def lateral_acceleration_row(vehicle: VehicleParams, params: EstimatorParams, n:
     if params.accelerometer_feels_disturbance:
         H[0, ERROR_STATE_DIM] = 1.0
     return H, np.array([model.B1[1] * steering_rad + (model.B2[1] + vx) * vx * curvature_1pm])
+
+
+def unit_rows(n: int, indices: tuple[int, ...]) -> np.ndarray:
+    """H (len(indices) x n, read-only) of measurements of the state entries ``indices``."""
+    H = np.zeros((len(indices), n))
+    H[np.arange(len(indices)), list(indices)] = 1.0
+    H.setflags(write=False)
+    return H
+
+
+@dataclass
+class RowSet:
+    """What the updates of one set of measured state entries reuse (see
+    :meth:`controller.law.estimator.ErrorStateEstimator._fuse_rows`), made once instead of per
+    update."""
+
+    H: np.ndarray
+    """The unit rows (read-only, shared by every update)."""
+    z: np.ndarray
+    """The measurement column handed to filterpy, filled in place: filterpy reads it and keeps
+    a deep copy of it (``KalmanFilter.z``), never the array itself."""
+    variances: tuple[float, ...] = ()
+    R: np.ndarray | None = None
+    """diag(variances) of the latest update (read-only): a pose's std fields seldom change, and
+    np.diag costs about a tenth of the update."""
+
 
 
 _R = TypeVar("_R")
