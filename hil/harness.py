@@ -78,6 +78,9 @@ INTERNALS_SCHEMA = object_schema(
         "model_understeer_gradient_rad_per_mps2": nullable(number_field(
             "the understeer gradient of the car the law's model is of (moved towards the "
             "estimate)", "rad/(m/s^2)")),
+        "model_yaw_inertia_kgm2": nullable(number_field(
+            "the yaw inertia of the car the law's model is of (moved towards the estimate)",
+            "kg m^2")),
         "feedback_rad": nullable(number_field("tube MPC law, eq. 25", "rad")),
         "preview_rad": nullable(number_field("multi-point preview, eq. 33", "rad")),
         "speed_mps": nullable(number_field("measured speed", "m/s")),

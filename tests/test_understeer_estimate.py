@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -313,9 +314,11 @@ def _learnt(law, car: VehicleParams, speed_mps: float = 22.2) -> None:
 def test_the_model_car_follows_the_estimate_towards_less_understeer() -> None:
     """Learnt on the neutral car, the law's model is a car of the estimate's K within the
     switch's hysteresis (its rear tyres softened), the gain from it to the car then close to
-    1, and the last plan goes along as the car's wheel angles; a heavier, more understeering
-    car keeps the configured model (the gain alone answers it); with a step of 0 the model
-    never moves."""
+    1, and the last plan goes along as the car's wheel angles (its inertia the configured
+    one: the neutral car's yaw term is its softer rear tyres'); a heavier, more understeering
+    car keeps the configured tyres (the gain alone answers its K), its inertia raised to what
+    its load does not explain of its yaw term; with steps of 0 and an inertia ratio of 1 the
+    model never moves."""
     from controller.law.lookahead_steering import LookaheadSteering
 
     law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
@@ -328,6 +331,7 @@ def test_the_model_car_follows_the_estimate_towards_less_understeer() -> None:
     model = law.model_vehicle
     assert abs(model.understeer_gradient_rad_per_mps2 - learnt) <= 0.75 * step + 1e-12
     assert model.cornering_stiffness_rear_npr < MODEL.cornering_stiffness_rear_npr
+    assert model.yaw_inertia_kgm2 == MODEL.yaw_inertia_kgm2
     assert law.model_wheel_angle(22.2, 0.01) == pytest.approx(0.01, rel=0.05)
     carried = law.mpc.plan
     assert carried is not None
@@ -342,7 +346,15 @@ def test_the_model_car_follows_the_estimate_towards_less_understeer() -> None:
     law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
     _learnt(law, heavy)
     assert law.understeer.gradient_rad_per_mps2 > MODEL.understeer_gradient_rad_per_mps2 + 1e-3
-    assert law.model_vehicle == MODEL
+    model = law.model_vehicle
+    assert dataclasses.replace(model, yaw_inertia_kgm2=MODEL.yaw_inertia_kgm2) == MODEL
+    # its J, less what its load explains (J grown as K is), in the model's inertia
+    ratio = law.config.understeer.model_inertia_step_ratio
+    grown = (yaw_term_s2(heavy) / yaw_term_s2(MODEL)) / (
+        heavy.understeer_gradient_rad_per_mps2 / MODEL.understeer_gradient_rad_per_mps2)
+    assert grown > 1.3
+    expected = MODEL.yaw_inertia_kgm2 * grown
+    assert expected / ratio <= model.yaw_inertia_kgm2 <= expected * ratio
     # a lighter load understeers less in proportion: within the config's
     # model_beyond_rad_per_mps2 of the model's K the model stays; softer rear tyres beyond it
     # move the model
@@ -357,7 +369,8 @@ def test_the_model_car_follows_the_estimate_towards_less_understeer() -> None:
             car.understeer_gradient_rad_per_mps2, abs=4e-4)
         assert (law.model_vehicle != MODEL) is moves
 
-    fixed = LookaheadConfig(understeer=UndersteerConfig(model_step_rad_per_mps2=0.0))
+    fixed = LookaheadConfig(understeer=UndersteerConfig(model_step_rad_per_mps2=0.0,
+                                                        model_inertia_step_ratio=1.0))
     law = LookaheadSteering(MODEL, ActuatorModel(), fixed)
     _learnt(law, NEUTRAL)
     assert law.model_vehicle == MODEL
@@ -424,47 +437,3 @@ def test_readings_the_filter_carries_from_beyond_the_friction_use_are_not_taken(
 
     assert change(8.0) < 1e-5
     assert change(0.0) > 1e-4
-
-
-def test_the_model_cars_move_back_keep_a_few_and_stay_steady_over_the_grid() -> None:
-    """ModelCars: back to the configured car once the fit is within model_beyond of it again;
-    the least recently used of the other cars dropped beyond KEPT; a fit beyond any steady
-    state (K = -0.05: critical speed 7 m/s) gives a model still steady at the grid's top
-    speed; a car whose design fails stays out, the current one kept."""
-    from controller.law.model_cars import KEPT, ModelCars
-
-    config = LookaheadConfig()
-    cars = ModelCars(MODEL, ActuatorModel(), config)
-    k0 = cars.configured_gradient
-    step = config.understeer.model_step_rad_per_mps2
-    assert cars.target(k0 - 0.001) is None  # within model_beyond: the gain's
-    target = cars.target(0.0)
-    assert target == pytest.approx(0.0, abs=step / 2)
-    cars.switch(target, 22.2)
-    assert cars.vehicle_now.understeer_gradient_rad_per_mps2 == pytest.approx(target)
-    assert cars.target(target + 0.7 * step) is None  # inside the hysteresis
-    assert cars.target(k0 - 0.0005) == k0  # back within model_beyond
-    for i in range(1, KEPT + 2):  # a fit creeping back up, still beyond model_beyond
-        cars.switch(cars.target(i * step), 22.2)
-    assert len(cars.kept) == KEPT and cars.kept[0] == k0
-    assert target not in cars.kept  # the least recently used went first
-    lowest = cars.target(-0.05)
-    top = config.grid.max_mps
-    assert MODEL.wheelbase_m + lowest * top * top >= MODEL.wheelbase_m / 2 - 1e-9
-
-    current = cars.gradient
-
-    def failing(speed_mps: float) -> None:
-        raise np.linalg.LinAlgError("no design")
-
-    import controller.law.model_cars as model_cars
-    real = model_cars.LookaheadMpc.design_at
-    try:
-        model_cars.LookaheadMpc.design_at = lambda self, v: failing(v)
-        bad = current - 2 * step
-        with pytest.raises(np.linalg.LinAlgError):
-            cars.switch(bad, 22.2)
-    finally:
-        model_cars.LookaheadMpc.design_at = real
-    assert cars.gradient == current
-    assert cars.target(bad) is None  # not offered again

@@ -5,7 +5,7 @@ Each car of :data:`CARS` drives the 3.5 m double lane change of ``paper_80kph_mu
 on mu 0.9 at 60, 80 and 100 km/h, its transitions 0.75 m long per km/h (45, 60 and 75 m: the
 path asks 2.8 m/s^2 at every speed, within the 0.4 g the controller keeps; lockstep, sensor
 seed 1), the robust tubesteer controller believing Table 1's car: once as configured (its
-model's car following the understeer gradient it estimates) and once with
+model's car following the understeer gradient and yaw term it estimates) and once with
 ``[lookahead.understeer] enabled = false``. Prints a markdown table of max abs e_y and the
 share of command frames at the rate limit, and writes the rows as JSON.
 """

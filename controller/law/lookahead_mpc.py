@@ -291,6 +291,8 @@ class LookaheadMpc:
         self.config = config or LookaheadConfig()
         self._designs: dict[float, LookaheadDesign] = {}
         self._backends: dict[float, QpBackend] = {}
+        # grid speeds whose design raised in build_neighbour: not tried there again
+        self._unbuildable: set[float] = set()
         self._zq = NormalDist().inv_cdf(self.config.quantile)
         self._plan: np.ndarray | None = None
         # the last solution with duals, for an iterative solver's start one stage on
@@ -303,6 +305,21 @@ class LookaheadMpc:
             d = design(self.vehicle, self.actuator, self.config, v)
             self.add_designs({v: d})
         return d
+
+    def build_neighbour(self, speed_mps: float) -> None:
+        """Build the design of one grid speed next to ``speed_mps`` [m/s] not built yet
+        (about 5 ms; none if both are, or failed before), so that a speed change meets a
+        design already built rather than building it within a cycle."""
+        grid = self.config.grid
+        here = grid.nearest(speed_mps)
+        for v in (grid.nearest(here - grid.step_mps), grid.nearest(here + grid.step_mps)):
+            if v not in self._designs and v not in self._unbuildable:
+                try:
+                    self.design_at(v)
+                except Exception:
+                    self._unbuildable.add(v)
+                    raise
+                return
 
     @property
     def designs(self) -> dict[float, LookaheadDesign]:

@@ -20,10 +20,11 @@ Timing (the frame of every time here is the node's clock [s]):
   gradient, estimated online (:mod:`controller.law.understeer_estimate`): the wheel angles and
   commands the law is given are divided by c, its request and plan multiplied by c, and the
   QP's angle and rate bounds are the car's over c, so that the car's own command keeps them;
-  for a car that understeers much less than the configured one, the model's car itself follows
-  a quicker fit of the gradient (:mod:`controller.law.model_cars`: its rear tyres softened to
-  the K learnt, its MPC and the filter's model with it), so that the yaw dynamics are the
-  car's as well as the steady gain: c is then the gain from the model's car to the car. The
+  for a car that understeers much less than the configured one, or turns more slowly, the
+  model's car itself follows a quicker fit (:mod:`controller.law.model_cars`: its rear tyres
+  softened to the K learnt, its yaw inertia raised to the yaw term J learnt, its MPC and the
+  filter's model with it), so that the yaw dynamics are the car's as well as the steady gain:
+  c is then the gain from the model's car to the car. The
   change is made after the cycle's command has gone out (:meth:`LookaheadSteering.observe`).
 """
 
@@ -41,7 +42,7 @@ from controller.law.lookahead_config import LookaheadConfig
 from controller.law.lookahead_model import STEER, DiscreteLookahead
 from controller.law.lookahead_mpc import LookaheadDesign, LookaheadMpc
 from controller.law.model import G_MPS2, VehicleParams
-from controller.law.model_cars import ModelCars
+from controller.law.model_cars import ModelCar, ModelCars
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringDecision
@@ -152,8 +153,9 @@ class LookaheadSteering:
 
     @property
     def _gain_estimate(self) -> UndersteerEstimate:
-        """The fit the gain is taken from: the steady one while the model is the configured
-        car, the quick one the model's car follows once it has moved."""
+        """The fit the gain is taken from: the steady one while the model has the configured
+        car's tyres (its inertia may have moved), the quick one the model's car follows once
+        its tyres have moved."""
         if self.cars.gradient == self.cars.configured_gradient:
             return self.understeer
         return self.model_understeer
@@ -185,14 +187,21 @@ class LookaheadSteering:
         has gone out, and whether the actuator follows the commands: the dead-time estimate
         learns from it; then the model's car moves if the quick fit asks for another (off the
         latency path: a new car's design is built first, about 5 ms; if that raises, the car
-        stays and the error propagates). The caller moves its filter to
-        :attr:`model_vehicle` after."""
+        stays and the error propagates), or, a moved car kept, one of its designs next to the
+        speed is built if missing. The caller moves its filter to :attr:`model_vehicle`
+        after."""
         if self.dead_time_estimate is not None:
             self.dead_time_estimate.update(steer_time_s, steer_rad, self.history, following)
-        if self.config.understeer.model_step_rad_per_mps2 > 0.0:
-            target = self.cars.target(self.model_understeer.gradient_rad_per_mps2)
-            if target is not None and math.isfinite(self._motion_speed_mps):
-                self._move_car(target, self._motion_speed_mps)
+        if self.config.understeer.model_moves:
+            target = self.cars.target(self.model_understeer.gradient_rad_per_mps2,
+                                      self.model_understeer.yaw_term_s2)
+            speed = self._motion_speed_mps
+            if target is not None and math.isfinite(speed):
+                self._move_car(target, speed)
+            elif self.mpc is not self.cars.configured and math.isfinite(speed):
+                # a moved car's designs are built as its speeds come: the next one here,
+                # after the command, rather than within a cycle when the speed gets there
+                self.mpc.build_neighbour(speed)
 
     def observe_motion(self, now_s: float, speed_mps: float, yaw_rate_radps: float,
                        lateral_acceleration_mps2: float, wheel_rad: float) -> None:
@@ -203,15 +212,16 @@ class LookaheadSteering:
         friction = self.tyres.friction * G_MPS2
         self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
                                wheel_rad, friction)
-        if self.config.understeer.model_step_rad_per_mps2 > 0.0:
+        if self.config.understeer.model_moves:
             self.model_understeer.update(now_s, speed_mps, yaw_rate_radps,
                                          lateral_acceleration_mps2, wheel_rad, friction)
             self._motion_speed_mps = speed_mps
 
-    def _move_car(self, target: float, speed_mps: float) -> None:
-        """Make the model car of understeer gradient ``target`` the current one; the last plan
-        goes along as the car's wheel angles, and the tyre fit starts over (it read the car
-        against the old model)."""
+    def _move_car(self, target: ModelCar, speed_mps: float) -> None:
+        """Make the model car ``target`` the current one; the last plan goes along as the
+        car's wheel angles, and the tyre fit starts over (it read the car against the old
+        model: kept over a change of the inertia alone, it left one of the 40 drawn cars of
+        docs/method.md 0.8 m off the path)."""
         old_gain = self._gain(speed_mps)
         plan = self.mpc.plan
         self.cars.switch(target, speed_mps)

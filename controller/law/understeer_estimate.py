@@ -28,10 +28,10 @@ c(Vx) = (L + K_car Vx^2) / (L + K_model Vx^2): the car then answers the model's 
 steady state, as the model does (an effective steering ratio, as openpilot's paramsd learns
 one). The law runs two fits: a steady one for the gain, and a quicker one (a higher filter
 corner, ``model_filter_bandwidth_hz``; each axle's friction use judged with the yaw
-acceleration's share, and a period of the corner held back after a saturated reading) that its
-model's car follows (:mod:`controller.law.model_cars`) and that gives the gain once that car
-has moved. Frames: a [m/s^2] is the accelerometer's (the tyres' force over the mass, left
-positive), r [rad/s] the gyro's, delta [rad] the road wheel's.
+acceleration's share, and a period of the corner held back after a saturated reading) whose K
+and J its model's car follows (:mod:`controller.law.model_cars`) and that gives the gain once
+that car's tyres have moved. Frames: a [m/s^2] is the accelerometer's (the tyres' force over
+the mass, left positive), r [rad/s] the gyro's, delta [rad] the road wheel's.
 """
 
 from __future__ import annotations
@@ -51,6 +51,10 @@ _DAMPING = 1.0 / math.sqrt(2.0)
 _MAX_FILTER_STEP = 0.1
 # the smallest step of the model's car [rad/(m/s^2)] (besides 0: none)
 _MIN_MODEL_STEP = 1e-4
+# the smallest ratio of the model's inertia steps (besides 1: none)
+_MIN_INERTIA_STEP_RATIO = 1.05
+# the config's ratios (>= 1, checked on their own)
+_RATIOS = ("model_inertia_step_ratio", "model_inertia_beyond_ratio", "model_inertia_max_ratio")
 # the offset b's prior standard deviation [rad]: the DBC's sensor offsets are within 1 deg
 _OFFSET_PRIOR_STD_RAD = math.radians(1.0)
 
@@ -71,9 +75,13 @@ class UndersteerConfig:
 
     The law's model car (:mod:`controller.law.model_cars`) follows a second, quicker fit, of
     filter corner ``model_filter_bandwidth_hz`` [Hz], in steps of ``model_step_rad_per_mps2``
-    (0, or at least 0.0001: 0 keeps the configured car and leaves it all to the gain), only
+    (0, or at least 0.0001: 0 keeps the configured tyres and leaves it all to the gain), only
     where that fit lies more than ``model_beyond_rad_per_mps2`` below the configured car's K;
-    the gain takes up what lies between the step and the fit.
+    the gain takes up what lies between the step and the fit. Its yaw inertia follows the same
+    fit's J in a geometric series of ratio ``model_inertia_step_ratio`` (1 keeps the configured
+    inertia; else at least 1.05), once J lies beyond ``model_inertia_beyond_ratio`` times the J
+    the fitted K explains (:mod:`controller.law.model_cars` says how), up to
+    ``model_inertia_max_ratio`` times the configured inertia.
     """
 
     enabled: bool = True
@@ -88,10 +96,18 @@ class UndersteerConfig:
     model_step_rad_per_mps2: float = 0.0005
     model_beyond_rad_per_mps2: float = 0.002
     model_filter_bandwidth_hz: float = 2.0
+    model_inertia_step_ratio: float = 1.2
+    model_inertia_beyond_ratio: float = 1.25
+    model_inertia_max_ratio: float = 3.0
+
+    @property
+    def model_moves(self) -> bool:
+        """Whether the law's model car follows the quick fit at all."""
+        return self.model_step_rad_per_mps2 > 0.0 or self.model_inertia_step_ratio > 1.0
 
     def __post_init__(self) -> None:
         check_flags(self, ["enabled"])
-        check_positive(self, [f.name for f in fields(self)[1:]],
+        check_positive(self, [f.name for f in fields(self)[1:] if f.name not in _RATIOS],
                        may_be_zero=["model_step_rad_per_mps2", "model_beyond_rad_per_mps2"])
         if not self.max_friction_use < 1.0:
             raise ValueError("UndersteerConfig.max_friction_use must be < 1, got "
@@ -100,6 +116,19 @@ class UndersteerConfig:
             # each step a car with its own designs: a tiny one would build cars every frame
             raise ValueError(f"UndersteerConfig.model_step_rad_per_mps2 must be 0 or at least "
                              f"{_MIN_MODEL_STEP}, got {self.model_step_rad_per_mps2!r}")
+        step = self.model_inertia_step_ratio
+        if not (step == 1.0 or _MIN_INERTIA_STEP_RATIO <= step < math.inf):
+            # as the gradient's: a ratio near 1 would build a car each frame
+            raise ValueError(f"UndersteerConfig.model_inertia_step_ratio must be 1 or a finite "
+                             f"number of at least {_MIN_INERTIA_STEP_RATIO}, got {step!r}")
+        for name in ("model_inertia_beyond_ratio", "model_inertia_max_ratio"):
+            if not 1.0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"UndersteerConfig.{name} must be a finite number >= 1, got "
+                                 f"{getattr(self, name)!r}")
+        if step > 1.0 and not self.model_inertia_max_ratio >= step:
+            raise ValueError("UndersteerConfig.model_inertia_max_ratio must be at least "
+                             f"model_inertia_step_ratio ({step!r}): no step would fit, got "
+                             f"{self.model_inertia_max_ratio!r}")
         if not self.gain_min <= 1.0 <= self.gain_max:
             raise ValueError("UndersteerConfig: gain_min <= 1 <= gain_max must hold, got "
                              f"{self.gain_min!r}, {self.gain_max!r}")

@@ -313,8 +313,10 @@ class ControllerCore:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
             fields["understeer_gradient_rad_per_mps2"] = \
                 self.law.understeer_gradient_rad_per_mps2
+            model = self.law.model_vehicle
             fields["model_understeer_gradient_rad_per_mps2"] = \
-                self.law.model_vehicle.understeer_gradient_rad_per_mps2
+                model.understeer_gradient_rad_per_mps2
+            fields["model_yaw_inertia_kgm2"] = model.yaw_inertia_kgm2
             state, covariance = self.estimator.estimate()
             record = CycleRecord(**fields, estimate=state[:4].copy(),
                                  covariance_diag=np.diag(covariance)[:4].copy())

@@ -42,6 +42,8 @@ class CycleRecord:
     #: the understeer gradient of the car the law's model is of [rad/(m/s^2)]: the configured
     #: car's, or the one the law has moved its model to (NaN before the first cycle)
     model_understeer_gradient_rad_per_mps2: float = math.nan
+    #: the yaw inertia of the car the law's model is of [kg m^2] (NaN before the first cycle)
+    model_yaw_inertia_kgm2: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
         """The record as JSON-ready values (the harness's /controller/internals topic and the
@@ -60,6 +62,7 @@ class CycleRecord:
             "understeer_gradient_rad_per_mps2": self.understeer_gradient_rad_per_mps2,
             "model_understeer_gradient_rad_per_mps2":
                 self.model_understeer_gradient_rad_per_mps2,
+            "model_yaw_inertia_kgm2": self.model_yaw_inertia_kgm2,
             "solver_status": "not_run" if m is None else m.status.value,
             "fallback": int(m is not None and m.fallback),
             "iterations": 0 if m is None else m.iterations,
