@@ -169,7 +169,7 @@ def test_a_car_of_more_than_twice_the_inertia_at_100_kmh_is_tracked() -> None:
 
 def test_a_moved_car_builds_its_next_design_after_the_command() -> None:
     """A moved car's designs are built as the speed meets them: observe (after the command)
-    builds one next to the speed at a time, so that the cycle that gets there finds it."""
+    builds one at or next to the speed at a time, so that the cycle that gets there finds it."""
     from controller.law.lookahead_steering import LookaheadSteering
 
     # the estimate off: the car stays where it is put, whatever the fit has not learnt
@@ -186,4 +186,8 @@ def test_a_moved_car_builds_its_next_design_after_the_command() -> None:
     assert set(law.mpc.designs) == {v - grid.step_mps, v, v + grid.step_mps}
     law.observe(0.0, 0.0, False)
     assert len(law.mpc.designs) == 3  # both neighbours built: nothing more
+    far = v + 3 * grid.step_mps  # a speed whose own design is missing: that one first
+    law.observe_motion(0.02, far, 0.0, 0.0, 0.0)
+    law.observe(0.0, 0.0, False)
+    assert far in law.mpc.designs and len(law.mpc.designs) == 4
     assert len(law.cars.configured.designs) == 0  # the configured car's are the node's

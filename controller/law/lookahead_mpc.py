@@ -307,12 +307,12 @@ class LookaheadMpc:
         return d
 
     def build_neighbour(self, speed_mps: float) -> None:
-        """Build the design of one grid speed next to ``speed_mps`` [m/s] not built yet
-        (about 5 ms; none if both are, or failed before), so that a speed change meets a
+        """Build the design of one grid speed at or next to ``speed_mps`` [m/s] not built yet
+        (about 5 ms; none if all three are, or failed before), so that a speed change meets a
         design already built rather than building it within a cycle."""
         grid = self.config.grid
         here = grid.nearest(speed_mps)
-        for v in (grid.nearest(here - grid.step_mps), grid.nearest(here + grid.step_mps)):
+        for v in (here, grid.nearest(here - grid.step_mps), grid.nearest(here + grid.step_mps)):
             if v not in self._designs and v not in self._unbuildable:
                 try:
                     self.design_at(v)
