@@ -148,15 +148,9 @@ def test_a_car_of_more_than_twice_the_inertia_at_100_kmh_is_tracked() -> None:
     measured), that inertia within a step of the car's by the end."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
-    from hil.scenario import load_scenario, with_values
-    from tools.cars_unlike_the_belief import JUDGED, TRANSITION_M_PER_KMH
+    from tools.cars_unlike_the_belief import lane_change
 
-    name, values = JUDGED
-    transition = TRANSITION_M_PER_KMH * 100.0
-    scenario = with_values(load_scenario(name), {
-        **values, "initial.speed_kmh": 100.0, "path.transition_m": transition,
-        "duration_s": round((40.0 + 2 * transition + 100.0) / (100.0 / 3.6), 1),
-        "vehicle.yaw_inertia_kgm2": 3500.0})
+    scenario = lane_change("yaw inertia 3500 kg m^2 (K 0.0046)", 100.0)
     data = run_lockstep(scenario, RunSpec(profile="tubesteer"))
     m = run_metrics(data)
     assert m["max_abs_e_y_m"] <= 0.065

@@ -196,16 +196,10 @@ def test_a_neutral_car_at_100_kmh_is_tracked() -> None:
     5 m; with the model's car following the estimate, within 0.15 m (0.06 m measured)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
-    from hil.scenario import load_scenario, with_values
-    from tools.cars_unlike_the_belief import CARS, JUDGED, TRANSITION_M_PER_KMH
+    from tools.cars_unlike_the_belief import lane_change
 
-    name, values = JUDGED
-    transition = TRANSITION_M_PER_KMH * 100.0
-    scenario = with_values(load_scenario(name), {
-        **values, "initial.speed_kmh": 100.0, "path.transition_m": transition,
-        "duration_s": round((40.0 + 2 * transition + 100.0) / (100.0 / 3.6), 1),
-        **{f"vehicle.{k}": v for k, v in CARS["CommonRoad BMW 320i (K 0)"].items()}})
-    data = run_lockstep(scenario, RunSpec(profile="tubesteer"))
+    data = run_lockstep(lane_change("CommonRoad BMW 320i (K 0)", 100.0),
+                        RunSpec(profile="tubesteer"))
     m = run_metrics(data)
     assert m["max_abs_e_y_m"] <= 0.15
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9

@@ -23,7 +23,7 @@ from pathlib import Path
 from controller.node.params import load_params, profile_defaults
 from hil.harness import RunSpec, run_lockstep
 from hil.report import run_metrics
-from hil.scenario import load_scenario, with_values
+from hil.scenario import Scenario, load_scenario, with_values
 
 #: the plants' cars: label -> the scenario's [vehicle] keys (Table 1's car elsewhere).
 #: CommonRoad's vehicles 1 and 2 (commonroad-vehicle-models) with their normalised cornering
@@ -52,14 +52,20 @@ JUDGED = ("paper_80kph_mu06_nominal", {"road.friction": 0.9, "road.bank_tan": 0.
 ESTIMATE = {"with the estimate": True, "without": False}
 
 
-def _run(car: str, speed_kmh: float, estimate: bool, config: str | None) -> dict:
+def lane_change(car: str, speed_kmh: float) -> Scenario:
+    """The judged lane change of the module docstring, driven by ``car`` (a key of
+    :data:`CARS`) at ``speed_kmh`` [km/h]."""
     name, values = JUDGED
     transition = TRANSITION_M_PER_KMH * speed_kmh
     length = 40.0 + 2 * transition + 30.0 + 70.0  # the lead-in, hold and lead-out of the base
-    scenario = with_values(load_scenario(name), {
+    return with_values(load_scenario(name), {
         **values, "initial.speed_kmh": speed_kmh, "path.transition_m": transition,
         "duration_s": round(length / (speed_kmh / 3.6), 1),
         **{f"vehicle.{k}": v for k, v in CARS[car].items()}})
+
+
+def _run(car: str, speed_kmh: float, estimate: bool, config: str | None) -> dict:
+    scenario = lane_change(car, speed_kmh)
     base = profile_defaults("tubesteer") if config is None else load_params(config,
                                                                             profile="tubesteer")
     lookahead = replace(base.lookahead,

@@ -154,7 +154,6 @@ class RowSet:
     np.diag costs about a tenth of the update."""
 
 
-
 _R = TypeVar("_R")
 
 
