@@ -1084,3 +1084,44 @@ def test_bank_state_needs_the_disturbance_state() -> None:
     with pytest.raises(ValueError, match="bank_state"):
         EstimatorParams(bank_state=True)
     assert EstimatorParams(disturbance_state=True, bank_state=True).state_dim == 6
+
+
+YAW_ACCELERATION = EstimatorParams(road_yaw_acceleration=True)
+
+
+def test_with_the_road_yaw_acceleration_the_heading_rate_takes_the_road_s_change() -> None:
+    """de_psi is the car's yaw rate less the road's: where the road's yaw rate Vx kappa
+    changes, the car's carries on and de_psi takes the change with the opposite sign."""
+    paper, ramps = started(), started(YAW_ACCELERATION)
+    t = paper.time_s + 0.02
+    for est in (paper, ramps):
+        assert est.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.0) is Verdict.ACCEPTED
+    # both predicted the same 20 ms with the same inputs; only the jump tells them apart
+    gap = paper.snapshot().state[3] - ramps.snapshot().state[3]
+    assert gap > 0.0
+    # the jump enters at the step's start and the step carries it on as any de_psi
+    F = error_state_transition(VEHICLE, YAW_ACCELERATION, SPEED_MPS, 0.02).F
+    assert gap == pytest.approx(F[3, 3] * SPEED_MPS * CURVATURE_1PM, rel=1e-6)
+    # the road's yaw rate held: no second jump, the gap only carried on
+    for est in (paper, ramps):
+        est.predict_to(t + 0.02, SPEED_MPS, CURVATURE_1PM, 0.0)
+    jump = np.zeros(F.shape[0])
+    jump[3] = SPEED_MPS * CURVATURE_1PM
+    np.testing.assert_allclose(paper.snapshot().state - ramps.snapshot().state, F @ F @ jump,
+                               rtol=1e-6, atol=1e-12)
+
+
+def test_with_the_road_yaw_acceleration_a_late_measurement_gives_the_in_order_result() -> None:
+    """A late fusion rewinds into the step that took the jump: replayed, it takes it once."""
+    in_order, late = twins(YAW_ACCELERATION)
+    t = in_order.time_s + 0.02
+    in_order.predict_to(t - 0.01, SPEED_MPS, CURVATURE_1PM, 0.001)
+    in_order.update_pose(t - 0.01, 0.13, 0.012)
+    in_order.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.001)
+    in_order.predict_to(t + 0.016, SPEED_MPS + 0.3, 2 * CURVATURE_1PM, 0.004)
+    late.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.001)
+    late.predict_to(t + 0.016, SPEED_MPS + 0.3, 2 * CURVATURE_1PM, 0.004)
+    assert late.update_pose(t - 0.01, 0.13, 0.012) is Verdict.ACCEPTED
+    a, b = in_order.snapshot(), late.snapshot()
+    np.testing.assert_allclose(b.state, a.state, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-9, atol=1e-15)

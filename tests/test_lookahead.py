@@ -305,3 +305,81 @@ def test_a_non_finite_covariance_falls_back_and_leaves_the_solver_whole(solver: 
         assert math.isfinite(result.delta_feedback_rad)
     again = mpc.solve(z0, r, 0.0, 0.0, 20.0, good)
     assert not again.fallback and again.status.value == "solved"
+
+
+def _fine_step(model, z0: np.ndarray, u: float, r0: float, r1: float, d: float,
+               dt: float, substeps: int = 2000) -> np.ndarray:
+    """RK4 of dz/dt = A z + Bu u + Br r(t) - e_(de_psi) dr/dt + Bd d, r linear over the step."""
+    slope = (r1 - r0) / dt
+    h = dt / substeps
+
+    def f(t: float, z: np.ndarray) -> np.ndarray:
+        dz = model.A @ z + model.Bu * u + model.Br * (r0 + slope * t) + model.Bd * d
+        dz[3] -= slope
+        return dz
+
+    z, t = z0.astype(float).copy(), 0.0
+    for _ in range(substeps):
+        k1 = f(t, z)
+        k2 = f(t + h / 2, z + h / 2 * k1)
+        k3 = f(t + h / 2, z + h / 2 * k2)
+        k4 = f(t + h, z + h * k3)
+        z, t = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), t + h
+    return z
+
+
+def test_the_road_yaw_acceleration_step_integrates_the_ramp_of_the_road() -> None:
+    model = lookahead_model(VehicleParams(), 22.0, 0.08, road_yaw_acceleration=True)
+    z0 = np.array([0.05, -0.1, 0.01, 0.02, 0.03])
+    step = model.discrete(T)
+    for r0, r1 in ((0.1, 0.1), (0.0, 0.05), (0.12, -0.03)):
+        np.testing.assert_allclose(step.step(z0, 0.04, r0, r1, -0.3),
+                                   _fine_step(model, z0, 0.04, r0, r1, -0.3, T),
+                                   rtol=1e-9, atol=1e-12)
+    # a step of no length moves nothing
+    assert model.discrete(0.0).step(z0, 0.04, 0.0, 0.05, -0.3) == pytest.approx(z0)
+
+
+def test_with_the_road_yaw_acceleration_the_car_s_yaw_rate_is_continuous() -> None:
+    """Steady cornering at the road's yaw rate r0, the command held, the road's yaw rate going
+    to r1 over one stage: with the term, the car's yaw rate (de_psi + r) stays where the tyres
+    hold it; the paper's constant-curvature model has it follow the road with no yaw moment."""
+    speed, r0, r1 = 22.0, 0.10, 0.15
+
+    def car_yaw_rate_change(ramps: bool) -> float:
+        model = lookahead_model(VehicleParams(), speed, 0.08, road_yaw_acceleration=ramps)
+        z_ss, u_ss = model.steady_state(r0, 0.0)
+        step = model.discrete(T)
+        # the paper's step holds r0 over the stage, and r1 over the next
+        z1 = step.step(z_ss, u_ss, r0, r1, 0.0)
+        z2 = step.step(z1, u_ss, r1, r1, 0.0)
+        return float(z2[3] + r1 - (z_ss[3] + r0))
+
+    assert abs(car_yaw_rate_change(True)) < 1e-9
+    # two thirds of the way within 40 ms, with the command held
+    assert car_yaw_rate_change(False) > 0.5 * (r1 - r0)
+
+
+def test_with_the_road_yaw_acceleration_a_car_believed_as_it_is_tracks_closely() -> None:
+    """A car with soft rear tyres (60 kN/rad per tyre: understeer gradient 0.0025), the
+    controller believing it as it is, on the 3.5 m lane change at 80 km/h on mu 0.9 (2.8 m/s^2):
+    0.015 m with the road's yaw acceleration in the filter and the MPC; 0.051 m without."""
+    from dataclasses import replace
+
+    from controller.node.params import profile_defaults
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import with_values
+    from tools.cars_unlike_the_belief import lane_change
+
+    scenario = with_values(lane_change("Table 1's (K 0.0046)", 80.0),
+                           {"road.friction": 0.9, "vehicle.cornering_stiffness_rear_npr": 59602.0})
+    base = profile_defaults("tubesteer")
+    setup = replace(base, vehicle=replace(base.vehicle, cornering_stiffness_rear_npr=59602.0),
+                    lookahead=replace(base.lookahead, road_yaw_acceleration=True,
+                                      understeer=replace(base.lookahead.understeer,
+                                                         enabled=False)),
+                    estimator=replace(base.estimator, road_yaw_acceleration=True))
+    m = run_metrics(run_lockstep(scenario, RunSpec(), setup=setup))
+    assert m["max_abs_e_y_m"] <= 0.03
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9

@@ -134,6 +134,12 @@ def test_the_other_ways_to_give_w() -> None:
      "state_halfwidth = [1, 1, 1, 1]\ninput_halfwidth_rad = 0.1", "mass_kg"),
     ("[disturbance.parameter_ranges]\nmass_kg = [1100, 1500]", "state_halfwidth"),
     ("[controller]\nhorizon = 4", "controller"),
+    # one model of the car's yaw in the filter and the MPC
+    ("[lookahead]\nroad_yaw_acceleration = true", "estimator.road_yaw_acceleration"),
+    ("[estimator]\nroad_yaw_acceleration = true", "lookahead.road_yaw_acceleration"),
+    ("[mpc]\nprofile = \"paper\"\n[lookahead]\nroad_yaw_acceleration = true\n"
+     "[estimator]\nroad_yaw_acceleration = true", "paper profile"),
+    ("[lookahead]\nroad_yaw_acceleration = 1", "road_yaw_acceleration"),
     ("vehicle = 3", "vehicle"),
     # bounds on what is built before the loop: a grid, the mRPI terms, the preview points
     ("[lookahead.grid]\nstep_mps = 0.001", "lookahead.grid"),
@@ -146,6 +152,15 @@ def test_malformed_or_impossible_values_are_refused_naming_the_field(text: str, 
                                                                      ) -> None:
     with pytest.raises(ParamsError, match=field.replace("[", r"\[").replace("]", r"\]")):
         parse_params(text, "car.toml")
+
+
+def test_the_road_yaw_acceleration_is_taken_in_the_filter_and_the_mpc_together() -> None:
+    both = parse_params("[lookahead]\nroad_yaw_acceleration = true\n"
+                        "[estimator]\nroad_yaw_acceleration = true\n")
+    assert both.lookahead.road_yaw_acceleration and both.estimator.road_yaw_acceleration
+    default = parse_params("")
+    assert not default.lookahead.road_yaw_acceleration
+    assert not default.estimator.road_yaw_acceleration
 
 
 def test_malformed_toml_names_the_file_and_line(tmp_path) -> None:

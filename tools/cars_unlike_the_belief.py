@@ -6,8 +6,9 @@ on mu 0.9 at 60, 80 and 100 km/h, its transitions 0.75 m long per km/h (45, 60 a
 path asks 2.8 m/s^2 at every speed, within the 0.4 g the controller keeps; lockstep, sensor
 seed 1), the robust tubesteer controller believing Table 1's car: once as configured (its
 model's car following the understeer gradient and yaw term it estimates) and once with
-``[lookahead.understeer] enabled = false``. Prints a markdown table of max abs e_y and the
-share of command frames at the rate limit, and writes the rows as JSON.
+``[lookahead.understeer] enabled = false``. ``--believed``: the controller's ``[vehicle]`` is
+each car as it is instead (what a user who configures the car has). Prints a markdown table of
+max abs e_y and the share of command frames at the rate limit, and writes the rows as JSON.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import json
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 from controller.node.params import load_params, profile_defaults
@@ -64,10 +65,15 @@ def lane_change(car: str, speed_kmh: float) -> Scenario:
         **{f"vehicle.{k}": v for k, v in CARS[car].items()}})
 
 
-def _run(car: str, speed_kmh: float, estimate: bool, config: str | None) -> dict:
+def _run(car: str, speed_kmh: float, estimate: bool, config: str | None,
+         believed: bool = False) -> dict:
     scenario = lane_change(car, speed_kmh)
     base = profile_defaults("tubesteer") if config is None else load_params(config,
                                                                             profile="tubesteer")
+    if believed:
+        known = {f.name for f in fields(base.vehicle)}
+        base = replace(base, vehicle=replace(base.vehicle, **{
+            k: v for k, v in CARS[car].items() if k in known}))
     lookahead = replace(base.lookahead,
                         understeer=replace(base.lookahead.understeer, enabled=estimate))
     m = run_metrics(run_lockstep(scenario, RunSpec(), setup=replace(base, lookahead=lookahead)))
@@ -76,10 +82,11 @@ def _run(car: str, speed_kmh: float, estimate: bool, config: str | None) -> dict
             "rate_limited_fraction": m["rate_limited_fraction"]}
 
 
-def study(workers: int, config: str | None = None) -> list[dict]:
+def study(workers: int, config: str | None = None, believed: bool = False) -> list[dict]:
     """Every car, speed and estimate setting of the module docstring, on ``workers``
-    processes; ``config`` a controller config laid over the tubesteer defaults."""
-    jobs = [(car, v, on, config) for car in CARS for v in SPEEDS_KMH
+    processes; ``config`` a controller config laid over the tubesteer defaults, ``believed``
+    the controller believing each car as it is."""
+    jobs = [(car, v, on, config, believed) for car in CARS for v in SPEEDS_KMH
             for on in ESTIMATE.values()]
     with ProcessPoolExecutor(workers) as pool:
         rows = list(pool.map(_run, *zip(*jobs, strict=True)))
@@ -110,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                         metavar="FILE.json", help="where to write the rows (default: %(default)s)")
     parser.add_argument("--config", metavar="FILE.toml",
                         help="a controller config laid over the tubesteer defaults")
+    parser.add_argument("--believed", action="store_true",
+                        help="the controller's [vehicle] each car as it is (default: Table 1's)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                         help="processes (default: one per core)")
     args = parser.parse_args(argv)
@@ -120,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             load_params(args.config, profile="tubesteer")
         except ValueError as exc:
             parser.error(f"argument --config: {exc}")
-    rows = study(args.workers, args.config)
+    rows = study(args.workers, args.config, args.believed)
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     print(table(rows))

@@ -10,10 +10,11 @@ stages the QP predicts. The QP's stage k starts when the command sent at cycle k
 wheel, tau_k = t_k + dead_time (t_k the SteeringCommand frame's bus time), and holds that command
 u_k for one sample T, so
 
-    w_k = z(tau_k + T) - (Ad z(tau_k) + Bu u_k + Br r_k + Bd d_k)
+    w_k = z(tau_k + T) - (Ad z(tau_k) + Bu u_k + Br r_k + Br_end r_(k+1) + Bd d_k)
 
-with Ad, Bu, Br, Bd the zero-order hold over T of the model at the grid speed the controller
-uses (``lookahead.grid.nearest``), r_k = Vx kappa at the car's arc length at tau_k and d_k the
+with Ad, Bu, Br, Br_end, Bd the discretisation over T of the model at the grid speed the
+controller uses (``lookahead.grid.nearest``; u and d held, the road's yaw rate linear between
+r_k and r_(k+1)), r_k = Vx kappa at the car's arc length at tau_k, r_(k+1) at tau_k + T, d_k the
 controller's estimated disturbance of cycle k (``--disturbance zero``: 0), as the QP's
 prediction of that cycle has them. Cycles count when the command of cycle k and of the next
 cycle (T later) are enabled, the controller is ACTIVE, the actuator reports Active and the car
@@ -219,16 +220,19 @@ def one_step_residuals(rec: HarnessRecording, params: ControllerParams, source: 
     z0 = _interp_rows(tau0, ts, z)
     z1 = _interp_rows(tau1, ts, z)
     v = np.interp(tau0, ts, vx)
+    # the road's yaw rate at the stage's start and end (the model's first-order hold)
     r = v * np.interp(tau0, ts, kappa)
+    r_end = np.interp(tau1, ts, vx) * np.interp(tau1, ts, kappa)
     models: dict[float, DiscreteLookahead] = {}
     w = np.empty_like(z0)
     for i in range(k.size):
         vg = grid.nearest(float(v[i]))
         m = models.get(vg)
         if m is None:
-            m = lookahead_model(params.vehicle, vg, params.actuator.time_constant_s).discrete(T)
+            m = lookahead_model(params.vehicle, vg, params.actuator.time_constant_s,
+                                params.lookahead.road_yaw_acceleration).discrete(T)
             models[vg] = m
-        pred = m.Ad @ z0[i] + m.Bu * cu[k[i]] + m.Br * r[i] + m.Bd * d[k[i]]
+        pred = m.step(z0[i], cu[k[i]], r[i], r_end[i], d[k[i]])
         w[i] = z1[i] - pred
     return ResidualSamples(rec.source, w, v)
 
@@ -241,8 +245,8 @@ def w_toml(box: np.ndarray, quantile: float, samples: list[ResidualSamples], com
     lines = [
         "# W from data: the one-step prediction residual of the tubesteer model",
         f"# command: {command}",
-        f"# quantile {quantile} of |z_(k+1) - (Ad z_k + Bu u_k + Br r_k + Bd d_k)| per state "
-        f"(z from {source}), {n} samples from {len(samples)} recording(s)",
+        f"# quantile {quantile} of |z_(k+1) - (Ad z_k + Bu u_k + Br r_k + Br_end r_(k+1) + Bd "
+        f"d_k)| per state (z from {source}), {n} samples from {len(samples)} recording(s)",
         f"# model: mass {params.vehicle.mass_kg} kg, actuator dead time {a.dead_time_s} s, lag "
         f"{a.time_constant_s} s, T {params.lookahead.sample_time_s} s",
         "# states: " + ", ".join(f"{s} [{u}]" for s, u in zip(STATES, UNITS, strict=True)),

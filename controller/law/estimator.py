@@ -121,6 +121,9 @@ class ErrorStateEstimator:
         self._gate = InnovationGate(self.params.gate_probability, self.params.soft_gate_after)
         self._transitions = TransitionCache(self.vehicle, self.params)
         self._inputs: HeldInputs | None = None
+        # the road's yaw rate Vx kappa [rad/s] the state's de_psi is relative to (with
+        # ``road_yaw_acceleration``; None: the next step starts it)
+        self._road_yaw_rate: float | None = None
         self._initialised = False
         self._origin_s = 0.0
         self._ticks = 0
@@ -375,6 +378,7 @@ class ErrorStateEstimator:
             tally.consecutive_gated = 0
         self._origin_s = float(t_s)
         self._ticks = 0
+        self._road_yaw_rate = None  # the pose's heading error is relative to the road now
         self._history.clear()
         self._initialised = True
         self._initialisations += 1
@@ -395,22 +399,40 @@ class ErrorStateEstimator:
             return Verdict.NOT_READY
         # No copies: filterpy's predict binds new arrays to x and P (tests check the restore)
         x, P = self._kf.x, self._kf.P
-        self._step(self._inputs, steps)
+        road = self._road_yaw_rate
+        self._step(self._inputs, steps, self._heading_rate_jump(self._inputs))
         if not self._finite_or_restore(x, P):
             self._history.drop_newest()
             self._ticks -= steps
+            self._road_yaw_rate = road
             return Verdict.INVALID
         self._history.prune(self._ticks)
         return Verdict.ACCEPTED
 
-    def _step(self, inputs: HeldInputs, steps: int) -> None:
-        """One recorded prediction step of ``steps`` quanta with ``inputs``."""
-        self._history.record(self._ticks, steps, inputs, self._kf.x, self._kf.P)
-        self._predict(inputs, steps)
+    def _heading_rate_jump(self, inputs: HeldInputs) -> float:
+        """The jump of de_psi [rad/s] a new step with ``inputs`` starts with: the car's yaw
+        rate carries on where the road's changes (``road_yaw_acceleration``; else 0)."""
+        if not self.params.road_yaw_acceleration:
+            return 0.0
+        road = inputs.speed_mps * inputs.curvature_1pm
+        last, self._road_yaw_rate = self._road_yaw_rate, road
+        return 0.0 if last is None else last - road
+
+    def _step(self, inputs: HeldInputs, steps: int, heading_rate_jump_radps: float) -> None:
+        """One recorded prediction step of ``steps`` quanta with ``inputs``, from the jump of
+        de_psi [rad/s] it starts with."""
+        self._history.record(self._ticks, steps, inputs, self._kf.x, self._kf.P,
+                             heading_rate_jump_radps)
+        self._predict(inputs, steps, heading_rate_jump_radps)
         self._ticks += steps
 
-    def _predict(self, inputs: HeldInputs, steps: int) -> None:
+    def _predict(self, inputs: HeldInputs, steps: int, heading_rate_jump_radps: float = 0.0
+                 ) -> None:
         transition = self._transitions.get(inputs.speed_mps, steps)
+        if heading_rate_jump_radps != 0.0:
+            x = self._kf.x.copy()  # a new array: the callers keep the old one to restore
+            x[3, 0] += heading_rate_jump_radps
+            self._kf.x = x
         self._kf.predict(u=inputs.vector, B=transition.B, F=transition.F, Q=transition.Q)
 
     def _fuse_rows(self, tally: MeasurementCounters, t_s: float, z: tuple[float, ...],
@@ -504,9 +526,11 @@ class ErrorStateEstimator:
         saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks)
         cut, later, saved_history = self._history.rewind(tick)
         self._kf.x, self._kf.P, self._ticks = cut.x.copy(), cut.P.copy(), cut.start
+        rest = cut.heading_rate_jump_radps  # one at the step's very start comes before it
         if tick > cut.start:
-            self._predict(cut.inputs, tick - cut.start)
+            self._predict(cut.inputs, tick - cut.start, rest)
             self._ticks = tick
+            rest = 0.0
         x, P = self._kf.x, self._kf.P
         innovation = wrap_rows(z - offset - H @ x[:, 0], wrap)
         S = H @ P @ H.T + R
@@ -515,9 +539,9 @@ class ErrorStateEstimator:
             self._restore(saved, saved_history)
             return Verdict.GATED
         self._update((H @ x[:, 0] + innovation)[:, None], on_edge(R, S, scale), H)
-        self._step(cut.inputs, cut.end - tick)
+        self._step(cut.inputs, cut.end - tick, rest)
         for segment in later:
-            self._step(segment.inputs, segment.steps)
+            self._step(segment.inputs, segment.steps, segment.heading_rate_jump_radps)
         if not finite_sum(self._kf.x, self._kf.P):
             self._restore(saved, saved_history)
             self._numerical_faults += 1

@@ -19,13 +19,16 @@ from controller.law.estimator_model import HeldInputs
 
 @dataclass(frozen=True)
 class Segment:
-    """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P)."""
+    """One prediction step: ``steps`` clock quanta from tick ``start``, from state (x, P);
+    ``heading_rate_jump_radps`` the change de_psi took at the step's start, where the road's
+    yaw rate changed (``EstimatorParams.road_yaw_acceleration``)."""
 
     start: int
     steps: int
     inputs: HeldInputs
     x: np.ndarray
     P: np.ndarray
+    heading_rate_jump_radps: float
 
     @property
     def end(self) -> int:
@@ -47,9 +50,11 @@ class PredictionHistory:
         self.newest_fused_tick = 0
 
     def record(self, start: int, steps: int, inputs: HeldInputs, x: np.ndarray,
-               P: np.ndarray) -> None:
-        """Keep a step of ``steps`` quanta from tick ``start`` and state (copies of) (x, P)."""
-        self.segments.append(Segment(start, steps, inputs, x.copy(), P.copy()))
+               P: np.ndarray, heading_rate_jump_radps: float = 0.0) -> None:
+        """Keep a step of ``steps`` quanta from tick ``start`` and state (copies of) (x, P),
+        with the jump of de_psi [rad/s] it starts with."""
+        self.segments.append(Segment(start, steps, inputs, x.copy(), P.copy(),
+                                     heading_rate_jump_radps))
 
     def drop_newest(self) -> None:
         """Forget the step recorded last (a prediction undone)."""

@@ -74,6 +74,12 @@ class EstimatorParams:
     intensity ``bank_random_walk_mps2_per_sqrt_s`` starting at 0 with
     ``bank_initial_std_mps2``.
 
+    Road yaw acceleration (``road_yaw_acceleration``): de_psi is the car's yaw rate less the
+    road's, Vx kappa. The car's yaw rate is continuous, so where the inputs' Vx kappa changes
+    from one prediction step to the next, de_psi takes the change with the opposite sign at the
+    step's start. False keeps the paper's model (Rajamani eq. 2.45, constant curvature), in
+    which the car's yaw rate follows the road's without the yaw moment that takes.
+
     Gate: a measurement of m rows is fused only if its normalised innovation squared is at most
     the ``gate_probability`` quantile of chi-square with m degrees of freedom (0.999: one good
     measurement in a thousand is refused). ``soft_gate_after`` (the yaw rate only: the pose
@@ -136,6 +142,7 @@ class EstimatorParams:
     bank_state: bool = False
     bank_random_walk_mps2_per_sqrt_s: float = 0.3
     bank_initial_std_mps2: float = 1.0
+    road_yaw_acceleration: bool = False
     initial_lateral_speed_std_mps: float = 0.5
     initial_heading_rate_std_radps: float = 0.1
     max_measurement_lag_s: float = 0.05
@@ -149,7 +156,8 @@ class EstimatorParams:
     reinitialise_after_gated_poses: int = 10
 
     def __post_init__(self) -> None:
-        flags = {"disturbance_state", "accelerometer_sees_disturbance", "bank_state"}
+        flags = {"disturbance_state", "accelerometer_sees_disturbance", "bank_state",
+                 "road_yaw_acceleration"}
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in flags:

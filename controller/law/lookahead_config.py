@@ -56,7 +56,9 @@ class LookaheadConfig:
     "osqp") and its time limit per solve [s] (0: none); the speed grid of the offline design;
     the tyre forecast of the disturbance along the horizon; the online estimate of the
     actuator's dead time; the online estimate of the car's understeer gradient, which scales
-    the model's wheel angle to the car's."""
+    the model's wheel angle to the car's. ``road_yaw_acceleration``: the model with the road's
+    yaw acceleration (:mod:`controller.law.lookahead_model`; the estimator's field of the same
+    name must agree)."""
 
     horizon: int = 60
     single_input_stages: int = 30
@@ -78,6 +80,7 @@ class LookaheadConfig:
     tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
     dead_time: DeadTimeEstimateConfig = field(default_factory=DeadTimeEstimateConfig)
     understeer: UndersteerConfig = field(default_factory=UndersteerConfig)
+    road_yaw_acceleration: bool = False
 
     def __post_init__(self) -> None:
         n = self.horizon
@@ -108,6 +111,9 @@ class LookaheadConfig:
         if not _non_negative(self.time_limit_s):
             raise ValueError(f"LookaheadConfig.time_limit_s must be >= 0 s, "
                              f"got {self.time_limit_s!r}")
+        if not isinstance(self.road_yaw_acceleration, bool):
+            raise ValueError(f"LookaheadConfig.road_yaw_acceleration must be a bool, "
+                             f"got {self.road_yaw_acceleration!r}")
         if self.solver not in ("daqp", "osqp"):
             raise ValueError(f"LookaheadConfig.solver must be 'daqp' or 'osqp', "
                              f"got {self.solver!r}")

@@ -6,7 +6,16 @@ rate r = Vx kappa [rad/s] of the road ahead and a lateral-acceleration disturban
 (the estimator's integrating disturbance: tyre-force mismatch, gravity on a bank), which enters
 the de_y row as in :func:`controller.law.estimator_model.disturbance_input`:
 
-    dz/dt = Aa z + Bu u + Br r + Bd d,   Aa = [[A, B1], [0, -1/tau]],  Bu = [0, 0, 0, 0, 1/tau]
+    dz/dt = Aa z + Bu u + Br r + Bd d (+ Bdr dr/dt),   Aa = [[A, B1], [0, -1/tau]],
+    Bu = [0, 0, 0, 0, 1/tau],  Bdr = [0, 0, 0, -1, 0]
+
+The road's yaw acceleration dr/dt (``road_yaw_acceleration``; off by default) enters because
+de_psi is the car's yaw rate less the road's: the car's yaw rate is continuous, so where the
+road's yaw rate changes de_psi changes the other way. The constant-curvature model of the paper
+(Rajamani eq. 2.45) drops the term, and with it the yaw moment it takes to turn the car into a
+curve; u, r and d are then held over a step (zero-order). With the term, the road's yaw rate is
+taken linear between its values at the step's two ends (a first-order hold: the curvature of a
+road is continuous).
 
 Lateral acceleration of the car (the accelerometer's reading on a flat road):
 a_y = A[1] x + B1[1] delta + (B2[1] + Vx) r + d = Ca z + ca_r r + d.
@@ -24,6 +33,8 @@ from controller.law.model import VehicleParams, error_model
 
 STATE_DIM = 5
 STEER = 4  # the wheel angle's index in z
+#: where the road's yaw acceleration [rad/s^2] enters dz/dt: -1 on de_psi
+YAW_ACCELERATION_INPUT = np.array([0.0, 0.0, 0.0, -1.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -38,18 +49,37 @@ class LookaheadModel:
     Bd: np.ndarray   # 5
     Ca: np.ndarray   # 5: a_y row
     ca_r: float      # a_y per r [m/s^2 per rad/s]
+    road_yaw_acceleration: bool = False
 
     def discrete(self, dt_s: float) -> DiscreteLookahead:
-        """Zero-order hold over ``dt_s`` [s] of u, r and d."""
+        """Over ``dt_s`` [s]: u and d held (zero-order); r held too, or, with the road's yaw
+        acceleration, linear between its values at the step's start and end (its slope the
+        road's yaw acceleration)."""
         n = STATE_DIM
-        M = np.zeros((n + 3, n + 3))
+        if not self.road_yaw_acceleration:
+            M = np.zeros((n + 3, n + 3))
+            M[:n, :n] = self.A * dt_s
+            M[:n, n] = self.Bu * dt_s
+            M[:n, n + 1] = self.Br * dt_s
+            M[:n, n + 2] = self.Bd * dt_s
+            E = expm(M)
+            return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(),
+                                     E[:n, n + 1].copy(), np.zeros(n), E[:n, n + 2].copy())
+        # the exponential of [[A, Bu, Br, Bdr, Bd], [0, 0, 0, 0, 0], [0, 0, 0, 1, 0], 0 ...]:
+        # u and d constant, r with the constant slope dr/dt
+        M = np.zeros((n + 4, n + 4))
         M[:n, :n] = self.A * dt_s
         M[:n, n] = self.Bu * dt_s
         M[:n, n + 1] = self.Br * dt_s
-        M[:n, n + 2] = self.Bd * dt_s
+        M[:n, n + 2] = YAW_ACCELERATION_INPUT * dt_s
+        M[:n, n + 3] = self.Bd * dt_s
+        M[n + 1, n + 2] = dt_s
         E = expm(M)
-        return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(), E[:n, n + 1].copy(),
-                                 E[:n, n + 2].copy())
+        # the slope is (r_end - r_start) / dt_s [rad/s^2]; E's column is the state per unit
+        # (a step of no length moves nothing)
+        of_slope = E[:n, n + 2] / dt_s if dt_s > 0.0 else np.zeros(n)
+        return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(),
+                                 E[:n, n + 1] - of_slope, of_slope, E[:n, n + 3].copy())
 
     def steady_state(self, r_radps: float, d_mps2: float) -> tuple[np.ndarray, float]:
         """(z_ss, u_ss) of steady cornering at yaw rate r with disturbance d: e_y, de_y and
@@ -67,18 +97,25 @@ class LookaheadModel:
 
 @dataclass(frozen=True)
 class DiscreteLookahead:
-    """z+ = Ad z + Bu u + Br r + Bd d over ``dt_s`` [s]."""
+    """z+ = Ad z + Bu u + Br r + Br_end r_end + Bd d over ``dt_s`` [s]: r and r_end the road's
+    yaw rate [rad/s] at the step's start and end."""
 
     dt_s: float
     Ad: np.ndarray
     Bu: np.ndarray
     Br: np.ndarray
+    Br_end: np.ndarray
     Bd: np.ndarray
 
+    def step(self, z: np.ndarray, u: float, r: float, r_end: float, d: float) -> np.ndarray:
+        """The state a step on from ``z``."""
+        return self.Ad @ z + self.Bu * u + self.Br * r + self.Br_end * r_end + self.Bd * d
 
-def lookahead_model(vehicle: VehicleParams, speed_mps: float,
-                    time_constant_s: float) -> LookaheadModel:
-    """The augmented model of the module docstring at ``speed_mps`` (> 0)."""
+
+def lookahead_model(vehicle: VehicleParams, speed_mps: float, time_constant_s: float,
+                    road_yaw_acceleration: bool = False) -> LookaheadModel:
+    """The augmented model of the module docstring at ``speed_mps`` (> 0), with the road's
+    yaw acceleration or without."""
     if not math.isfinite(time_constant_s) or time_constant_s <= 0.0:
         raise ValueError(f"time_constant_s must be positive, got {time_constant_s!r}")
     em = error_model(vehicle, speed_mps)
@@ -92,4 +129,4 @@ def lookahead_model(vehicle: VehicleParams, speed_mps: float,
     Bd = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
     Ca = np.append(em.A[1], em.B1[1])
     return LookaheadModel(speed_mps, time_constant_s, A, Bu, Br, Bd, Ca,
-                          float(em.B2[1] + speed_mps))
+                          float(em.B2[1] + speed_mps), bool(road_yaw_acceleration))

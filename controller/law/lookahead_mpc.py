@@ -154,7 +154,8 @@ class LookaheadDesign:
 def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadConfig,
            speed_mps: float) -> LookaheadDesign:
     N, T, n = config.horizon, config.sample_time_s, STATE_DIM
-    model = lookahead_model(vehicle, speed_mps, actuator.time_constant_s)
+    model = lookahead_model(vehicle, speed_mps, actuator.time_constant_s,
+                            config.road_yaw_acceleration)
     dm = model.discrete(T)
     Ad, Bu, Br, Bd = dm.Ad, dm.Bu, dm.Br, dm.Bd
     w = config.weights
@@ -182,7 +183,10 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     Su = toeplitz(Bu)
     Zp = np.zeros((N * n, npar))
     Zp[:, :n] = powers[1:].reshape(N * n, n)
+    # stage k's step takes the road's yaw rate at its start (r_k) and, with the road's yaw
+    # acceleration, at its end (r_(k+1))
     Zp[:, i_r:i_r + N] = toeplitz(Br)
+    Zp[:, i_r + 1:i_r + N + 1] += toeplitz(dm.Br_end)
     Zp[:, i_d:i_d + N] = toeplitz(Bd)
     z_r, u_r = model.steady_state(1.0, 0.0)
     z_d, u_d = model.steady_state(0.0, 1.0)

@@ -266,19 +266,19 @@ class LookaheadSteering:
         segments = [(duration, command) for duration, command
                     in self.history.applied_segments(now_s, now_s + theta, theta, delta_now)
                     if duration > 0.0]
-        # where the car is in the middle of each dead-time segment, then at each stage: the
-        # road's curvature at all of them in one look-up
-        starts = np.cumsum([0.0] + [duration for duration, _ in segments])
-        mids = [start + duration / 2 for start, (duration, _) in zip(starts, segments,
-                                                                     strict=False)]
-        at = np.concatenate((s_m + v * np.asarray(mids), s_m + v * theta
-                             + v * T * np.arange(N + 1)))
+        # where the car is in each dead-time segment (at its start with the road's yaw
+        # acceleration, whose segments take the road's yaw rate at both ends; else in its
+        # middle), then at each stage: the road's curvature at all of them in one look-up
+        ramps = design.model.road_yaw_acceleration
+        starts = np.cumsum([0.0] + [duration for duration, _ in segments])[:-1]
+        if not ramps:
+            starts = starts + 0.5 * np.array([duration for duration, _ in segments])
+        at = np.concatenate((s_m + v * starts, s_m + v * theta + v * T * np.arange(N + 1)))
         yaw_rates = v * np.interp(at, path.s_m, path.curvature_1pm)
         dists = self._disturbances(now_s, z, yaw_rates, disturbance_mps2, bank_mps2, design)
-        for (duration, command), r, dk in zip(segments, yaw_rates.tolist(), dists.tolist(),
-                                              strict=False):
+        for i, (duration, command) in enumerate(segments):
             step = self._segment(design.speed_mps, design.model, duration)
-            z = step.Ad @ z + step.Bu * (command / gain) + step.Br * r + step.Bd * dk
+            z = step.step(z, command / gain, yaw_rates[i], yaw_rates[i + int(ramps)], dists[i])
         r = yaw_rates[len(segments):]
         disturbance_mps2 = dists[len(segments):]
         cov = None

@@ -104,6 +104,17 @@ class ControllerParams:
         if max(periods.values()) - min(periods.values()) > 1e-12:
             raise ValueError("the control period must be the same everywhere, got "
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
+        # one model of the car's yaw in the filter and the MPC: a filter whose heading rate
+        # follows the road's yaw rate and an MPC whose does not (or the other way) disagree
+        # about every curve's entry
+        if self.lookahead.road_yaw_acceleration != self.estimator.road_yaw_acceleration:
+            raise ValueError(f"lookahead.road_yaw_acceleration "
+                             f"({str(self.lookahead.road_yaw_acceleration).lower()}) and "
+                             f"estimator.road_yaw_acceleration "
+                             f"({str(self.estimator.road_yaw_acceleration).lower()}) must agree")
+        if self.estimator.road_yaw_acceleration and self.profile == "paper":
+            raise ValueError("estimator.road_yaw_acceleration: the paper profile's MPC has the "
+                             "paper's constant-curvature model (the tubesteer profile has both)")
         estimate = self.lookahead.dead_time
         if estimate.enabled and self.actuator.dead_time_s > estimate.max_dead_time_s:
             raise ValueError(f"actuator.dead_time_s ({self.actuator.dead_time_s!r} s) is beyond "
