@@ -1125,3 +1125,47 @@ def test_with_the_road_yaw_acceleration_a_late_measurement_gives_the_in_order_re
     a, b = in_order.snapshot(), late.snapshot()
     np.testing.assert_allclose(b.state, a.state, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-9, atol=1e-15)
+
+
+def test_with_the_road_yaw_acceleration_a_late_measurement_at_a_step_s_start_comes_first():
+    """A measurement stamped at the very start of a step whose curvature changed is fused
+    before that step's jump, as it would have been in order."""
+    in_order, late = twins(YAW_ACCELERATION)
+    t = in_order.time_s + 0.02
+    in_order.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.001)
+    # a gyro reading 0.002 rad/s above the filter's (within its gate)
+    yaw_rate = in_order.snapshot().state[3] + SPEED_MPS * CURVATURE_1PM + 0.002
+    assert in_order.update_yaw_rate(t, yaw_rate, SPEED_MPS, CURVATURE_1PM) is Verdict.ACCEPTED
+    in_order.predict_to(t + 0.02, SPEED_MPS, 3 * CURVATURE_1PM, 0.004)
+    late.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.001)
+    late.predict_to(t + 0.02, SPEED_MPS, 3 * CURVATURE_1PM, 0.004)
+    assert late.update_yaw_rate(t, yaw_rate, SPEED_MPS, CURVATURE_1PM) is Verdict.ACCEPTED
+    a, b = in_order.snapshot(), late.snapshot()
+    np.testing.assert_allclose(b.state, a.state, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-9, atol=1e-15)
+
+
+def test_with_the_road_yaw_acceleration_a_new_estimate_starts_from_the_road_it_meets():
+    """After a reset the first pose starts de_psi relative to the road there: the curvature
+    the filter held before is not a change the new estimate takes."""
+    before = started(YAW_ACCELERATION)
+    before.predict_to(before.time_s + 0.02, SPEED_MPS, CURVATURE_1PM, 0.0)
+    before.reset()
+    fresh = ErrorStateEstimator(VEHICLE, YAW_ACCELERATION)
+    for est in (before, fresh):
+        est.predict_to(2.0, SPEED_MPS, 0.0, 0.0)
+        assert est.update_pose(2.0, 0.1, 0.01) is Verdict.REINITIALISED or est.initialised
+        est.predict_to(2.02, SPEED_MPS, 2 * CURVATURE_1PM, 0.0)
+    np.testing.assert_allclose(before.snapshot().state, fresh.snapshot().state, atol=1e-12)
+
+
+def test_with_the_road_yaw_acceleration_an_undone_prediction_leaves_the_road_as_it_was():
+    """A prediction undone (it overflowed) takes no road yaw rate with it: the next one takes
+    the whole change."""
+    undone, plain = twins(YAW_ACCELERATION)
+    t = undone.time_s + 0.02
+    # finite but absurd: the prediction overflows and is undone
+    assert undone.predict_to(t, SPEED_MPS, CURVATURE_1PM, 1.7e308) is Verdict.INVALID
+    for est in (undone, plain):
+        assert est.predict_to(t, SPEED_MPS, CURVATURE_1PM, 0.0) is Verdict.ACCEPTED
+    np.testing.assert_allclose(undone.snapshot().state, plain.snapshot().state, atol=1e-12)

@@ -57,6 +57,25 @@ def test_the_lag_model_follows_the_plant_actuator_in_open_loop() -> None:
     assert worst < 1e-6
 
 
+def _delayed_plant(law: LookaheadSteering, step, road) -> tuple[list[float], dict]:
+    """0.4 s of the linear plant behind the law's dead time, stepped at 1 ms (``step``) with
+    the road's yaw rate ``road(t)`` [rad/s] at each step's ends, a command every 20 ms sent
+    to the law too: the commands and the state at each ms."""
+    z = np.array([0.1, 0.0, 0.01, 0.0, 0.0])
+    commands = _commands(20)
+    history = CommandHistory(1.0)
+    states = {}
+    for i in range(400):
+        t = round(i * 0.001, 6)
+        if i % 20 == 0:
+            history.add(t, commands[i // 20])
+            law.sent(t, commands[i // 20])
+        states[i] = z.copy()
+        u = history.applied_segments(t, t + 0.001, law.actuator.dead_time_s, 0.0)[0][1]
+        z = step.step(z, u, road(t), road(t + 0.001), 0.0)
+    return commands, states
+
+
 def test_dead_time_compensation_is_exact_on_a_noise_free_delayed_plant() -> None:
     """The state the QP starts from is the one the delayed linear plant reaches a dead time on
     (linear tyres: no tyre forecast)."""
@@ -68,22 +87,41 @@ def test_dead_time_compensation_is_exact_on_a_noise_free_delayed_plant() -> None
     step = model.discrete(0.001)
     x = np.linspace(0.0, 400.0, 801)
     path = ReferencePath.from_points(x, np.zeros_like(x))
-    z = np.array([0.1, 0.0, 0.01, 0.0, 0.0])
-    commands = _commands(20)
-    history = CommandHistory(1.0)
-    states = {}
-    for i in range(400):  # 0.4 s at 1 ms
-        t = round(i * 0.001, 6)
-        if i % 20 == 0:
-            history.add(t, commands[i // 20])
-            law.sent(t, commands[i // 20])
-        states[i] = z.copy()
-        u = history.applied_segments(t, t + 0.001, actuator.dead_time_s, 0.0)[0][1]
-        z = step.Ad @ z + step.Bu * u
+    commands, states = _delayed_plant(law, step, lambda t: 0.0)
     now_i = 300  # a cycle at 0.3 s: the state 50 ms on is states[350]
     cycle = law.step(0.3, states[now_i][:4], 0.0, states[now_i][4], 0.3, speed, path, 100.0,
                      commands[15])
     assert np.allclose(cycle.state_after_dead_time, states[now_i + 50], atol=1e-9)
+
+
+def test_with_the_road_yaw_acceleration_dead_time_compensation_is_exact_in_a_clothoid() -> None:
+    """As above, the road's curvature growing linearly along the path (a clothoid): the
+    prediction over the dead time takes the road's yaw rate at each segment's two ends, as the
+    delayed plant (stepped at 1 ms with the road's yaw rate at each step's ends) meets it."""
+    vehicle, actuator = VehicleParams(), ActuatorModel(dead_time_s=0.05, time_constant_s=0.08)
+    speed = 20.0
+    law = LookaheadSteering(vehicle, actuator,
+                            LookaheadConfig(horizon=10, tyre=TyreSaturationConfig(enabled=False),
+                                            road_yaw_acceleration=True))
+    model = lookahead_model(vehicle, law.config.grid.nearest(speed), actuator.time_constant_s,
+                            road_yaw_acceleration=True)
+    step = model.discrete(0.001)
+    s = np.linspace(0.0, 400.0, 801)
+    heading = 1e-5 * s**2  # the curvature 2e-5 s [1/m]: 0.004 at 200 m
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(
+        0.5 * np.column_stack([np.cos(heading[:-1]), np.sin(heading[:-1])]), axis=0)])
+    path = ReferencePath.from_points(xy[:, 0], xy[:, 1])
+    s_now = 100.0  # the car's arc length at the cycle (0.3 s); it moved at the speed
+
+    def road(t: float) -> float:
+        return speed * float(np.interp(s_now + speed * (t - 0.3), path.s_m, path.curvature_1pm))
+
+    commands, states = _delayed_plant(law, step, road)
+    now_i = 300
+    cycle = law.step(0.3, states[now_i][:4], 0.0, states[now_i][4], 0.3, speed, path, s_now,
+                     commands[15])
+    assert np.allclose(cycle.state_after_dead_time, states[now_i + 50], atol=1e-9)
+    assert abs(road(0.35) - road(0.3)) > 1e-4  # the road turns within the dead time
 
 
 def test_daqp_and_osqp_solve_the_same_qp() -> None:
@@ -336,8 +374,12 @@ def test_the_road_yaw_acceleration_step_integrates_the_ramp_of_the_road() -> Non
         np.testing.assert_allclose(step.step(z0, 0.04, r0, r1, -0.3),
                                    _fine_step(model, z0, 0.04, r0, r1, -0.3, T),
                                    rtol=1e-9, atol=1e-12)
-    # a step of no length moves nothing
-    assert model.discrete(0.0).step(z0, 0.04, 0.0, 0.05, -0.3) == pytest.approx(z0)
+    # a step of no length moves de_psi by the road's change alone (the limit of short steps)
+    jump = np.array([0.0, 0.0, 0.0, -0.05, 0.0])
+    np.testing.assert_allclose(model.discrete(0.0).step(z0, 0.04, 0.0, 0.05, -0.3), z0 + jump,
+                               atol=1e-15)
+    np.testing.assert_allclose(model.discrete(1e-7).step(z0, 0.04, 0.0, 0.05, -0.3), z0 + jump,
+                               atol=1e-6)
 
 
 def test_with_the_road_yaw_acceleration_the_car_s_yaw_rate_is_continuous() -> None:

@@ -135,8 +135,8 @@ def test_the_other_ways_to_give_w() -> None:
     ("[disturbance.parameter_ranges]\nmass_kg = [1100, 1500]", "state_halfwidth"),
     ("[controller]\nhorizon = 4", "controller"),
     # one model of the car's yaw in the filter and the MPC
-    ("[lookahead]\nroad_yaw_acceleration = true", "estimator.road_yaw_acceleration"),
-    ("[estimator]\nroad_yaw_acceleration = true", "lookahead.road_yaw_acceleration"),
+    ("[lookahead]\nroad_yaw_acceleration = true", r"\(true\) and estimator.* \(false\)"),
+    ("[estimator]\nroad_yaw_acceleration = true", r"\(false\) and estimator.* \(true\)"),
     ("[mpc]\nprofile = \"paper\"\n[lookahead]\nroad_yaw_acceleration = true\n"
      "[estimator]\nroad_yaw_acceleration = true", "paper profile"),
     ("[lookahead]\nroad_yaw_acceleration = 1", "road_yaw_acceleration"),

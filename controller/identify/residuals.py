@@ -248,7 +248,8 @@ def w_toml(box: np.ndarray, quantile: float, samples: list[ResidualSamples], com
         f"# quantile {quantile} of |z_(k+1) - (Ad z_k + Bu u_k + Br r_k + Br_end r_(k+1) + Bd "
         f"d_k)| per state (z from {source}), {n} samples from {len(samples)} recording(s)",
         f"# model: mass {params.vehicle.mass_kg} kg, actuator dead time {a.dead_time_s} s, lag "
-        f"{a.time_constant_s} s, T {params.lookahead.sample_time_s} s",
+        f"{a.time_constant_s} s, T {params.lookahead.sample_time_s} s, road yaw acceleration "
+        f"{'on' if params.lookahead.road_yaw_acceleration else 'off (Br_end = 0)'}",
         "# states: " + ", ".join(f"{s} [{u}]" for s, u in zip(STATES, UNITS, strict=True)),
     ]
     for s in samples:

@@ -75,9 +75,9 @@ class LookaheadModel:
         M[:n, n + 3] = self.Bd * dt_s
         M[n + 1, n + 2] = dt_s
         E = expm(M)
-        # the slope is (r_end - r_start) / dt_s [rad/s^2]; E's column is the state per unit
-        # (a step of no length moves nothing)
-        of_slope = E[:n, n + 2] / dt_s if dt_s > 0.0 else np.zeros(n)
+        # the slope is (r_end - r_start) / dt_s [rad/s^2]; E's column is the state per unit.
+        # A step of no length (its limit) moves de_psi by the road's change alone.
+        of_slope = E[:n, n + 2] / dt_s if dt_s > 0.0 else YAW_ACCELERATION_INPUT.copy()
         return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(),
                                  E[:n, n + 1] - of_slope, of_slope, E[:n, n + 3].copy())
 
