@@ -67,6 +67,8 @@ from hil.campaign_spec import (
     packaged_campaigns,
     plan,
     scenario_values,
+    with_config,
+    with_profile,
 )
 from hil.scenario import (
     Scenario,
@@ -356,6 +358,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="run on the workers of a running Dask scheduler "
                              "(tcp://HOST:8786) instead of a LocalCluster")
+    parser.add_argument("--profile", default=None, metavar="PROFILE",
+                        help="run only this profile of the spec's (tubesteer or paper)")
+    parser.add_argument("--config", default=None, metavar="FILE.toml",
+                        help="a controller config laid over the spec's own (its keys win), "
+                             "as hil run and hil paper take one; checked against every "
+                             "profile the campaign runs")
 
 
 def pending(spec: CampaignSpec, out: Path) -> tuple[list[Case], dict[str, dict[str, Any]]]:
@@ -411,6 +419,10 @@ def main(args: argparse.Namespace) -> int:
         if args.workers is not None and args.scheduler is not None:
             raise SpecError("--workers: not with --scheduler (its cluster has its workers)")
         spec = load_spec(args.spec)
+        if args.profile is not None:
+            spec = with_profile(spec, args.profile)
+        if args.config is not None:
+            spec = with_config(spec, args.config)
         out = _out_dir(args.out)
     except SpecError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -9,7 +9,7 @@ import json
 import math
 import tomllib
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -305,21 +305,51 @@ def _base(raw: object, spec_dir: Path) -> Scenario:
         raise SpecError(f"base: {exc}") from None
 
 
-def _config(raw: object, spec_dir: Path, profiles: tuple[str, ...]) -> dict[str, Any]:
+def _config(raw: object, spec_dir: Path, profiles: tuple[str, ...], where: str = "config",
+            under: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The controller config file ``raw`` (relative to ``spec_dir``) as TOML tables, laid over
+    ``under``, checked against every profile; a SpecError starting with ``where``."""
     if raw is None:
-        return {}
+        return dict(under or {})
     if not isinstance(raw, str) or not raw:
-        raise SpecError(f"config: want a controller config file, got {raw!r}")
+        raise SpecError(f"{where}: want a controller config file, got {raw!r}")
     path = spec_dir / raw
     try:
         text = path.read_text(encoding="utf-8")
         for profile in profiles:
             parse_params(text, str(path), profile=profile)
+        doc = _merge(under or {}, tomllib.loads(text))
+        if under:  # the file alone was fine; laid over the spec's config it must be too
+            for profile in profiles:
+                parse_params(tomli_w.dumps(doc), f"{path} over the spec's config",
+                             profile=profile)
     except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"config: {path}: cannot read: {exc}") from None
+        raise SpecError(f"{where}: {path}: cannot read: {exc}") from None
     except ParamsError as exc:
-        raise SpecError(f"config: {exc}") from None
-    return tomllib.loads(text)
+        raise SpecError(f"{where}: {exc}") from None
+    return doc
+
+
+def with_profile(spec: CampaignSpec, profile: str) -> CampaignSpec:
+    """``spec``'s runs of ``profile`` alone (their keys, and so their rows, as in the whole
+    campaign); a SpecError starting with ``--profile`` for a profile the spec does not run."""
+    if profile not in spec.profiles:
+        raise SpecError(f"--profile {profile}: not a profile of the campaign (it runs "
+                        f"{', '.join(spec.profiles)})")
+    return replace(spec, profiles=(profile,))
+
+
+def with_config(spec: CampaignSpec, path: str) -> CampaignSpec:
+    """``spec`` with the controller config file ``path`` laid over its own config (the file's
+    keys win; a campaign's runs, and so its resumed directory, are told apart by it), every
+    varied key checked again; a SpecError starting with ``--config``."""
+    config = _config(path, Path("."), spec.profiles, "--config", spec.config)
+    for v in spec.vary:
+        try:
+            _check_vary(v, spec.base, config, spec.profiles)
+        except SpecError as exc:
+            raise SpecError(f"--config {path}: {exc}") from None
+    return replace(spec, config=config)
 
 
 def parse_spec(text: str, source: str = "<spec>", spec_dir: Path | None = None) -> CampaignSpec:

@@ -306,3 +306,45 @@ def test_every_packaged_campaign_is_a_valid_spec():
     for name in names:
         spec = campaign.load_spec(name)
         assert spec.name == name and plan(spec)
+
+
+def test_a_config_on_the_command_line_is_laid_over_the_spec_s(tmp_path: Path, capsys):
+    """``--config`` merges into the spec's own config (its keys win) and tells the runs apart,
+    so that a directory resumed with another config runs them again."""
+    (tmp_path / "ctl.toml").write_text("[lookahead.weights]\ninput_weight = 7.0\n"
+                                       "[lookahead]\nhorizon = 40\n")
+    (tmp_path / "over.toml").write_text("[lookahead.weights]\ninput_weight = 3.0\n")
+    spec = tmp_path / "c.toml"
+    spec.write_text(BASE + 'config = "ctl.toml"\n')
+    own = campaign.load_spec(spec)
+    over = campaign.with_config(own, str(tmp_path / "over.toml"))
+    setup = campaign.case_setup(over.config, {}, "tubesteer")
+    assert setup.lookahead.weights.input_weight == 3.0 and setup.lookahead.horizon == 40
+    assert plan(own)[0].key != plan(over)[0].key
+    # a bad file, or one that cannot be laid over the spec's, exits 2 naming --config
+    (tmp_path / "bad.toml").write_text("[lookahead]\nroad_yaw_acceleration = true\n")
+    assert _main([str(spec), "--out", str(tmp_path / "o"), "--config",
+                  str(tmp_path / "bad.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--config" in err and "road_yaw_acceleration" in err
+    assert _main([str(spec), "--out", str(tmp_path / "o"), "--config",
+                  str(tmp_path / "none.toml")]) == 2
+    assert "--config" in capsys.readouterr().err
+
+
+def test_one_profile_of_a_campaign_runs_alone_with_the_same_keys(tmp_path: Path, capsys):
+    whole = _spec('profiles = ["tubesteer", "paper"]\ncontrollers = ["robust", "conventional"]\n')
+    alone = campaign.with_profile(whole, "tubesteer")
+    keys = {c.key for c in plan(whole) if c.profile == "tubesteer"}
+    assert {c.key for c in plan(alone)} == keys and len(keys) == 2
+    # a config for the tubesteer profile alone is taken once the paper profile is left out
+    cfg = Path(__file__).parents[1] / "configs" / "road_yaw_acceleration.toml"
+    with pytest.raises(SpecError, match=r"--config.*paper profile"):
+        campaign.with_config(whole, str(cfg))
+    assert campaign.case_setup(campaign.with_config(alone, str(cfg)).config, {},
+                               "tubesteer").lookahead.road_yaw_acceleration
+    spec = tmp_path / "c.toml"
+    spec.write_text(BASE)
+    assert _main([str(spec), "--out", str(tmp_path / "o"), "--profile", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--profile paper" in err
