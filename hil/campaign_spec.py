@@ -336,7 +336,8 @@ def with_profile(spec: CampaignSpec, profile: str) -> CampaignSpec:
     if profile not in spec.profiles:
         raise SpecError(f"--profile {profile}: not a profile of the campaign (it runs "
                         f"{', '.join(spec.profiles)})")
-    return replace(spec, profiles=(profile,))
+    # DIR/spec.toml records the spec as run
+    return replace(spec, profiles=(profile,), text=f"# run with --profile {profile}\n{spec.text}")
 
 
 def with_config(spec: CampaignSpec, path: str) -> CampaignSpec:
@@ -349,7 +350,7 @@ def with_config(spec: CampaignSpec, path: str) -> CampaignSpec:
             _check_vary(v, spec.base, config, spec.profiles)
         except SpecError as exc:
             raise SpecError(f"--config {path}: {exc}") from None
-    return replace(spec, config=config)
+    return replace(spec, config=config, text=f"# run with --config {path}\n{spec.text}")
 
 
 def parse_spec(text: str, source: str = "<spec>", spec_dir: Path | None = None) -> CampaignSpec:

@@ -321,6 +321,7 @@ def test_a_config_on_the_command_line_is_laid_over_the_spec_s(tmp_path: Path, ca
     setup = campaign.case_setup(over.config, {}, "tubesteer")
     assert setup.lookahead.weights.input_weight == 3.0 and setup.lookahead.horizon == 40
     assert plan(own)[0].key != plan(over)[0].key
+    assert over.text.startswith(f"# run with --config {tmp_path / 'over.toml'}\n")
     # a bad file, or one that cannot be laid over the spec's, exits 2 naming --config
     (tmp_path / "bad.toml").write_text("[lookahead]\nroad_yaw_acceleration = true\n")
     assert _main([str(spec), "--out", str(tmp_path / "o"), "--config",
