@@ -276,16 +276,13 @@ class ErrorStateEstimator:
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """(state, covariance) as fresh copies, NaN while not initialised: the part of
         :meth:`snapshot` a control cycle needs, without building the counters."""
-        if not self._initialised:
-            return np.full(self._n, math.nan), np.full((self._n, self._n), math.nan)
-        return self._kf.x[:, 0].copy(), self._kf.P.copy()
+        P = self._kf.P.copy() if self._initialised else np.full((self._n, self._n), math.nan)
+        return self.state(), P
 
     def state(self) -> np.ndarray:
         """The state of :meth:`estimate` alone (a fresh copy, NaN while not initialised),
         without copying the covariance: what a control cycle's step needs."""
-        if not self._initialised:
-            return np.full(self._n, math.nan)
-        return self._kf.x[:, 0].copy()
+        return self._kf.x[:, 0].copy() if self._initialised else np.full(self._n, math.nan)
 
     @property
     def finite(self) -> bool:
@@ -299,12 +296,7 @@ class ErrorStateEstimator:
 
     def snapshot(self) -> EstimatorSnapshot:
         """A frozen copy of the state, covariance and counters."""
-        if self._initialised:
-            state = self._kf.x[:, 0].copy()
-            covariance = self._kf.P.copy()
-        else:
-            state = np.full(self._n, math.nan)
-            covariance = np.full((self._n, self._n), math.nan)
+        state, covariance = self.estimate()
         state.setflags(write=False)
         covariance.setflags(write=False)
         return EstimatorSnapshot(

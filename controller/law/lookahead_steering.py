@@ -270,9 +270,10 @@ class LookaheadSteering:
         # acceleration, whose segments take the road's yaw rate at both ends; else in its
         # middle), then at each stage: the road's curvature at all of them in one look-up
         ramps = design.model.road_yaw_acceleration
-        starts = np.cumsum([0.0] + [duration for duration, _ in segments])[:-1]
+        durations = np.array([duration for duration, _ in segments])
+        starts = np.cumsum(np.concatenate(([0.0], durations)))[:-1]
         if not ramps:
-            starts = starts + 0.5 * np.array([duration for duration, _ in segments])
+            starts = starts + 0.5 * durations
         at = np.concatenate((s_m + v * starts, s_m + v * theta + v * T * np.arange(N + 1)))
         yaw_rates = v * np.interp(at, path.s_m, path.curvature_1pm)
         dists = self._disturbances(now_s, z, yaw_rates, disturbance_mps2, bank_mps2, design)
