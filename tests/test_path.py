@@ -264,6 +264,7 @@ def test_a_path_survives_pickling_with_the_same_projections():
         np.testing.assert_array_equal(getattr(back, name), getattr(path, name))
         assert not getattr(back, name).flags.writeable
     assert back.curvature_half_window_m == path.curvature_half_window_m
+    assert back.point_scatter_m == path.point_scatter_m
     for hint in (0, 40, 150, path.point_count - 2):
         q = (float(x[hint]) + 0.7, float(y[hint]) - 0.4)
         assert back.foot_near(*q, hint) == path.foot_near(*q, hint)

@@ -13,18 +13,13 @@ max abs e_y and the share of command frames at the rate limit, and writes the ro
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import fields, replace
-from pathlib import Path
 
 from controller.node.params import load_params, profile_defaults
 from hil.harness import RunSpec, run_lockstep
 from hil.report import run_metrics
 from hil.scenario import Scenario, load_scenario, with_values
+from tools.study_cli import check_workers, run_parallel, study_parser, write_rows
 
 #: the plants' cars: label -> the scenario's [vehicle] keys (Table 1's car elsewhere).
 #: CommonRoad's vehicles 1 and 2 (commonroad-vehicle-models) with their normalised cornering
@@ -88,10 +83,7 @@ def study(workers: int, config: str | None = None, believed: bool = False) -> li
     the controller believing each car as it is."""
     jobs = [(car, v, on, config, believed) for car in CARS for v in SPEEDS_KMH
             for on in ESTIMATE.values()]
-    with ProcessPoolExecutor(workers) as pool:
-        rows = list(pool.map(_run, *zip(*jobs, strict=True)))
-    print(f"{len(rows)} runs", file=sys.stderr)
-    return rows
+    return run_parallel(_run, jobs, workers)
 
 
 def table(rows: list[dict]) -> str:
@@ -111,29 +103,20 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.cars_unlike_the_belief",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--output", default="out/cars_unlike_the_belief.json",
-                        metavar="FILE.json", help="where to write the rows (default: %(default)s)")
+    parser = study_parser("python -m tools.cars_unlike_the_belief", __doc__,
+                          "out/cars_unlike_the_belief.json")
     parser.add_argument("--config", metavar="FILE.toml",
                         help="a controller config laid over the tubesteer defaults")
     parser.add_argument("--believed", action="store_true",
                         help="the controller's [vehicle] each car as it is (default: Table 1's)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="processes (default: one per core)")
     args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error("argument --workers: must be at least 1")
+    check_workers(parser, args)
     if args.config is not None:
         try:
             load_params(args.config, profile="tubesteer")
         except ValueError as exc:
             parser.error(f"argument --config: {exc}")
-    rows = study(args.workers, args.config, args.believed)
-    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.output).write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
-    print(table(rows))
-    return 0
+    return write_rows(study(args.workers, args.config, args.believed), args.output, table)
 
 
 if __name__ == "__main__":

@@ -11,8 +11,6 @@ markdown table of max abs e_y and writes the rows as JSON.
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import tempfile
 from dataclasses import replace
@@ -23,6 +21,7 @@ from controller.node.params import load_params, profile_defaults
 from hil.harness import RunSpec, run_lockstep
 from hil.report import run_metrics
 from hil.scenario import load_scenario, with_values
+from tools.study_cli import study_parser, write_rows
 
 #: the plants' cars: label -> the scenario's [vehicle] keys (Table 1's car elsewhere)
 CARS: dict[str, dict[str, float]] = {
@@ -91,17 +90,11 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.vehicle_identification_study",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--output", default="out/vehicle_identification.json",
-                        metavar="FILE.json", help="where to write the rows (default: %(default)s)")
-    args = parser.parse_args(argv)
+    args = study_parser("python -m tools.vehicle_identification_study", __doc__,
+                        "out/vehicle_identification.json", workers=False).parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="vehicle-id-") as work:
         rows = study(Path(work))
-    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.output).write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
-    print(table(rows))
-    return 0
+    return write_rows(rows, args.output, table)
 
 
 if __name__ == "__main__":

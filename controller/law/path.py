@@ -13,8 +13,11 @@ point's curvature is the slope b and its heading the fit's value a. Why this met
 a circle and on a clothoid (heading quadratic in s, so the symmetric fit's slope is exact), it
 reduces to the usual three-point discrete curvature when the window holds only the two adjacent
 segments, and widening the window averages out position noise (a point error epsilon spread over
-a window of width w costs about epsilon / w^2 of curvature instead of epsilon / ds^2). Between
-points, heading and curvature are interpolated linearly in s; positions lie on the polyline.
+a window of width w costs about epsilon / w^2 of curvature instead of epsilon / ds^2). The
+half-width is ``CURVATURE_HALF_WINDOW_M`` unless the points scatter about a smooth line by more
+than rounding does (a recorded track): then it is widened to average the scatter out
+(:mod:`controller.law.path_scatter`). Between points, heading and curvature are interpolated
+linearly in s; positions lie on the polyline.
 
 Projection. :meth:`ReferencePath.project` finds the nearest point of the polyline to (x, y) among
 the segments within ``window_m`` of a hint (the index returned by the previous cycle), so a cycle
@@ -37,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controller.law.path_scatter import chord_segments, fit_half_window_m, point_scatter_m
+
 #: Consecutive points closer than this [m] are refused as duplicates (a zero-length segment has
 #: no heading). 1 micrometre is far below any survey resolution and far above float noise.
 DUPLICATE_TOLERANCE_M = 1e-6
@@ -53,7 +58,8 @@ MIN_PATH_LENGTH_M = 10.0
 
 #: Default half-width of the curvature fit [m]. The fit's bias is about kappa'' w^2 / 10, which
 #: keeps the peak curvature of a 3.5 m lane change over 50 m within 1 %. Noisy points need more:
-#: 1 cm of noise at 0.5 m spacing gives about 5e-3 1/m of curvature noise here, 2e-4 at 10 m.
+#: 1 cm of noise gives about 5e-3 1/m of curvature noise here, 2e-4 at 10 m; a path whose points
+#: scatter gets more (:mod:`controller.law.path_scatter`).
 CURVATURE_HALF_WINDOW_M = 2.0
 
 #: Default half-width of the projection window [m]: at 40 m/s a 20 ms cycle moves 0.8 m, so the
@@ -138,6 +144,9 @@ class ReferencePath:
         curvature_1pm: curvature at each point [1/m], left turn positive.
         speed_mps: reference speed at each point [m/s], or None.
         curvature_half_window_m: the half-width of the heading fit that produced them [m].
+        point_scatter_m: how far the points scatter about a smooth line, across it [m]
+            (:func:`controller.law.path_scatter.point_scatter_m`): a lateral error measured
+            against the polyline carries about this much of the points' own error.
     """
 
     x_m: np.ndarray
@@ -147,6 +156,7 @@ class ReferencePath:
     curvature_1pm: np.ndarray
     speed_mps: np.ndarray | None
     curvature_half_window_m: float
+    point_scatter_m: float
     _seg_len_m: np.ndarray = field(repr=False)
     _seg_dx: np.ndarray = field(init=False, repr=False, compare=False)
     _seg_dy: np.ndarray = field(init=False, repr=False, compare=False)
@@ -183,14 +193,16 @@ class ReferencePath:
         # a memoryview cannot be pickled: rebuild the path (and its views) from its arrays
         return _unpickle_path, (self.x_m, self.y_m, self.s_m, self.heading_rad,
                                 self.curvature_1pm, self.speed_mps, self.curvature_half_window_m,
-                                self._seg_len_m)
+                                self.point_scatter_m, self._seg_len_m)
 
     @classmethod
     def from_points(cls, x_m: Sequence[float] | np.ndarray, y_m: Sequence[float] | np.ndarray,
                     speed_mps: Sequence[float] | np.ndarray | None = None, *,
-                    curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M,
+                    curvature_half_window_m: float | None = None,
                     min_length_m: float = MIN_PATH_LENGTH_M) -> ReferencePath:
-        """Validate the points and compute arc length, heading and curvature.
+        """Validate the points and compute arc length, heading and curvature, with the
+        heading fit's half-width ``curvature_half_window_m`` [m] (None: chosen from the
+        points' scatter, :mod:`controller.law.path_scatter`).
 
         Raises ValueError naming the offending point (0-based) for non-finite values, a
         coordinate beyond +-``MAX_COORDINATE_M``, a point equal to its predecessor, a negative
@@ -408,11 +420,12 @@ class ReferencePath:
 
 
 def build_path(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[str],
-               half_window_m: float, min_length_m: float,
+               half_window_m: float | None, min_length_m: float,
                source: str = "path") -> ReferencePath:
     """The checked path of points x, y [m] and speeds v [m/s] (or None); ``labels`` name each
-    point in a ValueError (``file:line`` for a path file)."""
-    if not (math.isfinite(half_window_m) and half_window_m >= 0.0):
+    point in a ValueError (``file:line`` for a path file). ``half_window_m`` [m]: the heading
+    fit's, or None to choose it from the points' scatter (at least CURVATURE_HALF_WINDOW_M)."""
+    if half_window_m is not None and not (math.isfinite(half_window_m) and half_window_m >= 0.0):
         raise ValueError(f"curvature_half_window_m must be finite and >= 0, got {half_window_m!r}")
     if not (math.isfinite(min_length_m) and min_length_m >= 0.0):
         raise ValueError(f"min_length_m must be finite and >= 0, got {min_length_m!r}")
@@ -443,28 +456,40 @@ def build_path(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[
     if s[-1] < min_length_m:
         raise ValueError(f"{labels[-1]}: path is {s[-1]:.6g} m long, shorter than the minimum "
                          f"{min_length_m:.6g} m")
-    heading, curvature = _heading_and_curvature(x, y, s, seg_len, half_window_m)
+    scatter = point_scatter_m(x, y)
+    chord = 1
+    if half_window_m is None:
+        half_window_m = fit_half_window_m(scatter, CURVATURE_HALF_WINDOW_M)
+        chord = min(chord_segments(scatter, float(np.median(seg_len))), x.size - 2)
+    heading, curvature = _heading_and_curvature(x, y, s, seg_len, half_window_m, chord)
     arrays = [x.copy(), y.copy(), s, heading, curvature, seg_len] + (
         [] if v is None else [v.copy()])
     for a in arrays:
         a.setflags(write=False)
     return ReferencePath(x_m=arrays[0], y_m=arrays[1], s_m=s, heading_rad=heading,
                          curvature_1pm=curvature, speed_mps=None if v is None else arrays[6],
-                         curvature_half_window_m=float(half_window_m), _seg_len_m=seg_len)
+                         curvature_half_window_m=float(half_window_m), point_scatter_m=scatter,
+                         _seg_len_m=seg_len)
 
 
 def _heading_and_curvature(x: np.ndarray, y: np.ndarray, s: np.ndarray, seg_len: np.ndarray,
-                           half_window_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Windowed least-squares line through the unwrapped segment headings (module docstring)."""
-    theta = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
-    mid = s[:-1] + 0.5 * seg_len
+                           half_window_m: float, chord: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Windowed least-squares line through the unwrapped segment headings (module docstring),
+    each segment the chord over ``chord`` of the polyline's."""
+    if chord == 1:
+        theta = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+        mid = s[:-1] + 0.5 * seg_len
+    else:
+        theta = np.unwrap(np.arctan2(y[chord:] - y[:-chord], x[chord:] - x[:-chord]))
+        mid = 0.5 * (s[chord:] + s[:-chord])
     n_seg = theta.size
     idx = np.arange(s.size)
     lo = np.searchsorted(mid, s - half_window_m, side="left")
     hi = np.searchsorted(mid, s + half_window_m, side="right")
-    # Always include the two segments adjacent to the point; at an end point, its segment and
-    # the next one, so that the end points get a slope too.
-    lo = np.minimum(lo, np.clip(idx - 1, 0, n_seg - 2))
+    # Always include the two segments adjacent to the point (the one that ends and the one that
+    # starts there); at an end point, its segment and the next one, so that the end points get
+    # a slope too.
+    lo = np.minimum(lo, np.clip(idx - chord, 0, n_seg - 2))
     hi = np.maximum(hi, np.clip(idx + 1, 2, n_seg))
     # Sums over [lo, hi) from float64 prefix sums, moments taken about the point's own s. The
     # rounding error of the second moment grows like 1e-16 * length^2, negligible against the
@@ -491,13 +516,14 @@ def _heading_and_curvature(x: np.ndarray, y: np.ndarray, s: np.ndarray, seg_len:
 
 def _unpickle_path(x_m: np.ndarray, y_m: np.ndarray, s_m: np.ndarray, heading_rad: np.ndarray,
                    curvature_1pm: np.ndarray, speed_mps: np.ndarray | None,
-                   curvature_half_window_m: float, seg_len_m: np.ndarray) -> ReferencePath:
+                   curvature_half_window_m: float, point_scatter_m: float,
+                   seg_len_m: np.ndarray) -> ReferencePath:
     """A pickled ReferencePath, read-only again (pickle does not keep the flag)."""
     for a in (x_m, y_m, s_m, heading_rad, curvature_1pm, seg_len_m, speed_mps):
         if a is not None:
             a.setflags(write=False)
     return ReferencePath(x_m, y_m, s_m, heading_rad, curvature_1pm, speed_mps,
-                         curvature_half_window_m, seg_len_m)
+                         curvature_half_window_m, point_scatter_m, seg_len_m)
 
 
 def _segment_foot(rows: tuple[memoryview, ...], x_m: float, y_m: float, lo: int, hi: int,

@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from controller.law.path import (
-    CURVATURE_HALF_WINDOW_M,
     MIN_PATH_LENGTH_M,
     ReferencePath,
     build_path,
@@ -33,7 +32,7 @@ _HEADER_XYV = ("x_m", "y_m", "speed_mps")
 
 
 def parse_csv(text: str, *, source: str = "<text>", min_length_m: float = MIN_PATH_LENGTH_M,
-              curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M) -> ReferencePath:
+              curvature_half_window_m: float | None = None) -> ReferencePath:
     """Parse the CSV format of the module docstring; errors read ``source:line: reason``."""
     header: tuple[str, ...] | None = None
     rows: list[tuple[float, ...]] = []
@@ -72,7 +71,7 @@ def parse_csv(text: str, *, source: str = "<text>", min_length_m: float = MIN_PA
 
 
 def load_csv(file: str | Path, *, min_length_m: float = MIN_PATH_LENGTH_M,
-             curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M) -> ReferencePath:
+             curvature_half_window_m: float | None = None) -> ReferencePath:
     """Read a path file (format in the module docstring); ValueError names the bad line."""
     raw = Path(file).read_bytes()
     try:

@@ -52,6 +52,7 @@ from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
 from controller.law.paper_steering import PaperSteering
 from controller.law.path import ReferencePath
+from controller.law.path_scatter import heading_noise_rad
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
@@ -96,6 +97,9 @@ class ControllerCore:
                  accepted: AcceptedFreshness | None = None) -> None:
         self.setup = setup or profile_defaults()
         self.path = path
+        self._path_lateral_noise_m = path.point_scatter_m
+        self._path_heading_noise_rad = heading_noise_rad(path.point_scatter_m,
+                                                         path.curvature_half_window_m)
         self.db = db or load_database()
         wire = next(s for s in self.db.spec("SteeringCommand").signals
                     if s.name == "SteerAngleCmd")
@@ -249,9 +253,14 @@ class ControllerCore:
         filter_time = self.estimator.time_s
         if pose_time < filter_time <= now_s:
             pose_time = filter_time
+        # both errors are measured against the path, whose points carry errors of their own (a
+        # recorded track's scatter): independent of the pose's, they add to its noise
+        p = self.setup.estimator
+        std_xy = d.values["PoseStdDevXY"] or p.pose_lateral_error_std_m
+        std_psi = d.values["PoseStdDevHeading"] or p.pose_heading_error_std_rad
         self.estimator.update_pose(pose_time, proj.lateral_error_m, proj.heading_error_rad(psi),
-                                   e_y_std_m=d.values["PoseStdDevXY"] or None,
-                                   e_psi_std_rad=d.values["PoseStdDevHeading"] or None)
+                                   e_y_std_m=math.hypot(std_xy, self._path_lateral_noise_m),
+                                   e_psi_std_rad=math.hypot(std_psi, self._path_heading_noise_rad))
 
     def ready(self) -> bool:
         """True once the frames that complete a cycle's inputs (a new pose) have arrived."""

@@ -33,6 +33,7 @@ import can
 
 from controller.law.design_cache import load_designs
 from controller.law.mpc_config import PROFILE_TUBES, PROFILES, TubeKind
+from controller.law.path import CURVATURE_HALF_WINDOW_M
 from controller.law.path_file import load_csv
 from controller.node.authentication import command_authentication, request_record
 from controller.node.clock import run_loop
@@ -252,6 +253,10 @@ def main(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - t0:.1f} s; profile {setup.profile}, tube {tube.value}, "
           f"N = {horizon}{'; shadow mode: never steers' if setup.node.shadow else ''}",
           file=sys.stderr)
+    if path.curvature_half_window_m > CURVATURE_HALF_WINDOW_M:
+        print(f"path {args.path}: its points scatter by about {path.point_scatter_m * 1e3:.0f} mm "
+              f"across it; curvature fitted over +-{path.curvature_half_window_m:.1f} m",
+              file=sys.stderr)
     try:
         bus = open_bus(args.bus, bitrate=args.bitrate)
     except (ValueError, OSError, ImportError, can.CanError) as exc:
