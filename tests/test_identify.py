@@ -222,9 +222,9 @@ def test_identify_w_reads_the_path_the_recording_holds(emulator_recording):
 
 def test_the_rigorous_tube_exists_at_every_scheduled_speed_with_the_shipped_w():
     """Every margin of the rigorous tube (the support of the reachable set of W under the
-    ancillary law) below its bound at every grid speed (3-40 m/s): the tube exists across the
-    whole schedule (at 40 m/s it leaves 0.8 of the 3.92 m/s^2); and the tubesteer defaults
-    carry the shipped W."""
+    ancillary law) below its bound at every grid speed (3-50 m/s): the tube exists across the
+    whole schedule (at 40 m/s it leaves 0.4 of the 3.92 m/s^2, at 50 m/s 0.01: a road of
+    nearly no curvature); and the tubesteer defaults carry the shipped W."""
     from dataclasses import replace
 
     from controller.law.lookahead_mpc import design

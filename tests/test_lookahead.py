@@ -425,3 +425,25 @@ def test_with_the_road_yaw_acceleration_a_car_believed_as_it_is_tracks_closely()
     m = run_metrics(run_lockstep(scenario, RunSpec(), setup=setup))
     assert m["max_abs_e_y_m"] <= 0.03
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+
+
+@pytest.mark.parametrize(("speed_kmh", "engaged"), [(170.0, True), (185.0, False)])
+def test_the_tubesteer_profile_steers_up_to_180_kmh_and_not_beyond(speed_kmh, engaged) -> None:
+    """The 3.5 m lane change of tools.cars_unlike_the_belief (2.8 m/s^2 at every speed) on the
+    default car: at 170 km/h tracked as at 100 (the grid's top is 50 m/s); at 185 km/h the node
+    does not engage and says why."""
+    from controller.node.modes import FaultReason, Mode
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from tools.cars_unlike_the_belief import lane_change
+
+    data = run_lockstep(lane_change("Table 1's (K 0.0046)", speed_kmh), RunSpec())
+    modes = {c.mode for c in data.cycles}
+    if engaged:
+        m = run_metrics(data)
+        assert Mode.ACTIVE in modes
+        assert m["max_abs_e_y_m"] <= 0.04
+        assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+    else:
+        assert Mode.ACTIVE not in modes
+        assert FaultReason.SPEED_OUT_OF_RANGE in {c.reason for c in data.cycles}

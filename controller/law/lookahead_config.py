@@ -46,6 +46,13 @@ class LookaheadWeights:
 MAX_HORIZON = 100
 
 
+#: The top of the tubesteer profile's speed grid [m/s] (180 km/h; the paper profile's
+#: ``[mpc.grid]`` keeps 40): the rigorous tube with the shipped W still exists there, leaving
+#: a road of nearly no curvature (``tests/test_identify.py``), and the probabilistic one keeps
+#: 0.1-0.6 m/s^2 of the 0.4 g.
+TOP_SPEED_MPS = 50.0
+
+
 @dataclass(frozen=True)
 class LookaheadConfig:
     """The tubesteer MPC (see the module docstring): horizon N [stages] of ``sample_time_s``
@@ -76,7 +83,7 @@ class LookaheadConfig:
     steering_rate_max_radps: float = math.radians(15.0)
     solver: str = "daqp"
     time_limit_s: float = 0.01
-    grid: SpeedGrid = field(default_factory=SpeedGrid)
+    grid: SpeedGrid = field(default_factory=lambda: SpeedGrid(max_mps=TOP_SPEED_MPS))
     tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
     dead_time: DeadTimeEstimateConfig = field(default_factory=DeadTimeEstimateConfig)
     understeer: UndersteerConfig = field(default_factory=UndersteerConfig)
