@@ -249,12 +249,35 @@ def test_standby_without_the_request_active_with_it(bench, actuator_state):
     standby = bench.run(0.5, engage=False, actuator_state=actuator_state)
     assert {(c.mode, c.record.reason) for c in standby} == {(Mode.STANDBY, FaultReason.NONE)}
     assert not any(c.enabled for c in standby)
-    active = bench.run(0.5, actuator_state=actuator_state)
+    # a Ready EPS goes Active on the commands it is given
+    active = bench.run(0.04, actuator_state=actuator_state) + bench.run(0.46)
     assert {c.mode for c in active} == {Mode.ACTIVE}
     assert all(c.enabled and c.record.mpc is not None for c in active)
     dropped = bench.run(0.2, engage=False, actuator_state=actuator_state)
     assert dropped[-1].mode is Mode.STANDBY and not dropped[-1].enabled
     assert modes_in_order(bench.cycles) == [Mode.STANDBY, Mode.ACTIVE, Mode.STANDBY]
+
+
+def test_an_eps_that_stays_ready_while_the_node_steers_is_a_fault(bench):
+    """Engaged on a Ready EPS that never goes Active (it refuses every command: its own
+    checks, a wheel it reads otherwise than it reports): the node does not sit ACTIVE while
+    nothing steers. DEGRADED once the EPS has stayed Ready for eps_activation_timeout_s, FAULT
+    (ACTUATOR_FAULT, latched) fault_time_s later."""
+    timeout = SETUP.node.eps_activation_timeout_s
+    bench.run(0.2, engage=False, actuator_state=1)
+    cycles = bench.run(timeout + FAULT_TIME_S + 0.2, actuator_state=1)
+    engaged = next(c for c in cycles if c.mode is Mode.ACTIVE).time_s
+    degraded = next(c for c in cycles if c.mode is Mode.DEGRADED)
+    assert degraded.record.reason is FaultReason.ACTUATOR_FAULT
+    assert degraded.time_s - engaged == pytest.approx(timeout + CYCLE_S, abs=CYCLE_S + 1e-9)
+    assert all(c.mode is Mode.ACTIVE for c in cycles
+               if engaged <= c.time_s < engaged + timeout - 1e-9)
+    fault = next(c for c in cycles if c.mode is Mode.FAULT)
+    assert fault.record.reason is FaultReason.ACTUATOR_FAULT
+    assert fault.time_s - degraded.time_s == pytest.approx(FAULT_TIME_S, abs=CYCLE_S + 1e-9)
+    assert not any(c.enabled for c in cycles if c.time_s >= fault.time_s)
+    # latched: the EPS going Active now does not hand the wheel back
+    assert {c.mode for c in bench.run(0.3)} == {Mode.FAULT}
 
 
 def test_engages_on_the_first_cycle_after_the_request_arrives(bench):

@@ -133,6 +133,9 @@ class ControllerCore:
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
+        #: since when [s] the node has steered with the EPS not Active (None: it is, or the
+        #: node does not steer)
+        self._eps_idle_since_s: float | None = None
         self.driver = DriverRequestState(self.setup.node.engage_needs_release)
         self.pose = PoseInput(path, self.setup.preview)
         self._plan_hold: list[float] = []
@@ -420,6 +423,14 @@ class ControllerCore:
                          <= self.setup.limits.max_step_rad + 1e-12)
         elif steering and problem is FaultReason.NONE:
             # steering, and the actuator stopped following (off, holding, returning to centre)
+            problem = FaultReason.ACTUATOR_FAULT
+        if not steering or self._eps.active or self._eps.gave_way_to_driver:
+            self._eps_idle_since_s = None
+        elif self._eps_idle_since_s is None:
+            self._eps_idle_since_s = now_s
+        elif (problem is FaultReason.NONE
+              and now_s - self._eps_idle_since_s >= cfg.eps_activation_timeout_s):
+            # steering, and the EPS still Ready: it refuses every command it is sent
             problem = FaultReason.ACTUATOR_FAULT
         # the EPS's own override while it followed this controller: the driver has the wheel
         # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)

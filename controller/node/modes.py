@@ -199,6 +199,10 @@ class NodeConfig:
     torque on the steering wheel stays at or above the threshold [N m] for the time [s]
     (:mod:`controller.node.driver_override`); 1.5 N m is a firm hand, above the torque of hands
     resting on the wheel and below a production EPS's own override (the emulator's: 3 N m).
+    eps_activation_timeout_s: while steering, an EPS that stays Ready this long [s] without
+    going Active is refusing the commands (its own checks, a wheel angle it reads otherwise
+    than it reports): ACTUATOR_FAULT, so that the node does not sit ACTIVE while nothing
+    steers. The emulator's EPS is Active in the status frame after the first command it takes.
     """
 
     sample_time_s: float = 0.02
@@ -220,12 +224,13 @@ class NodeConfig:
     yaw_rate_check_poses: int = 3
     shadow: bool = False
     engage_needs_release: bool = True
+    eps_activation_timeout_s: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "stale_after_cycles", "fault_time_s",
                      "max_lateral_error_m", "path_end_margin_m", "driver_torque_threshold_nm",
                      "driver_torque_time_s", "max_pose_jump_m", "yaw_rate_check_window_s",
-                     "yaw_rate_check_sigmas"):
+                     "yaw_rate_check_sigmas", "eps_activation_timeout_s"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"NodeConfig.{name} must be a finite positive number, got {v!r}")
