@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.law.path import ReferencePath
+from controller.law.path import CURVATURE_HALF_WINDOW_M, ReferencePath
 from hil.geometry import (
     PATH_SPACING_M,
     LateralProfile,
@@ -208,7 +208,8 @@ def corridor_line(layout: ConeLayout, vehicle_length_m: float, *, margin_m: floa
                                np.where(np.isfinite(lower), lower, -free))
     if flag not in (1, 2) or not np.all(np.isfinite(y)):
         raise ValueError(f"corridor_line: the QP was not solved (DAQP exit flag {flag})")
-    return ReferencePath.from_points(x, np.clip(y, lower, upper))
+    return ReferencePath.from_points(x, np.clip(y, lower, upper),
+                                     curvature_half_window_m=CURVATURE_HALF_WINDOW_M)
 
 
 def _difference_matrix(n: int, stencil: tuple[float, ...]) -> np.ndarray:

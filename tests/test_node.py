@@ -269,7 +269,7 @@ def test_an_eps_that_stays_ready_while_the_node_steers_is_a_fault(bench):
     engaged = next(c for c in cycles if c.mode is Mode.ACTIVE).time_s
     degraded = next(c for c in cycles if c.mode is Mode.DEGRADED)
     assert degraded.record.reason is FaultReason.ACTUATOR_FAULT
-    assert degraded.time_s - engaged == pytest.approx(timeout + CYCLE_S, abs=CYCLE_S + 1e-9)
+    assert degraded.time_s - engaged == pytest.approx(timeout + CYCLE_S, abs=1e-9)
     assert all(c.mode is Mode.ACTIVE for c in cycles
                if engaged <= c.time_s < engaged + timeout - 1e-9)
     fault = next(c for c in cycles if c.mode is Mode.FAULT)
@@ -278,6 +278,27 @@ def test_an_eps_that_stays_ready_while_the_node_steers_is_a_fault(bench):
     assert not any(c.enabled for c in cycles if c.time_s >= fault.time_s)
     # latched: the EPS going Active now does not hand the wheel back
     assert {c.mode for c in bench.run(0.3)} == {Mode.FAULT}
+
+
+def test_an_eps_ready_for_less_than_the_timeout_keeps_the_node_active(bench):
+    """Engaged on a Ready EPS that goes Active 0.1 s later (a slow handshake), and one that
+    drops to Ready for 0.1 s while driving: no fault."""
+    timeout = SETUP.node.eps_activation_timeout_s
+    bench.run(0.2, engage=False, actuator_state=1)
+    cycles = bench.run(timeout / 2, actuator_state=1) + bench.run(0.3)
+    cycles += bench.run(timeout / 2, actuator_state=1) + bench.run(0.3)
+    assert Mode.ACTIVE in {c.mode for c in cycles}
+    assert {c.mode for c in cycles} <= {Mode.STANDBY, Mode.ACTIVE}
+
+
+def test_an_eps_that_drops_to_ready_while_driving_is_a_fault(bench):
+    timeout = SETUP.node.eps_activation_timeout_s
+    bench.run(0.3)
+    cycles = bench.run(timeout + FAULT_TIME_S + 0.1, actuator_state=1)
+    degraded = next(c for c in cycles if c.mode is Mode.DEGRADED)
+    assert degraded.record.reason is FaultReason.ACTUATOR_FAULT
+    assert degraded.time_s - cycles[0].time_s == pytest.approx(timeout, abs=CYCLE_S + 1e-9)
+    assert cycles[-1].mode is Mode.FAULT
 
 
 def test_engages_on_the_first_cycle_after_the_request_arrives(bench):

@@ -90,10 +90,9 @@ def drive(speed_kmh: float, spacing_m: float, scatter_m: float, fit: str) -> dic
                         f'speed_mps = {v}\n[driver]\nengage_at_s = 0.2\n[sensors]\nseed = 3\n',
                         encoding="utf-8")
         scenario = load_scenario(str(toml))
-    if FITS[fit] is not None:
-        p = scenario.path
+    if FITS[fit] is not None:  # the points as recorded (the file's), fitted as told
         scenario = replace(scenario, path=ReferencePath.from_points(
-            p.x_m, p.y_m, curvature_half_window_m=FITS[fit]))
+            np.round(x, 4), np.round(y, 4), curvature_half_window_m=FITS[fit]))
     data = run_lockstep(scenario, RunSpec())
     truth = truth_arrays(data)
     t, e_y = truth["time_s"], truth["e_y_m"]

@@ -1,7 +1,7 @@
 """What the study tools share (``tools.cars_unlike_the_belief``,
-``tools.recorded_path_study``, ``tools.vehicle_identification_study``): the command line's
-``--output`` and ``--workers``, the runs spread over processes, and the rows written as JSON
-beside the markdown table printed."""
+``tools.recorded_path_study``, ``tools.sensor_study``, ``tools.vehicle_identification_study``):
+the command line's ``--output`` and ``--workers``, the runs spread over processes, and the rows
+written as JSON beside the markdown table printed."""
 
 from __future__ import annotations
 

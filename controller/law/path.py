@@ -15,9 +15,9 @@ reduces to the usual three-point discrete curvature when the window holds only t
 segments, and widening the window averages out position noise (a point error epsilon spread over
 a window of width w costs about epsilon / w^2 of curvature instead of epsilon / ds^2). The
 half-width is ``CURVATURE_HALF_WINDOW_M`` unless the points scatter about a smooth line by more
-than rounding does (a recorded track): then it is widened to average the scatter out
-(:mod:`controller.law.path_scatter`). Between points, heading and curvature are interpolated
-linearly in s; positions lie on the polyline.
+than rounding does (a recorded track): then it is widened to average the scatter out, and points
+that crowd their scatter are dropped (:mod:`controller.law.path_scatter`). Between points,
+heading and curvature are interpolated linearly in s; positions lie on the polyline.
 
 Projection. :meth:`ReferencePath.project` finds the nearest point of the polyline to (x, y) among
 the segments within ``window_m`` of a hint (the index returned by the previous cycle), so a cycle
@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.law.path_scatter import chord_segments, fit_half_window_m, point_scatter_m
+from controller.law.path_scatter import fit_half_window_m, point_scatter_m, thinned
 
 #: Consecutive points closer than this [m] are refused as duplicates (a zero-length segment has
 #: no heading). 1 micrometre is far below any survey resolution and far above float noise.
@@ -138,7 +138,8 @@ class ReferencePath:
     All arrays are read-only, of length n >= 3, indexed by point.
 
     Attributes:
-        x_m, y_m: the points [m].
+        x_m, y_m: the points [m] (of a scattered path, those that do not crowd their scatter:
+            :func:`controller.law.path_scatter.thinned`).
         s_m: arc length along the polyline from the first point [m], strictly increasing.
         heading_rad: heading at each point [rad], unwrapped (continuous along the path).
         curvature_1pm: curvature at each point [1/m], left turn positive.
@@ -457,11 +458,15 @@ def build_path(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[
         raise ValueError(f"{labels[-1]}: path is {s[-1]:.6g} m long, shorter than the minimum "
                          f"{min_length_m:.6g} m")
     scatter = point_scatter_m(x, y)
-    chord = 1
     if half_window_m is None:
         half_window_m = fit_half_window_m(scatter, CURVATURE_HALF_WINDOW_M)
-        chord = min(chord_segments(scatter, float(np.median(seg_len))), x.size - 2)
-    heading, curvature = _heading_and_curvature(x, y, s, seg_len, half_window_m, chord)
+        keep = thinned(x, y, scatter)
+        if 3 <= keep.size < x.size:  # points crowding their scatter dropped
+            x, y = x[keep], y[keep]
+            v = None if v is None else v[keep]
+            seg_len = np.hypot(np.diff(x), np.diff(y))
+            s = np.concatenate(([0.0], np.cumsum(seg_len)))
+    heading, curvature = _heading_and_curvature(x, y, s, seg_len, half_window_m)
     arrays = [x.copy(), y.copy(), s, heading, curvature, seg_len] + (
         [] if v is None else [v.copy()])
     for a in arrays:
@@ -473,23 +478,17 @@ def build_path(x: np.ndarray, y: np.ndarray, v: np.ndarray | None, labels: list[
 
 
 def _heading_and_curvature(x: np.ndarray, y: np.ndarray, s: np.ndarray, seg_len: np.ndarray,
-                           half_window_m: float, chord: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Windowed least-squares line through the unwrapped segment headings (module docstring),
-    each segment the chord over ``chord`` of the polyline's."""
-    if chord == 1:
-        theta = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
-        mid = s[:-1] + 0.5 * seg_len
-    else:
-        theta = np.unwrap(np.arctan2(y[chord:] - y[:-chord], x[chord:] - x[:-chord]))
-        mid = 0.5 * (s[chord:] + s[:-chord])
+                           half_window_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Windowed least-squares line through the unwrapped segment headings (module docstring)."""
+    theta = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+    mid = s[:-1] + 0.5 * seg_len
     n_seg = theta.size
     idx = np.arange(s.size)
     lo = np.searchsorted(mid, s - half_window_m, side="left")
     hi = np.searchsorted(mid, s + half_window_m, side="right")
-    # Always include the two segments adjacent to the point (the one that ends and the one that
-    # starts there); at an end point, its segment and the next one, so that the end points get
-    # a slope too.
-    lo = np.minimum(lo, np.clip(idx - chord, 0, n_seg - 2))
+    # Always include the two segments adjacent to the point; at an end point, its segment and
+    # the next one, so that the end points get a slope too.
+    lo = np.minimum(lo, np.clip(idx - 1, 0, n_seg - 2))
     hi = np.maximum(hi, np.clip(idx + 1, 2, n_seg))
     # Sums over [lo, hi) from float64 prefix sums, moments taken about the point's own s. The
     # rounding error of the second moment grows like 1e-16 * length^2, negligible against the

@@ -52,7 +52,7 @@ from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
 from controller.law.paper_steering import PaperSteering
 from controller.law.path import ReferencePath
-from controller.law.path_scatter import heading_noise_rad
+from controller.law.path_scatter import reference_noise
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
@@ -97,9 +97,9 @@ class ControllerCore:
                  accepted: AcceptedFreshness | None = None) -> None:
         self.setup = setup or profile_defaults()
         self.path = path
-        self._path_lateral_noise_m = path.point_scatter_m
-        self._path_heading_noise_rad = heading_noise_rad(path.point_scatter_m,
-                                                         path.curvature_half_window_m)
+        self._path_lateral_noise_m, self._path_heading_noise_rad = reference_noise(
+            path.point_scatter_m, path.curvature_half_window_m,
+            float(np.median(np.diff(path.s_m))))
         self.db = db or load_database()
         wire = next(s for s in self.db.spec("SteeringCommand").signals
                     if s.name == "SteerAngleCmd")
@@ -390,6 +390,7 @@ class ControllerCore:
         self._plan_hold = []
         self._fallbacks_in_row = 0
         self._steer_time_s = now_s
+        self._eps_idle_since_s = None
         if self._last_sent_s is not None:
             # the last command left at the latest at the new "now": the next one is measured
             # from here, so it moves no more than the time that really passed allows
@@ -429,7 +430,7 @@ class ControllerCore:
         elif self._eps_idle_since_s is None:
             self._eps_idle_since_s = now_s
         elif (problem is FaultReason.NONE
-              and now_s - self._eps_idle_since_s >= cfg.eps_activation_timeout_s):
+              and now_s - self._eps_idle_since_s >= cfg.eps_activation_timeout_s - 1e-9):
             # steering, and the EPS still Ready: it refuses every command it is sent
             problem = FaultReason.ACTUATOR_FAULT
         # the EPS's own override while it followed this controller: the driver has the wheel
