@@ -40,7 +40,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.law.path_scatter import fit_half_window_m, point_scatter_m, thinned
+# the default half-width of the curvature fit lives with the rule that widens it
+from controller.law.path_scatter import (
+    CURVATURE_HALF_WINDOW_M,
+    fit_half_window_m,
+    point_scatter_m,
+    thinned,
+)
 
 #: Consecutive points closer than this [m] are refused as duplicates (a zero-length segment has
 #: no heading). 1 micrometre is far below any survey resolution and far above float noise.
@@ -55,12 +61,6 @@ MAX_COORDINATE_M = 1e6
 #: Default minimum path length [m]: a shorter path is a truncated file or a unit mistake (mm for
 #: m); it is less than the 0.5 s a car covers at the lowest scheduled speed (3 m/s) times ten.
 MIN_PATH_LENGTH_M = 10.0
-
-#: Default half-width of the curvature fit [m]. The fit's bias is about kappa'' w^2 / 10, which
-#: keeps the peak curvature of a 3.5 m lane change over 50 m within 1 %. Noisy points need more:
-#: 1 cm of noise gives about 5e-3 1/m of curvature noise here, 2e-4 at 10 m; a path whose points
-#: scatter gets more (:mod:`controller.law.path_scatter`).
-CURVATURE_HALF_WINDOW_M = 2.0
 
 #: Default half-width of the projection window [m]: at 40 m/s a 20 ms cycle moves 0.8 m, so the
 #: nearest point of the next cycle lies well inside; preview points a few metres off the hint too.

@@ -15,7 +15,7 @@ whatever the spacing. At the fixed w = 2 m, 1 cm of scatter gives 5e-3 1/m: at 2
 3 m/s^2 of lateral acceleration that the road does not ask, which the MPC chases at the EPS's
 rate limit. The fit's bias grows as w^2 (about kappa'' w^2 / 10), so the half-width is the least
 that keeps sigma_kappa within :data:`MAX_CURVATURE_NOISE_1PM`, and never below the fixed
-:data:`controller.law.path.CURVATURE_HALF_WINDOW_M`: a scatter below
+:data:`CURVATURE_HALF_WINDOW_M`: a scatter below
 :data:`ROUNDING_SCATTER_M` (points computed from a curve, rounded) keeps that one, the path's
 points as they are and no noise added to the pose's.
 
@@ -39,6 +39,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+#: Default half-width of the curvature fit [m] (:mod:`controller.law.path`). The fit's bias is
+#: about kappa'' w^2 / 10, which keeps the peak curvature of a 3.5 m lane change over 50 m
+#: within 1 %. Noisy points need more: 1 cm of noise gives about 5e-3 1/m of curvature noise
+#: here, 2e-4 at 10 m, and a path whose points scatter gets it (:func:`fit_half_window_m`).
+CURVATURE_HALF_WINDOW_M = 2.0
 
 #: The curvature noise [1/m] the fit's half-width is chosen for: 0.3 m/s^2 of lateral
 #: acceleration at 25 m/s, spread over the window's length (10-25 m), not from one cycle to the
@@ -70,9 +76,10 @@ def fit_half_window_m(scatter_m: float, minimum_m: float) -> float:
     return min(max(wanted, minimum_m), max(MAX_HALF_WINDOW_M, minimum_m))
 
 
-#: The scatter [m] below which the fixed half-width of 2 m already holds the curvature noise
-#: (fit_half_window_m of it is 2 m): rounding, or a curve's own points.
-ROUNDING_SCATTER_M = MAX_CURVATURE_NOISE_1PM * 2.0**2 / _SLOPE_NOISE_PER_SCATTER
+#: The scatter [m] below which the default half-width already holds the curvature noise
+#: (0.94 mm): rounding, or a curve's own points.
+ROUNDING_SCATTER_M = (MAX_CURVATURE_NOISE_1PM * CURVATURE_HALF_WINDOW_M**2
+                      / _SLOPE_NOISE_PER_SCATTER)
 
 
 def point_scatter_m(x_m: np.ndarray, y_m: np.ndarray) -> float:

@@ -1,6 +1,6 @@
 """The steering actuator as the node sees it: what the EPS says of itself in SteeringStatus,
-whether it follows the controller's commands, and the dead time the steering law has learnt of
-it (logged as it moves)."""
+whether it follows the controller's commands or refuses them, and the dead time the steering law
+has learnt of it (logged as it moves)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,30 @@ class EpsStatus:
     def gave_way_to_driver(self) -> bool:
         """The EPS's own override: back to Ready, the driver's hands its reason."""
         return self.state == STATE_READY and self.fault == FAULT_DRIVER_OVERRIDE
+
+
+class EpsActivation:
+    """Whether an EPS refuses the commands it is sent: the node has steered for
+    ``timeout_s`` [s] with it Ready rather than Active (its own checks, a wheel angle it reads
+    otherwise than it reports), not having given way to the driver."""
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self._since_s: float | None = None
+
+    def refusing(self, now_s: float, steering: bool, eps: EpsStatus) -> bool:
+        """Take a cycle at ``now_s`` [s]; True once the EPS has refused for the timeout."""
+        if not steering or eps.active or eps.gave_way_to_driver:
+            self._since_s = None
+            return False
+        if self._since_s is None:
+            self._since_s = now_s
+            return False
+        return now_s - self._since_s >= self.timeout_s - 1e-9
+
+    def reset(self) -> None:
+        """Forget when it began (a clock that stepped back)."""
+        self._since_s = None
 
 
 def follows(steering: bool, eps: EpsStatus, driver_torque_nm: float,

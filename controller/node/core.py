@@ -54,7 +54,7 @@ from controller.law.paper_steering import PaperSteering
 from controller.law.path import ReferencePath
 from controller.law.path_scatter import reference_noise
 from controller.law.steering_law import CycleInputs, SteeringLaw
-from controller.node.actuator import DeadTimeLog, EpsStatus, follows
+from controller.node.actuator import DeadTimeLog, EpsActivation, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
 from controller.node.driver_override import DriverRequestState
 from controller.node.identity import controller_info
@@ -133,9 +133,7 @@ class ControllerCore:
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
-        #: since when [s] the node has steered with the EPS not Active (None: it is, or the
-        #: node does not steer)
-        self._eps_idle_since_s: float | None = None
+        self._eps_activation = EpsActivation(self.setup.node.eps_activation_timeout_s)
         self.driver = DriverRequestState(self.setup.node.engage_needs_release)
         self.pose = PoseInput(path, self.setup.preview)
         self._plan_hold: list[float] = []
@@ -390,7 +388,7 @@ class ControllerCore:
         self._plan_hold = []
         self._fallbacks_in_row = 0
         self._steer_time_s = now_s
-        self._eps_idle_since_s = None
+        self._eps_activation.reset()
         if self._last_sent_s is not None:
             # the last command left at the latest at the new "now": the next one is measured
             # from here, so it moves no more than the time that really passed allows
@@ -425,14 +423,9 @@ class ControllerCore:
         elif steering and problem is FaultReason.NONE:
             # steering, and the actuator stopped following (off, holding, returning to centre)
             problem = FaultReason.ACTUATOR_FAULT
-        if not steering or self._eps.active or self._eps.gave_way_to_driver:
-            self._eps_idle_since_s = None
-        elif self._eps_idle_since_s is None:
-            self._eps_idle_since_s = now_s
-        elif (problem is FaultReason.NONE
-              and now_s - self._eps_idle_since_s >= cfg.eps_activation_timeout_s - 1e-9):
-            # steering, and the EPS still Ready: it refuses every command it is sent
-            problem = FaultReason.ACTUATOR_FAULT
+        if self._eps_activation.refusing(now_s, steering, self._eps) and \
+                problem is FaultReason.NONE:
+            problem = FaultReason.ACTUATOR_FAULT  # steering, and the EPS still Ready
         # the EPS's own override while it followed this controller: the driver has the wheel
         # (the code is the EPS's latest reason, latched: it counts while the EPS has let go)
         eps_override = steering and self._eps.gave_way_to_driver
