@@ -88,3 +88,17 @@ def test_prepare_then_run_with_the_design(tmp_path, capsys) -> None:
     assert controller_main(["run", "--path", str(csv), "--design", str(design),
                             "--speeds", "10:20"]) == 2
     assert "--speeds with --design" in capsys.readouterr().err
+
+
+def test_a_file_whose_array_lies_outside_its_data_is_refused(tmp_path) -> None:
+    """The arrays lie end to end in one entry per dtype; an offset or shape beyond it (a
+    truncated or edited file) is refused, not read past."""
+    path = tmp_path / "bad.npz"
+    meta = {"format": FORMAT, "key": "k", "designs": {"10.0": {"__tuple__": [
+        {"__array__": ["<f8", 2, [3]]}]}}}
+    np.savez(path, meta=np.array(json.dumps(meta)), **{"dtype_<f8": np.zeros(4)})
+    with pytest.raises(DesignCacheError, match="cannot be rebuilt"):
+        load_designs(path, "k")
+    meta["designs"]["10.0"]["__tuple__"][0]["__array__"] = ["<f8", 1, [3]]
+    np.savez(path, meta=np.array(json.dumps(meta)), **{"dtype_<f8": np.arange(4.0)})
+    assert np.array_equal(load_designs(path, "k")[10.0][0], [1.0, 2.0, 3.0])

@@ -2,8 +2,10 @@
 loaded at start-up (``controller run --design``), so that a node is ready in about the time of
 its imports.
 
-The file is a NumPy ``.npz`` archive (no pickle: it loads with ``allow_pickle=False``): every
-array of the designs as an entry of its own, and one JSON entry ``meta`` that holds the rest,
+The file is a NumPy ``.npz`` archive (no pickle: it loads with ``allow_pickle=False``): the
+arrays of the designs laid end to end in one entry per dtype (an entry of each array took
+0.14 ms to find and read apiece: 2,281 of them, 0.5 s, for the tubesteer profile's 95 speed
+points), and one JSON entry ``meta`` that holds the rest and where each array lies,
 each frozen dataclass as its class's name (only classes of ``controller.law``) and its fields,
 so loading rebuilds the same objects through their constructors and their checks. ``meta``
 also holds the key of what the design was built from (a hash of the configuration and the
@@ -16,13 +18,14 @@ import dataclasses
 import enum
 import importlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 #: the file layout's version: a file of another one is refused
-FORMAT = 2
+FORMAT = 3
 _ALLOWED_PREFIX = "controller.law."
 
 
@@ -33,11 +36,13 @@ class DesignCacheError(ValueError):
 
 def save_designs(path: str | Path, designs: dict[float, Any], key: str) -> None:
     """Write ``designs`` (speed [m/s] -> design dataclass) with the configuration's ``key``."""
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, list[np.ndarray]] = {}
     encoded = {repr(float(v)): _encode(d, arrays) for v, d in designs.items()}
     meta = json.dumps({"format": FORMAT, "key": key, "designs": encoded})
+    packed = {f"dtype_{dtype}": np.concatenate([a.ravel() for a in parts])
+              for dtype, parts in arrays.items()}
     with Path(path).open("wb") as f:
-        np.savez_compressed(f, meta=np.array(meta), **arrays)
+        np.savez_compressed(f, meta=np.array(meta), **packed)
 
 
 def load_designs(path: str | Path, key: str) -> dict[float, Any]:
@@ -53,7 +58,8 @@ def load_designs(path: str | Path, key: str) -> dict[float, Any]:
                 raise DesignCacheError(f"{path}: built for another configuration or software "
                                        "version than this one: build it again with the same "
                                        "--config (python -m controller prepare)")
-            arrays = {name: archive[name] for name in archive.files if name != "meta"}
+            arrays = {name.removeprefix("dtype_"): archive[name] for name in archive.files
+                      if name.startswith("dtype_")}
     except DesignCacheError:
         raise
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
@@ -75,11 +81,12 @@ def _class(name: str) -> type:
     return getattr(importlib.import_module(module), qualname)
 
 
-def _encode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
+def _encode(value: Any, arrays: dict[str, list[np.ndarray]]) -> Any:
     if isinstance(value, np.ndarray):
-        name = f"a{len(arrays)}"
-        arrays[name] = value
-        return {"__array__": name}
+        parts = arrays.setdefault(value.dtype.str, [])
+        offset = sum(a.size for a in parts)
+        parts.append(value)
+        return {"__array__": [value.dtype.str, offset, list(value.shape)]}
     if isinstance(value, enum.Enum):
         return {"__enum__": _name(type(value)), "value": value.value}
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
@@ -100,7 +107,14 @@ def _encode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
 def _decode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
     if isinstance(value, dict):
         if "__array__" in value:
-            return arrays[value["__array__"]]
+            dtype, offset, shape = value["__array__"]
+            size = math.prod(shape)
+            flat = arrays[dtype]
+            if not (isinstance(offset, int) and offset >= 0 and offset + size <= flat.size):
+                raise ValueError(f"an array of {size} {dtype} at {offset!r} lies outside the "
+                                 f"file's {flat.size}")
+            # a copy of its own, as each array was when it was saved
+            return flat[offset:offset + size].reshape(shape).copy()
         if "__enum__" in value:
             return _class(value["__enum__"])(value["value"])
         if "__tuple__" in value:
