@@ -36,13 +36,11 @@ class DesignCacheError(ValueError):
 
 def save_designs(path: str | Path, designs: dict[float, Any], key: str) -> None:
     """Write ``designs`` (speed [m/s] -> design dataclass) with the configuration's ``key``."""
-    arrays: dict[str, list[np.ndarray]] = {}
+    arrays = _Packed()
     encoded = {repr(float(v)): _encode(d, arrays) for v, d in designs.items()}
     meta = json.dumps({"format": FORMAT, "key": key, "designs": encoded})
-    packed = {f"dtype_{dtype}": np.concatenate([a.ravel() for a in parts])
-              for dtype, parts in arrays.items()}
     with Path(path).open("wb") as f:
-        np.savez_compressed(f, meta=np.array(meta), **packed)
+        np.savez_compressed(f, meta=np.array(meta), **arrays.entries())
 
 
 def load_designs(path: str | Path, key: str) -> dict[float, Any]:
@@ -81,12 +79,28 @@ def _class(name: str) -> type:
     return getattr(importlib.import_module(module), qualname)
 
 
-def _encode(value: Any, arrays: dict[str, list[np.ndarray]]) -> Any:
+class _Packed:
+    """The arrays of a design file as they are saved: laid end to end, one run per dtype."""
+
+    def __init__(self) -> None:
+        self._parts: dict[str, list[np.ndarray]] = {}
+        self._sizes: dict[str, int] = {}
+
+    def add(self, array: np.ndarray) -> list:
+        """Append ``array``; where it lies: [dtype, offset, shape]."""
+        dtype = array.dtype.str
+        offset = self._sizes.get(dtype, 0)
+        self._parts.setdefault(dtype, []).append(array.ravel())
+        self._sizes[dtype] = offset + array.size
+        return [dtype, offset, list(array.shape)]
+
+    def entries(self) -> dict[str, np.ndarray]:
+        return {f"dtype_{dtype}": np.concatenate(parts) for dtype, parts in self._parts.items()}
+
+
+def _encode(value: Any, arrays: _Packed) -> Any:
     if isinstance(value, np.ndarray):
-        parts = arrays.setdefault(value.dtype.str, [])
-        offset = sum(a.size for a in parts)
-        parts.append(value)
-        return {"__array__": [value.dtype.str, offset, list(value.shape)]}
+        return {"__array__": arrays.add(value)}
     if isinstance(value, enum.Enum):
         return {"__enum__": _name(type(value)), "value": value.value}
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
