@@ -47,12 +47,9 @@ import numpy as np
 
 from controller.law.estimator import ErrorStateEstimator
 from controller.law.limiter import LimitedCommand, limit
-from controller.law.lookahead_steering import LookaheadSteering
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
-from controller.law.paper_steering import PaperSteering
 from controller.law.path import ReferencePath
-from controller.law.path_scatter import reference_noise
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsActivation, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord
@@ -63,6 +60,7 @@ from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next
 from controller.node.params import ControllerParams, profile_defaults
 from controller.node.pose_input import POSE_STATUS_INVALID, PoseInput
 from controller.node.pose_jump import pose_jumped
+from controller.node.profile_law import steering_law
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
@@ -71,16 +69,6 @@ from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender
 #: what :meth:`ControllerCore._decision` keeps of a cycle for :meth:`ControllerCore.finish`
 _Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
                   MpcResult | None, float]
-
-
-def steering_law(setup: ControllerParams, mpc: TubeMpc | None = None) -> SteeringLaw:
-    """The steering law of ``setup``'s profile (``mpc``: the paper profile's, if built)."""
-    if setup.profile == "tubesteer":
-        return LookaheadSteering(setup.vehicle, setup.actuator, setup.lookahead)
-    return PaperSteering(setup.vehicle, mpc or TubeMpc(setup.vehicle, setup.disturbance,
-                                                       setup.mpc),
-                         setup.preview, setup.blend, offset_free=setup.node.offset_free,
-                         preview_in_qp=setup.node.preview_in_qp)
 
 
 def _runs_law(mode: Mode) -> bool:
@@ -97,9 +85,6 @@ class ControllerCore:
                  accepted: AcceptedFreshness | None = None) -> None:
         self.setup = setup or profile_defaults()
         self.path = path
-        self._path_lateral_noise_m, self._path_heading_noise_rad = reference_noise(
-            path.point_scatter_m, path.curvature_half_window_m,
-            float(np.median(np.diff(path.s_m))))
         self.db = db or load_database()
         wire = next(s for s in self.db.spec("SteeringCommand").signals
                     if s.name == "SteerAngleCmd")
@@ -254,14 +239,12 @@ class ControllerCore:
         filter_time = self.estimator.time_s
         if pose_time < filter_time <= now_s:
             pose_time = filter_time
-        # both errors are measured against the path, whose points carry errors of their own (a
-        # recorded track's scatter): independent of the pose's, they add to its noise
         p = self.setup.estimator
-        std_xy = d.values["PoseStdDevXY"] or p.pose_lateral_error_std_m
-        std_psi = d.values["PoseStdDevHeading"] or p.pose_heading_error_std_rad
+        std_ey, std_epsi = self.pose.error_stds(
+            d.values["PoseStdDevXY"] or p.pose_lateral_error_std_m,
+            d.values["PoseStdDevHeading"] or p.pose_heading_error_std_rad)
         self.estimator.update_pose(pose_time, proj.lateral_error_m, proj.heading_error_rad(psi),
-                                   e_y_std_m=math.hypot(std_xy, self._path_lateral_noise_m),
-                                   e_psi_std_rad=math.hypot(std_psi, self._path_heading_noise_rad))
+                                   e_y_std_m=std_ey, e_psi_std_rad=std_epsi)
 
     def ready(self) -> bool:
         """True once the frames that complete a cycle's inputs (a new pose) have arrived."""

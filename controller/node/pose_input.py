@@ -10,9 +10,13 @@ path's frame [m], the heading [rad].
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from controller.law.path import Projection, ReferencePath
+from controller.law.path_scatter import reference_noise
 from controller.law.preview import PreviewParams, preview_hints
 
 #: PoseHeading.PoseStatus of a pose the localisation does not vouch for
@@ -48,11 +52,23 @@ class PoseInput:
         self.new = False
         self._hint: int | None = None
         self._position: PosePosition | None = None
+        #: what the path's own points add to an error measured against it [m, rad]
+        self._reference_noise = reference_noise(path.point_scatter_m,
+                                                path.curvature_half_window_m,
+                                                float(np.median(np.diff(path.s_m))))
 
     @property
     def curvature_1pm(self) -> float:
         """The path's curvature at the last complete pose [1/m] (0 before the first)."""
         return self.projection.curvature_1pm if self.projection is not None else 0.0
+
+    def error_stds(self, lateral_m: float, heading_rad: float) -> tuple[float, float]:
+        """The standard deviations [m, rad] of the lateral and heading errors of a pose whose
+        own are these: with the noise of the path they are measured against (a recorded
+        track's scatter, :func:`controller.law.path_scatter.reference_noise`), independent of
+        the pose's, added in quadrature."""
+        path_m, path_rad = self._reference_noise
+        return math.hypot(lateral_m, path_m), math.hypot(heading_rad, path_rad)
 
     def position(self, counter: int, x_m: float, y_m: float, t_s: float) -> Projection:
         """Take a pose's first half; returns its projection onto the path."""

@@ -18,9 +18,9 @@ import sys
 import time
 
 from controller.law.design_cache import DesignCacheError, save_designs
-from controller.node.core import steering_law
 from controller.node.identity import design_key
 from controller.node.params import ControllerParams, ParamsError
+from controller.node.profile_law import steering_law
 from controller.node.run import add_config_arguments, config_from_arguments, speed_points
 
 #: what ``python -m controller prepare --help`` says the command does

@@ -102,7 +102,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bitrate", type=int, default=None, metavar="BPS",
                         help="bit rate, where settable")
     parser.add_argument("--path", required=True, metavar="FILE.csv",
-                        help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame")
+                        help="reference path CSV: header x_m,y_m[,speed_mps] in the pose frame; "
+                             "a recorded track's scatter of points is read and averaged out "
+                             "(repeated points are refused)")
     add_config_arguments(parser)
     parser.add_argument("--design", default=None, metavar="FILE.npz",
                         help="load the offline design from this file (python -m controller "
