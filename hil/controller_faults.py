@@ -87,8 +87,11 @@ class ControllerFaults:
             elif fault.kind == "non_finite" and t_s >= fault.at_s and i not in self._done:
                 self._done.add(i)
                 self.touched[i] += 1
-                # as a bit flip in the filter's state would: every entry NaN
-                self._ctrl.estimator._kf.x[:] = math.nan
+                # as a bit flip in the filter's state would: every entry NaN (in both of a late
+                # pose's filters)
+                estimator = self._ctrl.estimator
+                for f in getattr(estimator, "filters", (estimator,)):
+                    f._kf.x[:] = math.nan
         self._fail_solver(failing)
 
     def _fail_solver(self, failing: bool) -> None:

@@ -44,6 +44,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from controller.law.estimator_params import MAX_POSE_LATENCY_S
 from controller.law.mpc_config import PROFILES
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
@@ -153,16 +154,20 @@ class _PickupDelays:
 
 def bench(cycles: int, period_s: float, speed_mps: float = SPEED_MPS, solver: str = "daqp",
           frame_time_s: float = FRAME_TIME_S, watch_host: bool = True,
-          profile: str = "tubesteer") -> dict:
+          profile: str = "tubesteer", pose_latency_s: float = 0.0) -> dict:
     """One run of the loop; with ``watch_host``, beside it the watchers of
-    :mod:`tools.host_stalls`, one per CPU, whose stalls the node's misses are matched to."""
+    :mod:`tools.host_stalls`, one per CPU, whose stalls the node's misses are matched to.
+    ``pose_latency_s``: the node's belief of the pose's latency (its filter then replays the
+    measurements since each pose, :mod:`controller.law.late_pose`; the car's poses are not
+    late: what is measured is what the replay costs)."""
     path = bench_path(speed_mps * cycles * period_s)
     # one period everywhere (limiter step, loop, QP model): at 200 Hz this is a throughput test
     base = profile_defaults(profile)
     params = replace(base, limits=replace(base.limits, sample_time_s=period_s),
                      node=replace(base.node, sample_time_s=period_s),
                      mpc=replace(base.mpc, solver=solver, sample_time_s=period_s),
-                     lookahead=replace(base.lookahead, solver=solver, sample_time_s=period_s))
+                     lookahead=replace(base.lookahead, solver=solver, sample_time_s=period_s),
+                     estimator=replace(base.estimator, pose_latency_s=pose_latency_s))
     core = ControllerCore(path, params)
     core.prepare([speed_mps])
     pickup = _PickupDelays(core)
@@ -207,6 +212,7 @@ def bench(cycles: int, period_s: float, speed_mps: float = SPEED_MPS, solver: st
     jitter = (np.diff(sends) - period_s) * 1e3 if sends.size > 1 else np.zeros(1)
     return {
         "profile": profile, "solver": solver, "period_ms": period_s * 1e3, "cycles": stats.cycles,
+        "pose_latency_ms": pose_latency_s * 1e3,
         "mode": core.mode.mode.name,
         "reason": core.mode.reason.name, "modes": dict(modes),
         "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
@@ -263,8 +269,13 @@ def main(argv: list[str] | None = None) -> int:
                              "cannot)")
     parser.add_argument("--no-host-watch", dest="watch_host", action="store_false",
                         help="run the loop without the host stall watchers beside it")
+    parser.add_argument("--pose-latency-s", type=float, default=0.0,
+                        help="the node's belief of the pose's latency [s] (default 0: its "
+                             "filter alone; above 0 it replays the measurements since a pose)")
     parser.add_argument("--json", default="bench/loop.json", help="where to write the results")
     args = parser.parse_args(argv)
+    if not 0.0 <= args.pose_latency_s <= MAX_POSE_LATENCY_S:  # (NaN too)
+        parser.error(f"--pose-latency-s must be in [0, {MAX_POSE_LATENCY_S}] s")
     if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
             args.period_s or [0.005])):
         parser.error("--frame-time-s must be >= 0 and well within the period")
@@ -298,7 +309,8 @@ def _measure(args: argparse.Namespace, results: dict) -> None:
             for period in args.period_s or [0.02, 0.005]]
     for solver, period in runs:
         r = bench(args.cycles, period, solver=solver, frame_time_s=args.frame_time_s,
-                  profile=args.profile, watch_host=args.watch_host)
+                  profile=args.profile, watch_host=args.watch_host,
+                  pose_latency_s=args.pose_latency_s)
         results["runs"].append(r)
         lat, jit = r["latency_ms"], r["jitter_ms"]
         print(f"{solver}: period {r['period_ms']:.0f} ms, {r['cycles']} cycles ({r['mode']}): "

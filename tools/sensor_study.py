@@ -2,7 +2,8 @@
 (``python -m tools.sensor_study``). Not a test.
 
 Each variant sets the plant's ``[sensors]`` or ``[actuator]`` keys of the first column, the
-controller left as it is (its defaults believe the emulator's defaults), on two lane changes:
+controller left as it is (its defaults believe the emulator's defaults) but where a
+``controller.SECTION.KEY`` sets its belief (as a campaign's keys do), on two lane changes:
 ``paper_60kph_mu04_nominal`` and the 3.5 m lane change of ``tools.cars_unlike_the_belief`` at
 80 km/h on mu 0.9 (2.8 m/s^2). Robust controller, lockstep, the scenarios' sensor seeds. Prints
 a markdown table of max abs e_y, the share of command frames at the rate limit and the fault
@@ -11,6 +12,7 @@ the node ended in (but the path's end), and writes the rows as JSON.
 
 from __future__ import annotations
 
+from hil.campaign_spec import case_setup, scenario_values
 from hil.harness import RunSpec, run_lockstep
 from hil.report import run_metrics
 from hil.scenario import Scenario, load_scenario, with_values
@@ -18,6 +20,13 @@ from tools.cars_unlike_the_belief import lane_change
 from tools.study_cli import check_workers, run_parallel, study_parser, write_rows
 
 _OFFSET = {"actuator.fault": "offset", "actuator.fault_at_s": 0.0}
+
+
+def _believed(latency_s: float) -> dict[str, object]:
+    """The controller's belief of the pose's latency."""
+    return {"controller.estimator.pose_latency_s": latency_s}
+
+
 #: label -> the plant's keys
 VARIANTS: dict[str, dict[str, object]] = {
     "the emulator's defaults": {},
@@ -25,6 +34,11 @@ VARIANTS: dict[str, dict[str, object]] = {
     "pose 40 ms late": {"sensors.pose_latency_s": 0.04},
     "pose 60 ms late": {"sensors.pose_latency_s": 0.06},
     "pose 100 ms late": {"sensors.pose_latency_s": 0.1},
+    "pose 40 ms late, believed": {"sensors.pose_latency_s": 0.04, **_believed(0.04)},
+    "pose 100 ms late, believed": {"sensors.pose_latency_s": 0.1, **_believed(0.1)},
+    "pose 40 ms late, believed 100 ms": {"sensors.pose_latency_s": 0.04, **_believed(0.1)},
+    "pose 100 ms late, believed 40 ms": {"sensors.pose_latency_s": 0.1, **_believed(0.04)},
+    "pose not late, believed 40 ms": _believed(0.04),
     "vehicle dynamics 20 ms late": {"sensors.dynamics_latency_s": 0.02},
     "position noise 0.1 m (0.02)": {"sensors.position_noise_m": 0.1},
     "position 0.2 m off across the path": {"sensors.position_bias_y_m": 0.2},
@@ -48,7 +62,9 @@ def scenario(name: str) -> Scenario:
 
 def drive(variant: str, scenario_name: str) -> dict:
     """One run: ``variant`` (a key of :data:`VARIANTS`) on ``scenario_name``; its JSON row."""
-    data = run_lockstep(with_values(scenario(scenario_name), VARIANTS[variant]), RunSpec())
+    values = VARIANTS[variant]
+    data = run_lockstep(with_values(scenario(scenario_name), scenario_values(values)), RunSpec(),
+                        setup=case_setup({}, values, "tubesteer"))
     m = run_metrics(data)
     last = data.cycles[-1]
     return {"variant": variant, "scenario": scenario_name,

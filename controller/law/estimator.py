@@ -30,6 +30,7 @@ covariance.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from dataclasses import replace
@@ -333,6 +334,18 @@ class ErrorStateEstimator:
         self.vehicle = vehicle
         self._transitions.use(vehicle)
         self._history.clear()
+
+    def copy(self) -> ErrorStateEstimator:
+        """A filter of its own with this one's state, covariance, inputs, history and counters.
+        The model's caches are shared: they hold what the vehicle and the params give (a
+        :meth:`set_vehicle` is then due on both)."""
+        new = copy.copy(self)
+        new._kf = copy.copy(self._kf)  # filterpy binds new arrays: x and P alone are written
+        new._kf.x, new._kf.P = self._kf.x.copy(), self._kf.P.copy()
+        new._history = self._history.copy()
+        new._tallies = {kind: tally.copy() for kind, tally in self._tallies.items()}
+        new._input_tally = dict(self._input_tally)
+        return new
 
     # ---- internals ---------------------------------------------------------------------------
 

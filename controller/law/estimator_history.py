@@ -56,6 +56,13 @@ class PredictionHistory:
         self.segments.append(Segment(start, steps, inputs, x.copy(), P.copy(),
                                      heading_rate_jump_radps))
 
+    def copy(self) -> PredictionHistory:
+        """The same steps in a history of its own (the steps themselves are not changed)."""
+        new = PredictionHistory(self._lag_ticks)
+        new.segments = deque(self.segments)
+        new.newest_fused_tick = self.newest_fused_tick
+        return new
+
     def drop_newest(self) -> None:
         """Forget the step recorded last (a prediction undone)."""
         self.segments.pop()

@@ -15,6 +15,9 @@ import numpy as np
 from controller.law.disturbance import TABLE1_HALFWIDTH
 
 ERROR_STATE_DIM = 4
+#: the longest pose latency a filter takes [s]: the emulator's, and a localisation slower than
+#: this is not one to steer by
+MAX_POSE_LATENCY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,11 @@ class EstimatorParams:
 
     Time and model bookkeeping:
 
+    * ``pose_latency_s``: the localisation's latency, the belief of how long before its arrival
+      a pose was taken (the pose frames carry no time of their own). 0: as it arrives, the
+      filter alone. Above 0 the node fuses every measurement in the order it was taken
+      (:class:`controller.law.late_pose.LatePoseEstimator`) and places the car on the path
+      ahead of the pose by the distance covered in the latency. At most 0.5 s.
     * ``max_measurement_lag_s``: a measurement older than the filter time by at most this much is
       fused at its own time (see :class:`ErrorStateEstimator`); an older one is refused as too
       old. 50 ms is two and a half pose cycles.
@@ -145,6 +153,7 @@ class EstimatorParams:
     road_yaw_acceleration: bool = False
     initial_lateral_speed_std_mps: float = 0.5
     initial_heading_rate_std_radps: float = 0.1
+    pose_latency_s: float = 0.0
     max_measurement_lag_s: float = 0.05
     max_prediction_gap_s: float = 1.0
     min_model_speed_mps: float = 1.0
@@ -182,6 +191,10 @@ class EstimatorParams:
                 if not is_real(value) or not 0.0 < value < 1.0:
                     raise ValueError(f"EstimatorParams.gate_probability must be in (0, 1), "
                                      f"got {value!r}")
+            elif f.name == "pose_latency_s":
+                if not is_real(value) or not 0.0 <= value <= MAX_POSE_LATENCY_S:
+                    raise ValueError(f"EstimatorParams.pose_latency_s must be in [0, "
+                                     f"{MAX_POSE_LATENCY_S}] s, got {value!r}")
             elif not _is_positive(value) or not math.isfinite(value * value):
                 raise ValueError(f"EstimatorParams.{f.name} must be a finite positive number "
                                  f"(with a finite square), got {value!r}")

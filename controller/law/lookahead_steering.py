@@ -175,9 +175,9 @@ class LookaheadSteering:
         steer, steer_t = inputs.steer_rad, inputs.steer_time_s
         if not (math.isfinite(steer) and math.isfinite(steer_t)):
             steer, steer_t = inputs.last_command_rad, inputs.now_s
-        s_m = inputs.projection.s_m if inputs.projection is not None else 0.0
         result = self.step(inputs.now_s, inputs.state[:4], disturbance, steer, steer_t,
-                           inputs.speed_mps, inputs.path, s_m, inputs.last_command_rad,
+                           inputs.speed_mps, inputs.path, inputs.arc_length_m,
+                           inputs.last_command_rad,
                            inputs.covariance, inputs.bank_mps2).result
         return SteeringDecision(result.delta_feedback_rad, result.delta_feedback_rad, math.nan,
                                 disturbance, result, result.nominal_inputs.tolist()[1:])

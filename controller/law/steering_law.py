@@ -25,10 +25,12 @@ class CycleInputs(NamedTuple):
 
     ``state`` and ``covariance`` are the filter's: 4 error rows, then ``disturbance_rows``
     disturbances (0, 1 or 2, see the module docstring); the covariance only for a law that
-    ``uses_covariance``, else None. ``projection`` is the car's on ``path`` and
-    ``pose_xy_psi`` the pose it came from (x, y [m], heading [rad]), ``preview_hints`` its
-    preview points' starting segments; ``steer_rad`` the measured wheel angle received at
-    ``steer_time_s``; ``last_command_rad`` the last command sent.
+    ``uses_covariance``, else None. ``projection`` is the pose's on ``path`` and
+    ``pose_xy_psi`` the pose (x, y [m], heading [rad]), ``preview_hints`` its preview points'
+    starting segments; ``arc_length_m`` is the car's arc length on ``path`` and
+    ``curvature_1pm`` the path's curvature there [1/m] (the projection's, ahead by the distance
+    covered in the pose's latency; 0 before the first pose); ``steer_rad`` the measured wheel
+    angle received at ``steer_time_s``; ``last_command_rad`` the last command sent.
     """
 
     now_s: float
@@ -40,6 +42,8 @@ class CycleInputs(NamedTuple):
     projection: Projection | None
     pose_xy_psi: tuple[float, float, float] | None
     preview_hints: tuple[int, ...] | None
+    arc_length_m: float
+    curvature_1pm: float
     steer_rad: float
     steer_time_s: float
     last_command_rad: float
@@ -55,11 +59,6 @@ class CycleInputs(NamedTuple):
     def bank_mps2(self) -> float:
         """The bank's share of it [m/s^2] (0 unless the filter has the bank's row)."""
         return float(self.state[5]) if self.disturbance_rows == 2 else 0.0
-
-    @property
-    def curvature_1pm(self) -> float:
-        """The path's curvature at the car [1/m] (0 before the first pose)."""
-        return self.projection.curvature_1pm if self.projection is not None else 0.0
 
 
 class SteeringDecision(NamedTuple):

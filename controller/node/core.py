@@ -46,6 +46,7 @@ import can
 import numpy as np
 
 from controller.law.estimator import ErrorStateEstimator
+from controller.law.late_pose import LatePoseEstimator
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
@@ -104,7 +105,11 @@ class ControllerCore:
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         #: the profile's steering law (``mpc``: the paper profile's TubeMpc, built if not given)
         self.law: SteeringLaw = steering_law(self.setup, mpc)
-        self.estimator = ErrorStateEstimator(self.setup.vehicle, self.setup.estimator)
+        #: the localisation's latency the node believes [s] (EstimatorParams.pose_latency_s)
+        self._pose_latency_s = self.setup.estimator.pose_latency_s
+        estimator = LatePoseEstimator if self._pose_latency_s > 0.0 else ErrorStateEstimator
+        self.estimator: ErrorStateEstimator | LatePoseEstimator = estimator(
+            self.setup.vehicle, self.setup.estimator)
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
@@ -214,11 +219,13 @@ class ControllerCore:
             self.pose.drop_position()
             return
         self.monitor.accepted(d, now_s)
-        # projected now, not when the heading completes the pose: off the latency path
-        proj = self.pose.position(d.counter, x, y, now_s)
+        # projected now, not when the heading completes the pose: off the latency path; the
+        # car is ahead of where the pose was taken by what it covered in the latency
+        speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
+        pos = self.pose.position(d.counter, x, y, now_s, speed * self._pose_latency_s)
         # the pose's time is its first half's: the filter is predicted to it now (with the
-        # curvature where this pose lies), so that the heading only has to be fused
-        self._predict(now_s, proj.curvature_1pm)
+        # curvature where the car is), so that the heading only has to be fused
+        self._predict(now_s, pos.curvature_1pm)
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
         psi = d.values["PoseHeading"]
@@ -231,13 +238,15 @@ class ControllerCore:
         proj = pos.projection
         if self.pose.status == POSE_STATUS_INVALID:
             return
-        self._check_pose = (pos.t_s, psi, d.values["PoseStdDevHeading"])
+        self._check_pose = (pos.t_s - self._pose_latency_s, psi,
+                            d.values["PoseStdDevHeading"])
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
         # rate that came between the two halves, at most a frame time later): never before a
         # fused measurement, which would make the pose a reordered one, refused as too old
+        # (a late pose's filter puts every measurement in its place itself)
         pose_time = pos.t_s
         filter_time = self.estimator.time_s
-        if pose_time < filter_time <= now_s:
+        if pose_time < filter_time <= now_s and not self._pose_latency_s:
             pose_time = filter_time
         p = self.setup.estimator
         std_ey, std_epsi = self.pose.error_stds(
@@ -476,7 +485,8 @@ class ControllerCore:
             state, covariance = self.estimator.state(), None
         return CycleInputs(now_s, state, covariance, self.estimator.params.disturbance_dim,
                            self._speed_mps, self.path, self.pose.projection, self.pose.xy_psi,
-                           self.pose.preview_hints, self._steer_meas, self._steer_time_s,
+                           self.pose.preview_hints, self.pose.arc_length_m,
+                           self.pose.curvature_1pm, self._steer_meas, self._steer_time_s,
                            self.last_sent_rad)
 
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,

@@ -4,8 +4,11 @@ with the same alive counter.
 The position is projected onto the reference path when it arrives (off the latency path: in
 the preview's window, since the preview takes this projection as its centre of gravity's, and
 the preview points' starting segments, which depend on it alone, are found then too); the
-pose is complete when its heading comes. Times are the node's clock [s], positions in the
-path's frame [m], the heading [rad].
+pose is complete when its heading comes. A pose taken some time before it arrives (the
+localisation's latency) is where the car was then: the car is placed on the path ahead of its
+projection by the distance covered since (the node passes it), which is where the road's
+curvature is read. Times are the node's clock [s], positions in the path's frame [m], the
+heading [rad].
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ POSE_STATUS_INVALID = 0
 
 @dataclass(frozen=True)
 class PosePosition:
-    """A pose's first half: its counter, position, time and projection, and where the search
-    for each preview point's R_i starts (:func:`controller.law.preview.preview_hints`)."""
+    """A pose's first half: its counter, position, time and projection, where the search
+    for each preview point's R_i starts (:func:`controller.law.preview.preview_hints`), and the
+    car's arc length [m] on the path when it arrived and the path's curvature there [1/m]."""
 
     counter: int
     x_m: float
@@ -34,12 +38,15 @@ class PosePosition:
     t_s: float
     projection: Projection
     preview_hints: tuple[int, ...]
+    arc_length_m: float
+    curvature_1pm: float
 
 
 class PoseInput:
     """The latest complete pose (``xy_psi`` at ``time_s``, its ``projection``, ``preview_hints``
-    and ``status``), the half waiting for its heading, and whether a pose completed since the
-    cycle last took one (``new``)."""
+    and ``status``, the car's ``arc_length_m`` and the path's ``curvature_1pm`` there), the half
+    waiting for its heading, and whether a pose completed since the cycle last took one
+    (``new``)."""
 
     def __init__(self, path: ReferencePath, preview: PreviewParams) -> None:
         self.path = path
@@ -49,6 +56,9 @@ class PoseInput:
         self.time_s: float | None = None
         self.projection: Projection | None = None
         self.preview_hints: tuple[int, ...] | None = None
+        self.arc_length_m = 0.0
+        self.curvature_1pm = 0.0
+        """The path's curvature at the car [1/m] (0 before the first pose)."""
         self.new = False
         self._hint: int | None = None
         self._position: PosePosition | None = None
@@ -56,11 +66,6 @@ class PoseInput:
         self._reference_noise = reference_noise(path.point_scatter_m,
                                                 path.curvature_half_window_m,
                                                 float(np.median(np.diff(path.s_m))))
-
-    @property
-    def curvature_1pm(self) -> float:
-        """The path's curvature at the last complete pose [1/m] (0 before the first)."""
-        return self.projection.curvature_1pm if self.projection is not None else 0.0
 
     def error_stds(self, lateral_m: float, heading_rad: float) -> tuple[float, float]:
         """The standard deviations [m, rad] of the lateral and heading errors of a pose whose
@@ -70,12 +75,19 @@ class PoseInput:
         path_m, path_rad = self._reference_noise
         return math.hypot(lateral_m, path_m), math.hypot(heading_rad, path_rad)
 
-    def position(self, counter: int, x_m: float, y_m: float, t_s: float) -> Projection:
-        """Take a pose's first half; returns its projection onto the path."""
+    def position(self, counter: int, x_m: float, y_m: float, t_s: float,
+                 ahead_m: float = 0.0) -> PosePosition:
+        """Take a pose's first half, the car ``ahead_m`` [m] along the path from where the
+        pose was taken; returns it, projected onto the path."""
         proj = self.path.project(x_m, y_m, self._hint, self._preview.window_m)
+        s_m, curvature = proj.s_m, proj.curvature_1pm
+        if ahead_m > 0.0:
+            s_m = min(s_m + ahead_m, self.path.length_m)
+            curvature = self.path.sample(s_m).curvature_1pm
         self._position = PosePosition(counter, x_m, y_m, t_s, proj,
-                                      preview_hints(self.path, proj, self._preview))
-        return proj
+                                      preview_hints(self.path, proj, self._preview), s_m,
+                                      curvature)
+        return self._position
 
     def drop_position(self) -> None:
         """Forget the half waiting for its heading (it was refused)."""
@@ -92,6 +104,7 @@ class PoseInput:
         self._hint = pos.projection.index
         self.projection = pos.projection
         self.preview_hints = pos.preview_hints
+        self.arc_length_m, self.curvature_1pm = pos.arc_length_m, pos.curvature_1pm
         self.xy_psi = (pos.x_m, pos.y_m, heading_rad)
         self.time_s = pos.t_s
         self.new = True

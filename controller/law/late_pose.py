@@ -1,0 +1,135 @@
+"""The error-state filter for a pose that is old when it arrives: every measurement fused in the
+order it was taken.
+
+A localisation's pose leaves it some time after it was taken, its latency L
+(``EstimatorParams.pose_latency_s``, a belief: the pose frames carry no time of their own); the
+car's own sensors (yaw rate, lateral acceleration) and the node's inputs are as fresh as their
+arrival. A pose fused as if taken when it arrived tells the filter where the car was L ago: the
+estimate lags, and the control loop with it.
+
+Two filters of :class:`controller.law.estimator.ErrorStateEstimator`: ``taken`` has had every
+call up to the newest pose's time, in order; the calls since wait in a queue. ``current``, the
+one the node reads, is a copy of ``taken`` that has had the queue's calls after it: the estimate
+now from every measurement, the same as a filter that had each at the time it was taken.
+A pose arriving at t: the queue's calls up to t - L go into ``taken``, then the pose at t - L,
+then ``current`` is copied from ``taken`` again and the rest of the queue replayed into it
+(about 30 us a call here: at L = 40 ms some ten calls a pose). A call that waited longer than
+L + ``max_measurement_lag_s`` (the poses stopped) goes into ``taken`` anyway; a pose taken
+before it is then refused as too old, as the filter refuses any reordered measurement.
+
+Counters and verdicts are ``current``'s: each measurement counted once, as last fused.
+Times [s] on the node's clock, the arrival's for every call.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from controller.law.estimator import ErrorStateEstimator
+from controller.law.estimator_counters import EstimatorSnapshot, Verdict
+from controller.law.estimator_params import EstimatorParams
+from controller.law.model import VehicleParams
+
+
+class LatePoseEstimator:
+    """:class:`ErrorStateEstimator`'s interface for a pose ``params.pose_latency_s`` old when
+    it arrives (see the module docstring); ``update_pose`` takes the pose's arrival time."""
+
+    def __init__(self, vehicle: VehicleParams | None = None,
+                 params: EstimatorParams | None = None) -> None:
+        self._taken = ErrorStateEstimator(vehicle, params)
+        self.params = self._taken.params
+        self._current = self._taken.copy()
+        self._queue: deque[tuple[float, str, tuple[float, ...]]] = deque()
+        self._wait_s = self.params.pose_latency_s + self.params.max_measurement_lag_s
+
+    @property
+    def filters(self) -> tuple[ErrorStateEstimator, ErrorStateEstimator]:
+        """The two filters: the one up to the newest pose's time, the one the node reads."""
+        return self._taken, self._current
+
+    @property
+    def vehicle(self) -> VehicleParams:
+        return self._current.vehicle
+
+    @property
+    def initialised(self) -> bool:
+        return self._current.initialised
+
+    @property
+    def time_s(self) -> float:
+        """The current filter's time [s]; NaN before initialisation."""
+        return self._current.time_s
+
+    @property
+    def finite(self) -> bool:
+        return self._current.finite
+
+    @property
+    def lateral_error_m(self) -> float:
+        return self._current.lateral_error_m
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._current.estimate()
+
+    def state(self) -> np.ndarray:
+        return self._current.state()
+
+    def snapshot(self) -> EstimatorSnapshot:
+        return self._current.snapshot()
+
+    def reset(self) -> None:
+        """Drop the estimate and the calls waiting (counters are kept)."""
+        self._taken.reset()
+        self._current.reset()
+        self._queue.clear()
+
+    def set_vehicle(self, vehicle: VehicleParams, steering_rad: float) -> None:
+        """:meth:`ErrorStateEstimator.set_vehicle` on both filters: the calls waiting are
+        fused with the new model when their pose comes."""
+        self._taken.set_vehicle(vehicle, steering_rad)
+        self._current.set_vehicle(vehicle, steering_rad)
+
+    def predict_to(self, t_s: float, speed_mps: float, curvature_1pm: float,
+                   steering_rad: float) -> Verdict:
+        return self._call(t_s, "predict_to", (speed_mps, curvature_1pm, steering_rad))
+
+    def update_yaw_rate(self, t_s: float, yaw_rate_radps: float, speed_mps: float,
+                        curvature_1pm: float) -> Verdict:
+        return self._call(t_s, "update_yaw_rate", (yaw_rate_radps, speed_mps, curvature_1pm))
+
+    def update_lateral_acceleration(self, t_s: float, lateral_acceleration_mps2: float,
+                                    speed_mps: float, curvature_1pm: float,
+                                    steering_rad: float) -> Verdict:
+        return self._call(t_s, "update_lateral_acceleration",
+                          (lateral_acceleration_mps2, speed_mps, curvature_1pm, steering_rad))
+
+    def update_pose(self, t_s: float, e_y_m: float | None = None, e_psi_rad: float | None = None,
+                    *, e_y_std_m: float | None = None,
+                    e_psi_std_rad: float | None = None) -> Verdict:
+        """Fuse a pose that arrived at ``t_s``, taken ``pose_latency_s`` before (the rest as
+        :meth:`ErrorStateEstimator.update_pose`)."""
+        taken_s = t_s - self.params.pose_latency_s
+        self._catch_up(taken_s)
+        verdict = self._taken.update_pose(taken_s, e_y_m, e_psi_rad, e_y_std_m=e_y_std_m,
+                                          e_psi_std_rad=e_psi_std_rad)
+        current = self._taken.copy()
+        for t, name, args in self._queue:
+            getattr(current, name)(t, *args)
+        self._current = current
+        return verdict
+
+    def _call(self, t_s: float, name: str, args: tuple[float, ...]) -> Verdict:
+        verdict = getattr(self._current, name)(t_s, *args)
+        self._queue.append((t_s, name, args))
+        self._catch_up(t_s - self._wait_s)
+        return verdict
+
+    def _catch_up(self, until_s: float) -> None:
+        """The waiting calls up to ``until_s`` into ``taken`` (``current`` has had them)."""
+        queue = self._queue
+        while queue and queue[0][0] <= until_s:
+            t, name, args = queue.popleft()
+            getattr(self._taken, name)(t, *args)
