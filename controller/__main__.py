@@ -4,9 +4,10 @@ Subcommands are registered in :data:`SUBCOMMANDS` as name -> (help, description,
 run); run returns the exit code; ``--help`` shows :data:`DESCRIPTION` and each subcommand's
 description, not this docstring. ``run`` is the controller node on a CAN bus
 (controller.node.run), ``tube`` prints the offline design at one speed, ``identify-actuator``,
-``identify-vehicle`` and ``identify-w`` are controller.identify's. (The solver benchmark is a
-tool of its own: ``python -m tools.qp_bench``.) Exit code 2 means bad input (a parameter file
-refused, a W too large for the constraints), with the reason on stderr.
+``identify-vehicle``, ``identify-pose-latency`` and ``identify-w`` are controller.identify's.
+(The solver benchmark is a tool of its own: ``python -m tools.qp_bench``.) Exit code 2 means
+bad input (a parameter file refused, a W too large for the constraints), with the reason on
+stderr.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import replace
 import numpy as np
 
 from controller.identify import actuator as identify_actuator
+from controller.identify import pose_latency as identify_pose_latency
 from controller.identify import residuals as identify_w
 from controller.identify import vehicle as identify_vehicle
 from controller.law.disturbance import DisturbanceBox
@@ -210,6 +212,9 @@ SUBCOMMANDS: dict[str, tuple[str, str, Callable[[argparse.ArgumentParser], None]
     "identify-vehicle": ("fit the car's cornering stiffnesses and yaw inertia to bus frames",
                          identify_vehicle.DESCRIPTION, identify_vehicle.add_arguments,
                          identify_vehicle.main),
+    "identify-pose-latency": ("fit the localisation's latency to bus frames",
+                              identify_pose_latency.DESCRIPTION,
+                              identify_pose_latency.add_arguments, identify_pose_latency.main),
     "identify-w": ("the residual box W of the tubesteer model from recordings",
                    identify_w.DESCRIPTION, identify_w.add_arguments, identify_w.main),
 }

@@ -39,6 +39,7 @@ from scipy.signal import lfilter
 from controller.identify.recording import (
     RecordingError,
     SteeringFrames,
+    add_log_arguments,
     check_out,
     last_at_or_before,
     read_bus,
@@ -244,12 +245,7 @@ DESCRIPTION = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recordings", nargs="+", metavar="RECORDING",
-                        help="logs python-can reads (.mcap of the harness, .asc, .blf, ...)")
-    parser.add_argument("--out", required=True, metavar="FILE.toml",
-                        help="write [actuator] dead_time_s, time_constant_s here")
-    parser.add_argument("--dbc", metavar="FILE.dbc", default=None,
-                        help="the DBC to decode the frames with (default: the project's)")
+    add_log_arguments(parser, "[actuator] dead_time_s, time_constant_s")
     parser.add_argument("--max-dead-time", type=float, default=0.3, metavar="S",
                         help="largest dead time tried [s] (default 0.3)")
     parser.add_argument("--dead-time-step", type=float, default=0.002, metavar="S",

@@ -6,6 +6,7 @@ Three readers:
   ``.asc``, ``.blf``, ``.log``, ``.csv``, ...), decoded with the DBC. Only bus frames: this is
   what a real car's log holds.
 * :func:`read_driving`: the same logs' VehicleDynamics frames beside the steering frames.
+* :func:`read_signals`: the same logs' values of any signals, per message.
 * :func:`read_mcap`: one pass over a harness recording (``python -m hil run``) with the harness's
   reader (:func:`hil.mcap_reader.read_recording`, imported when called: controller does not
   depend on hil): the bus frames of ``/can/frames`` (decoded here with the DBC, not taken from
@@ -18,6 +19,7 @@ Times are in seconds (the frames' bus time stamps, the topics' log times).
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -63,6 +65,17 @@ class SteeringFrames:
     status_t_s: np.ndarray
     status_rad: np.ndarray
     status_active: np.ndarray
+
+
+def add_log_arguments(parser: argparse.ArgumentParser, writes: str) -> None:
+    """The arguments of a command that reads bus logs: the logs, ``--out`` (what it
+    ``writes``) and ``--dbc``."""
+    parser.add_argument("recordings", nargs="+", metavar="RECORDING",
+                        help="logs python-can reads (.mcap of the harness, .asc, .blf, ...)")
+    parser.add_argument("--out", required=True, metavar="FILE.toml",
+                        help=f"write {writes} here")
+    parser.add_argument("--dbc", metavar="FILE.dbc", default=None,
+                        help="the DBC to decode the frames with (default: the project's)")
 
 
 def check_out(path: str) -> None:
@@ -185,14 +198,7 @@ def read_driving(path: str | Path, db: VehicleDatabase | None = None) -> Driving
     """The VehicleDynamics and steering frames of any log python-can reads (SteeringCommand
     frames too if it has them: a drive steered by hand has none)."""
     db = db or load_database()
-    for message, signals in DRIVING_SIGNALS.items():
-        try:
-            names = {s.name for s in db.cantools.get_message_by_name(message).signals}
-        except KeyError:
-            names = set()
-        missing = [s for s in signals if s not in names]
-        if missing:
-            raise RecordingError(f"the DBC has no {message} with " + ", ".join(missing))
+    _check_signals(db, DRIVING_SIGNALS)
     steering = _SteeringBuilder(db)
     rows: list[tuple[float, float, float, float]] = []
 
@@ -216,6 +222,49 @@ def read_driving(path: str | Path, db: VehicleDatabase | None = None) -> Driving
     d = np.array(sorted(rows), dtype=float)
     return DrivingFrames(str(path), d[:, 0], d[:, 1], d[:, 2], d[:, 3],
                          steering.build(str(path), need_commands=False))
+
+
+def _check_signals(db: VehicleDatabase, signals: Mapping[str, tuple[str, ...]]) -> None:
+    """A RecordingError naming a message of ``signals`` the DBC lacks, or its missing signals."""
+    for message, names in signals.items():
+        try:
+            known = {s.name for s in db.cantools.get_message_by_name(message).signals}
+        except KeyError:
+            known = set()
+        missing = [n for n in names if n not in known]
+        if missing:
+            raise RecordingError(f"the DBC has no {message} with " + ", ".join(missing))
+
+
+def read_signals(path: str | Path, signals: Mapping[str, tuple[str, ...]],
+                 db: VehicleDatabase | None = None) -> dict[str, np.ndarray]:
+    """Per message of ``signals`` (message name -> signal names), one row per frame the codec
+    accepts, in time order: the time stamp [s], then the signals' values. A RecordingError
+    names a message or signal the DBC lacks, or a message the log has no frame of."""
+    db = db or load_database()
+    _check_signals(db, signals)
+    rows: dict[str, list[tuple[float, ...]]] = {message: [] for message in signals}
+
+    def add(msg: can.Message) -> None:
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        spec = db.spec_by_id(msg.arbitration_id)
+        if spec is None or spec.name not in rows:
+            return
+        decoded = db.decode(msg)
+        if isinstance(decoded, Rejected):
+            return
+        values = decoded[1]
+        rows[spec.name].append((float(msg.timestamp),
+                                *(values[n] for n in signals[spec.name])))
+
+    _read_log(path, add)
+    out = {}
+    for message, names in signals.items():
+        if not rows[message]:
+            raise RecordingError(f"{path}: needs {message} frames, found none")
+        out[message] = np.array(sorted(rows[message]), dtype=float).reshape(-1, 1 + len(names))
+    return out
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,7 @@ from controller.identify.recording import (
     DYNAMICS_MESSAGE,
     DrivingFrames,
     RecordingError,
+    add_log_arguments,
     check_out,
     read_driving,
     write_out,
@@ -455,15 +456,10 @@ DESCRIPTION = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recordings", nargs="+", metavar="RECORDING",
-                        help="logs python-can reads (.mcap of the harness, .asc, .blf, ...)")
-    parser.add_argument("--out", required=True, metavar="FILE.toml",
-                        help="write the [vehicle] table here")
+    add_log_arguments(parser, "the [vehicle] table")
     parser.add_argument("--config", metavar="FILE.toml", default=None,
                         help="controller parameter file whose [vehicle] mass and axle "
                              "distances are held (default: the tubesteer defaults)")
-    parser.add_argument("--dbc", metavar="FILE.dbc", default=None,
-                        help="the DBC to decode the frames with (default: the project's)")
     parser.add_argument("--hold-inertia", action="store_true",
                         help="hold the yaw inertia of --config instead of fitting it")
     parser.add_argument("--max-lat-accel", type=float, default=3.0, metavar="A",
