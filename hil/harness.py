@@ -72,6 +72,8 @@ INTERNALS_SCHEMA = object_schema(
         "measured_rad": nullable(number_field("measured road-wheel angle", "rad")),
         "dead_time_s": nullable(number_field("actuator dead time compensated (the online "
                                              "estimate)", "s")),
+        "pose_latency_s": nullable(number_field("the pose's latency the poses are taken with "
+                                                "(the belief, then the online estimate)", "s")),
         "understeer_gradient_rad_per_mps2": nullable(number_field(
             "the car's understeer gradient, the online estimate (the model's wheel angle is "
             "scaled to it)", "rad/(m/s^2)")),

@@ -90,21 +90,35 @@ def test_each_measurement_is_counted_once():
     assert snap.yaw_rate.accepted + snap.yaw_rate.gated + snap.yaw_rate.not_ready == yaw_rates
 
 
-def test_a_pose_older_than_a_measurement_fused_for_want_of_poses_is_refused_as_too_old():
+def test_a_pose_taken_before_a_measurement_older_than_the_latency_is_refused_as_too_old():
+    """A measurement older than the latency comes before every pose still to arrive: the
+    filter of the poses' time has it at once, and a pose taken before it is a reordered one."""
     late = LatePoseEstimator(params=PARAMS)
     calls = _drive(0.4)
     for t, _, name, args, kw in calls:
         getattr(late, name)(t, *args, **kw)
-    # the poses stop; the car's own sensors go on for longer than the latency and the lag
+    # the poses stop; the car's own sensors go on
     yaw_rate = next(args for _, _, name, args, _ in reversed(calls) if name == "update_yaw_rate")
     t = calls[-1][0]
     while t < calls[-1][0] + 0.3:
         t += 0.01
         assert late.update_yaw_rate(t, *yaw_rate) is Verdict.ACCEPTED
-    waited = PARAMS.pose_latency_s + PARAMS.max_measurement_lag_s
-    assert late.update_pose(t - 0.3 + LATENCY_S, 0.0, 0.0) is Verdict.TOO_OLD
-    assert late.update_pose(t - waited + LATENCY_S + 0.02, 0.0, 0.0) is Verdict.ACCEPTED
+    assert late.update_pose(t - 0.06 + LATENCY_S, 0.0, 0.0) is Verdict.TOO_OLD
+    assert late.update_pose(t + 0.001, 0.0, 0.0) is Verdict.ACCEPTED
     assert late.finite
+
+
+@pytest.mark.parametrize("step_s", [0.0, 0.002])
+def test_the_latency_may_grow_by_its_step_a_pose(step_s):
+    late = LatePoseEstimator(params=PARAMS, latency_step_s=step_s)
+    late.set_pose_latency(LATENCY_S + 0.05)
+    assert late.pose_latency_s == pytest.approx(LATENCY_S + step_s)
+    late.set_pose_latency(0.01)
+    assert late.pose_latency_s == 0.01
+    late.set_pose_latency(math.nan)
+    assert late.pose_latency_s == 0.01
+    late.set_pose_latency(-1.0)
+    assert late.pose_latency_s == 0.0
 
 
 def test_reset_drops_the_estimate_and_what_waited():
@@ -166,10 +180,11 @@ def test_the_car_is_placed_ahead_of_the_pose_by_the_distance_it_covered():
     assert pose.position(3, 45.0, 0.0, 0.0, ahead_m=1e3).arc_length_m == path.length_m
 
 
-def test_a_pose_100_ms_late_believed_is_tracked_as_one_without_latency():
+def test_a_pose_100_ms_late_believed_or_learnt_is_tracked_far_closer():
     """On the emulator: the 60 km/h lane change with the pose 100 ms late went 0.84 m wide
-    when the node took the pose as it arrived; believing the latency, 0.03 m (0.015 m
-    without latency)."""
+    when the node took the pose as it arrived; believing the latency, 0.03 m (0.015 m without
+    latency); learning it during the lane change (the tubesteer default), 0.12 m, and the
+    latency in use ends within 5 ms of the truth."""
     from controller.node.params import profile_defaults
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
@@ -177,10 +192,17 @@ def test_a_pose_100_ms_late_believed_is_tracked_as_one_without_latency():
 
     scenario = with_values(load_scenario("paper_60kph_mu04_nominal"),
                            {"sensors.pose_latency_s": 0.1})
-    base = profile_defaults("tubesteer")
-    believing = replace(base, estimator=replace(base.estimator, pose_latency_s=0.1))
+    learning = profile_defaults("tubesteer")
+    assert learning.pose_latency.enabled
+    believing = replace(learning, estimator=replace(learning.estimator, pose_latency_s=0.1))
     m = run_metrics(run_lockstep(scenario, RunSpec(), setup=believing))
     assert m["max_abs_e_y_m"] <= 0.05
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
-    unaware = run_metrics(run_lockstep(scenario, RunSpec(), setup=base))
-    assert unaware["max_abs_e_y_m"] >= 5 * m["max_abs_e_y_m"]
+    unaware = replace(learning, pose_latency=replace(learning.pose_latency, enabled=False))
+    alone = run_metrics(run_lockstep(scenario, RunSpec(), setup=unaware))
+    assert alone["max_abs_e_y_m"] >= 5 * m["max_abs_e_y_m"]
+    data = run_lockstep(scenario, RunSpec(), setup=learning)
+    learnt = run_metrics(data)
+    assert learnt["max_abs_e_y_m"] <= 0.5 * alone["max_abs_e_y_m"]
+    assert data.cycles[0].pose_latency_s == 0.0
+    assert data.cycles[-1].pose_latency_s == pytest.approx(0.1, abs=0.005)

@@ -22,6 +22,10 @@ from tools.study_cli import check_workers, run_parallel, study_parser, write_row
 _OFFSET = {"actuator.fault": "offset", "actuator.fault_at_s": 0.0}
 
 
+#: the controller without its online estimate of the pose's latency
+_NOT_LEARNT = {"controller.pose_latency.enabled": False}
+
+
 def _believed(latency_s: float) -> dict[str, object]:
     """The controller's belief of the pose's latency."""
     return {"controller.estimator.pose_latency_s": latency_s}
@@ -34,6 +38,8 @@ VARIANTS: dict[str, dict[str, object]] = {
     "pose 40 ms late": {"sensors.pose_latency_s": 0.04},
     "pose 60 ms late": {"sensors.pose_latency_s": 0.06},
     "pose 100 ms late": {"sensors.pose_latency_s": 0.1},
+    "pose 40 ms late, not learnt": {"sensors.pose_latency_s": 0.04, **_NOT_LEARNT},
+    "pose 100 ms late, not learnt": {"sensors.pose_latency_s": 0.1, **_NOT_LEARNT},
     "pose 40 ms late, believed": {"sensors.pose_latency_s": 0.04, **_believed(0.04)},
     "pose 100 ms late, believed": {"sensors.pose_latency_s": 0.1, **_believed(0.1)},
     "pose 40 ms late, believed 100 ms": {"sensors.pose_latency_s": 0.04, **_believed(0.1)},

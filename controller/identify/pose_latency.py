@@ -14,11 +14,12 @@ is the yaw rate's integral over the same window moved back by L,
 
 k the gyro's scale error and b its bias, fitted by linear least squares per recording for each
 L on a grid (0 to ``--max-latency`` in ``--step``); the L of least squared residual wins,
-refined by a parabola through it and its neighbours. Only the yaw rate's changes tell L apart
-(at a constant yaw rate every L fits alike): its one-sigma uncertainty is how far from it the
-squared residual grows by the residual's variance, and a recording that leaves it above
-``MAX_SIGMA_S`` is refused: drive lane changes or curves. Poses reported
-invalid (PoseStatus 0) and windows with a gap in the frames are left out.
+refined by a parabola through it and its neighbours (the node's online estimate,
+:mod:`controller.law.pose_latency_estimate`, is the same fit with forgetting). Only the yaw
+rate's changes tell L apart (at a constant yaw rate every L fits alike): its one-sigma
+uncertainty is how far from it the squared residual grows by the residual's variance, and a
+recording that leaves it above ``MAX_SIGMA_S`` is refused: drive lane changes or curves.
+Poses reported invalid (PoseStatus 0) and windows with a gap in the frames are left out.
 
 Output: ``[estimator] pose_latency_s`` as a controller parameter file, with the command, the
 uncertainty and the fit in a comment header.
@@ -42,6 +43,7 @@ from controller.identify.recording import (
     write_out,
 )
 from controller.law.estimator_params import MAX_POSE_LATENCY_S
+from controller.law.pose_latency_estimate import latency_sigma, refined_minimum
 from dbc.codec import VehicleDatabase, load_database
 
 SIGNALS = {"VehicleDynamics": ("YawRate",), "PoseHeading": ("PoseHeading", "PoseStatus")}
@@ -152,13 +154,11 @@ def fit_pose_latency(recordings: list[Headings], max_latency_s: float = 0.3,
         raise RecordingError("needs at least 10 windows of poses and VehicleDynamics frames "
                              f"{window_s:g} s long without a gap, found {windows}")
     best = int(np.argmin(cost))
-    # the parabola through the best and its neighbours
-    latency = float(grid[best])
-    if 0 < best < grid.size - 1:
-        a, b, _ = np.polyfit(grid[best - 1:best + 2], cost[best - 1:best + 2], 2)
-        if a > 0.0:
-            latency = float(np.clip(-b / (2.0 * a), grid[best - 1], grid[best + 1]))
-    sigma = _sigma(grid, cost, best, cost[best] / max(windows - 2 * len(recordings), 1))
+    latency = refined_minimum(grid, cost, best)
+    # The windows overlap, but their residual is mostly the noise of the headings at their two
+    # ends, which two windows share at most one of: taken as independent (on the emulator, 6
+    # seeds at 60 ms: spread 1.2-1.6 ms, this sigma 1.8-2.8 ms)
+    sigma = latency_sigma(grid, cost, best, cost[best] / max(windows - 2 * len(recordings), 1))
     fit = LatencyFit(latency, sigma, math.sqrt(cost[best] / windows),
                      math.sqrt(cost[0] / windows), windows, grid, cost)
     if not sigma <= MAX_SIGMA_S:
@@ -166,35 +166,6 @@ def fit_pose_latency(recordings: list[Headings], max_latency_s: float = 0.3,
                              f"{latency * 1e3:.0f} ms): the yaw rate changes too little in "
                              "these recordings; drive lane changes or curves")
     return fit
-
-
-def _sigma(grid: np.ndarray, cost: np.ndarray, best: int, variance: float) -> float:
-    """The one-sigma uncertainty [s] of the latency: how far from the best the squared residual
-    grows by the residual's variance (Delta chi^2 = 1), the farther side of the two (the one
-    side at L = 0, a bound); infinite if the grid's top end is within. The windows overlap,
-    but their residual is mostly the noise of the headings at their two ends, which two windows
-    share at most one of: taken as independent (on the emulator, 6 seeds at 60 ms: spread
-    1.2 ms, this sigma 1.8-3.2 ms)."""
-    within = cost - cost[best] <= variance
-    hi = best
-    while hi + 1 < grid.size and within[hi + 1]:
-        hi += 1
-    if hi == grid.size - 1:
-        return math.inf
-    lo = best
-    while lo > 0 and within[lo - 1]:
-        lo -= 1
-
-    def crossing(k: int, outside: int) -> float:
-        """Where the cost crosses the level between grid points k (within) and outside."""
-        level = cost[best] + variance
-        f = (level - cost[k]) / (cost[outside] - cost[k])
-        return float(grid[k] + f * (grid[outside] - grid[k]))
-
-    sigma = crossing(hi, hi + 1) - grid[best]
-    if lo > 0:
-        sigma = max(sigma, grid[best] - crossing(lo, lo - 1))
-    return float(sigma)
 
 
 def latency_toml(fit: LatencyFit, command: str, recordings: int) -> str:

@@ -13,9 +13,12 @@ one the node reads, is a copy of ``taken`` that has had the queue's calls after 
 now from every measurement, the same as a filter that had each at the time it was taken.
 A pose arriving at t: the queue's calls up to t - L go into ``taken``, then the pose at t - L,
 then ``current`` is copied from ``taken`` again and the rest of the queue replayed into it
-(about 30 us a call here: at L = 40 ms some ten calls a pose). A call that waited longer than
-L + ``max_measurement_lag_s`` (the poses stopped) goes into ``taken`` anyway; a pose taken
-before it is then refused as too old, as the filter refuses any reordered measurement.
+(30-100 us a call here: at L = 40 ms some fifteen calls a pose). A call older than L, and the
+most L may grow by from one pose to the next (``latency_step_s``: the online estimate's step,
+:mod:`controller.law.pose_latency_estimate`; 0 for a fixed belief), comes before every pose
+still to arrive: it goes into ``taken`` at once. A pose taken before a call already there (a
+belief that moved faster) is refused as too old, as the filter refuses any reordered
+measurement.
 
 Counters and verdicts are ``current``'s: each measurement counted once, as last fused.
 Times [s] on the node's clock, the arrival's for every call.
@@ -23,27 +26,41 @@ Times [s] on the node's clock, the arrival's for every call.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 
 from controller.law.estimator import ErrorStateEstimator
 from controller.law.estimator_counters import EstimatorSnapshot, Verdict
-from controller.law.estimator_params import EstimatorParams
+from controller.law.estimator_params import MAX_POSE_LATENCY_S, EstimatorParams
 from controller.law.model import VehicleParams
 
 
 class LatePoseEstimator:
-    """:class:`ErrorStateEstimator`'s interface for a pose ``params.pose_latency_s`` old when
-    it arrives (see the module docstring); ``update_pose`` takes the pose's arrival time."""
+    """:class:`ErrorStateEstimator`'s interface for a pose :attr:`pose_latency_s` old when it
+    arrives (see the module docstring); ``update_pose`` takes the pose's arrival time."""
 
     def __init__(self, vehicle: VehicleParams | None = None,
-                 params: EstimatorParams | None = None) -> None:
+                 params: EstimatorParams | None = None, latency_step_s: float = 0.0) -> None:
         self._taken = ErrorStateEstimator(vehicle, params)
         self.params = self._taken.params
         self._current = self._taken.copy()
         self._queue: deque[tuple[float, str, tuple[float, ...]]] = deque()
-        self._wait_s = self.params.pose_latency_s + self.params.max_measurement_lag_s
+        self.pose_latency_s = self.params.pose_latency_s
+        """The latency [s] of the next pose (``params.pose_latency_s`` at first)."""
+        if not 0.0 <= latency_step_s <= MAX_POSE_LATENCY_S:
+            raise ValueError(f"latency_step_s must be in [0, {MAX_POSE_LATENCY_S}] s, got "
+                             f"{latency_step_s!r}")
+        self._step_s = latency_step_s
+
+    def set_pose_latency(self, latency_s: float) -> None:
+        """The latency [s] of the poses from the next on: at most ``latency_step_s`` more
+        than the one before (a larger step is cut to it), never below 0 or beyond
+        MAX_POSE_LATENCY_S; not a number changes nothing."""
+        if math.isfinite(latency_s):
+            self.pose_latency_s = min(max(latency_s, 0.0), self.pose_latency_s + self._step_s,
+                                      MAX_POSE_LATENCY_S)
 
     @property
     def filters(self) -> tuple[ErrorStateEstimator, ErrorStateEstimator]:
@@ -109,9 +126,9 @@ class LatePoseEstimator:
     def update_pose(self, t_s: float, e_y_m: float | None = None, e_psi_rad: float | None = None,
                     *, e_y_std_m: float | None = None,
                     e_psi_std_rad: float | None = None) -> Verdict:
-        """Fuse a pose that arrived at ``t_s``, taken ``pose_latency_s`` before (the rest as
-        :meth:`ErrorStateEstimator.update_pose`)."""
-        taken_s = t_s - self.params.pose_latency_s
+        """Fuse a pose that arrived at ``t_s``, taken :attr:`pose_latency_s` before (the rest
+        as :meth:`ErrorStateEstimator.update_pose`)."""
+        taken_s = t_s - self.pose_latency_s
         self._catch_up(taken_s)
         verdict = self._taken.update_pose(taken_s, e_y_m, e_psi_rad, e_y_std_m=e_y_std_m,
                                           e_psi_std_rad=e_psi_std_rad)
@@ -124,7 +141,8 @@ class LatePoseEstimator:
     def _call(self, t_s: float, name: str, args: tuple[float, ...]) -> Verdict:
         verdict = getattr(self._current, name)(t_s, *args)
         self._queue.append((t_s, name, args))
-        self._catch_up(t_s - self._wait_s)
+        # before every pose still to come (see the module docstring)
+        self._catch_up(t_s - self.pose_latency_s - self._step_s)
         return verdict
 
     def _catch_up(self, until_s: float) -> None:

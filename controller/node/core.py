@@ -45,8 +45,6 @@ from collections import Counter
 import can
 import numpy as np
 
-from controller.law.estimator import ErrorStateEstimator
-from controller.law.late_pose import LatePoseEstimator
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
@@ -61,6 +59,7 @@ from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next
 from controller.node.params import ControllerParams, profile_defaults
 from controller.node.pose_input import POSE_STATUS_INVALID, PoseInput
 from controller.node.pose_jump import pose_jumped
+from controller.node.pose_latency import PoseLatency
 from controller.node.profile_law import steering_law
 from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
@@ -105,11 +104,9 @@ class ControllerCore:
         self.monitor = InputMonitor(self.db, self.setup.node.stale_after_cycles)
         #: the profile's steering law (``mpc``: the paper profile's TubeMpc, built if not given)
         self.law: SteeringLaw = steering_law(self.setup, mpc)
-        #: the localisation's latency the node believes [s] (EstimatorParams.pose_latency_s)
-        self._pose_latency_s = self.setup.estimator.pose_latency_s
-        estimator = LatePoseEstimator if self._pose_latency_s > 0.0 else ErrorStateEstimator
-        self.estimator: ErrorStateEstimator | LatePoseEstimator = estimator(
-            self.setup.vehicle, self.setup.estimator)
+        #: the localisation's latency: believed, or learnt while the car drives
+        self.pose_latency = PoseLatency(self.setup.estimator, self.setup.pose_latency)
+        self.estimator = self.pose_latency.filter(self.setup.vehicle, self.setup.estimator)
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
@@ -180,6 +177,7 @@ class ControllerCore:
         self._speed_mps = d.values["VehicleSpeed"]
         self._yaw_rate = d.values["YawRate"]
         self.yaw_check.on_yaw_rate(now_s, self._yaw_rate)
+        self.pose_latency.on_yaw_rate(now_s, self._yaw_rate)
         kappa = self._curvature()
         if self._speed_mps > 0.0:
             self.estimator.update_yaw_rate(now_s, self._yaw_rate, self._speed_mps, kappa)
@@ -222,7 +220,7 @@ class ControllerCore:
         # projected now, not when the heading completes the pose: off the latency path; the
         # car is ahead of where the pose was taken by what it covered in the latency
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
-        pos = self.pose.position(d.counter, x, y, now_s, speed * self._pose_latency_s)
+        pos = self.pose.position(d.counter, x, y, now_s, self.pose_latency.ahead_m(speed))
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where the car is), so that the heading only has to be fused
         self._predict(now_s, pos.curvature_1pm)
@@ -238,15 +236,14 @@ class ControllerCore:
         proj = pos.projection
         if self.pose.status == POSE_STATUS_INVALID:
             return
-        self._check_pose = (pos.t_s - self._pose_latency_s, psi,
-                            d.values["PoseStdDevHeading"])
+        self._check_pose = (pos.t_s, psi, d.values["PoseStdDevHeading"])
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
         # rate that came between the two halves, at most a frame time later): never before a
         # fused measurement, which would make the pose a reordered one, refused as too old
         # (a late pose's filter puts every measurement in its place itself)
         pose_time = pos.t_s
         filter_time = self.estimator.time_s
-        if pose_time < filter_time <= now_s and not self._pose_latency_s:
+        if pose_time < filter_time <= now_s and not self.pose_latency.late:
             pose_time = filter_time
         p = self.setup.estimator
         std_ey, std_epsi = self.pose.error_stds(
@@ -295,8 +292,10 @@ class ControllerCore:
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
         pending). Never raises (as :meth:`step`)."""
         pending, self._pending = self._pending, None
-        if self._check_pose is not None:  # after the command: the check is not urgent
-            self.yaw_check.on_pose(*self._check_pose)
+        if self._check_pose is not None:  # after the command: neither is urgent
+            arrived_s, psi, std = self._check_pose
+            self.yaw_check.on_pose(arrived_s - self.pose_latency.latency_s, psi, std)
+            self.pose_latency.on_pose(arrived_s, psi)
             self._check_pose = None
         if pending is None:
             return []
@@ -313,6 +312,7 @@ class ControllerCore:
             self.counts["learning_errors"] += 1
         try:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
+            fields["pose_latency_s"] = self.pose_latency.latency_s
             fields["understeer_gradient_rad_per_mps2"] = \
                 self.law.understeer_gradient_rad_per_mps2
             model = self.law.model_vehicle
@@ -375,6 +375,7 @@ class ControllerCore:
         self.estimator.reset()
         self.pose.forget_times()
         self.yaw_check.reset()
+        self.pose_latency.reset()
         self._check_pose = None
         self.law.reset()
         self._plan_hold = []

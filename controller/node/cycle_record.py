@@ -36,6 +36,9 @@ class CycleRecord:
     #: the actuator dead time the law compensates [s] (the online estimate; NaN for a law
     #: without one)
     dead_time_s: float = math.nan
+    #: the pose's latency the node takes the poses with [s] (the belief, then the online
+    #: estimate)
+    pose_latency_s: float = math.nan
     #: the car's understeer gradient the law's model is scaled to [rad/(m/s^2)] (the online
     #: estimate; NaN for a law without one)
     understeer_gradient_rad_per_mps2: float = math.nan
@@ -58,7 +61,7 @@ class CycleRecord:
             "curvature_1pm": self.curvature_1pm, "estimate": self.estimate.tolist(),
             "covariance_diag": self.covariance_diag.tolist(),
             "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
-            "dead_time_s": self.dead_time_s,
+            "dead_time_s": self.dead_time_s, "pose_latency_s": self.pose_latency_s,
             "understeer_gradient_rad_per_mps2": self.understeer_gradient_rad_per_mps2,
             "model_understeer_gradient_rad_per_mps2":
                 self.model_understeer_gradient_rad_per_mps2,

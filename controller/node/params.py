@@ -26,6 +26,7 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
     [mpc.grid]                # SpeedGrid
 
     [estimator]               # controller.law.estimator.EstimatorParams
+    [pose_latency]            # controller.law.pose_latency_estimate.PoseLatencyEstimateConfig
     [preview]                 # controller.law.preview.PreviewParams
     [blend]                   # controller.law.preview.SteeringBlend (eq. 36)
     [limits]                  # controller.law.limiter.SteeringLimits
@@ -63,6 +64,7 @@ from controller.law.limiter import SteeringLimits
 from controller.law.lookahead_config import MAX_HORIZON, LookaheadConfig
 from controller.law.model import VehicleParams
 from controller.law.mpc_config import PROFILE_TUBES, MpcConfig, TubeKind
+from controller.law.pose_latency_estimate import PoseLatencyEstimateConfig
 from controller.law.preview import PreviewParams, SteeringBlend
 from controller.node.authentication import SecOcParams
 from controller.node.modes import NodeConfig
@@ -75,13 +77,15 @@ class ParamsError(ValueError):
 @dataclass(frozen=True)
 class ControllerParams:
     """Everything a controller node is built from, and a parameter file sets: the car, the
-    disturbance set W, the MPC, the estimator, the preview and its blend, the final limiter's
-    limits, the node's supervision and the files of its command authentication."""
+    disturbance set W, the MPC, the estimator and its estimate of the pose's latency, the
+    preview and its blend, the final limiter's limits, the node's supervision and the files of
+    its command authentication."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     disturbance: Disturbance = field(default_factory=DisturbanceBox)
     mpc: MpcConfig = field(default_factory=MpcConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    pose_latency: PoseLatencyEstimateConfig = field(default_factory=PoseLatencyEstimateConfig)
     preview: PreviewParams = field(default_factory=PreviewParams)
     blend: SteeringBlend = field(default_factory=SteeringBlend)
     limits: SteeringLimits = field(default_factory=SteeringLimits)
@@ -121,6 +125,12 @@ class ControllerParams:
                              f"lookahead.dead_time.max_dead_time_s "
                              f"({estimate.max_dead_time_s!r} s), the longest the estimate "
                              f"considers")
+        latency = self.pose_latency
+        if latency.enabled and self.estimator.pose_latency_s > latency.max_latency_s:
+            raise ValueError(f"estimator.pose_latency_s ({self.estimator.pose_latency_s!r} s) "
+                             f"is beyond pose_latency.max_latency_s "
+                             f"({latency.max_latency_s!r} s), the longest the estimate "
+                             f"considers")
         # the paper MPC's own check has no upper bound: N = 100000 asked for 5.7 GB before
         # the bus was opened; both profiles' horizons share the tubesteer MPC's bound
         if self.mpc.horizon > MAX_HORIZON:
@@ -140,6 +150,8 @@ TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
                                       soft_gate_after=3)
 #: The tubesteer profile's node: the accelerometer fused, for the tyres' disturbance.
 TUBESTEER_NODE = NodeConfig(fuse_lateral_acceleration=True)
+#: The tubesteer profile learns the pose's latency while the car drives.
+TUBESTEER_POSE_LATENCY = PoseLatencyEstimateConfig(enabled=True)
 
 
 def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
@@ -149,7 +161,8 @@ def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
         return ControllerParams()
     if profile == "tubesteer":
         return ControllerParams(mpc=MpcConfig(profile="tubesteer"),
-                                estimator=TUBESTEER_ESTIMATOR, node=TUBESTEER_NODE)
+                                estimator=TUBESTEER_ESTIMATOR, node=TUBESTEER_NODE,
+                                pose_latency=TUBESTEER_POSE_LATENCY)
     raise ParamsError(f"mpc.profile: expected one of tubesteer, paper, got {profile!r}")
 
 
