@@ -102,3 +102,36 @@ def test_a_log_without_poses_is_refused_by_name(tmp_path, capsys):
     assert controller_main(["identify-pose-latency", str(log), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "PoseHeading" in err[0] and not out.exists()
+
+
+def _log(path, h: Headings, copies: int = 1) -> None:
+    """``h`` as bus frames in a python-can log (the gyro from the integral's differences),
+    each frame written ``copies`` times (two channels, or a transmit echo)."""
+    import can
+
+    from dbc.codec import Sender, load_database
+
+    sender = Sender(load_database())
+    rates = np.diff(h.yaw_integral_rad) / np.diff(h.gyro_t_s)
+    frames = [(t, "VehicleDynamics", {"VehicleSpeed": 20.0, "YawRate": r, "LatAccel": 0.0})
+              for t, r in zip(h.gyro_t_s[1:], rates, strict=True)]
+    frames += [(t, "PoseHeading", {"PoseStatus": 1, "PoseHeading": psi % math.tau,
+                                   "PoseStdDevXY": 0.02, "PoseStdDevHeading": 0.002})
+               for t, psi in zip(h.pose_t_s, h.heading_rad, strict=True)]
+    with can.Logger(str(path)) as logger:
+        for t, name, values in sorted(frames, key=lambda f: f[0]):
+            msg = sender.pack(name, values, timestamp=float(t))
+            for _ in range(copies):
+                logger(msg)
+
+
+def test_a_log_with_every_frame_twice_reads_as_one_with_every_frame_once(tmp_path, capsys):
+    h = _headings(0.05, _weaving, seconds=8.0)
+    results = []
+    for copies in (1, 2):
+        log = tmp_path / f"drive{copies}.asc"
+        _log(log, h, copies)
+        out = tmp_path / f"p{copies}.toml"
+        assert controller_main(["identify-pose-latency", str(log), "--out", str(out)]) == 0
+        results.append(parse_params(out.read_text()).estimator.pose_latency_s)
+    assert results[0] == results[1] == pytest.approx(0.05, abs=0.006)

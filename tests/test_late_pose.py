@@ -23,10 +23,12 @@ PARAMS = replace(TUBESTEER_ESTIMATOR, pose_latency_s=LATENCY_S)
 SPEED_MPS = 20.0
 
 
-def _drive(duration_s: float, seed: int = 3) -> list[tuple[float, int, str, tuple, dict]]:
+def _drive(duration_s: float, seed: int = 3,
+           between: bool = False) -> list[tuple[float, int, str, tuple, dict]]:
     """The node's calls of a car weaving on a curve, as (arrival time, order, method, args,
     kwargs): VehicleDynamics at 100 Hz (yaw rate, lateral acceleration), a prediction at each
-    pose's position frame and each cycle, the pose at 50 Hz."""
+    pose's position frame and each cycle, the pose at 50 Hz (at its position frame's time);
+    ``between``: a yaw rate comes between the pose's two frames."""
     rng = np.random.default_rng(seed)
     calls = []
     for k in range(round(duration_s / 0.01)):
@@ -42,6 +44,9 @@ def _drive(duration_s: float, seed: int = 3) -> list[tuple[float, int, str, tupl
             e_y = 0.1 * math.sin(2.0 * tp) + 0.02 * rng.standard_normal()
             e_psi = 0.01 * math.cos(2.0 * tp) + 0.002 * rng.standard_normal()
             calls.append((tp, 0, "predict_to", (SPEED_MPS, kappa, steer), {}))
+            calls.append((tp, 0, "expect_pose", (), {}))
+            if between:
+                calls.append((tp + 0.0015, 0, "update_yaw_rate", (r, SPEED_MPS, kappa), {}))
             calls.append((tp, 1, "update_pose", (e_y, e_psi), {"e_y_std_m": 0.02}))
             calls.append((tp + 0.002, 0, "predict_to", (SPEED_MPS, kappa, steer), {}))
     return calls
@@ -51,15 +56,18 @@ def _in_order(calls) -> ErrorStateEstimator:
     """A filter that had every call at the time it was taken (a pose LATENCY_S before it
     arrived)."""
     taken = sorted(((t - LATENCY_S if name == "update_pose" else t), i, name, args, kw)
-                   for i, (t, _, name, args, kw) in enumerate(calls))
+                   for i, (t, _, name, args, kw) in enumerate(calls) if name != "expect_pose")
     f = ErrorStateEstimator(params=PARAMS)
     for t, _, name, args, kw in taken:
         getattr(f, name)(t, *args, **kw)
     return f
 
 
-def test_a_late_pose_gives_the_estimate_of_every_measurement_fused_when_it_was_taken():
-    calls = _drive(0.8)
+@pytest.mark.parametrize("between", [False, True])
+def test_a_late_pose_gives_the_estimate_of_every_measurement_fused_when_it_was_taken(between):
+    """Also with a yaw rate between a pose's two frames (a VehicleDynamics frame may win the
+    bus between them): the pose's time is its first frame's, and what came after waits."""
+    calls = _drive(0.8, between=between)
     late = LatePoseEstimator(params=PARAMS)
     compared = 0
     for n, (t, _, name, args, kw) in enumerate(calls):
@@ -71,10 +79,12 @@ def test_a_late_pose_gives_the_estimate_of_every_measurement_fused_when_it_was_t
             np.testing.assert_array_equal(P, P_ref)
             compared += 1
     assert compared >= 35
+    assert late.snapshot().pose.too_old == 0
     # and it is not the filter that fuses the pose when it arrives
     plain = ErrorStateEstimator(params=PARAMS)
     for t, _, name, args, kw in calls:
-        getattr(plain, name)(t, *args, **kw)
+        if name != "expect_pose":
+            getattr(plain, name)(t, *args, **kw)
     assert not np.allclose(plain.state(), late.state(), rtol=0.0, atol=1e-6)
 
 
@@ -121,20 +131,37 @@ def test_the_latency_may_grow_by_its_step_a_pose(step_s):
     assert late.pose_latency_s == 0.0
 
 
-def test_reset_drops_the_estimate_and_what_waited():
+def test_reset_drops_the_estimate_and_keeps_the_counts():
     late = LatePoseEstimator(params=PARAMS)
     for t, _, name, args, kw in _drive(0.3):
         getattr(late, name)(t, *args, **kw)
+    yaw_rate = late.update_yaw_rate(late.time_s + 0.001, 0.08, SPEED_MPS, 0.004)
+    before = late.snapshot().yaw_rate
     late.reset()
+    after = late.snapshot().yaw_rate
+    assert yaw_rate is not Verdict.INVALID
+    assert (after.accepted, after.gated) == (before.accepted, before.gated)
     assert not late.initialised
     assert late.update_pose(1.0, 0.1, 0.0) is Verdict.ACCEPTED  # initialises again
     assert late.initialised and late.time_s == pytest.approx(1.0 - LATENCY_S, abs=1e-4)
 
 
+def test_a_time_that_is_not_a_number_is_refused_and_holds_nothing_up():
+    late = LatePoseEstimator(params=PARAMS)
+    calls = _drive(0.6)
+    for n, (t, _, name, args, kw) in enumerate(calls):
+        getattr(late, name)(t, *args, **kw)
+        if n == 40:
+            assert late.update_yaw_rate(math.nan, 0.08, SPEED_MPS, 0.004) is Verdict.INVALID
+    np.testing.assert_array_equal(late.state(), _in_order(calls).state())
+    assert late.snapshot().yaw_rate.invalid == 1
+
+
 def test_a_copy_of_the_filter_is_a_filter_of_its_own():
     f = ErrorStateEstimator(params=PARAMS)
     for t, _, name, args, kw in _drive(0.3):
-        getattr(f, name)(t, *args, **kw)
+        if name != "expect_pose":
+            getattr(f, name)(t, *args, **kw)
     g = f.copy()
     x, P = f.estimate()
     before = f.snapshot()

@@ -103,3 +103,10 @@ def test_the_minimum_and_its_uncertainty_of_a_parabola():
     assert latency_sigma(grid, cost, best, 1.0) == pytest.approx(1 / math.sqrt(2e4), rel=0.05)
     assert latency_sigma(grid, np.full(50, 3.0), 10, 1.0) == math.inf
     assert refined_minimum(grid, cost, 0) == 0.0
+
+
+def test_a_window_beyond_5_s_is_refused():
+    """(the frames of a window are kept: a bound on the memory)"""
+    with pytest.raises(ValueError, match="window_s"):
+        PoseLatencyEstimateConfig(window_s=5.001)
+    assert PoseLatencyEstimateConfig(window_s=5.0).window_s == 5.0

@@ -44,7 +44,6 @@ from pathlib import Path
 import can
 import numpy as np
 
-from controller.law.estimator_params import MAX_POSE_LATENCY_S
 from controller.law.mpc_config import PROFILES
 from controller.law.path import ReferencePath
 from controller.node.clock import run_loop
@@ -274,8 +273,11 @@ def main(argv: list[str] | None = None) -> int:
                              "filter alone; above 0 it replays the measurements since a pose)")
     parser.add_argument("--json", default="bench/loop.json", help="where to write the results")
     args = parser.parse_args(argv)
-    if not 0.0 <= args.pose_latency_s <= MAX_POSE_LATENCY_S:  # (NaN too)
-        parser.error(f"--pose-latency-s must be in [0, {MAX_POSE_LATENCY_S}] s")
+    base = profile_defaults(args.profile)
+    try:  # the profile may bound it below the filter's own limit (its estimate's candidates)
+        replace(base, estimator=replace(base.estimator, pose_latency_s=args.pose_latency_s))
+    except ValueError as exc:
+        parser.error(f"--pose-latency-s {args.pose_latency_s}: {exc}")
     if not (math.isfinite(args.frame_time_s) and 0.0 <= args.frame_time_s < 0.1 * min(
             args.period_s or [0.005])):
         parser.error("--frame-time-s must be >= 0 and well within the period")

@@ -2,7 +2,7 @@
 took its pose, from bus frames.
 
     python -m controller identify-pose-latency RECORDING... --out p.toml [--dbc FILE]
-                                               [--max-latency S] [--step S] [--window S]
+                                               [--max-latency 0.2] [--step S] [--window S]
 
 Model: a PoseHeading frame stamped t holds the heading the car had at t - L; VehicleDynamics'
 YawRate is the car's yaw rate when its frame is stamped (the controller takes it so: L is the
@@ -43,10 +43,17 @@ from controller.identify.recording import (
     write_out,
 )
 from controller.law.estimator_params import MAX_POSE_LATENCY_S
-from controller.law.pose_latency_estimate import latency_sigma, refined_minimum
+from controller.law.pose_latency_estimate import (
+    PoseLatencyEstimateConfig,
+    latency_sigma,
+    refined_minimum,
+)
 from dbc.codec import VehicleDatabase, load_database
 
 SIGNALS = {"VehicleDynamics": ("YawRate",), "PoseHeading": ("PoseHeading", "PoseStatus")}
+#: the default longest latency tried [s]: the tubesteer node's estimate's (a belief beyond
+#: its candidates is refused)
+MAX_LATENCY_S = PoseLatencyEstimateConfig().max_latency_s
 #: PoseHeading.PoseStatus of a pose the localisation does not vouch for
 POSE_INVALID = 0
 #: the largest one-sigma uncertainty [s] of a latency that is written out
@@ -85,11 +92,22 @@ class LatencyFit:
 def read_headings(path: str, db: VehicleDatabase | None = None) -> Headings:
     """The yaw rate and the pose headings of any log python-can reads."""
     frames = read_signals(path, SIGNALS, db)
-    dyn, pose = frames["VehicleDynamics"], frames["PoseHeading"]
+    # a frame logged twice (two channels, a transmit echo) is one frame: the first of a stamp
+    dyn, pose = (_one_per_stamp(frames[m], path, m) for m in ("VehicleDynamics", "PoseHeading"))
     t, r = dyn[:, 0], dyn[:, 1]
     integral = np.concatenate(([0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * np.diff(t))))
     valid = pose[:, 2] != POSE_INVALID
     return Headings(path, t, integral, pose[valid, 0], np.unwrap(pose[valid, 1]))
+
+
+def _one_per_stamp(rows: np.ndarray, path: str, message: str) -> np.ndarray:
+    """``rows`` (time-sorted, the stamp first) with one row per time stamp; RecordingError
+    unless at least two are left."""
+    _, first = np.unique(rows[:, 0], return_index=True)
+    if first.size < 2:
+        raise RecordingError(f"{path}: needs {message} frames at two times or more, found "
+                             f"{first.size}")
+    return rows[np.sort(first)]
 
 
 def _windows(h: Headings, window_s: float, max_latency_s: float) -> tuple[np.ndarray,
@@ -126,19 +144,20 @@ def check_grid(max_latency_s: float, step_s: float, window_s: float) -> None:
         raise ValueError(f"--window must be in [0.05, 5] s, got {window_s!r}")
 
 
-def fit_pose_latency(recordings: list[Headings], max_latency_s: float = 0.3,
+def fit_pose_latency(recordings: list[Headings], max_latency_s: float = MAX_LATENCY_S,
                      step_s: float = 0.002, window_s: float = 0.5) -> LatencyFit:
     """The latency of least squared residual (see the module docstring); RecordingError if
     the recordings hold too few windows or leave it uncertain by more than MAX_SIGMA_S."""
     check_grid(max_latency_s, step_s, window_s)
-    grid = step_s * np.arange(round(max_latency_s / step_s) + 1)
+    grid = step_s * np.arange(math.floor(max_latency_s / step_s + 1e-9) + 1)
     cost = np.zeros(grid.size)
     windows = 0
+    used = 0
     for h in recordings:
         i, j = _windows(h, window_s, max_latency_s)
         if i.size < 10:
             continue
-        windows += i.size
+        costs = np.zeros(grid.size)
         t_i, t_j = h.pose_t_s[i], h.pose_t_s[j]
         turned = h.heading_rad[j] - h.heading_rad[i]
         for n, latency in enumerate(grid):
@@ -147,18 +166,22 @@ def fit_pose_latency(recordings: list[Headings], max_latency_s: float = 0.3,
             design = np.column_stack((integral, t_j - t_i))
             _, residual, rank, _ = np.linalg.lstsq(design, turned, rcond=None)
             if rank < 2 or residual.size == 0:
-                raise RecordingError(f"{h.source}: the heading does not change against the "
-                                     "yaw rate (a car standing still?)")
-            cost[n] += float(residual[0])
+                break  # the heading does not change against the yaw rate: a car standing still
+            costs[n] = float(residual[0])
+        else:
+            cost += costs
+            windows += i.size
+            used += 1
     if windows < 10:
         raise RecordingError("needs at least 10 windows of poses and VehicleDynamics frames "
-                             f"{window_s:g} s long without a gap, found {windows}")
+                             f"{window_s:g} s long without a gap, in which the heading changes "
+                             f"with the yaw rate, found {windows}")
     best = int(np.argmin(cost))
     latency = refined_minimum(grid, cost, best)
     # The windows overlap, but their residual is mostly the noise of the headings at their two
     # ends, which two windows share at most one of: taken as independent (on the emulator, 6
     # seeds at 60 ms: spread 1.2-1.6 ms, this sigma 1.8-2.8 ms)
-    sigma = latency_sigma(grid, cost, best, cost[best] / max(windows - 2 * len(recordings), 1))
+    sigma = latency_sigma(grid, cost, best, cost[best] / max(windows - 2 * used, 1))
     fit = LatencyFit(latency, sigma, math.sqrt(cost[best] / windows),
                      math.sqrt(cost[0] / windows), windows, grid, cost)
     if not sigma <= MAX_SIGMA_S:
@@ -191,8 +214,9 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_log_arguments(parser, "[estimator] pose_latency_s")
-    parser.add_argument("--max-latency", type=float, default=0.3, metavar="S",
-                        help="largest latency tried [s] (default 0.3)")
+    parser.add_argument("--max-latency", type=float, default=MAX_LATENCY_S, metavar="S",
+                        help=f"largest latency tried [s] (default {MAX_LATENCY_S:g}, the "
+                             "longest the tubesteer node's estimate considers)")
     parser.add_argument("--step", type=float, default=0.002, metavar="S",
                         help="latency grid step [s] (default 0.002)")
     parser.add_argument("--window", type=float, default=0.5, metavar="S",
@@ -205,7 +229,7 @@ def command_line(args: argparse.Namespace) -> str:
              "--out", args.out]
     if args.dbc:
         parts += ["--dbc", args.dbc]
-    for flag, value, default in (("--max-latency", args.max_latency, 0.3),
+    for flag, value, default in (("--max-latency", args.max_latency, MAX_LATENCY_S),
                                  ("--step", args.step, 0.002),
                                  ("--window", args.window, 0.5)):
         if value != default:

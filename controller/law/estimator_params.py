@@ -114,7 +114,9 @@ class EstimatorParams:
       a pose was taken (the pose frames carry no time of their own). 0: as it arrives, the
       filter alone. Above 0 the node fuses every measurement in the order it was taken
       (:class:`controller.law.late_pose.LatePoseEstimator`) and places the car on the path
-      ahead of the pose by the distance covered in the latency. At most 0.5 s.
+      ahead of the pose by the distance covered in the latency, for the road's curvature (the
+      paper profile's preview still starts from the pose). At most 0.5 s; the tubesteer
+      profile learns it from there (:mod:`controller.node.pose_latency`).
     * ``max_measurement_lag_s``: a measurement older than the filter time by at most this much is
       fused at its own time (see :class:`ErrorStateEstimator`); an older one is refused as too
       old. 50 ms is two and a half pose cycles.

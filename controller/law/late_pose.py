@@ -16,7 +16,9 @@ then ``current`` is copied from ``taken`` again and the rest of the queue replay
 (30-100 us a call here: at L = 40 ms some fifteen calls a pose). A call older than L, and the
 most L may grow by from one pose to the next (``latency_step_s``: the online estimate's step,
 :mod:`controller.law.pose_latency_estimate`; 0 for a fixed belief), comes before every pose
-still to arrive: it goes into ``taken`` at once. A pose taken before a call already there (a
+still to arrive: it goes into ``taken`` at once, but for a pose whose first half (PosePosition,
+whose arrival is the pose's time) has come and its second not yet (:meth:`expect_pose`): a
+VehicleDynamics frame may come between the two. A pose taken before a call already there (a
 belief that moved faster) is refused as too old, as the filter refuses any reordered
 measurement.
 
@@ -49,6 +51,7 @@ class LatePoseEstimator:
         self._queue: deque[tuple[float, str, tuple[float, ...]]] = deque()
         self.pose_latency_s = self.params.pose_latency_s
         """The latency [s] of the next pose (``params.pose_latency_s`` at first)."""
+        self._pending_s = math.nan  # a pose's first half waiting for its second (its arrival)
         if not 0.0 <= latency_step_s <= MAX_POSE_LATENCY_S:
             raise ValueError(f"latency_step_s must be in [0, {MAX_POSE_LATENCY_S}] s, got "
                              f"{latency_step_s!r}")
@@ -98,10 +101,11 @@ class LatePoseEstimator:
         return self._current.snapshot()
 
     def reset(self) -> None:
-        """Drop the estimate and the calls waiting (counters are kept)."""
+        """Drop the estimate (counters are kept: the calls waiting are counted first)."""
+        self._catch_up(math.inf)
         self._taken.reset()
-        self._current.reset()
-        self._queue.clear()
+        self._current = self._taken.copy()
+        self._pending_s = math.nan
 
     def set_vehicle(self, vehicle: VehicleParams, steering_rad: float) -> None:
         """:meth:`ErrorStateEstimator.set_vehicle` on both filters: the calls waiting are
@@ -123,11 +127,18 @@ class LatePoseEstimator:
         return self._call(t_s, "update_lateral_acceleration",
                           (lateral_acceleration_mps2, speed_mps, curvature_1pm, steering_rad))
 
+    def expect_pose(self, t_s: float) -> None:
+        """A pose's first half arrived at ``t_s``: until its pose (or the next first half)
+        comes, no call from after the time it was taken goes into ``taken``, whatever comes
+        between the two halves."""
+        self._pending_s = t_s
+
     def update_pose(self, t_s: float, e_y_m: float | None = None, e_psi_rad: float | None = None,
                     *, e_y_std_m: float | None = None,
                     e_psi_std_rad: float | None = None) -> Verdict:
         """Fuse a pose that arrived at ``t_s``, taken :attr:`pose_latency_s` before (the rest
         as :meth:`ErrorStateEstimator.update_pose`)."""
+        self._pending_s = math.nan
         taken_s = t_s - self.pose_latency_s
         self._catch_up(taken_s)
         verdict = self._taken.update_pose(taken_s, e_y_m, e_psi_rad, e_y_std_m=e_y_std_m,
@@ -140,9 +151,18 @@ class LatePoseEstimator:
 
     def _call(self, t_s: float, name: str, args: tuple[float, ...]) -> Verdict:
         verdict = getattr(self._current, name)(t_s, *args)
+        if not math.isfinite(t_s):
+            # refused by both filters alike (counted once: ``current`` is copied from ``taken``
+            # at the next pose); queued, it would hold up every call behind it
+            getattr(self._taken, name)(t_s, *args)
+            return verdict
         self._queue.append((t_s, name, args))
-        # before every pose still to come (see the module docstring)
-        self._catch_up(t_s - self.pose_latency_s - self._step_s)
+        # before every pose still to come (see the module docstring), the one whose first half
+        # has come among them
+        until = t_s - self.pose_latency_s - self._step_s
+        if self._pending_s - self.pose_latency_s < until:
+            until = self._pending_s - self.pose_latency_s
+        self._catch_up(until)
         return verdict
 
     def _catch_up(self, until_s: float) -> None:

@@ -11,17 +11,17 @@ over the window moved back by L:
 
 with the gyro's scale error k and bias b. For every candidate L on a grid (0 to
 ``max_latency_s`` in ``step_s``) the normal equations of that fit are summed with exponential
-forgetting (time constant ``forget_s`` of windows); each candidate's squared residual follows
-from them. The estimate is the candidate of least residual, refined by a parabola, once it is
-certain: its one-sigma uncertainty (how far from it the squared residual grows by the
-residual's variance; only the yaw rate's changes tell the candidates apart, and a straight
-road leaves it wide) at most ``max_sigma_s``, with ``min_windows`` windows in. The latency in
-use starts at the belief. Once a certain estimate is more than ``CHANGE_SIGMAS`` of its sigmas
-away from it, it moves to the estimate (followed as it changes meanwhile) by at most
+forgetting (time constant ``forget_s`` over the windows' end times); each candidate's squared
+residual follows from them. The estimate is the candidate of least residual, refined by a
+parabola, once it is certain: its one-sigma uncertainty (how far from it the squared residual
+grows by the residual's variance; only the yaw rate's changes tell the candidates apart, and a
+straight road leaves it wide) at most ``max_sigma_s``, with ``min_windows`` windows in. The
+latency in use starts at the belief. Once a certain estimate is more than ``CHANGE_SIGMAS`` of
+its sigmas away from it, it moves to the estimate (followed as it changes meanwhile) by at most
 ``max_step_s`` a pose, so that each pose is taken after the one before (the late-pose filter,
 :mod:`controller.law.late_pose`, needs them in order), and stays there until an estimate is
-that far away again: an estimate within its uncertainty of the latency in use is noise, and
-the loop tracks worse for a latency that moves with it. A window is evaluated when the next pose
+that far away again: an estimate within its uncertainty of the latency in use is noise, and the
+loop tracks worse for a latency that moves with it. A window is evaluated when the next pose
 arrives, once the gyro's frames cover its end. The same fit, offline, is
 :mod:`controller.identify.pose_latency`. Units: s, rad; times on the node's clock.
 """
@@ -65,6 +65,10 @@ class PoseLatencyEstimateConfig:
         if not 4 * self.step_s <= self.max_latency_s <= 0.5:
             raise ValueError("PoseLatencyEstimateConfig: 4 step_s <= max_latency_s <= 0.5 s "
                              f"must hold, got {self.step_s!r}, {self.max_latency_s!r}")
+        if self.window_s > 5.0:
+            # the frames of a window and the longest candidate are kept: a bound on memory
+            raise ValueError(f"PoseLatencyEstimateConfig.window_s must be at most 5 s, got "
+                             f"{self.window_s!r}")
         if self.max_step_s > 0.01:
             # a pose comes every 20 ms: the latency in use may not move so fast that a pose is
             # taken before the one before it
@@ -92,12 +96,14 @@ class PoseLatencyEstimate:
         self.sigma_s = math.inf
         """Its one-sigma uncertainty [s] at the latest window."""
         self._moving = False
+        self._last_window_s = math.nan
 
     def reset(self) -> None:
         """Forget the frames (the clock stepped back); the sums stay: the localisation is the
         same."""
         self._gyro.clear()
         self._poses.clear()
+        self._last_window_s = math.nan
 
     def on_yaw_rate(self, t_s: float, yaw_rate_radps: float) -> None:
         """A yaw rate [rad/s] that arrived at ``t_s``."""
@@ -158,8 +164,10 @@ class PoseLatencyEstimate:
         c = self.candidates_s
         g = np.interp(t_j - c, times, integrals) - np.interp(t_i - c, times, integrals)
         dt, d = t_j - t_i, psi_j - psi_i
-        forget = math.exp(-1.0 / (cfg.forget_s / 0.02))  # per window, one per 20 ms pose
-        self._sums *= forget
+        # forgetting over the time since the window before (a pose's period, or a gap)
+        since = t_j - self._last_window_s if math.isfinite(self._last_window_s) else 0.0
+        self._last_window_s = t_j
+        self._sums *= math.exp(-max(since, 0.0) / cfg.forget_s)
         self._sums += np.array([g * g, g * dt, np.full_like(g, dt * dt), g * d,
                                 np.full_like(g, dt * d), np.full_like(g, d * d),
                                 np.ones_like(g)])

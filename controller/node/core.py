@@ -221,6 +221,7 @@ class ControllerCore:
         # car is ahead of where the pose was taken by what it covered in the latency
         speed = self._speed_mps if math.isfinite(self._speed_mps) else 0.0
         pos = self.pose.position(d.counter, x, y, now_s, self.pose_latency.ahead_m(speed))
+        self.pose_latency.expect_pose(now_s)
         # the pose's time is its first half's: the filter is predicted to it now (with the
         # curvature where the car is), so that the heading only has to be fused
         self._predict(now_s, pos.curvature_1pm)

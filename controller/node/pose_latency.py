@@ -48,6 +48,11 @@ class PoseLatency:
         """How far the car has gone since the pose arriving now was taken [m]."""
         return speed_mps * self.latency_s
 
+    def expect_pose(self, t_s: float) -> None:
+        """A pose's first half arrived at ``t_s`` (:meth:`LatePoseEstimator.expect_pose`)."""
+        if self._filter is not None:
+            self._filter.expect_pose(t_s)
+
     def on_yaw_rate(self, t_s: float, yaw_rate_radps: float) -> None:
         if self.estimate is not None:
             self.estimate.on_yaw_rate(t_s, yaw_rate_radps)
