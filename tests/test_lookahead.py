@@ -447,3 +447,79 @@ def test_the_tubesteer_profile_steers_up_to_180_kmh_and_not_beyond(speed_kmh, en
     else:
         assert Mode.ACTIVE not in modes
         assert FaultReason.SPEED_OUT_OF_RANGE in {c.reason for c in data.cycles}
+
+
+class _OffsetLaw(LookaheadSteering):
+    """The law with the EPS's angle 0.01 rad beside the road wheel's, as if fitted."""
+
+    wheel_offset_rad = 0.01
+
+
+def test_an_eps_angle_beside_the_wheel_s_moves_every_command_by_the_offset() -> None:
+    """The same car seen through an EPS whose angles (measured and commanded) are b beside
+    the wheel's: the same state after the dead time, every command and plan b further."""
+    vehicle, actuator = VehicleParams(), ActuatorModel(dead_time_s=0.05, time_constant_s=0.08)
+    config = LookaheadConfig(horizon=10, tyre=TyreSaturationConfig(enabled=False))
+    plain, offset = LookaheadSteering(vehicle, actuator, config), _OffsetLaw(vehicle, actuator,
+                                                                             config)
+    b = offset.wheel_offset_rad
+    x = np.linspace(0.0, 400.0, 801)
+    path = ReferencePath.from_points(x, 0.002 * x**2 / 2.0)
+    for k, command in enumerate(_commands(15)):
+        plain.sent(0.02 * k, command)
+        offset.sent(0.02 * k, command + b)
+    z = np.array([0.1, 0.02, 0.01, 0.0])
+    a = plain.step(0.3, z, 0.1, 0.012, 0.295, 20.0, path, 100.0, 0.015)
+    c = offset.step(0.3, z, 0.1, 0.012 + b, 0.295, 20.0, path, 100.0, 0.015 + b)
+    assert np.allclose(c.state_after_dead_time, a.state_after_dead_time, atol=1e-12)
+    assert c.result.delta_feedback_rad == pytest.approx(a.result.delta_feedback_rad + b,
+                                                        abs=1e-9)
+    assert np.allclose(c.result.nominal_inputs, a.result.nominal_inputs + b, atol=1e-9)
+    # and the filter's input is the wheel's
+    assert offset.model_wheel_angle(20.0, 0.012 + b) == pytest.approx(
+        plain.model_wheel_angle(20.0, 0.012), abs=1e-15)
+
+
+@pytest.mark.parametrize("offset_rad", [0.01, -0.01])
+def test_the_plan_keeps_the_eps_s_angle_limit_with_an_offset(offset_rad: float) -> None:
+    """The angle limit is the EPS's: with the wheel b beside it, the model's bound is moved
+    by b (the final limiter holds it anyway; the plan should not lean on that)."""
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig())
+    cfg = mpc.config
+    for sign in (1.0, -1.0):
+        mpc.reset()
+        # the wheel near the limit already, and a curve of 4 m radius at 6 m/s: beyond it
+        last = sign * (cfg.steering_angle_max_rad - 0.015)
+        r = sign * 6.0 * np.full(cfg.horizon + 1, 0.25)
+        z0 = np.array([0.0, 0.0, 0.0, 0.0, last])
+        result = mpc.solve(z0, r, 0.0, last, 6.0, steering_offset_rad=offset_rad)
+        commands = result.nominal_inputs + offset_rad  # the EPS's angles (gain 1)
+        assert np.max(np.abs(commands)) <= cfg.steering_angle_max_rad + 1e-7
+        assert np.max(np.abs(commands)) >= cfg.steering_angle_max_rad - 1e-3  # at the limit
+
+
+def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out() -> None:
+    """The emulator's EPS holding its angle with the road wheel 0.005 rad (0.3 deg) beside it
+    (a bad alignment; the actuator's ``offset`` fault from the start), the 80 km/h lane change:
+    0.17 m off the line when the law took the EPS's angle as the wheel's, within 0.04 m taking
+    the understeer fit's offset b off it."""
+    from dataclasses import replace
+
+    from controller.node.params import profile_defaults
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
+        "actuator.fault": "offset", "actuator.fault_at_s": 0.0,
+        "actuator.fault_offset_rad": 0.005})
+    corrected = profile_defaults("tubesteer")
+    assert corrected.lookahead.understeer.corrects_offset
+    understeer = replace(corrected.lookahead.understeer, corrects_offset=False)
+    taken_as_is = replace(corrected, lookahead=replace(corrected.lookahead,
+                                                       understeer=understeer))
+    m = run_metrics(run_lockstep(scenario, RunSpec(), setup=corrected))
+    assert m["max_abs_e_y_m"] <= 0.05
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+    as_is = run_metrics(run_lockstep(scenario, RunSpec(), setup=taken_as_is))
+    assert as_is["max_abs_e_y_m"] >= 3 * m["max_abs_e_y_m"]

@@ -380,13 +380,14 @@ class LookaheadMpc:
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
               disturbances_mps2: np.ndarray | float, last_command_rad: float, speed_mps: float,
               error_covariance: np.ndarray | None = None,
-              steering_gain: float = 1.0) -> MpcResult:
+              steering_gain: float = 1.0, steering_offset_rad: float = 0.0) -> MpcResult:
         """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
         [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
         every stage). The result's tube margin is the a_y margin [m/s^2] of the first
         constrained stage and the angle margin [rad] of stage 1. ``steering_gain``: the car's
         wheel angle per model angle (the angle and rate bounds, the car's, are divided by
-        it)."""
+        it); ``steering_offset_rad``: the EPS's angle less the car's, the commands' (the angle
+        bound, the EPS's, is moved by it)."""
         t0 = time.perf_counter()
         cfg = self.config
         d = self.design_at(speed_mps)
@@ -417,13 +418,13 @@ class LookaheadMpc:
                            speed_mps * np.abs(yaw_rates_radps[d.ay_stages]))
         lower, upper = d.lower_fixed.copy(), d.upper_fixed.copy()
         rate0, m = nv + 1, ay_c.size
-        if steering_gain != 1.0:
-            # the car's angle limit in model units, less the tube's angle margin (a model
-            # angle already): each variable's bound is the design's, the limit scaled
+        if steering_gain != 1.0 or steering_offset_rad != 0.0:
+            # the EPS's angle limit in model units, less the tube's angle margin (a model
+            # angle already): each variable's bound is the design's, the limit moved and scaled
             limit = cfg.steering_angle_max_rad
-            bound = np.maximum(limit / steering_gain - (limit - d.upper_fixed[:nv]), 0.0)
-            upper[:nv] = bound
-            lower[:nv] = -bound
+            tube = limit - d.upper_fixed[:nv]
+            upper[:nv] = np.maximum((limit - steering_offset_rad) / steering_gain - tube, 0.0)
+            lower[:nv] = np.minimum(-(limit + steering_offset_rad) / steering_gain + tube, 0.0)
             lower[rate0:rate0 + nv] /= steering_gain
             upper[rate0:rate0 + nv] /= steering_gain
         lower[rate0] += last_command_rad

@@ -230,9 +230,17 @@ class LookaheadSteering:
         self._gradient_at_fit = self.understeer_gradient_rad_per_mps2
         self.mpc.adopt_plan(None if plan is None else plan * (old_gain / self._gain(speed_mps)))
 
+    @property
+    def wheel_offset_rad(self) -> float:
+        """b [rad]: how far the EPS's angle (measured and commanded) lies beside the road
+        wheel's, the steady understeer fit's (0 unless ``understeer.corrects_offset``)."""
+        config = self.config.understeer
+        return self.understeer.offset_rad if config.enabled and config.corrects_offset else 0.0
+
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
-        """The car's wheel angle [rad] as the prediction model's (the filter's input)."""
-        return wheel_rad / self._gain(speed_mps)
+        """The EPS's wheel angle [rad] as the prediction model's (the filter's input): less
+        the offset, over the gain."""
+        return (wheel_rad - self.wheel_offset_rad) / self._gain(speed_mps)
 
     def wheel_angle_at(self, now_s: float, measured_rad: float, measured_at_s: float) -> float:
         """The wheel angle at ``now_s`` from one measured at ``measured_at_s`` (lag model)."""
@@ -258,9 +266,12 @@ class LookaheadSteering:
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)
         gain = self._gain(speed_mps)
+        # the EPS's angles (measured, commanded) less b are the car's; the car's over the
+        # gain the model's
+        offset = self.wheel_offset_rad
         z = np.empty(5)
         z[:4] = error_state
-        z[STEER] = delta_now / gain
+        z[STEER] = (delta_now - offset) / gain
         design = self.mpc.design_at(speed_mps)
         v = speed_mps
         segments = [(duration, command) for duration, command
@@ -279,20 +290,21 @@ class LookaheadSteering:
         dists = self._disturbances(now_s, z, yaw_rates, disturbance_mps2, bank_mps2, design)
         for i, (duration, command) in enumerate(segments):
             step = self._segment(design.speed_mps, design.model, duration)
-            z = step.step(z, command / gain, yaw_rates[i], yaw_rates[i + int(ramps)], dists[i])
+            z = step.step(z, (command - offset) / gain, yaw_rates[i], yaw_rates[i + int(ramps)],
+                          dists[i])
         r = yaw_rates[len(segments):]
         disturbance_mps2 = dists[len(segments):]
         cov = None
         if error_covariance is not None:
             cov = np.zeros((5, 5))
             cov[:4, :4] = error_covariance[:4, :4]
-        result = self.mpc.solve(z, r, disturbance_mps2, last_command_rad / gain, speed_mps, cov,
-                                gain)
-        if gain != 1.0:
+        result = self.mpc.solve(z, r, disturbance_mps2, (last_command_rad - offset) / gain,
+                                speed_mps, cov, gain, offset)
+        if gain != 1.0 or offset != 0.0:
             margin = result.tube_margin
             result = result._replace(
-                delta_feedback_rad=result.delta_feedback_rad * gain,
-                nominal_inputs=result.nominal_inputs * gain,
+                delta_feedback_rad=result.delta_feedback_rad * gain + offset,
+                nominal_inputs=result.nominal_inputs * gain + offset,
                 tube_margin=dataclasses.replace(margin,
                                                 steering_rad=margin.steering_rad * gain))
         return LookaheadCycle(result, z, delta_now)

@@ -81,7 +81,9 @@ class UndersteerConfig:
     fit's J in a geometric series of ratio ``model_inertia_step_ratio`` (1 keeps the configured
     inertia; else at least 1.05), once J lies beyond ``model_inertia_beyond_ratio`` times the J
     the fitted K explains (:mod:`controller.law.model_cars` says how), up to
-    ``model_inertia_max_ratio`` times the configured inertia.
+    ``model_inertia_max_ratio`` times the configured inertia. ``corrects_offset``: the law
+    takes the car's road-wheel angle as the measured one less the steady fit's offset b (the
+    EPS's angle beside the wheel's straight ahead), in its model and in the commands.
     """
 
     enabled: bool = True
@@ -99,6 +101,7 @@ class UndersteerConfig:
     model_inertia_step_ratio: float = 1.2
     model_inertia_beyond_ratio: float = 1.25
     model_inertia_max_ratio: float = 3.0
+    corrects_offset: bool = True
 
     @property
     def model_moves(self) -> bool:
@@ -106,8 +109,8 @@ class UndersteerConfig:
         return self.model_step_rad_per_mps2 > 0.0 or self.model_inertia_step_ratio > 1.0
 
     def __post_init__(self) -> None:
-        check_flags(self, ["enabled"])
-        check_positive(self, [f.name for f in fields(self)[1:] if f.name not in _RATIOS],
+        check_flags(self, ["enabled", "corrects_offset"])
+        check_positive(self, [f.name for f in fields(self)[1:-1] if f.name not in _RATIOS],
                        may_be_zero=["model_step_rad_per_mps2", "model_beyond_rad_per_mps2"])
         if not self.max_friction_use < 1.0:
             raise ValueError("UndersteerConfig.max_friction_use must be < 1, got "
