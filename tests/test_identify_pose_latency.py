@@ -104,9 +104,9 @@ def test_a_log_without_poses_is_refused_by_name(tmp_path, capsys):
     assert len(err) == 1 and "PoseHeading" in err[0] and not out.exists()
 
 
-def _log(path, h: Headings, copies: int = 1) -> None:
+def _log(path, h: Headings, copies: int = 1, echo_s: float = 0.0) -> None:
     """``h`` as bus frames in a python-can log (the gyro from the integral's differences),
-    each frame written ``copies`` times (two channels, or a transmit echo)."""
+    each frame written ``copies`` times, ``echo_s`` apart (two channels, a transmit echo)."""
     import can
 
     from dbc.codec import Sender, load_database
@@ -120,18 +120,19 @@ def _log(path, h: Headings, copies: int = 1) -> None:
                for t, psi in zip(h.pose_t_s, h.heading_rad, strict=True)]
     with can.Logger(str(path)) as logger:
         for t, name, values in sorted(frames, key=lambda f: f[0]):
-            msg = sender.pack(name, values, timestamp=float(t))
-            for _ in range(copies):
-                logger(msg)
+            for k in range(copies):
+                logger(sender.pack(name, values, timestamp=float(t) + k * echo_s))
 
 
-def test_a_log_with_every_frame_twice_reads_as_one_with_every_frame_once(tmp_path, capsys):
+def test_a_log_with_every_frame_twice_reads_as_one_with_every_frame_once(tmp_path):
     h = _headings(0.05, _weaving, seconds=8.0)
     results = []
-    for copies in (1, 2):
-        log = tmp_path / f"drive{copies}.asc"
-        _log(log, h, copies)
-        out = tmp_path / f"p{copies}.toml"
+    for copies, echo_s in ((1, 0.0), (2, 0.0), (2, 50e-6), (2, 0.001)):
+        log = tmp_path / f"drive{copies}_{echo_s}.asc"
+        _log(log, h, copies, echo_s)
+        out = tmp_path / f"p{copies}_{echo_s}.toml"
         assert controller_main(["identify-pose-latency", str(log), "--out", str(out)]) == 0
         results.append(parse_params(out.read_text()).estimator.pose_latency_s)
-    assert results[0] == results[1] == pytest.approx(0.05, abs=0.006)
+    assert results[0] == pytest.approx(0.05, abs=0.006)
+    assert results[1] == results[0]
+    assert results[2:] == pytest.approx([results[0]] * 2, abs=0.0015)

@@ -233,3 +233,33 @@ def test_a_pose_100_ms_late_believed_or_learnt_is_tracked_far_closer():
     assert learnt["max_abs_e_y_m"] <= 0.5 * alone["max_abs_e_y_m"]
     assert data.cycles[0].pose_latency_s == 0.0
     assert data.cycles[-1].pose_latency_s == pytest.approx(0.1, abs=0.005)
+
+
+def test_a_first_half_without_its_second_holds_the_calls_up_no_longer_than_the_lag():
+    """A PosePosition whose PoseHeading never comes (lost, or the localisation stopped): the
+    car's frames go into the pose-time filter again once it is max_measurement_lag_s old, and
+    the next whole pose is fused as usual."""
+    late = LatePoseEstimator(params=PARAMS)
+    calls = _drive(0.4)
+    for t, _, name, args, kw in calls:
+        getattr(late, name)(t, *args, **kw)
+    yaw_rate = next(args for _, _, name, args, _ in reversed(calls) if name == "update_yaw_rate")
+    t = calls[-1][0] + 0.001
+    late.expect_pose(t)  # and no heading
+    for _ in range(100):
+        t += 0.01
+        late.update_yaw_rate(t, *yaw_rate)
+    waiting = len(late._queue)  # the work the next pose would replay
+    assert waiting <= (LATENCY_S + PARAMS.max_measurement_lag_s) / 0.01 + 2
+    late.expect_pose(t + 0.001)
+    assert late.update_pose(t + 0.001, 0.0, 0.0) is Verdict.ACCEPTED
+
+
+def test_a_latency_that_grows_between_a_pose_s_two_halves_keeps_the_pose():
+    late = LatePoseEstimator(params=PARAMS, latency_step_s=0.002)
+    calls = _drive(0.6, between=True)
+    for t, _, name, args, kw in calls:
+        if name == "update_pose":
+            late.set_pose_latency(late.pose_latency_s + 0.002)  # while the heading is on its way
+        getattr(late, name)(t, *args, **kw)
+    assert late.snapshot().pose.too_old == 0

@@ -496,6 +496,7 @@ def test_the_plan_keeps_the_eps_s_angle_limit_with_an_offset(offset_rad: float) 
         commands = result.nominal_inputs + offset_rad  # the EPS's angles (gain 1)
         assert np.max(np.abs(commands)) <= cfg.steering_angle_max_rad + 1e-7
         assert np.max(np.abs(commands)) >= cfg.steering_angle_max_rad - 1e-3  # at the limit
+        assert result.active.input_bound  # ControllerStatus says so, on either side
 
 
 def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out() -> None:
@@ -523,3 +524,22 @@ def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out(
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
     as_is = run_metrics(run_lockstep(scenario, RunSpec(), setup=taken_as_is))
     assert as_is["max_abs_e_y_m"] >= 3 * m["max_abs_e_y_m"]
+
+
+def test_with_an_offset_the_law_keeps_the_eps_s_angle_limit_at_a_tight_curve() -> None:
+    """The law near the limit, the EPS's angle b beside the wheel's: its commands and plan
+    (the EPS's angles) stay within the limit and reach it."""
+    vehicle, actuator = VehicleParams(), ActuatorModel()
+    config = LookaheadConfig(tyre=TyreSaturationConfig(enabled=False))
+    law = _OffsetLaw(vehicle, actuator, config)
+    limit = config.steering_angle_max_rad
+    # a circle of 4 m radius at 6 m/s: more than the wheel's 25 deg
+    angle = np.linspace(0.0, math.pi, 400)
+    path = ReferencePath.from_points(4.0 * np.sin(angle), 4.0 * (1.0 - np.cos(angle)))
+    near = limit - 0.005
+    for k in range(10):
+        law.sent(0.02 * k, near)
+    cycle = law.step(0.2, np.zeros(4), 0.0, near, 0.2, 6.0, path, 1.0, near)
+    commands = np.concatenate(([cycle.result.delta_feedback_rad], cycle.result.nominal_inputs))
+    assert np.max(commands) <= limit + 1e-7
+    assert np.max(commands) >= limit - 1e-3

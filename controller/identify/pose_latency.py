@@ -54,6 +54,8 @@ SIGNALS = {"VehicleDynamics": ("YawRate",), "PoseHeading": ("PoseHeading", "Pose
 #: the default longest latency tried [s]: the tubesteer node's estimate's (a belief beyond
 #: its candidates is refused)
 MAX_LATENCY_S = PoseLatencyEstimateConfig().max_latency_s
+#: frames of one message closer than this [s] are copies of one frame
+COPY_S = 0.002
 #: PoseHeading.PoseStatus of a pose the localisation does not vouch for
 POSE_INVALID = 0
 #: the largest one-sigma uncertainty [s] of a latency that is written out
@@ -92,7 +94,7 @@ class LatencyFit:
 def read_headings(path: str, db: VehicleDatabase | None = None) -> Headings:
     """The yaw rate and the pose headings of any log python-can reads."""
     frames = read_signals(path, SIGNALS, db)
-    # a frame logged twice (two channels, a transmit echo) is one frame: the first of a stamp
+    # a frame logged twice (two channels, a transmit echo) is one frame
     dyn, pose = (_one_per_stamp(frames[m], path, m) for m in ("VehicleDynamics", "PoseHeading"))
     t, r = dyn[:, 0], dyn[:, 1]
     integral = np.concatenate(([0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * np.diff(t))))
@@ -101,13 +103,19 @@ def read_headings(path: str, db: VehicleDatabase | None = None) -> Headings:
 
 
 def _one_per_stamp(rows: np.ndarray, path: str, message: str) -> np.ndarray:
-    """``rows`` (time-sorted, the stamp first) with one row per time stamp; RecordingError
-    unless at least two are left."""
-    _, first = np.unique(rows[:, 0], return_index=True)
-    if first.size < 2:
+    """``rows`` (time-sorted, the stamp first) without the copies of a frame: a row within
+    ``COPY_S`` of the one kept before it (two channels, a transmit echo; the DBC's cycle times
+    are 10 ms and more). RecordingError unless at least two are left."""
+    keep = np.zeros(len(rows), dtype=bool)
+    last = -np.inf
+    for k, t in enumerate(rows[:, 0]):
+        if t - last >= COPY_S:
+            keep[k] = True
+            last = t
+    if keep.sum() < 2:
         raise RecordingError(f"{path}: needs {message} frames at two times or more, found "
-                             f"{first.size}")
-    return rows[np.sort(first)]
+                             f"{int(keep.sum())}")
+    return rows[keep]
 
 
 def _windows(h: Headings, window_s: float, max_latency_s: float) -> tuple[np.ndarray,

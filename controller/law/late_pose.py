@@ -18,7 +18,8 @@ most L may grow by from one pose to the next (``latency_step_s``: the online est
 :mod:`controller.law.pose_latency_estimate`; 0 for a fixed belief), comes before every pose
 still to arrive: it goes into ``taken`` at once, but for a pose whose first half (PosePosition,
 whose arrival is the pose's time) has come and its second not yet (:meth:`expect_pose`): a
-VehicleDynamics frame may come between the two. A pose taken before a call already there (a
+VehicleDynamics frame may come between the two. A first half whose second has not come within
+``max_measurement_lag_s`` holds nothing up any more. A pose taken before a call already there (a
 belief that moved faster) is refused as too old, as the filter refuses any reordered
 measurement.
 
@@ -160,8 +161,10 @@ class LatePoseEstimator:
         # before every pose still to come (see the module docstring), the one whose first half
         # has come among them
         until = t_s - self.pose_latency_s - self._step_s
-        if self._pending_s - self.pose_latency_s < until:
-            until = self._pending_s - self.pose_latency_s
+        if t_s - self._pending_s > self.params.max_measurement_lag_s:
+            self._pending_s = math.nan  # its second half is lost (or the localisation stopped)
+        elif self._pending_s - self.pose_latency_s - self._step_s < until:
+            until = self._pending_s - self.pose_latency_s - self._step_s
         self._catch_up(until)
         return verdict
 

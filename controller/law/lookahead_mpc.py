@@ -452,7 +452,7 @@ class LookaheadMpc:
             dmax = cfg.steering_rate_max_radps * cfg.sample_time_s / steering_gain
             activity = WorkedOutOnce(functools.partial(
                 _activity, d.ay_u, v, ay_c, a_lim, 1e-3 * cfg.lateral_acceleration_max_mps2,
-                upper[:nv], plan, last_command_rad, dmax, slack))
+                lower[:nv], upper[:nv], plan, last_command_rad, dmax, slack))
             return MpcResult(float(plan[0]), steady, sol.status, False,
                              sol.iterations, sol.solve_time_s, time.perf_counter() - t0,
                              None, plan,
@@ -500,13 +500,15 @@ def shift_indices(blocks: np.ndarray, ay_rows: int) -> tuple[np.ndarray, np.ndar
 
 
 def _activity(ay_u: np.ndarray, v: np.ndarray, ay_c: np.ndarray, a_lim: np.ndarray,
-              a_tol: float, angle: np.ndarray, plan: np.ndarray, last_command_rad: float,
-              step_rad: float, slack: float) -> tuple[ActiveConstraints, SlackUsed]:
-    """Which constraints bind in a solved plan (input variables ``v``, the stages' inputs
-    ``plan``), worked out after the command has gone out."""
+              a_tol: float, lower: np.ndarray, upper: np.ndarray, plan: np.ndarray,
+              last_command_rad: float, step_rad: float,
+              slack: float) -> tuple[ActiveConstraints, SlackUsed]:
+    """Which constraints bind in a solved plan (input variables ``v`` within the angle bounds
+    ``lower``, ``upper``; the stages' inputs ``plan``), worked out after the command has gone
+    out."""
     ay = ay_u @ v + ay_c
     active_ay = bool(np.any(np.abs(ay) >= a_lim - a_tol))
-    at_angle = bool(np.any(np.abs(v) >= angle - 1e-6))
+    at_angle = bool(np.any(v >= upper - 1e-6) or np.any(v <= lower + 1e-6))
     steps = np.diff(np.concatenate([[last_command_rad], plan]))
     at_rate = bool(np.any(np.abs(steps) >= step_rad - 1e-7))
     return (ActiveConstraints(False, False, active_ay, at_angle, at_rate, at_rate, False),

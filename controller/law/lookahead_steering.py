@@ -18,8 +18,9 @@ Timing (the frame of every time here is the node's clock [s]):
   (:mod:`controller.law.tyre_saturation`), fitted to what the car has shown;
 * the model's wheel angle is the car's over the steering gain c of the car's understeer
   gradient, estimated online (:mod:`controller.law.understeer_estimate`): the wheel angles and
-  commands the law is given are divided by c, its request and plan multiplied by c, and the
-  QP's angle and rate bounds are the car's over c, so that the car's own command keeps them;
+  commands the law is given (the EPS's) less the same fit's offset b are the car's, divided by
+  c the model's; its request and plan are the model's times c plus b, and the QP's angle and
+  rate bounds are the EPS's moved by b and over c, so that the command keeps them;
   for a car that understeers much less than the configured one, or turns more slowly, the
   model's car itself follows a quicker fit (:mod:`controller.law.model_cars`: its rear tyres
   softened to the K learnt, its yaw inertia raised to the yaw term J learnt, its MPC and the
@@ -54,6 +55,10 @@ from controller.law.understeer_estimate import UndersteerEstimate
 _REFIT_GRADIENT = 0.0005
 # durations of the dead-time segments are cached at this resolution [s]
 _SEGMENT_QUANTUM_S = 1e-4
+
+
+#: the largest share of the friction a reading the offset is fitted from may use
+OFFSET_FRICTION_USE = 0.3
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,6 +102,11 @@ class LookaheadSteering:
             config.understeer, vehicle, config.understeer.model_filter_bandwidth_hz,
             saturation_hold=True)
         self._gradient_at_fit = self.understeer.gradient_rad_per_mps2
+        # the offset b from readings well within the tyres' linear range alone: near their
+        # limit the joint fit's b takes up what the tyre model misses
+        self.offset_fit = UndersteerEstimate(
+            dataclasses.replace(config.understeer, max_friction_use=OFFSET_FRICTION_USE),
+            vehicle)
 
     @property
     def mpc(self) -> LookaheadMpc:
@@ -212,6 +222,9 @@ class LookaheadSteering:
         friction = self.tyres.friction * G_MPS2
         self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
                                wheel_rad, friction)
+        if self.config.understeer.corrects_offset:
+            self.offset_fit.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
+                                   wheel_rad, friction)
         if self.config.understeer.model_moves:
             self.model_understeer.update(now_s, speed_mps, yaw_rate_radps,
                                          lateral_acceleration_mps2, wheel_rad, friction)
@@ -235,7 +248,7 @@ class LookaheadSteering:
         """b [rad]: how far the EPS's angle (measured and commanded) lies beside the road
         wheel's, the steady understeer fit's (0 unless ``understeer.corrects_offset``)."""
         config = self.config.understeer
-        return self.understeer.offset_rad if config.enabled and config.corrects_offset else 0.0
+        return self.offset_fit.offset_rad if config.enabled and config.corrects_offset else 0.0
 
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
         """The EPS's wheel angle [rad] as the prediction model's (the filter's input): less
@@ -261,7 +274,8 @@ class LookaheadSteering:
         """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
         ``now_s``, ``s_m`` the car's arc length on ``path`` then, ``disturbance_mps2`` the
         filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it.
-        Wheel angles and commands in and out are the car's; the state and plan the model's."""
+        Wheel angles and commands in and out are the EPS's (the car's plus the fitted offset
+        :attr:`wheel_offset_rad`); the state and plan the model's."""
         theta = self.dead_time_s
         T, N = self.config.sample_time_s, self.config.horizon
         delta_now = self.wheel_angle_at(now_s, steer_rad, steer_time_s)

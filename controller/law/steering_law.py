@@ -139,8 +139,9 @@ class SteeringLaw(Protocol):
         ...
 
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
-        """The car's road-wheel angle [rad] as the law's prediction model takes it (the
-        filter's input): the same for a law whose model is the car's."""
+        """The EPS's road-wheel angle [rad] as the law's prediction model takes it (the
+        filter's input): the same for a law whose model is the car's and whose EPS has no
+        offset from the wheel."""
         ...
 
     @property
