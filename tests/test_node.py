@@ -1246,3 +1246,16 @@ def test_version_numbers_fit_the_frame(text: str, numbers: tuple[int, int, int])
     from controller.node.identity import version_numbers
 
     assert version_numbers(text) == numbers
+
+
+def test_an_error_in_learning_the_pose_s_latency_is_counted_and_the_node_steers_on(bench,
+                                                                                   monkeypatch):
+    from controller.node.pose_latency import PoseLatency
+
+    def fails(self, t_s, heading_rad):
+        raise FloatingPointError("the estimate's sums went bad")
+
+    monkeypatch.setattr(PoseLatency, "on_pose", fails)
+    cycles = bench.run(0.5)
+    assert cycles[-1].mode is Mode.ACTIVE
+    assert bench.core.counts["learning_errors"] >= 10

@@ -296,8 +296,11 @@ class ControllerCore:
         if self._check_pose is not None:  # after the command: neither is urgent
             arrived_s, psi, std = self._check_pose
             self.yaw_check.on_pose(arrived_s - self.pose_latency.latency_s, psi, std)
-            self.pose_latency.on_pose(arrived_s, psi)
             self._check_pose = None
+            try:
+                self.pose_latency.on_pose(arrived_s, psi)
+            except Exception:  # what the node learns is not worth a fault (as the law's)
+                self.counts["learning_errors"] += 1
         if pending is None:
             return []
         fields = self._record_fields(pending)
