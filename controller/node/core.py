@@ -51,7 +51,7 @@ from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsActivation, EpsStatus, follows
-from controller.node.cycle_record import CycleRecord
+from controller.node.cycle_record import CycleRecord, Decision, decision_fields
 from controller.node.driver_override import DriverRequestState
 from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
@@ -65,10 +65,6 @@ from controller.node.status_frame import StatusValues
 from controller.node.yaw_rate_check import YawRateCheck, YawRateCheckConfig
 from dbc.codec import Decoded, Receiver, Rejected, Sender, VehicleDatabase, load_database
 from dbc.secoc import AcceptedFreshness, SecOcReceiver, SecOcSender
-
-#: what :meth:`ControllerCore._decision` keeps of a cycle for :meth:`ControllerCore.finish`
-_Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
-                  MpcResult | None, float]
 
 
 def _runs_law(mode: Mode) -> bool:
@@ -126,7 +122,7 @@ class ControllerCore:
         self._plan_hold: list[float] = []
         self._fallbacks_in_row = 0
         self.last_record: CycleRecord | None = None
-        self._pending: _Decision | None = None
+        self._pending: Decision | None = None
         node = self.setup.node
         #: the gyro against the pose's heading (model-free; fed off the latency path)
         self.yaw_check = YawRateCheck(YawRateCheckConfig(
@@ -303,7 +299,7 @@ class ControllerCore:
                 self.counts["learning_errors"] += 1
         if pending is None:
             return []
-        fields = self._record_fields(pending)
+        fields = decision_fields(pending)
         try:
             self.law.observe(self._steer_meas, self._steer_time_s,
                              follows(self.mode.mode.steering, self._eps, self.driver.torque_nm,
@@ -496,23 +492,12 @@ class ControllerCore:
 
     def _decision(self, now_s: float, command: LimitedCommand, requested: float = math.nan,
                   feedback: float = math.nan, preview: float = math.nan,
-                  disturbance: float = 0.0, result: MpcResult | None = None) -> _Decision:
+                  disturbance: float = 0.0, result: MpcResult | None = None) -> Decision:
         """What the cycle decided, kept for :meth:`finish` (the CycleRecord but its estimate):
         the values as they are now, made into the record's fields only there, after the
         command has gone out."""
         return (now_s, self.mode, command, requested, feedback, preview, self._speed_mps,
                 self._curvature(), disturbance, result, self._steer_meas)
-
-    @staticmethod
-    def _record_fields(decision: _Decision) -> dict[str, object]:
-        (now_s, state, command, requested, feedback, preview, speed, curvature, disturbance,
-         result, measured) = decision
-        return {"time_s": now_s, "mode": state.mode, "reason": state.reason,
-                "enabled": state.mode.steering, "command": command,
-                "requested_rad": float(requested) if _finite(requested) else math.nan,
-                "feedback_rad": feedback, "preview_rad": preview, "speed_mps": speed,
-                "curvature_1pm": curvature, "disturbance_mps2": disturbance, "mpc": result,
-                "measured_rad": measured}
 
     def mark_sent(self, t_s: float) -> None:
         """The shell tells when the cycle's command actually left (same clock as ``now_s``).
@@ -601,6 +586,3 @@ class ControllerCore:
             "SteerEnable": int(enable), "SteerAngleCmd": angle_rad}, timestamp=now_s))
         return frames
 
-
-def _finite(value: object) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value)

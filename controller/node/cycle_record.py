@@ -10,7 +10,28 @@ import numpy as np
 
 from controller.law.limiter import LimitedCommand
 from controller.law.mpc_result import MpcResult
-from controller.node.modes import FaultReason, Mode
+from controller.node.modes import FaultReason, Mode, ModeState
+
+#: what a cycle decided, as the node keeps it from the command to the record (the values as
+#: they were then): time [s], mode, the limited command, the request, feedback and preview
+#: [rad], speed [m/s], curvature [1/m], disturbance [m/s^2], the MPC's result, the measured
+#: wheel angle [rad]
+Decision = tuple[float, ModeState, LimitedCommand, float, float, float, float, float, float,
+                 MpcResult | None, float]
+
+
+def decision_fields(decision: Decision) -> dict[str, object]:
+    """The :class:`CycleRecord` fields a :data:`Decision` holds (all but the estimate and
+    what the law learns)."""
+    (now_s, state, command, requested, feedback, preview, speed, curvature, disturbance,
+     result, measured) = decision
+    finite = isinstance(requested, int | float) and math.isfinite(requested)
+    return {"time_s": now_s, "mode": state.mode, "reason": state.reason,
+            "enabled": state.mode.steering, "command": command,
+            "requested_rad": float(requested) if finite else math.nan,
+            "feedback_rad": feedback, "preview_rad": preview, "speed_mps": speed,
+            "curvature_1pm": curvature, "disturbance_mps2": disturbance, "mpc": result,
+            "measured_rad": measured}
 
 
 @dataclass(frozen=True)
