@@ -57,10 +57,6 @@ _REFIT_GRADIENT = 0.0005
 _SEGMENT_QUANTUM_S = 1e-4
 
 
-#: the largest share of the friction a reading the offset is fitted from may use
-OFFSET_FRICTION_USE = 0.3
-
-
 @dataclass(frozen=True, slots=True)
 class LookaheadCycle:
     """What one cycle decided, and the state it started from (for the record)."""
@@ -96,17 +92,13 @@ class LookaheadSteering:
         self._segments: dict[tuple[float, int], DiscreteLookahead] = {}
         self.tyres = TyreFit(config.tyre)
         self._fit_time_s = math.nan
-        self.understeer = UndersteerEstimate(config.understeer, vehicle)
+        self.understeer = UndersteerEstimate(config.understeer, vehicle,
+                                             linear_offset=config.understeer.corrects_offset)
         # the quicker fit the model's car follows (and, once it has moved, the gain)
         self.model_understeer = UndersteerEstimate(
             config.understeer, vehicle, config.understeer.model_filter_bandwidth_hz,
             saturation_hold=True)
         self._gradient_at_fit = self.understeer.gradient_rad_per_mps2
-        # the offset b from readings well within the tyres' linear range alone: near their
-        # limit the joint fit's b takes up what the tyre model misses
-        self.offset_fit = UndersteerEstimate(
-            dataclasses.replace(config.understeer, max_friction_use=OFFSET_FRICTION_USE),
-            vehicle)
 
     @property
     def mpc(self) -> LookaheadMpc:
@@ -222,9 +214,6 @@ class LookaheadSteering:
         friction = self.tyres.friction * G_MPS2
         self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
                                wheel_rad, friction)
-        if self.config.understeer.corrects_offset:
-            self.offset_fit.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
-                                   wheel_rad, friction)
         if self.config.understeer.model_moves:
             self.model_understeer.update(now_s, speed_mps, yaw_rate_radps,
                                          lateral_acceleration_mps2, wheel_rad, friction)
@@ -246,9 +235,11 @@ class LookaheadSteering:
     @property
     def wheel_offset_rad(self) -> float:
         """b [rad]: how far the EPS's angle (measured and commanded) lies beside the road
-        wheel's, the steady understeer fit's (0 unless ``understeer.corrects_offset``)."""
+        wheel's: the steady understeer fit's, from its readings in the tyres' linear range
+        (0 unless ``understeer.corrects_offset``)."""
         config = self.config.understeer
-        return self.offset_fit.offset_rad if config.enabled and config.corrects_offset else 0.0
+        return self.understeer.linear_offset_rad if config.enabled and config.corrects_offset \
+            else 0.0
 
     def model_wheel_angle(self, speed_mps: float, wheel_rad: float) -> float:
         """The EPS's wheel angle [rad] as the prediction model's (the filter's input): less

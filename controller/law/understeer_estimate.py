@@ -55,6 +55,8 @@ _MIN_MODEL_STEP = 1e-4
 _MIN_INERTIA_STEP_RATIO = 1.05
 # the config's ratios (>= 1, checked on their own)
 _RATIOS = ("model_inertia_step_ratio", "model_inertia_beyond_ratio", "model_inertia_max_ratio")
+#: the largest share of the friction a reading of the linear-range fit of b may use
+LINEAR_FRICTION_USE = 0.3
 # the offset b's prior standard deviation [rad]: the DBC's sensor offsets are within 1 deg
 _OFFSET_PRIOR_STD_RAD = math.radians(1.0)
 
@@ -160,8 +162,12 @@ class UndersteerEstimate:
     """The recursive fit of K, J and b (see the module docstring), one per node."""
 
     def __init__(self, config: UndersteerConfig, vehicle: VehicleParams,
-                 bandwidth_hz: float | None = None, saturation_hold: bool = False) -> None:
+                 bandwidth_hz: float | None = None, saturation_hold: bool = False,
+                 linear_offset: bool = False) -> None:
         self.config = config
+        #: whether b is also fitted from the readings in the tyres' linear range alone
+        #: (:attr:`linear_offset_rad`): the same filtered signals, a second fit
+        self.linear_offset = linear_offset
         #: the state-variable filter's corner [Hz]: the config's ``filter_bandwidth_hz`` unless
         #: given (the law's second, quicker fit: ``model_filter_bandwidth_hz``)
         self.bandwidth_hz = config.filter_bandwidth_hz if bandwidth_hz is None else bandwidth_hz
@@ -189,6 +195,10 @@ class UndersteerEstimate:
         self._info = self._prior_info.copy()
         self._vector = self._prior_vector.copy()
         self._theta = self._prior.copy()
+        # the fit of the linear range's readings alone (``linear_offset``)
+        self._linear_info = self._prior_info.copy()
+        self._linear_vector = self._prior_vector.copy()
+        self._linear_theta = self._prior.copy()
         # the readings since the last solve (solved when asked: the law asks once a cycle,
         # the readings come twice as often)
         self._solved = True
@@ -216,12 +226,21 @@ class UndersteerEstimate:
         """The wheel angle sensor's offset b as fitted [rad] (0 before any reading)."""
         return float(self._fitted()[2])
 
+    @property
+    def linear_offset_rad(self) -> float:
+        """b [rad] as fitted from the readings within ``LINEAR_FRICTION_USE`` of the friction
+        alone (0 before any, and without ``linear_offset``): near their limit the tyres
+        leave the brush model's curve, and the full fit's b takes up what it misses."""
+        self._fitted()
+        return float(self._linear_theta[2])
+
     def _fitted(self) -> np.ndarray:
         if not self._solved:
             self._solved = True
             theta = np.linalg.solve(self._info, self._vector)
-            if np.isfinite(theta).all():
-                self._theta = theta
+            linear = np.linalg.solve(self._linear_info, self._linear_vector)
+            if np.isfinite(theta).all() and np.isfinite(linear).all():
+                self._theta, self._linear_theta = theta, linear
             else:  # readings finite but absurd (beyond the DBC's ranges): start over
                 self.reset()
         return self._theta
@@ -277,6 +296,9 @@ class UndersteerEstimate:
         keep = math.exp(-dt / cfg.time_constant_s)
         self._info = keep * self._info + (1.0 - keep) * self._prior_info
         self._vector = keep * self._vector + (1.0 - keep) * self._prior_vector
+        if self.linear_offset:
+            self._linear_info = keep * self._linear_info + (1.0 - keep) * self._prior_info
+            self._linear_vector = keep * self._linear_vector + (1.0 - keep) * self._prior_vector
         if self.saturation_hold:
             # each axle's share of the friction, the yaw acceleration's load included (in a
             # quick change of direction near the limit one axle saturates while a alone looks
@@ -289,9 +311,13 @@ class UndersteerEstimate:
             take = now_s >= self._held_until_s
         else:
             take = abs(a) / friction_mps2 <= cfg.max_friction_use
+        phi = np.array([f[1, 0], f[2, 1], 1.0])
+        weight = 1.0 / cfg.reading_std_rad ** 2
         if take:
-            phi = np.array([f[1, 0], f[2, 1], 1.0])
-            weight = 1.0 / cfg.reading_std_rad ** 2
             self._info += weight * np.outer(phi, phi)
             self._vector += weight * phi * f[0, 0]
+        if self.linear_offset and abs(a) / friction_mps2 <= min(cfg.max_friction_use,
+                                                                LINEAR_FRICTION_USE):
+            self._linear_info += weight * np.outer(phi, phi)
+            self._linear_vector += weight * phi * f[0, 0]
         self._solved = False
