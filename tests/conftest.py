@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -14,6 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 @dataclass(frozen=True)
@@ -26,6 +31,10 @@ class NetNs:
     name: str
 
     def popen(self, args: list[str], **kwargs) -> subprocess.Popen:
+        # SIGINT at its default in the child: a suite started in the background (SIGINT
+        # ignored, as a shell leaves it for its background jobs) would pass the ignoring on, and a
+        # program that relies on Python's own KeyboardInterrupt (can.logger) would never stop
+        kwargs.setdefault("preexec_fn", _default_sigint)
         return subprocess.Popen(["ip", "netns", "exec", self.name, *args], **kwargs)
 
     def python(self, code: str, *args: str, **kwargs) -> subprocess.Popen:

@@ -121,7 +121,7 @@ def test_rigorous_tube_stays_feasible_and_in_x(rigorous: TubeMpc, mode: str,
     assert scale > 0.05        # a real initial error: the nominal must move
     W_true = d.disturbance.as_array()
     result = run(rigorous, W_true, 0.9 * scale * direction, kappa, mode, seed=1)
-    record_property("run", result)
+    record_property("run", repr(result))
     assert result.not_solved == 0 and result.fallbacks == 0
     assert result.slack_steps == 0
     assert result.left_x_steps == 0
@@ -139,7 +139,7 @@ def test_paper_variant_run_the_same_way(rigorous: TubeMpc, record_property) -> N
     for mode in ("random", "blocks", "greedy"):
         result = run(paper, d.disturbance.as_array(), np.array([0.9 * scale, 0, 0, 0]), 0.0,
                      mode, seed=1)
-        record_property(f"paper_{mode}", result)
+        record_property(f"paper_{mode}", repr(result))
         assert result.fallbacks == 0
         assert result.left_x_steps == 0
 
@@ -152,7 +152,7 @@ def test_paper_variant_with_the_papers_own_w_leaves_x(record_property) -> None:
     paper = _mpc(TubeKind.PAPER, DisturbanceBox())
     W_true = paper.design(SPEED).disturbance.as_array()
     result = run(paper, W_true, np.zeros(4), 0.0, "random", seed=1)
-    record_property("paper_table1", result)
+    record_property("paper_table1", repr(result))
     assert result.not_solved == 0 and result.fallbacks == 0
     assert result.slack_steps > STEPS // 2
     assert result.left_x_steps > 100
