@@ -74,6 +74,8 @@ INTERNALS_SCHEMA = object_schema(
                                              "estimate)", "s")),
         "pose_latency_s": nullable(number_field("the pose's latency the poses are taken with "
                                                 "(the belief, then the online estimate)", "s")),
+        "heading_bias_rad": nullable(number_field("the pose heading's bias taken off every "
+                                                  "heading (the online estimate)", "rad")),
         "understeer_gradient_rad_per_mps2": nullable(number_field(
             "the car's understeer gradient, the online estimate (the model's wheel angle is "
             "scaled to it)", "rad/(m/s^2)")),

@@ -1,9 +1,11 @@
 """The tubesteer controller with sensors and an EPS unlike the emulator's defaults
 (``python -m tools.sensor_study``). Not a test.
 
-Each variant sets the plant's ``[sensors]`` or ``[actuator]`` keys of the first column, the
-controller left as it is (its defaults believe the emulator's defaults) but where a
-``controller.SECTION.KEY`` sets its belief (as a campaign's keys do), on two lane changes:
+Each variant sets the plant's ``[sensors]`` or ``[actuator]`` keys of the first column (and,
+"engaged after 2 s", the scenario's: the driver drives the first 2 s straight ahead, on a
+lead-in 40 m longer), the controller left as it is (its defaults believe the emulator's
+defaults) but where a ``controller.SECTION.KEY`` sets its belief or turns an estimate off (as a
+campaign's keys do), on two lane changes:
 ``paper_60kph_mu04_nominal`` and the 3.5 m lane change of ``tools.cars_unlike_the_belief`` at
 80 km/h on mu 0.9 (2.8 m/s^2). Robust controller, lockstep, the scenarios' sensor seeds. Prints
 a markdown table of max abs e_y, the share of command frames at the rate limit and the fault
@@ -24,6 +26,12 @@ _OFFSET = {"actuator.fault": "offset", "actuator.fault_at_s": 0.0}
 
 #: the controller without its online estimate of the pose's latency
 _NOT_LEARNT = {"controller.pose_latency.enabled": False}
+
+
+#: the controller without its online estimate of the heading's bias
+_BIAS_NOT_LEARNT = {"controller.heading_bias.enabled": False}
+#: the driver drives the first 2 s (straight, 40 m more of it), then engages
+_LATER = {"driver.engage_at_s": 2.0, "path.lead_in_m": 80.0, "duration_s": 16.5}
 
 
 def _believed(latency_s: float) -> dict[str, object]:
@@ -50,6 +58,11 @@ VARIANTS: dict[str, dict[str, object]] = {
     "position 0.2 m off across the path": {"sensors.position_bias_y_m": 0.2},
     "heading noise 0.01 rad": {"sensors.heading_noise_rad": 0.01},
     "heading 0.01 rad off": {"sensors.heading_bias_rad": 0.01},
+    "heading 0.01 rad off, not learnt": {"sensors.heading_bias_rad": 0.01, **_BIAS_NOT_LEARNT},
+    "heading 0.01 rad off, engaged after 2 s": {"sensors.heading_bias_rad": 0.01, **_LATER},
+    "heading 0.01 rad off, engaged after 2 s, not learnt": {
+        "sensors.heading_bias_rad": 0.01, **_LATER, **_BIAS_NOT_LEARNT},
+    "heading 0.03 rad off, engaged after 2 s": {"sensors.heading_bias_rad": 0.03, **_LATER},
     "gyro 0.01 rad/s off": {"sensors.yaw_rate_bias_radps": 0.01},
     "accelerometer 0.3 m/s^2 off": {"sensors.lat_accel_bias_mps2": 0.3},
     "road wheel 0.005 rad off the EPS's angle": {**_OFFSET, "actuator.fault_offset_rad": 0.005},

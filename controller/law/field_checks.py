@@ -26,3 +26,12 @@ def check_positive(obj: object, names: Iterable[str], may_be_zero: Iterable[str]
             least = ">= 0" if name in zero_ok else "> 0"
             raise ValueError(f"{type(obj).__name__}.{name} must be a finite number {least}, "
                              f"got {value!r}")
+
+
+def check_int(obj: object, names: Iterable[str], least: int) -> None:
+    """Each field of ``names`` is an int (not a bool, not a float) >= ``least``."""
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{type(obj).__name__}.{name} must be an int >= {least}, "
+                             f"got {value!r}")

@@ -138,6 +138,20 @@ def steady_state_closed_form(params: VehicleParams, speed_mps: float,
     return SteadyState(heading_error_rad=e_psi, steering_rad=delta)
 
 
+def steady_sideslip_rad(params: VehicleParams, speed_mps: float, yaw_rate_radps: float,
+                        lateral_acceleration_mps2: float) -> float:
+    """The sideslip angle beta [rad] (the velocity's angle left of the heading) of the linear
+    single-track car in steady motion at ``yaw_rate_radps`` with the tyres' lateral force per
+    mass ``lateral_acceleration_mps2`` (what an accelerometer reads, a bank's share included):
+    the rear axle carries m a lf / L of the force, at the slip angle beta - lr r / Vx.
+    beta = lr r / Vx - m lf a / (2 Cr L): in steady cornering on the path, -e_psi of
+    :func:`steady_state_closed_form`."""
+    m, lf, lr, L = params.mass_kg, params.cg_to_front_m, params.cg_to_rear_m, params.wheelbase_m
+    cr = params.cornering_stiffness_rear_npr
+    return (lr * yaw_rate_radps / speed_mps
+            - m * lf * lateral_acceleration_mps2 / (2.0 * cr * L))
+
+
 @dataclass(frozen=True)
 class DiscreteModel:
     """x+ = Ad x + Bd u (+ Ed psi_des_dot) over one sample of ``sample_time_s``."""

@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from controller.law.field_checks import check_flags, check_positive
+from controller.law.field_checks import check_flags, check_int, check_positive
 
 #: the normal equations' entries per candidate: sum g^2, g dt, dt^2, g d, dt d, d^2, count
 _SUMS = 7
@@ -59,9 +59,7 @@ class PoseLatencyEstimateConfig:
     def __post_init__(self) -> None:
         check_flags(self, ["enabled"])
         check_positive(self, [f.name for f in fields(self)[1:]])
-        if isinstance(self.min_windows, bool) or not isinstance(self.min_windows, int):
-            raise ValueError(f"PoseLatencyEstimateConfig.min_windows must be an int, got "
-                             f"{self.min_windows!r}")
+        check_int(self, ["min_windows"], 1)
         if not 4 * self.step_s <= self.max_latency_s <= 0.5:
             raise ValueError("PoseLatencyEstimateConfig: 4 step_s <= max_latency_s <= 0.5 s "
                              f"must hold, got {self.step_s!r}, {self.max_latency_s!r}")

@@ -48,11 +48,12 @@ import numpy as np
 from controller.law.limiter import LimitedCommand, limit
 from controller.law.mpc import TubeMpc
 from controller.law.mpc_result import MpcResult
-from controller.law.path import ReferencePath
+from controller.law.path import Projection, ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringLaw
 from controller.node.actuator import DeadTimeLog, EpsActivation, EpsStatus, follows
 from controller.node.cycle_record import CycleRecord, Decision, decision_fields
 from controller.node.driver_override import DriverRequestState
+from controller.node.heading_bias import HeadingBias
 from controller.node.identity import controller_info
 from controller.node.inputs import InputMonitor
 from controller.node.modes import FaultReason, Mode, ModeInputs, ModeState, next_mode
@@ -103,6 +104,8 @@ class ControllerCore:
         #: the localisation's latency: believed, or learnt while the car drives
         self.pose_latency = PoseLatency(self.setup.estimator, self.setup.pose_latency)
         self.estimator = self.pose_latency.filter(self.setup.vehicle, self.setup.estimator)
+        #: the pose heading's bias, taken off every heading: 0, or learnt while the car drives
+        self.heading_bias = HeadingBias(self.setup.heading_bias)
         self.mode = ModeState()
         self.counts: Counter = Counter()
         self.last_sent_rad = 0.0
@@ -113,6 +116,7 @@ class ControllerCore:
         self._clock_fault = False
         self._speed_mps = math.nan
         self._yaw_rate = math.nan
+        self._lat_accel = math.nan
         self._steer_meas = math.nan
         self._steer_time_s = math.nan
         self._eps = EpsStatus()
@@ -128,7 +132,7 @@ class ControllerCore:
         self.yaw_check = YawRateCheck(YawRateCheckConfig(
             node.yaw_rate_check_window_s, node.yaw_rate_check_sigmas,
             node.yaw_rate_check_poses))
-        self._check_pose: tuple[float, float, float] | None = None
+        self._check_pose: tuple[float, float, float, Projection] | None = None
         #: ControllerInfo's values, sent with the status of every ``_info_every``-th cycle (1 s)
         self._info = controller_info(self.setup)
         self._info_every = max(1, round(1.0 / self.setup.node.sample_time_s))
@@ -172,6 +176,7 @@ class ControllerCore:
         self.monitor.accepted(d, now_s)
         self._speed_mps = d.values["VehicleSpeed"]
         self._yaw_rate = d.values["YawRate"]
+        self._lat_accel = d.values["LatAccel"]
         self.yaw_check.on_yaw_rate(now_s, self._yaw_rate)
         self.pose_latency.on_yaw_rate(now_s, self._yaw_rate)
         kappa = self._curvature()
@@ -223,7 +228,8 @@ class ControllerCore:
         self._predict(now_s, pos.curvature_1pm)
 
     def _on_heading(self, d: Decoded, now_s: float) -> None:
-        psi = d.values["PoseHeading"]
+        measured = d.values["PoseHeading"]
+        psi = measured - self.heading_bias.bias_rad
         pos = self.pose.heading(d.counter, psi, int(d.values["PoseStatus"]))
         if pos is None:
             # the two halves of a pose carry one counter; an orphan heading is not a pose
@@ -233,7 +239,7 @@ class ControllerCore:
         proj = pos.projection
         if self.pose.status == POSE_STATUS_INVALID:
             return
-        self._check_pose = (pos.t_s, psi, d.values["PoseStdDevHeading"])
+        self._check_pose = (pos.t_s, measured, d.values["PoseStdDevHeading"], proj)
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
         # rate that came between the two halves, at most a frame time later): never before a
         # fused measurement, which would make the pose a reordered one, refused as too old
@@ -290,11 +296,13 @@ class ControllerCore:
         pending). Never raises (as :meth:`step`)."""
         pending, self._pending = self._pending, None
         if self._check_pose is not None:  # after the command: neither is urgent
-            arrived_s, psi, std = self._check_pose
+            arrived_s, psi, std, proj = self._check_pose
             self.yaw_check.on_pose(arrived_s - self.pose_latency.latency_s, psi, std)
             self._check_pose = None
             try:
                 self.pose_latency.on_pose(arrived_s, psi)
+                self.heading_bias.on_pose(arrived_s, proj, psi, self._speed_mps,
+                                          self._lat_accel, self.estimator.vehicle)
             except Exception:  # what the node learns is not worth a fault (as the law's)
                 self.counts["learning_errors"] += 1
         if pending is None:
@@ -313,6 +321,7 @@ class ControllerCore:
         try:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
             fields["pose_latency_s"] = self.pose_latency.latency_s
+            fields["heading_bias_rad"] = self.heading_bias.bias_rad
             fields["understeer_gradient_rad_per_mps2"] = \
                 self.law.understeer_gradient_rad_per_mps2
             model = self.law.model_vehicle
@@ -376,6 +385,7 @@ class ControllerCore:
         self.pose.forget_times()
         self.yaw_check.reset()
         self.pose_latency.reset()
+        self.heading_bias.reset()
         self._check_pose = None
         self.law.reset()
         self._plan_hold = []

@@ -60,6 +60,9 @@ class CycleRecord:
     #: the pose's latency the node takes the poses with [s] (the belief, then the online
     #: estimate)
     pose_latency_s: float = math.nan
+    #: the pose heading's bias the node takes off every heading [rad] (0, or the online
+    #: estimate)
+    heading_bias_rad: float = math.nan
     #: the car's understeer gradient the law's model is scaled to [rad/(m/s^2)] (the online
     #: estimate; NaN for a law without one)
     understeer_gradient_rad_per_mps2: float = math.nan
@@ -83,6 +86,7 @@ class CycleRecord:
             "covariance_diag": self.covariance_diag.tolist(),
             "disturbance_mps2": self.disturbance_mps2, "measured_rad": self.measured_rad,
             "dead_time_s": self.dead_time_s, "pose_latency_s": self.pose_latency_s,
+            "heading_bias_rad": self.heading_bias_rad,
             "understeer_gradient_rad_per_mps2": self.understeer_gradient_rad_per_mps2,
             "model_understeer_gradient_rad_per_mps2":
                 self.model_understeer_gradient_rad_per_mps2,

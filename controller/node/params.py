@@ -27,6 +27,7 @@ starting at or below 0 m/s, ...) gives a :class:`ParamsError` naming the file an
 
     [estimator]               # controller.law.estimator.EstimatorParams
     [pose_latency]            # controller.law.pose_latency_estimate.PoseLatencyEstimateConfig
+    [heading_bias]            # controller.law.heading_bias_estimate.HeadingBiasEstimateConfig
     [preview]                 # controller.law.preview.PreviewParams
     [blend]                   # controller.law.preview.SteeringBlend (eq. 36)
     [limits]                  # controller.law.limiter.SteeringLimits
@@ -60,6 +61,7 @@ from controller.law.disturbance import (
     ParameterRanges,
 )
 from controller.law.estimator_params import EstimatorParams
+from controller.law.heading_bias_estimate import HeadingBiasEstimateConfig
 from controller.law.limiter import SteeringLimits
 from controller.law.lookahead_config import MAX_HORIZON, LookaheadConfig
 from controller.law.model import VehicleParams
@@ -77,15 +79,16 @@ class ParamsError(ValueError):
 @dataclass(frozen=True)
 class ControllerParams:
     """Everything a controller node is built from, and a parameter file sets: the car, the
-    disturbance set W, the MPC, the estimator and its estimate of the pose's latency, the
-    preview and its blend, the final limiter's limits, the node's supervision and the files of
-    its command authentication."""
+    disturbance set W, the MPC, the estimator and its estimates of the pose's latency and of
+    its heading's bias, the preview and its blend, the final limiter's limits, the node's
+    supervision and the files of its command authentication."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     disturbance: Disturbance = field(default_factory=DisturbanceBox)
     mpc: MpcConfig = field(default_factory=MpcConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     pose_latency: PoseLatencyEstimateConfig = field(default_factory=PoseLatencyEstimateConfig)
+    heading_bias: HeadingBiasEstimateConfig = field(default_factory=HeadingBiasEstimateConfig)
     preview: PreviewParams = field(default_factory=PreviewParams)
     blend: SteeringBlend = field(default_factory=SteeringBlend)
     limits: SteeringLimits = field(default_factory=SteeringLimits)
@@ -152,6 +155,8 @@ TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
 TUBESTEER_NODE = NodeConfig(fuse_lateral_acceleration=True)
 #: The tubesteer profile learns the pose's latency while the car drives.
 TUBESTEER_POSE_LATENCY = PoseLatencyEstimateConfig(enabled=True)
+#: The tubesteer profile learns the pose heading's bias while the car drives.
+TUBESTEER_HEADING_BIAS = HeadingBiasEstimateConfig(enabled=True)
 
 
 def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
@@ -162,7 +167,8 @@ def profile_defaults(profile: str = "tubesteer") -> ControllerParams:
     if profile == "tubesteer":
         return ControllerParams(mpc=MpcConfig(profile="tubesteer"),
                                 estimator=TUBESTEER_ESTIMATOR, node=TUBESTEER_NODE,
-                                pose_latency=TUBESTEER_POSE_LATENCY)
+                                pose_latency=TUBESTEER_POSE_LATENCY,
+                                heading_bias=TUBESTEER_HEADING_BIAS)
     raise ParamsError(f"mpc.profile: expected one of tubesteer, paper, got {profile!r}")
 
 
