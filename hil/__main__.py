@@ -263,20 +263,25 @@ def cmd_faults(args: argparse.Namespace) -> int:
         catalogue = load_catalogue(args.catalogue)
     except CatalogueError as exc:
         raise UsageError(f"--catalogue: {exc}") from None
+    workers = campaign.default_workers() if args.workers is None else args.workers
+    if not 1 <= workers <= campaign.MAX_WORKERS:
+        raise UsageError(f"--workers {args.workers}: want an integer in "
+                         f"[1, {campaign.MAX_WORKERS}]")
     setup = _setup(args.config, args.profile)
     profile = setup.profile if setup is not None else args.profile or "tubesteer"
     spec = _spec(args.controller, args.tube, args.disturbance, profile)
     t0 = time.perf_counter()
     count = len(catalogue.cases)
 
+    done = 0
+
     def on_row(row: dict) -> None:
-        done = sum(1 for _ in rows) + 1
-        rows.append(row)
+        nonlocal done
+        done += 1
         _progress(done, count, f"{row['fault']}: {row['verdict']}", t0)
 
-    rows: list[dict] = []
     try:
-        run_matrix(catalogue, spec, on_row)
+        rows = run_matrix(catalogue, spec, on_row, setup=setup, workers=workers)
     except CatalogueError as exc:
         raise UsageError(f"--catalogue: {exc}") from None
     sys.stderr.write("\n")
@@ -407,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the fault catalogue (default: hil/fault_catalogue.toml)")
     faults.add_argument("--controller", choices=("robust", "conventional"), default="robust",
                         help="robust: the tube MPC; conventional: the same QP without tightening")
+    faults.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes the cases run on (default: one per core)")
     _controller_arguments(faults, "the config file's, else tubesteer", "every case")
     faults.set_defaults(func=cmd_faults)
     lst = sub.add_parser("list", help="list the packaged scenarios", description=LIST_DESCRIPTION)

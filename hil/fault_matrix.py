@@ -19,6 +19,7 @@ import json
 import math
 import tomllib
 from collections.abc import Callable, Mapping
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from importlib import resources
 from itertools import groupby
@@ -29,6 +30,7 @@ import numpy as np
 
 from controller.law.limiter import SteeringLimits
 from controller.node.modes import FaultReason, Mode
+from controller.node.params import ControllerParams
 from dbc.codec import RejectReason, VehicleDatabase, load_database
 from hil.faults import Fault, FaultError, parse_faults
 from hil.harness import RunData, RunSpec, judged_mask, run_lockstep, truth_arrays
@@ -300,22 +302,39 @@ def _accepted_too_fast(data: RunData, limits: SteeringLimits) -> int:
 
 
 def run_matrix(catalogue: Catalogue, spec: RunSpec | None = None,
-               on_row: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Every case of ``catalogue``, in order; ``on_row`` sees each row as it is judged."""
-    db = load_database()
+               on_row: Callable[[dict[str, Any]], None] | None = None, *,
+               setup: ControllerParams | None = None, workers: int = 1) -> list[dict[str, Any]]:
+    """Every case of ``catalogue``, its rows in the catalogue's order, on ``workers``
+    processes (the cases are independent runs); ``on_row`` sees each row as it is judged.
+    ``setup``: the controller's parameters (a config file's), else the profile's defaults."""
     try:
         base = load_scenario(catalogue.base)
     except ScenarioError as exc:
         raise CatalogueError(f"base: {exc}") from None
     spec = spec or RunSpec("robust")
-    rows = []
-    for case in catalogue.cases:
-        data = run_lockstep(case_scenario(base, case, catalogue.duration_s), spec, db=db)
-        row = judge(case, data)
-        rows.append(row)
-        if on_row is not None:
-            on_row(row)
-    return rows
+    jobs = [(case_scenario(base, case, catalogue.duration_s), case, spec, setup)
+            for case in catalogue.cases]
+    if workers <= 1:
+        rows = []
+        for job in jobs:
+            rows.append(_run_case(*job))
+            if on_row is not None:
+                on_row(rows[-1])
+        return rows
+    with ProcessPoolExecutor(min(workers, len(jobs))) as pool:
+        futures = {pool.submit(_run_case, *job): i for i, job in enumerate(jobs)}
+        done: dict[int, dict[str, Any]] = {}
+        for future in as_completed(futures):
+            done[futures[future]] = future.result()
+            if on_row is not None:
+                on_row(done[futures[future]])
+    return [done[i] for i in range(len(jobs))]
+
+
+def _run_case(scenario: Scenario, case: FaultCase, spec: RunSpec,
+              setup: ControllerParams | None) -> dict[str, Any]:
+    """One case's run and its row (in a worker process, or in this one)."""
+    return judge(case, run_lockstep(scenario, spec, setup=setup))
 
 
 def markdown(rows: list[dict[str, Any]], catalogue: Catalogue, label: str) -> str:

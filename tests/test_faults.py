@@ -171,7 +171,7 @@ def test_every_case_of_the_catalogue_shows_its_reaction_within_the_limits() -> N
     """The matrix of ``python -m hil faults``: all pass, no command beyond 25 deg or 15 deg/s,
     nothing lost by the recorder; and the cases do show different reactions (not all the same
     row)."""
-    rows = run_matrix(load_catalogue())
+    rows = run_matrix(load_catalogue(), workers=2)
     failed = {r["fault"]: r["failed_checks"] for r in rows if r["verdict"] != "pass"}
     assert not failed, failed
     assert all(r["limit_violations"] == 0 and r["recorder_lost_frames"] == 0 for r in rows)
@@ -201,7 +201,8 @@ def test_the_gyro_s_faults_show_their_reaction_with_the_paper_profile_too() -> N
     catalogue = load_catalogue()
     gyro = replace(catalogue, cases=tuple(c for c in catalogue.cases
                                           if c.name in ("yaw_rate_stuck", "yaw_rate_bias")))
-    rows = {r["fault"]: r for r in run_matrix(gyro, RunSpec("robust", profile="paper"))}
+    rows = {r["fault"]: r for r in run_matrix(gyro, RunSpec("robust", profile="paper"),
+                                              workers=2)}
     assert {name: r["verdict"] for name, r in rows.items()} == {
         "yaw_rate_stuck": "pass", "yaw_rate_bias": "pass"}, rows
     assert rows["yaw_rate_stuck"]["first_reason"] == "YAW_RATE_IMPLAUSIBLE"
@@ -230,8 +231,8 @@ def test_hil_faults_writes_the_matrix_and_exits_1_when_a_case_fails(tmp_path: Pa
                    'duration_s = 0.02 }]\n')
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "hil", "faults", "--catalogue", str(cat),
-                        "--out", str(out)], capture_output=True, text=True, timeout=120,
-                       cwd=ROOT)
+                        "--out", str(out), "--workers", "2"], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
     assert r.returncode == 1, r.stderr
     assert "1 of 2 fault cases pass" in r.stdout
     rows = json.loads((out / "faults.json").read_text())
@@ -363,3 +364,30 @@ def test_the_matrix_counts_an_accepted_command_that_moves_faster_than_the_rate_l
     assert violations([0.0, 0.0, 0.1, 0.1], wheel=0.1 + 1.0) == 1  # engaged 1 rad off
     assert violations(fast, state=ActuatorMode.READY) == 0
     assert violations(hold(math.radians(25.0) + 1e-6, 3)) == 1
+
+
+def test_hil_faults_runs_every_case_with_the_config_s_controller(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    """``--config`` reaches the cases (it was read for its profile alone), and a bad
+    ``--workers`` is refused naming it."""
+    import hil.__main__ as cli
+    import hil.fault_matrix
+
+    seen = {}
+
+    def fake(catalogue, spec, on_row=None, *, setup=None, workers=1):
+        seen.update(spec=spec, setup=setup, workers=workers)
+        return []
+
+    monkeypatch.setattr(hil.fault_matrix, "run_matrix", fake)
+    config = tmp_path / "car.toml"
+    config.write_text("[vehicle]\nmass_kg = 1650.0\n")
+    assert cli.main(["faults", "--out", str(tmp_path / "out"), "--config", str(config),
+                     "--workers", "3"]) == 0
+    assert seen["setup"].vehicle.mass_kg == 1650.0 and seen["workers"] == 3
+    assert seen["spec"].profile == "tubesteer"
+    for bad in ("0",):
+        r = subprocess.run([sys.executable, "-m", "hil", "faults", "--out",
+                            str(tmp_path / "x"), "--workers", bad], capture_output=True,
+                           text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2 and r.stderr.startswith(f"error: --workers {bad}"), r.stderr
