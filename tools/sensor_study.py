@@ -2,8 +2,8 @@
 (``python -m tools.sensor_study``). Not a test.
 
 Each variant sets the plant's ``[sensors]`` or ``[actuator]`` keys of the first column (and,
-"engaged after 2 s", the scenario's: the driver drives the first 2 s straight ahead, on a
-lead-in 40 m longer), the controller left as it is (its defaults believe the emulator's
+"engaged after 6 s", the scenario's: the driver drives the first 6 s straight ahead, on a
+lead-in 110 m longer), the controller left as it is (its defaults believe the emulator's
 defaults) but where a ``controller.SECTION.KEY`` sets its belief or turns an estimate off (as a
 campaign's keys do), on two lane changes:
 ``paper_60kph_mu04_nominal`` and the 3.5 m lane change of ``tools.cars_unlike_the_belief`` at
@@ -30,8 +30,8 @@ _NOT_LEARNT = {"controller.pose_latency.enabled": False}
 
 #: the controller without its online estimate of the heading's bias
 _BIAS_NOT_LEARNT = {"controller.heading_bias.enabled": False}
-#: the driver drives the first 2 s (straight, 40 m more of it), then engages
-_LATER = {"driver.engage_at_s": 2.0, "path.lead_in_m": 80.0, "duration_s": 16.5}
+#: the driver drives the first 6 s (straight, 110 m more of it), then engages
+_LATER = {"driver.engage_at_s": 6.0, "path.lead_in_m": 150.0, "duration_s": 21.0}
 
 
 def _believed(latency_s: float) -> dict[str, object]:
@@ -59,10 +59,10 @@ VARIANTS: dict[str, dict[str, object]] = {
     "heading noise 0.01 rad": {"sensors.heading_noise_rad": 0.01},
     "heading 0.01 rad off": {"sensors.heading_bias_rad": 0.01},
     "heading 0.01 rad off, not learnt": {"sensors.heading_bias_rad": 0.01, **_BIAS_NOT_LEARNT},
-    "heading 0.01 rad off, engaged after 2 s": {"sensors.heading_bias_rad": 0.01, **_LATER},
-    "heading 0.01 rad off, engaged after 2 s, not learnt": {
+    "heading 0.01 rad off, engaged after 6 s": {"sensors.heading_bias_rad": 0.01, **_LATER},
+    "heading 0.01 rad off, engaged after 6 s, not learnt": {
         "sensors.heading_bias_rad": 0.01, **_LATER, **_BIAS_NOT_LEARNT},
-    "heading 0.03 rad off, engaged after 2 s": {"sensors.heading_bias_rad": 0.03, **_LATER},
+    "heading 0.03 rad off, engaged after 6 s": {"sensors.heading_bias_rad": 0.03, **_LATER},
     "gyro 0.01 rad/s off": {"sensors.yaw_rate_bias_radps": 0.01},
     "accelerometer 0.3 m/s^2 off": {"sensors.lat_accel_bias_mps2": 0.3},
     "road wheel 0.005 rad off the EPS's angle": {**_OFFSET, "actuator.fault_offset_rad": 0.005},

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 
 import can
 import numpy as np
@@ -186,11 +187,8 @@ class ControllerCore:
                 # the wheel when the car had this acceleration, not when it was last measured:
                 # at 15 deg/s a 20 ms old angle is 0.3 deg, about 0.4 m/s^2 of tyre force
                 wheel = self.law.wheel_angle_at(now_s, self._steer_meas, self._steer_time_s)
-                try:
-                    self.law.observe_motion(now_s, self._speed_mps, self._yaw_rate,
-                                            d.values["LatAccel"], wheel)
-                except Exception:  # what the law learns is not worth a fault (as observe)
-                    self.counts["learning_errors"] += 1
+                self._learn(self.law.observe_motion, now_s, self._speed_mps, self._yaw_rate,
+                            d.values["LatAccel"], wheel)
                 if self.setup.node.fuse_lateral_acceleration:
                     self.estimator.update_lateral_acceleration(
                         now_s, d.values["LatAccel"], self._speed_mps, kappa,
@@ -238,6 +236,7 @@ class ControllerCore:
         self.monitor.accepted(d, now_s)
         proj = pos.projection
         if self.pose.status == POSE_STATUS_INVALID:
+            self.heading_bias.interrupt()
             return
         self._check_pose = (pos.t_s, measured, d.values["PoseStdDevHeading"], proj)
         # the pose's time is its position frame's, or that of a measurement fused since (a yaw
@@ -290,6 +289,14 @@ class ControllerCore:
                 now_s, self._steer_meas, self._steer_time_s))
         self.estimator.set_vehicle(vehicle, wheel)
 
+    def _learn(self, learn: Callable[..., object], *args: object) -> None:
+        """``learn(*args)``: what the node learns is not worth a fault (the learner keeps
+        what it had), an error is counted as a learning error."""
+        try:
+            learn(*args)
+        except Exception:
+            self.counts["learning_errors"] += 1
+
     def finish(self, now_s: float) -> list[can.Message]:
         """The rest of the cycle :meth:`step` began: sets ``last_record`` and returns
         [ControllerStatus], and once a second ControllerInfo after it ([] if no cycle is
@@ -299,25 +306,16 @@ class ControllerCore:
             arrived_s, psi, std, proj = self._check_pose
             self.yaw_check.on_pose(arrived_s - self.pose_latency.latency_s, psi, std)
             self._check_pose = None
-            try:
-                self.pose_latency.on_pose(arrived_s, psi)
-                self.heading_bias.on_pose(arrived_s, proj, psi, self._speed_mps,
-                                          self._lat_accel, self.estimator.vehicle)
-            except Exception:  # what the node learns is not worth a fault (as the law's)
-                self.counts["learning_errors"] += 1
+            self._learn(self.pose_latency.on_pose, arrived_s, psi)
+            self._learn(self.heading_bias.on_pose, arrived_s, proj, psi, self._speed_mps,
+                        self._lat_accel, self.estimator.vehicle)
         if pending is None:
             return []
         fields = decision_fields(pending)
-        try:
-            self.law.observe(self._steer_meas, self._steer_time_s,
-                             follows(self.mode.mode.steering, self._eps, self.driver.torque_nm,
-                                     self.setup.node.driver_torque_threshold_nm))
-        except Exception:  # what the law learns is not worth a fault: it keeps what it had
-            self.counts["learning_errors"] += 1
-        try:
-            self._follow_model_vehicle(now_s)
-        except Exception:  # as the law's learning (the filter keeps its model)
-            self.counts["learning_errors"] += 1
+        self._learn(self.law.observe, self._steer_meas, self._steer_time_s,
+                    follows(self.mode.mode.steering, self._eps, self.driver.torque_nm,
+                            self.setup.node.driver_torque_threshold_nm))
+        self._learn(self._follow_model_vehicle, now_s)  # the filter keeps its model if not
         try:
             fields["dead_time_s"] = self._dead_time_log(self.law.dead_time_s)
             fields["pose_latency_s"] = self.pose_latency.latency_s

@@ -33,11 +33,12 @@ class HeadingBias:
         ``vehicle`` the filter's model car, whose sideslip the fit expects. The sideslip's yaw
         rate is the path's, Vx kappa, not the gyro's: a gyro's bias (0.02 rad/s is 0.002 rad
         of sideslip at 60 km/h) would be read as the heading's. A pose beyond the path's ends
-        is not taken (its lateral error is the distance to the end)."""
+        is not taken (its lateral error is the distance to the end), nor one found by a search
+        of the whole path (the first, or one far from the last)."""
         if self.estimate is None:
             return
-        sideslip = math.nan
-        if speed_mps > 0.0 and not projection.off_end:
+        sideslip = math.nan  # not taken: it ends the stretch
+        if speed_mps > 0.0 and not (projection.off_end or projection.full_scan):
             sideslip = steady_sideslip_rad(vehicle, speed_mps,
                                            speed_mps * projection.curvature_1pm,
                                            lateral_acceleration_mps2)
@@ -48,6 +49,11 @@ class HeadingBias:
             _log.info("pose heading bias now %.4f rad (estimate %.4f +- %.4f)", self.bias_rad,
                       self.estimate.estimate_rad, self.estimate.sigma_rad)
             self._logged_rad = self.bias_rad
+
+    def interrupt(self) -> None:
+        """A pose not valid: the estimate's stretch ends there."""
+        if self.estimate is not None:
+            self.estimate.interrupt()
 
     def reset(self) -> None:
         """The clock stepped back: the estimate ends its stretch (not what it learnt)."""
