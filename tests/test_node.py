@@ -1211,8 +1211,14 @@ def test_an_input_stamped_after_now_is_not_fresh():
         monitor.last_accepted_s[name] = 10.0
     assert monitor.stale(10.0 + 0.5 * spec.cycle_time_s) is FaultReason.NONE
     assert monitor.stale(5.0) is FaultReason.POSE_STALE
+    # one message's freshness, as the heading bias's learner asks it of VehicleDynamics
+    timeout = monitor.timeout_s("VehicleDynamics")
+    assert monitor.fresh("VehicleDynamics", 10.0 + timeout)
+    assert not monitor.fresh("VehicleDynamics", 10.0 + timeout + 1e-6)
+    assert not monitor.fresh("VehicleDynamics", 9.99)
     monitor.forget()
     assert monitor.stale(10.0) is FaultReason.POSE_STALE and not monitor.last_accepted_s
+    assert not monitor.fresh("VehicleDynamics", 10.0)
 
 
 # ---- identity on the bus -------------------------------------------------------------------

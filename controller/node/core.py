@@ -307,7 +307,10 @@ class ControllerCore:
             self.yaw_check.on_pose(arrived_s - self.pose_latency.latency_s, psi, std)
             self._check_pose = None
             self._learn(self.pose_latency.on_pose, arrived_s, psi)
-            self._learn(self.heading_bias.on_pose, arrived_s, proj, psi, self._speed_mps,
+            # a stale speed and acceleration are none (the stretch ends)
+            speed = self._speed_mps if self.monitor.fresh("VehicleDynamics", arrived_s) \
+                else math.nan
+            self._learn(self.heading_bias.on_pose, arrived_s, proj, psi, speed,
                         self._lat_accel, self.estimator.vehicle)
         if pending is None:
             return []

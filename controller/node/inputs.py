@@ -63,6 +63,11 @@ class InputMonitor:
         cycle = self.db.spec(name).cycle_time_s or 0.1
         return self.stale_after_cycles * cycle
 
+    def fresh(self, name: str, now_s: float) -> bool:
+        """Whether the message ``name``'s newest accepted frame is fresh at ``now_s``."""
+        last = self.last_accepted_s.get(name)
+        return last is not None and 0.0 <= now_s - last <= self.timeout_s(name)
+
     def stale(self, now_s: float) -> FaultReason:
         """The first required input that is not fresh at ``now_s`` (NONE if all are).
 
