@@ -59,6 +59,7 @@ from controller.law.estimator_innovation import (
 from controller.law.estimator_model import (
     HeldInputs,
     RowSet,
+    initial_covariance,
     lateral_acceleration_row,
     quiet,
     unit_rows,
@@ -94,16 +95,9 @@ class ErrorStateEstimator:
     interval that call predicts across and held (zero-order) for the predictions that later
     updates make, until the next :meth:`predict_to`.
 
-    Late measurements. A measurement stamped before the filter time (typically: the node
-    predicted to its control tick, then drains frames received just before it) is fused at its
-    own time t_m, with the same result as if it had come in order, when the filter has only
-    predicted since t_m: the filter keeps the prediction steps it made since the newest fused
-    measurement (the state before each step and its inputs, no older than
-    ``max_measurement_lag_s``), rewinds to the step t_m falls in, predicts to t_m, gates and fuses
-    there, and predicts again to the filter time with the same inputs. A measurement older than
-    one already fused (true reordering) or older than ``max_measurement_lag_s`` is refused as
-    TOO_OLD: fusing it would mean replaying updates whose verdicts were already returned and
-    counted.
+    A measurement stamped before the filter time is fused at its own time when the filter has
+    only predicted since then, and refused as TOO_OLD otherwise
+    (:mod:`controller.law.estimator_history` says how and why).
     """
 
     def __init__(self, vehicle: VehicleParams | None = None,
@@ -367,17 +361,10 @@ class ErrorStateEstimator:
 
     def _initialise(self, t_s: float, e_y_m: float, e_psi_rad: float, std_ey: float,
                     std_epsi: float) -> None:
-        p = self.params
         x = np.zeros(self._n)
         x[0], x[2] = e_y_m, wrap_angle(e_psi_rad)
-        variances = [std_ey * std_ey, p.initial_lateral_speed_std_mps**2, std_epsi * std_epsi,
-                     p.initial_heading_rate_std_radps**2]
-        if p.disturbance_state:
-            variances.append(p.disturbance_initial_std_mps2**2)
-        if p.bank_state:
-            variances.append(p.bank_initial_std_mps2**2)
         self._kf.x = x[:, None]
-        self._kf.P = np.diag(variances)
+        self._kf.P = initial_covariance(self.params, std_ey, std_epsi)
         # a new estimate starts no run beyond the gate (a soft run's first samples are refused)
         for tally in self._tallies.values():
             tally.consecutive_gated = 0
@@ -527,7 +514,7 @@ class ErrorStateEstimator:
     def _fuse_late(self, tally: MeasurementCounters, tick: int, z: np.ndarray, H: np.ndarray,
                    R: np.ndarray, offset: np.ndarray, wrap: list[bool], soft: bool = False
                    ) -> Verdict:
-        """Rewind to ``tick``, fuse there, predict again to the filter time (class docstring)."""
+        """Rewind to ``tick``, fuse there, predict on to the filter time (estimator_history)."""
         saved = (self._kf.x.copy(), self._kf.P.copy(), self._ticks)
         cut, later, saved_history = self._history.rewind(tick)
         self._kf.x, self._kf.P, self._ticks = cut.x.copy(), cut.P.copy(), cut.start

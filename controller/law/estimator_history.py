@@ -1,7 +1,15 @@
 """The late-measurement history of the error-state Kalman filter: the prediction steps it made
 since its newest fused measurement, no older than ``max_measurement_lag_s``, each with the state
 before it and its inputs, so that a measurement stamped before the filter time can be fused at
-its own time (see :class:`controller.law.estimator.ErrorStateEstimator`).
+its own time (:class:`controller.law.estimator.ErrorStateEstimator`).
+
+A measurement stamped before the filter time (typically: the node predicted to its control
+tick, then drains frames received just before it) is fused at its own time t_m, with the same
+result as if it had come in order, when the filter has only predicted since t_m: the filter
+rewinds to the step t_m falls in, predicts to t_m, gates and fuses there, and predicts again to
+the filter time with the same inputs. A measurement older than one already fused (true
+reordering) or older than ``max_measurement_lag_s`` is refused as TOO_OLD: fusing it would
+mean replaying updates whose verdicts were already returned and counted.
 
 Times are ticks: whole clock quanta since the filter's origin. The history only keeps the steps;
 the filter rewinds, predicts and fuses with them.

@@ -49,6 +49,19 @@ def disturbance_steady_state(model: ErrorModel, curvature_1pm: float,
     return SteadyState(heading_error_rad=float(e_psi), steering_rad=float(delta))
 
 
+def initial_covariance(params: EstimatorParams, e_y_std_m: float,
+                       e_psi_std_rad: float) -> np.ndarray:
+    """P of a filter started from a pose of these standard deviations [m, rad]: de_y and
+    de_psi at their initial standard deviations, the disturbance states (if any) at theirs."""
+    variances = [e_y_std_m * e_y_std_m, params.initial_lateral_speed_std_mps**2,
+                 e_psi_std_rad * e_psi_std_rad, params.initial_heading_rate_std_radps**2]
+    if params.disturbance_state:
+        variances.append(params.disturbance_initial_std_mps2**2)
+    if params.bank_state:
+        variances.append(params.bank_initial_std_mps2**2)
+    return np.diag(variances)
+
+
 def process_noise_covariance(params: EstimatorParams, dt_s: float) -> np.ndarray:
     """Q over a step of ``dt_s`` [s] (see :class:`EstimatorParams` for the derivation)."""
     w = np.asarray(params.process_noise_bound)
