@@ -238,6 +238,19 @@ def test_the_tyre_fit_starts_over_once_the_gradient_has_moved() -> None:
     assert law.tyres.stiffness_scale == 1.0
 
 
+def test_the_quick_fits_gate_judges_readings_against_the_friction_the_car_has_used() -> None:
+    """A model that answers sooner than the car makes the tyre fit read a road of ice; the
+    accelerometer's reading bounds the friction the understeer fits' gates use from below."""
+    from controller.law.lookahead_steering import LookaheadSteering
+
+    law = LookaheadSteering(MODEL, ActuatorModel(), LookaheadConfig())
+    for _ in range(100):  # the linear model's 5 m/s^2 against the tyres' 1
+        law.tyres.update(5.0, -4.0, 0.02)
+    assert law.tyres.friction < 0.2
+    law.observe_motion(0.0, 22.2, 4.0 / 22.2, -4.0, math.radians(1.0))
+    assert law.tyres.friction == pytest.approx(4.0 / G_MPS2)
+
+
 def test_no_gain_without_a_steady_model_and_no_nan_from_absurd_readings() -> None:
     """A model beyond its own critical speed has no steady gain to compare with: gain 1. A
     reading beyond every DBC range (finite, absurd) leaves a finite estimate."""

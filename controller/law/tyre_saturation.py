@@ -57,7 +57,9 @@ class TyreSaturationConfig:
     stage). ``friction_prior``: mu [-] before the car has told it, and ``friction_min``,
     ``friction_max`` the range an estimate is kept in. The fit forgets with time constant
     ``time_constant_s`` [s] (towards the prior where the car tells nothing) and reads the car
-    only while the linear model's |a_y| is at least ``min_lateral_acceleration_mps2``.
+    only while the linear model's |a_y| is at least ``min_lateral_acceleration_mps2``; its
+    friction is never below the largest |accelerometer reading| / g lately, forgotten with the
+    same time constant (:meth:`TyreFit.delivered`).
     """
 
     enabled: bool = True
@@ -102,14 +104,38 @@ class TyreFit:
         self._prior = np.array([1.0, k0])
         # the prior's information: s within about 0.2, k within about 3 k0
         self._prior_info = np.diag([1.0 / 0.2**2, 1.0 / (3.0 * k0) ** 2])
+        # the largest |lateral acceleration| the tyres have delivered lately [m/s^2], and when
+        self._delivered_mps2, self._delivered_at_s = 0.0, math.nan
         self.reset()
 
     def reset(self) -> None:
-        """Back to the prior (a new road, a new car)."""
+        """Back to the prior (the car is read against another model). What the tyres have
+        delivered (:meth:`delivered`) stays: it is the road's."""
         self._info = self._prior_info.copy()
         self._vector = self._prior_info @ self._prior
         self._theta = self._prior.copy()
-        self.stiffness_scale, self.friction = 1.0, self.config.friction_prior
+        self.stiffness_scale, self._fitted_friction = 1.0, self.config.friction_prior
+        self._set_friction()
+
+    def delivered(self, now_s: float, lateral_acceleration_mps2: float) -> None:
+        """Take in the accelerometer's lateral reading [m/s^2] at ``now_s`` [s]: the road has
+        at least the friction its tyres use, so :attr:`friction` is never below the largest
+        |reading| / g lately (forgotten with ``time_constant_s``). A model that answers sooner
+        than the car (more yaw inertia, a longer lag) reads the car's lag as a saturation, and
+        without the bound the fit's friction fell to its minimum on a dry road, every reading
+        of the understeer fit's gate then held back as saturated."""
+        if not (math.isfinite(now_s) and math.isfinite(lateral_acceleration_mps2)):
+            return
+        dt = now_s - self._delivered_at_s
+        keep = math.exp(-dt / self.config.time_constant_s) if dt > 0.0 else 1.0
+        self._delivered_mps2 = max(abs(lateral_acceleration_mps2), keep * self._delivered_mps2)
+        self._delivered_at_s = now_s
+        self._set_friction()
+
+    def _set_friction(self) -> None:
+        cfg = self.config
+        mu = max(self._fitted_friction, self._delivered_mps2 / G_MPS2)
+        self.friction = float(min(max(mu, cfg.friction_min), cfg.friction_max))
 
     def update(self, linear_mps2: float, disturbance_mps2: float, dt_s: float) -> None:
         """Take in the linear model's lateral acceleration [m/s^2] and the filter's tyre
@@ -130,8 +156,9 @@ class TyreFit:
         self._theta = np.linalg.solve(self._info, self._vector)
         s, k = self._theta
         self.stiffness_scale = float(min(max(s, 0.5), 2.0))
-        mu = cfg.friction_max if k <= 0.0 else self.stiffness_scale**2 / (3.0 * k * G_MPS2)
-        self.friction = float(min(max(mu, cfg.friction_min), cfg.friction_max))
+        self._fitted_friction = (cfg.friction_max if k <= 0.0
+                                 else self.stiffness_scale**2 / (3.0 * k * G_MPS2))
+        self._set_friction()
 
 
 def forecast_mps2(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
