@@ -7,8 +7,10 @@ A scenario file holds the harness's own keys and the plant's tables:
                   the EPS does not follow the controller: hold the wheel straight, or steer
                   along the reference path (the plant's route, :mod:`plant_emulator.driver`)
     [path]        kind = "double_lane_change" | "falcone_tanh" | "circle" | "lateral_step"
-                  | "iso3888_1" | "csv" (with file = "path.csv", relative to the scenario file),
-                  and the keyword arguments of the matching generator in :mod:`hil.geometry`;
+                  | "iso3888_1" | "winding_road" | "csv" (with file = "path.csv", relative to
+                  the scenario file), and the keyword arguments of the matching generator in
+                  :mod:`hil.geometry` (winding_road: :func:`hil.winding_road.winding_road`, a
+                  road drawn from ``seed``, its curves sized for ``[initial]``'s speed);
                   iso3888_1 also takes line = "centre" (default) | "planned" (the
                   smoothest line inside the cones, :func:`hil.cones.corridor_line`,
                   line_margin_m from each gate's limits, 0.15 m by default)
@@ -37,6 +39,7 @@ from controller.law.path_file import load_csv
 from dbc.codec import load_database
 from hil import cones, geometry
 from hil.faults import Fault, FaultError, parse_faults
+from hil.winding_road import winding_road
 from plant_emulator.config import PlantConfig, plant_config_from_dict
 
 PAPER_MATRIX = (
@@ -276,6 +279,8 @@ def _build_path(table: dict[str, Any], source: str,
             return geometry.FalconeTanhPath(**table).path(), None
         if kind == "circle":
             return geometry.circle(**table), None
+        if kind == "winding_road":
+            return winding_road(speed_mps=speed_mps, **table), None
         if kind == "iso3888_1":
             length = float(table.pop("vehicle_length_m", 4.6))
             width = float(table.get("vehicle_width_m", 1.8))
@@ -299,4 +304,4 @@ def _build_path(table: dict[str, Any], source: str,
     except ValueError as exc:
         raise ScenarioError(f"{where}: {exc}") from exc
     raise ScenarioError(f"{where}: kind must be double_lane_change, lateral_step, falcone_tanh, "
-                        f"circle, iso3888_1 or csv, got {kind!r}")
+                        f"circle, iso3888_1, winding_road or csv, got {kind!r}")
