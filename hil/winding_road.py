@@ -6,7 +6,8 @@ curvature the road has to the curve's, an arc held at it, and, for half of them,
 back to straight and a straight; then a clothoid back to straight and a straight lead-out.
 A curve's curvature is a lateral acceleration over the speed squared, drawn uniform in
 [0.25, 1] times ``peak_lateral_acceleration_mps2``, so that the road asks the same of the car
-at every speed (tighter at 50 km/h than at 100, as roads are); the next curve turns the other
+at every speed (tighter at 50 km/h than at 100, as roads are), its radius never below
+``min_radius_m`` (at walking pace the road asks less); the next curve turns the other
 way with probability 0.7 (an S-bend), else the same way. The curvature is continuous, the
 heading and the position its integrals (trapezoids on the spacing). Frame as in
 :mod:`controller.law.path`: the road starts at the origin heading +x.
@@ -32,15 +33,17 @@ REVERSAL_PROBABILITY = 0.7
 def winding_road_curvature(seed: int, speed_mps: float, length_m: float = 600.0,
                            peak_lateral_acceleration_mps2: float = 3.3,
                            lead_in_m: float = 60.0, lead_out_m: float = 120.0,
-                           spacing_m: float = PATH_SPACING_M) -> tuple[np.ndarray, np.ndarray]:
+                           min_radius_m: float = 15.0, spacing_m: float = PATH_SPACING_M,
+                           ) -> tuple[np.ndarray, np.ndarray]:
     """The road of the module docstring drawn from ``seed`` (an integer >= 0) for a car at
-    ``speed_mps`` [m/s]: its arc length s [m] and curvature kappa [1/m] at each sample.
-    ``length_m`` [m] is where the curves stop (the road is longer by the last curve's exit and
-    ``lead_out_m``)."""
+    ``speed_mps`` [m/s]: its arc length s [m] and curvature kappa [1/m] at each sample. A new
+    curve begins until ``lead_in_m + length_m`` [m] are laid; the road then goes on by that
+    curve's pieces, a clothoid of 60 m back to straight and ``lead_out_m``."""
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     require_positive(speed_mps=speed_mps, length_m=length_m, spacing_m=spacing_m,
-                     peak_lateral_acceleration_mps2=peak_lateral_acceleration_mps2)
+                     peak_lateral_acceleration_mps2=peak_lateral_acceleration_mps2,
+                     min_radius_m=min_radius_m)
     require_non_negative(lead_in_m=lead_in_m, lead_out_m=lead_out_m)
     rng = np.random.default_rng(seed)
     pieces: list[np.ndarray] = [np.zeros(max(1, round(lead_in_m / spacing_m)))]
@@ -55,8 +58,8 @@ def winding_road_curvature(seed: int, speed_mps: float, length_m: float = 600.0,
     turn = 1.0 if rng.random() < 0.5 else -1.0
     now = 0.0
     while sum(p.size for p in pieces) * spacing_m < lead_in_m + length_m:
-        kappa = turn * rng.uniform(*DEMAND_SHARE) * peak_lateral_acceleration_mps2 \
-            / speed_mps**2
+        kappa = turn * min(rng.uniform(*DEMAND_SHARE) * peak_lateral_acceleration_mps2
+                           / speed_mps**2, 1.0 / min_radius_m)
         clothoid = rng.uniform(*CLOTHOID_M)
         pieces += [ramp(now, kappa, clothoid), held(kappa, rng.uniform(*ARC_M))]
         now = kappa
@@ -72,11 +75,12 @@ def winding_road_curvature(seed: int, speed_mps: float, length_m: float = 600.0,
 
 def winding_road(seed: int, speed_mps: float, length_m: float = 600.0,
                  peak_lateral_acceleration_mps2: float = 3.3, lead_in_m: float = 60.0,
-                 lead_out_m: float = 120.0, spacing_m: float = PATH_SPACING_M,
+                 lead_out_m: float = 120.0, min_radius_m: float = 15.0,
+                 spacing_m: float = PATH_SPACING_M,
                  curvature_half_window_m: float = CURVATURE_HALF_WINDOW_M) -> ReferencePath:
     """The road of :func:`winding_road_curvature` as a reference path (its points)."""
     s, kappa = winding_road_curvature(seed, speed_mps, length_m, peak_lateral_acceleration_mps2,
-                                      lead_in_m, lead_out_m, spacing_m)
+                                      lead_in_m, lead_out_m, min_radius_m, spacing_m)
     ds = np.diff(s)
     heading = np.concatenate(([0.0], np.cumsum((kappa[1:] + kappa[:-1]) / 2 * ds)))
     cos, sin = np.cos(heading), np.sin(heading)

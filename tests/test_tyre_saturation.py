@@ -90,11 +90,12 @@ def test_fit_forgets_towards_the_prior() -> None:
 
 def _lagging_car(fit: TyreFit, seconds: float, delivered_mps2: float | None) -> None:
     """A model that answers sooner than the car: the linear model's 5 m/s^2 against the
-    tyres' 1 m/s^2 (d the difference, read as saturation), the accelerometer's |reading|
+    tyres' 1 m/s^2 (d the difference, read as saturation), the car's |lateral acceleration|
     ``delivered_mps2`` (None: no readings) a moment before."""
     for i in range(round(seconds / 0.02)):
         if delivered_mps2 is not None:
-            fit.delivered(i * 0.02, delivered_mps2 if i == 0 else 0.5)
+            a = delivered_mps2 if i == 0 else 0.5
+            fit.delivered(i * 0.02, -a, -a)
         fit.update(5.0, -4.0, 0.02)
 
 
@@ -105,24 +106,35 @@ def test_friction_is_never_below_what_the_tyres_have_just_delivered() -> None:
     fit = TyreFit(TyreSaturationConfig())
     _lagging_car(fit, 1.0, 6.0)
     # 6 m/s^2 a second ago, forgotten with the fit's 3 s
-    assert fit.friction == pytest.approx(6.0 * math.exp(-(1.0 - 0.02) / 3.0) / G_MPS2, rel=1e-3)
+    bound = 6.0 * math.exp(-(1.0 - 0.02) / 3.0) / G_MPS2
+    assert fit.friction == pytest.approx(bound, rel=1e-3)
     fit.reset()  # the car read against another model: the road stays
     _lagging_car(fit, 1.0, None)
-    assert fit.friction == pytest.approx(6.0 * math.exp(-(1.0 - 0.02) / 3.0) / G_MPS2, rel=1e-3)
-    fit.delivered(1.0, math.nan)  # no reading: nothing changes
-    fit.delivered(1.0, -20.0)  # a reading beyond the range: the range's top
+    assert fit.friction == pytest.approx(bound, rel=1e-3)
+    for bad in (math.nan, math.inf):  # no reading: nothing changes
+        fit.delivered(1.0, bad, 3.0)
+        fit.delivered(1.0, 3.0, bad)
+        assert fit.friction == pytest.approx(bound, rel=1e-3)
+    # one sensor's glitch alone does not raise the bound: both must show it
+    fit.delivered(1.0, -29.0, 2.0)
+    fit.delivered(1.0, 2.0, 29.0)
+    assert fit.friction == pytest.approx(6.0 * math.exp(-1.0 / 3.0) / G_MPS2, rel=1e-3)
+    fit.delivered(1.0, -20.0, -20.0)  # beyond the range: the range's top
     assert fit.friction == pytest.approx(1.2)
 
 
-def test_what_the_tyres_delivered_is_forgotten_on_a_straight() -> None:
+def test_what_the_tyres_delivered_is_forgotten_with_the_fits_time_constant() -> None:
     fit = TyreFit(TyreSaturationConfig(time_constant_s=1.0))
     _drive(fit, 1.0, 0.4)
-    fit.delivered(0.0, 0.8 * 0.4 * G_MPS2)
-    assert fit.friction == pytest.approx(0.4, rel=0.08)  # the fit's and the bound agree
-    for i in range(1, 501):  # 10 s of straight road
-        fit.delivered(i * 0.02, 0.05)
-        fit.update(0.0, 0.0, 0.02)
-    assert fit.friction > 0.9  # both back to the prior
+    fit.delivered(0.0, 0.8 * G_MPS2, 0.8 * G_MPS2)  # a road of 0.8 just now
+    assert fit.friction == pytest.approx(0.8)
+    mu_g = 0.4 * G_MPS2
+    for i in range(1, 251):  # 5 s more of the 0.4 road's curves, the car showing 1 m/s^2
+        fit.delivered(i * 0.02, 1.0, 1.0)
+        a = 0.8 * mu_g * math.sin(2 * math.pi * i * 0.02 / 2.0)
+        linear = float(linear_equivalent_mps2(np.array([a]), mu_g)[0])
+        fit.update(linear, a - linear, 0.02)
+    assert fit.friction == pytest.approx(0.4, rel=0.08)  # the fit's again
 
 
 def test_forecast_is_the_change_of_the_shortfall_along_the_horizon() -> None:

@@ -247,7 +247,7 @@ def test_the_quick_fits_gate_judges_readings_against_the_friction_the_car_has_us
     for _ in range(100):  # the linear model's 5 m/s^2 against the tyres' 1
         law.tyres.update(5.0, -4.0, 0.02)
     assert law.tyres.friction < 0.2
-    law.observe_motion(0.0, 22.2, 4.0 / 22.2, -4.0, math.radians(1.0))
+    law.observe_motion(0.0, 22.2, -4.0 / 22.2, -4.0, math.radians(1.0))
     assert law.tyres.friction == pytest.approx(4.0 / G_MPS2)
 
 

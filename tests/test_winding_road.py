@@ -53,12 +53,18 @@ def test_the_road_asks_the_same_lateral_acceleration_at_every_speed() -> None:
     assert slow == pytest.approx(fast, rel=0.02) and 2.0 < fast <= 3.3 * 1.01
 
 
+def test_at_walking_pace_no_curve_is_tighter_than_the_smallest_radius() -> None:
+    _, kappa = winding_road_curvature(1, 1.0, min_radius_m=15.0)
+    assert np.max(np.abs(kappa)) == pytest.approx(1.0 / 15.0)
+
+
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"seed": -1}, "seed"), ({"seed": 1.5}, "seed"), ({"seed": True}, "seed"),
     ({"seed": 1, "speed_mps": 0.0}, "speed_mps"),
     ({"seed": 1, "peak_lateral_acceleration_mps2": float("nan")},
      "peak_lateral_acceleration_mps2"),
-    ({"seed": 1, "lead_in_m": -1.0}, "lead_in_m")])
+    ({"seed": 1, "lead_in_m": -1.0}, "lead_in_m"), ({"seed": 1, "min_radius_m": 0.0},
+                                                    "min_radius_m")])
 def test_bad_arguments_are_refused_by_name(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         winding_road(**{"speed_mps": KMH80, **kwargs})

@@ -211,7 +211,7 @@ class LookaheadSteering:
         understeer estimates learn from it, in every mode (a driver's steering tells them as
         much as the law's); the quick one's choice of the model's car is made in
         :meth:`observe`."""
-        self.tyres.delivered(now_s, lateral_acceleration_mps2)
+        self.tyres.delivered(now_s, lateral_acceleration_mps2, yaw_rate_radps * speed_mps)
         friction = self.tyres.friction * G_MPS2
         self.understeer.update(now_s, speed_mps, yaw_rate_radps, lateral_acceleration_mps2,
                                wheel_rad, friction)

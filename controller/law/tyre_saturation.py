@@ -58,8 +58,9 @@ class TyreSaturationConfig:
     ``friction_max`` the range an estimate is kept in. The fit forgets with time constant
     ``time_constant_s`` [s] (towards the prior where the car tells nothing) and reads the car
     only while the linear model's |a_y| is at least ``min_lateral_acceleration_mps2``; its
-    friction is never below the largest |accelerometer reading| / g lately, forgotten with the
-    same time constant (:meth:`TyreFit.delivered`).
+    friction is never below the largest lateral acceleration the car has lately shown (the
+    accelerometer's and yaw rate times speed, the smaller) over g, forgotten with the same time
+    constant (:meth:`TyreFit.delivered`).
     """
 
     enabled: bool = True
@@ -117,18 +118,22 @@ class TyreFit:
         self.stiffness_scale, self._fitted_friction = 1.0, self.config.friction_prior
         self._set_friction()
 
-    def delivered(self, now_s: float, lateral_acceleration_mps2: float) -> None:
-        """Take in the accelerometer's lateral reading [m/s^2] at ``now_s`` [s]: the road has
-        at least the friction its tyres use, so :attr:`friction` is never below the largest
-        |reading| / g lately (forgotten with ``time_constant_s``). A model that answers sooner
-        than the car (more yaw inertia, a longer lag) reads the car's lag as a saturation, and
-        without the bound the fit's friction fell to its minimum on a dry road, every reading
-        of the understeer fit's gate then held back as saturated."""
-        if not (math.isfinite(now_s) and math.isfinite(lateral_acceleration_mps2)):
+    def delivered(self, now_s: float, lateral_acceleration_mps2: float,
+                  centripetal_mps2: float) -> None:
+        """Take in the car's lateral acceleration at ``now_s`` [s] twice over, as the
+        accelerometer reads it and as yaw rate times speed [m/s^2]: the road has at least the
+        friction its tyres use, so :attr:`friction` is never below the smaller of the two
+        |readings| / g, the largest lately (forgotten with ``time_constant_s``). Both sensors
+        must agree: one glitch of either does not raise the bound. A model that answers
+        sooner than the car (more yaw inertia, a longer lag) reads the car's lag as a
+        saturation, and without the bound the fit's friction fell to its minimum on a dry
+        road, every reading of the understeer fit's gate then held back as saturated."""
+        if not all(map(math.isfinite, (now_s, lateral_acceleration_mps2, centripetal_mps2))):
             return
+        used = min(abs(lateral_acceleration_mps2), abs(centripetal_mps2))
         dt = now_s - self._delivered_at_s
         keep = math.exp(-dt / self.config.time_constant_s) if dt > 0.0 else 1.0
-        self._delivered_mps2 = max(abs(lateral_acceleration_mps2), keep * self._delivered_mps2)
+        self._delivered_mps2 = max(used, keep * self._delivered_mps2)
         self._delivered_at_s = now_s
         self._set_friction()
 
