@@ -1,9 +1,10 @@
 """A country road drawn at random: straights, clothoids and arcs (pure numpy; no bus, no files).
 
 The road is laid in curvature along its arc length s, as roads are designed: a straight
-lead-in, then curves until ``length_m``, each a clothoid (the curvature linear in s) from the
-curvature the road has to the curve's, an arc held at it, and, for half of them, a clothoid
-back to straight and a straight; then a clothoid back to straight and a straight lead-out.
+lead-in, then curves begun over ``length_m`` after it, each a clothoid (the curvature linear in
+s) from the curvature the road has to the curve's, an arc held at it, and, for half of them, a
+clothoid back to straight and a straight; then a clothoid of 60 m back to straight and a
+straight lead-out.
 A curve's curvature is a lateral acceleration over the speed squared, drawn uniform in
 [0.25, 1] times ``peak_lateral_acceleration_mps2``, so that the road asks the same of the car
 at every speed (tighter at 50 km/h than at 100, as roads are), its radius never below
