@@ -263,10 +263,9 @@ def cmd_faults(args: argparse.Namespace) -> int:
         catalogue = load_catalogue(args.catalogue)
     except CatalogueError as exc:
         raise UsageError(f"--catalogue: {exc}") from None
+    if (problem := campaign.workers_error(args.workers)) is not None:
+        raise UsageError(problem)
     workers = campaign.default_workers() if args.workers is None else args.workers
-    if not 1 <= workers <= campaign.MAX_WORKERS:
-        raise UsageError(f"--workers {args.workers}: want an integer in "
-                         f"[1, {campaign.MAX_WORKERS}]")
     setup = _setup(args.config, args.profile)
     profile = setup.profile if setup is not None else args.profile or "tubesteer"
     spec = _spec(args.controller, args.tube, args.disturbance, profile)

@@ -286,6 +286,13 @@ def execute(client: Any, cases: list[Case], on_row: Callable[[dict[str, Any]], N
         on_row(row)
 
 
+def workers_error(workers: int | None) -> str | None:
+    """The command line's complaint about ``--workers`` (None: none given, or a good one)."""
+    if workers is not None and not 1 <= workers <= MAX_WORKERS:
+        return f"--workers {workers}: want an integer in [1, {MAX_WORKERS}]"
+    return None
+
+
 def default_workers() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -414,8 +421,8 @@ def main(args: argparse.Namespace) -> int:
     """``python -m hil campaign``: 0 once every run has a row (failed ones too), 2 for a bad
     spec or argument, 130 when interrupted."""
     try:
-        if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
-            raise SpecError(f"--workers {args.workers}: want an integer in [1, {MAX_WORKERS}]")
+        if (problem := workers_error(args.workers)) is not None:
+            raise SpecError(problem)
         if args.workers is not None and args.scheduler is not None:
             raise SpecError("--workers: not with --scheduler (its cluster has its workers)")
         spec = load_spec(args.spec)

@@ -188,10 +188,10 @@ class ControllerCore:
                 # at 15 deg/s a 20 ms old angle is 0.3 deg, about 0.4 m/s^2 of tyre force
                 wheel = self.law.wheel_angle_at(now_s, self._steer_meas, self._steer_time_s)
                 self._learn(self.law.observe_motion, now_s, self._speed_mps, self._yaw_rate,
-                            d.values["LatAccel"], wheel)
+                            self._lat_accel, wheel)
                 if self.setup.node.fuse_lateral_acceleration:
                     self.estimator.update_lateral_acceleration(
-                        now_s, d.values["LatAccel"], self._speed_mps, kappa,
+                        now_s, self._lat_accel, self._speed_mps, kappa,
                         self.law.model_wheel_angle(self._speed_mps, wheel))
 
     def _on_steering(self, d: Decoded, now_s: float) -> None:
