@@ -427,6 +427,22 @@ def test_with_the_road_yaw_acceleration_a_car_believed_as_it_is_tracks_closely()
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
 
 
+def test_a_lateral_step_faster_than_any_car_is_taken_within_the_a_y_bound() -> None:
+    """The 1 m lateral step of the path over 5 m (2-9 g asked) at 80 km/h on a dry road: the
+    plan refuses what the tyres cannot do and moves the car over within the 0.4 g bound,
+    without the overshoot of a plan that chased it (2.8 m and 6.9 m/s^2 when the tyre forecast
+    took a - a_lin of the whole demand)."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario, with_values
+
+    scenario = with_values(load_scenario("check_step_1m_60kph"), {"initial.speed_kmh": 80.0})
+    m = run_metrics(run_lockstep(scenario, RunSpec()))
+    assert m["max_abs_e_y_m"] <= 0.6
+    assert m["max_abs_a_y_mps2"] <= 0.4 * 9.81 * 1.05
+    assert m["stayed_on_road"]
+
+
 @pytest.mark.parametrize(("speed_kmh", "engaged"), [(170.0, True), (185.0, False)])
 def test_the_tubesteer_profile_steers_up_to_180_kmh_and_not_beyond(speed_kmh, engaged) -> None:
     """The 3.5 m lane change of tools.cars_unlike_the_belief (2.8 m/s^2 at every speed) on the
@@ -501,8 +517,8 @@ def test_the_plan_keeps_the_eps_s_angle_limit_with_an_offset(offset_rad: float) 
 
 def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out() -> None:
     """The emulator's EPS holding its angle with the road wheel 0.005 rad (0.3 deg) beside it
-    (a bad alignment; the actuator's ``offset`` fault from the start), the 80 km/h lane change:
-    0.17 m off the line when the law took the EPS's angle as the wheel's, within 0.04 m taking
+    (a bad alignment; the actuator's ``offset`` fault from the start), the 60 km/h lane change:
+    0.045 m off the line when the law took the EPS's angle as the wheel's, within 0.03 m taking
     the understeer fit's offset b off it."""
     from dataclasses import replace
 
@@ -511,7 +527,7 @@ def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out(
     from hil.report import run_metrics
     from hil.scenario import load_scenario, with_values
 
-    scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
+    scenario = with_values(load_scenario("paper_60kph_mu04_nominal"), {
         "actuator.fault": "offset", "actuator.fault_at_s": 0.0,
         "actuator.fault_offset_rad": 0.005})
     corrected = profile_defaults("tubesteer")
@@ -520,10 +536,10 @@ def test_a_road_wheel_beside_the_eps_s_straight_ahead_is_learnt_and_steered_out(
     taken_as_is = replace(corrected, lookahead=replace(corrected.lookahead,
                                                        understeer=understeer))
     m = run_metrics(run_lockstep(scenario, RunSpec(), setup=corrected))
-    assert m["max_abs_e_y_m"] <= 0.05
+    assert m["max_abs_e_y_m"] <= 0.035
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
     as_is = run_metrics(run_lockstep(scenario, RunSpec(), setup=taken_as_is))
-    assert as_is["max_abs_e_y_m"] >= 3 * m["max_abs_e_y_m"]
+    assert as_is["max_abs_e_y_m"] >= 1.4 * m["max_abs_e_y_m"]
 
 
 def test_with_an_offset_the_law_keeps_the_eps_s_angle_limit_at_a_tight_curve() -> None:

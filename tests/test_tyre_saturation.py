@@ -149,6 +149,25 @@ def test_forecast_is_the_change_of_the_shortfall_along_the_horizon() -> None:
     assert np.allclose(steady, -0.7)
 
 
+def test_forecast_of_a_road_asking_more_than_the_tyres_have_is_the_friction_edge_s() -> None:
+    """A 1 m lateral step over 5 m asks 2-9 g: the tyres give at most mu g, so the forecast
+    there is the shortfall at the forecast's edge of the friction, of the demand's sign, and
+    not a - a_lin of the demand (which grows with it and changes sign past 1.9 mu g)."""
+    fit = TyreFit(TyreSaturationConfig(friction_prior=1.0))
+    edge = 0.95 * G_MPS2
+    demand = np.array([0.0, 0.9 * edge, edge, 1.1 * edge, 2.0 * G_MPS2, 9.0 * G_MPS2,
+                       -9.0 * G_MPS2])
+    d = forecast_mps2(0.0, demand, fit)
+    at_edge = shortfall_mps2(np.array([edge]), G_MPS2)[0]
+    assert at_edge < -1.0  # the linear tyres over-promise at the edge
+    assert np.allclose(d[2:6], at_edge) and d[6] == pytest.approx(-at_edge)
+    assert d[1] > at_edge  # below the edge the shortfall grows towards it
+    # at 0.5 of the friction the same demand on a road of friction 0.5 is past the edge
+    wet = TyreFit(TyreSaturationConfig(friction_prior=0.5))
+    assert forecast_mps2(0.0, np.array([0.0, 9.0 * G_MPS2]), wet)[1] \
+        == pytest.approx(shortfall_mps2(np.array([0.5 * edge]), 0.5 * G_MPS2)[0])
+
+
 @pytest.mark.parametrize("field,value", [("friction_prior", 0.0), ("friction_prior", 2.0),
                                          ("time_constant_s", math.nan), ("enabled", 1)])
 def test_config_refuses_bad_values(field: str, value: object) -> None:

@@ -170,6 +170,10 @@ def forecast_mps2(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
                   fit: TyreFit) -> np.ndarray:
     """d_k = d + D(a_k) - D(a_0) [m/s^2] for the tyres' demands a_0..a_N [m/s^2] (the road's
     v^2 kappa_k less the bank's gravity), with the fit's stiffness scale and friction."""
-    a = np.asarray(tyre_demand_mps2, dtype=float)
+    # a road asking more than the tyres have gets what they have: beyond that edge the
+    # shortfall is the edge's (a - a_lin of a demand past it would grow without bound, and
+    # change sign past 1.9 mu g, though no slip makes the tyres give more)
+    edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
+    a = np.clip(np.asarray(tyre_demand_mps2, dtype=float), -edge, edge)
     short = a - linear_equivalent_mps2(a, fit.friction * G_MPS2) / fit.stiffness_scale
     return disturbance_mps2 + short - short[0]
