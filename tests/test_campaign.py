@@ -323,7 +323,7 @@ def test_a_config_on_the_command_line_is_laid_over_the_spec_s(tmp_path: Path, ca
     assert plan(own)[0].key != plan(over)[0].key
     assert over.text.startswith(f"# run with --config {tmp_path / 'over.toml'}\n")
     # a bad file, or one that cannot be laid over the spec's, exits 2 naming --config
-    (tmp_path / "bad.toml").write_text("[lookahead]\nroad_yaw_acceleration = true\n")
+    (tmp_path / "bad.toml").write_text("[lookahead]\nroad_yaw_acceleration = false\n")
     assert _main([str(spec), "--out", str(tmp_path / "o"), "--config",
                   str(tmp_path / "bad.toml")]) == 2
     err = capsys.readouterr().err
@@ -339,11 +339,13 @@ def test_one_profile_of_a_campaign_runs_alone_with_the_same_keys(tmp_path: Path,
     keys = {c.key for c in plan(whole) if c.profile == "tubesteer"}
     assert {c.key for c in plan(alone)} == keys and len(keys) == 2
     # a config for the tubesteer profile alone is taken once the paper profile is left out
-    cfg = Path(__file__).parents[1] / "configs" / "road_yaw_acceleration.toml"
+    cfg = tmp_path / "tubesteer_only.toml"
+    cfg.write_text("[lookahead]\nroad_yaw_acceleration = true\nhorizon = 40\n"
+                   "[estimator]\nroad_yaw_acceleration = true\n")
     with pytest.raises(SpecError, match=r"--config.*paper profile"):
         campaign.with_config(whole, str(cfg))
     assert campaign.case_setup(campaign.with_config(alone, str(cfg)).config, {},
-                               "tubesteer").lookahead.road_yaw_acceleration
+                               "tubesteer").lookahead.horizon == 40
     spec = tmp_path / "c.toml"
     spec.write_text(BASE)
     assert _main([str(spec), "--out", str(tmp_path / "o"), "--profile", "paper"]) == 2

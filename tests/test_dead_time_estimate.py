@@ -148,15 +148,17 @@ def test_bad_settings_name_the_field(field: str, value: object) -> None:
 
 def test_in_closed_loop_an_eps_slower_than_believed_is_learnt() -> None:
     """The 80 km/h lane change on an EPS of 80 ms dead time and 120 ms lag while the
-    controller believes 50 and 80 ms: with the belief alone the tubesteer profile ran 0.23 m
-    wide; the estimate (about 110 ms: most of the slower lag shows as delay) keeps it within
-    0.07 m."""
+    controller believes 50 and 80 ms: with the belief alone the tubesteer profile ran 0.27 m
+    wide; the estimate (about 105 ms within the first curve: most of the slower lag shows as
+    delay) keeps it within 0.14 m (0.085 m on the believed EPS: the path asks 0.4 g)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
     from hil.scenario import load_scenario, with_values
 
     scenario = with_values(load_scenario("paper_80kph_mu06_nominal"), {
-        "actuator.dead_time_s": 0.08, "actuator.time_constant_s": 0.12, "duration_s": 6.0})
-    m = run_metrics(run_lockstep(scenario, RunSpec(profile="tubesteer")))
-    assert m["max_abs_e_y_m"] <= 0.07
+        "actuator.dead_time_s": 0.08, "actuator.time_constant_s": 0.12})
+    data = run_lockstep(scenario, RunSpec(profile="tubesteer"))
+    m = run_metrics(data)
+    assert m["max_abs_e_y_m"] <= 0.16
     assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+    assert 0.09 <= data.cycles[-1].dead_time_s <= 0.12

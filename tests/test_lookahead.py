@@ -443,6 +443,20 @@ def test_a_lateral_step_faster_than_any_car_is_taken_within_the_a_y_bound() -> N
     assert m["stayed_on_road"]
 
 
+def test_the_iso3888_1_gates_centreline_at_60_kmh_strikes_no_cone() -> None:
+    """The ISO 3888-1 lane change on mu 1.0 along the gates' centreline (up to 0.85 g asked,
+    its curvature changing faster than the EPS can follow): the model whose car yaws only as
+    its tyres make it keeps every cone standing at 60 km/h; the constant-curvature model, whose
+    car turns with the road, struck 4."""
+    from hil.harness import RunSpec, run_lockstep
+    from hil.report import run_metrics
+    from hil.scenario import load_scenario
+
+    m = run_metrics(run_lockstep(load_scenario("iso3888_1_60kph_mu1"), RunSpec()))
+    assert m["corridors"]["cone_strikes"] == 0
+    assert m["max_abs_command_rate_degps"] <= 15.0 + 1e-9
+
+
 @pytest.mark.parametrize(("speed_kmh", "engaged"), [(170.0, True), (185.0, False)])
 def test_the_tubesteer_profile_steers_up_to_180_kmh_and_not_beyond(speed_kmh, engaged) -> None:
     """The 3.5 m lane change of tools.cars_unlike_the_belief (2.8 m/s^2 at every speed) on the

@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -135,8 +136,8 @@ def test_the_other_ways_to_give_w() -> None:
     ("[disturbance.parameter_ranges]\nmass_kg = [1100, 1500]", "state_halfwidth"),
     ("[controller]\nhorizon = 4", "controller"),
     # one model of the car's yaw in the filter and the MPC
-    ("[lookahead]\nroad_yaw_acceleration = true", r"\(true\) and estimator.* \(false\)"),
-    ("[estimator]\nroad_yaw_acceleration = true", r"\(false\) and estimator.* \(true\)"),
+    ("[lookahead]\nroad_yaw_acceleration = false", r"\(false\) and estimator.* \(true\)"),
+    ("[estimator]\nroad_yaw_acceleration = false", r"\(true\) and estimator.* \(false\)"),
     ("[mpc]\nprofile = \"paper\"\n[lookahead]\nroad_yaw_acceleration = true\n"
      "[estimator]\nroad_yaw_acceleration = true", "paper profile"),
     ("[lookahead]\nroad_yaw_acceleration = 1", "road_yaw_acceleration"),
@@ -155,12 +156,16 @@ def test_malformed_or_impossible_values_are_refused_naming_the_field(text: str, 
 
 
 def test_the_road_yaw_acceleration_is_taken_in_the_filter_and_the_mpc_together() -> None:
-    both = parse_params("[lookahead]\nroad_yaw_acceleration = true\n"
-                        "[estimator]\nroad_yaw_acceleration = true\n")
-    assert both.lookahead.road_yaw_acceleration and both.estimator.road_yaw_acceleration
+    """On by default in the tubesteer profile, in both; off in both by the shipped opt-out;
+    the paper profile's filter has the paper's constant-curvature model, whatever the
+    (unused) [lookahead] says."""
     default = parse_params("")
-    assert not default.lookahead.road_yaw_acceleration
-    assert not default.estimator.road_yaw_acceleration
+    assert default.lookahead.road_yaw_acceleration and default.estimator.road_yaw_acceleration
+    off = load_params(Path(__file__).parents[1] / "configs" / "constant_curvature.toml")
+    assert not off.lookahead.road_yaw_acceleration
+    assert not off.estimator.road_yaw_acceleration
+    paper = parse_params("[mpc]\nprofile = \"paper\"\n")
+    assert not paper.estimator.road_yaw_acceleration
 
 
 def test_malformed_toml_names_the_file_and_line(tmp_path) -> None:

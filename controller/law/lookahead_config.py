@@ -76,8 +76,8 @@ class LookaheadConfig:
     quantile: float = 0.99
     # the residual box W (half widths) per sample of z [m, m/s, rad, rad/s, rad]: the default
     # car's, made by `python -m tools.make_w` (configs/w_default_car.toml, 99 % quantile)
-    w_halfwidth: tuple[float, float, float, float, float] = (0.000957, 0.0153, 0.000201,
-                                                             0.0177, 0.0)
+    w_halfwidth: tuple[float, float, float, float, float] = (0.000803, 0.01872, 0.0001041,
+                                                             0.005071, 0.0)
     lateral_acceleration_max_mps2: float = 0.4 * G_MPS2
     steering_angle_max_rad: float = math.radians(25.0)
     steering_rate_max_radps: float = math.radians(15.0)
@@ -87,7 +87,7 @@ class LookaheadConfig:
     tyre: TyreSaturationConfig = field(default_factory=TyreSaturationConfig)
     dead_time: DeadTimeEstimateConfig = field(default_factory=DeadTimeEstimateConfig)
     understeer: UndersteerConfig = field(default_factory=UndersteerConfig)
-    road_yaw_acceleration: bool = False
+    road_yaw_acceleration: bool = True
 
     def __post_init__(self) -> None:
         n = self.horizon

@@ -9,7 +9,7 @@ the de_y row as in :func:`controller.law.estimator_model.disturbance_input`:
     dz/dt = Aa z + Bu u + Br r + Bd d (+ Bdr dr/dt),   Aa = [[A, B1], [0, -1/tau]],
     Bu = [0, 0, 0, 0, 1/tau],  Bdr = [0, 0, 0, -1, 0]
 
-The road's yaw acceleration dr/dt (``road_yaw_acceleration``; off by default) enters because
+The road's yaw acceleration dr/dt (``road_yaw_acceleration``; on by default) enters because
 de_psi is the car's yaw rate less the road's: the car's yaw rate is continuous, so where the
 road's yaw rate changes de_psi changes the other way. The constant-curvature model of the paper
 (Rajamani eq. 2.45) drops the term, and with it the yaw moment it takes to turn the car into a

@@ -113,8 +113,9 @@ class ControllerParams:
                              + ", ".join(f"{k} = {v}" for k, v in periods.items()))
         # one model of the car's yaw in the filter and the MPC: a filter whose heading rate
         # follows the road's yaw rate and an MPC whose does not (or the other way) disagree
-        # about every curve's entry
-        if self.lookahead.road_yaw_acceleration != self.estimator.road_yaw_acceleration:
+        # about every curve's entry (the paper profile's MPC is not [lookahead]'s)
+        if (self.profile == "tubesteer" and self.lookahead.road_yaw_acceleration
+                != self.estimator.road_yaw_acceleration):
             raise ValueError(f"lookahead.road_yaw_acceleration "
                              f"({str(self.lookahead.road_yaw_acceleration).lower()}) and "
                              f"estimator.road_yaw_acceleration "
@@ -150,7 +151,7 @@ class ControllerParams:
 #: second and more, and a hard gate locks the gyro out for as long.
 TUBESTEER_ESTIMATOR = EstimatorParams(disturbance_state=True, bank_state=True,
                                       disturbance_random_walk_mps2_per_sqrt_s=0.5,
-                                      soft_gate_after=3)
+                                      soft_gate_after=3, road_yaw_acceleration=True)
 #: The tubesteer profile's node: the accelerometer fused, for the tyres' disturbance.
 TUBESTEER_NODE = NodeConfig(fuse_lateral_acceleration=True)
 #: The tubesteer profile learns the pose's latency while the car drives.
