@@ -150,7 +150,7 @@ def test_in_closed_loop_an_eps_slower_than_believed_is_learnt() -> None:
     """The 80 km/h lane change on an EPS of 80 ms dead time and 120 ms lag while the
     controller believes 50 and 80 ms: with the belief alone the tubesteer profile ran 0.27 m
     wide; the estimate (about 105 ms within the first curve: most of the slower lag shows as
-    delay) keeps it within 0.14 m (0.085 m on the believed EPS: the path asks 0.4 g)."""
+    delay) keeps it at 0.14 m (0.085 m on the believed EPS: the path asks 0.4 g)."""
     from hil.harness import RunSpec, run_lockstep
     from hil.report import run_metrics
     from hil.scenario import load_scenario, with_values

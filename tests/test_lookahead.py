@@ -428,7 +428,7 @@ def test_with_the_road_yaw_acceleration_a_car_believed_as_it_is_tracks_closely()
 
 
 def test_a_lateral_step_faster_than_any_car_is_taken_within_the_a_y_bound() -> None:
-    """The 1 m lateral step of the path over 5 m (2-9 g asked) at 80 km/h on a dry road: the
+    """The 1 m lateral step of the path over 5 m (up to 6 g asked) at 80 km/h on a dry road: the
     plan refuses what the tyres cannot do and moves the car over within the 0.4 g bound,
     without the overshoot of a plan that chased it (2.8 m and 6.9 m/s^2 when the tyre forecast
     took a - a_lin of the whole demand)."""

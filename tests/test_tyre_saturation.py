@@ -150,7 +150,7 @@ def test_forecast_is_the_change_of_the_shortfall_along_the_horizon() -> None:
 
 
 def test_forecast_of_a_road_asking_more_than_the_tyres_have_is_the_friction_edge_s() -> None:
-    """A 1 m lateral step over 5 m asks 2-9 g: the tyres give at most mu g, so the forecast
+    """A 1 m lateral step over 5 m asks up to 14 g: the tyres give at most mu g, so the forecast
     there is the shortfall at the forecast's edge of the friction, of the demand's sign, and
     not a - a_lin of the demand (which grows with it and changes sign past 1.9 mu g)."""
     fit = TyreFit(TyreSaturationConfig(friction_prior=1.0))
@@ -166,6 +166,14 @@ def test_forecast_of_a_road_asking_more_than_the_tyres_have_is_the_friction_edge
     wet = TyreFit(TyreSaturationConfig(friction_prior=0.5))
     assert forecast_mps2(0.0, np.array([0.0, 9.0 * G_MPS2]), wet)[1] \
         == pytest.approx(shortfall_mps2(np.array([0.5 * edge]), 0.5 * G_MPS2)[0])
+    # the edge is the fitted friction's, the stiffness scale applied after it
+    fitted = TyreFit(TyreSaturationConfig(friction_prior=1.0))
+    _drive(fitted, 1.28, 0.6)
+    mu, scale = fitted.friction, fitted.stiffness_scale
+    assert mu == pytest.approx(0.6, rel=0.08) and scale == pytest.approx(1.28, rel=0.05)
+    fitted_edge = 0.95 * mu * G_MPS2
+    expected = fitted_edge - linear_equivalent_mps2(np.array([fitted_edge]), mu * G_MPS2)[0] / scale
+    assert forecast_mps2(0.0, np.array([0.0, 9.0 * G_MPS2]), fitted)[1] == pytest.approx(expected)
 
 
 @pytest.mark.parametrize("field,value", [("friction_prior", 0.0), ("friction_prior", 2.0),
