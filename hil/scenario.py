@@ -10,7 +10,8 @@ A scenario file holds the harness's own keys and the plant's tables:
                   | "iso3888_1" | "winding_road" | "csv" (with file = "path.csv", relative to
                   the scenario file), and the keyword arguments of the matching generator in
                   :mod:`hil.geometry` (winding_road: :func:`hil.winding_road.winding_road`, a
-                  road drawn from ``seed``, its curves sized for ``[initial]``'s speed);
+                  road drawn from ``seed``, its curves sized for the scenario's top speed:
+                  ``[initial]``'s or ``[driver]``'s set speed, the higher);
                   iso3888_1 also takes line = "centre" (default) | "planned" (the
                   smoothest line inside the cones, :func:`hil.cones.corridor_line`,
                   line_margin_m from each gate's limits, 0.15 m by default)
@@ -229,7 +230,9 @@ def scenario_from_dict(doc: dict[str, Any], source: str = "scenario", text: str 
         plant = plant_config_from_dict(doc, source=source)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
-    path, corridors = _build_path(dict(table), source, plant.initial.speed_mps)
+    # a road drawn for a speed is drawn for the fastest the scenario's driver will go
+    top_speed = max(plant.initial.speed_mps, plant.driver.speed_mps or 0.0)
+    path, corridors = _build_path(dict(table), source, top_speed)
     initial_table = doc.get("initial", {})
     if not any(k in initial_table for k in ("x_m", "y_m", "yaw_deg", "yaw_rad")):
         start = path.sample(0.0)

@@ -77,6 +77,11 @@ def test_the_packaged_scenario_and_a_campaign_s_values_draw_their_road() -> None
     assert other.path.length_m != scenario.path.length_m
     faster = with_values(scenario, {"initial.speed_kmh": 100.0})
     assert 2.0 < faster.peak_demand_mps2 <= 3.3 * 1.01
+    # a driver who speeds up from 60 to 100 km/h meets the road drawn for 100 km/h, not
+    # curves sized for 60 that would ask 0.9 g at 100
+    speeding = with_values(scenario, {"initial.speed_kmh": 60.0, "driver.speed_kmh": 100.0})
+    assert speeding.path.length_m == faster.path.length_m
+    assert speeding.path.sample(300.0) == faster.path.sample(300.0)
 
 
 def test_a_bad_road_in_a_scenario_file_names_the_path_table(tmp_path: Path) -> None:
