@@ -4,6 +4,7 @@ and a short closed loop on the emulated car."""
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from controller.law.lookahead_mpc import (
     input_blocks,
     shift_indices,
 )
-from controller.law.lookahead_steering import LookaheadSteering
+from controller.law.lookahead_steering import LookaheadSteering, state_and_disturbance_covariance
 from controller.law.model import VehicleParams
 from controller.law.mpc_config import TubeKind
 from controller.law.path import ReferencePath
@@ -307,8 +308,7 @@ def test_the_plan_keeps_the_tightened_a_y_bound_at_every_constrained_stage(
     r = speed * np.full(cfg.horizon + 1, 0.0051)
     z_ss, _ = design.steady_per_r
     z0 = z_ss * r[0] + np.array([-0.5, 0.0, 0.0, 0.0, 0.0])
-    cov = np.zeros((5, 5))
-    cov[:4, :4] = np.diag([4e-4, 1e-3, 1e-5, 1e-4])
+    cov = np.diag([4e-4, 1e-3, 1e-5, 1e-4, 0.0, 4e-2])
     result = mpc.solve(z0, r, 0.0, float(z0[4]), speed, cov)
     assert not result.fallback
     margin = mpc.lateral_acceleration_margin(design, cov)
@@ -325,6 +325,48 @@ def test_the_plan_keeps_the_tightened_a_y_bound_at_every_constrained_stage(
     assert np.max(np.abs(ay[stages - 1]) - bound[stages - 1]) > -1e-3
 
 
+def test_the_filter_s_share_of_the_margin_is_the_estimate_s_a_y_error_at_every_stage() -> None:
+    """The output-feedback tube: the filter's error adds to the a_y of every stage as it is
+    now, not carried through the ancillary law. Not knowing the car's lateral offset (which
+    the a_y does not depend on) leaves W's share; not knowing d (which the a_y carries whole)
+    adds z_q sd(d) in quadrature at every constrained stage; a lateral speed error adds its
+    a_y row's share."""
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig())
+    design = mpc.design_at(22.0)
+    zq = NormalDist().inv_cdf(mpc.config.quantile)
+    w_share = mpc.lateral_acceleration_margin(design)
+    offset_only = np.diag([0.05**2, 0.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(mpc.lateral_acceleration_margin(design, offset_only), w_share)
+    d_only = np.diag([0.0, 0.0, 0.0, 0.0, 0.0, 0.2**2])
+    np.testing.assert_allclose(mpc.lateral_acceleration_margin(design, d_only),
+                               np.sqrt(w_share**2 + (zq * 0.2) ** 2))
+    lateral_speed = np.diag([0.0, 0.03**2, 0.0, 0.0, 0.0, 0.0])
+    share = zq * abs(design.model.Ca[1]) * 0.03
+    np.testing.assert_allclose(mpc.lateral_acceleration_margin(design, lateral_speed),
+                               np.sqrt(w_share**2 + share**2))
+    # and the margin the solve takes at its first constrained stage is that one
+    r = np.zeros(mpc.config.horizon + 1)
+    result = mpc.solve(np.zeros(5), r, 0.0, 0.0, 22.0, d_only)
+    assert result.tube_margin.lateral_acceleration_mps2 == pytest.approx(
+        math.sqrt(w_share[design.ay_stages[0] - 1] ** 2 + (zq * 0.2) ** 2))
+
+
+def test_the_mpc_s_disturbance_is_the_sum_of_the_filter_s_in_the_covariance() -> None:
+    """The filter's tyre d and bank b both enter de_y: the MPC's d is their sum, its variance
+    the sum's, and its covariance with the error states the sum of theirs."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    P = a @ a.T
+    cov = state_and_disturbance_covariance(P)
+    sum_rows = np.zeros((6, 6))
+    sum_rows[:4, :4] = np.eye(4)
+    sum_rows[5, 4:] = 1.0
+    np.testing.assert_allclose(cov, sum_rows @ P @ sum_rows.T)
+    assert np.all(cov[4] == 0.0) and np.all(cov[:, 4] == 0.0)
+    np.testing.assert_allclose(state_and_disturbance_covariance(P[:4, :4])[:4, :4], P[:4, :4])
+    assert np.all(state_and_disturbance_covariance(P[:4, :4])[4:] == 0.0)
+
+
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_a_non_finite_covariance_falls_back_and_leaves_the_solver_whole(solver: str) -> None:
     """A NaN or infinite filter covariance is a bad input like a NaN state: the shifted plan,
@@ -333,7 +375,7 @@ def test_a_non_finite_covariance_falls_back_and_leaves_the_solver_whole(solver: 
     mpc = LookaheadMpc(VehicleParams(), ActuatorModel(), LookaheadConfig(solver=solver))
     r = np.zeros(mpc.config.horizon + 1)
     z0 = np.array([0.1, 0.0, 0.0, 0.0, 0.0])
-    good = np.diag([1e-4, 1e-3, 1e-5, 1e-4, 0.0])
+    good = np.diag([1e-4, 1e-3, 1e-5, 1e-4, 0.0, 1e-2])
     assert not mpc.solve(z0, r, 0.0, 0.0, 20.0, good).fallback
     for bad in (math.nan, math.inf):
         cov = good.copy()

@@ -16,9 +16,14 @@ the input changes), |a_y| <= a_max - margin_k
 (soft, one slack with an exact l1 and a quadratic penalty).
 
 Tubes (``tube``): margin_k for the error e = z - z_nominal under the ancillary law u = K e:
-* ``probabilistic``: margin_k = z_q sqrt(c_k' Sigma_k c_k), Sigma_(k+1) = A_K Sigma_k A_K' +
-  Sigma_w (the residuals' covariance), Sigma_0 the filter's covariance: each a_y row holds with
-  probability q under Gaussian errors (a probabilistic reachable set, as stochastic MPC does).
+* ``probabilistic``: margin_k = z_q sqrt(c' Sigma_k c + a' P a), Sigma_0 = 0, Sigma_(k+1) =
+  A_K Sigma_k A_K' + Sigma_w (the residuals' covariance), P the filter's covariance of
+  (z_0, d_0) and a = [c, 1] the a_y row: each a_y row holds with probability q under Gaussian
+  errors (a probabilistic reachable set, as stochastic MPC does). The car's state is the
+  estimate's plus the filter's error, so the tube is the output-feedback one (Mayne et al.,
+  Automatica 2006): the estimate moves off the plan under the ancillary law as the residuals
+  drive it (Sigma_k), and the filter's error, which no law acts on, adds to the a_y at every
+  stage as it is now (a' P a), not carried through A_K.
 * ``rigorous``: margin_k = support of c over the reachable set A_K^0 W (+) ... (+) A_K^(k-1) W
   of the box W (and the angle bound by the support of K): the plan's a_y and angle hold for
   every disturbance in W once the ancillary law is applied.
@@ -110,11 +115,10 @@ class LookaheadDesign:
     workspace is :class:`LookaheadMpc`'s, set up from them). Steady cornering (z_ss, u_ss) per
     unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``.
 
-    The tube: per stage 1..N the a_y [m/s^2] and angle [rad] margins of the rigorous tube, the
-    a_y variance W leaves (probabilistic) and the rows c' A_K^k that carry the filter's
-    covariance into it (for a report of the tube); per constrained stage the square of the a_y
-    margin a cycle takes, ``margin_sq_fixed + margin_sq_of_covariance @ vec(Sigma_0)`` (Sigma_0
-    the filter's 5 x 5 covariance of z_0: zero rows without a probabilistic tube).
+    The tube: per stage 1..N the a_y [m/s^2] and angle [rad] margins of the rigorous tube and
+    the a_y variance W leaves (probabilistic); per constrained stage the square of the a_y
+    margin W leaves, ``margin_sq_fixed``, to which a cycle adds the filter's share (z_q^2 a' P a
+    with the probabilistic tube, the same at every stage).
     """
 
     speed_mps: float
@@ -130,9 +134,7 @@ class LookaheadDesign:
     margin_ay: np.ndarray
     margin_angle: np.ndarray
     variance_ay: np.ndarray
-    covariance_rows: np.ndarray
     margin_sq_fixed: np.ndarray
-    margin_sq_of_covariance: np.ndarray
     free_stages: int
     H: np.ndarray
     A_rows: np.ndarray
@@ -241,7 +243,6 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     ])
     # the tube's margins
     wbox = np.asarray(config.w_halfwidth, dtype=float)
-    gain_rows = np.zeros((N, n))   # c' A_K^k, k = 1..N
     margin_ay = np.zeros(N)
     margin_angle = np.zeros(N)
     variance_ay = np.zeros(N)
@@ -256,7 +257,6 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
         support_u += float(np.abs(K @ AKp) @ wbox)
         var_w += float(model.Ca @ AKp @ Sw @ AKp.T @ model.Ca)
         AKp = AK @ AKp
-        gain_rows[k] = model.Ca @ AKp
         if config.tube is TubeKind.RIGOROUS:
             margin_ay[k], margin_angle[k] = support_ay, support_u
         elif config.tube is TubeKind.PROBABILISTIC:
@@ -271,19 +271,21 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
                             np.zeros(m)))
     upper = np.concatenate((angle, [QP_INF], np.full(nv, step), np.zeros(m),
                             np.full(m, QP_INF)))
-    # the square of the a_y margin each constrained stage takes
-    rows = gain_rows[ay_stages - 1]
+    # the square of the a_y margin W leaves each constrained stage
     if config.tube is TubeKind.PROBABILISTIC:
-        zq_sq = NormalDist().inv_cdf(config.quantile) ** 2
-        margin_sq = zq_sq * variance_ay[ay_stages - 1]
-        margin_sq_cov = zq_sq * (rows[:, :, None] * rows[:, None, :]).reshape(m, n * n)
+        margin_sq = NormalDist().inv_cdf(config.quantile) ** 2 * variance_ay[ay_stages - 1]
     else:
         margin_sq = margin_ay[ay_stages - 1] ** 2
-        margin_sq_cov = np.zeros((m, n * n))
     return LookaheadDesign(speed_mps, model, K, np.vstack([F, ay_p]), Su, ay_u, lower, upper,
                            (z_r, u_r), (z_d, u_d), margin_ay, margin_angle, variance_ay,
-                           gain_rows, margin_sq, margin_sq_cov, free, H, A_rows, M, ay_stages,
-                           Zp)
+                           margin_sq, free, H, A_rows, M, ay_stages, Zp)
+
+
+def estimate_ay_variance(model: LookaheadModel, covariance: np.ndarray) -> float:
+    """The variance [m^2/s^4] of the estimate's lateral acceleration a' x, a = [Ca, 1], for a
+    covariance of x = (z, d) (6 x 6): what the filter does not know of the a_y the QP bounds."""
+    a = np.append(model.Ca, 1.0)
+    return float(a @ covariance @ a)
 
 
 class LookaheadMpc:
@@ -368,13 +370,13 @@ class LookaheadMpc:
                                     error_covariance: np.ndarray | None = None) -> np.ndarray:
         """What the tube takes off |a_y| at stages 1..N [m/s^2]: the rigorous support, or the
         probabilistic quantile z_q sqrt(var_k) of W's share plus, if given, the filter's
-        (``error_covariance`` of z, 5 x 5); zeros without a tube."""
+        (``error_covariance`` of (z_0, d_0), 6 x 6: :func:`estimate_ay_variance`); zeros
+        without a tube."""
         if self.config.tube is not TubeKind.PROBABILISTIC:
             return d.margin_ay
         var = d.variance_ay
         if error_covariance is not None:
-            rows = d.covariance_rows
-            var = var + ((rows @ error_covariance) * rows).sum(axis=1)
+            var = var + estimate_ay_variance(d.model, error_covariance)
         return self._zq * np.sqrt(np.maximum(var, 0.0))
 
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
@@ -384,7 +386,9 @@ class LookaheadMpc:
         """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
         [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
         every stage). The result's tube margin is the a_y margin [m/s^2] of the first
-        constrained stage and the angle margin [rad] of stage 1. ``steering_gain``: the car's
+        constrained stage and the angle margin [rad] of stage 1. ``error_covariance``: the
+        filter's covariance of (z0, d), 6 x 6 [m, m/s, rad, rad/s, rad, m/s^2], for the
+        probabilistic tube's share of the estimate's error. ``steering_gain``: the car's
         wheel angle per model angle (the angle and rate bounds, the car's, are divided by
         it); ``steering_offset_rad``: the EPS's angle less the car's, the commands' (the angle
         bound, the EPS's, is moved by it)."""
@@ -410,7 +414,7 @@ class LookaheadMpc:
         f, ay_c = out[:nv + 1], out[nv + 1:]
         margin_sq = d.margin_sq_fixed
         if error_covariance is not None and cfg.tube is TubeKind.PROBABILISTIC:
-            margin_sq = margin_sq + d.margin_sq_of_covariance @ np.ravel(error_covariance)
+            margin_sq = margin_sq + self._zq**2 * estimate_ay_variance(d.model, error_covariance)
         margin = np.sqrt(np.maximum(margin_sq, 0.0))
         # the road's own demand is never cut (the car would leave the road to keep it): the
         # bound limits what the feedback adds to it

@@ -57,6 +57,19 @@ _REFIT_GRADIENT = 0.0005
 _SEGMENT_QUANTUM_S = 1e-4
 
 
+def state_and_disturbance_covariance(filter_covariance: np.ndarray) -> np.ndarray:
+    """The covariance of the MPC's (z, d) (6 x 6) from the filter's: its 4 error rows, then
+    its disturbances, whose sum is the MPC's d. The wheel angle's row is zero: it is measured,
+    and carried over the dead time by the commands sent."""
+    P = np.asarray(filter_covariance, dtype=float)
+    out = np.zeros((6, 6))
+    out[:4, :4] = P[:4, :4]
+    if P.shape[0] > 4:
+        out[:4, 5] = out[5, :4] = P[:4, 4:].sum(axis=1)
+        out[5, 5] = P[4:, 4:].sum()
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class LookaheadCycle:
     """What one cycle decided, and the state it started from (for the record)."""
@@ -265,7 +278,8 @@ class LookaheadSteering:
              bank_mps2: float = 0.0) -> LookaheadCycle:
         """Decide the command at ``now_s``; ``error_state`` = [e_y, de_y, e_psi, de_psi] at
         ``now_s``, ``s_m`` the car's arc length on ``path`` then, ``disturbance_mps2`` the
-        filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it.
+        filter's whole disturbance on de_y/dt and ``bank_mps2`` the bank's gravity in it,
+        ``error_covariance`` the filter's (its 4 error rows, then its disturbances').
         Wheel angles and commands in and out are the EPS's (the car's plus the fitted offset
         :attr:`wheel_offset_rad`); the state and plan the model's."""
         theta = self.dead_time_s
@@ -302,8 +316,7 @@ class LookaheadSteering:
         disturbance_mps2 = dists[len(segments):]
         cov = None
         if error_covariance is not None:
-            cov = np.zeros((5, 5))
-            cov[:4, :4] = error_covariance[:4, :4]
+            cov = state_and_disturbance_covariance(error_covariance)
         result = self.mpc.solve(z, r, disturbance_mps2, (last_command_rad - offset) / gain,
                                 speed_mps, cov, gain, offset)
         if gain != 1.0 or offset != 0.0:
