@@ -314,7 +314,7 @@ def test_the_plan_keeps_the_tightened_a_y_bound_at_every_constrained_stage(
     margin = mpc.lateral_acceleration_margin(design, cov)
     stages = design.ay_stages
     assert result.tube_margin.lateral_acceleration_mps2 == pytest.approx(margin[stages[0] - 1])
-    p = np.concatenate((z0, r, np.zeros(cfg.horizon + 1), [float(z0[4]), 1.0]))
+    p = np.concatenate((z0, r, np.zeros(2 * (cfg.horizon + 1)), [float(z0[4]), 1.0]))
     v = result.nominal_inputs[design.blocks.argmax(axis=0)]
     states = (design.Su @ v + design.Zp @ p).reshape(cfg.horizon, 5)
     model = design.model
@@ -388,14 +388,15 @@ def test_a_non_finite_covariance_falls_back_and_leaves_the_solver_whole(solver: 
 
 
 def _fine_step(model, z0: np.ndarray, u: float, r0: float, r1: float, d: float,
-               dt: float, substeps: int = 2000) -> np.ndarray:
-    """RK4 of dz/dt = A z + Bu u + Br r(t) - e_(de_psi) dr/dt + Bd d, r linear over the step."""
+               dt: float, substeps: int = 2000, m: float = 0.0) -> np.ndarray:
+    """RK4 of dz/dt = A z + Bu u + Br r(t) - e_(de_psi) dr/dt + Bd d + e_(de_psi) m, r linear
+    over the step."""
     slope = (r1 - r0) / dt
     h = dt / substeps
 
     def f(t: float, z: np.ndarray) -> np.ndarray:
         dz = model.A @ z + model.Bu * u + model.Br * (r0 + slope * t) + model.Bd * d
-        dz[3] -= slope
+        dz[3] += m - slope
         return dz
 
     z, t = z0.astype(float).copy(), 0.0
@@ -422,6 +423,43 @@ def test_the_road_yaw_acceleration_step_integrates_the_ramp_of_the_road() -> Non
                                atol=1e-15)
     np.testing.assert_allclose(model.discrete(1e-7).step(z0, 0.04, 0.0, 0.05, -0.3), z0 + jump,
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("ramps", [True, False])
+def test_a_yaw_disturbance_enters_the_heading_rate_as_a_yaw_acceleration(ramps: bool) -> None:
+    """The tyres' yaw shortfall m [rad/s^2], held over a step, integrates as the continuous
+    model has it (on de_psi); steady cornering with it holds still."""
+    model = lookahead_model(VehicleParams(), 22.0, 0.08, road_yaw_acceleration=ramps)
+    z0 = np.array([0.05, -0.1, 0.01, 0.02, 0.03])
+    r1 = 0.05 if ramps else 0.0
+    np.testing.assert_allclose(model.discrete(T).step(z0, 0.04, 0.0, r1, -0.3, -0.4),
+                               _fine_step(model, z0, 0.04, 0.0, r1, -0.3, T, m=-0.4),
+                               rtol=1e-9, atol=1e-12)
+    z_ss, u_ss = model.steady_state(0.1, -0.3, -0.4)
+    dz = model.A @ z_ss + model.Bu * u_ss + model.Br * 0.1 + model.Bd * -0.3
+    dz[3] += -0.4
+    np.testing.assert_allclose(dz, 0.0, atol=1e-12)
+    # a yaw shortfall in a curve takes more steering to hold it
+    assert model.steady_state(0.1, 0.0, -0.4)[1] > model.steady_state(0.1, 0.0, 0.0)[1]
+
+
+def test_the_plan_holds_the_steady_steering_of_a_yaw_disturbance() -> None:
+    """A straight road, a steady yaw disturbance of -0.3 rad/s^2 at every stage and the car
+    in the steady state that holds it: the plan keeps the steering that holds it (the QP's
+    parameters carry m to every stage), and without m it would steer elsewhere."""
+    mpc = LookaheadMpc(VehicleParams(), ActuatorModel(),
+                       LookaheadConfig(tyre=TyreSaturationConfig(enabled=False)))
+    speed = 22.0
+    design = mpc.design_at(speed)
+    z_ss, u_ss = design.model.steady_state(0.0, 0.0, -0.3)
+    r = np.zeros(mpc.config.horizon + 1)
+    held = mpc.solve(z_ss, r, 0.0, u_ss, speed, yaw_disturbances_radps2=-0.3)
+    assert not held.fallback
+    np.testing.assert_allclose(held.nominal_inputs, u_ss, atol=1e-6)
+    assert held.steady_state.steering_rad == pytest.approx(u_ss)
+    mpc.reset()
+    unaware = mpc.solve(z_ss, r, 0.0, u_ss, speed)
+    assert abs(unaware.nominal_inputs[-1] - u_ss) > 0.5 * abs(u_ss)
 
 
 def test_with_the_road_yaw_acceleration_the_car_s_yaw_rate_is_continuous() -> None:

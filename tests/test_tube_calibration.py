@@ -32,7 +32,7 @@ def test_the_recorder_keeps_each_solve_s_plan_a_y_and_margin_and_then_steps_asid
     np.testing.assert_array_equal(stages, design.ay_stages)
     # the plan's a_y from the model's own states
     N = mpc.config.horizon
-    p = np.concatenate((z0, r, np.full(N + 1, 0.2), [0.0, 1.0]))
+    p = np.concatenate((z0, r, np.full(N + 1, 0.2), np.zeros(N + 1), [0.0, 1.0]))
     v = result.nominal_inputs[design.blocks.argmax(axis=0)]
     states = (design.Su @ v + design.Zp @ p).reshape(N, 5)
     expected = states @ design.model.Ca + design.model.ca_r * r[1:] + 0.2

@@ -11,6 +11,7 @@ from controller.law.model import G_MPS2
 from controller.law.tyre_saturation import (
     TyreFit,
     TyreSaturationConfig,
+    axle_forecast,
     forecast_mps2,
     linear_equivalent_mps2,
     shortfall_mps2,
@@ -147,6 +148,60 @@ def test_forecast_is_the_change_of_the_shortfall_along_the_horizon() -> None:
     # a steady demand: the filter's d at every stage
     steady = forecast_mps2(-0.7, np.full(5, 3.0), fit)
     assert np.allclose(steady, -0.7)
+
+
+CAR = (1412.0, 1523.0, 1.016, 1.562)  # Table 1's: mass, yaw inertia, CG to front, to rear
+
+
+@pytest.mark.parametrize(("slip_front", "slip_rear"),
+                         [(0.02, 0.015), (0.035, 0.01), (0.01, 0.02), (-0.04, -0.012)])
+def test_each_axle_s_shortfall_is_the_plant_s_brush_tyre_s(slip_front: float,
+                                                          slip_rear: float) -> None:
+    """Both axles of the plant's brush tyres on mu 0.6 at a slip each (turning in: the front
+    further than steady cornering asks): what they deliver, as the car's lateral and yaw
+    acceleration, against what their linear tyres would at the same slips; the forecast given
+    the delivered ones finds the difference, lateral and yaw."""
+    mass, inertia, lf, lr = CAR
+    mu, stiff_f, stiff_r = 0.6, 120000.0, 220000.0
+    wheelbase = lf + lr
+    load_f, load_r = mass * G_MPS2 * lr / wheelbase, mass * G_MPS2 * lf / wheelbase
+    force_f = fiala_lateral_force_n(slip_front, stiff_f, mu * load_f)
+    force_r = fiala_lateral_force_n(slip_rear, stiff_r, mu * load_r)
+    lin_f, lin_r = stiff_f * math.tan(slip_front), stiff_r * math.tan(slip_rear)
+    a, yaw_acc = (force_f + force_r) / mass, (lf * force_f - lr * force_r) / inertia
+    a_lin, yaw_lin = (lin_f + lin_r) / mass, (lf * lin_f - lr * lin_r) / inertia
+    fit = TyreFit(TyreSaturationConfig(friction_prior=mu))
+    # stage 0 on the straight (no shortfall there), stage 1 at the axles' slips
+    d, m = axle_forecast(0.0, np.array([0.0, a]), np.array([0.0, yaw_acc]), fit, *CAR)
+    assert d[1] == pytest.approx(a - a_lin, rel=1e-6, abs=1e-9)
+    assert m[1] == pytest.approx(yaw_acc - yaw_lin, rel=1e-6, abs=1e-9)
+
+
+def test_in_steady_cornering_the_axles_forecast_no_yaw_and_the_lumped_shortfall() -> None:
+    fit = TyreFit(TyreSaturationConfig(friction_prior=0.6))
+    demand = np.array([0.0, 1.0, 2.0, 3.0, 3.0])
+    d, m = axle_forecast(0.2, demand, np.zeros(5), fit, *CAR)
+    np.testing.assert_allclose(d, forecast_mps2(0.2, demand, fit))
+    np.testing.assert_allclose(m, 0.0, atol=1e-12)
+    # turning in at 3 m/s^2 the front axle saturates first: the car yaws less than the linear
+    # tyres promise, by more the nearer the friction
+    _, turning = axle_forecast(0.0, np.array([3.0, 3.0]), np.array([0.3, 0.3]), fit, *CAR)
+    _, gentle = axle_forecast(0.0, np.array([1.0, 1.0]), np.array([0.3, 0.3]), fit, *CAR)
+    assert turning[1] < gentle[1] < 0.0
+
+
+def test_an_axle_asked_for_more_than_its_tyres_have_forecasts_the_edge_and_no_yaw() -> None:
+    """A lateral step of the path asks the front axle for several g of yaw: that stage gets
+    the lumped forecast's edge and no yaw shortfall (the edge's linear equivalent would say the
+    car cannot yaw at all), its neighbours within the friction their axles' own."""
+    fit = TyreFit(TyreSaturationConfig(friction_prior=1.0))
+    demand = np.array([0.0, 2.0, 30.0, 2.0])
+    yaw_acc = np.array([0.0, 0.5, 40.0, -0.5])
+    d, m = axle_forecast(0.0, demand, yaw_acc, fit, *CAR)
+    lumped = forecast_mps2(0.0, demand, fit)
+    assert m[2] == 0.0 and d[2] == pytest.approx(lumped[2])
+    assert m[1] < 0.0 < m[3]  # turning in, the front short; turning out, the rear
+    assert np.all(np.abs(m) < 1.0)
 
 
 def test_forecast_of_a_road_asking_more_than_the_tyres_have_is_the_friction_edge_s() -> None:

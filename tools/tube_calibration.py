@@ -68,7 +68,9 @@ def plan_lateral_acceleration(mpc: LookaheadMpc, result, z0, yaw_rates, disturba
     N = mpc.config.horizon
     r = np.asarray(yaw_rates, dtype=float)
     dist = np.broadcast_to(np.asarray(disturbances, dtype=float), (N + 1,))
-    p = np.concatenate((z0, r, dist, [last_command, 1.0]))
+    yaw = args[3] if len(args) > 3 else kwargs.get("yaw_disturbances_radps2", 0.0)
+    yaw = np.broadcast_to(np.asarray(yaw, dtype=float), (N + 1,))
+    p = np.concatenate((z0, r, dist, yaw, [last_command, 1.0]))
     v = result.nominal_inputs[d.blocks.argmax(axis=0)]
     states = (d.Su @ v + d.Zp @ p).reshape(N, -1)
     ay = states @ d.model.Ca + d.model.ca_r * r[1:] + dist[1:]

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 #: the file layout's version: a file of another one is refused
-FORMAT = 4
+FORMAT = 5
 _ALLOWED_PREFIX = "controller.law."
 
 

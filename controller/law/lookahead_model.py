@@ -4,10 +4,12 @@ State z = [e_y, de_y/dt, e_psi, de_psi/dt, delta] in [m, m/s, rad, rad/s, rad]; 
 commanded road-wheel angle [rad] after the dead time; known inputs per stage are the desired yaw
 rate r = Vx kappa [rad/s] of the road ahead and a lateral-acceleration disturbance d [m/s^2]
 (the estimator's integrating disturbance: tyre-force mismatch, gravity on a bank), which enters
-the de_y row as in :func:`controller.law.estimator_model.disturbance_input`:
+the de_y row as in :func:`controller.law.estimator_model.disturbance_input`, and a
+yaw-acceleration disturbance m [rad/s^2] (the yaw moment the tyres' shortfall takes, per unit
+of yaw inertia: :func:`controller.law.tyre_saturation.axle_forecast`) on the de_psi row:
 
-    dz/dt = Aa z + Bu u + Br r + Bd d (+ Bdr dr/dt),   Aa = [[A, B1], [0, -1/tau]],
-    Bu = [0, 0, 0, 0, 1/tau],  Bdr = [0, 0, 0, -1, 0]
+    dz/dt = Aa z + Bu u + Br r + Bd d + Bm m (+ Bdr dr/dt),   Aa = [[A, B1], [0, -1/tau]],
+    Bu = [0, 0, 0, 0, 1/tau],  Bm = [0, 0, 0, 1, 0],  Bdr = [0, 0, 0, -1, 0]
 
 The road's yaw acceleration dr/dt (``road_yaw_acceleration``; on by default) enters because
 de_psi is the car's yaw rate less the road's: the car's yaw rate is continuous, so where the
@@ -35,6 +37,9 @@ STATE_DIM = 5
 STEER = 4  # the wheel angle's index in z
 #: where the road's yaw acceleration [rad/s^2] enters dz/dt: -1 on de_psi
 YAW_ACCELERATION_INPUT = np.array([0.0, 0.0, 0.0, -1.0, 0.0])
+#: where a yaw-acceleration disturbance of the car [rad/s^2] enters dz/dt: +1 on de_psi (the
+#: yaw moment the tyres' shortfall takes, per unit of yaw inertia)
+YAW_DISTURBANCE_INPUT = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -52,43 +57,51 @@ class LookaheadModel:
     road_yaw_acceleration: bool = False
 
     def discrete(self, dt_s: float) -> DiscreteLookahead:
-        """Over ``dt_s`` [s]: u and d held (zero-order); r held too, or, with the road's yaw
+        """Over ``dt_s`` [s]: u, d and m held (zero-order); r held too, or, with the road's yaw
         acceleration, linear between its values at the step's start and end (its slope the
         road's yaw acceleration)."""
         n = STATE_DIM
         if not self.road_yaw_acceleration:
-            M = np.zeros((n + 3, n + 3))
+            M = np.zeros((n + 4, n + 4))
             M[:n, :n] = self.A * dt_s
             M[:n, n] = self.Bu * dt_s
             M[:n, n + 1] = self.Br * dt_s
             M[:n, n + 2] = self.Bd * dt_s
+            M[:n, n + 3] = YAW_DISTURBANCE_INPUT * dt_s
             E = expm(M)
             return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(),
-                                     E[:n, n + 1].copy(), np.zeros(n), E[:n, n + 2].copy())
+                                     E[:n, n + 1].copy(), np.zeros(n), E[:n, n + 2].copy(),
+                                     E[:n, n + 3].copy())
         # the exponential of [[A, Bu, Br, Bdr, Bd], [0, 0, 0, 0, 0], [0, 0, 0, 1, 0], 0 ...]:
         # u and d constant, r with the constant slope dr/dt
-        M = np.zeros((n + 4, n + 4))
+        M = np.zeros((n + 5, n + 5))
         M[:n, :n] = self.A * dt_s
         M[:n, n] = self.Bu * dt_s
         M[:n, n + 1] = self.Br * dt_s
         M[:n, n + 2] = YAW_ACCELERATION_INPUT * dt_s
         M[:n, n + 3] = self.Bd * dt_s
+        M[:n, n + 4] = YAW_DISTURBANCE_INPUT * dt_s
         M[n + 1, n + 2] = dt_s
         E = expm(M)
         # the slope is (r_end - r_start) / dt_s [rad/s^2]; E's column is the state per unit.
         # A step of no length (its limit) moves de_psi by the road's change alone.
         of_slope = E[:n, n + 2] / dt_s if dt_s > 0.0 else YAW_ACCELERATION_INPUT.copy()
         return DiscreteLookahead(dt_s, E[:n, :n].copy(), E[:n, n].copy(),
-                                 E[:n, n + 1] - of_slope, of_slope, E[:n, n + 3].copy())
+                                 E[:n, n + 1] - of_slope, of_slope, E[:n, n + 3].copy(),
+                                 E[:n, n + 4].copy())
 
-    def steady_state(self, r_radps: float, d_mps2: float) -> tuple[np.ndarray, float]:
-        """(z_ss, u_ss) of steady cornering at yaw rate r with disturbance d: e_y, de_y and
-        de_psi zero, the wheel at the command."""
+    def steady_state(self, r_radps: float, d_mps2: float,
+                     yaw_disturbance_radps2: float = 0.0) -> tuple[np.ndarray, float]:
+        """(z_ss, u_ss) of steady cornering at yaw rate r with disturbance d (and a yaw
+        disturbance m): e_y, de_y and de_psi zero, the wheel at the command."""
         A = self.A
+        m = YAW_DISTURBANCE_INPUT
         # unknowns e_psi, delta from rows 1 and 3 (with u = delta the lag row holds)
         M = np.array([[A[1, 2], A[1, 4]], [A[3, 2], A[3, 4]]])
-        rhs = -np.array([self.Br[1] * r_radps + self.Bd[1] * d_mps2,
-                         self.Br[3] * r_radps + self.Bd[3] * d_mps2])
+        rhs = -np.array([self.Br[1] * r_radps + self.Bd[1] * d_mps2
+                         + m[1] * yaw_disturbance_radps2,
+                         self.Br[3] * r_radps + self.Bd[3] * d_mps2
+                         + m[3] * yaw_disturbance_radps2])
         e_psi, delta = np.linalg.solve(M, rhs)
         z = np.zeros(STATE_DIM)
         z[2], z[STEER] = e_psi, delta
@@ -97,8 +110,8 @@ class LookaheadModel:
 
 @dataclass(frozen=True)
 class DiscreteLookahead:
-    """z+ = Ad z + Bu u + Br r + Br_end r_end + Bd d over ``dt_s`` [s]: r and r_end the road's
-    yaw rate [rad/s] at the step's start and end."""
+    """z+ = Ad z + Bu u + Br r + Br_end r_end + Bd d + Bm m over ``dt_s`` [s]: r and r_end the
+    road's yaw rate [rad/s] at the step's start and end."""
 
     dt_s: float
     Ad: np.ndarray
@@ -106,10 +119,13 @@ class DiscreteLookahead:
     Br: np.ndarray
     Br_end: np.ndarray
     Bd: np.ndarray
+    Bm: np.ndarray
 
-    def step(self, z: np.ndarray, u: float, r: float, r_end: float, d: float) -> np.ndarray:
+    def step(self, z: np.ndarray, u: float, r: float, r_end: float, d: float,
+             m: float = 0.0) -> np.ndarray:
         """The state a step on from ``z``."""
-        return self.Ad @ z + self.Bu * u + self.Br * r + self.Br_end * r_end + self.Bd * d
+        return (self.Ad @ z + self.Bu * u + self.Br * r + self.Br_end * r_end + self.Bd * d
+                + self.Bm * m)
 
 
 def lookahead_model(vehicle: VehicleParams, speed_mps: float, time_constant_s: float,

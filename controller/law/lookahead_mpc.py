@@ -98,7 +98,8 @@ def free_stages(actuator: ActuatorModel, sample_time_s: float) -> int:
 @dataclass(frozen=True, eq=False)
 class LookaheadDesign:
     """The offline part at one grid speed [m/s]: the condensed QP in the parameters
-    p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev, 1] and the tube's margins.
+    p = [z_0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), m_0..m_N (N + 1), u_prev, 1] and the
+    tube's margins.
 
     The QP's variables are the input variables v_0..v_(n_v - 1) (the stages' inputs u = M v,
     ``blocks`` M) and one a_y slack; its rows are the rate rows between successive variables
@@ -113,7 +114,7 @@ class LookaheadDesign:
     are those after ``free_stages``, every one among the single inputs' and the last of each
     block after. ``H`` and ``A_rows``, the QP's Hessian and constraint rows (the solver's
     workspace is :class:`LookaheadMpc`'s, set up from them). Steady cornering (z_ss, u_ss) per
-    unit of r and per unit of d: ``steady_per_r``, ``steady_per_d``.
+    unit of r, of d and of m: ``steady_per_r``, ``steady_per_d``, ``steady_per_m``.
 
     The tube: per stage 1..N the a_y [m/s^2] and angle [rad] margins of the rigorous tube and
     the a_y variance W leaves (probabilistic); per constrained stage the square of the a_y
@@ -131,6 +132,7 @@ class LookaheadDesign:
     upper_fixed: np.ndarray
     steady_per_r: tuple[np.ndarray, float]
     steady_per_d: tuple[np.ndarray, float]
+    steady_per_m: tuple[np.ndarray, float]
     margin_ay: np.ndarray
     margin_angle: np.ndarray
     variance_ay: np.ndarray
@@ -166,9 +168,10 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     P = sla.solve_discrete_are(Ad, Bu[:, None], Q, np.array([[R]]))
     K = -np.linalg.solve(np.array([[R + Bu @ P @ Bu]]), (Bu @ P @ Ad)[None, :])[0]
     AK = Ad + np.outer(Bu, K)
-    # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), u_prev, 1]
-    npar = n + 2 * N + 4
-    i_r, i_d, i_up, i_one = n, n + N + 1, n + 2 * N + 2, n + 2 * N + 3
+    # parameters p = [z0 (5), r_0..r_N (N + 1), d_0..d_N (N + 1), m_0..m_N (N + 1), u_prev, 1]
+    npar = n + 3 * N + 5
+    i_r, i_d, i_m = n, n + N + 1, n + 2 * N + 2
+    i_up, i_one = n + 3 * N + 3, n + 3 * N + 4
     powers = np.empty((N + 1, n, n))
     powers[0] = np.eye(n)
     for k in range(N):
@@ -190,15 +193,19 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     Zp[:, i_r:i_r + N] = toeplitz(Br)
     Zp[:, i_r + 1:i_r + N + 1] += toeplitz(dm.Br_end)
     Zp[:, i_d:i_d + N] = toeplitz(Bd)
+    Zp[:, i_m:i_m + N] = toeplitz(dm.Bm)
     z_r, u_r = model.steady_state(1.0, 0.0)
     z_d, u_d = model.steady_state(0.0, 1.0)
+    z_m, u_m = model.steady_state(0.0, 0.0, 1.0)
     Zss = np.zeros((N * n, npar))
     Uss = np.zeros((N, npar))
     stages = np.arange(N)
     Zss.reshape(N, n, npar)[stages, :, i_r + stages + 1] = z_r
     Zss.reshape(N, n, npar)[stages, :, i_d + stages + 1] = z_d
+    Zss.reshape(N, n, npar)[stages, :, i_m + stages + 1] = z_m
     Uss[stages, i_r + stages] = u_r
     Uss[stages, i_d + stages] = u_d
+    Uss[stages, i_m + stages] = u_m
     # Qbar = diag(Q, ..., Q, P), applied block by block
     weights = np.stack([Q] * (N - 1) + [P])
 
@@ -277,7 +284,7 @@ def design(vehicle: VehicleParams, actuator: ActuatorModel, config: LookaheadCon
     else:
         margin_sq = margin_ay[ay_stages - 1] ** 2
     return LookaheadDesign(speed_mps, model, K, np.vstack([F, ay_p]), Su, ay_u, lower, upper,
-                           (z_r, u_r), (z_d, u_d), margin_ay, margin_angle, variance_ay,
+                           (z_r, u_r), (z_d, u_d), (z_m, u_m), margin_ay, margin_angle, variance_ay,
                            margin_sq, free, H, A_rows, M, ay_stages, Zp)
 
 
@@ -382,10 +389,12 @@ class LookaheadMpc:
     def solve(self, z0: np.ndarray, yaw_rates_radps: np.ndarray,
               disturbances_mps2: np.ndarray | float, last_command_rad: float, speed_mps: float,
               error_covariance: np.ndarray | None = None,
-              steering_gain: float = 1.0, steering_offset_rad: float = 0.0) -> MpcResult:
+              steering_gain: float = 1.0, steering_offset_rad: float = 0.0,
+              yaw_disturbances_radps2: np.ndarray | float = 0.0) -> MpcResult:
         """The plan from ``z0`` with the known inputs of stages 0..N: the yaw rates r_k
-        [rad/s] and the lateral-acceleration disturbances d_k [m/s^2] (one number: the same at
-        every stage). The result's tube margin is the a_y margin [m/s^2] of the first
+        [rad/s], the lateral-acceleration disturbances d_k [m/s^2] and the yaw-acceleration
+        disturbances m_k [rad/s^2] (``yaw_disturbances_radps2``; one number: the same at every
+        stage). The result's tube margin is the a_y margin [m/s^2] of the first
         constrained stage and the angle margin [rad] of stage 1. ``error_covariance``: the
         filter's covariance of (z0, d), 6 x 6 [m, m/s, rad, rad/s, rad, m/s^2], for the
         probabilistic tube's share of the estimate's error. ``steering_gain``: the car's
@@ -397,12 +406,15 @@ class LookaheadMpc:
         d = self.design_at(speed_mps)
         N = cfg.horizon
         yaw_rates_radps = np.asarray(yaw_rates_radps, dtype=float)
-        # p = [z0, r_0..r_N, d_0..d_N, u_prev, 1], filled in place (a scalar d fills its block)
-        p = np.empty(STATE_DIM + 2 * N + 4)
+        # p = [z0, r_0..r_N, d_0..d_N, m_0..m_N, u_prev, 1], filled in place (a scalar d or m
+        # fills its block)
+        p = np.empty(STATE_DIM + 3 * N + 5)
         p[:STATE_DIM] = z0
         p[STATE_DIM:STATE_DIM + N + 1] = yaw_rates_radps
         dist = p[STATE_DIM + N + 1:STATE_DIM + 2 * N + 2]
         dist[:] = disturbances_mps2
+        yaw_dist = p[STATE_DIM + 2 * N + 2:STATE_DIM + 3 * N + 3]
+        yaw_dist[:] = yaw_disturbances_radps2
         p[-2:] = last_command_rad, 1.0
         if not (np.isfinite(p).all() and (error_covariance is None
                                           or np.isfinite(error_covariance).all())):
@@ -442,10 +454,12 @@ class LookaheadMpc:
             shift_v, shift_y = d.shift
             start = QpStart(last.v[shift_v], last.y[shift_y])
         sol = backend.solve(f, lower, upper, start)
-        r0, d0 = float(yaw_rates_radps[0]), float(dist[0])
+        r0, d0, m0 = float(yaw_rates_radps[0]), float(dist[0]), float(yaw_dist[0])
         steady = SteadyState(
-            heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]),
-            steering_rad=r0 * d.steady_per_r[1] + d0 * d.steady_per_d[1])
+            heading_error_rad=float(r0 * d.steady_per_r[0][2] + d0 * d.steady_per_d[0][2]
+                                    + m0 * d.steady_per_m[0][2]),
+            steering_rad=r0 * d.steady_per_r[1] + d0 * d.steady_per_d[1]
+            + m0 * d.steady_per_m[1])
         if sol.status in SOLVED and np.isfinite(sol.v).all():
             v = sol.v[:nv]
             plan = v[d.stage_variable]

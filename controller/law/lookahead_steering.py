@@ -14,8 +14,10 @@ Timing (the frame of every time here is the node's clock [s]):
 * the curvature at each stage k is the path's at the arc length the car reaches then,
   s + Vx (dead_time + k T), entering as the known yaw-rate input r_k = Vx kappa_k;
 * the lateral-acceleration disturbance at each stage is the filter's, plus the change of the
-  tyres' shortfall from where the car is to the road's demand there
-  (:mod:`controller.law.tyre_saturation`), fitted to what the car has shown;
+  tyres' shortfall from where the car is to the road's demand there, and the yaw-acceleration
+  disturbance the shortfall's yaw moment, each axle at its own friction use with the road's
+  yaw acceleration Vx^2 dkappa/ds there (:func:`controller.law.tyre_saturation.axle_forecast`),
+  at the friction fitted to what the car has shown;
 * the model's wheel angle is the car's over the steering gain c of the car's understeer
   gradient, estimated online (:mod:`controller.law.understeer_estimate`): the wheel angles and
   commands the law is given (the EPS's) less the same fit's offset b are the car's, divided by
@@ -47,7 +49,7 @@ from controller.law.model_cars import ModelCar, ModelCars
 from controller.law.mpc_result import MpcResult
 from controller.law.path import ReferencePath
 from controller.law.steering_law import CycleInputs, SteeringDecision
-from controller.law.tyre_saturation import TyreFit, forecast_mps2
+from controller.law.tyre_saturation import TyreFit, axle_forecast, forecast_mps2
 from controller.law.understeer_estimate import UndersteerEstimate
 
 # the understeer gradient's change [rad/(m/s^2)] after which the tyre fit starts over: a
@@ -307,18 +309,23 @@ class LookaheadSteering:
             starts = starts + 0.5 * durations
         at = np.concatenate((s_m + v * starts, s_m + v * theta + v * T * np.arange(N + 1)))
         yaw_rates = v * np.interp(at, path.s_m, path.curvature_1pm)
-        dists = self._disturbances(now_s, z, yaw_rates, disturbance_mps2, bank_mps2, design)
+        half = 0.5 * max(v * T, 0.1)
+        road_yaw_acc = v * v * (np.interp(at + half, path.s_m, path.curvature_1pm)
+                                - np.interp(at - half, path.s_m, path.curvature_1pm)) / (2 * half)
+        dists, yaw_dists = self._disturbances(now_s, z, yaw_rates, road_yaw_acc,
+                                              disturbance_mps2, bank_mps2, design)
         for i, (duration, command) in enumerate(segments):
             step = self._segment(design.speed_mps, design.model, duration)
             z = step.step(z, (command - offset) / gain, yaw_rates[i], yaw_rates[i + int(ramps)],
-                          dists[i])
+                          dists[i], yaw_dists[i])
         r = yaw_rates[len(segments):]
         disturbance_mps2 = dists[len(segments):]
+        yaw_disturbance = yaw_dists[len(segments):]
         cov = None
         if error_covariance is not None:
             cov = state_and_disturbance_covariance(error_covariance)
         result = self.mpc.solve(z, r, disturbance_mps2, (last_command_rad - offset) / gain,
-                                speed_mps, cov, gain, offset)
+                                speed_mps, cov, gain, offset, yaw_disturbance)
         if gain != 1.0 or offset != 0.0:
             margin = result.tube_margin
             result = result._replace(
@@ -329,12 +336,12 @@ class LookaheadSteering:
         return LookaheadCycle(result, z, delta_now)
 
     def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,
-                      disturbance_mps2: float, bank_mps2: float,
-                      design: LookaheadDesign) -> np.ndarray:
+                      road_yaw_acc: np.ndarray, disturbance_mps2: float, bank_mps2: float,
+                      design: LookaheadDesign) -> tuple[np.ndarray, np.ndarray]:
         """The disturbance [m/s^2] at each look-up of ``yaw_rates`` (the dead-time segments,
         then stages 0..N): the tyre forecast, once the fit has taken in where the car is."""
         if not (self.config.tyre.enabled and math.isfinite(disturbance_mps2)):
-            return np.full(yaw_rates.shape, disturbance_mps2)
+            return np.full(yaw_rates.shape, disturbance_mps2), np.zeros(yaw_rates.shape)
         tyre_d = disturbance_mps2 - bank_mps2
         model = design.model
         gradient = self.understeer_gradient_rad_per_mps2
@@ -350,7 +357,16 @@ class LookaheadSteering:
         self.tyres.update(linear, tyre_d, dt if math.isfinite(dt) else 0.0)
         self._fit_time_s = now_s
         demand = np.concatenate(([linear + tyre_d], design.speed_mps * yaw_rates - bank_mps2))
-        return forecast_mps2(disturbance_mps2, demand, self.tyres)[1:]
+        if not (self.config.tyre.per_axle and model.road_yaw_acceleration):
+            # the constant-curvature model's car turns with the road: no yaw moment to miss
+            lumped = forecast_mps2(disturbance_mps2, demand, self.tyres)[1:]
+            return lumped, np.zeros(lumped.size)
+        car = self.mpc.vehicle
+        d, m = axle_forecast(disturbance_mps2, demand,
+                             np.concatenate(([road_yaw_acc[0]], road_yaw_acc)), self.tyres,
+                             car.mass_kg, car.yaw_inertia_kgm2, car.cg_to_front_m,
+                             car.cg_to_rear_m)
+        return d[1:], m[1:]
 
     def _segment(self, grid_speed: float, model, duration_s: float) -> DiscreteLookahead:
         key = (grid_speed, round(duration_s / _SEGMENT_QUANTUM_S))

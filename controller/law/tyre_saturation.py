@@ -18,6 +18,15 @@ D(a) = a - a_lin(a) (opposite in sign to a). The filter's tyre disturbance d is 
 the forecast at stage k is d + D(a_k) - D(a_0): the change of the shortfall along the
 horizon, which the filter can only see once it has happened.
 
+Turning in or out, the axles do not share the force as they share the weight: the road's yaw
+acceleration psi'' takes I_z psi'' / L more of the front axle and as much less of the rear
+(F_f = (m a l_r + I_z psi'') / L), so the front axle, nearer its friction, falls short first and
+the car yaws less than its linear tyres promise. :func:`axle_forecast` takes each axle at its
+own friction use, a + I_z psi'' / (m l_r) and a - I_z psi'' / (m l_f) as the car's lateral
+accelerations that would load it so, and gives the lateral shortfall and the yaw-acceleration
+shortfall (l_f dF_f - l_r dF_r) / I_z of the two; in steady cornering the yaw one is zero
+and the lateral one D(a).
+
 The tyres are fitted from the same relation, where the car is now: the linear model's a_lin (its
 state through the a_y row) and the filter's a = a_lin + d. A tyre of stiffness s C (s the
 stiffness's, or the mass's, error: a car lighter than the model has s > 1) gives exactly
@@ -64,6 +73,7 @@ class TyreSaturationConfig:
     """
 
     enabled: bool = True
+    per_axle: bool = True
     friction_prior: float = 1.0
     friction_min: float = 0.1
     friction_max: float = 1.2
@@ -71,8 +81,8 @@ class TyreSaturationConfig:
     min_lateral_acceleration_mps2: float = 1.0
 
     def __post_init__(self) -> None:
-        check_flags(self, ["enabled"])
-        check_positive(self, [f.name for f in fields(self)[1:]])
+        check_flags(self, ["enabled", "per_axle"])
+        check_positive(self, [f.name for f in fields(self)[2:]])
         if not self.friction_min <= self.friction_prior <= self.friction_max:
             raise ValueError("TyreSaturationConfig: friction_min <= friction_prior <= "
                              f"friction_max must hold, got {self.friction_min!r}, "
@@ -177,3 +187,36 @@ def forecast_mps2(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
     a = np.clip(np.asarray(tyre_demand_mps2, dtype=float), -edge, edge)
     short = a - linear_equivalent_mps2(a, fit.friction * G_MPS2) / fit.stiffness_scale
     return disturbance_mps2 + short - short[0]
+
+
+def axle_forecast(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
+                  road_yaw_acceleration_radps2: np.ndarray, fit: TyreFit,
+                  mass_kg: float, yaw_inertia_kgm2: float, cg_to_front_m: float,
+                  cg_to_rear_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(d_k [m/s^2], m_k [rad/s^2]): the lateral and the yaw-acceleration disturbance the
+    tyres' shortfall makes at the demands a_k and the road's yaw accelerations psi''_k, each
+    axle at its own friction use. Turning in, the front axle carries more than its share of
+    the weight's (F_f = (m a l_r + I_z psi'') / L), so it saturates first and the car yaws
+    less than its linear tyres promise; in steady cornering both use the same fraction and the
+    yaw shortfall is zero (then d_k is :func:`forecast_mps2`'s)."""
+    edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
+    a = np.asarray(tyre_demand_mps2, dtype=float)
+    j = yaw_inertia_kgm2 * np.asarray(road_yaw_acceleration_radps2, dtype=float) / mass_kg
+
+    def short(x: np.ndarray) -> np.ndarray:
+        x = np.clip(x, -edge, edge)
+        return x - linear_equivalent_mps2(x, fit.friction * G_MPS2) / fit.stiffness_scale
+
+    lf, lr = cg_to_front_m, cg_to_rear_m
+    a_front, a_rear = a + j / lr, a - j / lf
+    front, rear = short(a_front), short(a_rear)
+    lateral = (lr * front + lf * rear) / (lf + lr)
+    yaw = mass_kg * lf * lr * (front - rear) / ((lf + lr) * yaw_inertia_kgm2)
+    # a road asking an axle for more than its tyres have (a lateral step of the path, a map's
+    # kink) gets the lumped shortfall at the edge and no yaw: how the axles would share an
+    # impossible demand is not known, and the edge's linear equivalent, twice the force,
+    # would forecast a car that cannot yaw at all
+    feasible = (np.abs(a_front) <= edge) & (np.abs(a_rear) <= edge)
+    lateral = np.where(feasible, lateral, short(a))
+    yaw = np.where(feasible, yaw, 0.0)
+    return disturbance_mps2 + lateral - lateral[0], yaw
