@@ -154,13 +154,14 @@ CAR = (1412.0, 1523.0, 1.016, 1.562)  # Table 1's: mass, yaw inertia, CG to fron
 
 
 @pytest.mark.parametrize(("slip_front", "slip_rear"),
-                         [(0.02, 0.015), (0.035, 0.01), (0.01, 0.02), (-0.04, -0.012)])
+                         [(0.02, 0.015), (0.035, 0.01), (0.01, 0.017), (-0.04, -0.012)])
 def test_each_axle_s_shortfall_is_the_plant_s_brush_tyre_s(slip_front: float,
                                                           slip_rear: float) -> None:
     """Both axles of the plant's brush tyres on mu 0.6 at a slip each (turning in: the front
-    further than steady cornering asks): what they deliver, as the car's lateral and yaw
-    acceleration, against what their linear tyres would at the same slips; the forecast given
-    the delivered ones finds the difference, lateral and yaw."""
+    further than steady cornering asks, or the rear), each below 0.8 of its friction where the
+    forecast splits in full: what they deliver, as the car's lateral and yaw acceleration,
+    against what their linear tyres would at the same slips; the forecast given the delivered
+    ones finds the difference, lateral and yaw."""
     mass, inertia, lf, lr = CAR
     mu, stiff_f, stiff_r = 0.6, 120000.0, 220000.0
     wheelbase = lf + lr
@@ -202,6 +203,20 @@ def test_an_axle_asked_for_more_than_its_tyres_have_forecasts_the_edge_and_no_ya
     assert m[2] == 0.0 and d[2] == pytest.approx(lumped[2])
     assert m[1] < 0.0 < m[3]  # turning in, the front short; turning out, the rear
     assert np.all(np.abs(m) < 1.0)
+
+
+def test_the_axles_forecast_is_continuous_into_the_friction_edge() -> None:
+    """Turning in harder and harder at 0.4 g on mu 0.6 until the front axle passes the edge:
+    the forecast moves in small steps all the way (it fades into the lumped one and no yaw,
+    reached at the edge, rather than jumping there), its yaw share largest short of the edge."""
+    fit = TyreFit(TyreSaturationConfig(friction_prior=0.6))
+    yaw_acc = np.linspace(0.0, 4.0, 401)
+    demand = np.full(yaw_acc.size, 4.0)
+    d, m = axle_forecast(0.0, np.concatenate(([0.0], demand)),
+                         np.concatenate(([0.0], yaw_acc)), fit, *CAR)
+    assert np.max(np.abs(np.diff(d[1:]))) < 0.1 and np.max(np.abs(np.diff(m[1:]))) < 0.15
+    assert m[-1] == 0.0 and d[-1] == pytest.approx(forecast_mps2(0.0, [0.0, 4.0], fit)[1])
+    assert m[1:].min() < -0.5
 
 
 def test_forecast_of_a_road_asking_more_than_the_tyres_have_is_the_friction_edge_s() -> None:

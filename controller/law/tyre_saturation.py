@@ -56,6 +56,9 @@ _READING_STD_MPS2 = 0.5
 # beyond this fraction of the friction the brush tyre's inverse steepens without bound
 # (eta -> 1 needs u -> 1): the forecast takes the road's demand as at most this much
 _MAX_FRICTION_USE = 0.95
+# below this fraction of the friction on both axles the forecast splits the shortfall between
+# them in full; from it to the edge the split fades into the lumped one (:func:`axle_forecast`)
+_SPLIT_FULL_USE = 0.8
 
 
 @dataclass(frozen=True)
@@ -198,7 +201,9 @@ def axle_forecast(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
     axle at its own friction use. Turning in, the front axle carries more than its share of
     the weight's (F_f = (m a l_r + I_z psi'') / L), so it saturates first and the car yaws
     less than its linear tyres promise; in steady cornering both use the same fraction and the
-    yaw shortfall is zero (then d_k is :func:`forecast_mps2`'s)."""
+    yaw shortfall is zero (then d_k is :func:`forecast_mps2`'s). From 0.8 of the friction on
+    either axle to the forecast's edge the split fades into the lumped forecast, with no yaw
+    at the edge."""
     edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
     a = np.asarray(tyre_demand_mps2, dtype=float)
     j = yaw_inertia_kgm2 * np.asarray(road_yaw_acceleration_radps2, dtype=float) / mass_kg
@@ -212,11 +217,11 @@ def axle_forecast(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
     front, rear = short(a_front), short(a_rear)
     lateral = (lr * front + lf * rear) / (lf + lr)
     yaw = mass_kg * lf * lr * (front - rear) / ((lf + lr) * yaw_inertia_kgm2)
-    # a road asking an axle for more than its tyres have (a lateral step of the path, a map's
-    # kink) gets the lumped shortfall at the edge and no yaw: how the axles would share an
-    # impossible demand is not known, and the edge's linear equivalent, twice the force,
-    # would forecast a car that cannot yaw at all
-    feasible = (np.abs(a_front) <= edge) & (np.abs(a_rear) <= edge)
-    lateral = np.where(feasible, lateral, short(a))
-    yaw = np.where(feasible, yaw, 0.0)
-    return disturbance_mps2 + lateral - lateral[0], yaw
+    # as an axle nears the forecast's edge the split fades into the lumped shortfall and no
+    # yaw, reached at the edge, so that a road asking an axle for more than its tyres have (a
+    # lateral step of the path, a map's kink) does not forecast a car that cannot yaw at all
+    # (the edge's linear equivalent is twice its force), and the forecast stays continuous
+    use = np.maximum(np.abs(a_front), np.abs(a_rear)) / (fit.friction * G_MPS2)
+    split = np.clip((_MAX_FRICTION_USE - use) / (_MAX_FRICTION_USE - _SPLIT_FULL_USE), 0.0, 1.0)
+    lateral = split * lateral + (1.0 - split) * short(a)
+    return disturbance_mps2 + lateral - lateral[0], split * yaw
