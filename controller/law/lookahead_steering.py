@@ -338,8 +338,10 @@ class LookaheadSteering:
     def _disturbances(self, now_s: float, z_now: np.ndarray, yaw_rates: np.ndarray,
                       road_yaw_acc: np.ndarray, disturbance_mps2: float, bank_mps2: float,
                       design: LookaheadDesign) -> tuple[np.ndarray, np.ndarray]:
-        """The disturbance [m/s^2] at each look-up of ``yaw_rates`` (the dead-time segments,
-        then stages 0..N): the tyre forecast, once the fit has taken in where the car is."""
+        """(d [m/s^2], m [rad/s^2]) at each look-up of ``yaw_rates`` (the dead-time segments,
+        then stages 0..N), ``road_yaw_acc`` the road's yaw acceleration there [rad/s^2]: the
+        tyre forecast's lateral and yaw-acceleration disturbances, once the fit has taken in
+        where the car is (m zero without the forecast per axle)."""
         if not (self.config.tyre.enabled and math.isfinite(disturbance_mps2)):
             return np.full(yaw_rates.shape, disturbance_mps2), np.zeros(yaw_rates.shape)
         tyre_d = disturbance_mps2 - bank_mps2
