@@ -283,8 +283,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", choices=SOURCES, default="truth",
                         help="z from the plant's truth (default) or the controller's estimate")
     parser.add_argument("--config", metavar="FILE.toml", default=None,
-                        help="controller parameter file: the model's car and actuator "
-                             "(default: the tubesteer defaults)")
+                        help="controller parameter file: the model's car and actuator, and "
+                             "its [lookahead] (sample time, speed grid, road yaw acceleration) "
+                             "whatever its profile: W is the tubesteer model's (default: the "
+                             "tubesteer defaults)")
     parser.add_argument("--disturbance", choices=DISTURBANCES, default="estimate",
                         help="d in the prediction: the controller's estimate (default) or 0")
     parser.add_argument("--scenario", metavar="NAME_OR_FILE", default=None,
