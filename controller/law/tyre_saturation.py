@@ -179,16 +179,21 @@ class TyreFit:
         self._set_friction()
 
 
+def fitted_shortfall_mps2(tyre_acceleration_mps2: np.ndarray, fit: TyreFit) -> np.ndarray:
+    """D(a) [m/s^2] with the fit's stiffness scale and friction, a demand beyond the forecast's
+    edge taken at the edge: a road asking more than the tyres have gets what they have (a -
+    a_lin of a demand past it would grow without bound, and change sign past 1.9 mu g, though
+    no slip makes the tyres give more)."""
+    edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
+    a = np.clip(np.asarray(tyre_acceleration_mps2, dtype=float), -edge, edge)
+    return a - linear_equivalent_mps2(a, fit.friction * G_MPS2) / fit.stiffness_scale
+
+
 def forecast_mps2(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
                   fit: TyreFit) -> np.ndarray:
     """d_k = d + D(a_k) - D(a_0) [m/s^2] for the tyres' demands a_0..a_N [m/s^2] (the road's
     v^2 kappa_k less the bank's gravity), with the fit's stiffness scale and friction."""
-    # a road asking more than the tyres have gets what they have: beyond that edge the
-    # shortfall is the edge's (a - a_lin of a demand past it would grow without bound, and
-    # change sign past 1.9 mu g, though no slip makes the tyres give more)
-    edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
-    a = np.clip(np.asarray(tyre_demand_mps2, dtype=float), -edge, edge)
-    short = a - linear_equivalent_mps2(a, fit.friction * G_MPS2) / fit.stiffness_scale
+    short = fitted_shortfall_mps2(tyre_demand_mps2, fit)
     return disturbance_mps2 + short - short[0]
 
 
@@ -204,17 +209,11 @@ def axle_forecast(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
     yaw shortfall is zero (then d_k is :func:`forecast_mps2`'s). From 0.8 of the friction on
     either axle to the forecast's edge the split fades into the lumped forecast, with no yaw
     at the edge."""
-    edge = _MAX_FRICTION_USE * fit.friction * G_MPS2
     a = np.asarray(tyre_demand_mps2, dtype=float)
     j = yaw_inertia_kgm2 * np.asarray(road_yaw_acceleration_radps2, dtype=float) / mass_kg
-
-    def short(x: np.ndarray) -> np.ndarray:
-        x = np.clip(x, -edge, edge)
-        return x - linear_equivalent_mps2(x, fit.friction * G_MPS2) / fit.stiffness_scale
-
     lf, lr = cg_to_front_m, cg_to_rear_m
     a_front, a_rear = a + j / lr, a - j / lf
-    front, rear = short(a_front), short(a_rear)
+    front, rear = fitted_shortfall_mps2(a_front, fit), fitted_shortfall_mps2(a_rear, fit)
     lateral = (lr * front + lf * rear) / (lf + lr)
     yaw = mass_kg * lf * lr * (front - rear) / ((lf + lr) * yaw_inertia_kgm2)
     # as an axle nears the forecast's edge the split fades into the lumped shortfall and no
@@ -223,5 +222,5 @@ def axle_forecast(disturbance_mps2: float, tyre_demand_mps2: np.ndarray,
     # (the edge's linear equivalent is twice its force), and the forecast stays continuous
     use = np.maximum(np.abs(a_front), np.abs(a_rear)) / (fit.friction * G_MPS2)
     split = np.clip((_MAX_FRICTION_USE - use) / (_MAX_FRICTION_USE - _SPLIT_FULL_USE), 0.0, 1.0)
-    lateral = split * lateral + (1.0 - split) * short(a)
+    lateral = split * lateral + (1.0 - split) * fitted_shortfall_mps2(a, fit)
     return disturbance_mps2 + lateral - lateral[0], split * yaw
